@@ -1,0 +1,56 @@
+"""The `edge` command: one subcommand per module under `edge.commands`, imported lazily
+so that `edge dbc` does not pay for Open3D and `edge devices` works without a config."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from edge import __version__
+from edge.config import ConfigError
+
+#: subcommand -> (module under edge.commands, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("run", "run the service (systemd unit's ExecStart)"),
+    "detect": ("detect", "run one perception pipeline offline on point clouds or recordings"),
+    "calibrate": ("calibrate", "register the sensors and write the calibration file"),
+    "devices": ("devices", "list the GenICam devices of every GenTL producer"),
+    "record": ("record", "record raw frames of the configured sensors"),
+    "simulate": ("simulate", "write simulated scenes with ground truth"),
+    "dbc": ("dbc", "print the path of the boom link's DBC file"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="edge", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"edge {__version__}")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        command = importlib.import_module(f"edge.commands.{module}")
+        command_parser = sub.add_parser(name, help=help_text, description=command.__doc__)
+        command.add_arguments(command_parser)
+        command_parser.set_defaults(handler=command.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.handler(args) or 0)
+    except ConfigError as exc:
+        print(f"edge {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,313 @@
+"""Typed service configuration: the built-in `service.toml` merged with a site file.
+
+Every table is a pydantic model that forbids unknown keys, so a typo in the
+field is an error that names the key path (and the line in the file) instead
+of a silently ignored setting. Each subsystem owns one section model here.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+Vector3 = tuple[float, float, float]
+Matrix4 = tuple[
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+]
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used; the message is one line naming the key."""
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _ordered_range(value: tuple[float, float], what: str) -> tuple[float, float]:
+    if value[0] >= value[1]:
+        raise ValueError(f"{what} must be [low, high] with low < high")
+    return value
+
+
+# --- site -----------------------------------------------------------------------------
+
+
+class GrateConfig(Section):
+    x_range: tuple[float, float] = (-1.5, 1.5)
+    y_range: tuple[float, float] = (-1.5, 1.5)
+    top_z: float = 0.0
+    mesh_m: PositiveFloat = 0.5
+    bar_width_m: PositiveFloat = 0.12
+    floor_z: float = -1.2
+
+    @model_validator(mode="after")
+    def _check(self) -> GrateConfig:
+        _ordered_range(self.x_range, "x_range")
+        _ordered_range(self.y_range, "y_range")
+        if self.floor_z >= self.top_z:
+            raise ValueError("floor_z must be below top_z")
+        return self
+
+
+class SiteConfig(Section):
+    grate: GrateConfig = GrateConfig()
+
+
+# --- sensors --------------------------------------------------------------------------
+
+
+class FaultConfig(Section):
+    """A scripted fault of a simulated sensor (mock-hardware tests, drills)."""
+
+    kind: Literal["disconnect", "stall", "drop", "dust", "slow"]
+    at_s: NonNegativeFloat
+    for_s: PositiveFloat | None = None
+    level: NonNegativeFloat = 1.0
+
+
+class SensorConfig(Section):
+    """One sensor. `driver` picks the backend; the other keys are that backend's."""
+
+    driver: Literal["sim", "blaze", "stereo", "replay"]
+    serial: str = ""
+    rate_hz: PositiveFloat = 30.0
+    # sim: mounting pose in the world frame
+    position_m: Vector3 | None = None
+    look_at_m: Vector3 | None = None
+    faults: list[FaultConfig] = []
+    # blaze / stereo (GenICam)
+    cti: str = ""
+    left_serial: str = ""
+    right_serial: str = ""
+    operating_mode: Literal["ShortRange", "LongRange"] | None = None
+    exposure_time_s: PositiveFloat | None = None
+    multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
+    confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
+    fetch_timeout_s: PositiveFloat = 1.0
+    pair_tolerance_s: PositiveFloat = 0.01
+    # replay
+    path: str = ""
+    loop: bool = False
+
+    @model_validator(mode="after")
+    def _check(self) -> SensorConfig:
+        required = {
+            "sim": ("position_m", "look_at_m"),
+            "blaze": ("serial",),
+            "stereo": ("left_serial", "right_serial"),
+            "replay": ("path",),
+        }[self.driver]
+        for key in required:
+            if not getattr(self, key):
+                raise ValueError(f"driver {self.driver!r} needs {key!r}")
+        return self
+
+
+class SimConfig(Section):
+    seed: int = 7
+    rocks: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (1, 12)
+    rock_size_m: tuple[PositiveFloat, PositiveFloat] = (0.3, 1.0)
+    gravel: Annotated[int, Field(ge=0)] = 20
+    dust: Fraction = 0.0
+    load_interval_s: PositiveFloat = 30.0
+
+
+class CalibrationConfig(Section):
+    file: str = ""
+
+
+# --- perception -----------------------------------------------------------------------
+
+
+class FusionConfig(Section):
+    floor_removal: Literal["grate", "ransac"] = "grate"
+    above_top_m: NonNegativeFloat = 0.02
+    ransac_distance_m: PositiveFloat = 0.02
+
+
+class GeometricConfig(Section):
+    """Seed 002 boulder clustering; the defaults are the paper's values."""
+
+    outlier_radius_m: PositiveFloat = 0.05
+    outlier_min_neighbors: Annotated[int, Field(ge=0)] = 4
+    voxel_m: PositiveFloat = 0.02
+    seed_radius_m: PositiveFloat = 0.13
+    seed_normal_z_min: Fraction = 0.75
+    search_radius_m: PositiveFloat = 0.045
+    angle_threshold_deg: Annotated[float, Field(gt=0, le=180)] = 40.0
+    normal_z_threshold: Fraction = 0.80
+    depth_threshold_m: NonNegativeFloat = 0.02
+    merge_overlap: Fraction = 0.5
+    merge_distance_m: NonNegativeFloat = 0.325
+    min_cluster_points: Annotated[int, Field(ge=1)] = 10
+
+
+class PipelineConfig(Section):
+    name: Literal["geometric"] = "geometric"
+    geometric: GeometricConfig = GeometricConfig()
+
+
+class PlanningConfig(Section):
+    flat_normal_z_min: Fraction = 0.9
+    patch_radius_m: PositiveFloat = 0.04
+    normal_neighbors: Annotated[int, Field(ge=3)] = 30
+    confirm_frames: Annotated[int, Field(ge=1)] = 3
+    track_radius_m: PositiveFloat = 0.15
+    max_age_s: PositiveFloat = 0.5
+
+
+# --- boom link ------------------------------------------------------------------------
+
+
+class CanConfig(Section):
+    interface: str = "virtual"
+    channel: str = "rockbreaker"
+    bitrate: Annotated[int, Field(gt=0)] = 250_000
+    source_address: Annotated[int, Field(ge=0, le=253)] = 0x80
+    target_frame: Literal["world", "boom"] = "world"
+    boom_transform: Matrix4 = (
+        (1.0, 0.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0, 0.0),
+        (0.0, 0.0, 1.0, 0.0),
+        (0.0, 0.0, 0.0, 1.0),
+    )
+    log: str = ""
+
+
+class BoomSimConfig(Section):
+    enabled: bool = True
+    strike_delay_s: PositiveFloat = 2.0
+
+
+# --- service --------------------------------------------------------------------------
+
+
+class HealthConfig(Section):
+    dust_degraded: Fraction = 0.25
+    dust_blind: Fraction = 0.5
+    dust_hysteresis: Fraction = 0.05
+
+    @model_validator(mode="after")
+    def _check(self) -> HealthConfig:
+        if self.dust_degraded >= self.dust_blind:
+            raise ValueError("dust_degraded must be below dust_blind")
+        return self
+
+
+class ServiceConfig(Section):
+    sync_tolerance_s: PositiveFloat = 0.05
+    deadline_s: PositiveFloat = 0.2
+
+
+class MetricsConfig(Section):
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 9108
+
+
+class Config(Section):
+    site: SiteConfig = SiteConfig()
+    sensors: dict[str, SensorConfig] = {}
+    sim: SimConfig = SimConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    fusion: FusionConfig = FusionConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+    planning: PlanningConfig = PlanningConfig()
+    can: CanConfig = CanConfig()
+    boom_sim: BoomSimConfig = BoomSimConfig()
+    health: HealthConfig = HealthConfig()
+    service: ServiceConfig = ServiceConfig()
+    metrics: MetricsConfig = MetricsConfig()
+
+
+# --- loading --------------------------------------------------------------------------
+
+
+def merge_tables(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Merge `override` over `base`: tables key by key, everything else replaced."""
+    merged = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge_tables(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _find_line(path: Path, loc: tuple[str | int, ...]) -> int | None:
+    """Best-effort line of a key path in a TOML file, for error messages."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return None
+    keys = [str(part) for part in loc if not isinstance(part, int)]
+    if not keys:
+        return None
+    table, leaf = keys[:-1], keys[-1]
+    current: list[str] = []
+    for number, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if line.startswith("["):
+            current = line.strip("[]").strip().split(".")
+            if current == keys:
+                return number
+            continue
+        name = line.split("=", 1)[0].strip().strip('"')
+        if "=" in line and name == leaf and current == table:
+            return number
+    return None
+
+
+def _describe(exc: ValidationError, sources: list[Path]) -> str:
+    error = exc.errors()[0]
+    loc = tuple(part for part in error["loc"] if part not in ("function-after",))
+    key = ".".join(str(part) for part in loc) or "(top level)"
+    message = error["msg"]
+    if error["type"] == "extra_forbidden":
+        message = "unknown key"
+    where = ""
+    for source in reversed(sources):
+        line = _find_line(source, loc)
+        if line is not None:
+            where = f"{source}:{line}: "
+            break
+    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    return f"{where}config key {key}: {message}{more}"
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The built-in defaults, merged with the file at `path` when one is given."""
+    sources = [DEFAULT_CONFIG_PATH]
+    data = _read_toml(DEFAULT_CONFIG_PATH)
+    if path is not None:
+        site_path = Path(path)
+        sources.append(site_path)
+        data = merge_tables(data, _read_toml(site_path))
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc, sources)) from None

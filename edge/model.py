@@ -1,0 +1,102 @@
+"""The data that flows through the service, from sensor frames to break plans.
+
+Units are metres and seconds everywhere past the drivers; invalid pixels are
+NaN in every coordinate. Arrays are numpy; the dataclasses only name them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One acquisition of one sensor.
+
+    `xyz_m` is organized (H x W x 3, float32, sensor frame, NaN invalid) for
+    ToF sensors and None for 2D cameras, whose pictures are in `images`
+    (e.g. {"left": ..., "right": ...} for a stereo pair). `truth_ids` is the
+    simulator's per-pixel rock id (-1 none), None for real sensors.
+    """
+
+    sensor: str
+    serial: str
+    seq: int
+    timestamp_s: float
+    xyz_m: np.ndarray | None
+    intensity: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    truth_ids: np.ndarray | None = None
+    temperature_state: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class FrameSet:
+    """Frames of all live sensors taken within the sync tolerance."""
+
+    id: int
+    frames: dict[str, Frame]
+
+    @property
+    def timestamp_s(self) -> float:
+        """The oldest frame's time: no output may claim to be newer than its data."""
+        return min(frame.timestamp_s for frame in self.frames.values())
+
+
+@dataclass(frozen=True, slots=True)
+class FusedCloud:
+    """World-frame points of one frame set after cropping and grate removal.
+
+    `points_m` is N x 3 float64. `source` names each point's origin as
+    (sensor index into `sensors`, flat pixel index) so labels can be carried
+    back to the sensor images; it is None for clouds read from files.
+    `grid` is the organized H x W view of sensor 0 when there is one sensor,
+    used for integral-image normals.
+    """
+
+    frame_set_id: int
+    timestamp_s: float
+    points_m: np.ndarray
+    sensors: tuple[str, ...] = ()
+    source: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    truth_ids: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Rock:
+    """One segmented boulder (or gravel piece) in the world frame."""
+
+    id: int
+    centroid_m: np.ndarray
+    extent_m: np.ndarray
+    n_points: int
+    point_indices: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Target:
+    """Where and how to strike one oversize rock."""
+
+    rock_id: int
+    break_point_m: np.ndarray
+    normal: np.ndarray
+    difficulty: float
+    order: int
+    track_id: int = -1
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """The answer for one frame set: every rock, and the targets in striking order."""
+
+    frame_set_id: int
+    timestamp_s: float
+    rocks: list[Rock]
+    oversize: list[bool]
+    targets: list[Target]
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    plan_id: int = 0

@@ -1,0 +1,74 @@
+"""Where each sensor sits in the world frame: from the calibration file, or for
+simulated sensors from their configured mounting pose."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from calibration.calfile import CalibrationError, read_calibration
+from edge.config import Config, ConfigError
+
+
+def look_at_transform(position_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+    """Sensor -> world transform of a camera at `position_m` looking at `target_m`.
+
+    Camera axes follow the blaze: x right, y down, z along the optical axis.
+    The image's "up" is kept as close to world +y as the view direction allows.
+    """
+    position = np.asarray(position_m, dtype=float)
+    forward = np.asarray(target_m, dtype=float) - position
+    norm = np.linalg.norm(forward)
+    if norm < 1e-9:
+        raise ValueError("look_at point coincides with the camera position")
+    z_axis = forward / norm
+    up_hint = np.array([0.0, 1.0, 0.0])
+    if abs(float(z_axis @ up_hint)) > 0.99:
+        up_hint = np.array([1.0, 0.0, 0.0])
+    x_axis = np.cross(z_axis, up_hint)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    transform = np.eye(4)
+    transform[:3, 0], transform[:3, 1], transform[:3, 2] = x_axis, y_axis, z_axis
+    transform[:3, 3] = position
+    return transform
+
+
+def sensor_transforms(config: Config, connected_serials: dict[str, str] | None = None
+                      ) -> dict[str, np.ndarray]:
+    """Sensor -> world transform of every configured sensor.
+
+    With `[calibration] file` set, the file is authoritative and its serials
+    must match `connected_serials` (name -> serial of the live device) where
+    those are known; otherwise only simulated sensors have a pose.
+    """
+    if config.calibration.file:
+        path = Path(config.calibration.file)
+        try:
+            calibration = read_calibration(path)
+        except CalibrationError as exc:
+            raise ConfigError(str(exc)) from None
+        transforms = {}
+        for name in config.sensors:
+            if name not in calibration.sensors:
+                raise ConfigError(f"{path}: no calibration for sensor {name!r}")
+            stored = calibration.sensors[name]
+            live = (connected_serials or {}).get(name)
+            if live and stored.serial and live != stored.serial:
+                raise ConfigError(
+                    f"{path}: sensor {name!r} was calibrated as serial {stored.serial!r} "
+                    f"but serial {live!r} is connected; recalibrate with `edge calibrate`"
+                )
+            transforms[name] = stored.transform
+        return transforms
+    transforms = {}
+    for name, sensor in config.sensors.items():
+        if sensor.position_m is None or sensor.look_at_m is None:
+            raise ConfigError(
+                f"config key sensors.{name}: no pose; set [calibration] file "
+                f"(run `edge calibrate`) or position_m and look_at_m"
+            )
+        transforms[name] = look_at_transform(np.array(sensor.position_m),
+                                             np.array(sensor.look_at_m))
+    return transforms
