@@ -6,9 +6,21 @@ NaN in every coordinate. Arrays are numpy; the dataclasses only name them.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
+
+
+class ServiceState(enum.IntEnum):
+    """What the service tells the boom controller in EDGE_STATUS (values are on the wire)."""
+
+    BOOT = 0
+    OK = 1
+    DEGRADED = 2
+    BLIND = 3
+    FAULT = 4
+    STOPPING = 5
 
 
 @dataclass(frozen=True, slots=True)
