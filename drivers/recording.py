@@ -93,9 +93,9 @@ def read_frame(path: Path, sensor: str | None = None, serial: str = "") -> Frame
                 seq=int(data["seq"]),
                 timestamp_s=int(data["timestamp_ns"]) * 1e-9,
                 xyz_m=xyz,
-                intensity=data["intensity"] if "intensity" in data else None,
-                confidence=data["confidence"] if "confidence" in data else None,
-                truth_ids=data["truth_ids"] if "truth_ids" in data else None,
+                intensity=data.get("intensity"),
+                confidence=data.get("confidence"),
+                truth_ids=data.get("truth_ids"),
             )
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such recording frame") from None
