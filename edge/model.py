@@ -62,11 +62,12 @@ class FrameSet:
 class FusedCloud:
     """World-frame points of one frame set after cropping and grate removal.
 
-    `points_m` is N x 3 float64. `source` names each point's origin as
-    (sensor index into `sensors`, flat pixel index) so labels can be carried
-    back to the sensor images; it is None for clouds read from files.
-    `grid` is the organized H x W view of sensor 0 when there is one sensor,
-    used for integral-image normals.
+    `points_m` is N x 3 float64. `source` (N x 2 int64) names each point's
+    origin as (sensor index into `sensors`, flat pixel index in that sensor's
+    H x W image); for a cloud read from a file it is (0, index of the point in
+    the file), so labels can always be carried back to every input point.
+    `normals` may be filled by fusion where the input was organized.
+    `truth_ids` carries the simulator's rock id per point when known.
     """
 
     frame_set_id: int
@@ -87,6 +88,21 @@ class Rock:
     extent_m: np.ndarray
     n_points: int
     point_indices: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Segmentation:
+    """A segmenter's answer for one fused cloud.
+
+    `labels` has one int32 per `FusedCloud.points_m` row: the index of its rock
+    in `rocks`, or -1. `normals` (N x 3, NaN where unknown) are kept because
+    planning needs them for the flat-patch search.
+    """
+
+    labels: np.ndarray
+    rocks: list[Rock]
+    normals: np.ndarray | None = None
+    timing_ms: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
