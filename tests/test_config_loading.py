@@ -1,0 +1,91 @@
+"""The config contract: defaults embedded, site files merged key by key, errors name the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from edge.cli import main
+from edge.config import ConfigError, load_config, merge_tables
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    return path
+
+
+def test_default_config_has_two_sim_sensors_virtual_can_and_local_metrics() -> None:
+    config = load_config()
+    assert sorted(config.sensors) == ["left", "right"]
+    assert {sensor.driver for sensor in config.sensors.values()} == {"sim"}
+    assert config.can.interface == "virtual"
+    assert config.metrics.host == "127.0.0.1"
+
+
+def test_public_grate_keys_keep_their_design_defaults() -> None:
+    grate = load_config().site.grate
+    assert grate.x_range == (-1.5, 1.5)
+    assert grate.y_range == (-1.5, 1.5)
+    assert grate.top_z == 0.0
+    assert grate.mesh_m == 0.5
+
+
+def test_site_file_overrides_only_the_keys_it_names(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, "[site.grate]\nmesh_m = 0.6\n"))
+    assert config.site.grate.mesh_m == 0.6
+    assert config.site.grate.x_range == (-1.5, 1.5)
+    assert sorted(config.sensors) == ["left", "right"]
+
+
+def test_nested_tables_merge_key_by_key_and_other_values_are_replaced() -> None:
+    base = {"a": {"b": 1, "c": {"d": 2}}, "e": [1, 2]}
+    merged = merge_tables(base, {"a": {"c": {"x": 3}}, "e": [9]})
+    assert merged == {"a": {"b": 1, "c": {"d": 2, "x": 3}}, "e": [9]}
+    assert base == {"a": {"b": 1, "c": {"d": 2}}, "e": [1, 2]}
+
+
+def test_unknown_key_is_rejected_with_its_path_and_line(tmp_path: Path) -> None:
+    path = write(tmp_path, "# comment\n[sensors.left]\nrate_hz = 10.0\nrat_hz = 5\n")
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    assert str(error.value) == f"{path}:4: config key sensors.left.rat_hz: unknown key"
+
+
+def test_wrong_type_is_rejected_with_its_path(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"config key metrics\.port: .*integer"):
+        load_config(write(tmp_path, '[metrics]\nport = "ninety"\n'))
+
+
+def test_out_of_range_value_is_rejected_with_its_path(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"site\.toml:2: config key site\.grate\.mesh_m: .*greater"):
+        load_config(write(tmp_path, "[site.grate]\nmesh_m = -0.5\n"))
+
+
+def test_reversed_range_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"site\.grate: .*x_range"):
+        load_config(write(tmp_path, "[site.grate]\nx_range = [1.0, -1.0]\n"))
+
+
+def test_invalid_toml_names_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"site\.toml: not valid TOML"):
+        load_config(write(tmp_path, "[site.grate\n"))
+
+
+def test_missing_file_is_reported(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "absent.toml")
+
+
+def test_sensor_driver_requirements_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"sensors\.cam: .*driver 'blaze' needs 'serial'"):
+        load_config(write(tmp_path, '[sensors.cam]\ndriver = "blaze"\n'))
+
+
+def test_cli_exits_2_with_one_line_on_bad_config(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    path = write(tmp_path, "[can]\nbitrat = 1\n")
+    assert main(["run", "--config", str(path), "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"edge run: {path}:2: config key can.bitrat: unknown key"]
