@@ -196,25 +196,49 @@ class BoomSimConfig(Section):
 
 
 class HealthConfig(Section):
+    """Dust and liveness thresholds; the dust index runs 0 (clear) .. 1 (opaque)."""
+
     dust_degraded: Fraction = 0.25
     dust_blind: Fraction = 0.5
     dust_hysteresis: Fraction = 0.05
+    dust_smoothing: Annotated[float, Field(gt=0, le=1)] = 0.3
+    low_confidence: Annotated[int, Field(ge=0, le=65535)] = 1000
+    air_margin_m: PositiveFloat = 1.5
+    valid_ratio_clear: Fraction = 0.9
+    bar_noise_clear_m: PositiveFloat = 0.01
+    bar_noise_full_m: PositiveFloat = 0.08
+    sensor_lost_s: PositiveFloat = 1.0
+    stage_hang_s: PositiveFloat = 3.0
 
     @model_validator(mode="after")
     def _check(self) -> HealthConfig:
         if self.dust_degraded >= self.dust_blind:
             raise ValueError("dust_degraded must be below dust_blind")
+        if self.bar_noise_clear_m >= self.bar_noise_full_m:
+            raise ValueError("bar_noise_clear_m must be below bar_noise_full_m")
         return self
 
 
 class ServiceConfig(Section):
     sync_tolerance_s: PositiveFloat = 0.05
     deadline_s: PositiveFloat = 0.2
+    queue_size: Annotated[int, Field(ge=1, le=2)] = 2
+    read_timeout_s: PositiveFloat = 1.0
+    reconnect_min_s: PositiveFloat = 0.2
+    reconnect_max_s: PositiveFloat = 5.0
+    status_interval_s: PositiveFloat = 0.1
+
+    @model_validator(mode="after")
+    def _check(self) -> ServiceConfig:
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("reconnect_min_s must not exceed reconnect_max_s")
+        return self
 
 
 class MetricsConfig(Section):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 9108
+    registration_interval_s: PositiveFloat = 5.0
 
 
 class Config(Section):
