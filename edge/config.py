@@ -126,7 +126,25 @@ class SimConfig(Section):
 
 
 class CalibrationConfig(Section):
+    """`edge calibrate`: registration, zero adjustment and the quality it insists on."""
+
     file: str = ""
+    reference: str = ""
+    frames: Annotated[int, Field(ge=1)] = 5
+    feature_voxel_m: PositiveFloat = 0.05
+    icp_voxels_m: tuple[PositiveFloat, ...] = (0.04, 0.02, 0.01)
+    min_fitness: Fraction = 0.3
+    max_rmse_m: PositiveFloat = 0.01
+    plane_distance_m: PositiveFloat = 0.01
+    max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
+    min_grate_size_m: PositiveFloat = 1.0
+    check_max_rmse_m: PositiveFloat = 0.01
+
+    @model_validator(mode="after")
+    def _check(self) -> CalibrationConfig:
+        if not self.icp_voxels_m or list(self.icp_voxels_m) != sorted(self.icp_voxels_m)[::-1]:
+            raise ValueError("icp_voxels_m must list voxel sizes from coarse to fine")
+        return self
 
 
 # --- perception -----------------------------------------------------------------------
