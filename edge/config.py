@@ -222,6 +222,7 @@ class HealthConfig(Section):
     dust_smoothing: Annotated[float, Field(gt=0, le=1)] = 0.3
     low_confidence: Annotated[int, Field(ge=0, le=65535)] = 1000
     air_margin_m: PositiveFloat = 1.5
+    air_ratio_full: Annotated[float, Field(gt=0, le=1)] = 0.2
     valid_ratio_clear: Fraction = 0.9
     bar_noise_clear_m: PositiveFloat = 0.01
     bar_noise_full_m: PositiveFloat = 0.08
