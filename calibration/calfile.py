@@ -2,6 +2,9 @@
 
 Written atomically (temp file + rename) with the previous file kept as
 `NAME.bak`, so an interrupted `edge calibrate` never leaves a half file.
+Besides `[sensors.NAME]` it holds provenance at the top level (software
+version, date), the zero adjustment's figures in `[zero_adjust]` and a stereo
+pair's intrinsics and extrinsics in `[stereo]`.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import shutil
 import tempfile
 import tomllib
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +30,34 @@ class SensorCalibration:
     transform: np.ndarray  # 4 x 4, sensor -> world, metres
     fitness: float = 1.0
     rmse_m: float = 0.0
+    registered_to: str = ""  # the sensor this one was aligned to ("" for the reference)
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """A stereo pair: pinhole intrinsics + OpenCV distortion of both cameras and the
+    right camera's pose in the left camera's frame (`right_to_left`, metres)."""
+
+    image_size: tuple[int, int]  # width, height in pixels
+    left_matrix: np.ndarray  # 3 x 3
+    left_distortion: np.ndarray  # OpenCV (k1, k2, p1, p2, k3)
+    right_matrix: np.ndarray
+    right_distortion: np.ndarray
+    right_to_left: np.ndarray  # 4 x 4
+    rms_px: float
+    pairs: int
+    sensor: str = ""
+
+    @property
+    def baseline_m(self) -> float:
+        return float(np.linalg.norm(self.right_to_left[:3, 3]))
 
 
 @dataclass(frozen=True)
 class Calibration:
     sensors: dict[str, SensorCalibration]
     meta: dict[str, object] = field(default_factory=dict)
+    stereo: StereoCalibration | None = None
 
 
 def _check_transform(value: object, where: str) -> np.ndarray:
@@ -49,6 +75,43 @@ def _check_transform(value: object, where: str) -> np.ndarray:
     return matrix
 
 
+def _matrix(value: object, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        matrix = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{where}: not a matrix of numbers") from None
+    if matrix.shape != shape or not np.all(np.isfinite(matrix)):
+        raise CalibrationError(f"{where}: must be a finite {' x '.join(map(str, shape))} matrix")
+    return matrix
+
+
+def _read_stereo(table: object, path: Path) -> StereoCalibration:
+    where = f"{path}: stereo"
+    if not isinstance(table, dict):
+        raise CalibrationError(f"{where}: must be a table")
+    try:
+        size = table["image_size"]
+        distortion_len = len(table["left_distortion"])
+        stereo = StereoCalibration(
+            image_size=(int(size[0]), int(size[1])),
+            left_matrix=_matrix(table["left_matrix"], (3, 3), f"{where}.left_matrix"),
+            left_distortion=_matrix(table["left_distortion"], (distortion_len,),
+                                    f"{where}.left_distortion"),
+            right_matrix=_matrix(table["right_matrix"], (3, 3), f"{where}.right_matrix"),
+            right_distortion=_matrix(table["right_distortion"], (distortion_len,),
+                                     f"{where}.right_distortion"),
+            right_to_left=_check_transform(table["right_to_left"], f"{where}.right_to_left"),
+            rms_px=float(table["rms_px"]),
+            pairs=int(table.get("pairs", 0)),
+            sensor=str(table.get("sensor", "")),
+        )
+    except KeyError as exc:
+        raise CalibrationError(f"{where}: missing {exc.args[0]}") from None
+    except (TypeError, ValueError, IndexError):
+        raise CalibrationError(f"{where}: malformed values") from None
+    return stereo
+
+
 def read_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     try:
@@ -57,8 +120,9 @@ def read_calibration(path: str | Path) -> Calibration:
         raise CalibrationError(f"{path}: calibration file not found") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise CalibrationError(f"{path}: cannot read calibration: {exc}") from None
-    tables = data.get("sensors")
-    if not isinstance(tables, dict) or not tables:
+    stereo = _read_stereo(data["stereo"], path) if "stereo" in data else None
+    tables = data.get("sensors", {})
+    if not isinstance(tables, dict) or not (tables or stereo):
         raise CalibrationError(f"{path}: no [sensors.NAME] tables")
     sensors = {}
     for name, table in tables.items():
@@ -70,9 +134,10 @@ def read_calibration(path: str | Path) -> Calibration:
             transform=_check_transform(table["transform"], where),
             fitness=float(table.get("fitness", 1.0)),
             rmse_m=float(table.get("rmse_m", 0.0)),
+            registered_to=str(table.get("registered_to", "")),
         )
-    meta = {key: value for key, value in data.items() if key != "sensors"}
-    return Calibration(sensors, meta)
+    meta = {key: value for key, value in data.items() if key not in ("sensors", "stereo")}
+    return Calibration(sensors, meta, stereo)
 
 
 def _toml_value(value: object) -> str:
@@ -83,6 +148,35 @@ def _toml_value(value: object) -> str:
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(item) for item in value) + "]"
     return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _stereo_lines(stereo: StereoCalibration) -> list[str]:
+    def rows(matrix: np.ndarray) -> str:
+        return _toml_value([[float(v) for v in row] for row in matrix])
+
+    return [
+        f"sensor = {_toml_value(stereo.sensor)}",
+        f"image_size = {_toml_value(list(stereo.image_size))}",
+        f"rms_px = {_toml_value(float(stereo.rms_px))}",
+        f"pairs = {int(stereo.pairs)}",
+        f"baseline_m = {_toml_value(stereo.baseline_m)}",
+        f"left_matrix = {rows(stereo.left_matrix)}",
+        f"left_distortion = {_toml_value([float(v) for v in stereo.left_distortion])}",
+        f"right_matrix = {rows(stereo.right_matrix)}",
+        f"right_distortion = {_toml_value([float(v) for v in stereo.right_distortion])}",
+        "# right camera -> left camera, metres (the right camera's pose in the left's frame)",
+        f"right_to_left = {rows(stereo.right_to_left)}",
+    ]
+
+
+def provenance() -> dict[str, object]:
+    """Top-level keys every file written by `edge calibrate` carries."""
+    from edge import __version__
+
+    return {
+        "software_version": __version__,
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
 
 
 def format_calibration(calibration: Calibration) -> str:
@@ -99,11 +193,14 @@ def format_calibration(calibration: Calibration) -> str:
             f"transform = [\n    {rows},\n]",
             f"fitness = {_toml_value(float(sensor.fitness))}",
             f"rmse_m = {_toml_value(float(sensor.rmse_m))}",
+            f"registered_to = {_toml_value(sensor.registered_to)}",
         ]
     for key, value in calibration.meta.items():
         if isinstance(value, dict):
             lines += ["", f"[{key}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+    if calibration.stereo is not None:
+        lines += ["", "[stereo]", *_stereo_lines(calibration.stereo)]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
