@@ -179,11 +179,22 @@ class PipelineConfig(Section):
 
 
 class PlanningConfig(Section):
+    """Oversize rule, break point, difficulty and order (seeds 000/002), target gating."""
+
     flat_normal_z_min: Fraction = 0.9
     patch_radius_m: PositiveFloat = 0.04
+    min_patch_area_m2: NonNegativeFloat = 0.0025
     normal_neighbors: Annotated[int, Field(ge=3)] = 30
+    ransac_distance_m: PositiveFloat = 0.01
+    ransac_iterations: Annotated[int, Field(ge=1)] = 64
+    difficulty_patch_weight: NonNegativeFloat = 2.0
+    difficulty_patch_cap: Annotated[float, Field(ge=1)] = 5.0
+    difficulty_slender_weight: NonNegativeFloat = 4.0
+    difficulty_offset_weight: NonNegativeFloat = 10.0
+    order_tie_m: NonNegativeFloat = 0.05
     confirm_frames: Annotated[int, Field(ge=1)] = 3
     track_radius_m: PositiveFloat = 0.15
+    track_forget_frames: Annotated[int, Field(ge=0)] = 10
     max_age_s: PositiveFloat = 0.5
 
 

@@ -115,6 +115,7 @@ class Target:
     difficulty: float
     order: int
     track_id: int = -1
+    hard: bool = False  # no flat patch: aimed at the highest region instead
 
 
 @dataclass(frozen=True, slots=True)
