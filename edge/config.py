@@ -202,10 +202,13 @@ class PlanningConfig(Section):
 
 
 class CanConfig(Section):
+    """The boom link: python-can bus, J1939 addresses, timeouts, retry and plan policy."""
+
     interface: str = "virtual"
     channel: str = "rockbreaker"
     bitrate: Annotated[int, Field(gt=0)] = 250_000
     source_address: Annotated[int, Field(ge=0, le=253)] = 0x80
+    controller_address: Annotated[int, Field(ge=0, le=253)] = 0x81
     target_frame: Literal["world", "boom"] = "world"
     boom_transform: Matrix4 = (
         (1.0, 0.0, 0.0, 0.0),
@@ -214,11 +217,36 @@ class CanConfig(Section):
         (0.0, 0.0, 0.0, 1.0),
     )
     log: str = ""
+    controller_timeout_s: PositiveFloat = 0.5
+    max_targets: Annotated[int, Field(ge=1, le=16)] = 16
+    plan_hold_s: PositiveFloat = 2.0
+    send_timeout_s: PositiveFloat = 0.01
+    retry_initial_s: PositiveFloat = 0.01
+    retry_max_s: PositiveFloat = 1.0
+    reopen_after: Annotated[int, Field(ge=1)] = 5
+    fault_after_s: PositiveFloat = 1.0
+
+    @model_validator(mode="after")
+    def _check(self) -> CanConfig:
+        if self.controller_address == self.source_address:
+            raise ValueError("controller_address must differ from source_address")
+        if self.retry_initial_s > self.retry_max_s:
+            raise ValueError("retry_initial_s must not exceed retry_max_s")
+        return self
 
 
 class BoomSimConfig(Section):
+    """The simulated boom controller (mock hardware on the same bus)."""
+
     enabled: bool = True
     strike_delay_s: PositiveFloat = 2.0
+    strike_s: PositiveFloat = 0.5
+
+    @model_validator(mode="after")
+    def _check(self) -> BoomSimConfig:
+        if self.strike_s > self.strike_delay_s:
+            raise ValueError("strike_s (the STRIKING part) must not exceed strike_delay_s")
+        return self
 
 
 # --- service --------------------------------------------------------------------------
