@@ -1,0 +1,79 @@
+"""One plan per fused cloud: which rocks are oversize, where to strike each, in what order."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from edge.config import Config
+from edge.model import FusedCloud, Plan, Rock, Segmentation, Target
+from edge.planning.break_point import find_break_point
+from edge.planning.difficulty import break_difficulty
+from edge.planning.geometry import measure_rock
+from edge.planning.order import breaking_order
+from edge.planning.oversize import is_oversize
+
+
+def _rock_points(
+    cloud: FusedCloud, normals: np.ndarray | None, rock: Rock
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The rock's finite points and their normals (None when the cloud has none)."""
+    points = cloud.points_m[rock.point_indices]
+    finite = np.isfinite(points).all(axis=1)
+    rock_normals = None if normals is None else normals[rock.point_indices][finite]
+    return points[finite], rock_normals
+
+
+def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> Plan:
+    """The plan for `cloud`: `segmentation.rocks` in order, one oversize flag each, and a
+    target per oversize rock, sorted by striking order."""
+    started = time.perf_counter()
+    planning = config.planning
+    grate = config.site.grate
+    normals = segmentation.normals if segmentation.normals is not None else cloud.normals
+    oversize: list[bool] = []
+    candidates: list[tuple[float, Target]] = []
+    for rock in segmentation.rocks:
+        points, rock_normals = _rock_points(cloud, normals, rock)
+        if len(points) == 0:
+            oversize.append(False)
+            continue
+        shape = measure_rock(points, grate.top_z)
+        big = is_oversize(shape, grate.mesh_m)
+        oversize.append(big)
+        if not big:
+            continue
+        spot = find_break_point(points, rock_normals, planning)
+        target = Target(
+            rock_id=rock.id,
+            break_point_m=spot.point_m,
+            normal=spot.normal,
+            difficulty=break_difficulty(shape, spot.patch_area_m2, spot.point_m, planning),
+            order=-1,
+            hard=spot.hard,
+        )
+        candidates.append((shape.top_z_m, target))
+    sequence = breaking_order(
+        [top for top, _ in candidates],
+        [target.difficulty for _, target in candidates],
+        planning.order_tie_m,
+    )
+    targets = [
+        dataclasses.replace(candidates[index][1], order=position)
+        for position, index in enumerate(sequence)
+    ]
+    elapsed_ms = (time.perf_counter() - started) * 1000.0
+    timing = dict(segmentation.timing_ms)
+    timing["planning"] = elapsed_ms
+    if "total" in timing:
+        timing["total"] += elapsed_ms
+    return Plan(
+        frame_set_id=cloud.frame_set_id,
+        timestamp_s=cloud.timestamp_s,
+        rocks=list(segmentation.rocks),
+        oversize=oversize,
+        targets=targets,
+        timing_ms=timing,
+    )
