@@ -1,0 +1,27 @@
+"""Run the service: acquire, perceive, plan, and talk to the boom controller until stopped.
+
+Stops cleanly on SIGTERM, SIGINT or after --duration seconds (STOPPING status
+on the bus and to systemd, sensors and bus closed) and then exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from edge.config import load_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="site config merged over the built-in service.toml")
+    parser.add_argument("--duration", metavar="SECONDS", type=float, default=None,
+                        help="stop after this many seconds (default: run until signalled)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and args.duration <= 0:
+        raise SystemExit("edge run: --duration must be positive")
+    config = load_config(args.config)
+    from edge.service.app import App
+
+    return App(config).run(args.duration)

@@ -1,0 +1,1 @@
+"""Health of the running service: named checks, the dust index, temperature states."""

@@ -1,0 +1,147 @@
+"""Dust index of one sensor, frame by frame, and the hysteresis that turns it into a level.
+
+Suspended dust degrades ToF data in four visible ways (DESIGN.md, Health):
+fewer valid returns, lower confidence, spurious returns in the air between the
+sensor and the pile, and more temporal range noise on structure that does not
+move. Each gives a score 0..1 relative to clear air; the index is the worst
+score, smoothed over frames so one odd frame does not flip the state. The work
+is done on a pixel grid subsampled by `STRIDE` because the index must cost far
+less than the frame period.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.config import Config
+from edge.model import Frame
+
+#: pixel subsampling of the dust statistics (every STRIDE-th row and column)
+STRIDE = 4
+#: a pixel is on a bar top when its world z is this close to top_z
+BAR_TOP_TOLERANCE_M = 0.03
+#: weight of the newest frame in the per-pixel running range mean and variance
+NOISE_ALPHA = 0.2
+#: frames of per-pixel history before the bar-noise score is trusted
+NOISE_WARMUP_FRAMES = 5
+
+
+class DustLevel(enum.IntEnum):
+    CLEAR = 0
+    DEGRADED = 1
+    BLIND = 2
+
+
+@dataclass(frozen=True, slots=True)
+class DustReading:
+    """One frame's dust scores (0..1) and the smoothed index the levels use."""
+
+    index: float
+    raw: float
+    missing: float
+    low_confidence: float
+    air: float
+    bar_noise: float
+
+
+class DustMonitor:
+    """Per-sensor dust estimator; one instance per sensor, fed every frame it delivers."""
+
+    def __init__(self, config: Config, sensor_to_world: np.ndarray) -> None:
+        self._health = config.health
+        self._top_z = config.site.grate.top_z
+        self._rotation = np.asarray(sensor_to_world, dtype=np.float64)[:3, :3]
+        self._translation = np.asarray(sensor_to_world, dtype=np.float64)[:3, 3]
+        self._index: float | None = None
+        self._mean_range: np.ndarray | None = None
+        self._var_range: np.ndarray | None = None
+        self._frames = 0
+
+    @property
+    def index(self) -> float | None:
+        return self._index
+
+    def update(self, frame: Frame) -> DustReading | None:
+        """Score `frame`; None for sensors without a range image (2D stereo cameras)."""
+        if frame.xyz_m is None:
+            return None
+        xyz = np.asarray(frame.xyz_m[::STRIDE, ::STRIDE], dtype=np.float64).reshape(-1, 3)
+        valid = np.isfinite(xyz).all(axis=1)
+        n_pixels = max(1, valid.size)
+        n_valid = int(valid.sum())
+        valid_ratio = n_valid / n_pixels
+        missing = _clip01((self._health.valid_ratio_clear - valid_ratio)
+                          / self._health.valid_ratio_clear)
+        low_confidence = 0.0
+        if frame.confidence is not None and n_valid:
+            confidence = frame.confidence[::STRIDE, ::STRIDE].reshape(-1)
+            low_confidence = float((confidence[valid] < self._health.low_confidence).mean())
+        world_z = np.full(xyz.shape[0], np.nan)
+        world_z[valid] = xyz[valid] @ self._rotation[2] + self._translation[2]
+        air = 0.0
+        if n_valid:
+            air_ratio = float((world_z[valid] > self._top_z + self._health.air_margin_m).mean())
+            air = _clip01(air_ratio / self._health.air_ratio_full)
+        bar_noise = self._bar_noise_score(xyz, valid, world_z)
+        raw = max(missing, low_confidence, air, bar_noise)
+        weight = self._health.dust_smoothing
+        self._index = raw if self._index is None else (1 - weight) * self._index + weight * raw
+        return DustReading(self._index, raw, missing, low_confidence, air, bar_noise)
+
+    def _bar_noise_score(self, xyz: np.ndarray, valid: np.ndarray, world_z: np.ndarray) -> float:
+        """Temporal range noise on the bar tops, from a per-pixel running variance."""
+        range_m = np.where(valid, np.linalg.norm(xyz, axis=1), np.nan)
+        if self._mean_range is None or self._var_range is None:
+            self._mean_range = range_m.copy()
+            self._var_range = np.zeros_like(range_m)
+            self._frames = 1
+            return 0.0
+        delta = range_m - self._mean_range
+        seen = np.isfinite(delta)
+        # A pixel that was invalid starts its history again instead of poisoning it.
+        fresh = valid & ~np.isfinite(self._mean_range)
+        self._mean_range[fresh] = range_m[fresh]
+        self._var_range[fresh] = 0.0
+        self._mean_range[seen] += NOISE_ALPHA * delta[seen]
+        self._var_range[seen] = (1 - NOISE_ALPHA) * (self._var_range[seen]
+                                                     + NOISE_ALPHA * delta[seen] ** 2)
+        self._frames += 1
+        on_bars = seen & (np.abs(world_z - self._top_z) < BAR_TOP_TOLERANCE_M)
+        if self._frames < NOISE_WARMUP_FRAMES or not on_bars.any():
+            return 0.0
+        noise_m = float(np.sqrt(np.median(self._var_range[on_bars])))
+        clear, full = self._health.bar_noise_clear_m, self._health.bar_noise_full_m
+        return _clip01((noise_m - clear) / (full - clear))
+
+
+class DustHysteresis:
+    """CLEAR / DEGRADED / BLIND from the index: a level is entered at its threshold and
+    left only `dust_hysteresis` below it, so an index hovering at a threshold cannot
+    make the state (and the boom's permission) flicker."""
+
+    def __init__(self, config: Config) -> None:
+        self._degraded = config.health.dust_degraded
+        self._blind = config.health.dust_blind
+        self._margin = config.health.dust_hysteresis
+        self.level = DustLevel.CLEAR
+
+    def update(self, index: float | None) -> DustLevel:
+        if index is None:
+            return self.level
+        if index >= self._blind:
+            self.level = DustLevel.BLIND
+        elif self.level == DustLevel.BLIND and index >= self._blind - self._margin:
+            pass
+        elif index >= self._degraded or (self.level != DustLevel.CLEAR
+                                         and index >= self._degraded - self._margin):
+            self.level = DustLevel.DEGRADED
+        else:
+            self.level = DustLevel.CLEAR
+        return self.level
+
+
+def _clip01(value: float) -> float:
+    return float(min(1.0, max(0.0, value)))

@@ -1,0 +1,180 @@
+"""The service's Prometheus metrics, on a registry of their own.
+
+A dedicated CollectorRegistry (not the process-global default) keeps two
+service instances in one test process apart and keeps library metrics out.
+Every known label combination (each sensor, each drop reason, each stage,
+each state) is created at start, so every series exists at zero before its
+first event and `rate()` works from the first scrape (DESIGN.md, Health).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+from wsgiref.simple_server import WSGIServer
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+from edge.model import ServiceState
+
+log = logging.getLogger(__name__)
+
+DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow", "stale")
+#: pipeline stages timed per frame set; "total" is frame acquisition to plan decision
+STAGES = ("fusion", "segmentation", "planning", "gate", "total")
+LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
+TEMPERATURE_VALUES = {"Ok": 0.0, "Critical": 1.0, "Error": 2.0}
+
+
+class Metrics:
+    """Every series the service exports; threads update them directly (thread-safe)."""
+
+    def __init__(self, sensors: Iterable[str], stages_watched: Iterable[str] = ()) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.sensors = tuple(sensors)
+        r = self.registry
+        self.frames = Counter("rockbreaker_frames", "Frames delivered by each sensor",
+                              ["sensor"], registry=r)
+        self.dropped = Counter("rockbreaker_frames_dropped",
+                               "Frames lost, by sensor and reason", ["sensor", "reason"],
+                               registry=r)
+        self.dust = Gauge("rockbreaker_dust_index",
+                          "Smoothed dust index of each sensor, 0 clear .. 1 opaque",
+                          ["sensor"], registry=r)
+        self.sensor_up = Gauge("rockbreaker_sensor_up",
+                               "1 while the sensor delivers frames", ["sensor"], registry=r)
+        self.reconnects = Counter("rockbreaker_sensor_reconnects",
+                                  "Successful reconnections after a sensor was lost",
+                                  ["sensor"], registry=r)
+        self.temperature = Gauge("rockbreaker_sensor_temperature_state",
+                                 "Sensor temperature state: 0 Ok, 1 Critical, 2 Error",
+                                 ["sensor"], registry=r)
+        self.latency = Histogram("rockbreaker_pipeline_latency_seconds",
+                                 "Time per pipeline stage; total is frame to plan decision",
+                                 ["stage"], buckets=LATENCY_BUCKETS_S, registry=r)
+        self.frame_sets = Counter("rockbreaker_frame_sets",
+                                  "Frame sets formed by the synchroniser", registry=r)
+        self.frame_sets_processed = Counter("rockbreaker_frame_sets_processed",
+                                            "Frame sets that went through perception",
+                                            registry=r)
+        self.plans = Counter("rockbreaker_plans_sent", "Plans sent to the boom controller",
+                             registry=r)
+        self.targets_sent = Counter("rockbreaker_targets_sent",
+                                    "Break targets sent to the boom controller", registry=r)
+        self.last_plan_time = Gauge("rockbreaker_last_plan_timestamp_seconds",
+                                    "Unix time of the last plan sent (0: none yet)", registry=r)
+        self.state = Gauge("rockbreaker_state",
+                           "1 for the service's current state, 0 for the others",
+                           ["state"], registry=r)
+        self.state_code = Gauge("rockbreaker_state_code",
+                                "Current state as its EDGE_STATUS value (0 BOOT .. 5 STOPPING)",
+                                registry=r)
+        self.registration_rmse = Gauge("rockbreaker_registration_rmse_meters",
+                                       "Residual between the sensors' overlapping points",
+                                       registry=r)
+        self.watchdog_pings = Counter("rockbreaker_watchdog_pings",
+                                      "WATCHDOG=1 messages sent to systemd", registry=r)
+        self.stage_stalls = Counter("rockbreaker_stage_stalls",
+                                    "Stages found without heartbeat past the hang limit",
+                                    ["stage"], registry=r)
+        self.start_time = Gauge("rockbreaker_start_timestamp_seconds",
+                                "Unix time the service started", registry=r)
+        for sensor in self.sensors:
+            self.frames.labels(sensor)
+            self.dust.labels(sensor).set(float("nan"))
+            self.sensor_up.labels(sensor).set(0)
+            self.reconnects.labels(sensor)
+            self.temperature.labels(sensor).set(0)
+            for reason in DROP_REASONS:
+                self.dropped.labels(sensor, reason)
+        for stage in STAGES:
+            self.latency.labels(stage)
+        for stage in stages_watched:
+            self.stage_stalls.labels(stage)
+        self.registration_rmse.set(float("nan"))
+        self.start_time.set(time.time())
+        self.set_state(ServiceState.BOOT)
+        self._server: WSGIServer | None = None
+
+    def drop(self, sensor: str, reason: str, count: int = 1) -> None:
+        if reason not in DROP_REASONS:
+            raise ValueError(f"unknown drop reason {reason!r}")
+        if count > 0:
+            self.dropped.labels(sensor, reason).inc(count)
+
+    def set_state(self, state: ServiceState) -> None:
+        for member in ServiceState:
+            self.state.labels(member.name).set(1 if member == state else 0)
+        self.state_code.set(int(state))
+
+    def set_temperature(self, sensor: str, state: str | None) -> None:
+        self.temperature.labels(sensor).set(TEMPERATURE_VALUES.get(state or "Ok", 1.0))
+
+    def add_boomlink(self, stats: Callable[[], dict[str, Any]]) -> None:
+        """Export the boom link's counters, read from `stats()` at every scrape."""
+        self.registry.register(BoomLinkCollector(stats))
+
+    def serve(self, host: str, port: int) -> int:
+        """Start the HTTP endpoint; returns the bound port (port 0 picks a free one)."""
+        self._server, _thread = start_http_server(port, addr=host, registry=self.registry)
+        bound = int(self._server.server_address[1])
+        log.info("metrics on http://%s:%d/metrics", host, bound)
+        return bound
+
+    def close(self) -> None:
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            self._server = None
+
+
+class BoomLinkCollector(Collector):
+    """CAN traffic, errors and rejects as the boom link counts them (BoomLink.stats()).
+
+    Counters are read at scrape time instead of mirrored, so the numbers are the
+    link's own and cannot drift from what it logs.
+    """
+
+    def __init__(self, stats: Callable[[], dict[str, Any]]) -> None:
+        self._stats = stats
+
+    def describe(self) -> list:
+        return []
+
+    def collect(self) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
+        try:
+            stats = self._stats()
+        except Exception as exc:  # a failing link must not break the scrape
+            log.warning("boom link stats unavailable: %s", exc)
+            return
+        yield from _labelled_counter("rockbreaker_can_frames_sent",
+                                     "CAN frames sent, by message", "message",
+                                     stats.get("frames_sent"))
+        yield from _labelled_counter("rockbreaker_can_errors", "CAN bus errors, by kind", "kind",
+                                     stats.get("can_errors"))
+        yield from _labelled_counter("rockbreaker_can_rx_rejects",
+                                     "Received frames rejected (E2E, counter, late), by reason",
+                                     "reason", stats.get("rx_rejects"))
+        timeouts = stats.get("controller_timeouts")
+        if isinstance(timeouts, int | float):
+            family = CounterMetricFamily("rockbreaker_controller_timeouts",
+                                         "Times the boom controller fell silent")
+            family.add_metric([], float(timeouts))
+            yield family
+
+
+def _labelled_counter(name: str, documentation: str, label: str,
+                      values: Any) -> Iterator[CounterMetricFamily]:
+    if isinstance(values, int | float):
+        values = {"all": values}
+    if not isinstance(values, dict):
+        return
+    family = CounterMetricFamily(name, documentation, labels=[label])
+    for key, value in sorted(values.items()):
+        if isinstance(value, int | float):
+            family.add_metric([str(key)], float(value))
+    yield family

@@ -1,0 +1,1 @@
+"""The running service: acquisition threads, frame sync, perception worker, supervisor."""

@@ -1,0 +1,169 @@
+"""One acquisition thread per sensor: read, count, queue; reconnect when the device goes.
+
+The queue between a sensor and the synchroniser holds only the newest frames
+(1 or 2): when the consumer is behind, the oldest frame is dropped and counted
+as `queue_overflow`, so latency stays bounded instead of growing with a
+backlog. A sensor that disconnects (or whose driver fails in a way it did not
+classify) is closed and reopened with a capped exponential backoff; the
+thread never dies because of its device.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+from drivers.base import FrameIncomplete, FrameTimeout, Sensor, SensorDisconnected
+from edge.config import Config
+from edge.metrics import Metrics
+from edge.model import Frame
+from edge.service.heartbeat import Heartbeats
+
+log = logging.getLogger(__name__)
+
+#: the longest a backoff wait goes without a heartbeat
+BEAT_SLICE_S = 0.25
+
+
+class LatestFrames:
+    """Bounded queue of the newest frames of every sensor, with one condition to wait on.
+
+    `put` never blocks: beyond `size` frames of one sensor the oldest is
+    discarded and reported to `on_overflow`.
+    """
+
+    def __init__(self, sensors: list[str], size: int,
+                 on_overflow: Callable[[str], None]) -> None:
+        self._queues = {name: collections.deque[Frame]() for name in sensors}
+        self._size = size
+        self._on_overflow = on_overflow
+        self.changed = threading.Condition()
+
+    def put(self, frame: Frame) -> None:
+        with self.changed:
+            queue = self._queues[frame.sensor]
+            if len(queue) >= self._size:
+                queue.popleft()
+                self._on_overflow(frame.sensor)
+            queue.append(frame)
+            self.changed.notify_all()
+
+    def take_all(self, timeout_s: float) -> list[Frame]:
+        """Every queued frame, oldest first; waits up to `timeout_s` for the first one."""
+        with self.changed:
+            if not any(self._queues.values()):
+                self.changed.wait(timeout_s)
+            frames = [frame for queue in self._queues.values() for frame in queue]
+            for queue in self._queues.values():
+                queue.clear()
+        frames.sort(key=lambda frame: frame.timestamp_s)
+        return frames
+
+
+class Acquisition(threading.Thread):
+    """Owns one sensor: opens it, reads it, and reconnects it with backoff."""
+
+    def __init__(self, sensor: Sensor, config: Config, frames: LatestFrames, metrics: Metrics,
+                 heartbeats: Heartbeats, stop: threading.Event,
+                 on_frame: Callable[[Frame], None], *, opened: bool = False) -> None:
+        super().__init__(name=f"acquire-{sensor.name}", daemon=True)
+        self.sensor = sensor
+        self.stage = f"acquire:{sensor.name}"
+        self._service = config.service
+        self._frames = frames
+        self._metrics = metrics
+        self._heartbeats = heartbeats
+        self._stop = stop
+        self._on_frame = on_frame
+        self._open = opened
+        self._ever_opened = opened
+        self._last_seq: int | None = None
+        self.connected = threading.Event()
+        if opened:
+            self.connected.set()
+        heartbeats.register(self.stage)
+
+    def run(self) -> None:
+        backoff_s = self._service.reconnect_min_s
+        try:
+            while not self._stop.is_set():
+                self._heartbeats.beat(self.stage)
+                if not self._open:
+                    if self._try_open():
+                        backoff_s = self._service.reconnect_min_s
+                    else:
+                        self._wait(backoff_s)
+                        backoff_s = min(backoff_s * 2, self._service.reconnect_max_s)
+                    continue
+                self._read_once()
+        finally:
+            self._close()
+            self._heartbeats.unregister(self.stage)
+
+    def _try_open(self) -> bool:
+        try:
+            self.sensor.open()
+        except SensorDisconnected as exc:
+            log.debug("%s: still unavailable: %s", self.sensor.name, exc)
+            return False
+        except Exception as exc:  # a driver bug must not end acquisition for good
+            log.warning("%s: open failed: %s", self.sensor.name, exc)
+            return False
+        if self._ever_opened:
+            self._metrics.reconnects.labels(self.sensor.name).inc()
+            log.info("%s: reconnected", self.sensor.name)
+        self._ever_opened = True
+        self._open = True
+        self._last_seq = None
+        self.connected.set()
+        return True
+
+    def _read_once(self) -> None:
+        name = self.sensor.name
+        try:
+            frame = self.sensor.read(self._service.read_timeout_s)
+        except FrameTimeout:
+            self._metrics.drop(name, "timeout")
+            return
+        except FrameIncomplete:
+            self._metrics.drop(name, "incomplete")
+            return
+        except SensorDisconnected as exc:
+            log.warning("%s: disconnected: %s", name, exc)
+            self._lost()
+            return
+        except Exception as exc:
+            log.exception("%s: read failed, reconnecting: %s", name, exc)
+            self._lost()
+            return
+        if self._last_seq is not None and frame.seq > self._last_seq + 1:
+            self._metrics.drop(name, "sequence_gap", frame.seq - self._last_seq - 1)
+        self._last_seq = frame.seq
+        self._metrics.frames.labels(name).inc()
+        self._on_frame(frame)
+        self._frames.put(frame)
+
+    def _lost(self) -> None:
+        self._close()
+        self.connected.clear()
+
+    def _close(self) -> None:
+        if not self._open:
+            return
+        self._open = False
+        try:
+            self.sensor.close()
+        except Exception as exc:
+            log.warning("%s: close failed: %s", self.sensor.name, exc)
+
+    def _wait(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while not self._stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            self._stop.wait(min(left, BEAT_SLICE_S))
+            self._heartbeats.beat(self.stage)

@@ -1,0 +1,320 @@
+"""The service as the breaker PC runs it: configuration in, threads wired, clean stop out.
+
+Threads: one acquisition thread per sensor, the frame synchroniser, the
+perception worker, the supervisor (state, status, metrics, watchdog), the
+boom link's own scheduler and receiver, and the metrics endpoint. Every
+sensor is created through `drivers.create_sensor` with one shared context, so
+simulated sensors share one simulated world (which the simulated boom
+controller then breaks rocks in).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from drivers import create_sensor
+from drivers.base import Sensor, SensorDisconnected
+from edge.config import Config, ConfigError
+from edge.health.checks import TimestampCheck, temperature_check
+from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
+from edge.metrics import Metrics
+from edge.model import Frame, FrameSet, Plan, ServiceState
+from edge.service.acquisition import Acquisition, LatestFrames
+from edge.service.heartbeat import Heartbeats
+from edge.service.notify import Notifier
+from edge.service.perception import STAGE as PERCEPTION_STAGE
+from edge.service.perception import LatestFrameSet, PerceptionWorker
+from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
+from edge.service.sync import FrameSynchronizer
+
+log = logging.getLogger(__name__)
+
+SYNC_STAGE = "sync"
+#: how long stop() waits for each thread before giving up on it
+JOIN_TIMEOUT_S = 5.0
+
+
+class SensorHealth:
+    """Liveness, dust and temperature of one sensor, updated by its acquisition thread."""
+
+    def __init__(self, name: str, config: Config, sensor_to_world: np.ndarray,
+                 metrics: Metrics) -> None:
+        self.name = name
+        self.seen = TimestampCheck(f"sensor {name}", error_s=config.health.sensor_lost_s)
+        self.dust = DustMonitor(config, sensor_to_world)
+        self.level = DustHysteresis(config)
+        self.temperature: str | None = None
+        self._metrics = metrics
+
+    def on_frame(self, frame: Frame) -> None:
+        self.seen.update(time.monotonic())
+        reading = self.dust.update(frame)
+        self.level.update(None if reading is None else reading.index)
+        self._metrics.dust.labels(self.name).set(float("nan") if reading is None
+                                                 else reading.index)
+        if frame.temperature_state != self.temperature:
+            self.temperature = frame.temperature_state
+            check = temperature_check(self.name, frame.temperature_state)
+            log.log(logging.WARNING if check.level else logging.INFO, "%s: %s",
+                    self.name, check.message)
+            self._metrics.set_temperature(self.name, frame.temperature_state)
+
+    def up(self, now_s: float) -> bool:
+        age = self.seen.age_s(now_s)
+        return age is not None and age <= self.seen.error_s
+
+
+class App:
+    """One service instance; `start()`, then `stop()` (or `run()` for both, with signals)."""
+
+    def __init__(self, config: Config, *, environ: dict[str, str] | None = None) -> None:
+        if not config.sensors:
+            raise ConfigError("config key sensors: no sensor configured")
+        self.config = config
+        self.names = list(config.sensors)
+        self.context: dict[str, Any] = {"start_monotonic_s": time.monotonic()}
+        self.metrics = Metrics(self.names, [f"acquire:{n}" for n in self.names]
+                               + [SYNC_STAGE, PERCEPTION_STAGE])
+        self.notifier = Notifier(environ)
+        self.heartbeats = Heartbeats(config.health.stage_hang_s)
+        self.metrics_port: int | None = None
+        self.first_set_done = threading.Event()
+        self.last_plan: Plan | None = None
+        self._stop = threading.Event()
+        self._stopping = threading.Event()
+        self._sensors: dict[str, Sensor] = {}
+        self._health: dict[str, SensorHealth] = {}
+        self._threads: list[threading.Thread] = []
+        self._last_set: FrameSet | None = None
+        self._next_registration_s = 0.0
+        self.transforms: dict[str, np.ndarray] = {}
+        self.link: Any = None
+        self.controller: Any = None
+        self.worker: PerceptionWorker | None = None
+        self.supervisor: Supervisor | None = None
+
+    # --- life cycle ---------------------------------------------------------------------
+
+    def start(self) -> None:
+        config = self.config
+        from edge.boomlink import BoomLink
+        from edge.perception import create_segmenter
+        from edge.planning import TargetGate
+
+        try:
+            self.metrics_port = self.metrics.serve(config.metrics.host, config.metrics.port)
+        except OSError as exc:
+            raise ConfigError(f"config key metrics.port: cannot listen on "
+                              f"{config.metrics.host}:{config.metrics.port}: "
+                              f"{exc.strerror or exc}") from None
+        self.link = BoomLink(config, self.names)
+        self.link.start()
+        self.metrics.add_boomlink(self.link.stats)
+        opened = self._create_sensors()
+        serials = {name: sensor.serial for name, sensor in self._sensors.items()
+                   if name in opened and sensor.serial}
+        from edge.poses import sensor_transforms
+
+        self.transforms = sensor_transforms(config, serials)
+        if config.boom_sim.enabled:
+            from edge.boomlink import SimBoomController
+
+            self.controller = SimBoomController(config, self._strike_handler())
+            self.controller.start()
+        frames = LatestFrames(self.names, config.service.queue_size,
+                              lambda sensor: self.metrics.drop(sensor, "queue_overflow"))
+        mailbox = LatestFrameSet(self._frame_set_overtaken)
+        for name in self.names:
+            health = SensorHealth(name, config, self.transforms[name], self.metrics)
+            self._health[name] = health
+            self._threads.append(Acquisition(self._sensors[name], config, frames, self.metrics,
+                                             self.heartbeats, self._stop, health.on_frame,
+                                             opened=name in opened))
+        self._threads.append(threading.Thread(target=self._sync_loop, args=(frames, mailbox),
+                                              name="sync", daemon=True))
+        self.heartbeats.register(SYNC_STAGE)
+        self.worker = PerceptionWorker(
+            config=config, transforms=self.transforms, segmenter=create_segmenter(config),
+            gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
+            heartbeats=self.heartbeats, mailbox=mailbox, targets_allowed=self.targets_allowed,
+            on_processed=self._processed)
+        self.supervisor = Supervisor(
+            interval_s=config.service.status_interval_s, heartbeats=self.heartbeats,
+            metrics=self.metrics, notifier=self.notifier, sample=self._facts,
+            publish=self._publish, periodic=self._periodic)
+        for thread in [*self._threads, self.worker, self.supervisor]:
+            thread.start()
+        log.info("started: sensors %s, boom link %s:%s, metrics port %s",
+                 ", ".join(self.names), config.can.interface, config.can.channel,
+                 self.metrics_port)
+
+    def stop(self) -> None:
+        """STOPPING on the bus and to systemd, then acquisition, link and endpoint closed."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        log.info("stopping")
+        if self.supervisor is not None:
+            self.supervisor.stop()
+            self.supervisor.join(JOIN_TIMEOUT_S)
+        self.metrics.set_state(ServiceState.STOPPING)
+        if self.link is not None:
+            self.link.set_status(ServiceState.STOPPING, self.sensors_up(), self._dusty())
+        self.notifier.stopping()
+        self._stop.set()
+        if self.worker is not None:
+            self.worker.stop()
+        for thread in [*self._threads, *([self.worker] if self.worker else [])]:
+            thread.join(JOIN_TIMEOUT_S)
+            if not thread.is_alive():
+                continue
+            log.error("thread %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
+            if isinstance(thread, Acquisition):
+                # Stuck in the driver: closing the device from here is the last resort.
+                try:
+                    thread.sensor.close()
+                except Exception as exc:
+                    log.warning("%s: close failed: %s", thread.sensor.name, exc)
+        if self.controller is not None:
+            self.controller.stop()
+        if self.link is not None:
+            self.link.stop()
+        self.metrics.close()
+        self.notifier.close()
+        log.info("stopped")
+
+    def run(self, duration_s: float | None = None) -> int:
+        """Start, serve until SIGTERM / SIGINT / `duration_s`, stop; the exit status."""
+        requested = threading.Event()
+        previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                previous[signum] = signal.signal(signum, lambda *_: requested.set())
+        try:
+            self.start()
+            requested.wait(duration_s)
+        finally:
+            self.stop()
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+        return 0
+
+    # --- facts and decisions ------------------------------------------------------------
+
+    @property
+    def state(self) -> ServiceState:
+        if self._stopping.is_set():
+            return ServiceState.STOPPING
+        return ServiceState.BOOT if self.supervisor is None else self.supervisor.state
+
+    def targets_allowed(self) -> bool:
+        return not self._stopping.is_set() and self.state in TARGET_STATES
+
+    def sensors_up(self) -> dict[str, bool]:
+        now_s = time.monotonic()
+        return {name: name in self._health and self._health[name].up(now_s)
+                for name in self.names}
+
+    def live_sensors(self) -> list[str]:
+        """Sensors whose frames go into frame sets: delivering, and not blinded by dust."""
+        up = self.sensors_up()
+        return [name for name in self.names
+                if up[name] and self._health[name].level.level != DustLevel.BLIND]
+
+    def _dusty(self) -> bool:
+        return any(health.level.level != DustLevel.CLEAR for health in self._health.values())
+
+    def _facts(self) -> Facts:
+        link_fault = False
+        stats = self.link.stats() if self.link is not None else {}
+        if isinstance(stats, dict):
+            link_fault = bool(stats.get("fault", False))
+        return Facts(
+            sensors_up=self.sensors_up(),
+            dust={name: health.level.level for name, health in self._health.items()},
+            link_fault=link_fault,
+            first_set_done=self.first_set_done.is_set(),
+            uptime_s=time.monotonic() - self.context["start_monotonic_s"],
+        )
+
+    def _publish(self, state: ServiceState, facts: Facts) -> None:
+        for name, is_up in facts.sensors_up.items():
+            self.metrics.sensor_up.labels(name).set(1 if is_up else 0)
+        if self.link is not None and not self._stopping.is_set():
+            self.link.set_status(state, facts.sensors_up, self._dusty())
+
+    # --- wiring -------------------------------------------------------------------------
+
+    def _create_sensors(self) -> set[str]:
+        """Create every sensor and try to open it once; those that fail retry in their thread."""
+        opened = set()
+        for name in self.names:
+            try:
+                sensor = create_sensor(name, self.config, self.context)
+            except ImportError as exc:
+                raise ConfigError(f"config key sensors.{name}.driver: backend "
+                                  f"{self.config.sensors[name].driver!r} unavailable: "
+                                  f"{exc}") from None
+            self._sensors[name] = sensor
+            try:
+                sensor.open()
+                opened.add(name)
+            except SensorDisconnected as exc:
+                log.warning("%s: not available at start (will retry): %s", name, exc)
+        return opened
+
+    def _strike_handler(self) -> Any:
+        if any(sensor.driver == "sim" for sensor in self.config.sensors.values()):
+            from drivers.sim import shared_world
+
+            return shared_world(self.config, self.context).break_rock_near
+
+        def strike(point_m: np.ndarray) -> None:
+            log.info("simulated strike at %s (no simulated world)", np.round(point_m, 3))
+
+        return strike
+
+    def _sync_loop(self, frames: LatestFrames, mailbox: LatestFrameSet) -> None:
+        sync = FrameSynchronizer(self.config.service.sync_tolerance_s,
+                                 lambda sensor: self.metrics.drop(sensor, "sync_miss"))
+        while not self._stop.is_set():
+            self.heartbeats.beat(SYNC_STAGE)
+            batch = frames.take_all(0.25)
+            sets = [sync.offer(frame, self.live_sensors()) for frame in batch]
+            if not batch:
+                sets.append(sync.refresh(self.live_sensors()))
+            for frame_set in sets:
+                if frame_set is not None:
+                    self.metrics.frame_sets.inc()
+                    mailbox.put(frame_set)
+        self.heartbeats.unregister(SYNC_STAGE)
+
+    def _frame_set_overtaken(self, frame_set: FrameSet) -> None:
+        for sensor in frame_set.frames:
+            self.metrics.drop(sensor, "stale")
+
+    def _processed(self, frame_set: FrameSet, plan: Plan) -> None:
+        self._last_set = frame_set
+        self.last_plan = plan
+        if not self.first_set_done.is_set():
+            self.first_set_done.set()
+            self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")
+
+    def _periodic(self, now_s: float) -> None:
+        """Slow housekeeping on the supervisor's clock: the registration residual."""
+        if now_s < self._next_registration_s:
+            return
+        self._next_registration_s = now_s + self.config.metrics.registration_interval_s
+        frame_set = self._last_set
+        if frame_set is None or len(frame_set.frames) < 2:
+            return
+        from calibration.check import registration_rmse_m
+
+        rmse = registration_rmse_m(frame_set, self.transforms)
+        self.metrics.registration_rmse.set(float("nan") if rmse is None else rmse)
