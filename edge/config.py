@@ -123,6 +123,7 @@ class SimConfig(Section):
     gravel: Annotated[int, Field(ge=0)] = 20
     dust: Fraction = 0.0
     load_interval_s: PositiveFloat = 30.0
+    clear_delay_s: NonNegativeFloat = 3.0
 
 
 class CalibrationConfig(Section):

@@ -1,0 +1,191 @@
+"""The blaze-101 as a ray bundle, and what its time-of-flight measurement does to a range.
+
+Optics: a pinhole of 640 x 480 pixels with a 67 x 51 degree field of view,
+0.3 to 10 m, axes as the blaze delivers them (x right, y down, z along the
+optical axis); each pixel's ray goes through its centre.
+
+The measurement model (all per pixel, numbers in `ToFModel`):
+- returned signal a = reflectivity * cos(incidence) / range^2;
+- confidence = 65535 * a / (a + a_half): falls with range and incidence;
+- intensity (Mono16) proportional to a;
+- range noise, Gaussian along the ray: sigma = (1 mm + 0.4 mm/m^2 * r^2) /
+  sqrt(cos): about +-5 mm at 3 m, growing quadratically;
+- dropout: weak signal (a far below a_floor) and grazing incidence
+  (cos < 0.17, always lost below 0.05) lose the return;
+- flying pixels: a pixel across a depth edge sees both surfaces and reports a
+  range between the foreground's and the background's.
+
+Ray casting is expensive (about 30 ms per image on two cores), so it is done
+once per geometry version and pose (`CleanView`); a frame only draws noise,
+which comes from pre-drawn pools at random offsets (`NoisePool`).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclass(frozen=True)
+class Optics:
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 67.0
+    vfov_deg: float = 51.0
+    min_range_m: float = 0.3
+    max_range_m: float = 10.0
+
+    @property
+    def fx(self) -> float:
+        return 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
+
+    @property
+    def fy(self) -> float:
+        return 0.5 * self.height / np.tan(np.radians(self.vfov_deg) / 2)
+
+    @cached_property
+    def directions(self) -> np.ndarray:
+        """Unit ray direction of every pixel in the sensor frame, (H*W) x 3 float32."""
+        u = (np.arange(self.width) + 0.5 - self.width / 2) / self.fx
+        v = (np.arange(self.height) + 0.5 - self.height / 2) / self.fy
+        grid_u, grid_v = np.meshgrid(u, v)
+        rays = np.stack([grid_u, grid_v, np.ones_like(grid_u)], axis=-1).reshape(-1, 3)
+        return (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ToFModel:
+    noise_base_m: float = 0.001
+    noise_quadratic_m_per_m2: float = 0.0004
+    signal_half: float = 0.01  # confidence is half scale at this signal
+    signal_floor: float = 0.0008  # half the returns are lost at this signal
+    intensity_gain: float = 12.0
+    grazing_cos_start: float = 0.17  # dropout begins below this cos(incidence)
+    grazing_cos_all: float = 0.05  # and takes every return below this
+    edge_jump_m: float = 0.03  # a neighbour this much (+2 % of range) further: depth edge
+    edge_jump_relative: float = 0.02
+    flying_fraction: float = 0.5  # of the edge pixels, per frame
+    flying_confidence_factor: float = 0.3
+
+
+@dataclass(frozen=True)
+class CleanView:
+    """One sensor's noise-free view of one geometry version (flat pixel arrays)."""
+
+    range_m: np.ndarray  # float32, NaN: no surface in range
+    truth_ids: np.ndarray  # int32, -1 not a rock
+    sigma_m: np.ndarray  # float32 range noise
+    confidence: np.ndarray  # float32, 0..65535
+    intensity: np.ndarray  # uint16
+    drop_probability: np.ndarray  # float32
+    edge_pixels: np.ndarray  # int64 indices of pixels across a depth edge
+    edge_near_m: np.ndarray  # float32 foreground range there
+    edge_far_m: np.ndarray  # float32 background range there
+
+
+def cast(
+    scene: o3d.t.geometry.RaycastingScene,
+    optics: Optics,
+    sensor_to_world: np.ndarray,
+    geometry_rock_ids: np.ndarray,
+    geometry_reflectivity: np.ndarray,
+    model: ToFModel,
+) -> CleanView:
+    """Ray-cast the scene from a pose and derive everything that does not change per frame."""
+    rotation = np.asarray(sensor_to_world, dtype=np.float32)[:3, :3]
+    directions_world = optics.directions @ rotation.T
+    rays = np.empty((len(directions_world), 6), dtype=np.float32)
+    rays[:, :3] = np.asarray(sensor_to_world, dtype=np.float32)[:3, 3]
+    rays[:, 3:] = directions_world
+    hits = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = hits["t_hit"].numpy()
+    geometry = hits["geometry_ids"].numpy()
+    hit = np.isfinite(t_hit) & (t_hit >= optics.min_range_m) & (t_hit <= optics.max_range_m)
+    hit &= geometry < len(geometry_rock_ids)
+    safe_geometry = np.where(hit, geometry, 0).astype(np.int64)
+    range_m = np.where(hit, t_hit, np.nan).astype(np.float32)
+    normals = hits["primitive_normals"].numpy()
+    cos = np.abs(np.einsum("ij,ij->i", normals, directions_world)).astype(np.float32)
+    cos = np.where(hit, np.clip(cos, 1e-3, 1.0), 1.0)
+    reflectivity = np.where(hit, geometry_reflectivity[safe_geometry], 0.0)
+    with np.errstate(invalid="ignore"):
+        signal = np.where(hit, reflectivity * cos / np.square(range_m), 0.0)
+    confidence = 65535.0 * signal / (signal + model.signal_half)
+    intensity = np.clip(65535.0 * model.intensity_gain * signal, 0, 65535).astype(np.uint16)
+    weak = 1.0 / (1.0 + (signal / model.signal_floor) ** 3)
+    grazing = np.clip(
+        (model.grazing_cos_start - cos) / (model.grazing_cos_start - model.grazing_cos_all),
+        0.0,
+        1.0,
+    )
+    drop = np.where(hit, 1.0 - (1.0 - weak) * (1.0 - grazing), 1.0)
+    sigma = (model.noise_base_m + model.noise_quadratic_m_per_m2 * np.square(range_m)) / np.sqrt(
+        np.maximum(cos, 0.1)
+    )
+    truth = np.where(hit, geometry_rock_ids[safe_geometry], -1).astype(np.int32)
+    near, far, edges = _depth_edges(range_m.reshape(optics.height, optics.width), model)
+    return CleanView(
+        range_m=range_m,
+        truth_ids=truth,
+        sigma_m=np.nan_to_num(sigma, nan=0.0).astype(np.float32),
+        confidence=confidence.astype(np.float32),
+        intensity=intensity,
+        drop_probability=drop.astype(np.float32),
+        edge_pixels=edges,
+        edge_near_m=near,
+        edge_far_m=far,
+    )
+
+
+def _depth_edges(image: np.ndarray, model: ToFModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels next to a range jump, with the near and far range they straddle."""
+    height, width = image.shape
+    near = np.full(image.shape, np.inf, dtype=np.float32)
+    far = np.full(image.shape, -np.inf, dtype=np.float32)
+    for axis in (0, 1):
+        a = image[:-1, :] if axis == 0 else image[:, :-1]
+        b = image[1:, :] if axis == 0 else image[:, 1:]
+        with np.errstate(invalid="ignore"):
+            jump = np.abs(a - b) > model.edge_jump_m + model.edge_jump_relative * np.fmin(a, b)
+        low, high = np.fmin(a, b), np.fmax(a, b)
+        for view in (
+            (slice(0, -1), slice(None)) if axis == 0 else (slice(None), slice(0, -1)),
+            (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None)),
+        ):
+            near[view] = np.where(jump, np.minimum(near[view], low), near[view])
+            far[view] = np.where(jump, np.maximum(far[view], high), far[view])
+    edges = np.flatnonzero(np.isfinite(near.ravel()) & np.isfinite(far.ravel()))
+    return near.ravel()[edges], far.ravel()[edges], edges
+
+
+class NoisePool:
+    """Pre-drawn Gaussian and uniform numbers, read at a random offset per frame.
+
+    Drawing 300 000 fresh normals per frame costs more than the rest of a
+    frame; a window into a pool twice that size is temporally independent per
+    pixel (two frames use different offsets) at a fraction of the cost.
+    """
+
+    def __init__(self, seed: Sequence[int], name: str, size: int) -> None:
+        self._key = [*seed, zlib.crc32(name.encode())]
+        rng = np.random.default_rng(self._key)
+        self.size = size
+        self.normal = rng.standard_normal(2 * size, dtype=np.float32)
+        self.uniform = rng.random(3 * size, dtype=np.float32)
+
+    def frame_rng(self, seq: int) -> np.random.Generator:
+        """The generator of frame `seq`: the same frame renders the same, in any order."""
+        return np.random.default_rng([*self._key, seq])
+
+    def normals(self, rng: np.random.Generator) -> np.ndarray:
+        offset = int(rng.integers(0, self.size))
+        return self.normal[offset : offset + self.size]
+
+    def uniforms(self, rng: np.random.Generator) -> np.ndarray:
+        offset = int(rng.integers(0, 2 * self.size))
+        return self.uniform[offset : offset + self.size]

@@ -1,0 +1,162 @@
+"""`SimSensor`: a simulated blaze-101 behind the common Sensor interface, with
+pacing and the scripted faults of `[[sensors.NAME.faults]]`.
+
+Faults are timed from the service's start (`context["start_monotonic_s"]`,
+else the world's creation) and act where a real device would:
+- disconnect: `open()` and `read()` raise SensorDisconnected while active; the
+  device stays closed afterwards until it is opened again (as after an unplug);
+- stall: `read()` waits its whole timeout and raises FrameTimeout;
+- drop: that fraction (`level`) of frames is never delivered (seq numbers skip);
+- dust: the sensor sees dust of `level` instead of `[sim] dust`;
+- slow: each frame is delivered `level` seconds late (timestamped when it was
+  taken); longer than the read timeout is a FrameTimeout.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import zlib
+from typing import Any
+
+import numpy as np
+
+from drivers.base import FrameTimeout, Sensor, SensorDisconnected
+from drivers.sim.world import SimWorld, shared_world, sim_serial
+from edge.config import Config, ConfigError, FaultConfig
+from edge.model import Frame
+from edge.poses import look_at_transform
+
+_FRACTION_KINDS = ("drop", "dust")
+
+
+def check_faults(name: str, faults: list[FaultConfig]) -> None:
+    """Reject fault levels a kind cannot have, naming the key (ConfigError, exit 2)."""
+    for index, fault in enumerate(faults):
+        if fault.kind in _FRACTION_KINDS and fault.level > 1.0:
+            raise ConfigError(
+                f"config key sensors.{name}.faults.{index}.level: {fault.kind} level is a "
+                f"fraction 0..1, got {fault.level}"
+            )
+
+
+class SimSensor(Sensor):
+    """A simulated ToF camera looking at the shared `SimWorld` from a fixed pose."""
+
+    def __init__(self, name: str, world: SimWorld, sensor_to_world: np.ndarray, *,
+                 serial: str, rate_hz: float, faults: list[FaultConfig],
+                 start_monotonic_s: float) -> None:
+        super().__init__(name)
+        check_faults(name, faults)
+        self.world = world
+        self.sensor_to_world = np.asarray(sensor_to_world, dtype=float)
+        self._serial = serial
+        self._period_s = 1.0 / rate_hz
+        self._faults = list(faults)
+        self._start_s = start_monotonic_s
+        self._rng = np.random.default_rng([zlib.crc32(name.encode()), 0xD40B])
+        self._open = False
+        self._seq = 0
+        self._next_due_s = 0.0
+        self._counts = {"frames": 0, "dropped": 0, "timeouts": 0, "disconnects": 0}
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> SimSensor:
+        sensor = config.sensors[name]
+        if sensor.position_m is None or sensor.look_at_m is None:
+            raise ConfigError(f"config key sensors.{name}: driver 'sim' needs position_m "
+                              f"and look_at_m")
+        try:
+            pose = look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m))
+        except ValueError as exc:
+            raise ConfigError(f"config key sensors.{name}.look_at_m: {exc}") from None
+        world = shared_world(config, context)
+        return cls(
+            name,
+            world,
+            pose,
+            serial=sim_serial(config, name),
+            rate_hz=sensor.rate_hz,
+            faults=sensor.faults,
+            start_monotonic_s=float(context.get("start_monotonic_s", world.start_s)),
+        )
+
+    @property
+    def serial(self) -> str:
+        return self._serial
+
+    def active_faults(self, now_s: float) -> dict[str, FaultConfig]:
+        """The faults in effect at monotonic time `now_s` (the last listed wins per kind)."""
+        elapsed = now_s - self._start_s
+        return {
+            fault.kind: fault
+            for fault in self._faults
+            if fault.at_s <= elapsed and (fault.for_s is None or elapsed < fault.at_s + fault.for_s)
+        }
+
+    def _fault_end_s(self, fault: FaultConfig) -> float:
+        return np.inf if fault.for_s is None else self._start_s + fault.at_s + fault.for_s
+
+    def open(self) -> None:
+        if "disconnect" in self.active_faults(time.monotonic()):
+            raise SensorDisconnected(f"{self.name}: simulated sensor is unplugged")
+        self._open = True
+        self._next_due_s = time.monotonic()
+
+    def close(self) -> None:
+        self._open = False
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            return {**self._counts, "next_seq": self._seq, "world_version": self.world.version}
+
+    def _count(self, key: str) -> None:
+        with self._lock:
+            self._counts[key] += 1
+
+    def read(self, timeout_s: float) -> Frame:
+        if not self._open:
+            raise SensorDisconnected(f"{self.name}: simulated sensor is not open")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            faults = self.active_faults(now)
+            if "disconnect" in faults:
+                self._open = False
+                self._count("disconnects")
+                raise SensorDisconnected(f"{self.name}: simulated sensor was unplugged")
+            if "stall" in faults:
+                resume = self._fault_end_s(faults["stall"])
+                if resume >= deadline:
+                    self._timeout(deadline, "stalled")
+                time.sleep(resume - now)
+                continue
+            due = self._next_due_s
+            if due > deadline:
+                self._timeout(deadline, "no frame due")
+            time.sleep(max(due - now, 0.0))
+            taken = time.monotonic()
+            self._next_due_s = max(due + self._period_s, taken)
+            seq = self._seq
+            self._seq += 1
+            if "drop" in faults and self._rng.random() < faults["drop"].level:
+                self._count("dropped")
+                continue
+            break
+        if "slow" in faults:
+            delay = faults["slow"].level
+            if taken + delay > deadline:
+                self._timeout(deadline, "frame late")
+            time.sleep(max(taken + delay - time.monotonic(), 0.0))
+        self.world.advance(taken)
+        dust = faults["dust"].level if "dust" in faults else None
+        frame = self.world.render(self.name, self.sensor_to_world, seq=seq, timestamp_s=taken,
+                                  dust=dust)
+        self._count("frames")
+        return frame
+
+    def _timeout(self, deadline: float, why: str) -> None:
+        time.sleep(max(deadline - time.monotonic(), 0.0))
+        self._count("timeouts")
+        raise FrameTimeout(f"{self.name}: no frame within the timeout ({why})")

@@ -1,0 +1,340 @@
+"""The simulated station: a grizzly, the rocks on it, and how they change over a shift.
+
+One `SimWorld` is shared by every simulated sensor of a service (see
+`shared_world`), so the cameras see the same rocks and the simulated boom
+controller breaks them for everyone. It is deterministic for a seed: the
+same seed and the same calls give the same loads, breaks and frames.
+
+Thread safety: geometry is immutable (`_Geometry`); a change (a load, a
+break) builds the next geometry outside the state lock and swaps it in, so
+sensor threads rendering never wait for a pile to settle.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import open3d as o3d
+
+from drivers.sim.grate import grate_parts, support_samples
+from drivers.sim.optics import CleanView, NoisePool, Optics, ToFModel, cast
+from drivers.sim.pile import Pile
+from drivers.sim.rocks import RockMesh, make_rock, split
+from drivers.sim.tof import measure
+from edge.config import Config
+from edge.model import Frame
+
+#: a strike further than this from every rock misses
+BREAK_REACH_M = 0.35
+#: struck pieces shrink by this factor about their centroids: the crack between them
+CRACK_FACTOR = 0.97
+GRAVEL_SIZE_M = (0.05, 0.25)
+ROCK_REFLECTIVITY = (0.25, 0.5)
+SURFACE_SAMPLES = 300
+
+
+@dataclass(frozen=True)
+class SimRock:
+    id: int
+    mesh: RockMesh
+    samples: np.ndarray  # surface points, for contact and proximity
+    gravel: bool
+    reflectivity: float
+
+
+@dataclass(frozen=True)
+class TruthRock:
+    """Ground truth of one rock in the world frame (whole rock, visible or not)."""
+
+    id: int
+    oversize: bool  # sieve rule: intermediate dimension > [site.grate] mesh_m
+    gravel: bool
+    centroid_m: np.ndarray
+    extent_m: np.ndarray  # axis-aligned dx, dy, dz
+    dims_m: np.ndarray  # principal long, intermediate, short
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    version: int
+    rocks: tuple[SimRock, ...]
+    scene: o3d.t.geometry.RaycastingScene
+    rock_ids: np.ndarray  # per Open3D geometry id: rock id or -1
+    reflectivity: np.ndarray  # per Open3D geometry id
+
+
+class SimWorld:
+    """Rocks on a grizzly, rendered through simulated blaze-101 optics."""
+
+    def __init__(self, config: Config, *, seed: int | Sequence[int] | None = None,
+                 optics: Optics | None = None, model: ToFModel | None = None) -> None:
+        self._config = config
+        self._grate = config.site.grate
+        seed = config.sim.seed if seed is None else seed
+        self._seed = [int(seed)] if isinstance(seed, int | np.integer) else [int(s) for s in seed]
+        self._rng = np.random.default_rng(self._seed)
+        self.optics = optics or Optics()
+        self.model = model or ToFModel()
+        self.start_s = time.monotonic()
+        self._parts = grate_parts(self._grate)
+        self._part_samples = support_samples(self._grate)
+        self._lock = threading.Lock()
+        self._mutate = threading.Lock()
+        self._views: dict[str, tuple[tuple[int, bytes], CleanView]] = {}
+        self._pools: dict[str, NoisePool] = {}
+        self._next_id = 0
+        self._last_load_s: float | None = None
+        self._cleared_since_s: float | None = None
+        self._geometry = self._build(0, self._load(()))
+
+    # --- queries ----------------------------------------------------------------------
+
+    @property
+    def version(self) -> int:
+        """Increments whenever the geometry changes (a load dumped, a rock broken)."""
+        with self._lock:
+            return self._geometry.version
+
+    def is_oversize(self, rock: SimRock) -> bool:
+        return (not rock.gravel) and float(rock.mesh.dims_m[1]) > self._grate.mesh_m
+
+    def truth_rocks(self) -> list[TruthRock]:
+        with self._lock:
+            rocks = self._geometry.rocks
+        return [
+            TruthRock(
+                id=rock.id,
+                oversize=self.is_oversize(rock),
+                gravel=rock.gravel,
+                centroid_m=rock.mesh.centroid_m,
+                extent_m=np.ptp(rock.mesh.vertices, axis=0),
+                dims_m=rock.mesh.dims_m.copy(),
+            )
+            for rock in rocks
+        ]
+
+    def render(self, sensor_name: str, sensor_to_world: np.ndarray, *, seq: int,
+               timestamp_s: float, dust: float | None = None) -> Frame:
+        """One frame of `sensor_name` at a pose: ray cast once per geometry version and
+        pose, then this frame's noise, dropout, flying pixels and dust."""
+        transform = np.asarray(sensor_to_world, dtype=float)
+        with self._lock:
+            geometry = self._geometry
+            cached = self._views.get(sensor_name)
+            pool = self._pools.get(sensor_name)
+        key = (geometry.version, transform.tobytes())
+        if cached is None or cached[0] != key:
+            view = cast(geometry.scene, self.optics, transform, geometry.rock_ids,
+                        geometry.reflectivity, self.model)
+            with self._lock:
+                self._views[sensor_name] = (key, view)
+        else:
+            view = cached[1]
+        if pool is None:
+            pool = NoisePool(self._seed, sensor_name, self.optics.width * self.optics.height)
+            with self._lock:
+                pool = self._pools.setdefault(sensor_name, pool)
+        sensor = self._config.sensors.get(sensor_name)
+        level = self._config.sim.dust if dust is None else float(dust)
+        measured = measure(view, self.optics, self.model, pool, pool.frame_rng(seq),
+                           float(np.clip(level, 0.0, 1.0)),
+                           sensor.confidence_min if sensor else 0)
+        return Frame(
+            sensor=sensor_name,
+            serial=sim_serial(self._config, sensor_name),
+            seq=seq,
+            timestamp_s=timestamp_s,
+            xyz_m=measured.xyz_m,
+            intensity=measured.intensity,
+            confidence=measured.confidence,
+            truth_ids=measured.truth_ids,
+        )
+
+    # --- changes ----------------------------------------------------------------------
+
+    def break_rock_near(self, point_m: np.ndarray) -> bool:
+        """A strike at a world point: the nearest rock (within 0.35 m) breaks into pieces,
+        or falls through when it is small enough to pass; the pile settles. False when
+        nothing was near."""
+        point = np.asarray(point_m, dtype=float).reshape(-1)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            return False
+        with self._mutate:
+            with self._lock:
+                rocks = list(self._geometry.rocks)
+                version = self._geometry.version
+            if not rocks:
+                return False
+            distances = [float(np.min(np.linalg.norm(r.samples - point, axis=1))) for r in rocks]
+            nearest = int(np.argmin(distances))
+            if distances[nearest] > BREAK_REACH_M:
+                return False
+            struck = rocks.pop(nearest)
+            pieces = self._break(struck, point) if self.is_oversize(struck) else []
+            self._swap(self._build(version + 1, tuple(self._settle(rocks + pieces))))
+        return True
+
+    def advance(self, now_s: float) -> bool:
+        """Station life: dump a new load `clear_delay_s` after the last oversize rock is
+        gone, or every `load_interval_s`. True when the geometry changed."""
+        sim = self._config.sim
+        with self._mutate:
+            with self._lock:
+                geometry = self._geometry
+            if self._last_load_s is None:
+                self._last_load_s = now_s
+            if any(self.is_oversize(rock) for rock in geometry.rocks):
+                self._cleared_since_s = None
+            elif self._cleared_since_s is None:
+                self._cleared_since_s = now_s
+            cleared = (self._cleared_since_s is not None
+                       and now_s - self._cleared_since_s >= sim.clear_delay_s)
+            if not cleared and now_s - self._last_load_s < sim.load_interval_s:
+                return False
+            self._last_load_s = now_s
+            self._cleared_since_s = None
+            rocks = self._load(geometry.rocks)
+            if rocks is geometry.rocks:
+                return False
+            self._swap(self._build(geometry.version + 1, rocks))
+        return True
+
+    # --- internals --------------------------------------------------------------------
+
+    def _swap(self, geometry: _Geometry) -> None:
+        with self._lock:
+            self._geometry = geometry
+
+    def _new_id(self) -> int:
+        self._next_id += 1
+        return self._next_id - 1
+
+    def _load(self, present: tuple[SimRock, ...]) -> tuple[SimRock, ...]:
+        """`present` plus a new load dumped over it: boulders in a pile, gravel on top.
+        At most `[sim] rocks` max boulders and `[sim] gravel` gravel stay on the grate."""
+        sim, grate, rng = self._config.sim, self._grate, self._rng
+        low, high = min(sim.rocks), max(sim.rocks)
+        boulders_present = sum(not rock.gravel for rock in present)
+        count = min(int(rng.integers(low, high + 1)), max(high - boulders_present, 0))
+        if count == 0:
+            return present
+        gravel_present = [rock for rock in present if rock.gravel]
+        cleared = gravel_present[:max(len(gravel_present) - sim.gravel // 2, 0)]
+        removed = {rock.id for rock in cleared}
+        settled = self._settle([rock for rock in present if rock.id not in removed])
+        (x0, x1), (y0, y1) = grate.x_range, grate.y_range
+        centre = np.array([rng.uniform(x0 + 0.3 * (x1 - x0), x1 - 0.3 * (x1 - x0)),
+                           rng.uniform(y0 + 0.3 * (y1 - y0), y1 - 0.3 * (y1 - y0))])
+        spread = 0.25 * min(x1 - x0, y1 - y0)
+        size_lo, size_hi = sorted(sim.rock_size_m)
+        new: list[SimRock] = []
+        for _ in range(count):
+            mesh = make_rock(rng, rng.uniform(size_lo, size_hi))
+            new.append(self._new_rock(mesh, centre + rng.normal(0, spread, 2), gravel=False))
+        anchors = [rock.mesh.centroid_m[:2] for rock in new] or [centre]
+        for _ in range(sim.gravel):
+            mesh = make_rock(rng, rng.uniform(*GRAVEL_SIZE_M), max_tilt_deg=60.0)
+            anchor = anchors[int(rng.integers(len(anchors)))]
+            new.append(self._new_rock(mesh, anchor + rng.normal(0, 0.25, 2), gravel=True))
+        return tuple(self._settle(settled, dropped=new))
+
+    def _new_rock(self, mesh: RockMesh, xy_m: np.ndarray, *, gravel: bool) -> SimRock:
+        """A rock above the grate at `xy_m` (kept inside the grate area), not yet dropped."""
+        grate = self._grate
+        half = 0.5 * np.ptp(mesh.vertices[:, :2], axis=0)
+        lo = np.array([grate.x_range[0], grate.y_range[0]]) + half
+        hi = np.array([grate.x_range[1], grate.y_range[1]]) - half
+        xy = np.clip(xy_m, lo, np.maximum(lo, hi))
+        z = grate.top_z + 4.0 - mesh.vertices[:, 2].min()
+        placed = mesh.translated(np.array([xy[0], xy[1], z]) - np.r_[mesh.centroid_m[:2], 0.0])
+        return SimRock(
+            id=self._new_id(),
+            mesh=placed,
+            samples=placed.surface_samples(self._rng, SURFACE_SAMPLES),
+            gravel=gravel,
+            reflectivity=float(self._rng.uniform(*ROCK_REFLECTIVITY)),
+        )
+
+    def _settle(self, resting: list[SimRock], dropped: Sequence[SimRock] = ()) -> list[SimRock]:
+        """Let every rock fall (lowest first, then `dropped` in order) until it rests;
+        rocks that end below the bars fell through and rocks off the grate were
+        pushed off: both leave the scene."""
+        grate = self._grate
+        pile = Pile([part.mesh for part in self._parts], self._part_samples)
+        order = sorted(resting, key=lambda rock: float(rock.mesh.vertices[:, 2].min()))
+        kept: list[SimRock] = []
+        for rock in [*order, *dropped]:
+            landed = pile.land(rock.mesh, rock.samples)
+            if landed is None:
+                continue
+            mesh, samples = landed
+            x, y = mesh.centroid_m[:2]
+            if mesh.vertices[:, 2].max() < grate.top_z:
+                continue
+            if not (grate.x_range[0] <= x <= grate.x_range[1]
+                    and grate.y_range[0] <= y <= grate.y_range[1]):
+                continue
+            pile.add(mesh, samples)
+            kept.append(replace(rock, mesh=mesh, samples=samples))
+        return kept
+
+    def _break(self, rock: SimRock, point_m: np.ndarray) -> list[SimRock]:
+        """Split a struck boulder by near-vertical fracture planes through (close to)
+        the strike; long rocks break twice."""
+        rng = self._rng
+        centre = rock.mesh.centroid_m
+        through = centre + 0.3 * np.r_[(point_m - centre)[:2], 0.0]
+        meshes = [rock.mesh]
+        for _ in range(1 if rock.mesh.dims_m[0] < 2 * self._grate.mesh_m else 2):
+            angle = rng.uniform(0, np.pi)
+            normal = np.array([np.cos(angle), np.sin(angle), rng.normal(0, 0.2)])
+            biggest = max(range(len(meshes)), key=lambda i: meshes[i].dims_m[0])
+            target = meshes.pop(biggest)
+            cut_at = through if target is rock.mesh else target.centroid_m
+            meshes.extend(split(target, cut_at, normal))
+        return [
+            SimRock(
+                id=self._new_id(),
+                mesh=mesh.scaled(CRACK_FACTOR),
+                samples=mesh.scaled(CRACK_FACTOR).surface_samples(rng, SURFACE_SAMPLES),
+                gravel=False,
+                reflectivity=rock.reflectivity,
+            )
+            for mesh in meshes
+        ]
+
+    def _build(self, version: int, rocks: tuple[SimRock, ...]) -> _Geometry:
+        scene = o3d.t.geometry.RaycastingScene()
+        for part in self._parts:
+            scene.add_triangles(part.mesh.to_tensor_mesh())
+        for rock in rocks:
+            scene.add_triangles(rock.mesh.to_tensor_mesh())
+        # Commit now, in the changing thread: the first query builds the BVH.
+        scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 10, 0, 0, -1]], dtype=np.float32)))
+        rock_ids = np.array([-1] * len(self._parts) + [rock.id for rock in rocks], dtype=np.int32)
+        reflectivity = np.array([part.reflectivity for part in self._parts]
+                                + [rock.reflectivity for rock in rocks], dtype=np.float32)
+        return _Geometry(version, tuple(rocks), scene, rock_ids, reflectivity)
+
+
+def sim_serial(config: Config, sensor_name: str) -> str:
+    """The configured serial of a simulated sensor, or SIM-<NAME>."""
+    sensor = config.sensors.get(sensor_name)
+    return (sensor.serial if sensor and sensor.serial else f"SIM-{sensor_name.upper()}")
+
+
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_world(config: Config, context: dict) -> SimWorld:
+    """The one world of a service: created on first use, kept in `context["sim_world"]`."""
+    with _SHARED_LOCK:
+        world = context.get("sim_world")
+        if world is None:
+            world = SimWorld(config)
+            context["sim_world"] = world
+        return world
