@@ -101,6 +101,7 @@ class SensorConfig(Section):
     # replay
     path: str = ""
     loop: bool = False
+    replay_pace: Literal["recorded", "rate_hz"] = "recorded"  # recorded timestamps or rate_hz
 
     @model_validator(mode="after")
     def _check(self) -> SensorConfig:

@@ -1,0 +1,85 @@
+"""Record raw frames of every configured sensor into a recording directory.
+
+Works with any 3D driver (blaze, sim, replay): N frames per sensor, read in
+turn, written as `meta.json` plus one `SEQ_NAME.npz` per frame and sensor
+(metres, sensor frame, NaN invalid), which the replay driver and `edge detect`
+read back. Timeouts and incomplete buffers are retried and counted; a lost
+sensor ends the recording with exit 1 (what was written stays valid).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="site config merged over service.toml")
+    parser.add_argument("--frames", type=int, required=True, help="frames to record per sensor")
+    parser.add_argument("--out", required=True, type=Path, help="recording directory")
+    parser.add_argument(
+        "--timeout", type=float, default=2.0, help="seconds to wait for one frame (default 2)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from drivers import create_sensor
+    from drivers.base import FrameIncomplete, FrameTimeout, SensorError
+    from drivers.recording import RecordingError, RecordingWriter
+    from edge.config import load_config
+
+    if args.frames < 1:
+        print("edge record: --frames must be at least 1", file=sys.stderr)
+        return 2
+    config = load_config(args.config)
+    if not config.sensors:
+        print("edge record: the config names no sensors", file=sys.stderr)
+        return 2
+    flat = [name for name, s in config.sensors.items() if s.driver == "stereo"]
+    if flat:
+        print(
+            f"edge record: sensor(s) {', '.join(flat)} are 2D stereo cameras; "
+            "the recording format holds 3D frames only",
+            file=sys.stderr,
+        )
+        return 2
+    context: dict = {"start_monotonic_s": time.monotonic()}
+    sensors = {name: create_sensor(name, config, context) for name in config.sensors}
+    opened = []
+    dropped = {"timeout": 0, "incomplete": 0}
+    try:
+        for sensor in sensors.values():
+            sensor.open()
+            opened.append(sensor)
+        writer = RecordingWriter(args.out, {name: s.serial for name, s in sensors.items()})
+        with tqdm(total=args.frames * len(sensors), unit="frame", desc="record") as progress:
+            for _ in range(args.frames):
+                for name, sensor in sensors.items():
+                    while True:
+                        try:
+                            frame = sensor.read(args.timeout)
+                        except FrameTimeout:
+                            dropped["timeout"] += 1
+                        except FrameIncomplete:
+                            dropped["incomplete"] += 1
+                        else:
+                            break
+                        if sum(dropped.values()) > 10 * args.frames * len(sensors):
+                            raise FrameTimeout(f"{name}: too many dropped frames")
+                    writer.write(frame)
+                    progress.update()
+    except (SensorError, RecordingError, OSError) as exc:
+        print(f"edge record: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for sensor in opened:
+            sensor.close()
+    print(
+        f"recorded {args.frames} frame(s) of {len(sensors)} sensor(s) to {args.out} "
+        f"(dropped: {dropped['timeout']} timeout, {dropped['incomplete']} incomplete)"
+    )
+    return 0
