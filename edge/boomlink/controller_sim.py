@@ -1,0 +1,253 @@
+"""SimBoomController: a boom controller on the same (virtual) CAN channel, from the docs alone.
+
+It does what a vendor's controller does with our protocol: E2E-checks every
+EDGE_STATUS and EDGE_TARGET frame, assembles a plan's pages, accepts a
+complete plan only while parked and while EDGE_STATUS (not silent, OK or
+DEGRADED) names that plan id, acknowledges it in BOOM_STATUS, then moves into
+the sensors' view, strikes the first target after strike_delay_s (the last
+strike_s of it STRIKING), calls `on_strike` with the world point (converting
+back from the boom frame when TargetFrame says BOOM), and parks. BOOM_STATUS
+goes out at 10 Hz with its own alive counter and CRC.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import can
+import numpy as np
+
+from edge.boomlink.codec import (
+    BOOM,
+    REJECT_REASONS,
+    STATUS,
+    TARGET,
+    TARGET_PAGES,
+    AliveCounterCheck,
+    BoomState,
+    BoomStatus,
+    EdgeStatus,
+    RejectedFrame,
+    cycle_time_s,
+    decode_status,
+    decode_target_page,
+    encode_boom_status,
+    frame_id,
+)
+from edge.config import Config
+from edge.model import ServiceState
+
+log = logging.getLogger(__name__)
+
+SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
+
+
+class SimBoomController:
+    """Mock hardware: the hydraulic boom controller's side of the link."""
+
+    def __init__(
+        self,
+        config: Config,
+        on_strike: Callable[[np.ndarray], None],
+        *,
+        bus_factory: Callable[[], can.BusABC] | None = None,
+    ) -> None:
+        self._can = config.can
+        self._sim = config.boom_sim
+        self._on_strike = on_strike
+        self._bus_factory = bus_factory or (
+            lambda: can.Bus(interface=self._can.interface, channel=self._can.channel,
+                            bitrate=self._can.bitrate)
+        )
+        self._own_id = frame_id(BOOM, self._can.controller_address)
+        self._status_id = frame_id(STATUS, self._can.source_address)
+        self._target_id = frame_id(TARGET, self._can.source_address)
+        self._period_s = cycle_time_s(BOOM)
+        self._boom_to_world = np.linalg.inv(np.asarray(self._can.boom_transform, dtype=float))
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus: can.BusABC | None = None
+
+        self._state = BoomState.PARKED
+        self._in_view = False
+        self._accepted_plan_id = 0
+        self._accepted_index: int | None = None
+        self._counter = 0
+        self._edge: EdgeStatus | None = None
+        self._edge_rx_s = -np.inf
+        self._checks = {STATUS: AliveCounterCheck(), TARGET: AliveCounterCheck()}
+        self._pages: dict[tuple[int, int], dict[str, float]] = {}
+        self._pages_plan_id = 0
+        self._move: tuple[np.ndarray, float, float] | None = None  # world point, striking, done
+
+        self.rejects = dict.fromkeys(REJECT_REASONS, 0)
+        self.plans_accepted = 0
+        self.strikes: list[np.ndarray] = []
+
+    def start(self) -> None:
+        self._bus = self._bus_factory()
+        self._thread = threading.Thread(target=self._loop, name="boom-sim", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def status(self) -> BoomStatus:
+        with self._lock:
+            return BoomStatus(self._state, self._in_view, self._accepted_plan_id,
+                              self._accepted_index)
+
+    # --- loop ---------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        start = time.monotonic()
+        tick = 0
+        while not self._stopping.is_set():
+            deadline = start + tick * self._period_s
+            while (remaining := deadline - time.monotonic()) > 0 and not self._stopping.is_set():
+                try:
+                    msg = self._bus.recv(timeout=remaining) if self._bus else None
+                except can.CanError as exc:
+                    log.warning("sim boom controller: receive failed: %s", exc)
+                    self._stopping.wait(remaining)
+                    continue
+                if msg is not None:
+                    self.handle_frame(msg)
+            self._advance(time.monotonic())
+            self._send_status()
+            tick += 1
+            behind = time.monotonic() - (start + tick * self._period_s)
+            if behind > self._period_s:
+                tick += int(behind // self._period_s)
+
+    def _send_status(self) -> None:
+        payload = encode_boom_status(self.status(), self._counter)
+        msg = can.Message(arbitration_id=self._own_id, data=payload, is_extended_id=True)
+        try:
+            if self._bus is not None:
+                self._bus.send(msg, timeout=self._can.send_timeout_s)
+                self._counter += 1
+        except can.CanError as exc:
+            log.warning("sim boom controller: send failed: %s", exc)
+
+    # --- receive ------------------------------------------------------------------------
+
+    def handle_frame(self, msg: can.Message) -> None:
+        """Check and apply one frame from the edge service."""
+        if msg.is_error_frame or not msg.is_extended_id:
+            return
+        now = time.monotonic()
+        try:
+            if msg.arbitration_id == self._status_id:
+                counter, status = decode_status(msg.arbitration_id, bytes(msg.data))
+                if self._counter_rejected(STATUS, counter):
+                    return
+                with self._lock:
+                    self._edge = status
+                    self._edge_rx_s = now
+                    self._try_accept(now)
+            elif msg.arbitration_id == self._target_id:
+                counter, page, values = decode_target_page(msg.arbitration_id, bytes(msg.data))
+                if self._counter_rejected(TARGET, counter):
+                    return
+                with self._lock:
+                    self._store_page(page, values)
+                    self._try_accept(now)
+        except RejectedFrame as exc:
+            with self._lock:
+                self.rejects[exc.reason] += 1
+
+    def _counter_rejected(self, name: str, counter: int) -> bool:
+        with self._lock:
+            reason = self._checks[name].check(counter)
+            if reason is not None:
+                self.rejects[reason] += 1
+            return reason is not None
+
+    def _store_page(self, page: int, values: dict[str, float]) -> None:
+        plan_id = int(values["PlanId"])
+        if plan_id != self._pages_plan_id:  # a newer plan replaces the old as a whole
+            self._pages = {}
+            self._pages_plan_id = plan_id
+        self._pages[(int(values["Index"]), page)] = values
+
+    def _complete_plan(self) -> list[dict[str, float]] | None:
+        """The targets of the buffered plan (merged page values) once every page arrived."""
+        header = self._pages.get((0, 0))
+        if header is None:
+            return None
+        count = int(header["Count"])
+        targets = []
+        for index in range(count):
+            pages = [self._pages.get((index, page)) for page in TARGET_PAGES]
+            if any(values is None for values in pages):
+                return None
+            merged: dict[str, float] = {}
+            for values in pages:
+                merged.update(values or {})
+            if int(merged["Count"]) != count:
+                return None
+            targets.append(merged)
+        return targets
+
+    def _try_accept(self, now: float) -> None:
+        edge = self._edge
+        if (
+            self._state != BoomState.PARKED
+            or self._pages_plan_id in (0, self._accepted_plan_id)
+            or edge is None
+            or now - self._edge_rx_s > self._can.controller_timeout_s
+            or edge.state not in SEEING_STATES
+            or edge.plan_id != self._pages_plan_id
+        ):
+            return
+        targets = self._complete_plan()
+        if targets is None:
+            return
+        self._accepted_plan_id = self._pages_plan_id
+        self.plans_accepted += 1
+        self._pages = {}
+        if not targets:
+            return
+        first = targets[0]
+        point = np.array([first["X"], first["Y"], first["Z"]], dtype=float)
+        if int(first["TargetFrame"]) == 1:
+            point = self._boom_to_world[:3, :3] @ point + self._boom_to_world[:3, 3]
+        striking_at = now + self._sim.strike_delay_s - self._sim.strike_s
+        self._move = (point, striking_at, now + self._sim.strike_delay_s)
+        self._state = BoomState.MOVING
+        self._in_view = True
+        self._accepted_index = 0
+
+    # --- motion -------------------------------------------------------------------------
+
+    def _advance(self, now: float) -> None:
+        with self._lock:
+            if self._move is None:
+                return
+            point, striking_at, done_at = self._move
+            if now < striking_at:
+                return
+            if now < done_at:
+                self._state = BoomState.STRIKING
+                return
+        try:
+            self._on_strike(point.copy())
+        except Exception:  # a failing scene must not stop the simulated controller
+            log.exception("sim boom controller: on_strike failed")
+        with self._lock:
+            self.strikes.append(point)
+            self._move = None
+            self._state = BoomState.PARKED
+            self._in_view = False
+            self._accepted_index = None
