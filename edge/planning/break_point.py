@@ -6,7 +6,9 @@ up, clusters them, and aims at the centroid of the largest cluster. Here the
 rock is first reduced to voxels of half the patch radius (seed 002 works on
 20 mm voxels): patch sizes then measure area rather than point density (which
 varies with range and with how many sensors see a face), and the search stays
-cheap for rocks of tens of thousands of points. The normal at the break point
+cheap for rocks of tens of thousands of points. Points are classified as
+upward-facing one by one before voxelizing, so a voxel on the rim of a face
+does not mix the face with the side below it. The normal at the break point
 is the RANSAC plane of its nearest voxels (seed 000), which also sets the
 break point's height, so the point lies on the rock's surface.
 
@@ -38,48 +40,30 @@ class BreakPoint:
     hard: bool  # no flat patch of min_patch_area_m2: aimed at the highest region
 
 
-@dataclass(frozen=True, slots=True)
-class _Voxels:
-    centres_m: np.ndarray  # V x 3, mean of the points in each voxel
-    normals: np.ndarray  # V x 3 unit, z >= 0
-    size_m: float
+def _point_normals(points_m: np.ndarray, normals: np.ndarray | None, radius_m: float) -> np.ndarray:
+    """Unit normals with z >= 0 for every point: the given ones, estimated where unknown."""
+    result = np.full(points_m.shape, np.nan) if normals is None else np.array(normals, float)
+    missing = ~np.isfinite(result).all(axis=1)
+    if missing.any():
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
+        estimated = np.asarray(cloud.normals)
+        result[missing] = estimated[missing] if len(estimated) else (0.0, 0.0, 1.0)
+    lengths = np.linalg.norm(result, axis=1, keepdims=True)
+    result = np.where(lengths > 1e-9, result / np.maximum(lengths, 1e-9), (0.0, 0.0, 1.0))
+    return np.where(result[:, 2:3] < 0, -result, result)
 
 
-def _voxelize(points_m: np.ndarray, normals: np.ndarray | None, size_m: float) -> _Voxels:
-    """Voxel means of the points and of their (upward-oriented) normals; missing normals
-    are estimated from the neighbouring voxels."""
-    keys = np.floor(points_m / size_m).astype(np.int64)
-    keys -= keys.min(axis=0)
+def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
+    """Mean of the points in each occupied voxel of edge `size_m`."""
+    # The grid starts at the lowest point so that a face lying on a grid plane is not split
+    # into two layers by rounding.
+    keys = np.floor((points_m - points_m.min(axis=0)) / size_m).astype(np.int64)
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    n_voxels = len(counts)
-    centres = (
-        np.stack([np.bincount(inverse, points_m[:, axis], n_voxels) for axis in range(3)], axis=1)
-        / counts[:, None]
-    )
-    voxel_normals = np.full((n_voxels, 3), np.nan)
-    if normals is not None:
-        valid = np.isfinite(normals).all(axis=1)
-        oriented = np.where(normals[valid, 2:3] < 0, -normals[valid], normals[valid])
-        sums = np.stack(
-            [np.bincount(inverse[valid], oriented[:, axis], n_voxels) for axis in range(3)],
-            axis=1,
-        )
-        lengths = np.linalg.norm(sums, axis=1)
-        known = lengths > 1e-9
-        voxel_normals[known] = sums[known] / lengths[known, None]
-    missing = ~np.isfinite(voxel_normals).all(axis=1)
-    if missing.any():
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
-        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * size_m, max_nn=30))
-        estimated = np.asarray(cloud.normals)
-        if len(estimated) == n_voxels:
-            estimated = np.where(estimated[:, 2:3] < 0, -estimated, estimated)
-            voxel_normals[missing] = estimated[missing]
-        else:  # too few voxels to estimate: treat as horizontal
-            voxel_normals[missing] = (0.0, 0.0, 1.0)
-    return _Voxels(centres_m=centres, normals=voxel_normals, size_m=size_m)
+    sums = [np.bincount(inverse, points_m[:, axis], len(counts)) for axis in range(3)]
+    return np.stack(sums, axis=1) / counts[:, None]
 
 
 def _components(points_m: np.ndarray, radius_m: float) -> np.ndarray:
@@ -101,13 +85,12 @@ def _largest_component(points_m: np.ndarray, radius_m: float) -> np.ndarray:
     return np.flatnonzero(labels == best[0])
 
 
-def _highest_region(voxels: _Voxels, band_m: float, radius_m: float) -> np.ndarray:
-    """Indices of the connected voxels within `band_m` below the top that hold the top."""
-    z = voxels.centres_m[:, 2]
-    near_top = np.flatnonzero(z >= z.max() - band_m)
-    labels = _components(voxels.centres_m[near_top], radius_m)
-    top_label = labels[int(np.argmax(z[near_top]))]
-    return near_top[labels == top_label]
+def _highest_region(voxels_m: np.ndarray, band_m: float, radius_m: float) -> np.ndarray:
+    """The connected voxels within `band_m` below the top that hold the top."""
+    z = voxels_m[:, 2]
+    near_top = voxels_m[z >= z.max() - band_m]
+    labels = _components(near_top, radius_m)
+    return near_top[labels == labels[int(np.argmax(near_top[:, 2]))]]
 
 
 def find_break_point(
@@ -118,33 +101,33 @@ def find_break_point(
     if len(points_m) == 0:
         raise ValueError("cannot plan a rock without points")
     voxel_m = config.patch_radius_m / 2
-    voxels = _voxelize(points_m, normals, voxel_m)
-    voxel_area = voxel_m**2
-    upward = np.flatnonzero(voxels.normals[:, 2] >= config.flat_normal_z_min)
-    patch_area = 0.0
-    patch = np.empty(0, dtype=np.int64)
+    unit_normals = _point_normals(points_m, normals, config.patch_radius_m)
+    upward = points_m[unit_normals[:, 2] >= config.flat_normal_z_min]
+    patch = np.empty((0, 3))
     if len(upward):
-        patch = upward[_largest_component(voxels.centres_m[upward], config.patch_radius_m)]
-        patch_area = len(patch) * voxel_area
-    hard = len(patch) == 0 or patch_area < config.min_patch_area_m2
+        up_voxels = _voxel_centres(upward, voxel_m)
+        patch = up_voxels[_largest_component(up_voxels, config.patch_radius_m)]
+    patch_area = len(patch) * voxel_m**2
+    hard = patch_area == 0 or patch_area < config.min_patch_area_m2
     if hard:
-        patch = _highest_region(voxels, config.patch_radius_m, config.patch_radius_m)
-    patch_centres = voxels.centres_m[patch]
-    centre = patch_centres.mean(axis=0)
+        surface = _voxel_centres(points_m, voxel_m)
+        patch = _highest_region(surface, config.patch_radius_m, config.patch_radius_m)
+    else:
+        surface = patch
+    centre = patch.mean(axis=0)
     # An L- or ring-shaped patch has its centroid off the patch: move onto the nearest voxel.
-    xy_distance = np.linalg.norm(patch_centres[:, :2] - centre[:2], axis=1)
+    xy_distance = np.linalg.norm(patch[:, :2] - centre[:2], axis=1)
     nearest = int(np.argmin(xy_distance))
-    anchor = patch_centres[nearest].copy()
+    point = patch[nearest].copy()
     if xy_distance[nearest] <= voxel_m:
-        anchor[:2] = centre[:2]
-    neighbours = _nearest(voxels.centres_m, anchor, config.normal_neighbors)
+        point[:2] = centre[:2]
+    neighbours = _nearest(surface, point, config.normal_neighbors)
     if len(neighbours) >= 3:
         normal, offset, _ = ransac_plane(
             neighbours, config.ransac_distance_m, config.ransac_iterations
         )
     else:
-        normal, offset = np.array([0.0, 0.0, 1.0]), -float(anchor[2])
-    point = anchor
+        normal, offset = np.array([0.0, 0.0, 1.0]), -float(point[2])
     if normal[2] >= _MIN_PLANE_NZ:
         point[2] = -(normal[0] * point[0] + normal[1] * point[1] + offset) / normal[2]
     return BreakPoint(point_m=point, normal=normal, patch_area_m2=patch_area, hard=hard)

@@ -1,0 +1,139 @@
+"""Break point on the largest upward-facing flat patch (seed 002), normal by RANSAC (seed 000)."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from edge.config import PlanningConfig
+from edge.planning.break_point import find_break_point
+from edge.planning.ransac import ransac_plane
+
+CONFIG = PlanningConfig()
+
+
+def _sample(mesh: o3d.geometry.TriangleMesh, points: int = 30000) -> tuple[np.ndarray, np.ndarray]:
+    """Visible surface points (no bottom face) and their exact face normals."""
+    o3d.utility.random.seed(3)
+    cloud = mesh.sample_points_uniformly(points, use_triangle_normal=True)
+    xyz, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
+    keep = xyz[:, 2] > 0.005
+    return xyz[keep], normals[keep]
+
+
+def _box(size_m, at_m=(0.0, 0.0, 0.0)) -> o3d.geometry.TriangleMesh:
+    mesh = o3d.geometry.TriangleMesh.create_box(*size_m)
+    return mesh.translate((at_m[0] - size_m[0] / 2, at_m[1] - size_m[1] / 2, at_m[2]))
+
+
+def _prism(profile_xz, depth_m: float) -> o3d.geometry.TriangleMesh:
+    """The polygon `profile_xz` (star-shaped from its first vertex) extruded along y."""
+    n = len(profile_xz)
+    front = [(x, 0.0, z) for x, z in profile_xz]
+    back = [(x, depth_m, z) for x, z in profile_xz]
+    triangles = []
+    for i in range(n):
+        j = (i + 1) % n
+        triangles += [(i, j, n + j), (i, n + j, n + i)]
+    for i in range(1, n - 1):
+        triangles += [(0, i, i + 1), (n, n + i + 1, n + i)]
+    return o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.array(front + back)),
+        o3d.utility.Vector3iVector(np.array(triangles)),
+    )
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cosine = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+@pytest.mark.parametrize("with_normals", [True, False], ids=["given-normals", "estimated"])
+def test_break_point_on_a_box_top_is_the_top_face_centroid_with_vertical_normal(with_normals):
+    points, normals = _sample(_box((0.8, 0.6, 0.5), at_m=(0.3, -0.2, 0.0)))
+    spot = find_break_point(points, normals if with_normals else None, CONFIG)
+    np.testing.assert_allclose(spot.point_m, (0.3, -0.2, 0.5), atol=0.01)
+    assert _angle_deg(spot.normal, np.array([0.0, 0.0, 1.0])) < 1.0
+    assert not spot.hard
+    assert spot.patch_area_m2 == pytest.approx(0.48, rel=0.25)
+
+
+def test_rock_with_a_sloped_top_gets_the_flat_patch_not_the_peak():
+    # a plateau at 0.4 m for x in [0, 0.4], then a 37 degree slope up to a 0.7 m ridge
+    mesh = _prism([(0.0, 0.0), (0.8, 0.0), (0.8, 0.7), (0.4, 0.4), (0.0, 0.4)], depth_m=0.8)
+    points, normals = _sample(mesh)
+    spot = find_break_point(points, None, CONFIG)
+    np.testing.assert_allclose(spot.point_m, (0.2, 0.4, 0.4), atol=0.03)
+    assert _angle_deg(spot.normal, np.array([0.0, 0.0, 1.0])) < 2.0
+    assert not spot.hard
+
+
+def test_pyramid_without_a_flat_patch_is_hard_and_aimed_at_its_top():
+    vertices = [(0, 0, 0), (0.8, 0, 0), (0.8, 0.8, 0), (0, 0.8, 0), (0.4, 0.4, 0.6)]
+    hull = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(vertices, dtype=float)))
+    mesh, _ = hull.compute_convex_hull()
+    points, normals = _sample(mesh)
+    spot = find_break_point(points, normals, CONFIG)
+    assert spot.hard
+    np.testing.assert_allclose(spot.point_m[:2], (0.4, 0.4), atol=0.04)
+    assert spot.point_m[2] > 0.5
+
+
+def test_break_point_of_an_l_shaped_top_lies_on_the_patch_not_at_its_outside_centroid():
+    arm_a = _box((0.8, 0.2, 0.4), at_m=(0.4, 0.1, 0.0))
+    arm_b = _box((0.2, 0.6, 0.4), at_m=(0.1, 0.5, 0.0))
+    points, normals = _sample(arm_a + arm_b)
+    seam = (np.abs(points[:, 1] - 0.2) < 1e-6) & (points[:, 0] < 0.2) & (points[:, 2] < 0.4 - 1e-6)
+    points, normals = points[~seam], normals[~seam]
+    spot = find_break_point(points, normals, CONFIG)
+    x, y, z = spot.point_m
+    on_arm_a = 0.0 <= x <= 0.8 and 0.0 <= y <= 0.2
+    on_arm_b = 0.0 <= x <= 0.2 and 0.0 <= y <= 0.8
+    assert on_arm_a or on_arm_b
+    assert z == pytest.approx(0.4, abs=0.005)
+
+
+def test_unknown_normals_are_estimated_like_missing_ones():
+    points, _ = _sample(_box((0.7, 0.7, 0.5)))
+    unknown = np.full_like(points, np.nan)
+    with_nan = find_break_point(points, unknown, CONFIG)
+    without = find_break_point(points, None, CONFIG)
+    np.testing.assert_allclose(with_nan.point_m, without.point_m)
+    np.testing.assert_allclose(with_nan.normal, without.normal)
+
+
+def test_larger_patch_radius_needs_more_area_before_a_patch_counts():
+    points, normals = _sample(_box((0.6, 0.6, 0.6)))
+    strict = PlanningConfig(min_patch_area_m2=1.0)
+    assert find_break_point(points, normals, strict).hard
+    assert not find_break_point(points, normals, CONFIG).hard
+
+
+def test_ransac_recovers_the_normal_of_a_tilted_plane_despite_outliers():
+    rng = np.random.default_rng(5)
+    tilt = np.radians(25.0)
+    true_normal = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    u = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])
+    v = np.array([0.0, 1.0, 0.0])
+    a, b = rng.uniform(-0.1, 0.1, (2, 60))
+    plane = np.outer(a, u) + np.outer(b, v) + np.outer(rng.normal(0, 0.002, 60), true_normal)
+    outliers = rng.uniform(-0.1, 0.1, (15, 3)) + (0.0, 0.0, 0.08)
+    points = np.vstack([plane, outliers]) + (1.0, 2.0, 0.3)
+    normal, offset, inliers = ransac_plane(points, distance_m=0.01, iterations=64)
+    assert _angle_deg(normal, true_normal) < 1.5
+    assert normal[2] > 0
+    assert inliers[:60].mean() > 0.95 and inliers[60:].mean() < 0.3
+    assert abs(normal @ np.array([1.0, 2.0, 0.3]) + offset) < 0.005
+
+
+def test_ransac_normal_points_up_whatever_the_point_order():
+    rng = np.random.default_rng(6)
+    points = np.column_stack([rng.uniform(0, 1, 30), rng.uniform(0, 1, 30), np.full(30, 0.2)])
+    normal, _, _ = ransac_plane(points[::-1], distance_m=0.01, iterations=8)
+    np.testing.assert_allclose(normal, (0.0, 0.0, 1.0), atol=1e-9)
+
+
+def test_ransac_needs_three_points():
+    with pytest.raises(ValueError, match="at least 3"):
+        ransac_plane(np.zeros((2, 3)), distance_m=0.01, iterations=8)

@@ -1,0 +1,73 @@
+"""The sieve rule on synthetic rocks of known dimensions (Open3D meshes, top view only)."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from edge.planning.geometry import measure_rock
+from edge.planning.oversize import is_oversize, sieve_dimensions_m
+
+MESH_M = 0.5
+
+
+def _visible_box(size_m, *, yaw_deg=0.0, base_z=0.0, points=20000) -> np.ndarray:
+    """Surface points of a box resting on z = base_z, without its hidden bottom face."""
+    mesh = o3d.geometry.TriangleMesh.create_box(*size_m)
+    mesh.translate((-size_m[0] / 2, -size_m[1] / 2, base_z))
+    mesh.rotate(
+        o3d.geometry.get_rotation_matrix_from_xyz((0, 0, np.radians(yaw_deg))), center=(0, 0, 0)
+    )
+    o3d.utility.random.seed(1)
+    cloud = np.asarray(mesh.sample_points_uniformly(points).points)
+    return cloud[cloud[:, 2] > base_z + 0.005]
+
+
+def test_long_thin_rock_that_can_pass_lengthwise_is_not_oversize():
+    shape = measure_rock(_visible_box((1.2, 0.3, 0.3)), top_z=0.0)
+    major, intermediate, minor = sieve_dimensions_m(shape)
+    assert major == pytest.approx(1.2, abs=0.01)
+    assert intermediate == pytest.approx(0.3, abs=0.01)
+    assert minor == pytest.approx(0.3, abs=0.01)
+    assert not is_oversize(shape, MESH_M)
+
+
+def test_cube_bigger_than_the_mesh_is_oversize():
+    assert is_oversize(measure_rock(_visible_box((0.6, 0.6, 0.6)), top_z=0.0), MESH_M)
+
+
+def test_cube_smaller_than_the_mesh_passes():
+    assert not is_oversize(measure_rock(_visible_box((0.45, 0.45, 0.45)), top_z=0.0), MESH_M)
+
+
+def test_thin_slab_is_oversize_by_its_width_not_its_thickness():
+    shape = measure_rock(_visible_box((0.8, 0.7, 0.2)), top_z=0.0)
+    assert sieve_dimensions_m(shape)[1] == pytest.approx(0.7, abs=0.01)
+    assert is_oversize(shape, MESH_M)
+
+
+def test_upright_pillar_passes_because_its_cross_section_fits():
+    assert not is_oversize(measure_rock(_visible_box((0.4, 0.4, 1.2)), top_z=0.0), MESH_M)
+
+
+def test_yawed_rock_is_measured_by_its_own_rectangle_not_the_axis_aligned_box():
+    points = _visible_box((1.0, 0.45, 0.3), yaw_deg=35.0)
+    shape = measure_rock(points, top_z=0.0)
+    assert np.ptp(points[:, 1]) > 0.8  # the axis-aligned extent would call it oversize
+    assert shape.length_m == pytest.approx(1.0, abs=0.01)
+    assert shape.width_m == pytest.approx(0.45, abs=0.01)
+    assert not is_oversize(shape, MESH_M)
+
+
+def test_height_is_measured_from_the_grate_top_not_from_zero():
+    shape = measure_rock(_visible_box((0.7, 0.7, 0.4), base_z=0.25), top_z=0.25)
+    assert shape.height_m == pytest.approx(0.4, abs=0.005)
+    assert shape.top_z_m == pytest.approx(0.65, abs=0.005)
+    assert shape.footprint_area_m2 == pytest.approx(0.49, rel=0.03)
+    np.testing.assert_allclose(shape.footprint_centroid_xy_m, (0.0, 0.0), atol=0.01)
+
+
+def test_rock_without_points_cannot_be_measured():
+    with pytest.raises(ValueError, match="without points"):
+        measure_rock(np.empty((0, 3)), top_z=0.0)
