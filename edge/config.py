@@ -153,9 +153,16 @@ class CalibrationConfig(Section):
 
 
 class FusionConfig(Section):
+    """Sensor frames -> one world-frame cloud of what lies on the grate."""
+
     floor_removal: Literal["grate", "ransac"] = "grate"
     above_top_m: NonNegativeFloat = 0.02
+    max_height_m: PositiveFloat = 2.0
     ransac_distance_m: PositiveFloat = 0.02
+    ransac_iterations: Annotated[int, Field(ge=10)] = 200
+    normal_window_px: Annotated[int, Field(ge=3, le=31)] = 7
+    normal_radius_m: PositiveFloat = 0.05
+    normal_max_neighbors: Annotated[int, Field(ge=3)] = 30
 
 
 class GeometricConfig(Section):
@@ -170,6 +177,7 @@ class GeometricConfig(Section):
     angle_threshold_deg: Annotated[float, Field(gt=0, le=180)] = 40.0
     normal_z_threshold: Fraction = 0.80
     depth_threshold_m: NonNegativeFloat = 0.02
+    height_tolerance_m: NonNegativeFloat = 0.0
     merge_overlap: Fraction = 0.5
     merge_distance_m: NonNegativeFloat = 0.325
     min_cluster_points: Annotated[int, Field(ge=1)] = 10

@@ -1,0 +1,131 @@
+"""Fusion: sensor frames -> one world-frame cloud of what lies on the grate.
+
+Each organized frame is moved to the world frame with its calibration
+transform, cropped to the grate area ([site.grate] x/y range, up to
+`fusion.max_height_m` above the bars), and freed of the grate and the floor:
+with `floor_removal = "grate"` (the known grizzly) everything at or below
+`top_z + above_top_m` goes, which takes the bars (their tops are at `top_z`),
+the openings and the floor below; with `"ransac"` (seed 001, sites without a
+known grate) the major plane found by RANSAC and everything under it go.
+
+Normals are estimated here while the image structure still exists (see
+`normals`), so the segmenter never needs a neighbour search on sensor data.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from edge.config import Config
+from edge.model import FrameSet, FusedCloud
+from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+
+
+def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config) -> FusedCloud:
+    """The frame set's world-frame cloud; `source` rows are (sensor index, flat pixel)."""
+    names = tuple(name for name in sorted(frame_set.frames)
+                  if frame_set.frames[name].xyz_m is not None)
+    points, normals, sources, truths = [], [], [], []
+    with_truth = all(frame_set.frames[name].truth_ids is not None for name in names)
+    low, high = _roi_bounds(config)
+    for index, name in enumerate(names):
+        frame = frame_set.frames[name]
+        if name not in transforms:
+            raise ValueError(f"fusion: no sensor -> world transform for sensor {name!r}")
+        transform = np.asarray(transforms[name], dtype=np.float32)[:3]
+        # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul
+        world = cv2.transform(np.asarray(frame.xyz_m, dtype=np.float32), transform)
+        pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
+        points.append(world.reshape(-1, 3)[pixels].astype(np.float64))
+        # Normals of the world image: differences do not see the translation.
+        normals.append(orient_up(organized_normals(world, pixels,
+                                                   config.fusion.normal_window_px)))
+        sources.append(np.column_stack([np.full(len(pixels), index, np.int64), pixels]))
+        if with_truth:
+            truths.append(np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
+    cloud = FusedCloud(
+        frame_set_id=frame_set.id,
+        timestamp_s=frame_set.timestamp_s if frame_set.frames else 0.0,
+        points_m=_stack(points, (0, 3), np.float64),
+        sensors=names,
+        source=_stack(sources, (0, 2), np.int64),
+        normals=_stack(normals, (0, 3), np.float32),
+        truth_ids=_stack(truths, (0,), np.int32) if with_truth and names else None,
+    )
+    if config.fusion.floor_removal == "ransac":
+        cloud = _without_major_plane(cloud, config)
+    return cloud
+
+
+def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,
+                   timestamp_s: float = 0.0) -> FusedCloud:
+    """`fuse` for a world-frame cloud read from a file: crop, grate/floor removal and
+    KD-tree normals; `source` rows are (0, index of the point in the file)."""
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    index = np.flatnonzero(_in_roi(points, config))
+    kept = points[index]
+    fusion = config.fusion
+    cloud = FusedCloud(
+        frame_set_id=frame_id,
+        timestamp_s=timestamp_s,
+        points_m=kept,
+        sensors=("file",),
+        source=np.column_stack([np.zeros(len(index), np.int64), index]),
+        normals=kdtree_normals(kept, fusion.normal_radius_m, fusion.normal_max_neighbors),
+    )
+    if fusion.floor_removal == "ransac":
+        cloud = _without_major_plane(cloud, config)
+    return cloud
+
+
+def _roi_bounds(config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Inclusive per-axis bounds of the crop (x/y of the grate, the band above the bars)."""
+    grate = config.site.grate
+    low_z = grate.top_z + config.fusion.above_top_m
+    if config.fusion.floor_removal == "ransac":
+        low_z = grate.floor_z  # the plane fit decides what is floor
+    low = np.array([grate.x_range[0], grate.y_range[0], np.nextafter(low_z, np.inf)])
+    high = np.array([grate.x_range[1], grate.y_range[1], grate.top_z + config.fusion.max_height_m])
+    return low.astype(np.float32), high.astype(np.float32)
+
+
+def _in_roi(points: np.ndarray, config: Config) -> np.ndarray:
+    """Mask of the points inside the crop (NaN never is)."""
+    low, high = _roi_bounds(config)
+    with np.errstate(invalid="ignore"):
+        return ((points >= low) & (points <= high)).all(axis=1)
+
+
+def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:
+    """Seed 001: drop the largest plane (RANSAC) and everything below it."""
+    points = cloud.points_m
+    if len(points) < 3:
+        return cloud
+    fusion = config.fusion
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    # The fit runs on a thinned cloud: the plane is the same, the cost a fraction.
+    sample = pcd.voxel_down_sample(max(fusion.ransac_distance_m, 0.01))
+    if len(sample.points) < 3:
+        return cloud
+    plane, _ = sample.segment_plane(distance_threshold=fusion.ransac_distance_m,
+                                    ransac_n=3, num_iterations=fusion.ransac_iterations)
+    a, b, c, d = plane
+    if c < 0:  # orient the plane normal up so "below" means negative distance
+        a, b, c, d = -a, -b, -c, -d
+    distance = points @ np.array([a, b, c]) + d
+    keep = distance > fusion.ransac_distance_m
+    return FusedCloud(
+        frame_set_id=cloud.frame_set_id,
+        timestamp_s=cloud.timestamp_s,
+        points_m=points[keep],
+        sensors=cloud.sensors,
+        source=None if cloud.source is None else cloud.source[keep],
+        normals=None if cloud.normals is None else cloud.normals[keep],
+        truth_ids=None if cloud.truth_ids is None else cloud.truth_ids[keep],
+    )
+
+
+def _stack(parts: list[np.ndarray], empty: tuple[int, ...], dtype: type) -> np.ndarray:
+    return np.concatenate(parts).astype(dtype, copy=False) if parts else np.empty(empty, dtype)

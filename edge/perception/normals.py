@@ -1,0 +1,71 @@
+"""Surface normals: from the image structure of organized sensor frames, or by
+KD-tree search for unorganized clouds read from files.
+
+The seed (002) estimates normals on the organized ToF image with integral
+images, which costs a few box filters instead of one neighbour search per
+point. Here: the xyz image is box-averaged over the valid pixels (OpenCV box
+filter, i.e. an integral-image mean), and the normal is the cross product of
+the horizontal and vertical differences of those means (PCL's
+AVERAGE_3D_GRADIENT). Normals leave oriented up (world z >= 0), the direction
+the boulders' tops face and the one the merge condition compares.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+
+def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int) -> np.ndarray:
+    """Normals (sensor frame, unit, float32) at the flat pixel indices `pixels` of an
+    H x W x 3 image; NaN where a window has no valid pixel on one side.
+
+    The sign is left as the cross product gives it; `orient_up` fixes it after
+    the rotation to the world frame.
+    """
+    height, width = xyz_m.shape[:2]
+    if pixels.size == 0:
+        return np.empty((0, 3), dtype=np.float32)
+    valid = np.isfinite(xyz_m[..., 2])
+    values = np.where(valid[..., None], xyz_m, 0.0).astype(np.float32, copy=False)
+    size = (window_px, window_px)
+    sums = cv2.boxFilter(values, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    counts = cv2.boxFilter(valid.astype(np.float32), -1, size, normalize=False,
+                           borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = (sums / counts[..., None]).reshape(-1, 3)  # NaN where the window is empty
+    half = window_px // 2
+    row, col = np.divmod(pixels, width)
+    left = row * width + np.maximum(col - half, 0)
+    right = row * width + np.minimum(col + half, width - 1)
+    up = np.maximum(row - half, 0) * width + col
+    down = np.minimum(row + half, height - 1) * width + col
+    normals = np.cross(means[right] - means[left], means[down] - means[up])
+    return _unit(normals)
+
+
+def kdtree_normals(points_m: np.ndarray, radius_m: float, max_neighbors: int) -> np.ndarray:
+    """Normals of an unorganized cloud by Open3D's hybrid KD-tree search, oriented up."""
+    if len(points_m) == 0:
+        return np.empty((0, 3), dtype=np.float32)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_m, float)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m,
+                                                                max_nn=max_neighbors))
+    normals = np.asarray(cloud.normals, dtype=np.float32)
+    if len(normals) != len(points_m):  # Open3D leaves them out when it finds no neighbours
+        return np.full((len(points_m), 3), np.nan, dtype=np.float32)
+    return orient_up(normals)
+
+
+def orient_up(normals: np.ndarray) -> np.ndarray:
+    """Flip every normal whose world z is negative (in place where possible)."""
+    flip = normals[:, 2] < 0
+    normals[flip] *= -1
+    return normals
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+    return unit.astype(np.float32, copy=False)

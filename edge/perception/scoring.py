@@ -1,0 +1,75 @@
+"""Scoring a segmentation against ground truth, as the seeds count.
+
+Seed 002: a boulder is clustered correctly only when exactly one cluster
+matches it one-to-one; merges (two boulders in one cluster) and splits (one
+boulder in two clusters) fail. Here the match is point IoU >= 0.5 between the
+boulder's points and the cluster's (which makes it unique both ways), and a
+cluster that also holds more than half of another boulder's points is a
+merge and fails both. Seed 001: XY Euclidean error and MAE per axis between
+the matched cluster's centroid and the boulder's visible centroid (the mean
+of its points in the same cloud).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+IOU_MIN = 0.5
+
+
+@dataclass(frozen=True)
+class Score:
+    """Counts and centroid errors of one or more scored clouds."""
+
+    boulders: int
+    correct: int
+    xy_errors_m: tuple[float, ...]
+    axis_errors_m: tuple[tuple[float, float, float], ...]
+
+    @property
+    def rate(self) -> float:
+        return self.correct / self.boulders if self.boulders else 1.0
+
+    def __add__(self, other: Score) -> Score:
+        return Score(self.boulders + other.boulders, self.correct + other.correct,
+                     self.xy_errors_m + other.xy_errors_m,
+                     self.axis_errors_m + other.axis_errors_m)
+
+
+def score(points_m: np.ndarray, labels: np.ndarray, truth_ids: np.ndarray,
+          boulder_ids: set[int], min_points: int) -> Score:
+    """Score one cloud: `labels` (-1 none) and `truth_ids` (-1 none) per point; boulders
+    are the `boulder_ids` with at least `min_points` points in the cloud."""
+    labels = np.asarray(labels)
+    truth_ids = np.asarray(truth_ids)
+    ids, sizes = np.unique(truth_ids[truth_ids >= 0], return_counts=True)
+    boulders = [int(i) for i, n in zip(ids, sizes, strict=True)
+                if int(i) in boulder_ids and n >= min_points]
+    if not boulders:
+        return Score(0, 0, (), ())
+    clusters, cluster_sizes = np.unique(labels[labels >= 0], return_counts=True)
+    cluster_size = dict(zip(clusters.tolist(), cluster_sizes.tolist(), strict=True))
+    truth_size = dict(zip(ids.tolist(), sizes.tolist(), strict=True))
+    both = (labels >= 0) & (truth_ids >= 0)
+    pairs, shared = np.unique(np.column_stack([truth_ids[both], labels[both]]), axis=0,
+                              return_counts=True)
+    holds: dict[int, list[int]] = {}  # cluster -> boulders with more than half inside
+    best: dict[int, tuple[float, int]] = {}
+    for (truth, cluster), common in zip(pairs.tolist(), shared.tolist(), strict=True):
+        if truth in boulders and common * 2 > truth_size[truth]:
+            holds.setdefault(cluster, []).append(truth)
+        iou = common / (truth_size[truth] + cluster_size[cluster] - common)
+        if iou >= best.get(truth, (0.0, -1))[0]:
+            best[truth] = (iou, cluster)
+    correct, xy, axes = 0, [], []
+    for truth in boulders:
+        iou, cluster = best.get(truth, (0.0, -1))
+        if iou < IOU_MIN or len(holds.get(cluster, [])) > 1:
+            continue
+        correct += 1
+        error = points_m[labels == cluster].mean(axis=0) - points_m[truth_ids == truth].mean(axis=0)
+        xy.append(float(np.hypot(error[0], error[1])))
+        axes.append(tuple(float(e) for e in np.abs(error)))
+    return Score(len(boulders), correct, tuple(xy), tuple(axes))
