@@ -215,17 +215,20 @@ class SimWorld:
 
     def _load(self, present: tuple[SimRock, ...]) -> tuple[SimRock, ...]:
         """`present` plus a new load dumped over it: boulders in a pile, gravel on top.
-        At most `[sim] rocks` max boulders and `[sim] gravel` gravel stay on the grate."""
+
+        The impact of a load pushes the pieces that can pass through the grate and
+        the older half of the gravel; at most `[sim] rocks` max oversize rocks stay.
+        """
         sim, grate, rng = self._config.sim, self._grate, self._rng
         low, high = min(sim.rocks), max(sim.rocks)
-        boulders_present = sum(not rock.gravel for rock in present)
-        count = min(int(rng.integers(low, high + 1)), max(high - boulders_present, 0))
+        oversize_present = sum(self.is_oversize(rock) for rock in present)
+        count = min(int(rng.integers(low, high + 1)), max(high - oversize_present, 0))
         if count == 0:
             return present
         gravel_present = [rock for rock in present if rock.gravel]
-        cleared = gravel_present[:max(len(gravel_present) - sim.gravel // 2, 0)]
-        removed = {rock.id for rock in cleared}
-        settled = self._settle([rock for rock in present if rock.id not in removed])
+        stay = {rock.id for rock in gravel_present[len(gravel_present) // 2:]}
+        settled = self._settle([rock for rock in present
+                                if self.is_oversize(rock) or rock.id in stay])
         (x0, x1), (y0, y1) = grate.x_range, grate.y_range
         centre = np.array([rng.uniform(x0 + 0.3 * (x1 - x0), x1 - 0.3 * (x1 - x0)),
                            rng.uniform(y0 + 0.3 * (y1 - y0), y1 - 0.3 * (y1 - y0))])

@@ -1,0 +1,180 @@
+"""Write simulated scenes with ground truth, for benchmarks, tests and demos.
+
+Per scene i: DIR/scene_XXXX.ply (fused world-frame cloud of every simulated sensor,
+metres), DIR/scene_XXXX.labels.npy (int32 ground-truth rock id per PLY point, -1 for
+grate, floor, flying pixels and dust), DIR/scene_XXXX.json (the rocks seen: id,
+visible centroid, extent and point count, oversize flag by the sieve rule; the sensor
+poses) and DIR/scene_XXXX/ (one frame per sensor in the recording format). Scene i is
+generated from the seed pair (SEED, i), so each scene can be regenerated on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+import open3d as o3d
+from tqdm import tqdm
+
+from drivers.recording import RecordingWriter
+from drivers.sim import SimWorld
+from drivers.sim.world import sim_serial
+from edge import __version__
+from edge.config import Config, ConfigError, load_config
+from edge.model import Frame
+from edge.poses import look_at_transform
+
+
+def _one_line_error(parser: argparse.ArgumentParser) -> None:
+    """Bad arguments: one line on stderr and exit 2 (argparse would print its usage too)."""
+
+    def error(message: str) -> NoReturn:
+        print(f"edge simulate: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+    parser.error = error  # type: ignore[method-assign]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _dust_level(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"dust level must be 0..1, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _one_line_error(parser)
+    parser.add_argument("--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--scenes", required=True, type=_positive_int, help="number of scenes")
+    parser.add_argument("--seed", type=int, default=None, help="seed (default: [sim] seed)")
+    parser.add_argument("--dust", type=_dust_level, default=None,
+                        help="dust level 0..1 (default: [sim] dust)")
+    parser.add_argument("--config", default=None, help="site config merged over service.toml")
+
+
+def sim_poses(config: Config) -> dict[str, np.ndarray]:
+    """Sensor -> world transform of every simulated sensor (its configured mounting pose)."""
+    poses = {}
+    for name, sensor in config.sensors.items():
+        if sensor.driver != "sim":
+            continue
+        if sensor.position_m is None or sensor.look_at_m is None:
+            raise ConfigError(f"config key sensors.{name}: driver 'sim' needs position_m "
+                              f"and look_at_m")
+        try:
+            poses[name] = look_at_transform(np.array(sensor.position_m),
+                                            np.array(sensor.look_at_m))
+        except ValueError as exc:
+            raise ConfigError(f"config key sensors.{name}.look_at_m: {exc}") from None
+    if not poses:
+        raise ConfigError("config key sensors: no sensor with driver 'sim' to simulate")
+    return poses
+
+
+def fuse_truth(frames: dict[str, Frame], poses: dict[str, np.ndarray]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """All valid pixels of all frames in the world frame, with their truth ids."""
+    points, labels = [], []
+    for name, frame in frames.items():
+        xyz = frame.xyz_m.reshape(-1, 3).astype(np.float64)
+        valid = np.all(np.isfinite(xyz), axis=1)
+        pose = poses[name]
+        points.append(xyz[valid] @ pose[:3, :3].T + pose[:3, 3])
+        labels.append(frame.truth_ids.reshape(-1)[valid].astype(np.int32))
+    return np.vstack(points), np.concatenate(labels)
+
+
+def ground_truth(world: SimWorld, points: np.ndarray, labels: np.ndarray) -> list[dict[str, Any]]:
+    """Every rock with at least one visible point: visible centroid, extent and count."""
+    rocks = []
+    for rock in world.truth_rocks():
+        visible = points[labels == rock.id]
+        if len(visible) == 0:
+            continue
+        rocks.append({
+            "id": rock.id,
+            "centroid": visible.mean(axis=0).round(6).tolist(),
+            "extent": np.ptp(visible, axis=0).round(6).tolist(),
+            "n_points": len(visible),
+            "oversize": rock.oversize,
+            "gravel": rock.gravel,
+            "dims": rock.dims_m.round(6).tolist(),
+            "full_centroid": rock.centroid_m.round(6).tolist(),
+            "full_extent": rock.extent_m.round(6).tolist(),
+        })
+    return rocks
+
+
+def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
+                poses: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Generate and write scene `index`; returns its ground-truth document."""
+    world = SimWorld(config, seed=[seed, index])
+    frames = {name: world.render(name, pose, seq=0, timestamp_s=0.0, dust=dust)
+              for name, pose in poses.items()}
+    stem = f"scene_{index:04d}"
+    recording = RecordingWriter(out / stem, {name: sim_serial(config, name) for name in poses})
+    for frame in frames.values():
+        recording.write(frame)
+    points, labels = fuse_truth(frames, poses)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if not o3d.io.write_point_cloud(str(out / f"{stem}.ply"), cloud):
+        raise OSError(f"{out / stem}.ply: Open3D could not write the point cloud")
+    np.save(out / f"{stem}.labels.npy", labels)
+    grate = config.site.grate
+    document = {
+        "scene": index,
+        "seed": [seed, index],
+        "dust": dust,
+        "software_version": __version__,
+        "n_points": len(points),
+        "grate": grate.model_dump(mode="json"),
+        "sensors": {
+            name: {
+                "serial": frames[name].serial,
+                "transform": poses[name].round(9).tolist(),
+                "valid_pixels": int(np.isfinite(frames[name].xyz_m[..., 2]).sum()),
+            }
+            for name in poses
+        },
+        "rocks": ground_truth(world, points, labels),
+    }
+    (out / f"{stem}.json").write_text(json.dumps(document, indent=1) + "\n")
+    return document
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    seed = config.sim.seed if args.seed is None else args.seed
+    if seed < 0:
+        print(f"edge simulate: --seed must not be negative, got {seed}", file=sys.stderr)
+        return 2
+    dust = config.sim.dust if args.dust is None else args.dust
+    poses = sim_poses(config)
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
+                          file=sys.stderr):
+            write_scene(out, index, config, seed, dust, poses)
+    except OSError as exc:
+        where = exc.filename or out
+        print(f"edge simulate: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    return 0
