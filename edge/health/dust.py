@@ -20,7 +20,7 @@ from edge.config import Config
 from edge.model import Frame
 
 #: pixel subsampling of the dust statistics (every STRIDE-th row and column)
-STRIDE = 4
+STRIDE = 8
 #: a pixel is on a bar top when its world z is this close to top_z
 BAR_TOP_TOLERANCE_M = 0.03
 #: weight of the newest frame in the per-pixel running range mean and variance

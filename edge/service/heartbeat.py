@@ -17,20 +17,20 @@ class Heartbeats:
         self._checks: dict[str, TimestampCheck] = {}
         self._lock = threading.Lock()
 
-    def register(self, stage: str) -> None:
+    def register(self, stage: str, now_s: float | None = None) -> None:
         with self._lock:
             check = TimestampCheck(f"stage {stage}", error_s=self._hang_s)
-            check.update(time.monotonic())
+            check.update(time.monotonic() if now_s is None else now_s)
             self._checks[stage] = check
 
     def unregister(self, stage: str) -> None:
         with self._lock:
             self._checks.pop(stage, None)
 
-    def beat(self, stage: str) -> None:
+    def beat(self, stage: str, now_s: float | None = None) -> None:
         check = self._checks.get(stage)
         if check is not None:
-            check.update(time.monotonic())
+            check.update(time.monotonic() if now_s is None else now_s)
 
     @property
     def stages(self) -> list[str]:
