@@ -35,7 +35,7 @@ def _prism(profile_xz, depth_m: float) -> o3d.geometry.TriangleMesh:
     triangles = []
     for i in range(n):
         j = (i + 1) % n
-        triangles += [(i, j, n + j), (i, n + j, n + i)]
+        triangles += [(i, n + j, j), (i, n + i, n + j)]  # outward
     for i in range(1, n - 1):
         triangles += [(0, i, i + 1), (n, n + i + 1, n + i)]
     return o3d.geometry.TriangleMesh(

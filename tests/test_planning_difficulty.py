@@ -70,7 +70,7 @@ def test_a_flat_patch_only_at_the_rocks_edge_is_challenging():
     triangles = [
         t
         for i in range(n)
-        for t in ((i, (i + 1) % n, n + (i + 1) % n), (i, n + (i + 1) % n, n + i))
+        for t in ((i, n + (i + 1) % n, (i + 1) % n), (i, n + i, n + (i + 1) % n))
     ]
     triangles += [t for i in range(1, n - 1) for t in ((0, i, i + 1), (n, n + i + 1, n + i))]
     wedge = o3d.geometry.TriangleMesh(
