@@ -55,6 +55,7 @@ class TruthRock:
     gravel: bool
     centroid_m: np.ndarray
     extent_m: np.ndarray  # axis-aligned dx, dy, dz
+    bounds_m: np.ndarray  # axis-aligned box: [[x, y, z] min, [x, y, z] max]
     dims_m: np.ndarray  # principal long, intermediate, short
 
 
@@ -112,6 +113,7 @@ class SimWorld:
                 gravel=rock.gravel,
                 centroid_m=rock.mesh.centroid_m,
                 extent_m=np.ptp(rock.mesh.vertices, axis=0),
+                bounds_m=np.array([rock.mesh.vertices.min(axis=0), rock.mesh.vertices.max(axis=0)]),
                 dims_m=rock.mesh.dims_m.copy(),
             )
             for rock in rocks
