@@ -162,6 +162,13 @@ class SharedHarvester:
         with self.lock.exclusive():
             self.harvester.reset()
 
+    def reenumerate(self) -> None:
+        """Re-enumerate now (a plugged-in device, an operator's rescan): every device on
+        this Harvester re-creates its acquirer on its next fetch. Never call
+        harvester.update() directly: it destroys acquirers other threads are fetching from."""
+        with self.lock.exclusive():
+            self.refresh(self.generation)
+
     def refresh(self, seen_generation: int) -> None:
         """Re-enumerate devices (caller holds the exclusive lock). Skipped when another
         device already refreshed since `seen_generation`, so one loss costs one update()."""

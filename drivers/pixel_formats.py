@@ -92,11 +92,13 @@ def plane(part: Part) -> np.ndarray:
     return values.reshape(shape)
 
 
-def _range_parts(parts: list[Part]) -> tuple[np.ndarray, bool]:
-    """Raw range data: (H x W x 3 float array, True) for A/B/C, (H x W raw depth, False) for C16."""
+def _range_parts(parts: list[Part]) -> list[np.ndarray]:
+    """Raw range planes: [A, B, C] (H x W float32 views) for interleaved or planar
+    coordinates, [depth] (H x W uint16) for a C16 depth map."""
     by_format = {part.pixel_format: part for part in parts}
     if "Coord3D_ABC32f" in by_format:
-        return plane(by_format["Coord3D_ABC32f"]).astype(np.float32), True
+        interleaved = plane(by_format["Coord3D_ABC32f"])
+        return [interleaved[..., axis] for axis in range(3)]
     if all(name in by_format for name in _PLANAR):
         planes = [plane(by_format[name]) for name in _PLANAR]
         if len({p.shape for p in planes}) != 1:
@@ -104,53 +106,53 @@ def _range_parts(parts: list[Part]) -> tuple[np.ndarray, bool]:
                 f"{n} {p.shape[1]}x{p.shape[0]}" for n, p in zip(_PLANAR, planes, strict=True)
             )
             raise FrameIncomplete(f"planar range parts differ in size: {sizes}")
-        return np.stack(planes, axis=-1).astype(np.float32), True
+        return planes
     if "Coord3D_C16" in by_format:
-        return plane(by_format["Coord3D_C16"]), False
+        return [plane(by_format["Coord3D_C16"])]
     present = ", ".join(sorted(by_format)) or "none"
     raise FrameIncomplete(f"no range data in buffer (parts: {present})")
 
 
-def _depth_to_xyz(depth: np.ndarray, scan3d: Scan3d) -> np.ndarray:
-    """Pinhole back-projection of a C16 depth map (z along the optical axis) to x, y, z units."""
+def _depth_to_xyz(depth: np.ndarray, scan3d: Scan3d, out: np.ndarray) -> None:
+    """Pinhole back-projection of a C16 depth map (z along the optical axis) into `out`, m."""
     if scan3d.focal_length_px is None or scan3d.principal_point_px is None:
         raise FrameIncomplete("Coord3D_C16 depth map without Scan3dFocalLength/PrincipalPoint")
     height, width = depth.shape
-    z = depth.astype(np.float32) * np.float32(scan3d.scale[2]) + np.float32(scan3d.offset[2])
-    u = np.arange(width, dtype=np.float32) - np.float32(scan3d.principal_point_px[0])
-    v = np.arange(height, dtype=np.float32) - np.float32(scan3d.principal_point_px[1])
-    inv_f = np.float32(1.0 / scan3d.focal_length_px)
-    x = z * u[np.newaxis, :] * inv_f
-    y = z * v[:, np.newaxis] * inv_f
-    return np.stack([x, y, z], axis=-1)
+    z = out[..., 2]
+    np.multiply(depth, np.float32(scan3d.scale[2] * scan3d.unit_m), out=z, casting="unsafe")
+    if scan3d.offset[2]:
+        z += np.float32(scan3d.offset[2] * scan3d.unit_m)
+    inv_f = 1.0 / scan3d.focal_length_px
+    u = (np.arange(width, dtype=np.float32) - np.float32(scan3d.principal_point_px[0])) * inv_f
+    v = (np.arange(height, dtype=np.float32) - np.float32(scan3d.principal_point_px[1])) * inv_f
+    np.multiply(z, u[np.newaxis, :], out=out[..., 0])
+    np.multiply(z, v[:, np.newaxis], out=out[..., 1])
 
 
 def decode_tof(parts: list[Part], scan3d: Scan3d, confidence_min: int = 0) -> Decoded:
     """Range (+ intensity, confidence) parts of one ToF buffer to an organized cloud in metres.
 
-    A pixel is NaN when its raw range equals the invalid value or its
-    confidence is below `confidence_min` (the test Basler recommends).
+    A pixel is NaN when its raw range equals the invalid value (any coordinate),
+    is not finite, or its confidence is below `confidence_min` (the test Basler
+    recommends). Works plane by plane into one output array: this runs per
+    frame for every sensor, so no temporary H x W x 3 copies.
     """
-    raw, is_xyz = _range_parts(parts)
-    height, width = raw.shape[:2]
-    if is_xyz:
-        invalid = (
-            np.any(raw == np.float32(scan3d.invalid_value), axis=-1)
-            if scan3d.invalid_value is not None
-            else np.zeros((height, width), dtype=bool)
-        )
-        scale = np.asarray(scan3d.scale, dtype=np.float32)
-        offset = np.asarray(scan3d.offset, dtype=np.float32)
-        xyz = raw * scale + offset
+    planes = _range_parts(parts)
+    height, width = planes[0].shape
+    xyz_m = np.empty((height, width, 3), dtype=np.float32)
+    invalid = np.zeros((height, width), dtype=bool)
+    if scan3d.invalid_value is not None:
+        marker = planes[0].dtype.type(scan3d.invalid_value)
+        for raw in planes:
+            invalid |= raw == marker
+    if len(planes) == 3:
+        for axis, raw in enumerate(planes):
+            np.multiply(raw, np.float32(scan3d.scale[axis] * scan3d.unit_m), out=xyz_m[..., axis])
+            if scan3d.offset[axis]:
+                xyz_m[..., axis] += np.float32(scan3d.offset[axis] * scan3d.unit_m)
     else:
-        invalid = (
-            raw == scan3d.invalid_value
-            if scan3d.invalid_value is not None
-            else np.zeros((height, width), dtype=bool)
-        )
-        xyz = _depth_to_xyz(raw, scan3d)
-    xyz_m = (xyz * np.float32(scan3d.unit_m)).astype(np.float32)
-    invalid |= ~np.isfinite(xyz_m).all(axis=-1)
+        _depth_to_xyz(planes[0], scan3d, xyz_m)
+    invalid |= ~np.isfinite(xyz_m[..., 0] + xyz_m[..., 1] + xyz_m[..., 2])
 
     intensity = _optional(parts, _INTENSITY, (height, width))
     confidence = _optional(parts, _CONFIDENCE, (height, width))

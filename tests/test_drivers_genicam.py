@@ -1,0 +1,235 @@
+"""The GenICam base against the real GenTL stack: harvesters + the genicam wheel's viky.cti
+(three simulated devices, serials "0", "1", "2"). Nothing here is mocked."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import genicam
+import pytest
+
+from drivers.base import FrameTimeout, SensorDisconnected
+from drivers.genicam import (
+    GenICamDevice,
+    NoProducerError,
+    SharedHarvester,
+    find_producers,
+    list_devices,
+    set_node,
+)
+from edge.cli import main
+
+
+@pytest.fixture(scope="module")
+def viky() -> Path:
+    path = Path(genicam.__file__).with_name("viky.cti")
+    assert path.is_file(), f"viky.cti is missing from the installed genicam package ({path})"
+    return path
+
+
+def small_intensity(rate_hz: float):
+    """A configure() for fast streaming tests: 100 x 100 Mono8 intensity only."""
+
+    def configure(node_map) -> None:
+        selector = node_map.get_node("ComponentSelector")
+        selector.value = "Range"
+        node_map.get_node("ComponentEnable").value = False
+        selector.value = "Intensity"
+        node_map.get_node("PixelFormat").value = "Mono8"
+        node_map.get_node("Width").value = 100
+        node_map.get_node("Height").value = 100
+        node_map.get_node("AcquisitionFrameRate").value = rate_hz
+
+    return configure
+
+
+@pytest.fixture
+def device_factory(viky):
+    opened: list[GenICamDevice] = []
+
+    def make(serial: str, rate_hz: float = 200.0) -> GenICamDevice:
+        device = GenICamDevice(f"cam{serial}", [viky], serial, small_intensity(rate_hz))
+        device.open()
+        opened.append(device)
+        return device
+
+    yield make
+    for device in opened:
+        device.close()
+
+
+def test_producers_come_from_the_gentl_path_variable_directories(viky):
+    found = find_producers("", {"GENICAM_GENTL64_PATH": f"/nonexistent:{viky.parent}"})
+    assert viky.resolve() in found
+
+
+def test_an_explicit_cti_that_does_not_exist_is_an_error_naming_it(viky):
+    with pytest.raises(NoProducerError, match="/no/such.cti"):
+        find_producers(f"{viky}:/no/such.cti", {})
+
+
+def test_no_producer_anywhere_says_where_it_looked():
+    with pytest.raises(NoProducerError, match="GENICAM_GENTL64_PATH"):
+        find_producers("", {})
+
+
+def test_viky_enumerates_its_three_devices_with_vendor_model_serial(viky):
+    rows = list_devices(viky)
+    assert sorted(row.serial for row in rows) == ["0", "1", "2"]
+    assert {row.model for row in rows} == {"Viky"}
+    assert {row.vendor for row in rows} == {"Machine Vision Games Ltd."}
+    assert {row.access for row in rows} == {"readwrite"}
+
+
+def test_edge_devices_prints_a_table_of_every_device(viky, capsys):
+    assert main(["devices", "--cti", str(viky)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split() == ["PRODUCER", "VENDOR", "MODEL", "SERIAL", "ACCESS"]
+    serials = sorted(line.split()[-2] for line in out[1:4])
+    assert serials == ["0", "1", "2"]
+    assert out[-1] == "3 device(s) on 1 producer(s)"
+
+
+def test_edge_devices_without_a_producer_exits_1_with_a_message(monkeypatch, capsys):
+    monkeypatch.delenv("GENICAM_GENTL64_PATH", raising=False)
+    assert main(["devices"]) == 1
+    assert "no GenTL producer (.cti) found" in capsys.readouterr().err
+
+
+def test_two_devices_stream_at_once_through_one_shared_harvester(viky, device_factory):
+    first, second = device_factory("0"), device_factory("1")
+    shared = SharedHarvester.acquire([viky])
+    try:
+        assert len(shared.harvester.image_acquirers) == 2
+    finally:
+        shared.release()
+    ids: dict[str, list[int]] = {"0": [], "1": []}
+
+    def stream(device: GenICamDevice) -> None:
+        for _ in range(50):
+            ids[device.serial].append(device.fetch(2.0).frame_id)
+
+    threads = [threading.Thread(target=stream, args=(d,)) for d in (first, second)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(ids["0"]) == len(ids["1"]) == 50
+    assert all(b > a for a, b in zip(ids["0"], ids["0"][1:], strict=False))
+
+
+def test_2000_frames_stream_without_buffer_starvation(device_factory):
+    device = device_factory("2")
+    seqs = [device.fetch(2.0).seq for _ in range(2000)]
+    stats = device.stats()
+    assert stats["frames"] == 2000 and stats["timeout"] == 0 and stats["reconnects"] == 0
+    # seq keeps the device's frame-id gaps: it advances by 1 + frames missed
+    assert seqs[-1] - seqs[0] == 1999 + stats["sequence_gap"]
+
+
+def test_a_fetch_timeout_is_a_counted_drop_not_a_hang(device_factory):
+    device = device_factory("0", rate_hz=1.0)
+    device.fetch(3.0)  # the next frame is a second away
+    outcome: list[str] = []
+
+    def read() -> None:
+        try:
+            device.fetch(0.05)
+            outcome.append("frame")
+        except FrameTimeout:
+            outcome.append("timeout")
+
+    worker = threading.Thread(target=read)
+    worker.start()
+    worker.join(10.0)
+    assert not worker.is_alive(), "fetch did not return"
+    assert outcome == ["timeout"]
+    assert device.stats()["timeout"] == 1
+    device.fetch(3.0)  # still streaming after the drop
+    assert device.stats()["connected"] and device.stats()["reconnects"] == 0
+
+
+def _stream_until(device: GenICamDevice, stop: threading.Event, errors: list) -> None:
+    while not stop.is_set():
+        try:
+            device.fetch(1.0)
+        except (FrameTimeout, SensorDisconnected) as exc:
+            errors.append(exc)
+
+
+def _wait_frames(device: GenICamDevice, more: int) -> None:
+    target = device.counters["frames"] + more
+    while device.counters["frames"] < target:
+        threading.Event().wait(0.01)
+
+
+def test_a_device_destroyed_from_outside_mid_stream_recovers_as_a_reconnect(viky, device_factory):
+    first, second = device_factory("0"), device_factory("1")
+    stop, errors = threading.Event(), []
+    threads = [
+        threading.Thread(target=_stream_until, args=(d, stop, errors), daemon=True)
+        for d in (first, second)
+    ]
+    for thread in threads:
+        thread.start()
+    try:
+        _wait_frames(first, 10)
+        shared = SharedHarvester.acquire([viky])
+        try:
+            with shared.lock.exclusive():  # the lock keeps harvesters' own state consistent
+                victim = next(
+                    ia
+                    for ia in shared.harvester.image_acquirers
+                    if ia.is_valid() and ia.device.module.serial_number == "0"
+                )
+                victim.destroy()
+        finally:
+            shared.release()
+        _wait_frames(first, 10)
+        _wait_frames(second, 10)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(10.0)
+    assert not any(thread.is_alive() for thread in threads), "a stream is stuck"
+    assert first.stats()["reconnects"] == 1 and first.stats()["lost"] == 1
+    # device 0's recovery re-enumerated the producer, which swept device 1's acquirer
+    # away too: it re-created without a deadlock and kept streaming
+    assert second.stats()["reconnects"] == 1
+    assert first.stats()["connected"] and second.stats()["connected"]
+    assert errors == []
+
+
+def test_a_re_enumeration_invalidates_every_device_and_all_recover_together(viky, device_factory):
+    devices = [device_factory(serial) for serial in ("0", "1", "2")]
+    for device in devices:
+        device.fetch(2.0)
+    shared = SharedHarvester.acquire([viky])
+    try:
+        before = shared.generation
+        shared.reenumerate()
+        assert shared.generation == before + 1
+    finally:
+        shared.release()
+    for device in devices:
+        device.fetch(2.0)
+        assert device.stats()["reconnects"] == 1
+
+
+def test_a_serial_that_is_not_there_fails_open_naming_the_present_ones(viky):
+    device = GenICamDevice("ghost", [viky], "42", small_intensity(20.0))
+    with pytest.raises(SensorDisconnected, match=r"'42'.*present: \['0', '1', '2'\]"):
+        device.open()
+    device.close()
+
+
+def test_set_node_reports_a_missing_feature_and_leaves_the_device_alone(viky, caplog):
+    device = GenICamDevice("cam", [viky], "0", small_intensity(20.0))
+    device.open()
+    try:
+        with caplog.at_level("INFO", logger="drivers.genicam"):
+            assert not set_node(device.node_map, "OperatingMode", "LongRange", sensor="cam")
+        assert "cam: device has no OperatingMode" in caplog.text
+    finally:
+        device.close()
