@@ -1,0 +1,129 @@
+"""blaze and stereo drivers on viky.cti through the registry, as the service builds them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import genicam
+import numpy as np
+import pytest
+
+from drivers import create_sensor
+from drivers.base import FrameTimeout, SensorDisconnected
+from edge.config import Config
+
+
+@pytest.fixture(scope="module")
+def viky() -> Path:
+    path = Path(genicam.__file__).with_name("viky.cti")
+    assert path.is_file(), f"viky.cti is missing from the installed genicam package ({path})"
+    return path
+
+
+@pytest.fixture
+def sensors():
+    opened = []
+
+    def make(config: Config, name: str):
+        sensor = create_sensor(name, config, {})
+        sensor.open()
+        opened.append(sensor)
+        return sensor
+
+    yield make
+    for sensor in opened:
+        sensor.close()
+
+
+def blaze_config(viky: Path, **extra) -> Config:
+    return Config.model_validate(
+        {
+            "sensors": {
+                "left": {"driver": "blaze", "serial": "0", "cti": str(viky), "rate_hz": 100.0}
+                | extra,
+                "right": {"driver": "blaze", "serial": "1", "cti": str(viky), "rate_hz": 100.0},
+            }
+        }
+    )
+
+
+def test_multipart_range_and_intensity_become_a_metre_scaled_organized_cloud(viky, sensors):
+    frame = sensors(blaze_config(viky), "left").read(2.0)
+    assert frame.sensor == "left" and frame.serial == "0"
+    assert frame.xyz_m.shape == (400, 400, 3) and frame.xyz_m.dtype == np.float32
+    # viky's planar range: A = column, B = row, C = a bouncing ball, all in millimetres
+    u = np.arange(400, dtype=np.float32) * np.float32(1e-3)
+    np.testing.assert_array_equal(frame.xyz_m[..., 0], np.broadcast_to(u, (400, 400)))
+    np.testing.assert_array_equal(frame.xyz_m[..., 1], np.broadcast_to(u[:, None], (400, 400)))
+    assert np.nanmin(frame.xyz_m[..., 2]) >= 0.0 and np.nanmax(frame.xyz_m[..., 2]) < 0.5
+    assert frame.intensity.shape == (400, 400) and frame.intensity.dtype == np.uint16
+    assert frame.confidence is None  # viky has no confidence component
+    assert frame.temperature_state is None  # nor a TemperatureState
+
+
+def test_two_blaze_sensors_stream_together_with_their_own_sequences(viky, sensors):
+    config = blaze_config(viky)
+    left, right = sensors(config, "left"), sensors(config, "right")
+    frames = [(left.read(2.0), right.read(2.0)) for _ in range(5)]
+    for sensor_frames in zip(*frames, strict=True):
+        seqs = [f.seq for f in sensor_frames]
+        assert seqs == sorted(set(seqs))
+    assert left.stats()["frames"] == right.stats()["frames"] == 5
+
+
+def test_blaze_settings_the_device_lacks_are_logged_once_each(viky, sensors, caplog):
+    config = blaze_config(
+        viky, operating_mode="LongRange", exposure_time_s=0.001, multi_camera_channel=2
+    )
+    with caplog.at_level("INFO"):
+        sensors(config, "left")
+    for missing in ("OperatingMode", "ExposureTime", "MultiCameraChannel"):
+        assert caplog.text.count(f"left: device has no {missing}") == 1
+    assert "left: device has no Confidence component" in caplog.text
+
+
+def test_blaze_with_a_serial_not_on_the_producer_cannot_open(viky):
+    config = Config.model_validate(
+        {"sensors": {"left": {"driver": "blaze", "serial": "99", "cti": str(viky)}}}
+    )
+    sensor = create_sensor("left", config, {})
+    with pytest.raises(SensorDisconnected, match="serial '99'"):
+        sensor.open()
+    sensor.close()
+
+
+def stereo_config(viky: Path, tolerance_s: float) -> Config:
+    return Config.model_validate(
+        {
+            "sensors": {
+                "pair": {
+                    "driver": "stereo",
+                    "left_serial": "0",
+                    "right_serial": "1",
+                    "cti": str(viky),
+                    "rate_hz": 100.0,
+                    "pair_tolerance_s": tolerance_s,
+                }
+            }
+        }
+    )
+
+
+def test_stereo_pairs_two_devices_into_one_frame_of_two_pictures(viky, sensors):
+    pair = sensors(stereo_config(viky, 0.01), "pair")
+    frames = [pair.read(2.0) for _ in range(5)]
+    assert [f.seq for f in frames] == [0, 1, 2, 3, 4]
+    for frame in frames:
+        assert frame.xyz_m is None and set(frame.images) == {"left", "right"}
+        assert frame.images["left"].shape == (400, 400)
+        assert frame.images["left"].dtype == np.uint8
+    assert pair.serial == "0/1"
+    assert pair.stats()["pairs"] == 5
+
+
+def test_stereo_pictures_that_never_match_are_counted_as_sync_misses(viky, sensors):
+    pair = sensors(stereo_config(viky, 1e-7), "pair")  # two fetches never lie 0.1 us apart
+    with pytest.raises(FrameTimeout):
+        pair.read(0.3)
+    stats = pair.stats()
+    assert stats["sync_miss"] > 0 and stats["pairs"] == 0
