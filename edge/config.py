@@ -137,6 +137,7 @@ class CalibrationConfig(Section):
     icp_voxels_m: tuple[PositiveFloat, ...] = (0.04, 0.02, 0.01)
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.01
+    max_see_through: Fraction = 0.08
     plane_distance_m: PositiveFloat = 0.01
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     min_grate_size_m: PositiveFloat = 1.0
@@ -276,7 +277,7 @@ class HealthConfig(Section):
     bar_noise_clear_m: PositiveFloat = 0.01
     bar_noise_full_m: PositiveFloat = 0.08
     sensor_lost_s: PositiveFloat = 1.0
-    stage_hang_s: PositiveFloat = 3.0
+    stage_hang_s: PositiveFloat = 8.0
 
     @model_validator(mode="after")
     def _check(self) -> HealthConfig:

@@ -61,10 +61,6 @@ class Metrics:
         self.frame_sets_processed = Counter("rockbreaker_frame_sets_processed",
                                             "Frame sets that went through perception",
                                             registry=r)
-        self.plans = Counter("rockbreaker_plans_sent", "Plans sent to the boom controller",
-                             registry=r)
-        self.targets_sent = Counter("rockbreaker_targets_sent",
-                                    "Break targets sent to the boom controller", registry=r)
         self.last_plan_time = Gauge("rockbreaker_last_plan_timestamp_seconds",
                                     "Unix time of the last plan sent (0: none yet)", registry=r)
         self.state = Gauge("rockbreaker_state",
@@ -159,12 +155,31 @@ class BoomLinkCollector(Collector):
         yield from _labelled_counter("rockbreaker_can_rx_rejects",
                                      "Received frames rejected (E2E, counter, late), by reason",
                                      "reason", stats.get("rx_rejects"))
-        timeouts = stats.get("controller_timeouts")
-        if isinstance(timeouts, int | float):
-            family = CounterMetricFamily("rockbreaker_controller_timeouts",
-                                         "Times the boom controller fell silent")
-            family.add_metric([], float(timeouts))
-            yield family
+        yield from _labelled_counter("rockbreaker_plans_refused",
+                                     "Plans the link refused to send, by reason", "reason",
+                                     stats.get("plans_refused"))
+        yield from _single(CounterMetricFamily, "rockbreaker_targets_sent",
+                           "Break targets sent to the boom controller (new plans only)",
+                           stats.get("targets_sent"))
+        yield from _single(CounterMetricFamily, "rockbreaker_plans_sent",
+                           "Plans sent to the boom controller", stats.get("plans_sent"))
+        yield from _single(CounterMetricFamily, "rockbreaker_controller_timeouts",
+                           "Times the boom controller fell silent",
+                           stats.get("controller_timeouts"))
+        yield from _single(GaugeMetricFamily, "rockbreaker_controller_alive",
+                           "1 while the boom controller's BOOM_STATUS arrives in time",
+                           stats.get("controller_alive"))
+        yield from _single(GaugeMetricFamily, "rockbreaker_can_link_fault",
+                           "1 while sending or receiving on the bus keeps failing",
+                           stats.get("link_fault"))
+
+
+def _single(kind: type[CounterMetricFamily] | type[GaugeMetricFamily], name: str,
+            documentation: str, value: Any) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
+    if isinstance(value, bool | int | float):
+        family = kind(name, documentation)
+        family.add_metric([], float(value))
+        yield family
 
 
 def _labelled_counter(name: str, documentation: str, label: str,

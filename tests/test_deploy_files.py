@@ -63,7 +63,10 @@ def _exported_names() -> set[str]:
     names = set(re.findall(r"^(rockbreaker_\w+)", text, flags=re.M))
     # scraped from the boom link's stats at run time (see BoomLinkCollector)
     return names | {"rockbreaker_can_errors_total", "rockbreaker_can_rx_rejects_total",
-                    "rockbreaker_controller_timeouts_total", "rockbreaker_can_frames_sent_total"}
+                    "rockbreaker_controller_timeouts_total", "rockbreaker_can_frames_sent_total",
+                    "rockbreaker_plans_refused_total", "rockbreaker_targets_sent_total",
+                    "rockbreaker_plans_sent_total", "rockbreaker_controller_alive",
+                    "rockbreaker_can_link_fault"}
 
 
 def test_alerts_and_dashboard_use_only_metrics_the_service_exports() -> None:

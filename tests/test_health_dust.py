@@ -64,9 +64,9 @@ def test_low_confidence_raises_the_index() -> None:
 def test_temporal_noise_on_the_bar_tops_raises_the_index() -> None:
     rng = np.random.default_rng(5)
     monitor = DustMonitor(Config(), POSE)
-    readings = [monitor.update(_frame(rng, seq=seq, noise_m=0.06)) for seq in range(12)]
+    readings = [monitor.update(_frame(rng, seq=seq, noise_m=0.045)) for seq in range(20)]
     assert readings[-1] is not None
-    assert readings[-1].bar_noise > 0.5
+    assert readings[-1].bar_noise > 0.3
     assert readings[-1].missing == 0.0 and readings[-1].air == 0.0
 
 

@@ -25,8 +25,10 @@ STRIDE = 8
 BAR_TOP_TOLERANCE_M = 0.03
 #: weight of the newest frame in the per-pixel running range mean and variance
 NOISE_ALPHA = 0.2
-#: frames of per-pixel history before the bar-noise score is trusted
+#: frames of per-pixel history before a pixel's variance is trusted
 NOISE_WARMUP_FRAMES = 5
+#: a range change larger than this is a new surface (or dust), not noise
+NOISE_JUMP_M = 0.1
 
 
 class DustLevel(enum.IntEnum):
@@ -58,7 +60,7 @@ class DustMonitor:
         self._index: float | None = None
         self._mean_range: np.ndarray | None = None
         self._var_range: np.ndarray | None = None
-        self._frames = 0
+        self._age: np.ndarray | None = None
 
     @property
     def index(self) -> float | None:
@@ -92,25 +94,31 @@ class DustMonitor:
         return DustReading(self._index, raw, missing, low_confidence, air, bar_noise)
 
     def _bar_noise_score(self, xyz: np.ndarray, valid: np.ndarray, world_z: np.ndarray) -> float:
-        """Temporal range noise on the bar tops, from a per-pixel running variance."""
+        """Temporal range jitter on the bar tops, from a per-pixel running variance.
+
+        A jump larger than NOISE_JUMP_M (a return in the air, a rock that moved)
+        restarts that pixel's history instead of entering its variance: the air
+        score counts such returns, and a moved rock is not noise.
+        """
         range_m = np.where(valid, np.linalg.norm(xyz, axis=1), np.nan)
-        if self._mean_range is None or self._var_range is None:
+        if self._mean_range is None or self._var_range is None or self._age is None:
             self._mean_range = range_m.copy()
             self._var_range = np.zeros_like(range_m)
-            self._frames = 1
+            self._age = np.zeros(range_m.shape, dtype=np.int32)
             return 0.0
         delta = range_m - self._mean_range
-        seen = np.isfinite(delta)
-        # A pixel that was invalid starts its history again instead of poisoning it.
-        fresh = valid & ~np.isfinite(self._mean_range)
-        self._mean_range[fresh] = range_m[fresh]
-        self._var_range[fresh] = 0.0
-        self._mean_range[seen] += NOISE_ALPHA * delta[seen]
-        self._var_range[seen] = (1 - NOISE_ALPHA) * (self._var_range[seen]
-                                                     + NOISE_ALPHA * delta[seen] ** 2)
-        self._frames += 1
-        on_bars = seen & (np.abs(world_z - self._top_z) < BAR_TOP_TOLERANCE_M)
-        if self._frames < NOISE_WARMUP_FRAMES or not on_bars.any():
+        restart = valid & ~(np.abs(delta) <= NOISE_JUMP_M)
+        update = valid & ~restart
+        self._mean_range[restart] = range_m[restart]
+        self._var_range[restart] = 0.0
+        self._age[restart] = 0
+        self._mean_range[update] += NOISE_ALPHA * delta[update]
+        self._var_range[update] = (1 - NOISE_ALPHA) * (self._var_range[update]
+                                                       + NOISE_ALPHA * delta[update] ** 2)
+        self._age[update] += 1
+        on_bars = (update & (self._age >= NOISE_WARMUP_FRAMES)
+                   & (np.abs(world_z - self._top_z) < BAR_TOP_TOLERANCE_M))
+        if not on_bars.any():
             return 0.0
         noise_m = float(np.sqrt(np.median(self._var_range[on_bars])))
         clear, full = self._health.bar_noise_clear_m, self._health.bar_noise_full_m

@@ -76,7 +76,7 @@ class Acquisition(threading.Thread):
         self._frames = frames
         self._metrics = metrics
         self._heartbeats = heartbeats
-        self._stop = stop
+        self._halt = stop
         self._on_frame = on_frame
         self._open = opened
         self._ever_opened = opened
@@ -89,7 +89,7 @@ class Acquisition(threading.Thread):
     def run(self) -> None:
         backoff_s = self._service.reconnect_min_s
         try:
-            while not self._stop.is_set():
+            while not self._halt.is_set():
                 self._heartbeats.beat(self.stage)
                 if not self._open:
                     if self._try_open():
@@ -161,9 +161,9 @@ class Acquisition(threading.Thread):
 
     def _wait(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             left = deadline - time.monotonic()
             if left <= 0:
                 return
-            self._stop.wait(min(left, BEAT_SLICE_S))
+            self._halt.wait(min(left, BEAT_SLICE_S))
             self._heartbeats.beat(self.stage)

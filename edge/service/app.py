@@ -234,7 +234,7 @@ class App:
         link_fault = False
         stats = self.link.stats() if self.link is not None else {}
         if isinstance(stats, dict):
-            link_fault = bool(stats.get("fault", False))
+            link_fault = bool(stats.get("link_fault", False))
         return Facts(
             sensors_up=self.sensors_up(),
             dust={name: health.level.level for name, health in self._health.items()},

@@ -80,17 +80,17 @@ class PerceptionWorker(threading.Thread):
         self._mailbox = mailbox
         self._targets_allowed = targets_allowed
         self._on_processed = on_processed
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         heartbeats.register(STAGE)
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             self._heartbeats.beat(STAGE)
             frame_set = self._mailbox.take(IDLE_WAIT_S)
-            if frame_set is None or self._stop.is_set():
+            if frame_set is None or self._halt.is_set():
                 continue
             try:
                 self.process(frame_set)
@@ -118,8 +118,6 @@ class PerceptionWorker(threading.Thread):
         if gated.targets and self._targets_allowed():
             plan_id = self._link.offer_plan(gated)
             if plan_id is not None:
-                self._metrics.plans.inc()
-                self._metrics.targets_sent.inc(len(gated.targets))
                 self._metrics.last_plan_time.set(time.time())
         done_s = time.monotonic()
         latency = self._metrics.latency

@@ -90,7 +90,7 @@ class Supervisor(threading.Thread):
         self._sample = sample
         self._publish = publish
         self._periodic = periodic
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         self._last_ping_s = 0.0
         self._stalled: set[str] = set()
         self.state = ServiceState.BOOT
@@ -98,11 +98,11 @@ class Supervisor(threading.Thread):
         self.changed = threading.Condition()
 
     def run(self) -> None:
-        while not self._stop.wait(self._interval_s):
+        while not self._halt.wait(self._interval_s):
             self.step(time.monotonic())
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     def step(self, now_s: float) -> ServiceState:
         """One supervision round (also called directly by tests)."""
@@ -110,7 +110,7 @@ class Supervisor(threading.Thread):
         hung_names = {result.name.removeprefix("stage ") for result in hung}
         for stage in sorted(hung_names - self._stalled):
             self._metrics.stage_stalls.labels(stage).inc()
-            log.error("stage %s has not made progress for %s; state FAULT, watchdog pings stop",
+            log.error("stage %s made no progress (%s); state FAULT, watchdog pings stop",
                       stage, next(r.message for r in hung if r.name == f"stage {stage}"))
         for stage in sorted(self._stalled - hung_names):
             log.warning("stage %s is making progress again", stage)
