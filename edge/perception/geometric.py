@@ -71,7 +71,8 @@ class GeometricSegmenter:
         if not finite.any():
             return Segmentation(labels, [], normals, clock.done())
         p = self._params
-        grid = _VoxelGrid(points, finite, p.voxel_m)
+        margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m) / p.voxel_m))
+        grid = _VoxelGrid(points, finite, p.voxel_m, margin)
         keep = grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
         columns = _Columns(grid, points, normals, keep)
@@ -80,9 +81,8 @@ class GeometricSegmenter:
         clock.lap("seeds")
         roots = _flood_fill(columns, ranks, p)
         clock.lap("flood_fill")
-        cluster_of_root = _post_process(columns, roots, p)
+        column_label = _post_process(columns, roots, p)
         clock.lap("post_process")
-        column_label = cluster_of_root[roots]
         point_column = columns.column_of_point
         labelled = point_column >= 0
         labels[labelled] = column_label[point_column[labelled]]
@@ -109,17 +109,20 @@ class _Clock:
 
 
 class _VoxelGrid:
-    """Integer voxel coordinates of the finite points and the dense count grid."""
+    """Integer voxel coordinates of the finite points, with a `margin` of empty voxels
+    on every side so that neighbour offsets never leave the grid."""
 
-    def __init__(self, points: np.ndarray, finite: np.ndarray, voxel_m: float) -> None:
+    def __init__(self, points: np.ndarray, finite: np.ndarray, voxel_m: float,
+                 margin: int) -> None:
         self.voxel_m = voxel_m
+        self.margin = margin
         self.index = np.flatnonzero(finite)
         xyz = points[self.index]
-        self.origin = xyz.min(axis=0)
+        self.origin = xyz.min(axis=0) - margin * voxel_m
         ijk = ((xyz - self.origin) / voxel_m).astype(np.int64)
-        self.shape = tuple(int(n) for n in ijk.max(axis=0) + 1)
+        self.shape = tuple(int(n) for n in ijk.max(axis=0) + 1 + margin)
         self.ijk = ijk
-        nx, ny, nz = self.shape
+        _, ny, nz = self.shape
         self.linear = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
 
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
@@ -128,27 +131,20 @@ class _VoxelGrid:
             return np.ones(len(self.index), dtype=bool)
         nx, ny, nz = self.shape
         counts = np.bincount(self.linear, minlength=nx * ny * nz)
-        own = counts[self.linear]
-        keep = own > min_neighbors  # own voxel alone has enough (see module docstring)
+        keep = counts[self.linear] > min_neighbors  # own voxel suffices (module docstring)
         doubt = np.flatnonzero(~keep)
         if doubt.size == 0:
             return keep
-        reach = radius_m / self.voxel_m
+        voxels, which = np.unique(self.linear[doubt], return_inverse=True)
+        reach = min(radius_m / self.voxel_m, float(self.margin))
         span = int(math.floor(reach))
-        dense = counts.reshape(nx, ny, nz)
-        padded = np.pad(dense, span)
-        offsets = np.array([(i, j, k)
-                            for i in range(-span, span + 1)
-                            for j in range(-span, span + 1)
-                            for k in range(-span, span + 1)
-                            if i * i + j * j + k * k <= reach * reach], dtype=np.int64)
-        pny, pnz = ny + 2 * span, nz + 2 * span
-        flat = padded.reshape(-1)
-        base = ((self.ijk[doubt, 0] + span) * pny + self.ijk[doubt, 1] + span) * pnz \
-            + self.ijk[doubt, 2] + span
-        step = (offsets[:, 0] * pny + offsets[:, 1]) * pnz + offsets[:, 2]
-        around = flat[base[:, None] + step[None, :]].sum(axis=1) - 1
-        keep[doubt] = around >= min_neighbors
+        step = np.array([(i * ny + j) * nz + k
+                         for i in range(-span, span + 1)
+                         for j in range(-span, span + 1)
+                         for k in range(-span, span + 1)
+                         if i * i + j * j + k * k <= reach * reach], dtype=np.int64)
+        around = counts[voxels[:, None] + step[None, :]].sum(axis=1) - 1
+        keep[doubt] = around[which] >= min_neighbors
         return keep
 
 
@@ -176,8 +172,6 @@ class _Columns:
         z = points[index, 2]
         self.height_m = np.bincount(col[at_top], weights=z[at_top],
                                     minlength=len(occupied)) / count
-        self.low_m = np.full(len(occupied), np.inf)
-        np.minimum.at(self.low_m, col, z)
         normal = np.nan_to_num(normals[index[at_top]].astype(np.float64))
         summed = np.stack([np.bincount(col[at_top], weights=normal[:, axis],
                                        minlength=len(occupied)) for axis in range(3)], axis=1)
@@ -275,58 +269,69 @@ def _flood_fill(columns: _Columns, ranks: np.ndarray, p: GeometricConfig) -> np.
 
 
 def _post_process(columns: _Columns, roots: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Cluster index (or -1, dropped) for each root column index."""
-    cluster = np.full(len(columns), -1, dtype=np.int32)
-    names, member = np.unique(roots, return_inverse=True)
+    """Cluster index per column after the merges, -1 where the cluster is too small.
+
+    Boxes are the clusters' top surfaces padded by half a voxel: the columns'
+    lower points are the flanks seen from the side, and boxes down to the grate
+    would make every pair of neighbours overlap in z.
+    """
+    _, member = np.unique(roots, return_inverse=True)
     voxel = columns.voxel_m
-    lo_xy = columns.xy_m - voxel / 2
-    hi_xy = columns.xy_m + voxel / 2
     cells = np.column_stack([columns.xy_m, columns.height_m])
-    group = np.arange(len(names))
     while True:
-        count = len(names)
+        count = int(member.max()) + 1
         lo = np.full((count, 3), np.inf)
         hi = np.full((count, 3), -np.inf)
-        for axis in range(2):
-            np.minimum.at(lo[:, axis], member, lo_xy[:, axis])
-            np.maximum.at(hi[:, axis], member, hi_xy[:, axis])
-        np.minimum.at(lo[:, 2], member, columns.low_m - voxel / 2)
-        np.maximum.at(hi[:, 2], member, columns.height_m + voxel / 2)
+        for axis in range(3):
+            np.minimum.at(lo[:, axis], member, cells[:, axis] - voxel / 2)
+            np.maximum.at(hi[:, axis], member, cells[:, axis] + voxel / 2)
         size = np.bincount(member, minlength=count).astype(np.float64)
         centroid = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
                              for axis in range(3)], axis=1) / size[:, None]
-        overlap = np.minimum(hi[:, None], hi[None]) - np.maximum(lo[:, None], lo[None])
-        touch = (overlap >= 0).all(axis=2)
+        first, second = _x_overlaps(lo[:, 0], hi[:, 0])
+        overlap = np.minimum(hi[first], hi[second]) - np.maximum(lo[first], lo[second])
+        touch = (overlap >= 0).all(axis=1)
+        first, second, overlap = first[touch], second[touch], overlap[touch]
         volume = np.prod(hi - lo, axis=1)
-        shared = np.prod(np.clip(overlap, 0, None), axis=2)
-        smaller = np.minimum(volume[:, None], volume[None])
-        close = np.linalg.norm(centroid[:, None] - centroid[None], axis=2) < p.merge_distance_m
-        merge = touch & ((shared > p.merge_overlap * smaller) | close)
-        np.fill_diagonal(merge, False)
+        shared = np.prod(overlap, axis=1)
+        smaller = np.minimum(volume[first], volume[second])
+        close = (np.linalg.norm(centroid[first] - centroid[second], axis=1)
+                 < p.merge_distance_m)
+        merge = (shared > p.merge_overlap * smaller) | close
         if not merge.any():
             break
-        group = _components(merge)
-        _, member_group = np.unique(group, return_inverse=True)
-        member = member_group[member]
-        names = np.arange(member_group.max() + 1)
-    size = np.bincount(member, minlength=len(names))
+        group = _components(count, first[merge], second[merge])
+        _, renumbered = np.unique(group, return_inverse=True)
+        member = renumbered[member]
+    size = np.bincount(member)
     big = size >= p.min_cluster_points
-    renumber = np.full(len(names), -1, dtype=np.int32)
+    renumber = np.full(len(size), -1, dtype=np.int32)
     renumber[big] = np.arange(int(big.sum()), dtype=np.int32)
-    cluster[:] = renumber[member]
-    # `cluster` is per column; callers index it by root column, so map roots to it.
-    by_root = np.full(len(columns), -1, dtype=np.int32)
-    by_root[roots] = cluster
-    return by_root
+    return renumber[member]
 
 
-def _components(adjacent: np.ndarray) -> np.ndarray:
-    """Connected components of a small symmetric boolean adjacency matrix (min label)."""
-    label = np.arange(len(adjacent))
+def _x_overlaps(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, j) of intervals that overlap, by sort and sweep: no C x C matrix."""
+    order = np.argsort(lo, kind="stable")
+    lo_sorted = lo[order]
+    end = np.searchsorted(lo_sorted, hi[order], side="right")  # candidates: (k, end)
+    start = np.arange(len(lo)) + 1
+    count = np.maximum(end - start, 0)
+    total = int(count.sum())
+    left = np.repeat(np.arange(len(lo)), count)
+    right = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + start[left]
+    return order[left], order[right]
+
+
+def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Connected components of `count` nodes joined by the edge pairs (min node label)."""
+    label = np.arange(count)
     while True:
-        offered = np.where(adjacent, label[None, :], len(adjacent)).min(axis=1)
-        new = np.minimum(label, offered)
-        new = new[new]  # pointer jumping halves the remaining passes
+        low = np.minimum(label[first], label[second])
+        new = label.copy()
+        np.minimum.at(new, first, low)
+        np.minimum.at(new, second, low)
+        new = new[new]  # pointer jumping: a label is a node of the same component
         if np.array_equal(new, label):
             return label
         label = new
@@ -343,14 +348,16 @@ def _rocks(points: np.ndarray, labels: np.ndarray) -> list[Rock]:
     renumber = np.full(len(count), -1, dtype=np.int32)
     renumber[order] = np.arange(len(order), dtype=np.int32)
     labels[valid] = renumber[labels[valid]]
-    sort = np.argsort(labels, kind="stable")
-    sorted_labels = labels[sort]
-    bounds = np.searchsorted(sorted_labels, np.arange(len(order) + 1))
-    rocks = []
-    for rock_id in range(len(order)):
-        members = sort[bounds[rock_id]:bounds[rock_id + 1]]
-        xyz = points[members]
-        rocks.append(Rock(id=rock_id, centroid_m=xyz.mean(axis=0),
-                          extent_m=xyz.max(axis=0) - xyz.min(axis=0),
-                          n_points=len(members), point_indices=members))
-    return rocks
+    members = np.flatnonzero(valid)
+    # A stable sort of small integers is a radix sort in numpy: linear in the points.
+    key = labels[members].astype(np.int16 if len(order) < 2**15 else np.int32)
+    members = members[np.argsort(key, kind="stable")]
+    bounds = np.concatenate([[0], np.cumsum(count[order])])
+    xyz = points[members]
+    low = np.minimum.reduceat(xyz, bounds[:-1], axis=0)
+    high = np.maximum.reduceat(xyz, bounds[:-1], axis=0)
+    mean = np.add.reduceat(xyz, bounds[:-1], axis=0) / np.diff(bounds)[:, None]
+    return [Rock(id=rock, centroid_m=mean[rock], extent_m=high[rock] - low[rock],
+                 n_points=int(bounds[rock + 1] - bounds[rock]),
+                 point_indices=members[bounds[rock]:bounds[rock + 1]])
+            for rock in range(len(order))]

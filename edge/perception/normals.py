@@ -33,15 +33,20 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int) -> 
     sums = cv2.boxFilter(values, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid.astype(np.float32), -1, size, normalize=False,
                            borderType=cv2.BORDER_CONSTANT)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        means = (sums / counts[..., None]).reshape(-1, 3)  # NaN where the window is empty
+    sums = sums.reshape(-1, 3)
+    counts = counts.reshape(-1)
     half = window_px // 2
     row, col = np.divmod(pixels, width)
-    left = row * width + np.maximum(col - half, 0)
-    right = row * width + np.minimum(col + half, width - 1)
-    up = np.maximum(row - half, 0) * width + col
-    down = np.minimum(row + half, height - 1) * width + col
-    normals = np.cross(means[right] - means[left], means[down] - means[up])
+
+    def mean(at: np.ndarray) -> np.ndarray:  # NaN where the window holds no valid pixel
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return sums[at] / counts[at, None]
+
+    horizontal = (mean(row * width + np.minimum(col + half, width - 1))
+                  - mean(row * width + np.maximum(col - half, 0)))
+    vertical = (mean(np.minimum(row + half, height - 1) * width + col)
+                - mean(np.maximum(row - half, 0) * width + col))
+    normals = np.cross(horizontal, vertical)
     return _unit(normals)
 
 
@@ -59,9 +64,8 @@ def kdtree_normals(points_m: np.ndarray, radius_m: float, max_neighbors: int) ->
 
 
 def orient_up(normals: np.ndarray) -> np.ndarray:
-    """Flip every normal whose world z is negative (in place where possible)."""
-    flip = normals[:, 2] < 0
-    normals[flip] *= -1
+    """Flip every normal whose world z is negative (in place)."""
+    normals *= np.where(normals[:, 2] < 0, -1.0, 1.0).astype(normals.dtype)[:, None]
     return normals
 
 
