@@ -15,6 +15,8 @@ from pathlib import Path
 
 import can
 
+from edge.config import ConfigError
+
 log = logging.getLogger(__name__)
 
 
@@ -31,7 +33,7 @@ class CanLog:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._writer: can.Listener | None = can.Logger(str(self.path))
         except (OSError, ValueError) as exc:
-            raise ValueError(f"[can] log = {str(self.path)!r}: cannot write it: {exc}") from None
+            raise ConfigError(f"[can] log = {str(self.path)!r}: cannot write it: {exc}") from None
 
     def record(self, msg: can.Message) -> None:
         """Append one frame (`msg.is_rx` says its direction)."""
