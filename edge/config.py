@@ -192,6 +192,7 @@ class PipelineConfig(Section):
 class PlanningConfig(Section):
     """Oversize rule, break point, difficulty and order (seeds 000/002), target gating."""
 
+    hidden_base_m: NonNegativeFloat = 0.1
     flat_normal_z_min: Fraction = 0.9
     patch_radius_m: PositiveFloat = 0.04
     min_patch_area_m2: NonNegativeFloat = 0.0025

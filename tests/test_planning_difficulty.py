@@ -35,7 +35,9 @@ def _hull(vertices) -> o3d.geometry.TriangleMesh:
 def _difficulty(mesh: o3d.geometry.TriangleMesh) -> float:
     points, normals = _mesh_points(mesh)
     spot = find_break_point(points, normals, CONFIG)
-    return break_difficulty(measure_rock(points, 0.0), spot.patch_area_m2, spot.point_m, CONFIG)
+    return break_difficulty(
+        measure_rock(points, 0.0, CONFIG.hidden_base_m), spot.patch_area_m2, spot.point_m, CONFIG
+    )
 
 
 def _shape(area_m2: float = 0.36, height_m: float = 0.6) -> RockShape:

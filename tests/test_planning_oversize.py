@@ -10,6 +10,7 @@ from edge.planning.geometry import measure_rock
 from edge.planning.oversize import is_oversize, sieve_dimensions_m
 
 MESH_M = 0.5
+HIDDEN_M = 0.1
 
 
 def _visible_box(size_m, *, yaw_deg=0.0, base_z=0.0, points=20000) -> np.ndarray:
@@ -25,7 +26,7 @@ def _visible_box(size_m, *, yaw_deg=0.0, base_z=0.0, points=20000) -> np.ndarray
 
 
 def test_long_thin_rock_that_can_pass_lengthwise_is_not_oversize():
-    shape = measure_rock(_visible_box((1.2, 0.3, 0.3)), top_z=0.0)
+    shape = measure_rock(_visible_box((1.2, 0.3, 0.3)), top_z=0.0, hidden_base_m=HIDDEN_M)
     major, intermediate, minor = sieve_dimensions_m(shape)
     assert major == pytest.approx(1.2, abs=0.01)
     assert intermediate == pytest.approx(0.3, abs=0.01)
@@ -34,26 +35,32 @@ def test_long_thin_rock_that_can_pass_lengthwise_is_not_oversize():
 
 
 def test_cube_bigger_than_the_mesh_is_oversize():
-    assert is_oversize(measure_rock(_visible_box((0.6, 0.6, 0.6)), top_z=0.0), MESH_M)
+    assert is_oversize(
+        measure_rock(_visible_box((0.6, 0.6, 0.6)), top_z=0.0, hidden_base_m=HIDDEN_M), MESH_M
+    )
 
 
 def test_cube_smaller_than_the_mesh_passes():
-    assert not is_oversize(measure_rock(_visible_box((0.45, 0.45, 0.45)), top_z=0.0), MESH_M)
+    assert not is_oversize(
+        measure_rock(_visible_box((0.45, 0.45, 0.45)), top_z=0.0, hidden_base_m=HIDDEN_M), MESH_M
+    )
 
 
 def test_thin_slab_is_oversize_by_its_width_not_its_thickness():
-    shape = measure_rock(_visible_box((0.8, 0.7, 0.2)), top_z=0.0)
+    shape = measure_rock(_visible_box((0.8, 0.7, 0.2)), top_z=0.0, hidden_base_m=HIDDEN_M)
     assert sieve_dimensions_m(shape)[1] == pytest.approx(0.7, abs=0.01)
     assert is_oversize(shape, MESH_M)
 
 
 def test_upright_pillar_passes_because_its_cross_section_fits():
-    assert not is_oversize(measure_rock(_visible_box((0.4, 0.4, 1.2)), top_z=0.0), MESH_M)
+    assert not is_oversize(
+        measure_rock(_visible_box((0.4, 0.4, 1.2)), top_z=0.0, hidden_base_m=HIDDEN_M), MESH_M
+    )
 
 
 def test_yawed_rock_is_measured_by_its_own_rectangle_not_the_axis_aligned_box():
     points = _visible_box((1.0, 0.45, 0.3), yaw_deg=35.0)
-    shape = measure_rock(points, top_z=0.0)
+    shape = measure_rock(points, top_z=0.0, hidden_base_m=HIDDEN_M)
     assert np.ptp(points[:, 1]) > 0.8  # the axis-aligned extent would call it oversize
     assert shape.length_m == pytest.approx(1.0, abs=0.01)
     assert shape.width_m == pytest.approx(0.45, abs=0.01)
@@ -61,13 +68,40 @@ def test_yawed_rock_is_measured_by_its_own_rectangle_not_the_axis_aligned_box():
 
 
 def test_height_is_measured_from_the_grate_top_not_from_zero():
-    shape = measure_rock(_visible_box((0.7, 0.7, 0.4), base_z=0.25), top_z=0.25)
+    shape = measure_rock(
+        _visible_box((0.7, 0.7, 0.4), base_z=0.25), top_z=0.25, hidden_base_m=HIDDEN_M
+    )
     assert shape.height_m == pytest.approx(0.4, abs=0.005)
     assert shape.top_z_m == pytest.approx(0.65, abs=0.005)
     assert shape.footprint_area_m2 == pytest.approx(0.49, rel=0.03)
     np.testing.assert_allclose(shape.footprint_centroid_xy_m, (0.0, 0.0), atol=0.01)
 
 
+def test_stacked_rock_height_is_measured_from_below_its_lowest_visible_point():
+    # a 0.3 m high block lying on other rocks at 0.6 m; its lower 0.1 m flank is hidden
+    points = _visible_box((0.7, 0.7, 0.4), base_z=0.6)
+    points = points[points[:, 2] > 0.7]
+    shape = measure_rock(points, top_z=0.0, hidden_base_m=HIDDEN_M)
+    assert shape.height_m == pytest.approx(0.4, abs=0.01)
+    assert shape.top_z_m == pytest.approx(1.0, abs=0.005)
+
+
+def test_large_rock_is_measured_from_its_outline_as_from_all_its_points():
+    rng = np.random.default_rng(2)
+    radius = np.sqrt(rng.uniform(0, 1, 60000)) * 0.6
+    angle = rng.uniform(0, 2 * np.pi, 60000)
+    disc = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), 0.5 - radius / 2])
+    few = measure_rock(
+        disc[:1500], top_z=0.0, hidden_base_m=HIDDEN_M
+    )  # below the outline threshold: every point
+    many = measure_rock(disc, top_z=0.0, hidden_base_m=HIDDEN_M)
+    exact_area = np.pi * 0.6**2
+    assert many.footprint_area_m2 == pytest.approx(exact_area, rel=0.01)
+    assert few.footprint_area_m2 == pytest.approx(exact_area, rel=0.05)
+    assert many.length_m == pytest.approx(1.2, abs=0.01)
+    assert many.width_m == pytest.approx(1.2, abs=0.02)
+
+
 def test_rock_without_points_cannot_be_measured():
     with pytest.raises(ValueError, match="without points"):
-        measure_rock(np.empty((0, 3)), top_z=0.0)
+        measure_rock(np.empty((0, 3)), top_z=0.0, hidden_base_m=HIDDEN_M)

@@ -28,6 +28,8 @@ from edge.planning.ransac import ransac_plane
 
 #: the smallest normal z for which the fitted plane sets the break point's height
 _MIN_PLANE_NZ = 0.2
+#: voxel grids up to this many cells are indexed densely (a few MB), larger ones by sorting
+_DENSE_GRID_CELLS = 4_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,28 +42,38 @@ class BreakPoint:
     hard: bool  # no flat patch of min_patch_area_m2: aimed at the highest region
 
 
-def _point_normals(points_m: np.ndarray, normals: np.ndarray | None, radius_m: float) -> np.ndarray:
-    """Unit normals with z >= 0 for every point: the given ones, estimated where unknown."""
-    result = np.full(points_m.shape, np.nan) if normals is None else np.array(normals, float)
-    missing = ~np.isfinite(result).all(axis=1)
+def _upward(
+    points_m: np.ndarray, normals: np.ndarray | None, normal_z_min: float, radius_m: float
+) -> np.ndarray:
+    """Mask of the points whose normal is within acos(normal_z_min) of vertical (either sign:
+    normals may be oriented towards a sensor); unknown normals are estimated first."""
+    if normals is None:
+        normals = np.full(points_m.shape, np.nan)
+    missing = ~np.isfinite(normals).all(axis=1)
     if missing.any():
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
-        estimated = np.asarray(cloud.normals)
-        result[missing] = estimated[missing] if len(estimated) else (0.0, 0.0, 1.0)
-    lengths = np.linalg.norm(result, axis=1, keepdims=True)
-    result = np.where(lengths > 1e-9, result / np.maximum(lengths, 1e-9), (0.0, 0.0, 1.0))
-    return np.where(result[:, 2:3] < 0, -result, result)
+        normals = np.where(missing[:, None], np.asarray(cloud.normals), normals)
+    squared = np.einsum("ij,ij->i", normals, normals)
+    return (normals[:, 2] ** 2 >= normal_z_min**2 * squared) & (squared > 0)
 
 
 def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
     """Mean of the points in each occupied voxel of edge `size_m`."""
     # The grid starts at the lowest point so that a face lying on a grid plane is not split
     # into two layers by rounding.
-    keys = np.floor((points_m - points_m.min(axis=0)) / size_m).astype(np.int64)
+    keys = ((points_m - points_m.min(axis=0)) / size_m).astype(np.int64)
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    cells = int(np.prod(span))
+    if cells <= _DENSE_GRID_CELLS:  # counting sort: no O(N log N) unique
+        counts = np.bincount(flat, minlength=cells)
+        occupied = np.flatnonzero(counts)
+        slot = np.empty(cells, dtype=np.int64)
+        slot[occupied] = np.arange(len(occupied))
+        inverse, counts = slot[flat], counts[occupied]
+    else:
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     sums = [np.bincount(inverse, points_m[:, axis], len(counts)) for axis in range(3)]
     return np.stack(sums, axis=1) / counts[:, None]
 
@@ -101,8 +113,7 @@ def find_break_point(
     if len(points_m) == 0:
         raise ValueError("cannot plan a rock without points")
     voxel_m = config.patch_radius_m / 2
-    unit_normals = _point_normals(points_m, normals, config.patch_radius_m)
-    upward = points_m[unit_normals[:, 2] >= config.flat_normal_z_min]
+    upward = points_m[_upward(points_m, normals, config.flat_normal_z_min, config.patch_radius_m)]
     patch = np.empty((0, 3))
     if len(upward):
         up_voxels = _voxel_centres(upward, voxel_m)

@@ -40,7 +40,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
         if len(points) == 0:
             oversize.append(False)
             continue
-        shape = measure_rock(points, grate.top_z)
+        shape = measure_rock(points, grate.top_z, planning.hidden_base_m)
         big = is_oversize(shape, grate.mesh_m)
         oversize.append(big)
         if not big:
