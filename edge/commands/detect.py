@@ -1,0 +1,222 @@
+"""Run one perception pipeline offline and write the plan and per-point labels.
+
+INPUT is a PLY or PCD point cloud in the world frame (metres), a recording
+frame (SEQ_NAME.npz, sensor frame, placed with the config's pose of sensor
+NAME), or a recording directory (one frame set per sequence number). For each
+input (each frame set of a directory) it writes DIR/STEM.json (the plan) and
+DIR/STEM.labels.npy (int32, one label per input point in file order: the index
+of its rock in the JSON `rocks` list, or -1). For a recording the input points
+are the pixels, row by row, of each sensor's image, sensors in name order; a
+directory's frame sets are named STEM = DIRNAME_SEQ. A bad input is reported on
+one line naming the file and skipped; the exit code is then 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.recording import RecordingError, frame_files, read_frame, read_meta
+from edge.config import Config, load_config
+from edge.model import Frame, FrameSet, FusedCloud, Plan
+from edge.perception import SEGMENTERS, create_segmenter
+from edge.perception.fusion import fuse, prepare_points
+from edge.planning import make_plan
+from edge.poses import sensor_transforms
+
+CLOUD_SUFFIXES = (".ply", ".pcd")
+
+
+class InputError(Exception):
+    """An input that cannot be processed; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: a cloud to segment and how to map labels back to the input."""
+
+    stem: str
+    source: str
+    cloud: FusedCloud
+    input_points: int  # labels.npy length
+    label_offsets: dict[int, int]  # cloud sensor index -> first label of that sensor
+    fusion_ms: float
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="PLY/PCD cloud (world frame), recording frame .npz or directory")
+    parser.add_argument("--config", help="site config merged over service.toml")
+    parser.add_argument("--pipeline", choices=sorted(SEGMENTERS),
+                        help="segmenter (default: [pipeline] name)")
+    parser.add_argument("--out", required=True, help="directory for STEM.json and labels")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    pipeline = args.pipeline or config.pipeline.name
+    segmenter = create_segmenter(config, pipeline)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    failed = 0
+    for raw in args.inputs:
+        path = Path(raw)
+        try:
+            for job in _jobs(path, config):
+                _detect(job, segmenter, pipeline, config, out)
+        except InputError as exc:
+            print(f"edge detect: {exc}", file=sys.stderr)
+            failed += 1
+    return 1 if failed else 0
+
+
+def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path) -> None:
+    started = time.perf_counter()
+    segmentation = segmenter.segment(job.cloud)
+    plan = make_plan(job.cloud, segmentation, config)
+    timing = {"fusion": job.fusion_ms}
+    timing.update({k: v for k, v in segmentation.timing_ms.items() if k != "total"})
+    timing.update({k: v for k, v in plan.timing_ms.items() if k != "total"})
+    timing["total"] = job.fusion_ms + (time.perf_counter() - started) * 1e3
+    labels = np.full(job.input_points, -1, dtype=np.int32)
+    if job.cloud.source is not None and len(job.cloud.source):
+        offsets = np.array([job.label_offsets[i] for i in range(len(job.cloud.sensors))])
+        where = offsets[job.cloud.source[:, 0]] + job.cloud.source[:, 1]
+        labels[where] = segmentation.labels
+    document = {
+        "source": job.source,
+        "pipeline": pipeline,
+        "frame_id": job.cloud.frame_set_id,
+        "timing_ms": {k: round(float(v), 3) for k, v in timing.items()},
+        "rocks": _rocks_json(plan),
+    }
+    (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
+    np.save(out / f"{job.stem}.labels.npy", labels)
+
+
+def _rocks_json(plan: Plan) -> list[dict[str, Any]]:
+    targets = {target.rock_id: target for target in plan.targets}
+    rocks = []
+    for rock, oversize in zip(plan.rocks, plan.oversize, strict=True):
+        target = targets.get(rock.id)
+        rocks.append({
+            "id": rock.id,
+            "centroid": _vector(rock.centroid_m),
+            "extent": _vector(rock.extent_m),
+            "n_points": int(rock.n_points),
+            "oversize": bool(oversize),
+            "break_point": _vector(target.break_point_m) if target else None,
+            "normal": _vector(target.normal) if target else None,
+            "difficulty": round(float(target.difficulty), 3) if target else None,
+            "order": int(target.order) if target else None,
+        })
+    return rocks
+
+
+def _vector(values: np.ndarray) -> list[float]:
+    return [round(float(v), 5) for v in np.asarray(values).reshape(-1)]
+
+
+def _jobs(path: Path, config: Config) -> Iterator[Job]:
+    if path.is_dir():
+        yield from _recording_jobs(path, config)
+    elif not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    elif path.suffix.lower() in CLOUD_SUFFIXES:
+        yield _cloud_job(path, config)
+    elif path.suffix.lower() == ".npz":
+        frame = _read_frame(path)
+        yield _frame_set_job(path.stem, str(path), FrameSet(frame.seq, {frame.sensor: frame}),
+                             config, path)
+    else:
+        raise InputError(f"{path}: not a point cloud (.ply, .pcd), recording frame (.npz) "
+                         f"or recording directory")
+
+
+def _cloud_job(path: Path, config: Config) -> Job:
+    points = _read_cloud(path)
+    started = time.perf_counter()
+    cloud = prepare_points(points, config)
+    return Job(path.stem, str(path), cloud, len(points), {0: 0},
+               (time.perf_counter() - started) * 1e3)
+
+
+def _read_cloud(path: Path) -> np.ndarray:
+    """The file's points in file order; Open3D returns an empty cloud rather than
+    raising on a bad file, so emptiness is the error signal."""
+    import open3d as o3d
+
+    _check_header(path)
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False,
+                                            remove_infinite_points=False)
+    except (RuntimeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable point cloud ({exc})") from None
+    points = np.asarray(cloud.points, dtype=np.float64)
+    if len(points) == 0:
+        raise InputError(f"{path}: no points (empty or unreadable {path.suffix} file)")
+    return points
+
+
+def _check_header(path: Path) -> None:
+    """Reject files that are not PLY/PCD before Open3D's reader prints its own complaint."""
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(4096)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if path.suffix.lower() == ".ply":
+        ok = head.startswith(b"ply")
+    else:
+        lines = [line.strip().split(b" ", 1)[0] for line in head.splitlines()]
+        ok = b"FIELDS" in lines and b"DATA" in lines
+    if not ok:
+        raise InputError(f"{path}: not a {path.suffix.lower()[1:].upper()} file (bad header)")
+
+
+def _read_frame(path: Path) -> Frame:
+    try:
+        return read_frame(path)
+    except RecordingError as exc:
+        raise InputError(str(exc)) from None
+
+
+def _recording_jobs(directory: Path, config: Config) -> Iterator[Job]:
+    try:
+        read_meta(directory)
+    except RecordingError as exc:
+        raise InputError(str(exc)) from None
+    by_seq: dict[int, dict[str, Frame]] = {}
+    for seq, sensor, path in frame_files(directory):
+        by_seq.setdefault(seq, {})[sensor] = _read_frame(path)
+    if not by_seq:
+        raise InputError(f"{directory}: recording has no frames")
+    for seq, frames in by_seq.items():
+        yield _frame_set_job(f"{directory.name}_{seq:06d}", str(directory),
+                             FrameSet(seq, frames), config, directory)
+
+
+def _frame_set_job(stem: str, source: str, frame_set: FrameSet, config: Config,
+                   path: Path) -> Job:
+    transforms = sensor_transforms(config)
+    for name in frame_set.frames:
+        if name not in transforms:
+            raise InputError(f"{path}: sensor {name!r} has no pose in the config "
+                             f"(known: {', '.join(sorted(transforms)) or 'none'})")
+    started = time.perf_counter()
+    cloud = fuse(frame_set, transforms, config)
+    fusion_ms = (time.perf_counter() - started) * 1e3
+    offsets, total = {}, 0
+    for index, name in enumerate(cloud.sensors):
+        offsets[index] = total
+        total += int(np.prod(frame_set.frames[name].xyz_m.shape[:2]))
+    return Job(stem, source, cloud, total, offsets, fusion_ms)
