@@ -284,3 +284,40 @@ def test_a_bus_that_cannot_be_opened_is_retried_until_it_can():
     finally:
         link.stop()
         tap.close()
+
+
+def test_plans_offered_faster_than_the_status_period_use_at_most_one_burst_per_period(rig):
+    config, link, controller, tap = rig
+    _heard(link, controller)
+    tap.take(codec.TARGET)
+    started = time.monotonic()
+    offered = []
+    while time.monotonic() - started < 0.5:
+        shift = 0.01 * len(offered)
+        offered.append(link.offer_plan(make_plan([(shift + i * 0.05, 0.0, 0.2)
+                                                  for i in range(16)])))
+        controller.send()
+        time.sleep(0.02)
+    elapsed_s = time.monotonic() - started
+    time.sleep(0.12)
+    pages = tap.take(codec.TARGET)
+    bursts = len(pages) / 64
+    assert len(set(offered)) == len(offered) > 10
+    assert 1 <= bursts <= elapsed_s / 0.1 + 2
+    assert pages[-1][1]["PlanId"] == offered[-1]
+
+
+def test_an_unacknowledged_plan_is_withdrawn_after_plan_hold_s():
+    config = make_config({"plan_hold_s": 0.3})
+    controller = ScriptedController(config)
+    link = BoomLink(config, ["left"])
+    link.start()
+    try:
+        link.set_status(ServiceState.OK, {"left": True}, False)
+        _heard(link, controller)
+        assert link.offer_plan(make_plan([(0.1, 0.2, 0.3)])) == 1
+        assert wait_for(lambda: link.stats()["plan_id"] == 0, tick=controller.send)
+        assert link.stats()["plans_withdrawn"] == 1
+    finally:
+        link.stop()
+        controller.close()

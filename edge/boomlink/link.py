@@ -90,7 +90,6 @@ class _Plan:
     timestamp_s: float
     records: tuple[TargetRecord, ...]
     acked: bool = False
-    last_sent_s: float = -math.inf
 
     @property
     def count(self) -> int:
@@ -135,6 +134,7 @@ class BoomLink:
         self._status_counter = 0
         self._target_counter = 0
         self._tick_s = -math.inf
+        self._plan_tx_s = -math.inf
         self._retry_at_s = -math.inf
         self._tx_streak = 0
         self._tx_failing_since: float | None = None
@@ -348,14 +348,13 @@ class BoomLink:
                     break
                 if self._wake.wait(remaining):
                     self._wake.clear()
-                    self._transmit_plan(on_offer=True)
+                    self._transmit(self._due_plan(on_offer=True))
             if self._stopping.is_set():
                 break
             self._maintain_bus()
-            with self._lock:
-                self._tick_s = time.monotonic()
+            plan = self._due_plan(on_offer=False)
             self._send_status()
-            self._transmit_plan(on_offer=False)
+            self._transmit(plan)
             tick += 1
             behind = time.monotonic() - (start + tick * self._period_s)
             if behind > self._period_s:
@@ -381,20 +380,33 @@ class BoomLink:
                 self._status_counter += 1
                 self._frames_sent[STATUS] += 1
 
-    def _transmit_plan(self, *, on_offer: bool) -> None:
-        """Send every page of the current plan if it is admissible and due in this period."""
+    def _due_plan(self, *, on_offer: bool) -> _Plan | None:
+        """The plan whose pages go out now, withdrawing it first if it is no longer admissible.
+
+        A tick always repeats an unacknowledged plan (right after the status
+        that names it); an offer between ticks is sent at once only if no plan
+        went out in this period yet, so pages use at most one burst per period.
+        """
         now = time.monotonic()
         with self._lock:
+            if not on_offer:
+                self._tick_s = now
             plan = self._plan
             if plan is None or plan.acked:
-                return
+                return None
             if self._state not in SEEING_STATES or not self._ready_locked(plan.timestamp_s, now):
                 self._plan = None
                 self._plans_withdrawn += 1
-                return
-            if on_offer and plan.last_sent_s >= self._tick_s:
-                return
-            plan.last_sent_s = now
+                return None
+            if on_offer and self._plan_tx_s >= self._tick_s:
+                return None
+            self._plan_tx_s = now
+            return plan
+
+    def _transmit(self, plan: _Plan | None) -> None:
+        """Send every page of `plan`, stopping early if a newer plan replaces it."""
+        if plan is None:
+            return
         for record in plan.records:
             for page in target_pages(record):
                 with self._lock:
@@ -556,6 +568,7 @@ class BoomLink:
 
     def _accept_locked(self, status: BoomStatus, now: float) -> None:
         previous = self._boom if self._alive else None
+        previous_accepted = self._boom.accepted_plan_id if self._boom else 0
         was_clear = previous is not None and _parked_clear(previous)
         self._boom = status
         self._alive = True
@@ -563,10 +576,11 @@ class BoomLink:
         self._frames_received += 1
         if _parked_clear(status) and not was_clear:
             self._park_s = now
-        plan = self._plan
-        if plan is not None and not plan.acked and status.accepted_plan_id == plan.plan_id:
-            plan.acked = True
+        if status.accepted_plan_id not in (0, previous_accepted):
             self._plans_acked += 1
+        plan = self._plan
+        if plan is not None and status.accepted_plan_id == plan.plan_id:
+            plan.acked = True
 
     def _check_timeout(self, now: float) -> None:
         with self._lock:
