@@ -86,7 +86,7 @@ class GeometricSegmenter:
         point_column = columns.column_of_point
         labelled = point_column >= 0
         labels[labelled] = column_label[point_column[labelled]]
-        rocks = _rocks(points, labels)
+        rocks = rocks_from_labels(points, labels)
         clock.lap("labels")
         return Segmentation(labels, rocks, normals, clock.done())
 
@@ -337,7 +337,7 @@ def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray
         label = new
 
 
-def _rocks(points: np.ndarray, labels: np.ndarray) -> list[Rock]:
+def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:
     """One Rock per label, ordered largest first (labels are renumbered to match)."""
     valid = labels >= 0
     if not valid.any():
