@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import open3d as o3d
@@ -234,6 +235,23 @@ def test_a_load_is_dumped_on_top_every_load_interval(config):
     assert not world.advance(4.0)
     assert world.advance(5.0)
     assert {rock.id for rock in world.truth_rocks()} - before
+
+
+def test_a_due_load_can_be_dumped_without_blocking_the_caller(config):
+    world = SimWorld(_with_sim(config, rocks=(2, 12), load_interval_s=5.0), seed=9,
+                     optics=SMALL)
+    pose = sensor_transforms(config)["left"]
+    world.render("left", pose, seq=0, timestamp_s=0.0)
+    world.advance(0.0, wait=False)
+    version = world.version
+    assert not world.advance(5.0, wait=False)  # returns before the load has landed
+    deadline = time.monotonic() + 30.0
+    while world.version == version and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert world.version == version + 1
+    ids = {rock.id for rock in world.truth_rocks()}
+    frame = world.render("left", pose, seq=1, timestamp_s=0.0)
+    assert set(np.unique(frame.truth_ids[frame.truth_ids >= 0])) <= ids
 
 
 def test_one_shared_world_per_context(config):

@@ -27,38 +27,33 @@ BACKSCATTER_CONFIDENCE = (300, 2500)
 NOISE_GROWTH = 2.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class DustEffect:
-    """What dust does to one frame, in place on the measurement's flat arrays."""
-
     level: float
 
     def noise_factor(self) -> float:
         return 1.0 + NOISE_GROWTH * self.level
 
-    def apply(
-        self,
-        range_m: np.ndarray,
-        confidence: np.ndarray,
-        lost: np.ndarray,
-        truth_ids: np.ndarray,
-        uniforms: np.ndarray,
-        rng: np.random.Generator,
-        min_range_m: float,
-    ) -> None:
-        """Attenuate, lose and add air returns. `uniforms` are fresh U(0, 1) per pixel."""
-        if self.level <= 0:
-            return
+    def survival(self, range_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel: the probability a return survives, and the signal factor it keeps."""
         path = np.nan_to_num(range_m, nan=0.0)
-        confidence *= np.exp(-2.0 * EXTINCTION_PER_M * self.level * path)
-        lost |= uniforms < 1.0 - np.exp(-LOSS_PER_M * self.level * path)
-        air = np.flatnonzero(uniforms > 1.0 - BACKSCATTER_FRACTION * self.level)
-        if len(air) == 0:
+        return (np.exp(-LOSS_PER_M * self.level * path),
+                np.exp(-2.0 * EXTINCTION_PER_M * self.level * path))
+
+    def add_backscatter(self, range_m: np.ndarray, confidence: np.ndarray,
+                        truth_ids: np.ndarray, rng: np.random.Generator, min_range_m: float,
+                        confidence_min: int = 0) -> None:
+        """Replace random pixels (in place) by returns from the dust in front of them."""
+        count = int(rng.binomial(len(range_m), BACKSCATTER_FRACTION * self.level))
+        if count == 0:
             return
-        distance = min_range_m + rng.exponential(BACKSCATTER_MEAN_M, size=len(air))
+        air = rng.integers(0, len(range_m), size=count)
+        distance = min_range_m + rng.exponential(BACKSCATTER_MEAN_M, size=count)
         surface = range_m[air]
         in_front = np.where(np.isfinite(surface), np.minimum(distance, 0.9 * surface), distance)
-        range_m[air] = np.maximum(in_front, min_range_m)
-        confidence[air] = rng.uniform(*BACKSCATTER_CONFIDENCE, size=len(air))
-        lost[air] = False
+        strength = rng.uniform(*BACKSCATTER_CONFIDENCE, size=count)
+        seen = strength >= confidence_min
+        air, strength = air[seen], strength[seen]
+        range_m[air] = np.maximum(in_front[seen], min_range_m)
+        confidence[air] = strength
         truth_ids[air] = -1

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -86,6 +86,8 @@ class CleanView:
     edge_pixels: np.ndarray  # int64 indices of pixels across a depth edge
     edge_near_m: np.ndarray  # float32 foreground range there
     edge_far_m: np.ndarray  # float32 background range there
+    #: per-(dust level, confidence threshold) arrays derived once (see tof.measure)
+    prepared: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 def cast(

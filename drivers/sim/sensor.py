@@ -149,7 +149,7 @@ class SimSensor(Sensor):
             if taken + delay > deadline:
                 self._timeout(deadline, "frame late")
             time.sleep(max(taken + delay - time.monotonic(), 0.0))
-        self.world.advance(taken)
+        self.world.advance(taken, wait=False)
         dust = faults["dust"].level if "dust" in faults else None
         frame = self.world.render(self.name, self.sensor_to_world, seq=seq, timestamp_s=taken,
                                   dust=dust)

@@ -85,7 +85,9 @@ class SimWorld:
         self._part_samples = support_samples(self._grate)
         self._lock = threading.Lock()
         self._mutate = threading.Lock()
-        self._views: dict[str, tuple[tuple[int, bytes], CleanView]] = {}
+        #: sensor -> ((geometry version, pose bytes), its view, pose)
+        self._views: dict[str, tuple[tuple[int, bytes], CleanView, np.ndarray]] = {}
+        self._loading = False
         self._pools: dict[str, NoisePool] = {}
         self._next_id = 0
         self._last_load_s: float | None = None
@@ -133,7 +135,7 @@ class SimWorld:
             view = cast(geometry.scene, self.optics, transform, geometry.rock_ids,
                         geometry.reflectivity, self.model)
             with self._lock:
-                self._views[sensor_name] = (key, view)
+                self._views[sensor_name] = (key, view, transform)
         else:
             view = cached[1]
         if pool is None:
@@ -177,39 +179,79 @@ class SimWorld:
                 return False
             struck = rocks.pop(nearest)
             pieces = self._break(struck, point) if self.is_oversize(struck) else []
-            self._swap(self._build(version + 1, tuple(self._settle(rocks + pieces))))
+            self._commit(version + 1, tuple(self._settle(rocks + pieces)))
         return True
 
-    def advance(self, now_s: float) -> bool:
+    def advance(self, now_s: float, *, wait: bool = True) -> bool:
         """Station life: dump a new load `clear_delay_s` after the last oversize rock is
-        gone, or every `load_interval_s`. True when the geometry changed."""
-        sim = self._config.sim
+        gone, or every `load_interval_s`. True when the geometry changed.
+
+        With `wait=False` (sensor threads) a due load is dumped by a worker thread and
+        the call returns at once: a sensor keeps delivering frames of the old scene
+        while the new load settles.
+        """
         with self._mutate:
-            with self._lock:
-                geometry = self._geometry
-            if self._last_load_s is None:
-                self._last_load_s = now_s
-            if any(self.is_oversize(rock) for rock in geometry.rocks):
-                self._cleared_since_s = None
-            elif self._cleared_since_s is None:
-                self._cleared_since_s = now_s
-            cleared = (self._cleared_since_s is not None
-                       and now_s - self._cleared_since_s >= sim.clear_delay_s)
-            if not cleared and now_s - self._last_load_s < sim.load_interval_s:
+            if not self._load_due(now_s):
                 return False
-            self._last_load_s = now_s
-            self._cleared_since_s = None
-            rocks = self._load(geometry.rocks)
-            if rocks is geometry.rocks:
-                return False
-            self._swap(self._build(geometry.version + 1, rocks))
-        return True
+            if wait:
+                return self._dump_load()
+            if not self._loading:
+                self._loading = True
+                threading.Thread(target=self._dump_load_in_background, name="sim-load",
+                                 daemon=True).start()
+            return False
 
     # --- internals --------------------------------------------------------------------
 
-    def _swap(self, geometry: _Geometry) -> None:
+    def _load_due(self, now_s: float) -> bool:
+        """Whether a load is due at `now_s` (bookkeeping of the clear time included)."""
+        sim = self._config.sim
+        with self._lock:
+            rocks = self._geometry.rocks
+        if self._last_load_s is None:
+            self._last_load_s = now_s
+        if any(self.is_oversize(rock) for rock in rocks):
+            self._cleared_since_s = None
+        elif self._cleared_since_s is None:
+            self._cleared_since_s = now_s
+        cleared = (self._cleared_since_s is not None
+                   and now_s - self._cleared_since_s >= sim.clear_delay_s)
+        if not cleared and now_s - self._last_load_s < sim.load_interval_s:
+            return False
+        self._last_load_s = now_s
+        self._cleared_since_s = None
+        return True
+
+    def _dump_load(self) -> bool:
+        with self._lock:
+            geometry = self._geometry
+        rocks = self._load(geometry.rocks)
+        if rocks is geometry.rocks:
+            return False
+        self._commit(geometry.version + 1, rocks)
+        return True
+
+    def _dump_load_in_background(self) -> None:
+        with self._mutate:
+            try:
+                self._dump_load()
+            finally:
+                self._loading = False
+
+    def _commit(self, version: int, rocks: tuple[SimRock, ...]) -> None:
+        """Build the next geometry, ray-cast it for every sensor seen so far, swap both in."""
+        geometry = self._build(version, rocks)
+        with self._lock:
+            poses = {name: pose for name, (_, _, pose) in self._views.items()}
+        views = {
+            name: ((version, pose.tobytes()),
+                   cast(geometry.scene, self.optics, pose, geometry.rock_ids,
+                        geometry.reflectivity, self.model), pose)
+            for name, pose in poses.items()
+        }
         with self._lock:
             self._geometry = geometry
+            self._views.update(views)
 
     def _new_id(self) -> int:
         self._next_id += 1
