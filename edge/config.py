@@ -118,13 +118,23 @@ class SensorConfig(Section):
 
 
 class SimConfig(Section):
-    seed: int = 7
+    """The simulated station (driver "sim", `edge simulate`); see docs/simulator.md."""
+
+    seed: Annotated[int, Field(ge=0)] = 7
     rocks: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (1, 12)
     rock_size_m: tuple[PositiveFloat, PositiveFloat] = (0.3, 1.0)
     gravel: Annotated[int, Field(ge=0)] = 20
     dust: Fraction = 0.0
     load_interval_s: PositiveFloat = 30.0
     clear_delay_s: NonNegativeFloat = 3.0
+
+    @model_validator(mode="after")
+    def _check(self) -> SimConfig:
+        if self.rocks[0] > self.rocks[1]:
+            raise ValueError("rocks must be [min, max] with min <= max")
+        if self.rock_size_m[0] > self.rock_size_m[1]:
+            raise ValueError("rock_size_m must be [min, max] with min <= max")
+        return self
 
 
 class CalibrationConfig(Section):
@@ -192,6 +202,7 @@ class PipelineConfig(Section):
 class PlanningConfig(Section):
     """Oversize rule, break point, difficulty and order (seeds 000/002), target gating."""
 
+    max_rock_points: Annotated[int, Field(ge=100)] = 20000
     hidden_base_m: NonNegativeFloat = 0.1
     flat_normal_z_min: Fraction = 0.9
     patch_radius_m: PositiveFloat = 0.04
@@ -202,7 +213,7 @@ class PlanningConfig(Section):
     difficulty_patch_weight: NonNegativeFloat = 2.0
     difficulty_patch_cap: Annotated[float, Field(ge=1)] = 5.0
     difficulty_slender_weight: NonNegativeFloat = 4.0
-    difficulty_offset_weight: NonNegativeFloat = 10.0
+    difficulty_offset_weight: NonNegativeFloat = 8.0
     order_tie_m: NonNegativeFloat = 0.05
     confirm_frames: Annotated[int, Field(ge=1)] = 3
     track_radius_m: PositiveFloat = 0.15

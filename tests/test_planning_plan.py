@@ -103,6 +103,21 @@ def test_empty_segmentation_gives_an_empty_plan():
     assert plan.rocks == [] and plan.oversize == [] and plan.targets == []
 
 
+def test_large_rock_planned_on_a_subset_gets_about_the_same_answer():
+    points, normals, rocks, labels = _scene(SCENE[:1], points_per_rock=60000)
+    full = _plan(points, normals, rocks, labels)
+    thin_config = CONFIG.model_copy(
+        update={"planning": CONFIG.planning.model_copy(update={"max_rock_points": 12000})}
+    )
+    cloud = FusedCloud(frame_set_id=42, timestamp_s=12.5, points_m=points)
+    thin = make_plan(cloud, Segmentation(labels, rocks, normals), thin_config)
+    assert thin.oversize == full.oversize == [True]
+    np.testing.assert_allclose(
+        thin.targets[0].break_point_m, full.targets[0].break_point_m, atol=0.015
+    )
+    assert abs(thin.targets[0].difficulty - full.targets[0].difficulty) < 0.5
+
+
 def test_cloud_normals_are_used_when_the_segmentation_has_none():
     points, normals, rocks, labels = _scene(SCENE[4:])
     flipped = normals.copy()

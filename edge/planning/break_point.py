@@ -49,7 +49,7 @@ def _upward(
     normals may be oriented towards a sensor); unknown normals are estimated first."""
     if normals is None:
         normals = np.full(points_m.shape, np.nan)
-    missing = ~np.isfinite(normals).all(axis=1)
+    missing = ~np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
     if missing.any():
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
@@ -62,10 +62,11 @@ def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
     """Mean of the points in each occupied voxel of edge `size_m`."""
     # The grid starts at the lowest point so that a face lying on a grid plane is not split
     # into two layers by rounding.
-    keys = ((points_m - points_m.min(axis=0)) / size_m).astype(np.int64)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    cells = int(np.prod(span))
+    # column by column: numpy reduces (N, 3) arrays along axis 0 slowly
+    keys = [((points_m[:, i] - points_m[:, i].min()) / size_m).astype(np.int64) for i in range(3)]
+    span = [int(key.max()) + 1 for key in keys]
+    flat = (keys[0] * span[1] + keys[1]) * span[2] + keys[2]
+    cells = span[0] * span[1] * span[2]
     if cells <= _DENSE_GRID_CELLS:  # counting sort: no O(N log N) unique
         counts = np.bincount(flat, minlength=cells)
         occupied = np.flatnonzero(counts)

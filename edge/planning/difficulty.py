@@ -16,9 +16,10 @@ s = sqrt(footprint area A):
                + w_offset  * |break_xy - centroid_xy| / s
 
 A rock without a flat patch scores the cap. With the default weights (2, 4,
-10, cap 5) a flat-topped cube scores 2 + 4 = 6, a slab 0.8 x 0.8 x 0.3 m
-about 3.5, a pillar 0.4 x 0.4 x 1.0 m 12, a pyramid 0.8 m wide and 0.6 m
-high 13, and a cube struck at a flat corner patch (offset 0.35 s) about 11.
+8, cap 5) a flat-topped cube scores 2 + 4 = 6, a slab 0.9 x 0.8 x 0.3 m 3.4,
+a pillar 0.6 x 0.6 x 1.4 m 11.4, a pyramid 0.8 m wide and 0.6 m high 13.1,
+and a wedge whose only flat patch is a shelf at its low edge 11.3. On the
+simulator's blasted rocks, single rocks score 5.6 to 12 (median about 8.5).
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ MIN_AREA_M2 = 1e-6
 _OUTLINE_CELL_M = 0.02
 #: rocks with fewer points go to the hull directly
 _OUTLINE_MIN_POINTS = 2000
-#: the lowest visible point is this percentile of z (one stray return does not count)
-_LOWEST_PERCENTILE = 1.0
+#: the lowest visible point is this fraction up the sorted z (one stray return does not count)
+_LOWEST_FRACTION = 0.01
 
 
 def _outline_xy(xy: np.ndarray) -> np.ndarray:
@@ -36,12 +36,13 @@ def _outline_xy(xy: np.ndarray) -> np.ndarray:
     """
     if len(xy) < _OUTLINE_MIN_POINTS:
         return xy
-    cells = ((xy - xy.min(axis=0)) / _OUTLINE_CELL_M).astype(np.int32) + 1
-    shape = cells.max(axis=0) + 2
-    grid = np.zeros((shape[1], shape[0]), dtype=np.uint8)
-    grid[cells[:, 1], cells[:, 0]] = 1
+    x, y = xy[:, 0], xy[:, 1]  # column by column: numpy reduces (N, 2) along axis 0 slowly
+    column = ((x - x.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
+    row = ((y - y.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
+    grid = np.zeros((row.max() + 2, column.max() + 2), dtype=np.uint8)
+    grid[row, column] = 1
     rim = (grid == 1) & (cv2.erode(grid, np.ones((3, 3), np.uint8)) == 0)
-    return xy[rim[cells[:, 1], cells[:, 0]]]
+    return xy[rim[row, column]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,8 +70,10 @@ def measure_rock(points_m: np.ndarray, top_z: float, hidden_base_m: float) -> Ro
         centroid_xy = np.array([moments["m10"], moments["m01"]]) / moments["m00"]
     else:
         centroid_xy = points_m[:, :2].mean(axis=0)
-    top = float(points_m[:, 2].max())
-    lowest = float(np.percentile(points_m[:, 2], _LOWEST_PERCENTILE))
+    z = points_m[:, 2]
+    top = float(z.max())
+    rank = int(len(z) * _LOWEST_FRACTION)
+    lowest = float(np.partition(z, rank)[rank])
     bottom = max(top_z, lowest - hidden_base_m)
     return RockShape(
         length_m=float(max(side_a, side_b)),

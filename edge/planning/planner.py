@@ -17,13 +17,20 @@ from edge.planning.oversize import is_oversize
 
 
 def _rock_points(
-    cloud: FusedCloud, normals: np.ndarray | None, rock: Rock
+    cloud: FusedCloud, normals: np.ndarray | None, rock: Rock, max_points: int
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The rock's finite points and their normals (None when the cloud has none)."""
-    points = cloud.points_m[rock.point_indices]
-    finite = np.isfinite(points).all(axis=1)
-    rock_normals = None if normals is None else normals[rock.point_indices][finite]
-    return points[finite], rock_normals
+    """The rock's finite points and their normals (None when the cloud has none), a fixed
+    random subset of about `max_points` of them for a larger rock (sizes and patches are areas,
+    so thinning a dense rock changes them little and bounds the time per rock)."""
+    indices = np.asarray(rock.point_indices)
+    if len(indices) > max_points:
+        keep = np.random.default_rng(0).random(len(indices)) < max_points / len(indices)
+        indices = indices[keep]
+    points = cloud.points_m[indices]
+    finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
+    if not finite.all():
+        indices, points = indices[finite], points[finite]
+    return points, None if normals is None else normals[indices]
 
 
 def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> Plan:
@@ -36,7 +43,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     oversize: list[bool] = []
     candidates: list[tuple[float, Target]] = []
     for rock in segmentation.rocks:
-        points, rock_normals = _rock_points(cloud, normals, rock)
+        points, rock_normals = _rock_points(cloud, normals, rock, planning.max_rock_points)
         if len(points) == 0:
             oversize.append(False)
             continue
