@@ -280,6 +280,7 @@ class GenICamDevice:
                 self._shared = SharedHarvester.acquire(self._producers)
             except (GenTLError, OSError) as exc:
                 raise NoProducerError(f"{self.name}: cannot load GenTL producers: {exc}") from None
+        was_lost = self._lost_reason is not None
         with self._shared.lock.exclusive():
             try:
                 self._create_locked()
@@ -288,6 +289,8 @@ class GenICamDevice:
                 # close()/open() reconnect by the caller): enumerate once and retry.
                 self._shared.refresh(self._shared.generation)
                 self._create_locked()
+        if was_lost:
+            self.counters["reconnects"] += 1
 
     def close(self) -> None:
         """Stop and destroy the acquirer, release the shared Harvester; safe twice."""
@@ -328,11 +331,13 @@ class GenICamDevice:
         if self._lost_reason is not None or self._ia is None:
             self._recover(deadline)
         fetched = self._fetch_shared(deadline)
-        if fetched is _STALE or fetched is _DESTROYED:
-            if fetched is _STALE:
-                self._mark_lost("acquirer swept away by a re-enumeration", needs_update=False)
-            else:
-                self._mark_lost("acquirer destroyed", needs_update=True)
+        if fetched is _DESTROYED:
+            self._mark_lost("acquirer destroyed", needs_update=True)
+            raise SensorDisconnected(f"{self.name}: device {self.serial} lost (acquirer destroyed)")
+        if fetched is _STALE:
+            # Not a loss of this device: another device's recovery re-enumerated the
+            # producer. Re-create at once, so the healthy camera misses only a frame or two.
+            self._mark_lost("acquirer swept away by a re-enumeration", needs_update=False)
             self._recover(deadline)
             fetched = self._fetch_shared(deadline)
         if isinstance(fetched, _Incomplete):

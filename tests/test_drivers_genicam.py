@@ -198,7 +198,8 @@ def test_a_device_destroyed_from_outside_mid_stream_recovers_as_a_reconnect(viky
     # away too: it re-created without a deadlock and kept streaming
     assert second.stats()["reconnects"] == 1
     assert first.stats()["connected"] and second.stats()["connected"]
-    assert errors == []
+    # the loss surfaced once, as the Sensor contract says; the next fetch recovered
+    assert [type(e) for e in errors] == [SensorDisconnected] and "cam0" in str(errors[0])
 
 
 def test_a_re_enumeration_invalidates_every_device_and_all_recover_together(viky, device_factory):
@@ -231,5 +232,24 @@ def test_set_node_reports_a_missing_feature_and_leaves_the_device_alone(viky, ca
         with caplog.at_level("INFO", logger="drivers.genicam"):
             assert not set_node(device.node_map, "OperatingMode", "LongRange", sensor="cam")
         assert "cam: device has no OperatingMode" in caplog.text
+    finally:
+        device.close()
+
+
+def test_a_caller_that_closes_and_reopens_a_lost_device_gets_it_back_as_a_reconnect(viky):
+    device = GenICamDevice("cam", [viky], "1", small_intensity(100.0))
+    device.open()
+    try:
+        device.fetch(2.0)
+        shared = SharedHarvester.acquire([viky])
+        with shared.lock.exclusive():
+            shared.harvester.image_acquirers[0].destroy()
+        shared.release()
+        with pytest.raises(SensorDisconnected, match="acquirer destroyed"):
+            device.fetch(2.0)
+        device.close()  # what the service's acquisition thread does on SensorDisconnected
+        device.open()
+        device.fetch(2.0)
+        assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
     finally:
         device.close()
