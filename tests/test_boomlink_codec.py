@@ -3,6 +3,8 @@ E2E profile 2 failures are told apart, and the receiver survives any frame."""
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from boomlink_support import boom_frame, make_config
@@ -187,7 +189,22 @@ def test_receiver_counts_each_e2e_failure_by_reason():
     stats = link.stats()
     assert stats["frames_received"] == 2
     assert stats["rx_rejects"] == {"length": 0, "crc": 1, "data_id": 1, "decode": 0,
-                                   "range": 0, "repeat": 1, "jump": 1, "source": 1}
+                                   "range": 0, "repeat": 1, "jump": 1, "source": 1, "late": 0}
+
+
+def test_a_frame_older_than_the_controller_timeout_is_rejected_as_late_without_a_jump():
+    config = make_config()
+    link = BoomLink(config, ["left"])
+    link.handle_frame(boom_frame(config, counter=0))
+    stale = boom_frame(config, counter=1)
+    stale.timestamp = time.time() - 2 * config.can.controller_timeout_s
+    link.handle_frame(stale)
+    fresh = boom_frame(config, counter=2)
+    fresh.timestamp = time.time()
+    link.handle_frame(fresh)
+    stats = link.stats()
+    assert stats["rx_rejects"]["late"] == 1 and stats["rx_rejects"]["jump"] == 0
+    assert stats["frames_received"] == 2
 
 
 def test_receiver_ignores_other_traffic_without_counting_it_as_a_reject():

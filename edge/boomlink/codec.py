@@ -34,7 +34,8 @@ MAX_SENSOR_FLAGS = 4
 TARGET_PAGES = (0, 1, 2, 3)
 NO_INDEX = 255
 #: reasons a received frame is rejected, in the order they are checked
-REJECT_REASONS = ("length", "crc", "data_id", "decode", "range", "repeat", "jump", "source")
+REJECT_REASONS = ("source", "length", "crc", "data_id", "decode", "range", "repeat", "jump",
+                  "late")
 
 
 class BoomState(enum.IntEnum):

@@ -165,7 +165,11 @@ class BoomLink:
     # --- public interface ---------------------------------------------------------------
 
     def start(self) -> None:
-        """Open the bus (and the log) and start the status scheduler and the receiver."""
+        """Open the bus (and the log) and start the status scheduler and the receiver.
+
+        An unwritable `[can] log` is a ConfigError; a bus that cannot be opened is not
+        (it is retried with backoff, counted as `open` errors, and becomes link_fault).
+        """
         if self._cfg.log:
             self._log = CanLog(self._cfg.log, self._cfg.channel)
         self._started_s = time.monotonic()
@@ -559,8 +563,11 @@ class BoomLink:
                 self._rejects[exc.reason] += 1
             log.debug("BOOM_STATUS rejected: %s", exc)
             return
+        age_s = time.time() - msg.timestamp if msg.timestamp else 0.0
         with self._lock:
             reason = self._counter_check.check(counter)
+            if reason is None and age_s > self._cfg.controller_timeout_s:
+                reason = "late"  # in sequence, but too old to say where the boom is now
             if reason is not None:
                 self._rejects[reason] += 1
                 return
