@@ -39,10 +39,13 @@ def _outline_xy(xy: np.ndarray) -> np.ndarray:
     x, y = xy[:, 0], xy[:, 1]  # column by column: numpy reduces (N, 2) along axis 0 slowly
     column = ((x - x.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
     row = ((y - y.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
-    grid = np.zeros((row.max() + 2, column.max() + 2), dtype=np.uint8)
-    grid[row, column] = 1
-    rim = (grid == 1) & (cv2.erode(grid, np.ones((3, 3), np.uint8)) == 0)
-    return xy[rim[row, column]]
+    grid = np.zeros((row.max() + 2, column.max() + 2), dtype=bool)
+    grid[row, column] = True
+    interior = grid[1:-1, 1:-1].copy()
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            interior &= grid[1 + dr : grid.shape[0] - 1 + dr, 1 + dc : grid.shape[1] - 1 + dc]
+    return xy[~interior[row - 1, column - 1]]
 
 
 @dataclass(frozen=True, slots=True)
