@@ -13,6 +13,7 @@ import pytest
 from boomlink_support import ScriptedController, Tap, make_config, make_plan, wait_for
 
 from edge.boomlink import BoomLink, codec
+from edge.config import ConfigError
 from edge.model import ServiceState
 
 
@@ -321,3 +322,8 @@ def test_an_unacknowledged_plan_is_withdrawn_after_plan_hold_s():
     finally:
         link.stop()
         controller.close()
+
+
+def test_an_unknown_can_interface_is_a_config_error_naming_the_key():
+    with pytest.raises(ConfigError, match=r"config key can.interface: .*'sockettcan'"):
+        BoomLink(make_config({"interface": "sockettcan"}), ["left"])

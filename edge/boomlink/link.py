@@ -50,7 +50,7 @@ from edge.boomlink.codec import (
     frame_id,
     target_pages,
 )
-from edge.config import CanConfig, Config
+from edge.config import CanConfig, Config, ConfigError
 from edge.model import Plan, ServiceState
 
 log = logging.getLogger(__name__)
@@ -107,6 +107,9 @@ class BoomLink:
         bus_factory: Callable[[], can.BusABC] | None = None,
     ) -> None:
         self._cfg: CanConfig = config.can
+        if bus_factory is None and self._cfg.interface not in can.VALID_INTERFACES:
+            raise ConfigError(f"config key can.interface: unknown python-can interface "
+                              f"{self._cfg.interface!r} (one of {sorted(can.VALID_INTERFACES)})")
         self._sensor_names = list(sensor_names)
         self._bus_factory = bus_factory or self._open_bus
         self._status_id = frame_id(STATUS, self._cfg.source_address)
