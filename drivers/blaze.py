@@ -57,6 +57,10 @@ def configure_components(node_map: Any, sensor: str, wanted: dict[str, tuple[str
         if choice is None:
             log.info("%s: %s offers %s, none of %s", sensor, component, offered, wanted[component])
         else:
+            if choice != wanted[component][0]:
+                log.info(
+                    "%s: %s has no %s, using %s", sensor, component, wanted[component][0], choice
+                )
             set_node(node_map, "PixelFormat", choice, sensor=sensor)
 
 
@@ -116,7 +120,11 @@ class BlazeSensor(Sensor):
         """Every setting of the sensor's config, where the device has the node."""
         s, name = self._settings, self.name
         set_node(node_map, "GenDCStreamingMode", "Off", sensor=name)
-        configure_components(node_map, name, COMPONENT_FORMATS)
+        formats = dict(COMPONENT_FORMATS)
+        formats["Range"] = (s.range_format,) + tuple(
+            fmt for fmt in formats["Range"] if fmt != s.range_format
+        )
+        configure_components(node_map, name, formats)
         if s.multi_camera_channel is not None:
             set_node(node_map, "MultiCameraChannel", s.multi_camera_channel, sensor=name)
         if s.operating_mode is not None:

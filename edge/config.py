@@ -97,6 +97,8 @@ class SensorConfig(Section):
     multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
     confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
     fetch_timeout_s: PositiveFloat = 1.0
+    # blaze Range pixel format: ABC32f (x, y, z) or C16 (depth, a third of the GigE bandwidth)
+    range_format: Literal["Coord3D_ABC32f", "Coord3D_C16"] = "Coord3D_ABC32f"
     pair_tolerance_s: PositiveFloat = 0.01
     # replay
     path: str = ""

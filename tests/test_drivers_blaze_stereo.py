@@ -82,6 +82,13 @@ def test_blaze_settings_the_device_lacks_are_logged_once_each(viky, sensors, cap
     assert "left: device has no Confidence component" in caplog.text
 
 
+def test_a_range_format_the_device_lacks_falls_back_with_a_log_line(viky, sensors, caplog):
+    with caplog.at_level("INFO"):
+        frame = sensors(blaze_config(viky, range_format="Coord3D_C16"), "left").read(2.0)
+    assert "left: Range has no Coord3D_C16, using Coord3D_ABC32f_Planar" in caplog.text
+    assert frame.xyz_m.shape == (400, 400, 3)
+
+
 def test_blaze_with_a_serial_not_on_the_producer_cannot_open(viky):
     config = Config.model_validate(
         {"sensors": {"left": {"driver": "blaze", "serial": "99", "cti": str(viky)}}}
