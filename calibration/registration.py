@@ -1,0 +1,218 @@
+"""Registration of ToF sensors to one reference sensor: coarse pose, then robust ICP.
+
+Seed 001 (3.7.1) aligned its two blazes by hand (CloudCompare point picking)
+and refined with ICP. Here the coarse step needs no hand: FPFH features and
+RANSAC global registration, or a rough mounting pose (config or `--init`).
+The fine step is a multi-scale point-to-plane ICP with a Tukey kernel, so
+points that only one sensor sees (occluded rock sides, dust) do not pull.
+A result below the configured fitness / above the RMSE is refused: a wrong
+calibration is worse than none, it sends the boom to the wrong place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from calibration.calfile import CalibrationError
+from edge.config import CalibrationConfig
+
+reg = o3d.pipelines.registration
+
+_NORMAL_RADIUS_VOXELS = 2.5
+_FEATURE_RADIUS_VOXELS = 5.0
+_MAX_DISTANCE_VOXELS = 2.5
+_ICP_ITERATIONS = 40
+_RANSAC_SEED = 1
+_VIEW_CELL_RAD = np.radians(0.5)
+_FREE_SPACE_MARGIN_M = 0.05
+
+
+class RegistrationError(CalibrationError):
+    """The sensors could not be registered well enough; the message says what to check."""
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """`transform` maps the source sensor's frame into the target's; quality at the
+    finest ICP scale (fitness: fraction of source points with a partner)."""
+
+    transform: np.ndarray
+    fitness: float
+    rmse_m: float
+    coarse: str  # "features", "pose" or "init"
+
+
+class Prepared:
+    """One sensor's cloud (sensor frame) with its voxel-thinned versions cached."""
+
+    def __init__(self, points_m: np.ndarray) -> None:
+        self.points_m = points_m
+        self._thinned: dict[float, o3d.geometry.PointCloud] = {}
+
+    def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
+        """Voxel-thinned cloud with normals facing the sensor (at the origin)."""
+        if voxel_m not in self._thinned:
+            cloud = o3d.geometry.PointCloud(
+                o3d.utility.Vector3dVector(self.points_m.astype(np.float64)))
+            cloud = cloud.voxel_down_sample(voxel_m)
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=30))
+            cloud.orient_normals_towards_camera_location(np.zeros(3))
+            self._thinned[voxel_m] = cloud
+        return self._thinned[voxel_m]
+
+
+def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float) -> np.ndarray:
+    """Source -> target pose from FPFH feature matches and RANSAC (no prior needed)."""
+    source_cloud, target_cloud = source.at(voxel_m), target.at(voxel_m)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=_FEATURE_RADIUS_VOXELS * voxel_m,
+                                                  max_nn=100)
+    source_fpfh = reg.compute_fpfh_feature(source_cloud, search)
+    target_fpfh = reg.compute_fpfh_feature(target_cloud, search)
+    distance = 1.5 * voxel_m
+    o3d.utility.random.seed(_RANSAC_SEED)
+    result = reg.registration_ransac_based_on_feature_matching(
+        source_cloud, target_cloud, source_fpfh, target_fpfh, False, distance,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.RANSACConvergenceCriteria(100_000, 0.999),
+    )
+    return np.asarray(result.transformation)
+
+
+def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float
+         ) -> reg.RegistrationResult:
+    estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m))
+    return reg.registration_icp(
+        source.at(voxel_m), target.at(voxel_m), _MAX_DISTANCE_VOXELS * voxel_m, init,
+        estimation, reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                               max_iteration=_ICP_ITERATIONS))
+
+
+def refine(source: Prepared, target: Prepared, init: np.ndarray,
+           voxels_m: Sequence[float], coarse: str = "init") -> Alignment:
+    """Multi-scale point-to-plane ICP with a Tukey kernel, coarse voxel to fine."""
+    transform = np.asarray(init, dtype=float)
+    result = None
+    for voxel_m in voxels_m:
+        result = _icp(source, target, transform, voxel_m)
+        transform = np.asarray(result.transformation)
+    assert result is not None, "voxels_m must not be empty"
+    return Alignment(transform, float(result.fitness), float(result.inlier_rmse), coarse)
+
+
+def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarray,
+                         voxel_m: float) -> float:
+    """Fraction of moved source points the target sensor should have seen but looked past.
+
+    A wrong alignment puts surfaces in the target's free space (between the
+    target sensor and what it measured); a right one does not. This tells a
+    symmetric grate's mirror answer from the true one, which fitness cannot.
+    """
+    target_points = np.asarray(target.at(voxel_m).points)
+    moved = np.asarray(source.at(voxel_m).points) @ transform[:3, :3].T + transform[:3, 3]
+
+    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ahead = points[:, 2] > 0
+        azimuth = np.arctan2(points[:, 0], points[:, 2])
+        elevation = np.arctan2(points[:, 1], points[:, 2])
+        index = (np.floor(azimuth / _VIEW_CELL_RAD).astype(np.int64) * 100_000
+                 + np.floor(elevation / _VIEW_CELL_RAD).astype(np.int64))
+        return np.where(ahead, index, -1), np.linalg.norm(points, axis=1)
+
+    target_cells, target_range = cells(target_points)
+    order = np.lexsort((target_range, target_cells))
+    unique_cells, first = np.unique(target_cells[order], return_index=True)
+    nearest_range = target_range[order][first]
+    moved_cells, moved_range = cells(moved)
+    slot = np.clip(np.searchsorted(unique_cells, moved_cells), 0, len(unique_cells) - 1)
+    seen = (unique_cells[slot] == moved_cells) & (moved_cells >= 0)
+    if not np.any(seen):
+        return 1.0
+    through = moved_range[seen] < nearest_range[slot[seen]] - _FREE_SPACE_MARGIN_M
+    return float(np.mean(through))
+
+
+def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
+                  guesses: Sequence[tuple[str, np.ndarray]] = ()) -> Alignment:
+    """Best alignment of source onto target from rough guesses, else from features.
+
+    Every start gets the coarsest ICP scale; the one that leaves the least
+    surface in the target's free space (then the highest fitness) is refined
+    to the finest scale. Raises RegistrationError below the quality thresholds.
+    """
+    coarse_voxel = config.icp_voxels_m[0]
+    starts = list(guesses) or [
+        ("features", coarse_by_features(source, target, config.feature_voxel_m))]
+    scored = []
+    for name, start in starts:
+        transform = np.asarray(_icp(source, target, start, coarse_voxel).transformation)
+        scored.append((see_through_fraction(source, target, transform, coarse_voxel),
+                       name, transform))
+    _, name, start = min(scored, key=lambda item: item[0])
+    alignment = refine(source, target, start, config.icp_voxels_m[1:] or config.icp_voxels_m,
+                       name)
+    through = see_through_fraction(source, target, alignment.transform, coarse_voxel)
+    problem = ""
+    if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:
+        problem = (
+            f"best alignment has fitness {alignment.fitness:.3f} (min {config.min_fitness}) "
+            f"and RMSE {alignment.rmse_m * 1000:.1f} mm (max {config.max_rmse_m * 1000:.1f} "
+            f"mm): check that both sensors see the grate and overlap, that the units are "
+            f"right (--units), and that no sensor looks elsewhere")
+    elif through > config.max_see_through:
+        problem = (
+            f"best alignment puts {through:.0%} of the points where the other sensor sees "
+            f"through (max {config.max_see_through:.0%}): probably the mirror image of a "
+            f"symmetric scene; give a rough pose (--init FILE, or position_m/look_at_m)")
+    if not problem:
+        return alignment
+    if guesses:  # a rough pose that is too rough: let the features have a go
+        return register_pair(source, target, config)
+    raise RegistrationError(problem)
+
+
+def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
+                     reference: str, rough: dict[str, np.ndarray] | None = None,
+                     progress: Callable[[str], None] | None = None
+                     ) -> dict[str, tuple[np.ndarray, Alignment | None, str]]:
+    """Every sensor's pose in the reference sensor's frame.
+
+    Each sensor is registered to the reference first, or else chained through an
+    already registered sensor it overlaps. `rough` (sensor -> world poses, e.g. the
+    config's mounting poses) seeds the coarse step. Returns name -> (sensor ->
+    reference transform, its alignment or None for the reference, registered_to).
+    """
+    if reference not in clouds_m:
+        raise RegistrationError(f"reference sensor {reference!r} has no cloud")
+    prepared = {name: Prepared(points) for name, points in clouds_m.items()}
+    done: dict[str, tuple[np.ndarray, Alignment | None, str]] = {
+        reference: (np.eye(4), None, "")}
+    pending = [name for name in clouds_m if name != reference]
+    failures: dict[str, str] = {}
+    while pending:
+        progressed = False
+        for name in list(pending):
+            for partner in list(done):
+                if progress:
+                    progress(f"{name} -> {partner}")
+                guesses = []
+                if rough and name in rough and partner in rough:
+                    guesses.append(("pose", np.linalg.inv(rough[partner]) @ rough[name]))
+                try:
+                    alignment = register_pair(prepared[name], prepared[partner], config, guesses)
+                except RegistrationError as exc:
+                    failures[name] = f"sensor {name!r} onto {partner!r}: {exc}"
+                    continue
+                done[name] = (done[partner][0] @ alignment.transform, alignment, partner)
+                pending.remove(name)
+                progressed = True
+                break
+        if not progressed:
+            raise RegistrationError(failures[pending[0]])
+    return done

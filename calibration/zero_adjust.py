@@ -1,0 +1,206 @@
+"""Zero adjustment: put the world frame on the grate (seed 001, 3.7.1, done without a hand).
+
+The world frame is z up with z = 0 on the bar tops, y along the bars where
+they can be found, x across them, origin at the grate centre. The bar-top
+plane is found among several RANSAC planes: it must face the expected up (so
+walls and rock sides are out), be large (so a flat rock top is out) and be the
+highest such plane (so the floor seen between the bars is out). The bars'
+direction is the in-plane angle at which the inliers' projection profile is
+most peaked (one peak per bar); the plane itself is refined by least squares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from calibration.calfile import CalibrationError
+from edge.config import CalibrationConfig
+
+_MAX_PLANES = 8
+#: the plane search runs on a sparser cloud than the final fit (RANSAC cost ~ points)
+_SEARCH_VOXELS = 3
+_RANSAC_ITERATIONS = 1000
+_MIN_PLANE_FRACTION = 0.02
+_EXTENT_PERCENTILES = (0.5, 99.5)
+#: a profile this much more peaked than the average angle's counts as bars
+_BAR_CONTRAST = 1.5
+
+
+class ZeroAdjustError(CalibrationError):
+    """The grate's top plane could not be found; the message says what to check."""
+
+
+@dataclass(frozen=True)
+class ZeroAdjustment:
+    """`world_from_reference` maps the reference sensor's frame to the world frame."""
+
+    world_from_reference: np.ndarray
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]
+    top_z: float
+    plane_rmse_m: float
+    plane_points: int
+    bars_found: bool
+
+    def grate_toml(self) -> str:
+        """`[site.grate]` lines ready to paste into the site config."""
+        return "\n".join([
+            "[site.grate]",
+            f"x_range = [{self.x_range[0]:.3f}, {self.x_range[1]:.3f}]",
+            f"y_range = [{self.y_range[0]:.3f}, {self.y_range[1]:.3f}]",
+            f"top_z = {self.top_z:.3f}",
+        ])
+
+    def figures(self) -> dict[str, object]:
+        """The quality figures kept in the calibration file's `[zero_adjust]` table."""
+        return {
+            "plane_rmse_m": self.plane_rmse_m,
+            "plane_points": self.plane_points,
+            "bars_found": self.bars_found,
+            "x_range": list(self.x_range),
+            "y_range": list(self.y_range),
+            "top_z": self.top_z,
+        }
+
+
+@dataclass(frozen=True)
+class _Plane:
+    normal: np.ndarray  # unit, facing the reference sensor
+    height_m: float  # normal . x on the plane: larger is nearer the sensor
+    points: np.ndarray
+
+
+def _planes(points_m: np.ndarray, distance_m: float) -> list[_Plane]:
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
+    minimum = max(3, int(_MIN_PLANE_FRACTION * len(points_m)))
+    found = []
+    o3d.utility.random.seed(0)
+    for _ in range(_MAX_PLANES):
+        if len(cloud.points) < minimum:
+            break
+        model, inliers = cloud.segment_plane(distance_m, 3, _RANSAC_ITERATIONS)
+        if len(inliers) < minimum:
+            break
+        points = np.asarray(cloud.points)[inliers]
+        normal, offset = np.asarray(model[:3]), float(model[3])
+        scale = np.linalg.norm(normal)
+        normal, offset = normal / scale, offset / scale
+        if offset < 0:  # face the sensor at the origin: normal . (0 - p) > 0
+            normal, offset = -normal, -offset
+        found.append(_Plane(normal, -offset, points))
+        cloud = cloud.select_by_index(inliers, invert=True)
+    return found
+
+
+def _fit_plane(points: np.ndarray, facing: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares plane: (unit normal facing `facing`, centroid, RMS distance)."""
+    centroid = points.mean(axis=0)
+    _, singular, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    normal = vt[2] if vt[2] @ facing > 0 else -vt[2]
+    return normal, centroid, float(singular[2] / np.sqrt(len(points)))
+
+
+def _in_plane_basis(normal: np.ndarray, x_hint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x_axis = x_hint - (x_hint @ normal) * normal
+    if np.linalg.norm(x_axis) < 1e-6:
+        x_axis = np.cross(normal, [0.0, 1.0, 0.0]) if abs(normal[1]) < 0.9 else np.cross(
+            normal, [1.0, 0.0, 0.0])
+    x_axis /= np.linalg.norm(x_axis)
+    return x_axis, np.cross(normal, x_axis)
+
+
+def _profile_peakedness(uv: np.ndarray, angles_rad: np.ndarray, bin_m: float) -> np.ndarray:
+    """For each angle, how peaked the histogram of the points across that direction is."""
+    scores = np.empty(len(angles_rad))
+    for i, angle in enumerate(angles_rad):
+        across = uv @ np.array([-np.sin(angle), np.cos(angle)])
+        counts = np.bincount(np.floor((across - across.min()) / bin_m).astype(np.int64))
+        scores[i] = float(counts @ counts) / len(uv) ** 2
+    return scores
+
+
+def bar_angle(uv: np.ndarray, bar_width_m: float) -> float | None:
+    """In-plane angle of the bars (radians from the u axis), None when no bars show."""
+    bin_m = bar_width_m / 4
+    coarse = np.radians(np.arange(0.0, 180.0, 1.0))
+    scores = _profile_peakedness(uv, coarse, bin_m)
+    best = coarse[int(np.argmax(scores))]
+    if scores.max() < _BAR_CONTRAST * scores.mean():
+        return None
+    fine = best + np.radians(np.arange(-1.0, 1.0001, 0.05))
+    return float(fine[int(np.argmax(_profile_peakedness(uv, fine, bin_m)))])
+
+
+def zero_adjust(points_m: np.ndarray, config: CalibrationConfig, *, bar_width_m: float,
+                up_hint: np.ndarray | None = None, x_hint: np.ndarray | None = None,
+                origin_m: np.ndarray | None = None) -> ZeroAdjustment:
+    """The world frame on the grate, from all sensors' points in the reference frame.
+
+    `up_hint` / `x_hint` are the expected world z / x in the reference frame
+    (from a rough mounting pose); without them up is the largest plane's normal
+    and x the reference camera's x. `origin_m` (x, y, z in the grate-centred
+    frame) moves the origin away from the grate centre.
+    """
+    finite = np.asarray(points_m, dtype=np.float64)
+    finite = finite[np.all(np.isfinite(finite), axis=1)]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(finite))
+    thinned = np.asarray(cloud.voxel_down_sample(config.plane_distance_m).points)
+    sparse = np.asarray(cloud.voxel_down_sample(_SEARCH_VOXELS * config.plane_distance_m).points)
+    planes = _planes(sparse, config.plane_distance_m)
+    if not planes:
+        raise ZeroAdjustError("no plane found in the clouds: check that the sensors see the grate")
+    if up_hint is None:
+        up = max(planes, key=lambda plane: len(plane.points)).normal
+    else:
+        up = np.asarray(up_hint, dtype=float) / np.linalg.norm(up_hint)
+    x_hint = np.array([1.0, 0.0, 0.0]) if x_hint is None else np.asarray(x_hint, dtype=float)
+    candidates = []
+    for plane in planes:
+        if plane.normal @ up < np.cos(np.radians(config.max_tilt_deg)):
+            continue
+        u, v = _in_plane_basis(plane.normal, x_hint)
+        spans = np.ptp(np.percentile(plane.points @ np.stack([u, v], axis=1),
+                                     _EXTENT_PERCENTILES, axis=0), axis=0)
+        if min(spans) >= config.min_grate_size_m:
+            candidates.append(plane)
+    if not candidates:
+        raise ZeroAdjustError(
+            f"no near-horizontal plane at least {config.min_grate_size_m} m across (of "
+            f"{len(planes)} planes found): check that the sensors see the grate, the units, "
+            f"and [calibration] max_tilt_deg")
+    top = max(candidates, key=lambda plane: plane.height_m)
+    z_axis, centroid, rmse = _fit_plane(top.points, up)
+    near = np.abs((thinned - centroid) @ z_axis) <= config.plane_distance_m
+    z_axis, centroid, rmse = _fit_plane(thinned[near], up)
+    inliers = thinned[near]
+    u, v = _in_plane_basis(z_axis, x_hint)
+    uv = (inliers - centroid) @ np.stack([u, v], axis=1)
+    angle = bar_angle(uv, bar_width_m)
+    if angle is None:
+        x_axis = u
+    else:
+        y_axis = np.cos(angle) * u + np.sin(angle) * v  # along the bars
+        y_axis = y_axis if y_axis @ v >= 0 else -y_axis
+        x_axis = np.cross(y_axis, z_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    rotation = np.stack([x_axis, y_axis, z_axis])  # rows: world axes in the reference frame
+    local = (inliers - centroid) @ rotation.T
+    low, high = np.percentile(local[:, :2], _EXTENT_PERCENTILES, axis=0)
+    centre = centroid + rotation.T @ np.array([(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0])
+    shift = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=float)
+    world = np.eye(4)
+    world[:3, :3] = rotation
+    world[:3, 3] = -rotation @ centre - shift
+    half = (high - low) / 2
+    return ZeroAdjustment(
+        world_from_reference=world,
+        x_range=(float(-half[0] - shift[0]), float(half[0] - shift[0])),
+        y_range=(float(-half[1] - shift[1]), float(half[1] - shift[1])),
+        top_z=float(-shift[2]) + 0.0,  # + 0.0: no "-0.000" in the pasted TOML
+        plane_rmse_m=rmse,
+        plane_points=len(inliers),
+        bars_found=angle is not None,
+    )
