@@ -131,11 +131,13 @@ class SharedHarvester:
     def __init__(self, producers: tuple[Path, ...]) -> None:
         self.producers = producers
         self.harvester = Harvester()
-        for producer in producers:
-            self.harvester.add_file(str(producer), check_existence=True)
-        self.harvester.update()
-        if not self.harvester.files:
-            raise NoProducerError(f"GenTL producers {[str(p) for p in producers]} could not load")
+        try:
+            for producer in producers:
+                self.harvester.add_file(str(producer), check_existence=True)
+            self.harvester.update()
+        except (GenTLError, OSError) as exc:
+            self.harvester.reset()
+            raise NoProducerError(f"GenTL producers {[str(p) for p in producers]}: {exc}") from None
         self.lock = _ReadWriteLock()
         self.generation = 0
         self._users = 0
@@ -276,19 +278,27 @@ class GenICamDevice:
     def open(self) -> None:
         """Load the producers, open the device and start acquisition (SensorDisconnected)."""
         if self._shared is None:
-            try:
-                self._shared = SharedHarvester.acquire(self._producers)
-            except (GenTLError, OSError) as exc:
-                raise NoProducerError(f"{self.name}: cannot load GenTL producers: {exc}") from None
+            self._shared = SharedHarvester.acquire(self._producers)
         was_lost = self._lost_reason is not None
-        with self._shared.lock.exclusive():
-            try:
-                self._create_locked()
-            except SensorDisconnected:
-                # The device list may predate the device (plugged in, or back after a
-                # close()/open() reconnect by the caller): enumerate once and retry.
-                self._shared.refresh(self._shared.generation)
-                self._create_locked()
+        try:
+            with self._shared.lock.exclusive():
+                try:
+                    self._create_locked()
+                except SensorDisconnected:
+                    # The device list may predate the device (plugged in, or back after a
+                    # close()/open() reconnect by the caller): enumerate once and retry.
+                    self._shared.refresh(self._shared.generation)
+                    self._create_locked()
+        except (SensorDisconnected, GenTLError, GenApiError) as exc:
+            # Let go of the producer, so a later open() starts from a fresh enumeration
+            # when this was its only user.
+            self._shared.release()
+            self._shared = None
+            if isinstance(exc, SensorDisconnected):
+                raise
+            raise SensorDisconnected(
+                f"{self.name}: cannot open device {self.serial}: {exc}"
+            ) from None
         if was_lost:
             self.counters["reconnects"] += 1
 
@@ -337,7 +347,8 @@ class GenICamDevice:
         if fetched is _STALE:
             # Not a loss of this device: another device's recovery re-enumerated the
             # producer. Re-create at once, so the healthy camera misses only a frame or two.
-            self._mark_lost("acquirer swept away by a re-enumeration", needs_update=False)
+            log.info("%s: acquirer swept away by a re-enumeration; re-creating", self.name)
+            self._lost_reason, self._lost_generation = "re-enumerated", -1
             self._recover(deadline)
             fetched = self._fetch_shared(deadline)
         if isinstance(fetched, _Incomplete):
@@ -439,11 +450,11 @@ class GenICamDevice:
         assert self._shared is not None
         with self._shared.lock.exclusive():
             self._destroy_locked()
-            if self._lost_generation >= 0:
-                self._shared.refresh(self._lost_generation)
             try:
+                if self._lost_generation >= 0:
+                    self._shared.refresh(self._lost_generation)
                 self._create_locked()
-            except SensorDisconnected as exc:
+            except (SensorDisconnected, GenTLError, GenApiError) as exc:
                 self._failures += 1
                 low, high = self._backoff_s
                 self._next_attempt_s = time.monotonic() + min(low * 2 ** (self._failures - 1), high)
@@ -469,7 +480,7 @@ class GenICamDevice:
         harvester = self._shared.harvester
         try:
             ia = harvester.create({"serial_number": self.serial})
-        except (ValueError, GenTLError) as exc:
+        except (ValueError, GenTLError, GenApiError) as exc:
             serials = sorted(str(info.serial_number) for info in harvester.device_info_list)
             raise SensorDisconnected(
                 f"{self.name}: cannot open device serial {self.serial!r} ({exc}); "
