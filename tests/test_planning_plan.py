@@ -160,3 +160,37 @@ def test_rigid_xy_motion_and_yaw_move_break_points_and_normals_with_the_rocks(an
         cosine = float(after.normal @ (rotation @ before.normal))
         assert cosine > np.cos(np.radians(2.0))
         assert abs(after.difficulty - before.difficulty) < 0.5
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    count=st.integers(1, 40),
+    scale_m=st.sampled_from([1e-4, 0.3, 2.0]),
+    shape=st.sampled_from(["blob", "flat", "identical", "vertical-plane"]),
+    normals=st.sampled_from(["none", "random", "half-nan"]),
+)
+def test_degenerate_rocks_never_break_planning_and_give_finite_targets(
+    seed, count, scale_m, shape, normals
+):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, scale_m, (count, 3)) + (0.0, 0.0, 0.5)
+    if shape == "flat":
+        points[:, 2] = 0.4
+    elif shape == "identical":
+        points[:] = points[0]
+    elif shape == "vertical-plane":
+        points[:, 0] = 0.0
+    given_normals = None if normals == "none" else rng.normal(0.0, 1.0, (count, 3))
+    if normals == "half-nan":
+        given_normals[::2] = np.nan
+    rock = Rock(0, points.mean(axis=0), np.ptp(points, axis=0), count, np.arange(count))
+    labels = np.zeros(count, dtype=np.int32)
+    plan = make_plan(
+        FusedCloud(0, 0.0, points), Segmentation(labels, [rock], given_normals), CONFIG
+    )
+    assert len(plan.oversize) == 1
+    assert len(plan.targets) == int(plan.oversize[0])
+    for target in plan.targets:
+        assert np.isfinite(target.break_point_m).all() and np.isfinite(target.normal).all()
+        assert np.isfinite(target.difficulty) and target.normal[2] >= 0
