@@ -8,10 +8,12 @@ import time
 import numpy as np
 import open3d as o3d
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.sim import Optics, SimWorld, ToFModel, shared_world
 from drivers.sim.grate import bar_centres_x
-from drivers.sim.rocks import make_rock, split
+from drivers.sim.rocks import make_rock, split, volume_centroid
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 
@@ -47,6 +49,37 @@ def test_rock_is_angular_convex_and_of_the_requested_size():
         normals = np.round(np.asarray(mesh.triangle_normals), 2)
         _, counts = np.unique(normals, axis=0, return_counts=True)
         assert counts.max() >= 2
+
+
+def test_rock_lies_on_a_broken_face_with_its_centre_of_mass_above_it():
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        rock = make_rock(rng, 0.7, max_tilt_deg=0.0)
+        z = rock.vertices[:, 2]
+        bottom = rock.vertices[z < z.min() + 1e-6]
+        assert len(bottom) >= 3  # a face, not a corner, is down
+        centre = volume_centroid(rock)
+        # stable: the centre of mass projects inside the bottom face's bounding box
+        assert np.all(centre[:2] >= bottom[:, :2].min(axis=0) - 1e-9)
+        assert np.all(centre[:2] <= bottom[:, :2].max(axis=0) + 1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), azimuth=st.floats(0, np.pi),
+       elevation=st.floats(-1.2, 1.2), offset=st.floats(-0.2, 0.2))
+def test_split_pieces_keep_the_rocks_volume(seed, azimuth, elevation, offset):
+    rock = make_rock(np.random.default_rng(seed), 0.8)
+    normal = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation),
+                       np.sin(elevation)])
+    pieces = split(rock, rock.centroid_m + offset * normal, normal)
+    total = sum(_volume(piece) for piece in pieces)
+    assert total == pytest.approx(_volume(rock), rel=1e-6)
+
+
+def _volume(rock) -> float:
+    corners = rock.vertices[rock.triangles] - rock.vertices.mean(axis=0)
+    return abs(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum()
+               ) / 6.0
 
 
 def test_split_gives_two_convex_pieces_on_either_side_of_the_plane():

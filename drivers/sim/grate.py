@@ -3,8 +3,9 @@
 Bars of `bar_width_m` with openings of `mesh_m` between them span the grate
 area ([site.grate] x_range, y_range), their tops at `top_z`, 0.2 m deep.
 A frame of 0.25 m beams surrounds the grate; the station floor around it is
-at `top_z`, and the pit (or crusher mouth) below is at `floor_z`. Everything
-a camera can see is closed, so every ray ends on a surface.
+at `top_z`, and the pit (or crusher mouth) below it, walled, has its floor at
+`floor_z`. Everything a camera can see is closed, so every ray ends on a
+surface.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ class GratePart:
 
 
 def grate_parts(grate: GrateConfig) -> list[GratePart]:
-    """Bars, frame, station floor and pit floor as closed meshes."""
+    """Bars, frame, station floor, pit floor and pit walls as closed meshes."""
     (x0, x1), (y0, y1), top = grate.x_range, grate.y_range, grate.top_z
     bottom = top - BAR_DEPTH_M
     parts = [
@@ -100,6 +101,14 @@ def grate_parts(grate: GrateConfig) -> list[GratePart]:
             PIT_REFLECTIVITY,
         )
     )
+    low, high, w = grate.floor_z - 0.3, top - slab, 0.3
+    for lo, hi in (
+        ([x0 - f - w, y0 - f - w, low], [x0 - f, y1 + f + w, high]),
+        ([x1 + f, y0 - f - w, low], [x1 + f + w, y1 + f + w, high]),
+        ([x0 - f, y0 - f - w, low], [x1 + f, y0 - f, high]),
+        ([x0 - f, y1 + f, low], [x1 + f, y1 + f + w, high]),
+    ):
+        parts.append(GratePart(box(lo, hi), CONCRETE_REFLECTIVITY))
     return parts
 
 

@@ -3,8 +3,9 @@
 Blasted ore is angular, not round: a rock here starts as a rough ellipsoid of
 random surface points (long : intermediate : short about 1 : 0.6-0.95 :
 0.35-0.7) and is then cut by two to four random fracture planes, which flatten
-everything beyond them into broken faces. Its convex hull is the rock. The
-same plane cut (`split`) is how a struck boulder breaks into pieces.
+everything beyond them into broken faces. Its convex hull is the rock. A rock
+lies on the face nearest its centre of mass, the one face it is always stable
+on. The same plane cut (`split`) is how a struck boulder breaks into pieces.
 """
 
 from __future__ import annotations
@@ -93,23 +94,58 @@ def convex_hull(points: np.ndarray) -> RockMesh:
     return RockMesh(vertices, triangles)
 
 
-def _random_rotation(rng: np.random.Generator, max_tilt_deg: float) -> np.ndarray:
-    """A random yaw with a tilt of at most `max_tilt_deg`: rocks rest on a broad side."""
-    yaw = rng.uniform(0, 2 * np.pi)
-    tilt = np.radians(rng.uniform(0, max_tilt_deg))
-    tilt_axis = rng.uniform(0, 2 * np.pi)
-    axis = np.array([np.cos(tilt_axis), np.sin(tilt_axis), 0.0])
-    cos_t, sin_t = np.cos(tilt), np.sin(tilt)
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector `a` to unit vector `b` (Rodrigues)."""
+    axis = np.cross(a, b)
+    sin, cos = np.linalg.norm(axis), float(a @ b)
+    if sin < 1e-9:
+        if cos > 0:
+            return np.eye(3)
+        other = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        axis = np.cross(a, other)
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    axis /= sin
     cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    tilt_matrix = np.eye(3) * cos_t + sin_t * cross + (1 - cos_t) * np.outer(axis, axis)
+    return np.eye(3) * cos + sin * cross + (1 - cos) * np.outer(axis, axis)
+
+
+def volume_centroid(rock: RockMesh) -> np.ndarray:
+    """Centre of mass of the solid (uniform density), from its surface triangles."""
+    corners = rock.vertices[rock.triangles]
+    reference = rock.vertices.mean(axis=0)
+    volumes = np.einsum("ij,ij->i", corners[:, 0] - reference,
+                        np.cross(corners[:, 1] - reference, corners[:, 2] - reference))
+    centres = (corners.sum(axis=1) + reference) / 4.0
+    return (volumes[:, None] * centres).sum(axis=0) / volumes.sum()
+
+
+def resting_rotation(rock: RockMesh, rng: np.random.Generator, max_tilt_deg: float) -> np.ndarray:
+    """How the rock lies on flat ground: on the face nearest its centre of mass (the
+    face that is always stable), at a random yaw and a small random tilt (uneven
+    support)."""
+    centre = volume_centroid(rock)
+    corners = rock.vertices[rock.triangles]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    outward = np.einsum("ij,ij->i", normals, corners.mean(axis=1) - centre)
+    normals[outward < 0] *= -1
+    distance = np.einsum("ij,ij->i", normals, corners[:, 0] - centre)
+    down = _rotation_between(normals[int(np.argmin(distance))], np.array([0.0, 0.0, -1.0]))
+    yaw = rng.uniform(0, 2 * np.pi)
     yaw_matrix = np.array(
         [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
     )
-    return tilt_matrix @ yaw_matrix
+    tilt_direction = rng.uniform(0, 2 * np.pi)
+    tilt = np.radians(rng.uniform(0, max_tilt_deg))
+    tilted = np.array([np.sin(tilt) * np.cos(tilt_direction),
+                       np.sin(tilt) * np.sin(tilt_direction), -np.cos(tilt)])
+    return _rotation_between(np.array([0.0, 0.0, -1.0]), tilted) @ yaw_matrix @ down
 
 
-def make_rock(rng: np.random.Generator, size_m: float, *, max_tilt_deg: float = 20.0) -> RockMesh:
-    """One angular rock of longest dimension about `size_m`, centred at the origin."""
+def make_rock(rng: np.random.Generator, size_m: float, *, max_tilt_deg: float = 5.0) -> RockMesh:
+    """One angular rock of longest dimension about `size_m`, lying on its most stable
+    face, centred at the origin."""
     semi_axes = 0.5 * size_m * np.array([1.0, rng.uniform(0.6, 0.95), rng.uniform(0.35, 0.7)])
     directions = rng.normal(size=(70, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
@@ -121,8 +157,9 @@ def make_rock(rng: np.random.Generator, size_m: float, *, max_tilt_deg: float = 
         cut = reach.max() * rng.uniform(0.45, 0.8)
         beyond = reach > cut
         points[beyond] -= np.outer(reach[beyond] - cut, normal)
-    points = points @ _random_rotation(rng, max_tilt_deg).T
-    return convex_hull(points - points.mean(axis=0))
+    rock = convex_hull(points)
+    points = rock.vertices @ resting_rotation(rock, rng, max_tilt_deg).T
+    return RockMesh(points - points.mean(axis=0), rock.triangles)
 
 
 def split(rock: RockMesh, point_m: np.ndarray, normal: np.ndarray) -> list[RockMesh]:

@@ -35,6 +35,11 @@ CRACK_FACTOR = 0.97
 GRAVEL_SIZE_M = (0.05, 0.25)
 ROCK_REFLECTIVITY = (0.25, 0.5)
 SURFACE_SAMPLES = 300
+#: a dumped boulder resting this high above the bars tries to roll off ...
+ROLL_ABOVE_M = 0.25
+#: ... to this many positions this far away, and keeps the lowest
+ROLL_TRIES = 3
+ROLL_DISTANCE_M = 0.35
 
 
 @dataclass(frozen=True)
@@ -161,9 +166,9 @@ class SimWorld:
     # --- changes ----------------------------------------------------------------------
 
     def break_rock_near(self, point_m: np.ndarray) -> bool:
-        """A strike at a world point: the nearest rock (within 0.35 m) breaks into pieces,
-        or falls through when it is small enough to pass; the pile settles. False when
-        nothing was near."""
+        """A strike at a world point: the nearest oversize rock within 0.35 m of it (else
+        the nearest rock in reach) breaks into pieces, or falls through when it is
+        small enough to pass; the pile settles. False when nothing was in reach."""
         point = np.asarray(point_m, dtype=float).reshape(-1)
         if point.shape != (3,) or not np.all(np.isfinite(point)):
             return False
@@ -173,10 +178,15 @@ class SimWorld:
                 version = self._geometry.version
             if not rocks:
                 return False
-            distances = [float(np.min(np.linalg.norm(r.samples - point, axis=1))) for r in rocks]
-            nearest = int(np.argmin(distances))
-            if distances[nearest] > BREAK_REACH_M:
+            distances = np.array([np.min(np.linalg.norm(r.samples - point, axis=1))
+                                  for r in rocks])
+            if distances.min() > BREAK_REACH_M:
                 return False
+            # the hammer pushes gravel and small pieces aside to reach a boulder in reach
+            boulders = [i for i, rock in enumerate(rocks)
+                        if self.is_oversize(rock) and distances[i] <= BREAK_REACH_M]
+            nearest = (min(boulders, key=lambda i: distances[i]) if boulders
+                       else int(np.argmin(distances)))
             struck = rocks.pop(nearest)
             pieces = self._break(struck, point) if self.is_oversize(struck) else []
             self._commit(version + 1, tuple(self._settle(rocks + pieces)))
@@ -284,19 +294,23 @@ class SimWorld:
             new.append(self._new_rock(mesh, centre + rng.normal(0, spread, 2), gravel=False))
         anchors = [rock.mesh.centroid_m[:2] for rock in new] or [centre]
         for _ in range(sim.gravel):
-            mesh = make_rock(rng, rng.uniform(*GRAVEL_SIZE_M), max_tilt_deg=60.0)
+            mesh = make_rock(rng, rng.uniform(*GRAVEL_SIZE_M), max_tilt_deg=30.0)
             anchor = anchors[int(rng.integers(len(anchors)))]
             new.append(self._new_rock(mesh, anchor + rng.normal(0, 0.25, 2), gravel=True))
         return tuple(self._settle(settled, dropped=new))
 
-    def _new_rock(self, mesh: RockMesh, xy_m: np.ndarray, *, gravel: bool) -> SimRock:
-        """A rock above the grate at `xy_m` (kept inside the grate area), not yet dropped."""
+    def _clipped_xy(self, mesh: RockMesh, xy_m: np.ndarray) -> np.ndarray:
+        """`xy_m` moved so that a rock of `mesh`'s footprint centred there stays on the grate."""
         grate = self._grate
         half = 0.5 * np.ptp(mesh.vertices[:, :2], axis=0)
         lo = np.array([grate.x_range[0], grate.y_range[0]]) + half
         hi = np.array([grate.x_range[1], grate.y_range[1]]) - half
-        xy = np.clip(xy_m, lo, np.maximum(lo, hi))
-        z = grate.top_z + 4.0 - mesh.vertices[:, 2].min()
+        return np.clip(xy_m, lo, np.maximum(lo, hi))
+
+    def _new_rock(self, mesh: RockMesh, xy_m: np.ndarray, *, gravel: bool) -> SimRock:
+        """A rock above the grate at `xy_m` (kept inside the grate area), not yet dropped."""
+        xy = self._clipped_xy(mesh, xy_m)
+        z = self._grate.top_z + 4.0 - mesh.vertices[:, 2].min()
         placed = mesh.translated(np.array([xy[0], xy[1], z]) - np.r_[mesh.centroid_m[:2], 0.0])
         return SimRock(
             id=self._new_id(),
@@ -306,6 +320,28 @@ class SimWorld:
             reflectivity=float(self._rng.uniform(*ROCK_REFLECTIVITY)),
         )
 
+    def _landing(self, pile: Pile, rock: SimRock, *, roll: bool
+                 ) -> tuple[RockMesh, np.ndarray] | None:
+        """Where `rock` comes to rest. A dumped boulder that lands high on the pile
+        rolls: of ROLL_TRIES positions around the first, it takes the lowest, so
+        piles slump instead of growing into towers."""
+        landed = pile.land(rock.mesh, rock.samples)
+        if not roll or rock.gravel or landed is None:
+            return landed
+        for _ in range(ROLL_TRIES):
+            if landed is None or landed[0].vertices[:, 2].min() < self._grate.top_z + ROLL_ABOVE_M:
+                break
+            angle = self._rng.uniform(0, 2 * np.pi)
+            start = rock.mesh.centroid_m[:2]
+            xy = self._clipped_xy(rock.mesh, start + ROLL_DISTANCE_M * np.array(
+                [np.cos(angle), np.sin(angle)]))
+            offset = np.r_[xy - start, 0.0]
+            rolled = pile.land(rock.mesh.translated(offset), rock.samples + offset)
+            if rolled is not None and (rolled[0].vertices[:, 2].min()
+                                       < landed[0].vertices[:, 2].min()):
+                landed = rolled
+        return landed
+
     def _settle(self, resting: list[SimRock], dropped: Sequence[SimRock] = ()) -> list[SimRock]:
         """Let every rock fall (lowest first, then `dropped` in order) until it rests;
         rocks that end below the bars fell through and rocks off the grate were
@@ -314,8 +350,8 @@ class SimWorld:
         pile = Pile([part.mesh for part in self._parts], self._part_samples)
         order = sorted(resting, key=lambda rock: float(rock.mesh.vertices[:, 2].min()))
         kept: list[SimRock] = []
-        for rock in [*order, *dropped]:
-            landed = pile.land(rock.mesh, rock.samples)
+        for rock, roll in [*((r, False) for r in order), *((r, True) for r in dropped)]:
+            landed = self._landing(pile, rock, roll=roll)
             if landed is None:
                 continue
             mesh, samples = landed
