@@ -1,4 +1,4 @@
-"""The seed 002 geometric boulder segmenter, vectorized on a 20 mm voxel height map.
+"""The seed 002 geometric boulder segmenter, vectorized on the 20 mm voxel grid.
 
 Stages (all parameters from `[pipeline.geometric]`, the seed's values by default):
 
@@ -7,29 +7,29 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
    points of every voxel whose centre is within the radius). A voxel holding
    more than that many points keeps all of them without a look-up: its points
    are closer to each other than the radius.
-2. Voxels (`voxel_m`): each grid column keeps its top voxel; the column's
-   height is the mean z and its normal the mean normal of the points there.
-   The sensors look down on the pile, so the top surface carries the
-   information the merge condition uses, and neighbour search becomes array
-   offsets instead of a KD-tree.
-3. Seeds: columns whose normal z >= `seed_normal_z_min` (inclined surfaces
+2. Voxels (`voxel_m`): one node per occupied voxel, at the centroid and with the
+   mean normal of its inlier points (PCL VoxelGrid). A dense index over the grid
+   turns the neighbour search into array offsets instead of a KD-tree.
+3. Seeds: voxels whose normal z >= `seed_normal_z_min` (inclined surfaces
    dropped), local maxima within `seed_radius_m` in the plane (PCL
-   LocalMaximum), ordered from the lowest to the highest; then all other
-   columns from the highest to the lowest (seed 002, Algorithm 1's index list).
+   LocalMaximum), ordered from the lowest to the highest; then all other voxels
+   from the highest to the lowest (seed 002, Algorithm 1's index list).
 4. Seeded flood fill (Algorithm 1) with the merge condition of Algorithm 2,
    read as intended (the printed dot-product test is inverted): the current
-   column c admits a neighbour n within `search_radius_m` (3D) when the angle
-   between their normals is below `angle_threshold_deg` and n is lower than c
-   (by `height_tolerance_m` slack) if c's normal z exceeds `normal_z_threshold`,
-   else lower by `depth_threshold_m`. Because a column is claimed by the first
-   index in that list from which it can be reached, the sequential fill equals
-   "each column takes the smallest rank among the columns that reach it",
-   which is computed by frontier-based min-label propagation over the edge list.
+   voxel c admits a neighbour n within `search_radius_m` when the angle between
+   their normals is below `angle_threshold_deg` and n is lower than c (with
+   `height_tolerance_m` of slack) if c's normal z exceeds `normal_z_threshold`,
+   else lower by `depth_threshold_m`. A voxel is claimed by the first entry of
+   the index list from which it can be reached (an earlier claim on the way
+   would have claimed it too), so the sequential fill equals "each voxel takes
+   the smallest rank among the voxels that reach it", computed here by
+   frontier-based min-label propagation over the admitted edges.
 5. Post-processing: clusters whose bounding boxes overlap by more than
    `merge_overlap` of the smaller box, or touch with centroids closer than
-   `merge_distance_m`, merge until none do; clusters of fewer than
-   `min_cluster_points` columns are dropped.
-6. Every input point takes its column's cluster (outliers: -1).
+   `merge_distance_m`, merge pairwise (each round a cluster joins only its best
+   partner) until none do; clusters of fewer than `min_cluster_points` voxels
+   are dropped.
+6. Every input point takes its voxel's cluster (outliers: -1).
 """
 
 from __future__ import annotations
@@ -75,17 +75,17 @@ class GeometricSegmenter:
         grid = _VoxelGrid(points, finite, p.voxel_m, margin)
         keep = grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
-        columns = _Columns(grid, points, normals, keep)
+        voxels = _Voxels(grid, points, normals, keep)
         clock.lap("voxels")
-        ranks = columns.priority(p.seed_radius_m, p.seed_normal_z_min)
+        ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
         clock.lap("seeds")
-        roots = _flood_fill(columns, ranks, p)
+        roots = _flood_fill(voxels, ranks, p)
         clock.lap("flood_fill")
-        column_label = _post_process(columns, roots, p)
+        voxel_label = _post_process(voxels, roots, p)
         clock.lap("post_process")
-        point_column = columns.column_of_point
-        labelled = point_column >= 0
-        labels[labelled] = column_label[point_column[labelled]]
+        node = voxels.node_of_point
+        labelled = node >= 0
+        labels[labelled] = voxel_label[node[labelled]]
         rocks = rocks_from_labels(points, labels)
         clock.lap("labels")
         return Segmentation(labels, rocks, normals, clock.done())
@@ -148,105 +148,109 @@ class _VoxelGrid:
         return keep
 
 
-class _Columns:
-    """The 2.5D height map: one entry per occupied grid column (its top voxel)."""
+class _Voxels:
+    """The voxel-grid cloud the clustering works on: one node per occupied voxel (centroid
+    and mean normal of its inlier points), with a dense index for neighbour offsets."""
 
     def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray,
                  keep: np.ndarray) -> None:
-        nx, ny, _ = grid.shape
-        self.shape = (nx, ny)
+        nx, ny, nz = grid.shape
+        self.grid_shape = grid.shape
         self.voxel_m = grid.voxel_m
-        ijk = grid.ijk[keep]
+        linear = grid.linear[keep]
         index = grid.index[keep]
-        column = ijk[:, 0] * ny + ijk[:, 1]
-        top = np.full(nx * ny, -1, dtype=np.int64)
-        np.maximum.at(top, column, ijk[:, 2])
-        occupied = np.flatnonzero(top >= 0)
-        self.flat = occupied  # flat (ix * ny + iy) of each column
-        compact = np.full(nx * ny, -1, dtype=np.int64)
-        compact[occupied] = np.arange(len(occupied))
+        counts = np.bincount(linear, minlength=nx * ny * nz)
+        occupied = np.flatnonzero(counts)
+        self.linear = occupied
+        compact = np.full(nx * ny * nz, -1, dtype=np.int32)
+        compact[occupied] = np.arange(len(occupied), dtype=np.int32)
         self.compact = compact
-        col = compact[column]
-        at_top = ijk[:, 2] == top[column]
-        count = np.bincount(col[at_top], minlength=len(occupied)).astype(np.float64)
-        z = points[index, 2]
-        self.height_m = np.bincount(col[at_top], weights=z[at_top],
-                                    minlength=len(occupied)) / count
-        normal = np.nan_to_num(normals[index[at_top]].astype(np.float64))
-        summed = np.stack([np.bincount(col[at_top], weights=normal[:, axis],
-                                       minlength=len(occupied)) for axis in range(3)], axis=1)
+        node = compact[linear]
+        size = counts[occupied].astype(np.float64)
+        xyz = points[index]
+        self.position_m = np.stack([np.bincount(node, weights=xyz[:, axis],
+                                                minlength=len(occupied))
+                                    for axis in range(3)], axis=1) / size[:, None]
+        normal = np.nan_to_num(normals[index].astype(np.float64))
+        summed = np.stack([np.bincount(node, weights=normal[:, axis], minlength=len(occupied))
+                           for axis in range(3)], axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             self.normal = summed / np.linalg.norm(summed, axis=1, keepdims=True)
-        self.ix, self.iy = np.divmod(occupied, ny)
-        self.xy_m = (np.column_stack([self.ix, self.iy]) + 0.5) * grid.voxel_m + grid.origin[:2]
-        self.column_of_point = np.full(len(points), -1, dtype=np.int64)
-        self.column_of_point[index] = col
+        self.column = occupied // nz  # flat (ix * ny + iy) of the voxel's grid column
+        self.node_of_point = np.full(len(points), -1, dtype=np.int64)
+        self.node_of_point[index] = node
 
     def __len__(self) -> int:
-        return len(self.flat)
+        return len(self.linear)
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float) -> np.ndarray:
-        """Rank of each column in Algorithm 1's index list (0 = processed first)."""
-        nx, ny = self.shape
+        """Rank of each voxel in Algorithm 1's index list (0 = processed first)."""
+        nx, ny, _ = self.grid_shape
+        height = self.position_m[:, 2]
         upright = self.normal[:, 2] >= seed_normal_z_min  # NaN normals are not seeds
         image = np.full(nx * ny, -1e9, dtype=np.float32)
-        image[self.flat[upright]] = self.height_m[upright]
-        image = image.reshape(nx, ny)
+        np.maximum.at(image, self.column[upright], height[upright].astype(np.float32))
         reach = int(math.floor(seed_radius_m / self.voxel_m))
         size = 2 * reach + 1
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-        highest = cv2.dilate(image, disc, borderType=cv2.BORDER_CONSTANT,
-                             borderValue=-1e9).reshape(-1)[self.flat]
-        seed = upright & (self.height_m.astype(np.float32) >= highest)
+        highest = cv2.dilate(image.reshape(nx, ny), disc, borderType=cv2.BORDER_CONSTANT,
+                             borderValue=-1e9).reshape(-1)[self.column]
+        seed = upright & (height.astype(np.float32) >= highest)
         seeds = np.flatnonzero(seed)
         rest = np.flatnonzero(~seed)
-        order = np.concatenate([seeds[np.argsort(self.height_m[seeds], kind="stable")],
-                                rest[np.argsort(-self.height_m[rest], kind="stable")]])
+        order = np.concatenate([seeds[np.argsort(height[seeds], kind="stable")],
+                                rest[np.argsort(-height[rest], kind="stable")]])
         ranks = np.empty(len(self), dtype=np.int64)
         ranks[order] = np.arange(len(self))
         return ranks
 
 
-def _edges(columns: _Columns, p: GeometricConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(source, target) column pairs where Algorithm 2 lets the source admit the target."""
-    nx, ny = columns.shape
-    voxel = columns.voxel_m
-    reach = p.search_radius_m / voxel
+def _edges(voxels: _Voxels, p: GeometricConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(source, target) voxel pairs where Algorithm 2 lets the source admit the target.
+
+    Neighbourhood is symmetric, so only half the offsets are looked up and each pair
+    is tested in both directions.
+    """
+    _, ny, nz = voxels.grid_shape
+    reach = p.search_radius_m / voxels.voxel_m
     span = int(math.floor(reach))
-    offsets = np.array([(i, j) for i in range(-span, span + 1) for j in range(-span, span + 1)
-                        if (i or j) and i * i + j * j <= reach * reach], dtype=np.int64)
-    if len(offsets) == 0:
-        empty = np.empty(0, dtype=np.int64)
-        return empty, empty
-    padded = np.full((nx + 2 * span, ny + 2 * span), -1, dtype=np.int64)
-    padded[span:span + nx, span:span + ny] = columns.compact.reshape(nx, ny)
-    neighbour = padded[columns.ix[:, None] + span + offsets[None, :, 0],
-                       columns.iy[:, None] + span + offsets[None, :, 1]]
-    source = np.broadcast_to(np.arange(len(columns))[:, None], neighbour.shape)
-    present = neighbour >= 0
-    source, target = source[present], neighbour[present]
-    planar_m2 = ((offsets[:, 0] ** 2 + offsets[:, 1] ** 2) * voxel * voxel)
-    planar_m2 = np.broadcast_to(planar_m2[None, :], present.shape)[present]
-    height = columns.height_m
-    drop = height[source] - height[target]
-    normal = columns.normal
-    cosine = np.einsum("ij,ij->i", normal[source], normal[target])
-    steep = ~(normal[source, 2] > p.normal_z_threshold)
-    lower = np.where(steep, drop > p.depth_threshold_m, drop > -p.height_tolerance_m)
-    admit = ((planar_m2 + drop * drop <= p.search_radius_m ** 2)
-             & (cosine > math.cos(math.radians(p.angle_threshold_deg)))
-             & lower)
-    return source[admit], target[admit]
+    step = np.array([(i * ny + j) * nz + k
+                     for i in range(-span, span + 1)
+                     for j in range(-span, span + 1)
+                     for k in range(-span, span + 1)
+                     if (i, j, k) > (0, 0, 0) and i * i + j * j + k * k <= reach * reach],
+                    dtype=np.int64)
+    neighbour = voxels.compact[voxels.linear[:, None] + step[None, :]]
+    first, column = np.nonzero(neighbour >= 0)
+    second = neighbour[first, column]
+    position, normal = voxels.position_m, voxels.normal
+    gap = position[first] - position[second]
+    near = ((np.einsum("ij,ij->i", gap, gap) <= p.search_radius_m ** 2)
+            & (np.einsum("ij,ij->i", normal[first], normal[second])
+               > math.cos(math.radians(p.angle_threshold_deg))))
+    first, second, drop = first[near], second[near], gap[near, 2]  # drop: first above second
+    forward = _lower(normal[first, 2], drop, p)
+    backward = _lower(normal[second, 2], -drop, p)
+    return (np.concatenate([first[forward], second[backward]]),
+            np.concatenate([second[forward], first[backward]]))
 
 
-def _flood_fill(columns: _Columns, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
+def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.ndarray:
+    """Algorithm 2's height test for a current point with `normal_z` and a candidate
+    `drop_m` below it: upright points need the candidate lower (within the tolerance),
+    inclined ones lower by the depth threshold."""
+    upright = normal_z > p.normal_z_threshold
+    return np.where(upright, drop_m > -p.height_tolerance_m, drop_m > p.depth_threshold_m)
+
+
+def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
     """Rank of the column whose cluster claims each column (its root)."""
-    source, target = _edges(columns, p)
+    source, target = _edges(voxels, p)
     order = np.argsort(source, kind="stable")
     source, target = source[order], target[order]
-    starts = np.searchsorted(source, np.arange(len(columns) + 1))
+    starts = np.searchsorted(source, np.arange(len(voxels) + 1))
     label = ranks.copy()
-    frontier = np.arange(len(columns))
+    frontier = np.arange(len(voxels))
     while frontier.size:
         begin, count = starts[frontier], starts[frontier + 1] - starts[frontier]
         total = int(count.sum())
@@ -261,23 +265,23 @@ def _flood_fill(columns: _Columns, ranks: np.ndarray, p: GeometricConfig) -> np.
             break
         dst, offered = dst[better], offered[better]
         np.minimum.at(label, dst, offered)
-        frontier = np.unique(dst)
+        changed = np.zeros(len(voxels), dtype=bool)
+        changed[dst] = True
+        frontier = np.flatnonzero(changed)
     # Ranks -> column index of the root, so clusters can be named by a column.
-    by_rank = np.empty(len(columns), dtype=np.int64)
-    by_rank[ranks] = np.arange(len(columns))
+    by_rank = np.empty(len(voxels), dtype=np.int64)
+    by_rank[ranks] = np.arange(len(voxels))
     return by_rank[label]
 
 
-def _post_process(columns: _Columns, roots: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Cluster index per column after the merges, -1 where the cluster is too small.
+def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.ndarray:
+    """Cluster index per voxel after the merges, -1 where the cluster is too small.
 
-    Boxes are the clusters' top surfaces padded by half a voxel: the columns'
-    lower points are the flanks seen from the side, and boxes down to the grate
-    would make every pair of neighbours overlap in z.
+    Boxes are the axis-aligned bounds of the clusters' voxels.
     """
     _, member = np.unique(roots, return_inverse=True)
-    voxel = columns.voxel_m
-    cells = np.column_stack([columns.xy_m, columns.height_m])
+    voxel = voxels.voxel_m
+    cells = voxels.position_m
     while True:
         count = int(member.max()) + 1
         lo = np.full((count, 3), np.inf)
@@ -298,7 +302,15 @@ def _post_process(columns: _Columns, roots: np.ndarray, p: GeometricConfig) -> n
         close = (np.linalg.norm(centroid[first] - centroid[second], axis=1)
                  < p.merge_distance_m)
         merge = (shared > p.merge_overlap * smaller) | close
-        if not merge.any():
+        first, second, fraction = first[merge], second[merge], (shared / smaller)[merge]
+        # Pairwise, as the seed merges: each round the smaller cluster of every pair
+        # joins only its best partner (largest overlap), so merged boxes cannot chain a
+        # whole pile together in one round through the fragments between boulders.
+        small = np.where(size[first] <= size[second], first, second)
+        best = np.lexsort((-fraction, small))
+        best = best[np.r_[True, small[best][1:] != small[best][:-1]]] if best.size else best
+        merge = best
+        if not merge.size:
             break
         group = _components(count, first[merge], second[merge])
         _, renumbered = np.unique(group, return_inverse=True)
