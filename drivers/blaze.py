@@ -15,7 +15,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from drivers.base import Sensor
-from drivers.genicam import GenICamDevice, find_producers, get_node, set_node
+from drivers.genicam import GenICamDevice, get_node, producers_for, set_node
 from drivers.pixel_formats import DISTANCE_UNITS_M, Scan3d, decode_tof
 from edge.model import Frame
 
@@ -110,7 +110,7 @@ class BlazeSensor(Sensor):
     @classmethod
     def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> BlazeSensor:
         settings = config.sensors[name]
-        return cls(name, settings, find_producers(settings.cti))
+        return cls(name, settings, producers_for(name, settings.cti))
 
     @property
     def serial(self) -> str:

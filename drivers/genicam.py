@@ -35,6 +35,7 @@ from harvesters.core import Harvester, ImageAcquirer
 
 from drivers.base import FrameIncomplete, FrameTimeout, SensorDisconnected
 from drivers.pixel_formats import Part
+from edge.config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,15 @@ def find_producers(cti: str = "", environ: dict[str, str] | None = None) -> list
         where = repr(entries) if entries else "unset"
         raise NoProducerError(f"no GenTL producer (.cti) found in {source} ({where})")
     return unique
+
+
+def producers_for(name: str, cti: str) -> list[Path]:
+    """find_producers() for `config.sensors[name]`: a missing producer is a site set-up
+    error, reported at start-up as the config key to fix (the CLI exits 2)."""
+    try:
+        return find_producers(cti)
+    except NoProducerError as exc:
+        raise ConfigError(f"config key sensors.{name}.cti: {exc}") from None
 
 
 class _ReadWriteLock:

@@ -15,7 +15,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
-from drivers.genicam import Acquisition, GenICamDevice, find_producers, set_node
+from drivers.genicam import Acquisition, GenICamDevice, producers_for, set_node
 from drivers.pixel_formats import decode_image
 from edge.model import Frame
 
@@ -73,7 +73,7 @@ class StereoSensor(Sensor):
     @classmethod
     def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> StereoSensor:
         settings = config.sensors[name]
-        return cls(name, settings, find_producers(settings.cti))
+        return cls(name, settings, producers_for(name, settings.cti))
 
     @property
     def serial(self) -> str:

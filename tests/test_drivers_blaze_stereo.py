@@ -10,7 +10,8 @@ import pytest
 
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
-from edge.config import Config
+from edge.cli import main
+from edge.config import Config, ConfigError
 
 
 @pytest.fixture(scope="module")
@@ -134,3 +135,26 @@ def test_stereo_pictures_that_never_match_are_counted_as_sync_misses(viky, senso
         pair.read(0.3)
     stats = pair.stats()
     assert stats["sync_miss"] > 0 and stats["pairs"] == 0
+
+
+def test_a_cti_that_does_not_exist_is_a_config_error_naming_the_key(tmp_path):
+    config = Config.model_validate(
+        {"sensors": {"left": {"driver": "blaze", "serial": "0", "cti": str(tmp_path / "x.cti")}}}
+    )
+    with pytest.raises(ConfigError, match=r"config key sensors.left.cti: .*x.cti"):
+        create_sensor("left", config, {})
+
+
+def test_no_producer_on_the_gentl_path_stops_edge_record_with_exit_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("GENICAM_GENTL64_PATH", str(tmp_path))  # a directory without .cti
+    site = tmp_path / "site.toml"
+    site.write_text(
+        '[sensors.left]\ndriver = "blaze"\nserial = "0"\n'
+        '[sensors.right]\ndriver = "blaze"\nserial = "1"\n'
+    )
+    out = tmp_path / "rec"
+    assert main(["record", "--config", str(site), "--frames", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "config key sensors.left.cti: no GenTL producer (.cti) found in GENICAM_GENTL64_PATH" in err
+    )

@@ -10,6 +10,7 @@ import genicam
 import pytest
 
 from drivers.base import FrameTimeout, SensorDisconnected
+from drivers.blaze import read_scan3d
 from drivers.genicam import (
     GenICamDevice,
     NoProducerError,
@@ -18,6 +19,7 @@ from drivers.genicam import (
     list_devices,
     set_node,
 )
+from drivers.pixel_formats import Scan3d
 from edge.cli import main
 
 
@@ -251,5 +253,15 @@ def test_a_caller_that_closes_and_reopens_a_lost_device_gets_it_back_as_a_reconn
         device.open()
         device.fetch(2.0)
         assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
+    finally:
+        device.close()
+
+
+def test_scan3d_description_is_read_from_the_range_component(viky):
+    device = GenICamDevice("cam", [viky], "2", small_intensity(20.0))
+    device.open()
+    try:
+        # viky: per-coordinate scale 1, offset 0, no invalid flag, millimetres, no intrinsics
+        assert read_scan3d(device.node_map, "cam") == Scan3d(unit_m=1e-3)
     finally:
         device.close()
