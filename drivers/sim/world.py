@@ -140,7 +140,8 @@ class SimWorld:
             view = cast(geometry.scene, self.optics, transform, geometry.rock_ids,
                         geometry.reflectivity, self.model)
             with self._lock:
-                self._views[sensor_name] = (key, view, transform)
+                if self._geometry is geometry:  # not overtaken by a change meanwhile
+                    self._views[sensor_name] = (key, view, transform)
         else:
             view = cached[1]
         if pool is None:
