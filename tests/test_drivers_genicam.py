@@ -152,6 +152,16 @@ def test_a_fetch_timeout_is_a_counted_drop_not_a_hang(device_factory):
     assert device.stats()["connected"] and device.stats()["reconnects"] == 0
 
 
+def test_repeated_timeouts_alone_do_not_declare_a_device_still_held_lost(device_factory):
+    device = device_factory("1", rate_hz=1.0)
+    device.fetch(3.0)
+    for _ in range(3):  # the third triggers the access-status check
+        with pytest.raises(FrameTimeout):
+            device.fetch(0.02)
+    stats = device.stats()
+    assert stats["timeout"] == 3 and stats["lost"] == 0 and stats["connected"]
+
+
 def _stream_until(device: GenICamDevice, stop: threading.Event, errors: list) -> None:
     while not stop.is_set():
         try:
