@@ -14,6 +14,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -73,7 +74,10 @@ class SensorHealth:
 class App:
     """One service instance; `start()`, then `stop()` (or `run()` for both, with signals)."""
 
-    def __init__(self, config: Config, *, environ: dict[str, str] | None = None) -> None:
+    def __init__(self, config: Config, *, environ: dict[str, str] | None = None,
+                 on_plan: Callable[[FrameSet, Plan, float], None] | None = None) -> None:
+        """`environ` replaces os.environ for the notify protocol; `on_plan(frame_set, plan,
+        latency_s)` is called after every processed frame set (benchmarks, tests)."""
         if not config.sensors:
             raise ConfigError("config key sensors: no sensor configured")
         self.config = config
@@ -86,6 +90,7 @@ class App:
         self.metrics_port: int | None = None
         self.first_set_done = threading.Event()
         self.last_plan: Plan | None = None
+        self._on_plan = on_plan
         self._stop = threading.Event()
         self._stopping = threading.Event()
         self._sensors: dict[str, Sensor] = {}
@@ -302,6 +307,8 @@ class App:
     def _processed(self, frame_set: FrameSet, plan: Plan) -> None:
         self._last_set = frame_set
         self.last_plan = plan
+        if self._on_plan is not None:
+            self._on_plan(frame_set, plan, time.monotonic() - frame_set.timestamp_s)
         if not self.first_set_done.is_set():
             self.first_set_done.set()
             self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")

@@ -1,0 +1,106 @@
+"""Service benchmark: the whole loop with two simulated sensors and the geometric pipeline.
+
+Reports the fraction of frame sets dropped for lack of time (formed but never
+processed: overtaken while perception was busy, or past service.deadline_s),
+frame-to-plan latency percentiles (frame set timestamp = oldest frame's
+acquisition time, to the plan decision) and resident memory over time.
+
+    .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge.config import load_config
+from edge.service.app import App
+
+
+def rss_mib() -> float:
+    """Resident set size of this process from /proc/self/status."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS in /proc/self/status")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None, help="site config (default: built-in)")
+    parser.add_argument("--duration", type=float, default=180.0, help="seconds to run")
+    parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, s")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    args = parser.parse_args()
+    config = load_config(args.config)
+    latencies: list[float] = []
+    lock = threading.Lock()
+
+    def on_plan(_frame_set, _plan, latency_s: float) -> None:
+        with lock:
+            latencies.append(latency_s)
+
+    app = App(config, environ={}, on_plan=on_plan)
+    start = time.monotonic()
+    app.start()
+    rss: list[tuple[float, float]] = []
+    while (elapsed := time.monotonic() - start) < args.duration:
+        rss.append((round(elapsed, 1), round(rss_mib(), 1)))
+        time.sleep(min(args.sample, max(0.0, args.duration - elapsed)))
+    rss.append((round(time.monotonic() - start, 1), round(rss_mib(), 1)))
+    app.stop()
+    registry = app.metrics.registry
+    formed = registry.get_sample_value("rockbreaker_frame_sets_total") or 0.0
+    processed = registry.get_sample_value("rockbreaker_frame_sets_processed_total") or 0.0
+    frames = {name: registry.get_sample_value("rockbreaker_frames_total", {"sensor": name})
+              for name in app.names}
+    drops = {}
+    for name in app.names:
+        for reason in ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow",
+                       "stale"):
+            value = registry.get_sample_value("rockbreaker_frames_dropped_total",
+                                              {"sensor": name, "reason": reason})
+            if value:
+                drops[f"{name}/{reason}"] = value
+    stage_ms = {}
+    for stage in ("fusion", "segmentation", "planning", "gate", "total"):
+        count = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_count",
+                                          {"stage": stage}) or 0
+        total = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_sum",
+                                          {"stage": stage}) or 0
+        stage_ms[stage] = round(1000 * total / count, 1) if count else None
+    lat = np.array(latencies) if latencies else np.array([np.nan])
+    warm = [m for t, m in rss if t >= min(60.0, args.duration / 3)]
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "duration_s": args.duration,
+        "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
+        "frames": frames,
+        "frame_sets_formed": formed,
+        "frame_sets_processed": processed,
+        "dropped_for_lack_of_time": round(1 - processed / formed, 4) if formed else None,
+        "latency_ms": {"p50": round(float(np.percentile(lat, 50)) * 1000, 1),
+                       "p99": round(float(np.percentile(lat, 99)) * 1000, 1),
+                       "max": round(float(lat.max()) * 1000, 1)},
+        "stage_mean_ms": stage_ms,
+        "drops": drops,
+        "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
+        "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
+        "rss_mib": rss,
+        "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
