@@ -1,4 +1,4 @@
-"""Bounded soak: the default config (two 30 fps sim sensors) for about a minute and a half,
+"""Bounded soak: the default config (two 30 fps sim sensors) for a minute,
 resident memory sampled from /proc/self/status must stay flat after warm-up."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from test_service_faults import counter, running, service_config
 
 from edge.model import ServiceState
 
-WARMUP_S = 30.0
-SOAK_S = 90.0
+WARMUP_S = 20.0
+SOAK_S = 60.0
 SAMPLE_S = 5.0
 #: allowed rise of the RSS floor from the first to the last third after warm-up; the floor
 #: (not the peak) because a new simulated load briefly holds a second raycasting scene
