@@ -191,10 +191,45 @@ class SharedHarvester:
         self.generation += 1
 
 
+class DeviceClock:
+    """Maps a device's buffer timestamps (ns) onto host time.monotonic().
+
+    A buffer's arrival on the host is its device time plus transfer and queueing
+    delay, which is never negative and at its least for the buffer fetched first
+    after an idle wait. The offset is the running minimum of (arrival - device
+    time), allowed to creep up by `drift` s/s so that a device clock running
+    slow against the host is followed. A frame's time is then its device time
+    plus that offset: when the exposure ended, not when we got round to fetching
+    it. Devices without timestamps (ticks 0) get their arrival time.
+    """
+
+    def __init__(self, drift: float = 1e-4) -> None:
+        self._drift = drift
+        self._offset_s: float | None = None
+        self._last_arrival_s = 0.0
+
+    def reset(self) -> None:
+        """Forget the offset (a re-created device may have restarted its clock)."""
+        self._offset_s = None
+
+    def host_time_s(self, device_ns: int, arrival_s: float) -> float:
+        if device_ns <= 0:
+            return arrival_s
+        device_s = device_ns * 1e-9
+        sample = arrival_s - device_s
+        if self._offset_s is None:
+            self._offset_s = sample
+        else:
+            aged = self._offset_s + self._drift * max(arrival_s - self._last_arrival_s, 0.0)
+            self._offset_s = min(aged, sample)
+        self._last_arrival_s = arrival_s
+        return min(device_s + self._offset_s, arrival_s)
+
+
 @dataclass(frozen=True, slots=True)
 class Acquisition:
     """One fetched buffer, copied out: its parts, the device's frame id and clock ticks,
-    our gap-preserving sequence number, and host time.monotonic() at arrival."""
+    our gap-preserving sequence number, and its host time.monotonic() (DeviceClock)."""
 
     parts: list[Part]
     frame_id: int
@@ -272,6 +307,7 @@ class GenICamDevice:
         self._consecutive_timeouts = 0
         self._incomplete = _IncompleteCounter()
         self._last_frame_id: int | None = None
+        self._clock = DeviceClock()
         self.seq = -1
         self.counters = {
             "frames": 0,
@@ -369,15 +405,16 @@ class GenICamDevice:
             if self._consecutive_timeouts >= self._timeouts_before_check:
                 self._check_access()
             raise FrameTimeout(f"{self.name}: no frame from device {self.serial} in {timeout_s} s")
-        parts, frame_id, ticks, timestamp_s = fetched
+        parts, frame_id, ticks, arrival_s = fetched
         self._consecutive_timeouts = 0
         self._advance_sequence(frame_id)
         self.counters["frames"] += 1
         self.last_device_timestamp_ns = ticks
+        timestamp_s = self._clock.host_time_s(ticks, arrival_s)
         return Acquisition(parts, frame_id, self.seq, ticks, timestamp_s)
 
     def _fetch_shared(self, deadline: float) -> object:
-        """One try_fetch under the shared lock: (parts, frame id, ticks, host time),
+        """One try_fetch under the shared lock: (parts, frame id, ticks, arrival time),
         _STALE when another device's update() swept our acquirer away, _DESTROYED when
         it was destroyed otherwise, an _Incomplete, or None on timeout."""
         assert self._shared is not None
@@ -399,7 +436,7 @@ class GenICamDevice:
                 ) from None
             if buffer is None:
                 return _Incomplete() if counter.count > before else None
-            timestamp_s = time.monotonic()
+            arrival_s = time.monotonic()
             with buffer:  # queued back on exit, whatever happens while copying
                 module = buffer.module
                 frame_id = int(module.frame_id)
@@ -412,7 +449,7 @@ class GenICamDevice:
                 except FrameIncomplete:
                     self.counters["incomplete"] += 1
                     raise
-        return parts, frame_id, ticks, timestamp_s
+        return parts, frame_id, ticks, arrival_s
 
     def _advance_sequence(self, frame_id: int) -> None:
         """Count frame ids missing since the last buffer and advance `seq` past them, so a
@@ -516,6 +553,7 @@ class GenICamDevice:
         self._generation = self._shared.generation
         self._lost_reason = None
         self._last_frame_id = None
+        self._clock.reset()
         self._consecutive_timeouts = 0
 
 
