@@ -1,12 +1,12 @@
 """A stereo pair of 2D GenICam cameras (driver "stereo"), paired by timestamp.
 
 Both cameras are opened by serial on the same shared Harvester. A frame is a
-left and a right picture whose host arrival times lie within
-`pair_tolerance_s`; the older picture of a pair that does not match is
-dropped and counted (`sync_miss`), because depth from a mismatched pair is
-wrong where the pile moves. Pairing on host arrival time assumes the pair is
-hardware-triggered (both pictures leave the cameras together), which is how a
-stereo rig for a moving pile is wired.
+left and a right picture whose host times lie within `pair_tolerance_s`; the
+older picture of a pair that does not match is dropped and counted
+(`sync_miss`), because depth from a mismatched pair is wrong where the pile
+moves. Host times are the cameras' buffer timestamps mapped onto the host
+clock (DeviceClock), or the arrival time for cameras without timestamps; a
+pair is meant to be hardware-triggered, so that both pictures leave together.
 """
 
 from __future__ import annotations
