@@ -199,7 +199,7 @@ class DeviceClock:
     after an idle wait. The offset is the running minimum of (arrival - device
     time), allowed to creep up by `drift` s/s so that a device clock running
     slow against the host is followed. A frame's time is then its device time
-    plus that offset: when the exposure ended, not when we got round to fetching
+    plus that offset: when the camera took it, not when we got round to fetching
     it. Devices without timestamps (ticks 0) get their arrival time.
     """
 
