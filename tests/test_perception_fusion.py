@@ -1,0 +1,114 @@
+"""Fusion: sensor frames to one world-frame cloud on the grate; normals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from perception_support import cloud_points, overhead_frame
+
+from edge.config import load_config
+from edge.model import Frame, FrameSet
+from edge.perception.fusion import fuse, prepare_points
+from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+from edge.poses import look_at_transform
+
+
+def _config(**fusion):
+    config = load_config()
+    return config.model_copy(update={"fusion": config.fusion.model_copy(update=fusion)})
+
+
+def test_fused_points_are_world_points_of_their_source_pixels():
+    config = _config()
+    frame, transform = overhead_frame()
+    cloud = fuse(FrameSet(3, {"top": frame}), {"top": transform}, config)
+    assert cloud.frame_set_id == 3 and cloud.timestamp_s == 1.0 and cloud.sensors == ("top",)
+    sensor = frame.xyz_m.reshape(-1, 3)[cloud.source[:, 1]].astype(np.float64)
+    world = sensor @ transform[:3, :3].T + transform[:3, 3]
+    np.testing.assert_allclose(cloud.points_m, world, atol=1e-5)
+    assert (cloud.source[:, 0] == 0).all()
+    np.testing.assert_array_equal(cloud.truth_ids, frame.truth_ids.reshape(-1)[cloud.source[:, 1]])
+
+
+def test_bars_floor_and_everything_outside_the_grate_are_cropped():
+    config = _config()
+    grate = config.site.grate
+    frame, transform = overhead_frame()
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    points = cloud.points_m
+    assert (points[:, 2] > grate.top_z + config.fusion.above_top_m).all()
+    assert (points[:, 0] >= grate.x_range[0]).all() and (points[:, 0] <= grate.x_range[1]).all()
+    assert (points[:, 1] >= grate.y_range[0]).all() and (points[:, 1] <= grate.y_range[1]).all()
+    # The bars (z = top_z) are in the frame but not in the cloud; every dome is.
+    assert (cloud.truth_ids >= 0).all()
+    assert set(np.unique(cloud.truth_ids)) == {0, 1, 2}
+
+
+def test_points_above_the_roi_height_are_dropped():
+    config = _config(max_height_m=0.3)
+    frame, transform = overhead_frame()
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    assert cloud.points_m[:, 2].max() <= 0.3 + 1e-6
+
+
+def test_nan_only_frame_gives_an_empty_cloud():
+    config = _config()
+    frame = Frame("top", "", 0, 0.0, np.full((48, 64, 3), np.nan, np.float32))
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": np.eye(4)}, config)
+    assert cloud.points_m.shape == (0, 3) and cloud.normals.shape == (0, 3)
+    assert cloud.source.shape == (0, 2)
+
+
+def test_a_frame_without_transform_is_a_clear_error():
+    frame, _ = overhead_frame()
+    with pytest.raises(ValueError, match="'top'"):
+        fuse(FrameSet(0, {"top": frame}), {}, _config())
+
+
+def test_ransac_removes_the_major_plane_and_keeps_what_lies_on_it():
+    config = _config(floor_removal="ransac")
+    rng = np.random.default_rng(0)
+    # A floor tilted by 5 degrees 0.4 m below the configured grate top, and a box on it.
+    xy = rng.uniform(-1.4, 1.4, (20000, 2))
+    floor = np.column_stack([xy, -0.4 + np.tan(np.radians(5)) * xy[:, 0]])
+    box = np.column_stack([rng.uniform(-0.2, 0.2, (2000, 2)), rng.uniform(0.0, 0.3, 2000)])
+    cloud = prepare_points(np.vstack([floor, box]), config)
+    kept = cloud.source[:, 1]
+    assert (kept >= len(floor)).mean() > 0.99  # floor gone
+    assert (kept >= len(floor)).sum() > 0.95 * len(box)  # box kept
+
+
+def test_prepare_points_names_each_point_by_its_index_in_the_file():
+    points, _ = cloud_points()
+    cloud = prepare_points(points, _config())
+    np.testing.assert_array_equal(cloud.points_m, points[cloud.source[:, 1]])
+    assert (cloud.source[:, 0] == 0).all()
+    assert cloud.normals.shape == cloud.points_m.shape
+
+
+def test_organized_normals_of_a_tilted_plane_are_its_normal_pointing_up():
+    normal = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    transform = look_at_transform(np.array([0.2, 0.1, 3.0]), np.zeros(3))
+    u, v = np.meshgrid(np.linspace(-1, 1, 64), np.linspace(-1, 1, 48))
+    z = -(normal[0] * u + normal[1] * v) / normal[2]
+    world = np.stack([u, v, z], axis=-1).reshape(-1, 3)
+    inverse = np.linalg.inv(transform)
+    sensor = (world @ inverse[:3, :3].T + inverse[:3, 3]).reshape(48, 64, 3).astype(np.float32)
+    pixels = np.arange(48 * 64)
+    estimated = orient_up(organized_normals(sensor, pixels, 5) @ transform[:3, :3].T)
+    np.testing.assert_allclose(estimated, np.broadcast_to(normal, estimated.shape), atol=1e-3)
+
+
+def test_organized_normals_are_nan_where_a_window_side_has_no_valid_pixel():
+    image = np.full((20, 20, 3), np.nan, np.float32)
+    image[5:15, 5:15] = np.random.default_rng(1).normal(size=(10, 10, 3))
+    normals = organized_normals(image, np.array([0, 10 * 20 + 10]), 3)
+    assert np.isnan(normals[0]).all() and np.isfinite(normals[1]).all()
+
+
+def test_kdtree_normals_point_up():
+    points, _ = cloud_points()
+    normals = kdtree_normals(points, 0.05, 30)
+    assert normals.shape == points.shape and (normals[:, 2] >= 0).all()
+    flat = points[:, 2] == 0
+    assert np.median(normals[flat, 2]) > 0.999

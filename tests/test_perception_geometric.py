@@ -1,0 +1,163 @@
+"""The seed 002 geometric segmenter and the segmenter registry."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from perception_support import cloud_points, overhead_frame
+
+from edge.config import load_config
+from edge.model import FrameSet, FusedCloud
+from edge.perception import SEGMENTERS, create_segmenter
+from edge.perception.baseline import Open3DBaseline
+from edge.perception.fusion import fuse, prepare_points
+from edge.perception.geometric import GeometricSegmenter
+from edge.perception.scoring import score
+
+TOUCHING = ((-0.3, 0.0, 0.35, 0.3, 0.5), (0.3, 0.0, 0.35, 0.3, 0.3))
+
+
+def _config(**geometric):
+    config = load_config()
+    pipeline = config.pipeline.model_copy(
+        update={"geometric": config.pipeline.geometric.model_copy(update=geometric)})
+    return config.model_copy(update={"pipeline": pipeline})
+
+
+def _segment(domes=None, **geometric):
+    frame, transform = overhead_frame(domes=domes) if domes else overhead_frame()
+    config = _config(**geometric)
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    return cloud, GeometricSegmenter(config).segment(cloud)
+
+
+def test_each_separate_dome_is_one_rock():
+    cloud, result = _segment()
+    assert len(result.rocks) == 3
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
+
+
+def test_touching_domes_of_different_height_are_split_at_the_valley():
+    cloud, result = _segment(TOUCHING)
+    assert len(result.rocks) == 2
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
+
+
+def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
+    cloud, result = _segment()
+    assert result.labels.shape == (len(cloud.points_m),) and result.labels.dtype == np.int32
+    assert result.labels.min() >= -1 and result.labels.max() == len(result.rocks) - 1
+    sizes = [rock.n_points for rock in result.rocks]
+    assert sizes == sorted(sizes, reverse=True)
+    for rock in result.rocks:
+        assert (result.labels[rock.point_indices] == rock.id).all()
+        assert rock.n_points == (result.labels == rock.id).sum()
+        members = cloud.points_m[rock.point_indices]
+        np.testing.assert_allclose(rock.centroid_m, members.mean(axis=0))
+        np.testing.assert_allclose(rock.extent_m, np.ptp(members, axis=0))
+    assert result.normals is cloud.normals
+    assert {"outliers", "voxels", "seeds", "flood_fill", "post_process", "total"} <= set(
+        result.timing_ms)
+
+
+def test_the_seed_reading_of_the_dot_product_keeps_a_dome_whole():
+    # With the printed (inverted) test no neighbour with a similar normal would join.
+    _, result = _segment(angle_threshold_deg=40.0)
+    _, strict = _segment(angle_threshold_deg=1.0)
+    assert len(result.rocks) == 3
+    assert len(strict.rocks) > len(result.rocks) or sum(
+        r.n_points for r in strict.rocks) < sum(r.n_points for r in result.rocks)
+
+
+def test_isolated_points_in_the_air_are_outliers():
+    points, _ = cloud_points()
+    rng = np.random.default_rng(2)
+    air = np.column_stack([rng.uniform(-1.4, 1.4, (200, 2)), rng.uniform(1.0, 1.8, 200)])
+    config = _config()
+    cloud = prepare_points(np.vstack([points, air]), config)
+    result = GeometricSegmenter(config).segment(cloud)
+    in_air = cloud.source[:, 1] >= len(points)
+    assert in_air.sum() == 200
+    assert (result.labels[in_air] == -1).all()
+    assert len(result.rocks) == 3
+
+
+def test_clusters_under_the_minimum_size_are_dropped():
+    _, result = _segment(min_cluster_points=100_000)
+    assert result.rocks == [] and (result.labels == -1).all()
+
+
+def test_empty_cloud_gives_no_rocks():
+    cloud = FusedCloud(0, 0.0, np.empty((0, 3)))
+    result = GeometricSegmenter(load_config()).segment(cloud)
+    assert result.rocks == [] and result.labels.shape == (0,)
+
+
+def test_nan_points_are_unlabelled_and_the_rest_segmented():
+    points, _ = cloud_points()
+    config = load_config()
+    cloud = prepare_points(points, config)
+    with_nan = np.vstack([cloud.points_m, np.full((5, 3), np.nan)])
+    normals = np.vstack([cloud.normals, np.full((5, 3), np.nan, np.float32)])
+    result = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, with_nan, normals=normals))
+    assert (result.labels[-5:] == -1).all() and len(result.rocks) == 3
+
+
+def test_a_cloud_without_normals_gets_kdtree_normals():
+    config = load_config()
+    points = prepare_points(cloud_points()[0], config).points_m
+    result = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, points))
+    assert result.normals.shape == points.shape and len(result.rocks) == 3
+
+
+_POINTS, _ = cloud_points(spacing_m=0.012)
+_CONFIG = load_config()
+_BASE = prepare_points(_POINTS, _CONFIG)
+_BASE_RESULT = GeometricSegmenter(_CONFIG).segment(_BASE)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(dx=st.floats(-0.4, 0.4), dy=st.floats(-0.4, 0.4), yaw=st.floats(-math.pi, math.pi))
+def test_a_rigid_motion_of_the_input_moves_every_output_with_it(dx, dy, yaw):
+    """The voxel grid stays axis-aligned, so only the rims may change a little."""
+    rotation = np.array([[math.cos(yaw), -math.sin(yaw), 0.0],
+                         [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    moved_points = _BASE.points_m @ rotation.T + [dx, dy, 0.0]
+    moved = FusedCloud(0, 0.0, moved_points,
+                       normals=(_BASE.normals @ rotation.T).astype(np.float32))
+    result = GeometricSegmenter(_CONFIG).segment(moved)
+    assert len(result.rocks) == len(_BASE_RESULT.rocks) == 3
+    for rock in result.rocks:
+        members = set(rock.point_indices.tolist())
+        ious = [len(members & set(b.point_indices.tolist()))
+                / len(members | set(b.point_indices.tolist())) for b in _BASE_RESULT.rocks]
+        before = _BASE_RESULT.rocks[int(np.argmax(ious))]
+        assert max(ious) > 0.97
+        np.testing.assert_allclose(rock.centroid_m, before.centroid_m @ rotation.T + [dx, dy, 0],
+                                   atol=0.005)
+
+
+def test_registry_builds_the_configured_pipeline_and_rejects_unknown_names():
+    assert SEGMENTERS["geometric"] == "edge.perception.geometric:GeometricSegmenter"
+    assert isinstance(create_segmenter(load_config()), GeometricSegmenter)
+    with pytest.raises(ValueError, match="unknown pipeline 'nope'"):
+        create_segmenter(load_config(), "nope")
+
+
+def test_importing_the_package_does_not_import_a_segmenter():
+    for name in [m for m in sys.modules if m.startswith("edge.perception")]:
+        del sys.modules[name]
+    import edge.perception  # noqa: F401
+
+    assert "edge.perception.geometric" not in sys.modules
+
+
+def test_open3d_baseline_finds_separate_domes():
+    cloud, _ = _segment()
+    result = Open3DBaseline(load_config()).segment(cloud)
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
