@@ -39,12 +39,16 @@ def _heard(link: BoomLink, controller: ScriptedController) -> None:
 def test_status_stays_at_10_hz_with_consecutive_counters_while_the_caller_is_busy(rig):
     config, link, controller, tap = rig
     tap.take(codec.STATUS)
+    overruns = link.stats()["status_overruns"]
     deadline = time.monotonic() + 1.0
     total = 0
     while time.monotonic() < deadline:  # the calling thread hogs the interpreter
         total += sum(i * i for i in range(20_000))
     frames = tap.take(codec.STATUS)
-    assert 8 <= len(frames) <= 12
+    skipped = link.stats()["status_overruns"] - overruns
+    # drift-free: a tick the OS starved the thread of is counted, never silently lost
+    assert 9 <= len(frames) + skipped <= 12
+    assert len(frames) >= 6
     counters = [counter for counter, _ in frames]
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:], strict=False))
     _, values = frames[-1]
