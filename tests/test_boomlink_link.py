@@ -3,6 +3,7 @@ plan replacement and acknowledgement, the ready rules, timeouts and CAN errors."
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import threading
 import time
@@ -331,3 +332,14 @@ def test_an_unacknowledged_plan_is_withdrawn_after_plan_hold_s():
 def test_an_unknown_can_interface_is_a_config_error_naming_the_key():
     with pytest.raises(ConfigError, match=r"config key can.interface: .*'sockettcan'"):
         BoomLink(make_config({"interface": "sockettcan"}), ["left"])
+
+
+def test_difficulty_beyond_the_wire_range_saturates_instead_of_refusing_the_plan(rig):
+    config, link, controller, tap = rig
+    _heard(link, controller)
+    plan = make_plan([(0.1, 0.1, 0.1)])
+    plan.targets[0] = dataclasses.replace(plan.targets[0], difficulty=1e6)
+    assert link.offer_plan(plan) is not None
+    assert wait_for(lambda: link.stats()["frames_sent"][codec.TARGET] >= 4, tick=controller.send)
+    header = next(v for _, v in tap.take(codec.TARGET) if v["Page"] == 0)
+    assert header["Difficulty"] == pytest.approx(655.35)

@@ -48,6 +48,7 @@ from edge.boomlink.codec import (
     encode_status,
     encode_target_page,
     frame_id,
+    message,
     target_pages,
 )
 from edge.config import CanConfig, Config, ConfigError
@@ -66,7 +67,6 @@ REFUSE_REASONS = ("stopped", "state", "not_ready", "link_fault", "range")
 SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
 #: socketcan error frame class bit for bus-off (linux/can/error.h CAN_ERR_BUSOFF)
 CAN_ERR_BUSOFF = 0x40
-MAX_DIFFICULTY = 655.35
 RX_POLL_S = 0.05
 
 
@@ -118,6 +118,7 @@ class BoomLink:
         self._period_s = cycle_time_s(STATUS)
         self._boom_frame = self._cfg.target_frame == "boom"
         self._world_to_boom = np.asarray(self._cfg.boom_transform, dtype=float)
+        self._max_difficulty = float(message(TARGET).get_signal_by_name("Difficulty").maximum)
         self._log: CanLog | None = None
 
         self._lock = threading.Lock()
@@ -337,7 +338,7 @@ class BoomLink:
             index=index,
             count=count,
             boom_frame=self._boom_frame,
-            difficulty=round(min(max(float(difficulty), 0.0), MAX_DIFFICULTY), 2),
+            difficulty=round(min(max(float(difficulty), 0.0), self._max_difficulty), 2),
             point_m=tuple(round(float(v), 3) for v in point),  # type: ignore[arg-type]
             normal=tuple(round(float(v), 4) for v in direction),  # type: ignore[arg-type]
         )
