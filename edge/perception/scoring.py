@@ -5,9 +5,11 @@ matches it one-to-one; merges (two boulders in one cluster) and splits (one
 boulder in two clusters) fail. Here the match is point IoU >= 0.5 between the
 boulder's points and the cluster's (which makes it unique both ways), and a
 cluster that also holds more than half of another boulder's points is a
-merge and fails both. Seed 001: XY Euclidean error and MAE per axis between
-the matched cluster's centroid and the boulder's visible centroid (the mean
-of its points in the same cloud).
+merge and fails both; a boulder whose matched cluster does not hold more than
+half of its points is split (IoU exactly 0.5 at an even split) and fails.
+Seed 001: XY Euclidean error and MAE per axis between the matched cluster's
+centroid and the boulder's visible centroid (the mean of its points in the
+same cloud).
 """
 
 from __future__ import annotations
@@ -57,16 +59,19 @@ def score(points_m: np.ndarray, labels: np.ndarray, truth_ids: np.ndarray,
                               return_counts=True)
     holds: dict[int, list[int]] = {}  # cluster -> boulders with more than half inside
     best: dict[int, tuple[float, int]] = {}
+    majority: set[tuple[int, int]] = set()
     for (truth, cluster), common in zip(pairs.tolist(), shared.tolist(), strict=True):
         if truth in boulders and common * 2 > truth_size[truth]:
             holds.setdefault(cluster, []).append(truth)
+            majority.add((truth, cluster))
         iou = common / (truth_size[truth] + cluster_size[cluster] - common)
         if iou >= best.get(truth, (0.0, -1))[0]:
             best[truth] = (iou, cluster)
     correct, xy, axes = 0, [], []
     for truth in boulders:
         iou, cluster = best.get(truth, (0.0, -1))
-        if iou < IOU_MIN or len(holds.get(cluster, [])) > 1:
+        if (iou < IOU_MIN or (truth, cluster) not in majority
+                or len(holds.get(cluster, [])) > 1):
             continue
         correct += 1
         error = points_m[labels == cluster].mean(axis=0) - points_m[truth_ids == truth].mean(axis=0)
