@@ -204,7 +204,7 @@ class PipelineConfig(Section):
 class PlanningConfig(Section):
     """Oversize rule, break point, difficulty and order (seeds 000/002), target gating."""
 
-    max_rock_points: Annotated[int, Field(ge=100)] = 20000
+    max_rock_points: Annotated[int, Field(ge=100)] = 10000
     hidden_base_m: NonNegativeFloat = 0.1
     flat_normal_z_min: Fraction = 0.9
     patch_radius_m: PositiveFloat = 0.04
