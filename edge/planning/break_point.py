@@ -6,9 +6,10 @@ up, clusters them, and aims at the centroid of the largest cluster. Here the
 rock is first reduced to voxels of half the patch radius (seed 002 works on
 20 mm voxels): patch sizes then measure area rather than point density (which
 varies with range and with how many sensors see a face), and the search stays
-cheap for rocks of tens of thousands of points. Points are classified as
-upward-facing one by one before voxelizing, so a voxel on the rim of a face
-does not mix the face with the side below it. The normal at the break point
+cheap for rocks of tens of thousands of points. A voxel is upward-facing by
+its mean normal, which averages out the noise of single-point normals (on a
+rough face enough single normals pass the test to chain a sloped region into
+a "flat" patch). The normal at the break point
 is the RANSAC plane of its nearest voxels (seed 000), which also sets the
 break point's height, so the point lies on the rock's surface.
 
@@ -42,11 +43,11 @@ class BreakPoint:
     hard: bool  # no flat patch of min_patch_area_m2: aimed at the highest region
 
 
-def _upward(
-    points_m: np.ndarray, normals: np.ndarray | None, normal_z_min: float, radius_m: float
+def _oriented_normals(
+    points_m: np.ndarray, normals: np.ndarray | None, radius_m: float
 ) -> np.ndarray:
-    """Mask of the points whose normal is within acos(normal_z_min) of vertical (either sign:
-    normals may be oriented towards a sensor); unknown normals are estimated first."""
+    """Unit normals with z >= 0 (normals may be oriented towards a sensor): the given ones,
+    estimated with Open3D where unknown."""
     if normals is None:
         normals = np.full(points_m.shape, np.nan)
     missing = ~np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
@@ -54,29 +55,58 @@ def _upward(
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
         normals = np.where(missing[:, None], np.asarray(cloud.normals), normals)
-    squared = np.einsum("ij,ij->i", normals, normals)
-    return (normals[:, 2] ** 2 >= normal_z_min**2 * squared) & (squared > 0)
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    sign = np.where(normals[:, 2] < 0, -1.0, 1.0) / np.where(length > 0, length, 1.0)
+    return normals * sign[:, None]
 
 
-def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
-    """Mean of the points in each occupied voxel of edge `size_m`."""
+def _voxel_index(points_m: np.ndarray, size_m: float) -> tuple[np.ndarray, int]:
+    """The voxel (of edge `size_m`) of every point, numbered 0..V-1, and V."""
     # The grid starts at the lowest point so that a face lying on a grid plane is not split
-    # into two layers by rounding.
-    # column by column: numpy reduces (N, 3) arrays along axis 0 slowly
+    # into two layers by rounding; column by column, as numpy reduces (N, 3) along axis 0
+    # slowly.
     keys = [((points_m[:, i] - points_m[:, i].min()) / size_m).astype(np.int64) for i in range(3)]
     span = [int(key.max()) + 1 for key in keys]
     flat = (keys[0] * span[1] + keys[1]) * span[2] + keys[2]
     cells = span[0] * span[1] * span[2]
     if cells <= _DENSE_GRID_CELLS:  # counting sort: no O(N log N) unique
-        counts = np.bincount(flat, minlength=cells)
-        occupied = np.flatnonzero(counts)
+        occupied = np.flatnonzero(np.bincount(flat, minlength=cells))
         slot = np.empty(cells, dtype=np.int64)
         slot[occupied] = np.arange(len(occupied))
-        inverse, counts = slot[flat], counts[occupied]
-    else:
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = [np.bincount(inverse, points_m[:, axis], len(counts)) for axis in range(3)]
-    return np.stack(sums, axis=1) / counts[:, None]
+        return slot[flat], len(occupied)
+    _, inverse = np.unique(flat, return_inverse=True)
+    return inverse.reshape(-1), int(inverse.max()) + 1
+
+
+def _voxel_sums(values: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
+    """Per-voxel sums of the rows of `values` (N x 3)."""
+    return np.stack([np.bincount(voxel, values[:, i], voxels) for i in range(3)], axis=1)
+
+
+def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
+    """Mean of the points in each occupied voxel of edge `size_m`."""
+    voxel, voxels = _voxel_index(points_m, size_m)
+    return _voxel_sums(points_m, voxel, voxels) / np.bincount(voxel, minlength=voxels)[:, None]
+
+
+def _flat_voxels(
+    points_m: np.ndarray, normals: np.ndarray, size_m: float, normal_z_min: float
+) -> np.ndarray:
+    """Centres of the upward-facing voxels: those whose mean normal is within
+    acos(normal_z_min) of vertical. A voxel's centre is the mean of its own upward points,
+    so a voxel on the rim of a face sits on the face, not between it and the side below."""
+    voxel, voxels = _voxel_index(points_m, size_m)
+    mean_normal = _voxel_sums(normals, voxel, voxels)
+    squared = np.einsum("ij,ij->i", mean_normal, mean_normal)
+    flat = (mean_normal[:, 2] ** 2 >= normal_z_min**2 * squared) & (squared > 0)
+    point_up = flat[voxel] & (normals[:, 2] >= normal_z_min)
+    if not point_up.any():
+        return np.empty((0, 3))
+    kept = voxel[point_up]
+    counts = np.bincount(kept, minlength=voxels)
+    centres = _voxel_sums(points_m[point_up], kept, voxels)
+    occupied = counts > 0
+    return centres[occupied] / counts[occupied, None]
 
 
 def _components(points_m: np.ndarray, radius_m: float) -> np.ndarray:
@@ -114,11 +144,11 @@ def find_break_point(
     if len(points_m) == 0:
         raise ValueError("cannot plan a rock without points")
     voxel_m = config.patch_radius_m / 2
-    upward = points_m[_upward(points_m, normals, config.flat_normal_z_min, config.patch_radius_m)]
+    unit_normals = _oriented_normals(points_m, normals, config.patch_radius_m)
+    flat = _flat_voxels(points_m, unit_normals, voxel_m, config.flat_normal_z_min)
     patch = np.empty((0, 3))
-    if len(upward):
-        up_voxels = _voxel_centres(upward, voxel_m)
-        patch = up_voxels[_largest_component(up_voxels, config.patch_radius_m)]
+    if len(flat):
+        patch = flat[_largest_component(flat, config.patch_radius_m)]
     patch_area = len(patch) * voxel_m**2
     hard = patch_area == 0 or patch_area < config.min_patch_area_m2
     if hard:
