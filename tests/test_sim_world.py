@@ -188,6 +188,19 @@ def test_default_poses_see_the_whole_grate_and_overlap(config):
     assert seen[0].all() and seen[1].all()
 
 
+def test_both_sensors_put_the_same_surface_at_the_same_world_place(config):
+    exact = ToFModel(flying_fraction=0.0, noise_base_m=0.0, noise_quadratic_m_per_m2=0.0)
+    world = SimWorld(config, seed=1, model=exact)
+    clouds = {}
+    for name, pose in sensor_transforms(config).items():
+        points, ids = _world_points(world.render(name, pose, seq=0, timestamp_s=0.0), pose)
+        clouds[name] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ids >= 0]))
+    gaps = np.asarray(clouds["left"].compute_point_cloud_distance(clouds["right"]))
+    # where both see a rock they see it in the same place: with 6-7 mm pixel spacing a
+    # point's nearest twin is 3.3 mm away (5.5 mm if one pose were off by only 1 cm)
+    assert np.median(gaps) < 0.0045
+
+
 def test_dust_adds_air_returns_and_lowers_the_valid_ratio(config):
     world = SimWorld(config, seed=8, optics=SMALL)
     pose = sensor_transforms(config)["left"]
