@@ -65,6 +65,35 @@ def _signal_row(signal: Signal) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _byte_cell(signals: list[Signal], byte: int) -> str:
+    """Which bits of which signals byte `byte` holds (Intel order: bit 0 = LSB of byte 0)."""
+    parts = []
+    for signal in sorted(signals, key=lambda s: s.start):
+        first, last = max(signal.start, 8 * byte), min(signal.start + signal.length, 8 * byte + 8)
+        if first >= last:
+            continue
+        if signal.length == 1:
+            parts.append(f"{signal.name} (bit {first % 8})")
+        else:
+            parts.append(f"{signal.name}[{first - signal.start}..{last - 1 - signal.start}]")
+    return ", ".join(parts) or "reserved (0)"
+
+
+def _byte_map(msg: Message) -> list[str]:
+    """Byte-by-byte layout; one column per multiplexer page."""
+    common = [s for s in msg.signals if not s.multiplexer_ids]
+    pages = sorted({i for s in msg.signals for i in (s.multiplexer_ids or [])})
+    columns = [(f"Page {page}", common + [s for s in msg.signals
+                                          if page in (s.multiplexer_ids or [])])
+               for page in pages] or [("Content", common)]
+    lines = ["| Byte | " + " | ".join(title for title, _ in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for byte in range(msg.length):
+        cells = [_byte_cell(signals, byte) for _, signals in columns]
+        lines.append(f"| {byte} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _message_block(msg: Message) -> list[str]:
     sender = ", ".join(msg.senders)
     cycle = f"{msg.cycle_time} ms" if msg.cycle_time else "event"
@@ -83,7 +112,7 @@ def _message_block(msg: Message) -> list[str]:
     ]
     signals = sorted(msg.signals, key=lambda s: (min(s.multiplexer_ids or [-1]), s.start))
     lines += [_signal_row(signal) for signal in signals]
-    lines.append("")
+    lines += ["", *_byte_map(msg), ""]
     return lines
 
 
