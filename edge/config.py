@@ -321,7 +321,7 @@ class ServiceConfig(Section):
 class MetricsConfig(Section):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 9108
-    registration_interval_s: PositiveFloat = 5.0
+    registration_interval_s: PositiveFloat = 60.0
 
 
 class Config(Section):

@@ -97,7 +97,6 @@ class App:
         self._health: dict[str, SensorHealth] = {}
         self._threads: list[threading.Thread] = []
         self._last_set: FrameSet | None = None
-        self._next_registration_s = 0.0
         self.transforms: dict[str, np.ndarray] = {}
         self.link: Any = None
         self.controller: Any = None
@@ -143,6 +142,9 @@ class App:
                                              opened=name in opened))
         self._threads.append(threading.Thread(target=self._sync_loop, args=(frames, mailbox),
                                               name="sync", daemon=True))
+        if len(self.names) > 1:
+            self._threads.append(threading.Thread(target=self._registration_loop,
+                                                  name="registration", daemon=True))
         self.heartbeats.register(SYNC_STAGE)
         self.worker = PerceptionWorker(
             config=config, transforms=self.transforms, segmenter=create_segmenter(config),
@@ -152,7 +154,7 @@ class App:
         self.supervisor = Supervisor(
             interval_s=config.service.status_interval_s, heartbeats=self.heartbeats,
             metrics=self.metrics, notifier=self.notifier, sample=self._facts,
-            publish=self._publish, periodic=self._periodic)
+            publish=self._publish)
         for thread in [*self._threads, self.worker, self.supervisor]:
             thread.start()
         log.info("started: sensors %s, boom link %s:%s, metrics port %s",
@@ -313,15 +315,19 @@ class App:
             self.first_set_done.set()
             self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")
 
-    def _periodic(self, now_s: float) -> None:
-        """Slow housekeeping on the supervisor's clock: the registration residual."""
-        if now_s < self._next_registration_s:
-            return
-        self._next_registration_s = now_s + self.config.metrics.registration_interval_s
-        frame_set = self._last_set
-        if frame_set is None or len(frame_set.frames) < 2:
-            return
+    def _registration_loop(self) -> None:
+        """The registration residual, off the supervisor's thread: it costs seconds of CPU
+        on two full frames, and supervision (state, watchdog) must not wait for it."""
         from calibration.check import registration_rmse_m
 
-        rmse = registration_rmse_m(frame_set, self.transforms)
-        self.metrics.registration_rmse.set(float("nan") if rmse is None else rmse)
+        interval_s = self.config.metrics.registration_interval_s
+        while not self._stop.wait(interval_s):
+            frame_set = self._last_set
+            if frame_set is None or len(frame_set.frames) < 2:
+                continue
+            try:
+                rmse = registration_rmse_m(frame_set, self.transforms)
+            except Exception:
+                log.exception("registration residual of frame set %d failed", frame_set.id)
+                continue
+            self.metrics.registration_rmse.set(float("nan") if rmse is None else rmse)

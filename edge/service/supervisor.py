@@ -18,7 +18,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from edge.health.dust import DustLevel
 from edge.metrics import Metrics
@@ -45,7 +45,6 @@ class Facts:
     first_set_done: bool = True
     uptime_s: float = 0.0
     stopping: bool = False
-    notes: list[str] = field(default_factory=list)
 
 
 def decide_state(facts: Facts) -> tuple[ServiceState, str]:
@@ -80,8 +79,7 @@ class Supervisor(threading.Thread):
 
     def __init__(self, *, interval_s: float, heartbeats: Heartbeats, metrics: Metrics,
                  notifier: Notifier, sample: Callable[[], Facts],
-                 publish: Callable[[ServiceState, Facts], None],
-                 periodic: Callable[[float], None] | None = None) -> None:
+                 publish: Callable[[ServiceState, Facts], None]) -> None:
         super().__init__(name="supervisor", daemon=True)
         self._interval_s = interval_s
         self._heartbeats = heartbeats
@@ -89,7 +87,6 @@ class Supervisor(threading.Thread):
         self._notifier = notifier
         self._sample = sample
         self._publish = publish
-        self._periodic = periodic
         self._halt = threading.Event()
         self._last_ping_s = 0.0
         self._stalled: set[str] = set()
@@ -121,11 +118,6 @@ class Supervisor(threading.Thread):
         state, reason = decide_state(facts)
         self._set(state, reason)
         self._publish(state, facts)
-        if self._periodic is not None:
-            try:
-                self._periodic(now_s)
-            except Exception:  # housekeeping (registration metric) must not stop supervision
-                log.exception("periodic supervision task failed")
         interval = self._notifier.watchdog_interval_s
         if interval is not None and not hung_names and now_s - self._last_ping_s >= interval:
             self._notifier.watchdog()
