@@ -173,7 +173,7 @@ class FusionConfig(Section):
     max_height_m: PositiveFloat = 2.0
     ransac_distance_m: PositiveFloat = 0.02
     ransac_iterations: Annotated[int, Field(ge=10)] = 200
-    normal_window_px: Annotated[int, Field(ge=3, le=31)] = 7
+    normal_window_px: Annotated[int, Field(ge=3, le=31)] = 3
     normal_radius_m: PositiveFloat = 0.05
     normal_max_neighbors: Annotated[int, Field(ge=3)] = 30
 
@@ -190,7 +190,7 @@ class GeometricConfig(Section):
     angle_threshold_deg: Annotated[float, Field(gt=0, le=180)] = 40.0
     normal_z_threshold: Fraction = 0.80
     depth_threshold_m: NonNegativeFloat = 0.02
-    height_tolerance_m: NonNegativeFloat = 0.0
+    height_tolerance_m: NonNegativeFloat = 0.005
     merge_overlap: Fraction = 0.5
     merge_distance_m: NonNegativeFloat = 0.325
     min_cluster_points: Annotated[int, Field(ge=1)] = 10
