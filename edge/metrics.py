@@ -72,6 +72,9 @@ class Metrics:
         self.registration_rmse = Gauge("rockbreaker_registration_rmse_meters",
                                        "Residual between the sensors' overlapping points",
                                        registry=r)
+        self.perception_errors = Counter("rockbreaker_perception_errors",
+                                         "Frame sets lost to an error inside the pipeline",
+                                         registry=r)
         self.watchdog_pings = Counter("rockbreaker_watchdog_pings",
                                       "WATCHDOG=1 messages sent to systemd", registry=r)
         self.stage_stalls = Counter("rockbreaker_stage_stalls",

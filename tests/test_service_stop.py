@@ -124,3 +124,18 @@ def test_edge_run_process_is_ok_within_5_s_serves_clean_metrics_and_stops_on_sig
               for msg in can.LogReader(str(can_log)) if msg.arbitration_id == status_id]
     assert states[-1] == ServiceState.STOPPING
     assert ServiceState.OK in states
+
+
+def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        site = tmp_path / "site.toml"
+        site.write_text(f"[metrics]\nport = {port}\n")
+        result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
+                                 "--config", str(site), "--duration", "1"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"metrics.port: cannot listen on 127.0.0.1:{port}" in lines[0]

@@ -57,6 +57,11 @@ class HangingSegmenter:
         return self.inner.segment(cloud)
 
 
+class FailingSegmenter:
+    def segment(self, cloud):
+        raise ValueError("degenerate cloud")
+
+
 def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Path) -> None:
     systemd = FakeSystemd(tmp_path / "notify.sock")
     environ = {"NOTIFY_SOCKET": systemd.path, "WATCHDOG_USEC": "1000000"}
@@ -81,6 +86,14 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
             wait_for(lambda: any(t > resumed_s for t in systemd.times("WATCHDOG=1")), 3.0,
                      "pings to resume")
             stalls = counter(app, "rockbreaker_stage_stalls_total", stage="perception")
+            # a stage that fails (instead of hanging) costs frame sets, not the loop
+            app.worker.segmenter = FailingSegmenter()
+            wait_for(lambda: counter(app, "rockbreaker_perception_errors_total") >= 3, 10.0,
+                     "perception errors counted")
+            failing_s = time.monotonic()
+            time.sleep(1.2)
+            pings_while_failing = [t for t in systemd.times("WATCHDOG=1") if t > failing_s]
+            state_while_failing = bus.last_state()
     finally:
         if hanging is not None:
             hanging.release.set()
@@ -90,3 +103,5 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
     assert statuses
     assert stalls == 1
     assert systemd.times("STOPPING=1")
+    assert pings_while_failing
+    assert state_while_failing == ServiceState.OK

@@ -27,6 +27,8 @@ log = logging.getLogger(__name__)
 STAGE = "perception"
 #: the longest the idle worker waits without a heartbeat
 IDLE_WAIT_S = 0.25
+#: a repeating perception failure is logged once per this many occurrences
+LOG_EVERY = 100
 
 
 class Link(Protocol):
@@ -81,6 +83,7 @@ class PerceptionWorker(threading.Thread):
         self._targets_allowed = targets_allowed
         self._on_processed = on_processed
         self._halt = threading.Event()
+        self._failures: dict[str, int] = {}
         heartbeats.register(STAGE)
 
     def stop(self) -> None:
@@ -94,10 +97,22 @@ class PerceptionWorker(threading.Thread):
                 continue
             try:
                 self.process(frame_set)
-            except Exception:
+            except Exception as exc:
                 # One bad frame set (degenerate cloud, planner bug) costs that set, not the loop.
-                log.exception("perception failed on frame set %d", frame_set.id)
+                self._metrics.perception_errors.inc()
+                self._log_failure(frame_set, exc)
             self._heartbeats.beat(STAGE)
+
+    def _log_failure(self, frame_set: FrameSet, exc: Exception) -> None:
+        """Traceback for a new kind of failure; a repeating one only every LOG_EVERY times,
+        so a systematic failure at 30 fps cannot flood the journal."""
+        key = f"{type(exc).__name__}: {exc}"
+        self._failures[key] = self._failures.get(key, 0) + 1
+        count = self._failures[key]
+        if count == 1:
+            log.exception("perception failed on frame set %d", frame_set.id)
+        elif count % LOG_EVERY == 0:
+            log.error("perception failed %d times: %s", count, key)
 
     def process(self, frame_set: FrameSet) -> Plan | None:
         """Run one frame set through the pipeline; None when it was dropped as stale."""
