@@ -219,6 +219,29 @@ def test_dust_adds_air_returns_and_lowers_the_valid_ratio(config):
     assert low2 > low1 > low0
 
 
+def _with_channels(config: Config, left: int, right: int) -> Config:
+    sensors = {name: sensor.model_copy(update={"multi_camera_channel": channel})
+               for (name, sensor), channel in zip(config.sensors.items(), (left, right),
+                                                  strict=True)}
+    return config.model_copy(update={"sensors": sensors})
+
+
+def test_two_cameras_on_one_multi_camera_channel_interfere(config):
+    pose = sensor_transforms(config)["left"]
+    results = {}
+    for label, channels in (("apart", (0, 1)), ("same", (2, 2))):
+        world = SimWorld(_with_channels(config, *channels), seed=8, optics=SMALL,
+                         model=ToFModel(flying_fraction=0.0))
+        clean = world.render("left", pose, seq=0, timestamp_s=0.0)
+        frames = [world.render("left", pose, seq=seq, timestamp_s=0.0) for seq in range(1, 6)]
+        depth = np.stack([frame.xyz_m[..., 2] for frame in frames])
+        wrong = np.abs(depth - clean.xyz_m[..., 2]) > 0.2
+        always = np.isfinite(depth).all(axis=0)
+        results[label] = (np.median(np.std(depth[:, always], axis=0)), np.mean(wrong))
+    assert results["same"][0] > 2 * results["apart"][0]
+    assert results["apart"][1] == 0.0 and results["same"][1] > 0.01
+
+
 def test_config_dust_applies_when_render_gets_none(config):
     pose = sensor_transforms(config)["left"]
     clear = SimWorld(config, seed=8, optics=SMALL).render("left", pose, seq=1, timestamp_s=0)

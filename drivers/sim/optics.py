@@ -13,7 +13,10 @@ The measurement model (all per pixel, numbers in `ToFModel`):
 - dropout: weak signal (a far below a_floor) and grazing incidence
   (cos < 0.17, always lost below 0.05) lose the return;
 - flying pixels: a pixel across a depth edge sees both surfaces and reports a
-  range between the foreground's and the background's.
+  range between the foreground's and the background's;
+- interference: two cameras set to the same `multi_camera_channel` see each
+  other's modulated light: three times the noise and 3 % of the pixels per
+  frame at a wrong range, with plausible confidence.
 
 Ray casting is expensive (about 30 ms per image on two cores), so it is done
 once per geometry version and pose (`CleanView`); a frame only draws noise,
@@ -71,6 +74,10 @@ class ToFModel:
     edge_jump_relative: float = 0.02
     flying_fraction: float = 0.5  # of the edge pixels, per frame
     flying_confidence_factor: float = 0.3
+    # two cameras on one MultiCameraChannel modulate alike and read each other's light
+    interference_noise_factor: float = 3.0
+    interference_fraction: float = 0.03  # of the pixels, per frame, report a wrong range
+    interference_confidence: tuple[float, float] = (2000.0, 20000.0)
 
 
 @dataclass(frozen=True)

@@ -33,9 +33,10 @@ class _Prepared:
     sigma_m: np.ndarray  # float32, with dust's extra temporal noise
 
 
-def _prepared(view: CleanView, dust: DustEffect, confidence_min: int) -> _Prepared:
-    cache: dict[tuple[float, int], _Prepared] = view.prepared
-    key = (dust.level, confidence_min)
+def _prepared(view: CleanView, dust: DustEffect, confidence_min: int,
+              noise_factor: float) -> _Prepared:
+    cache: dict[tuple[float, int, float], _Prepared] = view.prepared
+    key = (dust.level, confidence_min, noise_factor)
     if key not in cache:
         survive, extinction = dust.survival(view.range_m)
         confidence = view.confidence * extinction
@@ -45,7 +46,7 @@ def _prepared(view: CleanView, dust: DustEffect, confidence_min: int) -> _Prepar
         cache[key] = _Prepared(
             drop_probability=drop.astype(np.float32),
             confidence=confidence.astype(np.float32),
-            sigma_m=(view.sigma_m * dust.noise_factor()).astype(np.float32),
+            sigma_m=(view.sigma_m * dust.noise_factor() * noise_factor).astype(np.float32),
         )
         while len(cache) > 8:  # a dust ramp visits many levels: keep the recent ones
             cache.pop(next(iter(cache)))
@@ -53,10 +54,13 @@ def _prepared(view: CleanView, dust: DustEffect, confidence_min: int) -> _Prepar
 
 
 def measure(view: CleanView, optics: Optics, model: ToFModel, pool: NoisePool,
-            rng: np.random.Generator, dust_level: float, confidence_min: int = 0) -> Measurement:
-    """Turn a clean view into one noisy frame."""
+            rng: np.random.Generator, dust_level: float, confidence_min: int = 0, *,
+            interference: bool = False) -> Measurement:
+    """Turn a clean view into one noisy frame; `interference`: another camera shares
+    this one's multi-camera channel."""
     dust = DustEffect(dust_level)
-    prepared = _prepared(view, dust, confidence_min)
+    prepared = _prepared(view, dust, confidence_min,
+                         model.interference_noise_factor if interference else 1.0)
     range_m = view.range_m + pool.normals(rng) * prepared.sigma_m
     # pixels without a surface have drop probability 1, so `lost` covers every NaN
     lost = np.flatnonzero(pool.uniforms(rng) < prepared.drop_probability)
@@ -75,6 +79,8 @@ def measure(view: CleanView, optics: Optics, model: ToFModel, pool: NoisePool,
     confidence[lost] = 0
     truth[lost] = -1
     dust.add_backscatter(range_m, confidence, truth, rng, optics.min_range_m, confidence_min)
+    if interference:
+        _add_crosstalk(range_m, confidence, truth, rng, optics, model, confidence_min)
     shape = (optics.height, optics.width)
     xyz = optics.directions * range_m[:, None]
     return Measurement(
@@ -83,3 +89,17 @@ def measure(view: CleanView, optics: Optics, model: ToFModel, pool: NoisePool,
         confidence=confidence.astype(np.uint16).reshape(shape),
         truth_ids=truth.reshape(shape),
     )
+
+
+def _add_crosstalk(range_m: np.ndarray, confidence: np.ndarray, truth_ids: np.ndarray,
+                   rng: np.random.Generator, optics: Optics, model: ToFModel,
+                   confidence_min: int) -> None:
+    """Pixels that demodulated the other camera's light: a wrong range anywhere in the
+    working range, with a confidence that looks valid (in place)."""
+    count = int(rng.binomial(len(range_m), model.interference_fraction))
+    pixels = rng.integers(0, len(range_m), size=count)
+    strength = rng.uniform(*model.interference_confidence, size=count)
+    pixels, strength = pixels[strength >= confidence_min], strength[strength >= confidence_min]
+    range_m[pixels] = rng.uniform(optics.min_range_m, optics.max_range_m, size=len(pixels))
+    confidence[pixels] = strength
+    truth_ids[pixels] = -1

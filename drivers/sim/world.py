@@ -152,7 +152,8 @@ class SimWorld:
         level = self._config.sim.dust if dust is None else float(dust)
         measured = measure(view, self.optics, self.model, pool, pool.frame_rng(seq),
                            float(np.clip(level, 0.0, 1.0)),
-                           sensor.confidence_min if sensor else 0)
+                           sensor.confidence_min if sensor else 0,
+                           interference=self._shares_channel(sensor_name))
         return Frame(
             sensor=sensor_name,
             serial=sim_serial(self._config, sensor_name),
@@ -162,6 +163,18 @@ class SimWorld:
             intensity=measured.intensity,
             confidence=measured.confidence,
             truth_ids=measured.truth_ids,
+        )
+
+    def _shares_channel(self, sensor_name: str) -> bool:
+        """Whether another simulated camera is set to this one's `multi_camera_channel`
+        (unset: the cameras are assumed synchronised, as with PTP free run)."""
+        sensor = self._config.sensors.get(sensor_name)
+        if sensor is None or sensor.multi_camera_channel is None:
+            return False
+        return any(
+            other.driver == "sim" and other.multi_camera_channel == sensor.multi_camera_channel
+            for name, other in self._config.sensors.items()
+            if name != sensor_name
         )
 
     # --- changes ----------------------------------------------------------------------
