@@ -25,6 +25,8 @@ reg = o3d.pipelines.registration
 _NORMAL_RADIUS_VOXELS = 2.5
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
+_SOR_NEIGHBOURS = 16
+_SOR_STD_RATIO = 1.0
 _ICP_ITERATIONS = 40
 _RANSAC_SEED = 1
 _VIEW_CELL_RAD = np.radians(0.5)
@@ -59,6 +61,8 @@ class Prepared:
             cloud = o3d.geometry.PointCloud(
                 o3d.utility.Vector3dVector(self.points_m.astype(np.float64)))
             cloud = cloud.voxel_down_sample(voxel_m)
+            # seed 001's statistical outlier removal: drops flying pixels at depth edges
+            cloud, _ = cloud.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
                 radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=30))
             cloud.orient_normals_towards_camera_location(np.zeros(3))

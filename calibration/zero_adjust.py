@@ -11,13 +11,14 @@ most peaked (one peak per bar); the plane itself is refined by least squares.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
 from calibration.calfile import CalibrationError
-from edge.config import CalibrationConfig
+from edge.config import CalibrationConfig, GrateConfig
 
 _MAX_PLANES = 8
 #: the plane search runs on a sparser cloud than the final fit (RANSAC cost ~ points)
@@ -26,7 +27,11 @@ _RANSAC_ITERATIONS = 1000
 _MIN_PLANE_FRACTION = 0.02
 _EXTENT_PERCENTILES = (0.5, 99.5)
 #: a profile this much more peaked than the average angle's counts as bars
-_BAR_CONTRAST = 1.5
+_BAR_CONTRAST = 3.0
+#: a point this far below the top plane was seen through an opening
+_BELOW_PLANE_M = 0.1
+_HOLE_VOXEL_M = 0.02
+_MIN_HOLE_POINTS = 200
 
 
 class ZeroAdjustError(CalibrationError):
@@ -112,43 +117,78 @@ def _in_plane_basis(normal: np.ndarray, x_hint: np.ndarray) -> tuple[np.ndarray,
     return x_axis, np.cross(normal, x_axis)
 
 
-def _profile_peakedness(uv: np.ndarray, angles_rad: np.ndarray, bin_m: float) -> np.ndarray:
-    """For each angle, how peaked the histogram of the points across that direction is."""
+def _bar_contrast(uv: np.ndarray, angles_rad: np.ndarray, bin_m: float, pitch_m: float
+                  ) -> np.ndarray:
+    """For each angle, the bar-scale structure of the points' profile across that direction.
+
+    The profile's envelope (the region's shape) is removed with a moving average
+    over two bar pitches, so only the bar/opening rhythm scores.
+    """
+    window = np.ones(max(3, int(2 * pitch_m / bin_m)))
     scores = np.empty(len(angles_rad))
     for i, angle in enumerate(angles_rad):
         across = uv @ np.array([-np.sin(angle), np.cos(angle)])
         counts = np.bincount(np.floor((across - across.min()) / bin_m).astype(np.int64))
-        scores[i] = float(counts @ counts) / len(uv) ** 2
+        counts = counts.astype(float)
+        detail = counts - np.convolve(counts, window / len(window), mode="same")
+        scores[i] = float(detail @ detail) / len(uv) ** 2
     return scores
 
 
-def bar_angle(uv: np.ndarray, bar_width_m: float) -> float | None:
+def bar_angle(uv: np.ndarray, bar_width_m: float, pitch_m: float) -> float | None:
     """In-plane angle of the bars (radians from the u axis), None when no bars show."""
     bin_m = bar_width_m / 4
     coarse = np.radians(np.arange(0.0, 180.0, 1.0))
-    scores = _profile_peakedness(uv, coarse, bin_m)
-    best = coarse[int(np.argmax(scores))]
-    if scores.max() < _BAR_CONTRAST * scores.mean():
+    scores = _bar_contrast(uv, coarse, bin_m, pitch_m)
+    if scores.max() < _BAR_CONTRAST * np.median(scores):
         return None
+    best = coarse[int(np.argmax(scores))]
     fine = best + np.radians(np.arange(-1.0, 1.0001, 0.05))
-    return float(fine[int(np.argmax(_profile_peakedness(uv, fine, bin_m)))])
+    return float(fine[int(np.argmax(_bar_contrast(uv, fine, bin_m, pitch_m)))])
 
 
-def zero_adjust(points_m: np.ndarray, config: CalibrationConfig, *, bar_width_m: float,
-                up_hint: np.ndarray | None = None, x_hint: np.ndarray | None = None,
-                origin_m: np.ndarray | None = None) -> ZeroAdjustment:
-    """The world frame on the grate, from all sensors' points in the reference frame.
+def _openings(views: Sequence[tuple[np.ndarray, np.ndarray]], centroid: np.ndarray,
+              normal: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Where the sensors looked through the plane (in-plane u, v): the grate's openings.
 
-    `up_hint` / `x_hint` are the expected world z / x in the reference frame
-    (from a rough mounting pose); without them up is the largest plane's normal
-    and x the reference camera's x. `origin_m` (x, y, z in the grate-centred
-    frame) moves the origin away from the grate centre.
+    A point well below the plane was seen through a hole; the hole is where its
+    ray from the sensor crosses the plane.
     """
+    found = []
+    for points, camera in views:
+        camera_height = float((camera - centroid) @ normal)
+        depth = (points - centroid) @ normal
+        below = depth < -_BELOW_PLANE_M
+        if camera_height <= 0 or not np.any(below):
+            continue
+        fraction = camera_height / (camera_height - depth[below])
+        crossing = camera + fraction[:, None] * (points[below] - camera)
+        found.append((crossing - centroid) @ basis)
+    return np.vstack(found) if found else np.empty((0, 2))
+
+
+def _thin(points_m: np.ndarray, voxel_m: float) -> np.ndarray:
     finite = np.asarray(points_m, dtype=np.float64)
     finite = finite[np.all(np.isfinite(finite), axis=1)]
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(finite))
-    thinned = np.asarray(cloud.voxel_down_sample(config.plane_distance_m).points)
-    sparse = np.asarray(cloud.voxel_down_sample(_SEARCH_VOXELS * config.plane_distance_m).points)
+    return np.asarray(cloud.voxel_down_sample(voxel_m).points)
+
+
+def zero_adjust(views: Sequence[tuple[np.ndarray, np.ndarray]], config: CalibrationConfig, *,
+                grate: GrateConfig, up_hint: np.ndarray | None = None,
+                x_hint: np.ndarray | None = None,
+                origin_m: np.ndarray | None = None) -> ZeroAdjustment:
+    """The world frame on the grate, from every sensor's points in the reference frame.
+
+    `views` holds (points, sensor position), both in the reference frame.
+    `up_hint` / `x_hint` are the expected world z / x in the reference frame
+    (from a rough mounting pose); without them up is the largest plane's normal
+    and x the reference camera's x. `origin_m` (x, y, z in the grate-centred
+    frame) moves the origin away from the grate centre. The grate's extent is
+    that of its openings (the station floor around it is often flush with the bars).
+    """
+    thinned = _thin(np.vstack([points for points, _ in views]), config.plane_distance_m)
+    sparse = _thin(thinned, _SEARCH_VOXELS * config.plane_distance_m)
     planes = _planes(sparse, config.plane_distance_m)
     if not planes:
         raise ZeroAdjustError("no plane found in the clouds: check that the sensors see the grate")
@@ -177,8 +217,11 @@ def zero_adjust(points_m: np.ndarray, config: CalibrationConfig, *, bar_width_m:
     z_axis, centroid, rmse = _fit_plane(thinned[near], up)
     inliers = thinned[near]
     u, v = _in_plane_basis(z_axis, x_hint)
-    uv = (inliers - centroid) @ np.stack([u, v], axis=1)
-    angle = bar_angle(uv, bar_width_m)
+    basis = np.stack([u, v], axis=1)
+    holes = _openings([(_thin(points, _HOLE_VOXEL_M), camera) for points, camera in views],
+                      centroid, z_axis, basis)
+    region = holes if len(holes) >= _MIN_HOLE_POINTS else (inliers - centroid) @ basis
+    angle = bar_angle(region, grate.bar_width_m, grate.mesh_m + grate.bar_width_m)
     if angle is None:
         x_axis = u
     else:
@@ -187,9 +230,9 @@ def zero_adjust(points_m: np.ndarray, config: CalibrationConfig, *, bar_width_m:
         x_axis = np.cross(y_axis, z_axis)
     y_axis = np.cross(z_axis, x_axis)
     rotation = np.stack([x_axis, y_axis, z_axis])  # rows: world axes in the reference frame
-    local = (inliers - centroid) @ rotation.T
-    low, high = np.percentile(local[:, :2], _EXTENT_PERCENTILES, axis=0)
-    centre = centroid + rotation.T @ np.array([(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0])
+    in_world_axes = region @ (rotation[:2] @ basis).T
+    low, high = np.percentile(in_world_axes, _EXTENT_PERCENTILES, axis=0)
+    centre = centroid + rotation[:2].T @ ((low + high) / 2)
     shift = np.zeros(3) if origin_m is None else np.asarray(origin_m, dtype=float)
     world = np.eye(4)
     world[:3, :3] = rotation

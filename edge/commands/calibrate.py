@@ -1,0 +1,251 @@
+"""Register the ToF sensors, put the world frame on the grate, write the calibration file.
+
+    edge calibrate [--config FILE] [--ply NAME=FILE ...] [--units mm|m] [--init FILE]
+                   [--coarse auto|features] [--origin X,Y,Z] [--out FILE] [--check]
+    edge calibrate stereo (--pairs DIR | --left IMG... --right IMG...) --board COLSxROWS
+                   --square-m S [--sensor NAME] --out FILE
+
+Without --ply the configured sensors are opened and a few frames of each are
+averaged. --check compares the stored file against the clouds instead of
+writing one (exit 1 when the residual is above [calibration] check_max_rmse_m).
+A calibration below the quality thresholds is refused (exit 1), nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from calibration.calfile import (
+    Calibration,
+    CalibrationError,
+    SensorCalibration,
+    provenance,
+    read_calibration,
+    write_calibration,
+)
+from calibration.check import combined_rmse_m, pair_residuals, world_points
+from calibration.registration import register_sensors
+from calibration.sources import SensorCloud, capture_live, read_cloud_file
+from calibration.zero_adjust import ZeroAdjustment, zero_adjust
+from edge.config import Config, ConfigError, load_config
+from edge.poses import look_at_transform
+
+DEFAULT_OUT = "calibration.toml"
+
+
+def _origin(text: str) -> np.ndarray:
+    try:
+        values = [float(part) for part in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"--origin wants X,Y,Z in metres, got {text!r}")
+    return np.array(values)
+
+
+def _ply(text: str) -> tuple[str, str]:
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"--ply wants NAME=FILE, got {text!r}")
+    return name, path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--config", help="site config merged over service.toml")
+    parser.add_argument("--ply", action="append", type=_ply, default=[], metavar="NAME=FILE",
+                        help="one sensor's cloud in its own frame (PLY/PCD), once per sensor")
+    parser.add_argument("--units", choices=("mm", "m"), default="m",
+                        help="units of the --ply files (default m)")
+    parser.add_argument("--init", metavar="FILE",
+                        help="calibration TOML whose transforms are the rough poses")
+    parser.add_argument("--coarse", choices=("auto", "features"), default="auto",
+                        help="auto: --init, else the config's position_m/look_at_m, else "
+                             "FPFH features; features: FPFH features only")
+    parser.add_argument("--origin", type=_origin, metavar="X,Y,Z",
+                        help="world origin in the grate-centred frame (default: grate centre)")
+    parser.add_argument("--out", metavar="FILE",
+                        help=f"calibration file to write (--check: to read); default "
+                             f"[calibration] file, else {DEFAULT_OUT}")
+    parser.add_argument("--check", action="store_true",
+                        help="measure the stored calibration's residual; write nothing")
+    sub = parser.add_subparsers(dest="mode", metavar="stereo")
+    from calibration.stereo import add_stereo_arguments
+
+    add_stereo_arguments(sub.add_parser(
+        "stereo", help="calibrate a stereo pair from chessboard image pairs"))
+
+
+def _clouds(args: argparse.Namespace, config: Config, bar: tqdm) -> dict[str, SensorCloud]:
+    if args.ply:
+        clouds = {}
+        for name, path in args.ply:
+            if name in clouds:
+                raise CalibrationError(f"--ply {name}= given twice")
+            bar.set_description(f"reading {name}")
+            serial = config.sensors[name].serial if name in config.sensors else ""
+            clouds[name] = read_cloud_file(name, path, args.units, serial)
+        return clouds
+    names = list(config.sensors)
+    if not names:
+        raise ConfigError("no [sensors.NAME] configured and no --ply given")
+    frames = config.calibration.frames
+
+    def tick(what: str) -> None:
+        bar.set_description(what)
+        bar.refresh()
+
+    return capture_live(config, names, frames, tick)
+
+
+def _rough_poses(args: argparse.Namespace, config: Config,
+                 names: list[str]) -> dict[str, np.ndarray] | None:
+    if args.init:
+        stored = read_calibration(args.init)
+        return {name: s.transform for name, s in stored.sensors.items() if name in names}
+    if args.coarse == "features":
+        return None
+    poses = {}
+    for name in names:
+        sensor = config.sensors.get(name)
+        if sensor and sensor.position_m is not None and sensor.look_at_m is not None:
+            poses[name] = look_at_transform(np.array(sensor.position_m),
+                                            np.array(sensor.look_at_m))
+    return poses or None
+
+
+def solve(clouds: dict[str, SensorCloud], config: Config,
+          rough: dict[str, np.ndarray] | None = None, origin_m: np.ndarray | None = None,
+          bar: tqdm | None = None) -> tuple[Calibration, ZeroAdjustment]:
+    """Registration then zero adjustment: the calibration of these clouds (not written)."""
+    names = list(clouds)
+    reference = config.calibration.reference or names[0]
+    if reference not in clouds:
+        raise ConfigError(f"config key calibration.reference: no cloud for {reference!r}")
+
+    def progress(what: str) -> None:
+        if bar is not None:
+            bar.set_description(f"registering {what}")
+            bar.refresh()
+
+    registered = register_sensors({name: cloud.points_m for name, cloud in clouds.items()},
+                                  config.calibration, reference, rough, progress)
+    if bar is not None:
+        bar.update(1)
+        bar.set_description("zero adjustment")
+    views = [(world_points(clouds[name].points_m, transform), transform[:3, 3])
+             for name, (transform, _, _) in registered.items()]
+    hints = {}
+    if rough and reference in rough:
+        rotation = rough[reference][:3, :3]
+        hints = {"up_hint": rotation.T @ [0.0, 0.0, 1.0], "x_hint": rotation.T @ [1.0, 0.0, 0.0]}
+    adjustment = zero_adjust(views, config.calibration, grate=config.site.grate,
+                             origin_m=origin_m, **hints)
+    if bar is not None:
+        bar.update(1)
+    sensors = {}
+    for name, (transform, alignment, partner) in registered.items():
+        sensors[name] = SensorCalibration(
+            serial=clouds[name].serial,
+            transform=adjustment.world_from_reference @ transform,
+            fitness=alignment.fitness if alignment else 1.0,
+            rmse_m=alignment.rmse_m if alignment else 0.0,
+            registered_to=partner,
+        )
+    meta: dict[str, object] = {
+        **provenance(),
+        "reference": reference,
+        "source": "files" if any(c.origin != "live" for c in clouds.values()) else "live",
+        "zero_adjust": adjustment.figures(),
+    }
+    return Calibration(sensors, meta), adjustment
+
+
+def _out_path(args: argparse.Namespace, config: Config) -> Path:
+    return Path(args.out or config.calibration.file or DEFAULT_OUT)
+
+
+def _calibrate(args: argparse.Namespace, config: Config) -> int:
+    out = _out_path(args, config)
+    try:  # only to keep its [stereo] table; an unreadable old file is still in NAME.bak
+        previous = read_calibration(out) if out.exists() else None
+    except CalibrationError:
+        previous = None
+    with tqdm(total=3, desc="reading clouds", file=sys.stderr, leave=False) as bar:
+        clouds = _clouds(args, config, bar)
+        bar.update(1)
+        if len(clouds) < 2:
+            raise CalibrationError(f"need at least two sensors, got {sorted(clouds)}")
+        rough = _rough_poses(args, config, list(clouds))
+        calibration, adjustment = solve(clouds, config, rough, args.origin, bar)
+    if previous is not None and previous.stereo is not None:
+        calibration = replace(calibration, stereo=previous.stereo)
+    write_calibration(out, calibration)
+    for name, sensor in calibration.sensors.items():
+        to = f" onto {sensor.registered_to}" if sensor.registered_to else " (reference)"
+        print(f"{name}: serial {sensor.serial or '?'}{to}, fitness {sensor.fitness:.3f}, "
+              f"RMSE {sensor.rmse_m * 1000:.1f} mm")
+    print(f"grate plane RMSE {adjustment.plane_rmse_m * 1000:.1f} mm, bars "
+          f"{'found' if adjustment.bars_found else 'not found (x from the camera)'}")
+    print(f"wrote {out}; paste into the site config:")
+    print(adjustment.grate_toml())
+    return 0
+
+
+def _check(args: argparse.Namespace, config: Config) -> int:
+    path = _out_path(args, config)
+    stored = read_calibration(path)
+    with tqdm(total=2, desc="reading clouds", file=sys.stderr, leave=False) as bar:
+        clouds = _clouds(args, config, bar)
+        bar.update(1)
+        bar.set_description("residuals")
+        world = {}
+        for name, cloud in clouds.items():
+            if name not in stored.sensors:
+                raise CalibrationError(f"{path}: no calibration for sensor {name!r}")
+            known = stored.sensors[name].serial
+            if cloud.origin == "live" and known and cloud.serial and known != cloud.serial:
+                raise CalibrationError(
+                    f"{path}: sensor {name!r} was calibrated as serial {known!r} but serial "
+                    f"{cloud.serial!r} is connected; recalibrate with `edge calibrate`")
+            world[name] = world_points(cloud.points_m, stored.sensors[name].transform)
+        residuals = pair_residuals(world)
+        bar.update(1)
+    for (a, b), residual in residuals.items():
+        if residual is None:
+            print(f"{a} / {b}: no overlap")
+        else:
+            print(f"{a} / {b}: residual {residual.rmse_m * 1000:.2f} mm over "
+                  f"{residual.overlap_points} points ({residual.overlap_fraction:.0%} overlap)")
+    total = combined_rmse_m(residuals)
+    limit = config.calibration.check_max_rmse_m
+    if total is None:
+        print(f"edge calibrate --check: the sensors do not overlap under {path}: a sensor "
+              f"was moved or looks elsewhere; recalibrate", file=sys.stderr)
+        return 1
+    print(f"registration residual {total * 1000:.2f} mm (limit {limit * 1000:.1f} mm)")
+    if total > limit:
+        print(f"edge calibrate --check: residual {total * 1000:.2f} mm is above the "
+              f"{limit * 1000:.1f} mm limit: a sensor has moved; recalibrate", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    try:
+        if args.mode == "stereo":
+            from calibration.stereo import run_stereo
+
+            return run_stereo(args, config)
+        return _check(args, config) if args.check else _calibrate(args, config)
+    except CalibrationError as exc:
+        action = "" if args.check or args.mode == "stereo" else "; nothing written"
+        print(f"edge calibrate: {exc}{action}", file=sys.stderr)
+        return 1
