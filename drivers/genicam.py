@@ -244,6 +244,10 @@ class _Incomplete:
 
 _STALE = object()
 _DESTROYED = object()
+#: between polls for a buffer; bounds the latency a frame gets from polling
+_POLL_S = 0.002
+#: harvesters' own deadline per poll: one non-blocking look at the event queue
+_POLL_WAIT_S = 1e-4
 
 
 class _IncompleteCounter:
@@ -414,41 +418,57 @@ class GenICamDevice:
         return Acquisition(parts, frame_id, self.seq, ticks, timestamp_s)
 
     def _fetch_shared(self, deadline: float) -> object:
-        """One try_fetch under the shared lock: (parts, frame id, ticks, arrival time),
+        """Poll for a buffer until `deadline`: (parts, frame id, ticks, arrival time),
         _STALE when another device's update() swept our acquirer away, _DESTROYED when
-        it was destroyed otherwise, an _Incomplete, or None on timeout."""
+        it was destroyed otherwise, an _Incomplete, or None on timeout.
+
+        harvesters waits for buffers inside GenTL's EventGetData without releasing the
+        GIL, which stalls every other thread of the service (perception, the CAN
+        scheduler) for as long as the wait. So each poll asks GenTL not to wait at all,
+        and the waiting happens in time.sleep() between polls, outside the shared lock,
+        which also lets a recovering device in within one poll period.
+        """
         assert self._shared is not None
         counter = self._incomplete
         before = counter.count
-        with self._shared.lock.shared():
-            if self._shared.generation != self._generation:
-                return _STALE
-            if not self._ia.is_valid():
-                return _DESTROYED
-            remaining = max(deadline - time.monotonic(), 0.001)
+        while True:
+            with self._shared.lock.shared():
+                if self._shared.generation != self._generation:
+                    return _STALE
+                if not self._ia.is_valid():
+                    return _DESTROYED
+                try:
+                    buffer = self._ia.try_fetch(timeout=_POLL_WAIT_S)
+                except (GenTLError, IndexError, AttributeError) as exc:
+                    # IndexError/AttributeError: harvesters' view of a destroyed acquirer
+                    self._mark_lost(f"fetch failed: {type(exc).__name__}: {exc}", needs_update=True)
+                    raise SensorDisconnected(
+                        f"{self.name}: device {self.serial} lost ({exc})"
+                    ) from None
+                if buffer is not None:
+                    return self._copy_out(buffer)
+            if counter.count > before:
+                return _Incomplete()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            time.sleep(min(_POLL_S, remaining))
+
+    def _copy_out(self, buffer: Any) -> tuple[list[Part], int, int, float]:
+        """Everything we need from a buffer, copied, then the buffer is queued back."""
+        arrival_s = time.monotonic()
+        with buffer:  # queued back on exit, whatever happens while copying
+            module = buffer.module
+            frame_id = int(module.frame_id)
             try:
-                buffer = self._ia.try_fetch(timeout=remaining)
-            except (GenTLError, IndexError, AttributeError) as exc:
-                # IndexError/AttributeError: harvesters' view of an acquirer destroyed under us
-                self._mark_lost(f"fetch failed: {type(exc).__name__}: {exc}", needs_update=True)
-                raise SensorDisconnected(
-                    f"{self.name}: device {self.serial} lost ({exc})"
-                ) from None
-            if buffer is None:
-                return _Incomplete() if counter.count > before else None
-            arrival_s = time.monotonic()
-            with buffer:  # queued back on exit, whatever happens while copying
-                module = buffer.module
-                frame_id = int(module.frame_id)
-                try:
-                    ticks = int(module.timestamp_ns)
-                except GenTLError:
-                    ticks = 0
-                try:
-                    parts = _copy_parts(buffer)
-                except FrameIncomplete:
-                    self.counters["incomplete"] += 1
-                    raise
+                ticks = int(module.timestamp_ns)
+            except GenTLError:
+                ticks = 0
+            try:
+                parts = _copy_parts(buffer)
+            except FrameIncomplete:
+                self.counters["incomplete"] += 1
+                raise
         return parts, frame_id, ticks, arrival_s
 
     def _advance_sequence(self, frame_id: int) -> None:
@@ -535,6 +555,7 @@ class GenICamDevice:
             ) from None
         try:
             ia.num_buffers = self._num_buffers
+            ia.timeout_period_on_update_event_data_call = 0  # never wait holding the GIL
             # The old acquirer's incomplete buffers stay counted.
             self.counters["incomplete"] += self._incomplete.count
             self._incomplete = _IncompleteCounter()
