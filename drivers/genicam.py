@@ -14,6 +14,8 @@ harvesters 1.4.3 has sharp edges this module hides from the drivers:
   and recovered with destroy(), update(), create() under a capped backoff.
 - A buffer never queued back starves acquisition: data is copied out and the
   buffer queued back inside `with buffer:` before anything else happens.
+- Its wait for a buffer (GenTL EventGetData) holds the GIL, so we poll without
+  waiting and sleep between polls instead.
 """
 
 from __future__ import annotations
