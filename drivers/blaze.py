@@ -160,9 +160,9 @@ class BlazeSensor(Sensor):
     def _temperature_state(self) -> str | None:
         """TemperatureState (Ok / Critical / Error), polled once a second, None if absent."""
         now = time.monotonic()
-        if now - self._temperature_read_s >= _TEMPERATURE_POLL_S and self._device.connected:
+        if now - self._temperature_read_s >= _TEMPERATURE_POLL_S:
             self._temperature_read_s = now
-            value = get_node(self._device.node_map, "TemperatureState")
+            value = self._device.feature("TemperatureState")
             self._temperature = None if value is None else str(value)
         return self._temperature
 

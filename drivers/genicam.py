@@ -365,10 +365,26 @@ class GenICamDevice:
 
     @property
     def node_map(self) -> Any:
-        """The remote device's node map (only between open() and close())."""
+        """The remote device's node map, unlocked: for single-threaded use (set-up, tests);
+        threads sharing a producer read features with feature()."""
         if self._ia is None:
             raise SensorDisconnected(f"{self.name}: device {self.serial} is not open")
         return self._ia.remote_device.node_map
+
+    def feature(self, name: str, default: Any = None) -> Any:
+        """A feature's current value, read under the shared lock (so no other device's
+        recovery can destroy the node map mid-read); `default` when absent or lost."""
+        if self._shared is None:
+            return default
+        with self._shared.lock.shared():
+            if not self.connected or self._shared.generation != self._generation:
+                return default
+            if not self._ia.is_valid():
+                return default
+            try:
+                return get_node(self._ia.remote_device.node_map, name, default)
+            except GenTLError:
+                return default
 
     @property
     def connected(self) -> bool:

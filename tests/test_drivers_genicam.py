@@ -275,3 +275,14 @@ def test_scan3d_description_is_read_from_the_range_component(viky):
         assert read_scan3d(device.node_map, "cam") == Scan3d(unit_m=1e-3)
     finally:
         device.close()
+
+
+def test_feature_reads_a_value_and_gives_the_default_for_a_missing_or_lost_device(viky):
+    device = GenICamDevice("cam", [viky], "0", small_intensity(25.0))
+    assert device.feature("AcquisitionFrameRate", "closed") == "closed"
+    device.open()
+    try:
+        assert device.feature("AcquisitionFrameRate") == 25.0
+        assert device.feature("TemperatureState", "absent") == "absent"
+    finally:
+        device.close()
