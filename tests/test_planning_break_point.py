@@ -53,7 +53,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 def test_break_point_on_a_box_top_is_the_top_face_centroid_with_vertical_normal(with_normals):
     points, normals = _sample(_box((0.8, 0.6, 0.5), at_m=(0.3, -0.2, 0.0)))
     spot = find_break_point(points, normals if with_normals else None, CONFIG)
-    np.testing.assert_allclose(spot.point_m, (0.3, -0.2, 0.5), atol=0.01)
+    np.testing.assert_allclose(spot.point_m, (0.3, -0.2, 0.5), atol=0.005)
     assert _angle_deg(spot.normal, np.array([0.0, 0.0, 1.0])) < 1.0
     assert not spot.hard
     assert spot.patch_area_m2 == pytest.approx(0.48, rel=0.25)
@@ -108,6 +108,36 @@ def test_larger_patch_radius_needs_more_area_before_a_patch_counts():
     strict = PlanningConfig(min_patch_area_m2=1.0)
     assert find_break_point(points, normals, strict).hard
     assert not find_break_point(points, normals, CONFIG).hard
+
+
+def _noisy_plane(tilt_deg: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A 0.6 m square face tilted about y, 12000 points, normals with 0.2 noise per axis."""
+    rng = np.random.default_rng(seed)
+    tilt = np.radians(tilt_deg)
+    true_normal = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    u = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])
+    a, b = rng.uniform(-0.3, 0.3, (2, 12000))
+    points = np.outer(a, u) + np.outer(b, (0.0, 1.0, 0.0)) + (0.0, 0.0, 0.5)
+    normals = true_normal + rng.normal(0.0, 0.2, (12000, 3))
+    return points, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_sloped_face_with_noisy_normals_is_not_taken_for_a_flat_patch():
+    points, normals = _noisy_plane(30.0, seed=8)
+    assert (normals[:, 2] >= CONFIG.flat_normal_z_min).mean() > 0.2  # single normals pass
+    spot = find_break_point(points, normals, CONFIG)
+    assert spot.hard
+    assert spot.patch_area_m2 == 0.0
+    assert _angle_deg(spot.normal, np.array([0.5, 0.0, np.sqrt(0.75)])) < 1.0
+
+
+def test_flat_face_with_noisy_normals_is_still_a_flat_patch():
+    points, normals = _noisy_plane(0.0, seed=9)
+    assert (normals[:, 2] < CONFIG.flat_normal_z_min).mean() > 0.05  # some single normals fail
+    spot = find_break_point(points, normals, CONFIG)
+    assert not spot.hard
+    assert spot.patch_area_m2 == pytest.approx(0.36, rel=0.1)
+    np.testing.assert_allclose(spot.point_m, (0.0, 0.0, 0.5), atol=0.01)
 
 
 def test_ransac_recovers_the_normal_of_a_tilted_plane_despite_outliers():
