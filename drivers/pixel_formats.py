@@ -132,19 +132,20 @@ def _depth_to_xyz(depth: np.ndarray, scan3d: Scan3d, out: np.ndarray) -> None:
 def decode_tof(parts: list[Part], scan3d: Scan3d, confidence_min: int = 0) -> Decoded:
     """Range (+ intensity, confidence) parts of one ToF buffer to an organized cloud in metres.
 
-    A pixel is NaN when its raw range equals the invalid value (any coordinate),
-    is not finite, or its confidence is below `confidence_min` (the test Basler
-    recommends). Works plane by plane into one output array: this runs per
-    frame for every sensor, so no temporary H x W x 3 copies.
+    A pixel is NaN when its raw depth equals the invalid value, is not finite,
+    or its confidence is below `confidence_min` (the test Basler recommends).
+    Works plane by plane into one output array: this runs per frame for every
+    sensor, so no temporary H x W x 3 copies.
     """
     planes = _range_parts(parts)
     height, width = planes[0].shape
     xyz_m = np.empty((height, width, 3), dtype=np.float32)
     invalid = np.zeros((height, width), dtype=bool)
     if scan3d.invalid_value is not None:
-        marker = planes[0].dtype.type(scan3d.invalid_value)
-        for raw in planes:
-            invalid |= raw == marker
+        # Tested on the depth (C) only: x or y may legitimately equal the marker
+        # (0 by default) on the optical axis, a valid depth never does.
+        depth = planes[-1]
+        invalid |= depth == depth.dtype.type(scan3d.invalid_value)
     if len(planes) == 3:
         for axis, raw in enumerate(planes):
             np.multiply(raw, np.float32(scan3d.scale[axis] * scan3d.unit_m), out=xyz_m[..., axis])

@@ -46,6 +46,15 @@ def test_interleaved_abc32f_is_millimetres_to_metres_with_invalid_value_as_nan()
     np.testing.assert_allclose(decoded.xyz_m[valid], xyz[valid] / 1000.0, rtol=1e-6)
 
 
+def test_a_valid_pixel_on_the_optical_axis_is_kept_with_the_invalid_flag_on():
+    xyz = scene_mm()
+    xyz[2, 2] = (0.0, 0.0, 2500.0)  # x = y = 0 is the marker value, but the depth is real
+    decoded = decode_tof(
+        [Part("Coord3D_ABC32f", W, H, abc32f_bytes(xyz))], Scan3d(invalid_value=0.0)
+    )
+    np.testing.assert_allclose(decoded.xyz_m[2, 2], [0.0, 0.0, 2.5])
+
+
 def test_zero_is_a_coordinate_when_the_invalid_flag_is_off():
     xyz = scene_mm()
     xyz[0, 0] = (0.0, 0.0, 1000.0)
