@@ -27,20 +27,21 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int) -> 
     height, width = xyz_m.shape[:2]
     if pixels.size == 0:
         return np.empty((0, 3), dtype=np.float32)
-    valid = np.isfinite(xyz_m[..., 2])
-    values = np.where(valid[..., None], xyz_m, 0.0).astype(np.float32, copy=False)
+    image = np.array(xyz_m, dtype=np.float32, order="C")  # a copy: patchNaNs writes in place
+    depth = cv2.extractChannel(image, 2)
+    valid = cv2.compare(depth, depth, cv2.CMP_EQ)  # 255 where not NaN
+    cv2.patchNaNs(image, 0.0)
     size = (window_px, window_px)
-    sums = cv2.boxFilter(values, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
-    counts = cv2.boxFilter(valid.astype(np.float32), -1, size, normalize=False,
-                           borderType=cv2.BORDER_CONSTANT)
-    sums = sums.reshape(-1, 3)
-    counts = counts.reshape(-1)
+    sums = cv2.boxFilter(image, -1, size, normalize=False,
+                         borderType=cv2.BORDER_CONSTANT).reshape(-1, 3)
+    counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
+                           borderType=cv2.BORDER_CONSTANT).reshape(-1)
     half = window_px // 2
     row, col = np.divmod(pixels, width)
 
     def mean(at: np.ndarray) -> np.ndarray:  # NaN where the window holds no valid pixel
         with np.errstate(invalid="ignore", divide="ignore"):
-            return sums[at] / counts[at, None]
+            return sums[at] * (np.float32(255.0) / counts[at, None])
 
     horizontal = (mean(row * width + np.minimum(col + half, width - 1))
                   - mean(row * width + np.maximum(col - half, 0)))
