@@ -310,6 +310,7 @@ class ServiceConfig(Section):
     read_timeout_s: PositiveFloat = 1.0
     reconnect_min_s: PositiveFloat = 0.2
     reconnect_max_s: PositiveFloat = 5.0
+    stall_reconnect_s: PositiveFloat = 3.0
     status_interval_s: PositiveFloat = 0.1
 
     @model_validator(mode="after")

@@ -152,7 +152,7 @@ def test_unplug_and_replug_degrades_keeps_planning_and_recovers(tmp_path: Path) 
 [[sensors.right.faults]]
 kind = "disconnect"
 at_s = 4.0
-for_s = 5.0
+for_s = 6.0
 """)
     with running(config) as (app, bus):
         wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="right") == 1
@@ -231,13 +231,14 @@ level = 0.5
 [[sensors.right.faults]]
 kind = "stall"
 at_s = 2.0
-for_s = 3.0
+for_s = 4.0
 """)
     with running(config) as (app, bus):
-        wait_for(lambda: counter(app, "rockbreaker_frames_dropped_total", sensor="right",
-                                 reason="timeout") >= 2
-                 and time.monotonic() - app.context["start_monotonic_s"] > 5.5, 15.0,
-                 "the stall to pass")
+        # a stall longer than service.stall_reconnect_s (3 s) gets the sensor reopened
+        wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="right")
+                 == 1, 15.0, "the stalled sensor to deliver again")
+    assert counter(app, "rockbreaker_frames_dropped_total", sensor="right",
+                   reason="timeout") >= 3
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",
                    reason="sequence_gap") >= 3
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",
@@ -246,5 +247,5 @@ for_s = 3.0
                    reason="timeout") == 0
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="right",
                    reason="sequence_gap") == 0
+    assert counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 0
     assert ServiceState.DEGRADED in bus.states()
-

@@ -3,9 +3,10 @@
 The queue between a sensor and the synchroniser holds only the newest frames
 (1 or 2): when the consumer is behind, the oldest frame is dropped and counted
 as `queue_overflow`, so latency stays bounded instead of growing with a
-backlog. A sensor that disconnects (or whose driver fails in a way it did not
-classify) is closed and reopened with a capped exponential backoff; the
-thread never dies because of its device.
+backlog. A sensor that disconnects, times out for `service.stall_reconnect_s`
+in a row, or whose driver fails in a way it did not classify, is closed and
+reopened with a capped exponential backoff; the thread never dies because of
+its device. A reconnect is counted when frames flow again after a loss.
 """
 
 from __future__ import annotations
@@ -79,7 +80,9 @@ class Acquisition(threading.Thread):
         self._halt = stop
         self._on_frame = on_frame
         self._open = opened
-        self._ever_opened = opened
+        self._lost_since: float | None = None if opened else time.monotonic()
+        self._ever_delivered = False
+        self._last_frame_s = time.monotonic()
         self._last_seq: int | None = None
         self.connected = threading.Event()
         if opened:
@@ -112,12 +115,9 @@ class Acquisition(threading.Thread):
         except Exception as exc:  # a driver bug must not end acquisition for good
             log.warning("%s: open failed: %s", self.sensor.name, exc)
             return False
-        if self._ever_opened:
-            self._metrics.reconnects.labels(self.sensor.name).inc()
-            log.info("%s: reconnected", self.sensor.name)
-        self._ever_opened = True
         self._open = True
         self._last_seq = None
+        self._last_frame_s = time.monotonic()
         self.connected.set()
         return True
 
@@ -127,6 +127,10 @@ class Acquisition(threading.Thread):
             frame = self.sensor.read(self._service.read_timeout_s)
         except FrameTimeout:
             self._metrics.drop(name, "timeout")
+            silent_s = time.monotonic() - self._last_frame_s
+            if silent_s >= self._service.stall_reconnect_s:
+                log.warning("%s: no frame for %.1f s, reopening", name, silent_s)
+                self._lost()
             return
         except FrameIncomplete:
             self._metrics.drop(name, "incomplete")
@@ -142,6 +146,14 @@ class Acquisition(threading.Thread):
         if self._last_seq is not None and frame.seq > self._last_seq + 1:
             self._metrics.drop(name, "sequence_gap", frame.seq - self._last_seq - 1)
         self._last_seq = frame.seq
+        self._last_frame_s = time.monotonic()
+        if self._lost_since is not None:
+            if self._ever_delivered:
+                self._metrics.reconnects.labels(name).inc()
+                log.info("%s: delivering again after %.1f s", name,
+                         self._last_frame_s - self._lost_since)
+            self._lost_since = None
+        self._ever_delivered = True
         self._metrics.frames.labels(name).inc()
         self._on_frame(frame)
         self._frames.put(frame)
@@ -149,6 +161,8 @@ class Acquisition(threading.Thread):
     def _lost(self) -> None:
         self._close()
         self.connected.clear()
+        if self._lost_since is None:
+            self._lost_since = time.monotonic()
 
     def _close(self) -> None:
         if not self._open:
