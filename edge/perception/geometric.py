@@ -122,15 +122,17 @@ class _VoxelGrid:
         ijk = ((xyz - self.origin) / voxel_m).astype(np.int64)
         self.shape = tuple(int(n) for n in ijk.max(axis=0) + 1 + margin)
         self.ijk = ijk
-        _, ny, nz = self.shape
+        nx, ny, nz = self.shape
         self.linear = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
+        self.counts = np.bincount(self.linear, minlength=nx * ny * nz)  # points per voxel
 
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
-        """Mask over `index`: points with enough neighbours within the radius."""
+        """Mask over `index`: points with enough neighbours within the radius. The verdict
+        is per voxel; `counts` of rejected voxels are set to zero."""
         if min_neighbors == 0:
             return np.ones(len(self.index), dtype=bool)
-        nx, ny, nz = self.shape
-        counts = np.bincount(self.linear, minlength=nx * ny * nz)
+        _, ny, nz = self.shape
+        counts = self.counts
         keep = counts[self.linear] > min_neighbors  # own voxel suffices (module docstring)
         doubt = np.flatnonzero(~keep)
         if doubt.size == 0:
@@ -144,7 +146,9 @@ class _VoxelGrid:
                          for k in range(-span, span + 1)
                          if i * i + j * j + k * k <= reach * reach], dtype=np.int64)
         around = counts[voxels[:, None] + step[None, :]].sum(axis=1) - 1
-        keep[doubt] = around[which] >= min_neighbors
+        accepted = around >= min_neighbors
+        keep[doubt] = accepted[which]
+        counts[voxels[~accepted]] = 0
         return keep
 
 
@@ -159,7 +163,7 @@ class _Voxels:
         self.voxel_m = grid.voxel_m
         linear = grid.linear[keep]
         index = grid.index[keep]
-        counts = np.bincount(linear, minlength=nx * ny * nz)
+        counts = grid.counts
         occupied = np.flatnonzero(counts)
         self.linear = occupied
         compact = np.full(nx * ny * nz, -1, dtype=np.int32)
