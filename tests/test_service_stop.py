@@ -139,3 +139,16 @@ def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Pa
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and f"metrics.port: cannot listen on 127.0.0.1:{port}" in lines[0]
+
+
+def test_edge_run_with_a_missing_calibration_file_exits_2_after_cleaning_up(
+        tmp_path: Path) -> None:
+    site = tmp_path / "site.toml"
+    missing = tmp_path / "nowhere" / "calibration.toml"
+    site.write_text(f'[metrics]\nport = 0\n[calibration]\nfile = "{missing}"\n')
+    result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
+                             "--config", str(site), "--duration", "5"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(missing) in lines[0], result.stderr

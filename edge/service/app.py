@@ -167,7 +167,7 @@ class App:
             return
         self._stopping.set()
         log.info("stopping")
-        if self.supervisor is not None:
+        if self.supervisor is not None and self.supervisor.ident is not None:
             self.supervisor.stop()
             self.supervisor.join(JOIN_TIMEOUT_S)
         self.metrics.set_state(ServiceState.STOPPING)
@@ -177,17 +177,24 @@ class App:
         self._stop.set()
         if self.worker is not None:
             self.worker.stop()
+        owned = {thread.sensor.name for thread in self._threads
+                 if isinstance(thread, Acquisition) and thread.ident is not None}
         for thread in [*self._threads, *([self.worker] if self.worker else [])]:
+            if thread.ident is None:
+                continue  # start() failed before it was started
             thread.join(JOIN_TIMEOUT_S)
             if not thread.is_alive():
                 continue
             log.error("thread %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
             if isinstance(thread, Acquisition):
-                # Stuck in the driver: closing the device from here is the last resort.
-                try:
-                    thread.sensor.close()
-                except Exception as exc:
-                    log.warning("%s: close failed: %s", thread.sensor.name, exc)
+                owned.discard(thread.sensor.name)  # stuck in the driver: close it from here
+        for name, sensor in self._sensors.items():
+            if name in owned:
+                continue  # closed by its own acquisition thread
+            try:
+                sensor.close()
+            except Exception as exc:
+                log.warning("%s: close failed: %s", name, exc)
         if self.controller is not None:
             self.controller.stop()
         if self.link is not None:
