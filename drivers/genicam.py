@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from genicam.genapi import GenericException as GenApiError
 from genicam.gentl import GenericException as GenTLError
+from genicam.gentl import GenTLProducer
 from harvesters.core import Harvester, ImageAcquirer
 
 from drivers.base import FrameIncomplete, FrameTimeout, SensorDisconnected
@@ -79,6 +80,17 @@ def find_producers(cti: str = "", environ: dict[str, str] | None = None) -> list
         where = repr(entries) if entries else "unset"
         raise NoProducerError(f"no GenTL producer (.cti) found in {source} ({where})")
     return unique
+
+
+def check_producer(path: Path) -> None:
+    """Load and unload a producer once: harvesters skips one that fails to load with only
+    a log line, which would look like a producer without devices."""
+    producer = GenTLProducer.create_producer()
+    try:
+        producer.open(str(path))
+    except GenTLError as exc:
+        raise NoProducerError(f"GenTL producer {path} cannot be loaded: {exc}") from None
+    producer.close()
 
 
 def producers_for(name: str, cti: str) -> list[Path]:
@@ -142,6 +154,8 @@ class SharedHarvester:
 
     def __init__(self, producers: tuple[Path, ...]) -> None:
         self.producers = producers
+        for producer in producers:
+            check_producer(producer)
         self.harvester = Harvester()
         try:
             for producer in producers:
@@ -643,12 +657,11 @@ class DeviceRow:
 def list_devices(producer: Path) -> list[DeviceRow]:
     """Every device one producer enumerates, on a Harvester of its own (so the rows are
     that producer's and nothing is left open afterwards)."""
+    check_producer(producer)
     harvester = Harvester()
     try:
         harvester.add_file(str(producer), check_existence=True)
         harvester.update()
-        if not harvester.files:
-            raise NoProducerError(f"GenTL producer {producer} could not load")
         rows = []
         for info in harvester.device_info_list:
             status = _info(info, "access_status", 0)

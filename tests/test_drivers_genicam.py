@@ -99,6 +99,17 @@ def test_edge_devices_without_a_producer_exits_1_with_a_message(monkeypatch, cap
     assert "no GenTL producer (.cti) found" in capsys.readouterr().err
 
 
+def test_edge_devices_names_a_producer_that_cannot_load_and_lists_the_others(
+    viky, tmp_path, capsys
+):
+    (tmp_path / "broken.cti").write_bytes(b"not a shared library")
+    assert main(["devices", "--cti", f"{tmp_path}:{viky}"]) == 0
+    captured = capsys.readouterr()
+    assert "broken.cti cannot be loaded" in captured.err
+    assert captured.out.splitlines()[-1] == "3 device(s) on 1 producer(s)"
+    assert main(["devices", "--cti", str(tmp_path)]) == 1
+
+
 def test_two_devices_stream_at_once_through_one_shared_harvester(viky, device_factory):
     first, second = device_factory("0"), device_factory("1")
     shared = SharedHarvester.acquire([viky])
