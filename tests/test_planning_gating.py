@@ -128,6 +128,14 @@ def test_repeated_or_out_of_order_plan_releases_nothing_and_does_not_count():
     assert len(_feed(gate, [(0, 0, 0.3)], 1.2).targets) == 1
 
 
+def test_plan_without_a_finite_timestamp_releases_nothing_and_does_not_count():
+    gate = TargetGate(CONFIG)
+    for k in range(3):
+        _feed(gate, [(0, 0, 0.3)], 0.1 * k)
+    assert gate.update(_plan(float("nan"), [(0, 0, 0.3)]), now_s=0.3, allowed=True).targets == []
+    assert len(_feed(gate, [(0, 0, 0.3)], 0.3).targets) == 1
+
+
 def test_track_unseen_longer_than_track_forget_frames_loses_its_id():
     gate = TargetGate(CONFIG)
     for k in range(3):

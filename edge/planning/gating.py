@@ -13,7 +13,8 @@ A frame set that may not be acted on (the caller says `allowed=False`:
 BLIND, FAULT, boom in view or moving) is no evidence either: it releases
 nothing and restarts every confirmation, so targets after a strike are
 confirmed on fresh data only. A plan older than `max_age_s` releases nothing;
-a plan not newer than the last one (a repeat, or out of order) changes nothing.
+a plan not newer than the last one (a repeat, or out of order), or without a
+finite timestamp, changes nothing.
 One gate serves one perception loop; it is not thread-safe.
 """
 
@@ -48,7 +49,7 @@ class TargetGate:
 
     def update(self, plan: Plan, now_s: float, *, allowed: bool) -> Plan:
         """`plan` with only its confirmed targets (track ids set, order renumbered from 0)."""
-        if plan.timestamp_s <= self._last_timestamp_s:
+        if not math.isfinite(plan.timestamp_s) or plan.timestamp_s <= self._last_timestamp_s:
             return dataclasses.replace(plan, targets=[])
         self._last_timestamp_s = plan.timestamp_s
         matched = self._track(plan)
