@@ -248,7 +248,7 @@ def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.n
 
 
 def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Rank of the column whose cluster claims each column (its root)."""
+    """Index of the voxel whose cluster claims each voxel (its root)."""
     source, target = _edges(voxels, p)
     order = np.argsort(source, kind="stable")
     source, target = source[order], target[order]
@@ -272,7 +272,7 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.nd
         changed = np.zeros(len(voxels), dtype=bool)
         changed[dst] = True
         frontier = np.flatnonzero(changed)
-    # Ranks -> column index of the root, so clusters can be named by a column.
+    # Ranks -> voxel index of the root, so clusters can be named by a voxel.
     by_rank = np.empty(len(voxels), dtype=np.int64)
     by_rank[ranks] = np.arange(len(voxels))
     return by_rank[label]
@@ -305,7 +305,7 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
         smaller = np.minimum(volume[first], volume[second])
         close = (np.linalg.norm(centroid[first] - centroid[second], axis=1)
                  < p.merge_distance_m)
-        merge = (shared > p.merge_overlap * smaller) | close
+        merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
         first, second, fraction = first[merge], second[merge], (shared / smaller)[merge]
         # Pairwise, as the seed merges: each round the smaller cluster of every pair
         # joins only its best partner (largest overlap), so merged boxes cannot chain a
