@@ -14,21 +14,23 @@ from drivers.sim import SimWorld
 from edge.config import load_config
 from edge.model import FrameSet, Rock, Segmentation
 from edge.perception.fusion import fuse
-from edge.planning import make_plan
+from edge.planning import TargetGate, make_plan
 from edge.poses import sensor_transforms
 
 CONFIG = load_config()
 MIN_POINTS = 300  # rocks seen by fewer points are too occluded to judge
 
 
-def _truth_plan(seed: int):
-    world = SimWorld(CONFIG, seed=seed)
+def _truth_plan(seed: int, world: SimWorld | None = None, seq: int = 0):
+    """A plan of frame set `seq` of the world of `seed`, segmented by the ground truth."""
+    world = world or SimWorld(CONFIG, seed=seed)
     transforms = sensor_transforms(CONFIG)
+    time_s = 1.0 + seq / 30.0
     frames = {
-        name: world.render(name, transforms[name], seq=0, timestamp_s=1.0)
+        name: world.render(name, transforms[name], seq=seq, timestamp_s=time_s)
         for name in CONFIG.sensors
     }
-    cloud = fuse(FrameSet(seed, frames), transforms, CONFIG)
+    cloud = fuse(FrameSet(seq, frames), transforms, CONFIG)
     labels = np.full(len(cloud.points_m), -1, dtype=np.int32)
     rocks = []
     for truth_id in np.unique(cloud.truth_ids[cloud.truth_ids >= 0]):
@@ -77,3 +79,16 @@ def test_every_target_lies_on_its_rock_and_faces_up_highest_first(scenes):
         # each rock struck is within the tie of the highest one still waiting
         for position, top in enumerate(tops):
             assert top >= max(tops[position:]) - CONFIG.planning.order_tie_m
+
+
+def test_targets_are_confirmed_over_noisy_consecutive_frames_with_stable_track_ids():
+    world = SimWorld(CONFIG, seed=5)
+    gate = TargetGate(CONFIG.planning)
+    released = []
+    for seq in range(4):  # same rocks, fresh sensor noise each frame
+        _, _, plan = _truth_plan(5, world, seq)
+        gated = gate.update(plan, now_s=plan.timestamp_s + 0.05, allowed=True)
+        released.append({t.rock_id: t.track_id for t in gated.targets})
+    assert released[0] == released[1] == {}
+    assert released[2] and released[2] == released[3]
+    assert len(released[2]) == len(plan.targets)
