@@ -25,6 +25,7 @@ reg = o3d.pipelines.registration
 _NORMAL_RADIUS_VOXELS = 2.5
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
+_MIN_NORMAL_SPREAD = 0.01
 _SOR_NEIGHBOURS = 16
 _SOR_STD_RATIO = 1.0
 _ICP_ITERATIONS = 40
@@ -142,6 +143,15 @@ def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarr
     return float(np.mean(through))
 
 
+def normal_spread(cloud: Prepared, voxel_m: float) -> float:
+    """Smallest eigenvalue of the normals' second moment: ~0 when the view is one plane
+    (floor only), so that point-to-plane ICP is free to slide along it."""
+    normals = np.asarray(cloud.at(voxel_m).normals)
+    if len(normals) == 0:
+        return 0.0
+    return float(np.linalg.eigvalsh(normals.T @ normals / len(normals))[0])
+
+
 def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                   guesses: Sequence[tuple[str, np.ndarray]] = ()) -> Alignment:
     """Best alignment of source onto target from rough guesses, else from features.
@@ -151,6 +161,13 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     to the finest scale. Raises RegistrationError below the quality thresholds.
     """
     coarse_voxel = config.icp_voxels_m[0]
+    for role, cloud in (("source", source), ("target", target)):
+        spread = normal_spread(cloud, coarse_voxel)
+        if spread < _MIN_NORMAL_SPREAD:
+            raise RegistrationError(
+                f"the {role} sensor sees almost only one plane (normal spread {spread:.4f} < "
+                f"{_MIN_NORMAL_SPREAD}): an alignment would slide on it; the sensor looks "
+                f"elsewhere than the grate or the clouds do not overlap; check its aim")
     starts = list(guesses) or [
         ("features", coarse_by_features(source, target, config.feature_voxel_m))]
     scored = []

@@ -23,6 +23,7 @@ from edge.config import CalibrationConfig, GrateConfig
 _MAX_PLANES = 8
 #: the plane search runs on a sparser cloud than the final fit (RANSAC cost ~ points)
 _SEARCH_VOXELS = 3
+_REFITS = 3
 _RANSAC_ITERATIONS = 1000
 _MIN_PLANE_FRACTION = 0.02
 _EXTENT_PERCENTILES = (0.5, 99.5)
@@ -213,8 +214,9 @@ def zero_adjust(views: Sequence[tuple[np.ndarray, np.ndarray]], config: Calibrat
             f"and [calibration] max_tilt_deg")
     top = max(candidates, key=lambda plane: plane.height_m)
     z_axis, centroid, rmse = _fit_plane(top.points, up)
-    near = np.abs((thinned - centroid) @ z_axis) <= config.plane_distance_m
-    z_axis, centroid, rmse = _fit_plane(thinned[near], up)
+    for _ in range(_REFITS):  # refit on all points near the plane until the band settles
+        near = np.abs((thinned - centroid) @ z_axis) <= config.plane_distance_m
+        z_axis, centroid, rmse = _fit_plane(thinned[near], up)
     inliers = thinned[near]
     u, v = _in_plane_basis(z_axis, x_hint)
     basis = np.stack([u, v], axis=1)

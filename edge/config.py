@@ -150,7 +150,7 @@ class CalibrationConfig(Section):
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.015
     max_see_through: Fraction = 0.08
-    plane_distance_m: PositiveFloat = 0.01
+    plane_distance_m: PositiveFloat = 0.02
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     min_grate_size_m: PositiveFloat = 1.0
     check_max_rmse_m: PositiveFloat = 0.01

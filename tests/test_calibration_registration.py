@@ -1,0 +1,118 @@
+"""Registration + zero adjustment recover known simulated sensor poses (drivers.sim)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.calfile import CalibrationError
+from calibration.sources import SensorCloud
+from drivers.sim import shared_world
+from edge.commands.calibrate import solve
+from edge.config import Config, load_config
+from edge.poses import look_at_transform
+
+PIXEL_STEP = 2  # quarter resolution keeps the suite fast; accuracy targets still hold
+
+
+def _config(tmp_path, rocks: tuple[int, int] = (4, 8)) -> Config:
+    site = tmp_path / "site.toml"
+    site.write_text(f"[sim]\nseed = 11\nrocks = [{rocks[0]}, {rocks[1]}]\n"
+                    f"gravel = {0 if rocks == (0, 0) else 10}\n")
+    return load_config(site)
+
+
+def _clouds(config: Config, poses: dict[str, np.ndarray]) -> dict[str, SensorCloud]:
+    world = shared_world(config, {})
+    clouds = {}
+    for name, pose in poses.items():
+        frame = world.render(name, pose, seq=0, timestamp_s=0.0)
+        points = frame.xyz_m[::PIXEL_STEP, ::PIXEL_STEP].reshape(-1, 3).astype(np.float64)
+        clouds[name] = SensorCloud(name, f"SN-{name}", points[np.all(np.isfinite(points), 1)],
+                                   "sim")
+    return clouds
+
+
+def _nudged(pose: np.ndarray, degrees: tuple[float, float, float],
+            metres: tuple[float, float, float]) -> np.ndarray:
+    """A mounting pose that is a few degrees and centimetres off (a tape-measure guess)."""
+    nudge = np.eye(4)
+    nudge[:3, :3] = cv2.Rodrigues(np.radians(np.array(degrees)))[0]
+    nudge[:3, 3] = metres
+    return pose @ nudge
+
+
+def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(translation mm, rotation deg) of estimate relative to truth."""
+    delta = np.linalg.inv(truth) @ estimate
+    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(delta[:3, 3]) * 1000), float(angle)
+
+
+def _check_world(transforms: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                 config: Config) -> None:
+    names = list(truth)
+    relative = np.linalg.inv(transforms[names[0]]) @ transforms[names[1]]
+    true_relative = np.linalg.inv(truth[names[0]]) @ truth[names[1]]
+    millimetres, degrees = _pose_error(relative, true_relative)
+    assert millimetres < 2.0 and degrees < 0.1, (millimetres, degrees)
+    # estimated world <- true world; the true grate top is z = 0 over the grate area
+    true_to_estimate = transforms[names[0]] @ np.linalg.inv(truth[names[0]])
+    tilt_deg = np.degrees(np.arccos(np.clip(true_to_estimate[2, 2], -1, 1)))
+    assert tilt_deg < 0.2
+    (x0, x1), (y0, y1) = config.site.grate.x_range, config.site.grate.y_range
+    corners = np.array([[x, y, 0.0, 1.0] for x in (x0, x1) for y in (y0, y1)])
+    assert np.max(np.abs((corners @ true_to_estimate.T)[:, 2])) < 0.003
+
+
+LAYOUTS = {
+    # the default station: two sensors 2.6 m apart on opposite sides, rough poses known
+    "opposite_with_pose": ((-1.2, -0.4, 3.0), (0.0, 0.0, 0.0), (1.2, 0.4, 3.0), (0.0, 0.0, 0.0)),
+    # 1.1 m apart on one side, aimed at different points
+    "same_side_with_pose": ((-0.6, -1.2, 3.2), (0.0, 0.2, 0.0), (0.5, -1.3, 3.0), (0.2, 0.0, 0.0)),
+}
+
+
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+def test_known_poses_are_recovered_from_rough_mounting_poses(tmp_path, layout):
+    config = _config(tmp_path)
+    a_pos, a_at, b_pos, b_at = LAYOUTS[layout]
+    truth = {"a": look_at_transform(np.array(a_pos), np.array(a_at)),
+             "b": look_at_transform(np.array(b_pos), np.array(b_at))}
+    rough = {"a": _nudged(truth["a"], (1.0, -1.5, 2.0), (0.03, -0.04, 0.02)),
+             "b": _nudged(truth["b"], (-2.0, 1.0, -1.0), (-0.05, 0.02, 0.04))}
+    calibration, adjustment = solve(_clouds(config, truth), config, rough)
+    _check_world({n: s.transform for n, s in calibration.sensors.items()}, truth, config)
+    assert adjustment.bars_found
+    world_y_of_bars = calibration.sensors["a"].transform[:3, :3] @ np.linalg.inv(
+        truth["a"])[:3, :3] @ np.array([0.0, 1.0, 0.0])
+    assert abs(world_y_of_bars[1]) > np.cos(np.radians(0.5))  # y runs along the bars
+
+
+def test_known_poses_are_recovered_from_features_alone_without_a_rough_pose(tmp_path):
+    config = _config(tmp_path)
+    truth = {"a": look_at_transform(np.array([-0.6, -1.2, 3.2]), np.array([0.0, 0.2, 0.0])),
+             "b": look_at_transform(np.array([0.5, -1.3, 3.0]), np.array([0.2, 0.0, 0.0]))}
+    calibration, _ = solve(_clouds(config, truth), config, rough=None)
+    assert calibration.sensors["b"].registered_to == "a"
+    _check_world({n: s.transform for n, s in calibration.sensors.items()}, truth, config)
+
+
+def test_empty_grate_without_rocks_is_still_registered_and_zeroed(tmp_path):
+    config = _config(tmp_path, rocks=(0, 0))
+    truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
+             "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
+    rough = {"a": truth["a"], "b": _nudged(truth["b"], (1.0, 1.0, -1.5), (0.04, 0.03, -0.02))}
+    calibration, adjustment = solve(_clouds(config, truth), config, rough)
+    _check_world({n: s.transform for n, s in calibration.sensors.items()}, truth, config)
+    assert adjustment.x_range[0] == pytest.approx(config.site.grate.x_range[0], abs=0.05)
+    assert adjustment.x_range[1] == pytest.approx(config.site.grate.x_range[1], abs=0.05)
+
+
+def test_a_sensor_that_sees_only_floor_is_refused_with_what_to_check(tmp_path):
+    config = _config(tmp_path)
+    poses = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
+             "b": look_at_transform(np.array([7.0, 7.0, 3.0]), np.array([9.0, 9.0, 0.0]))}
+    with pytest.raises(CalibrationError, match="looks elsewhere"):
+        solve(_clouds(config, poses), config, rough=None)
