@@ -297,3 +297,66 @@ def test_feature_reads_a_value_and_gives_the_default_for_a_missing_or_lost_devic
         assert device.feature("TemperatureState", "absent") == "absent"
     finally:
         device.close()
+
+
+def test_recovery_retries_under_a_capped_backoff_until_the_device_comes_back(viky):
+    failures = {"left": 0}
+    base = small_intensity(100.0)
+
+    def configure(node_map) -> None:  # the camera refuses its settings twice after a loss
+        if failures["left"]:
+            failures["left"] -= 1
+            raise SensorDisconnected("cam: camera not ready")
+        base(node_map)
+
+    device = GenICamDevice("cam", [viky], "2", configure, backoff_s=(0.05, 0.08))
+    device.open()
+    try:
+        device.fetch(2.0)
+        shared = SharedHarvester.acquire([viky])
+        with shared.lock.exclusive():
+            shared.harvester.image_acquirers[0].destroy()
+        shared.release()
+        failures["left"] = 2
+        messages = []
+        while True:
+            try:
+                device.fetch(0.01)
+                break
+            except SensorDisconnected as exc:
+                messages.append(str(exc))
+            except FrameTimeout:
+                pass  # the re-created camera's first frame is not there yet
+        assert "acquirer destroyed" in messages[0]
+        assert sum("camera not ready; retry in 0.1 s" in m for m in messages) == 2
+        assert any("next reconnect in" in m for m in messages)  # waited, did not hammer
+        assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
+    finally:
+        device.close()
+
+
+def test_three_devices_survive_repeated_re_enumerations_while_streaming(viky, device_factory):
+    devices = [device_factory(serial) for serial in ("0", "1", "2")]
+    stop, errors = threading.Event(), []
+    threads = [
+        threading.Thread(target=_stream_until, args=(d, stop, errors), daemon=True) for d in devices
+    ]
+    for thread in threads:
+        thread.start()
+    shared = SharedHarvester.acquire([viky])
+    try:
+        for _ in range(5):
+            _wait_frames(devices[0], 3)
+            shared.reenumerate()
+        for device in devices:
+            _wait_frames(device, 3)
+    finally:
+        shared.release()
+        stop.set()
+        for thread in threads:
+            thread.join(10.0)
+    assert not any(thread.is_alive() for thread in threads), "a stream is stuck"
+    # waiting for the others' re-creation may cost a fetch its deadline, never the device
+    assert not [e for e in errors if isinstance(e, SensorDisconnected)]
+    assert all(device.stats()["reconnects"] == 5 for device in devices)
+    assert all(device.stats()["lost"] == 0 for device in devices)
