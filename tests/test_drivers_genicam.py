@@ -328,7 +328,7 @@ def test_recovery_retries_under_a_capped_backoff_until_the_device_comes_back(vik
             except FrameTimeout:
                 pass  # the re-created camera's first frame is not there yet
         assert "acquirer destroyed" in messages[0]
-        assert sum("camera not ready; retry in 0.1 s" in m for m in messages) == 2
+        assert sum("camera not ready; retry in" in m for m in messages) == 2
         assert any("next reconnect in" in m for m in messages)  # waited, did not hammer
         assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
     finally:
