@@ -81,7 +81,9 @@ class StereoSensor(Sensor):
 
     def _configure(self, node_map: Any, side: str) -> None:
         configure_2d(node_map, f"{self.name}.{side}")
-        set_node(node_map, "AcquisitionFrameRate", self._settings.rate_hz, sensor=self.name)
+        set_node(
+            node_map, "AcquisitionFrameRate", self._settings.rate_hz, sensor=f"{self.name}.{side}"
+        )
 
     def open(self) -> None:
         opened = []
