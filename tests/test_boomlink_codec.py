@@ -245,3 +245,10 @@ def test_random_frames_never_crash_the_receiver_nor_pass_without_a_valid_crc(fra
         if link.stats()["frames_received"] > before:
             assert ident == BOOM_ID and extended and len(data) == 8
             assert check_profile2_crc(data, 0x20)
+
+
+def test_target_pages_are_encoded_in_page_order_with_consecutive_counters_that_wrap():
+    record = codec.TargetRecord(3, 1, 2, False, 1.0, (0.1, 0.2, 0.3), (0.0, 0.0, 1.0))
+    frames = codec.encode_target_pages(record, first_counter=14)
+    decoded = [codec.decode_target_page(TARGET_ID, payload) for payload in frames]
+    assert [(counter, page) for counter, page, _ in decoded] == [(14, 0), (15, 1), (0, 2), (1, 3)]

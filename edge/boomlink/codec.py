@@ -166,6 +166,12 @@ def encode_target_page(record: TargetRecord, page: int, counter: int) -> bytes:
     return _protect(TARGET, signals, counter)
 
 
+def encode_target_pages(record: TargetRecord, first_counter: int) -> list[bytes]:
+    """All pages of `record` in sending order, the alive counter stepping from `first_counter`."""
+    return [encode_target_page(record, page, first_counter + offset)
+            for offset, page in enumerate(target_pages(record))]
+
+
 def encode_boom_status(status: BoomStatus, counter: int) -> bytes:
     """BOOM_STATUS payload (the controller's side; used by the simulated controller)."""
     index = NO_INDEX if status.accepted_index is None else status.accepted_index

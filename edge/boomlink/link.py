@@ -46,10 +46,9 @@ from edge.boomlink.codec import (
     cycle_time_s,
     decode_boom_status,
     encode_status,
-    encode_target_page,
+    encode_target_pages,
     frame_id,
     message,
-    target_pages,
 )
 from edge.config import CanConfig, Config, ConfigError
 from edge.model import Plan, ServiceState
@@ -316,8 +315,7 @@ class BoomLink:
                 for index, target in enumerate(targets)
             )
         for record in records:
-            for page in target_pages(record):
-                encode_target_page(record, page, 0)
+            encode_target_pages(record, 0)  # raises EncodeError for values off the wire's range
         return records
 
     def _record(self, point_m: np.ndarray, normal: np.ndarray, difficulty: float,
@@ -416,11 +414,11 @@ class BoomLink:
         if plan is None:
             return
         for record in plan.records:
-            for page in target_pages(record):
-                with self._lock:
-                    if self._plan is not plan:
-                        return
-                    payload = encode_target_page(record, page, self._target_counter)
+            with self._lock:
+                if self._plan is not plan:
+                    return
+                pages = encode_target_pages(record, self._target_counter)
+            for payload in pages:
                 if not self._send(self._target_id, payload):
                     return
                 with self._lock:
