@@ -161,3 +161,54 @@ def test_open3d_baseline_finds_separate_domes():
     cloud, _ = _segment()
     result = Open3DBaseline(load_config()).segment(cloud)
     assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
+
+
+def _sequential_algorithm_1(position, normal, cell, ranks, p):
+    """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point.
+    Neighbours: within the search radius, among the voxels whose grid offset is."""
+    order = np.argsort(ranks)
+    claimed = np.full(len(position), -1)
+    cosine = math.cos(math.radians(p.angle_threshold_deg))
+    for start in order:
+        if claimed[start] >= 0:
+            continue
+        claimed[start] = start
+        cluster = [start]
+        for current in cluster:  # grows while iterating, as Ctmp does
+            distance = np.linalg.norm(position - position[current], axis=1)
+            offset = np.linalg.norm(cell - cell[current], axis=1) * p.voxel_m
+            near = (distance <= p.search_radius_m) & (offset <= p.search_radius_m)
+            for candidate in np.flatnonzero(near):
+                if claimed[candidate] >= 0:
+                    continue
+                drop = position[current, 2] - position[candidate, 2]
+                if normal[current, 2] > p.normal_z_threshold:
+                    lower = drop > -p.height_tolerance_m
+                else:
+                    lower = drop > p.depth_threshold_m
+                if normal[current] @ normal[candidate] > cosine and lower:
+                    claimed[candidate] = start
+                    cluster.append(candidate)
+    return claimed
+
+
+@pytest.mark.parametrize("domes", [None, TOUCHING])
+def test_vectorized_flood_fill_equals_the_sequential_algorithm(domes):
+    from edge.perception import geometric
+
+    config = _config()
+    frame, transform = overhead_frame(domes=domes, spacing_m=0.03) if domes else overhead_frame(
+        spacing_m=0.03)
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    p = config.pipeline.geometric
+    grid = geometric._VoxelGrid(cloud.points_m, np.ones(len(cloud.points_m), bool), p.voxel_m, 3)
+    keep = grid.inliers(p.outlier_radius_m, 0)
+    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals, keep)
+    rng = np.random.default_rng(3)
+    for ranks in (voxels.priority(p.seed_radius_m, p.seed_normal_z_min),
+                  rng.permutation(len(voxels))):
+        _, ny, nz = voxels.grid_shape
+        cell = np.column_stack([voxels.linear // (ny * nz), voxels.linear // nz % ny,
+                                voxels.linear % nz])
+        expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, ranks, p)
+        np.testing.assert_array_equal(geometric._flood_fill(voxels, ranks, p), expected)

@@ -248,33 +248,41 @@ def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.n
 
 
 def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Index of the voxel whose cluster claims each voxel (its root)."""
+    """Index of the voxel whose cluster claims each voxel (its root).
+
+    Min-label propagation from the frontier (voxels whose label just dropped) along
+    the admitted edges, plus pointer jumping: the voxel that a label names reaches
+    this voxel, so whatever reaches that voxel reaches this one too and its label
+    may be taken over. That keeps the passes near the logarithm of a cluster's
+    diameter on large smooth surfaces instead of the diameter itself.
+    """
+    size = len(voxels)
     source, target = _edges(voxels, p)
     order = np.argsort(source, kind="stable")
     source, target = source[order], target[order]
-    starts = np.searchsorted(source, np.arange(len(voxels) + 1))
+    starts = np.searchsorted(source, np.arange(size + 1))
+    by_rank = np.empty(size, dtype=np.int64)
+    by_rank[ranks] = np.arange(size)
     label = ranks.copy()
-    frontier = np.arange(len(voxels))
+    frontier = np.arange(size)
     while frontier.size:
+        changed = np.zeros(size, dtype=bool)
         begin, count = starts[frontier], starts[frontier + 1] - starts[frontier]
         total = int(count.sum())
-        if total == 0:
-            break
-        shift = np.repeat(begin - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
-        edge = shift + np.arange(total)
-        src, dst = source[edge], target[edge]
-        offered = label[src]
-        better = offered < label[dst]
-        if not better.any():
-            break
-        dst, offered = dst[better], offered[better]
-        np.minimum.at(label, dst, offered)
-        changed = np.zeros(len(voxels), dtype=bool)
-        changed[dst] = True
+        if total:
+            shift = np.repeat(begin - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
+            edge = shift + np.arange(total)
+            src, dst = source[edge], target[edge]
+            offered = label[src]
+            better = offered < label[dst]
+            dst = dst[better]
+            np.minimum.at(label, dst, offered[better])
+            changed[dst] = True
+        jumped = label[by_rank[label]]
+        shorter = jumped < label
+        label[shorter] = jumped[shorter]
+        changed |= shorter
         frontier = np.flatnonzero(changed)
-    # Ranks -> voxel index of the root, so clusters can be named by a voxel.
-    by_rank = np.empty(len(voxels), dtype=np.int64)
-    by_rank[ranks] = np.arange(len(voxels))
     return by_rank[label]
 
 
