@@ -227,14 +227,18 @@ def _edges(voxels: _Voxels, p: GeometricConfig) -> tuple[np.ndarray, np.ndarray]
     neighbour = voxels.compact[voxels.linear[:, None] + step[None, :]]
     first, column = np.nonzero(neighbour >= 0)
     second = neighbour[first, column]
-    position, normal = voxels.position_m, voxels.normal
-    gap = position[first] - position[second]
-    near = ((np.einsum("ij,ij->i", gap, gap) <= p.search_radius_m ** 2)
-            & (np.einsum("ij,ij->i", normal[first], normal[second])
-               > math.cos(math.radians(p.angle_threshold_deg))))
-    first, second, drop = first[near], second[near], gap[near, 2]  # drop: first above second
-    forward = _lower(normal[first, 2], drop, p)
-    backward = _lower(normal[second, 2], -drop, p)
+    # One contiguous float32 array per axis: 1-D gathers are several times faster
+    # than gathering rows of an N x 3 float64 array.
+    px, py, pz = np.ascontiguousarray(voxels.position_m.T, dtype=np.float32)
+    nx_, ny_, nz_ = np.ascontiguousarray(voxels.normal.T, dtype=np.float32)
+    drop = pz[first] - pz[second]  # how far the first lies above the second
+    gap2 = (px[first] - px[second]) ** 2 + (py[first] - py[second]) ** 2 + drop * drop
+    cosine = nx_[first] * nx_[second] + ny_[first] * ny_[second] + nz_[first] * nz_[second]
+    near = ((gap2 <= np.float32(p.search_radius_m ** 2))
+            & (cosine > np.float32(math.cos(math.radians(p.angle_threshold_deg)))))
+    first, second, drop = first[near], second[near], drop[near]
+    forward = _lower(nz_[first], drop, p)
+    backward = _lower(nz_[second], -drop, p)
     return (np.concatenate([first[forward], second[backward]]),
             np.concatenate([second[forward], first[backward]]))
 
