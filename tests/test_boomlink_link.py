@@ -304,12 +304,12 @@ def test_plans_offered_faster_than_the_status_period_use_at_most_one_burst_per_p
                                                   for i in range(16)])))
         controller.send()
         time.sleep(0.02)
-    elapsed_s = time.monotonic() - started
     time.sleep(0.12)
     pages = tap.take(codec.TARGET)
+    elapsed_s = time.monotonic() - started
     bursts = len(pages) / 64
     assert len(set(offered)) == len(offered) > 10
-    assert 1 <= bursts <= elapsed_s / 0.1 + 2
+    assert 1 <= bursts <= elapsed_s / 0.1 + 2  # one window per period, plus the partial ends
     assert pages[-1][1]["PlanId"] == offered[-1]
 
 
