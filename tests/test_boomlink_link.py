@@ -308,9 +308,10 @@ def test_plans_offered_faster_than_the_status_period_use_at_most_one_burst_per_p
     pages = tap.take(codec.TARGET)
     elapsed_s = time.monotonic() - started
     bursts = len(pages) / 64
-    assert len(set(offered)) == len(offered) > 10
+    ids = [plan_id for plan_id in offered if plan_id is not None]  # None: starved, not ready
+    assert len(set(ids)) == len(ids) > 10
     assert 1 <= bursts <= elapsed_s / 0.1 + 2  # one window per period, plus the partial ends
-    assert pages[-1][1]["PlanId"] == offered[-1]
+    assert pages[-1][1]["PlanId"] == ids[-1]
 
 
 def test_an_unacknowledged_plan_is_withdrawn_after_plan_hold_s():
