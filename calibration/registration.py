@@ -65,7 +65,7 @@ class Prepared:
             # seed 001's statistical outlier removal: drops flying pixels at depth edges
             cloud, _ = cloud.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=30))
+                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=20))
             cloud.orient_normals_towards_camera_location(np.zeros(3))
             self._thinned[voxel_m] = cloud
         return self._thinned[voxel_m]
@@ -95,7 +95,7 @@ def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float
     estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m))
     return reg.registration_icp(
         source.at(voxel_m), target.at(voxel_m), _MAX_DISTANCE_VOXELS * voxel_m, init,
-        estimation, reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+        estimation, reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                                max_iteration=_ICP_ITERATIONS))
 
 

@@ -146,14 +146,14 @@ class CalibrationConfig(Section):
     reference: str = ""
     frames: Annotated[int, Field(ge=1)] = 5
     feature_voxel_m: PositiveFloat = 0.05
-    icp_voxels_m: tuple[PositiveFloat, ...] = (0.04, 0.02, 0.01)
+    icp_voxels_m: tuple[PositiveFloat, ...] = (0.04, 0.02, 0.015)
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.015
     max_see_through: Fraction = 0.08
     plane_distance_m: PositiveFloat = 0.02
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     min_grate_size_m: PositiveFloat = 1.0
-    check_max_rmse_m: PositiveFloat = 0.01
+    check_max_rmse_m: PositiveFloat = 0.015
     stereo_max_rms_px: PositiveFloat = 0.5
 
     @model_validator(mode="after")

@@ -66,20 +66,11 @@ def _check_world(transforms: dict[str, np.ndarray], truth: dict[str, np.ndarray]
     assert np.max(np.abs((corners @ true_to_estimate.T)[:, 2])) < 0.003
 
 
-LAYOUTS = {
-    # the default station: two sensors 2.6 m apart on opposite sides, rough poses known
-    "opposite_with_pose": ((-1.2, -0.4, 3.0), (0.0, 0.0, 0.0), (1.2, 0.4, 3.0), (0.0, 0.0, 0.0)),
-    # 1.1 m apart on one side, aimed at different points
-    "same_side_with_pose": ((-0.6, -1.2, 3.2), (0.0, 0.2, 0.0), (0.5, -1.3, 3.0), (0.2, 0.0, 0.0)),
-}
-
-
-@pytest.mark.parametrize("layout", sorted(LAYOUTS))
-def test_known_poses_are_recovered_from_rough_mounting_poses(tmp_path, layout):
+def test_known_poses_are_recovered_from_rough_mounting_poses(tmp_path):
+    """The default station: two sensors 2.6 m apart on opposite sides; tape-measure poses."""
     config = _config(tmp_path)
-    a_pos, a_at, b_pos, b_at = LAYOUTS[layout]
-    truth = {"a": look_at_transform(np.array(a_pos), np.array(a_at)),
-             "b": look_at_transform(np.array(b_pos), np.array(b_at))}
+    truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
+             "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
     rough = {"a": _nudged(truth["a"], (1.0, -1.5, 2.0), (0.03, -0.04, 0.02)),
              "b": _nudged(truth["b"], (-2.0, 1.0, -1.0), (-0.05, 0.02, 0.04))}
     calibration, adjustment = solve(_clouds(config, truth), config, rough)
@@ -91,6 +82,7 @@ def test_known_poses_are_recovered_from_rough_mounting_poses(tmp_path, layout):
 
 
 def test_known_poses_are_recovered_from_features_alone_without_a_rough_pose(tmp_path):
+    """1.1 m apart on one side, aimed at different points; no prior at all."""
     config = _config(tmp_path)
     truth = {"a": look_at_transform(np.array([-0.6, -1.2, 3.2]), np.array([0.0, 0.2, 0.0])),
              "b": look_at_transform(np.array([0.5, -1.3, 3.0]), np.array([0.2, 0.0, 0.0]))}

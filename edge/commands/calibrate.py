@@ -177,7 +177,7 @@ def _calibrate(args: argparse.Namespace, config: Config) -> int:
         previous = read_calibration(out) if out.exists() else None
     except CalibrationError:
         previous = None
-    with tqdm(total=3, desc="reading clouds", file=sys.stderr, leave=False) as bar:
+    with tqdm(total=3, desc="reading clouds", file=sys.stderr, leave=False, disable=None) as bar:
         clouds = _clouds(args, config, bar)
         bar.update(1)
         if len(clouds) < 2:
@@ -201,7 +201,7 @@ def _calibrate(args: argparse.Namespace, config: Config) -> int:
 def _check(args: argparse.Namespace, config: Config) -> int:
     path = _out_path(args, config)
     stored = read_calibration(path)
-    with tqdm(total=2, desc="reading clouds", file=sys.stderr, leave=False) as bar:
+    with tqdm(total=2, desc="reading clouds", file=sys.stderr, leave=False, disable=None) as bar:
         clouds = _clouds(args, config, bar)
         bar.update(1)
         bar.set_description("residuals")

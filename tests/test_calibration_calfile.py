@@ -1,0 +1,115 @@
+"""The calibration file: round trip, atomic replacement, backup, serial check at start."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from calibration import calfile
+from calibration.calfile import (
+    Calibration,
+    CalibrationError,
+    SensorCalibration,
+    StereoCalibration,
+    provenance,
+    read_calibration,
+    write_calibration,
+)
+from edge import __version__
+from edge.config import ConfigError, load_config
+from edge.poses import look_at_transform, sensor_transforms
+
+
+def _calibration(x_m: float = 1.2) -> Calibration:
+    sensors = {
+        "left": SensorCalibration("SIM-LEFT", look_at_transform(np.array([-x_m, 0, 3]),
+                                                                np.zeros(3)), 1.0, 0.0),
+        "right": SensorCalibration("SIM-RIGHT", look_at_transform(np.array([x_m, 0, 3]),
+                                                                  np.zeros(3)), 0.61, 0.0042,
+                                   registered_to="left"),
+    }
+    meta = {**provenance(), "reference": "left", "zero_adjust": {"plane_rmse_m": 0.003}}
+    return Calibration(sensors, meta)
+
+
+def _stereo() -> StereoCalibration:
+    pose = np.eye(4)
+    pose[0, 3] = 0.12
+    matrix = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    return StereoCalibration((640, 480), matrix, np.zeros(5), matrix, np.full(5, 0.01), pose,
+                             0.21, 12, "stereo")
+
+
+def test_file_round_trips_transforms_quality_provenance_and_stereo(tmp_path):
+    path = tmp_path / "cal.toml"
+    original = _calibration()
+    write_calibration(path, Calibration(original.sensors, original.meta, _stereo()))
+    back = read_calibration(path)
+    assert back.meta["software_version"] == __version__ and "date" in back.meta
+    assert back.meta["zero_adjust"] == {"plane_rmse_m": 0.003}
+    for name, sensor in original.sensors.items():
+        assert np.allclose(back.sensors[name].transform, sensor.transform)
+        assert back.sensors[name].serial == sensor.serial
+        assert back.sensors[name].fitness == pytest.approx(sensor.fitness)
+        assert back.sensors[name].registered_to == sensor.registered_to
+    assert back.stereo is not None
+    assert back.stereo.baseline_m == pytest.approx(0.12)
+    assert np.allclose(back.stereo.right_distortion, 0.01)
+    assert back.stereo.rms_px == pytest.approx(0.21) and back.stereo.sensor == "stereo"
+
+
+def test_interrupted_write_leaves_the_old_file_intact_and_no_temp_file(tmp_path, monkeypatch):
+    path = tmp_path / "cal.toml"
+    write_calibration(path, _calibration(1.2))
+    before = path.read_text()
+
+    def crash(*_args: object) -> None:
+        raise OSError("power cut")
+
+    monkeypatch.setattr(calfile.os, "replace", crash)
+    with pytest.raises(OSError, match="power cut"):
+        write_calibration(path, _calibration(2.0))
+    assert path.read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.toml", "cal.toml.bak"]
+
+
+def test_rewrite_keeps_the_previous_file_as_backup(tmp_path):
+    path = tmp_path / "cal.toml"
+    write_calibration(path, _calibration(1.2))
+    first = path.read_text()
+    write_calibration(path, _calibration(2.0))
+    assert (tmp_path / "cal.toml.bak").read_text() == first
+    assert read_calibration(path).sensors["right"].transform[0, 3] == pytest.approx(2.0)
+    assert os.stat(path).st_size > 0
+
+
+def test_service_start_refuses_a_connected_serial_that_differs_from_the_file(tmp_path):
+    path = tmp_path / "cal.toml"
+    write_calibration(path, _calibration())
+    site = tmp_path / "site.toml"
+    site.write_text(f'[calibration]\nfile = "{path}"\n')
+    config = load_config(site)
+    good = sensor_transforms(config, {"left": "SIM-LEFT", "right": "SIM-RIGHT"})
+    assert np.allclose(good["right"], _calibration().sensors["right"].transform)
+    with pytest.raises(ConfigError, match="'right' was calibrated as serial 'SIM-RIGHT' but "
+                                          "serial 'SN-9' is connected"):
+        sensor_transforms(config, {"left": "SIM-LEFT", "right": "SN-9"})
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[sensors.left]\nserial = 'x'\n", "sensors.left: missing transform"),
+    ("[sensors.left]\ntransform = [[1, 0], [0, 1]]\n", "finite 4 x 4"),
+    ("[sensors.left]\ntransform = [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n",
+     "not orthonormal"),
+    ("[stereo]\nrms_px = 0.2\n", "stereo: missing image_size"),
+    ("title = 'nothing'\n", "no \\[sensors.NAME\\] tables"),
+    ("[sensors\n", "cannot read calibration"),
+])
+def test_malformed_file_is_rejected_naming_the_file_and_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=message) as caught:
+        read_calibration(path)
+    assert str(path) in str(caught.value)
