@@ -14,6 +14,7 @@ restart would not bring the cameras back and the loop itself is sound.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -92,11 +93,14 @@ class Supervisor(threading.Thread):
         self._stalled: set[str] = set()
         self.state = ServiceState.BOOT
         self.reason = "starting"
-        self.changed = threading.Condition()
 
     def run(self) -> None:
         while not self._halt.wait(self._interval_s):
-            self.step(time.monotonic())
+            try:
+                self.step(time.monotonic())
+            except Exception:
+                # No ping this round: if supervision keeps failing, systemd restarts us.
+                log.exception("supervision round failed")
 
     def stop(self) -> None:
         self._halt.set()
@@ -114,7 +118,7 @@ class Supervisor(threading.Thread):
         self._stalled = hung_names
         facts = self._sample()
         if hung_names:
-            facts = Facts(**{**_as_dict(facts), "hung_stages": tuple(sorted(hung_names))})
+            facts = dataclasses.replace(facts, hung_stages=tuple(sorted(hung_names)))
         state, reason = decide_state(facts)
         self._set(state, reason)
         self._publish(state, facts)
@@ -133,9 +137,4 @@ class Supervisor(threading.Thread):
         self.state, self.reason = state, reason
         self._metrics.set_state(state)
         self._notifier.status(f"{state.name}: {reason}")
-        with self.changed:
-            self.changed.notify_all()
 
-
-def _as_dict(facts: Facts) -> dict:
-    return {name: getattr(facts, name) for name in Facts.__slots__}
