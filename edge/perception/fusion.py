@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from edge.config import Config
-from edge.model import FrameSet, FusedCloud
+from edge.model import Frame, FrameSet, FusedCloud
 from edge.perception.normals import kdtree_normals, organized_normals, orient_up
 
 
@@ -27,24 +27,17 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config)
     """The frame set's world-frame cloud; `source` rows are (sensor index, flat pixel)."""
     names = tuple(name for name in sorted(frame_set.frames)
                   if frame_set.frames[name].xyz_m is not None)
-    points, normals, sources, truths = [], [], [], []
-    with_truth = all(frame_set.frames[name].truth_ids is not None for name in names)
-    low, high = _roi_bounds(config)
-    for index, name in enumerate(names):
-        frame = frame_set.frames[name]
+    with_truth = bool(names) and all(frame_set.frames[n].truth_ids is not None for n in names)
+    for name in names:
         if name not in transforms:
             raise ValueError(f"fusion: no sensor -> world transform for sensor {name!r}")
-        transform = np.asarray(transforms[name], dtype=np.float32)[:3]
-        # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul
-        world = cv2.transform(np.asarray(frame.xyz_m, dtype=np.float32), transform)
-        pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
-        points.append(world.reshape(-1, 3)[pixels].astype(np.float64))
-        # Normals of the world image: differences do not see the translation.
-        normals.append(orient_up(organized_normals(world, pixels,
-                                                   config.fusion.normal_window_px)))
-        sources.append(np.column_stack([np.full(len(pixels), index, np.int64), pixels]))
-        if with_truth:
-            truths.append(np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
+    jobs = [(index, frame_set.frames[name], transforms[name])
+            for index, name in enumerate(names)]
+    parts = [_sensor_part(*job, config, with_truth) for job in jobs]
+    points = [part[0] for part in parts]
+    normals = [part[1] for part in parts]
+    sources = [part[2] for part in parts]
+    truths = [part[3] for part in parts if part[3] is not None]
     cloud = FusedCloud(
         frame_set_id=frame_set.id,
         timestamp_s=frame_set.timestamp_s if frame_set.frames else 0.0,
@@ -52,11 +45,28 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config)
         sensors=names,
         source=_stack(sources, (0, 2), np.int64),
         normals=_stack(normals, (0, 3), np.float32),
-        truth_ids=_stack(truths, (0,), np.int32) if with_truth and names else None,
+        truth_ids=_stack(truths, (0,), np.int32) if with_truth else None,
     )
     if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
     return cloud
+
+
+def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config,
+                 with_truth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """(points, normals, source rows, truth ids) of one sensor's frame on the grate."""
+    low, high = _roi_bounds(config)
+    matrix = np.asarray(transform, dtype=np.float32)[:3]
+    # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul.
+    world = cv2.transform(np.asarray(frame.xyz_m, dtype=np.float32), matrix)
+    pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
+    points = world.reshape(-1, 3)[pixels].astype(np.float64)
+    # Normals of the world image: differences do not see the translation.
+    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px))
+    source = np.column_stack([np.full(len(pixels), index, np.int64), pixels])
+    truth = (np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32)
+             if with_truth else None)
+    return points, normals, source, truth
 
 
 def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,
