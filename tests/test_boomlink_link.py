@@ -344,3 +344,24 @@ def test_difficulty_beyond_the_wire_range_saturates_instead_of_refusing_the_plan
     assert wait_for(lambda: link.stats()["frames_sent"][codec.TARGET] >= 4, tick=controller.send)
     header = next(v for _, v in tap.take(codec.TARGET) if v["Page"] == 0)
     assert header["Difficulty"] == pytest.approx(655.35)
+
+
+def test_a_bug_in_one_tick_is_counted_and_the_scheduler_keeps_running():
+    config = make_config()
+    link = BoomLink(config, ["left"])
+    real_transmit = link._transmit
+    calls = []
+
+    def transmit_with_a_bug(plan):
+        calls.append(plan)
+        if len(calls) == 2:
+            raise RuntimeError("bug")
+        real_transmit(plan)
+
+    link._transmit = transmit_with_a_bug
+    link.start()
+    try:
+        assert wait_for(lambda: link.stats()["frames_sent"][codec.STATUS] >= 5)
+        assert link.stats()["can_errors"]["internal"] == 1
+    finally:
+        link.stop()

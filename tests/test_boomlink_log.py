@@ -16,8 +16,11 @@ from edge.config import ConfigError
 from edge.model import ServiceState
 
 
-def _record(path) -> None:
+def _record(path, channel_suffix: str = "") -> None:
     config = make_config({"log": str(path)}, boom_sim={"strike_delay_s": 0.3, "strike_s": 0.1})
+    if channel_suffix:
+        config = config.model_copy(update={"can": config.can.model_copy(
+            update={"channel": config.can.channel + channel_suffix})})
     controller = SimBoomController(config, lambda point: None)
     link = BoomLink(config, ["left"])
     controller.start()
@@ -52,7 +55,7 @@ def test_candump_log_holds_both_directions_and_cantools_decode_reads_it(tmp_path
 @pytest.mark.parametrize("suffix", [".asc", ".blf"])
 def test_asc_and_blf_logs_decode_with_the_dbc(tmp_path, suffix):
     path = tmp_path / f"boom{suffix}"
-    _record(path)
+    _record(path, channel_suffix="-99999")  # digits python-can would take as channel number
     names = dict.fromkeys((codec.STATUS, codec.TARGET, codec.BOOM), 0)
     directions = set()
     db = codec.database()
@@ -75,3 +78,22 @@ def test_unwritable_log_path_is_a_one_line_error(tmp_path):
 def test_unknown_log_suffix_is_a_one_line_error(tmp_path):
     with pytest.raises(ConfigError, match=r"\[can\] log = .*boom\.xyz"):
         CanLog(tmp_path / "boom.xyz", "can0")
+
+
+class BrokenWriter(can.Listener):
+    def on_message_received(self, msg: can.Message) -> None:
+        raise RuntimeError("writer bug")
+
+
+def test_a_failing_log_writer_is_counted_and_the_link_keeps_sending(tmp_path):
+    config = make_config({"log": str(tmp_path / "boom.log")})
+    link = BoomLink(config, ["left"])
+    link.start()
+    try:
+        link._log._writer = BrokenWriter()  # what a third-party writer bug looks like
+        sent = link.stats()["frames_sent"][codec.STATUS]
+        assert wait_for(lambda: link.stats()["frames_sent"][codec.STATUS] >= sent + 3)
+        assert link.stats()["log_errors"] == 1
+        assert link.stats()["can_errors"]["internal"] == 0
+    finally:
+        link.stop()

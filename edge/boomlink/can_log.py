@@ -9,6 +9,7 @@ stops the link.
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 from pathlib import Path
@@ -18,6 +19,8 @@ import can
 from edge.config import ConfigError
 
 log = logging.getLogger(__name__)
+
+NUMBERED_CHANNEL_SUFFIXES = (".asc", ".blf")
 
 
 class CanLog:
@@ -29,6 +32,7 @@ class CanLog:
         self._lock = threading.Lock()
         self.errors = 0
         self.frames = 0
+        self._numbered_channels = self.path.suffix.lower() in NUMBERED_CHANNEL_SUFFIXES
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._writer: can.Listener | None = can.Logger(str(self.path))
@@ -37,15 +41,17 @@ class CanLog:
 
     def record(self, msg: can.Message) -> None:
         """Append one frame (`msg.is_rx` says its direction)."""
-        if msg.channel is None:
-            msg.channel = self._channel
+        entry = copy.copy(msg)
+        # .asc/.blf number their channels (python-can takes trailing digits of a name, which
+        # can overflow BLF's 16 bits): the link has one bus, channel 1 there.
+        entry.channel = 1 if self._numbered_channels else self._channel
         with self._lock:
             if self._writer is None:
                 return
             try:
-                self._writer.on_message_received(msg)
+                self._writer.on_message_received(entry)
                 self.frames += 1
-            except (OSError, ValueError) as exc:
+            except Exception as exc:  # a third-party writer must never take the link down
                 self.errors += 1
                 log.error("CAN log %s failed, logging stops: %s", self.path, exc)
                 self._close_locked()
@@ -60,6 +66,6 @@ class CanLog:
         writer, self._writer = self._writer, None
         try:
             writer.stop()
-        except (OSError, ValueError) as exc:
+        except Exception as exc:  # same: closing a broken writer must not raise
             self.errors += 1
             log.error("CAN log %s: closing failed: %s", self.path, exc)

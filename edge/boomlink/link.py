@@ -58,7 +58,7 @@ log = logging.getLogger(__name__)
 #: kinds of CAN errors counted in stats()["can_errors"]
 CAN_ERROR_KINDS = (
     "queue_full", "bus_off", "interface_down", "interface_lost", "send", "receive",
-    "error_frame", "open",
+    "error_frame", "open", "internal",
 )
 #: reasons offer_plan() refuses a plan, counted in stats()["plans_refused"]
 REFUSE_REASONS = ("stopped", "state", "not_ready", "link_fault", "range")
@@ -354,13 +354,10 @@ class BoomLink:
                     break
                 if self._wake.wait(remaining):
                     self._wake.clear()
-                    self._transmit(self._due_plan(on_offer=True))
+                    self._guarded(lambda: self._transmit(self._due_plan(on_offer=True)))
             if self._stopping.is_set():
                 break
-            self._maintain_bus()
-            plan = self._due_plan(on_offer=False)
-            self._send_status()
-            self._transmit(plan)
+            self._guarded(self._tick)
             tick += 1
             behind = time.monotonic() - (start + tick * self._period_s)
             if behind > self._period_s:
@@ -368,6 +365,21 @@ class BoomLink:
                 tick += skipped
                 with self._lock:
                     self._status_overruns += skipped
+
+    def _tick(self) -> None:
+        self._maintain_bus()
+        plan = self._due_plan(on_offer=False)
+        self._send_status()
+        self._transmit(plan)
+
+    def _guarded(self, step: Callable[[], None]) -> None:
+        """Run one step of a thread; a bug in it is logged and counted, the thread lives on."""
+        try:
+            step()
+        except Exception:
+            with self._lock:
+                self._errors["internal"] += 1
+            log.exception("boom link step failed")
 
     def _send_status(self) -> None:
         with self._lock:
@@ -529,10 +541,13 @@ class BoomLink:
                 with self._lock:
                     self._rx_failing_since = None
             if msg is not None:
-                if self._log is not None:
-                    self._log.record(msg)
-                self.handle_frame(msg)
+                self._guarded(lambda msg=msg: self._receive(msg))
             self._check_timeout(time.monotonic())
+
+    def _receive(self, msg: can.Message) -> None:
+        if self._log is not None:
+            self._log.record(msg)
+        self.handle_frame(msg)
 
     def _rx_failed(self, exc: BaseException) -> None:
         with self._lock:
