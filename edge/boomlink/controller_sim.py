@@ -122,13 +122,21 @@ class SimBoomController:
                     self._stopping.wait(remaining)
                     continue
                 if msg is not None:
-                    self.handle_frame(msg)
-            self._advance(time.monotonic())
-            self._send_status()
+                    self._guarded(self.handle_frame, msg)
+            self._guarded(self._advance, time.monotonic())
+            self._guarded(self._send_status)
             tick += 1
             behind = time.monotonic() - (start + tick * self._period_s)
             if behind > self._period_s:
                 tick += int(behind // self._period_s)
+
+    @staticmethod
+    def _guarded(step: Callable[..., None], *args: object) -> None:
+        """One step of the controller loop; a bug is logged, the simulated boom lives on."""
+        try:
+            step(*args)
+        except Exception:
+            log.exception("sim boom controller: step failed")
 
     def _send_status(self) -> None:
         payload = encode_boom_status(self.status(), self._counter)
