@@ -262,31 +262,25 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.nd
     """
     size = len(voxels)
     source, target = _edges(voxels, p)
-    order = np.argsort(source, kind="stable")
-    source, target = source[order], target[order]
-    starts = np.searchsorted(source, np.arange(size + 1))
     by_rank = np.empty(size, dtype=np.int64)
     by_rank[ranks] = np.arange(size)
     label = ranks.copy()
-    frontier = np.arange(size)
-    while frontier.size:
+    changed = np.ones(size, dtype=bool)
+    while True:
+        active = changed[source]  # edges leaving a voxel whose label just dropped
+        src, dst = source[active], target[active]
+        offered = label[src]
+        better = offered < label[dst]
+        dst = dst[better]
+        np.minimum.at(label, dst, offered[better])
         changed = np.zeros(size, dtype=bool)
-        begin, count = starts[frontier], starts[frontier + 1] - starts[frontier]
-        total = int(count.sum())
-        if total:
-            shift = np.repeat(begin - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
-            edge = shift + np.arange(total)
-            src, dst = source[edge], target[edge]
-            offered = label[src]
-            better = offered < label[dst]
-            dst = dst[better]
-            np.minimum.at(label, dst, offered[better])
-            changed[dst] = True
+        changed[dst] = True
         jumped = label[by_rank[label]]
         shorter = jumped < label
         label[shorter] = jumped[shorter]
         changed |= shorter
-        frontier = np.flatnonzero(changed)
+        if not changed.any():
+            break
     return by_rank[label]
 
 
