@@ -65,6 +65,12 @@ def test_a_frame_without_transform_is_a_clear_error():
         fuse(FrameSet(0, {"top": frame}), {}, _config())
 
 
+def test_a_frame_that_is_not_an_xyz_image_is_a_clear_error():
+    frame = Frame("top", "", 7, 0.0, np.zeros((48, 64), np.float32))
+    with pytest.raises(ValueError, match="'top' frame 7: xyz has shape"):
+        fuse(FrameSet(0, {"top": frame}), {"top": np.eye(4)}, _config())
+
+
 def test_ransac_removes_the_major_plane_and_keeps_what_lies_on_it():
     config = _config(floor_removal="ransac")
     rng = np.random.default_rng(0)

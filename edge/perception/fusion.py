@@ -58,7 +58,11 @@ def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config
     low, high = _roi_bounds(config)
     matrix = np.asarray(transform, dtype=np.float32)[:3]
     # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul.
-    world = cv2.transform(np.asarray(frame.xyz_m, dtype=np.float32), matrix)
+    xyz = np.ascontiguousarray(frame.xyz_m, dtype=np.float32)
+    if xyz.ndim != 3 or xyz.shape[2] != 3:
+        raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
+                         f"{xyz.shape}, expected H x W x 3")
+    world = cv2.transform(xyz, matrix)
     pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
     points = world.reshape(-1, 3)[pixels].astype(np.float64)
     # Normals of the world image: differences do not see the translation.
