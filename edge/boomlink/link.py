@@ -2,11 +2,12 @@
 
 Two threads own the bus. The transmit thread sends EDGE_STATUS on a
 drift-free 10 Hz schedule (tick k at start + k * period) whatever perception
-does, and the pages of the current plan: at once when a plan is offered,
-then once per status period until BOOM_STATUS acknowledges its id, a newer
-plan replaces it, or it stops being admissible (service cannot see, boom not
-parked and clear, controller silent, plan older than plan_hold_s), at most one
-plan transmission per period. The receive thread E2E-checks BOOM_STATUS,
+does, and the pages of the current plan right after each status that names
+it (and at once when a plan is offered and no plan went out in the current
+period), until BOOM_STATUS acknowledges its id, a newer plan replaces it, or
+it stops being admissible (service cannot see, boom not parked and clear,
+controller silent, plan older than plan_hold_s): at most one burst of pages
+per period, which bounds the bus load. The receive thread E2E-checks BOOM_STATUS,
 times the controller out, and records acknowledgements and parking.
 
 CAN errors never leave the threads: they are counted by kind, the failing
