@@ -85,3 +85,30 @@ def test_controller_accepts_only_a_plan_that_edge_status_names_while_the_service
     finally:
         link.stop()
         controller.stop()
+
+
+def test_a_slow_scene_keeps_boom_status_flowing_and_the_boom_parks_after_it_returns():
+    config = make_config({"controller_timeout_s": 0.3}, boom_sim=FAST_BOOM)
+    returned = []
+
+    def slow_break(point_m: np.ndarray) -> None:
+        time.sleep(0.6)  # a scene rebuilding its geometry
+        returned.append(time.monotonic())
+
+    controller = SimBoomController(config, slow_break)
+    link = BoomLink(config, ["left"])
+    controller.start()
+    link.start()
+    try:
+        link.set_status(ServiceState.OK, {"left": True}, False)
+        assert wait_for(lambda: link.ready_for_plan(time.monotonic()))
+        assert link.offer_plan(make_plan([(0.1, 0.2, 0.3)])) == 1
+        assert wait_for(lambda: link.stats()["boom_state"] == "STRIKING")
+        assert wait_for(lambda: link.stats()["boom_state"] == "PARKED")
+        parked_s = time.monotonic()
+        assert returned and returned[0] <= parked_s
+        assert link.stats()["controller_timeouts"] == 0
+        assert controller.strikes and controller.strikes[0] == pytest.approx([0.1, 0.2, 0.3])
+    finally:
+        link.stop()
+        controller.stop()

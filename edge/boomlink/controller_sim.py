@@ -83,6 +83,7 @@ class SimBoomController:
         self._pages: dict[tuple[int, int], dict[str, float]] = {}
         self._pages_plan_id = 0
         self._move: tuple[np.ndarray, float, float] | None = None  # world point, striking, done
+        self._striker: threading.Thread | None = None
 
         self.rejects = dict.fromkeys(REJECT_REASONS, 0)
         self.plans_accepted = 0
@@ -98,6 +99,8 @@ class SimBoomController:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self._striker is not None:
+            self._striker.join(timeout=2.0)
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
@@ -240,22 +243,34 @@ class SimBoomController:
     # --- motion -------------------------------------------------------------------------
 
     def _advance(self, now: float) -> None:
+        """Move -> strike -> park. The scene's reaction (`on_strike`) runs in a worker so
+        BOOM_STATUS keeps its 10 Hz meanwhile; the boom parks only once it returned, so
+        no frame set taken after the park shows the rock unbroken."""
         with self._lock:
             if self._move is None:
                 return
             point, striking_at, done_at = self._move
             if now < striking_at:
                 return
+            self._state = BoomState.STRIKING
             if now < done_at:
-                self._state = BoomState.STRIKING
                 return
-        try:
-            self._on_strike(point.copy())
-        except Exception:  # a failing scene must not stop the simulated controller
-            log.exception("sim boom controller: on_strike failed")
-        with self._lock:
+            if self._striker is None:
+                self._striker = threading.Thread(target=self._strike, args=(point.copy(),),
+                                                 name="boom-sim-strike", daemon=True)
+                self._striker.start()
+                return
+            if self._striker.is_alive():
+                return
+            self._striker = None
             self.strikes.append(point)
             self._move = None
             self._state = BoomState.PARKED
             self._in_view = False
             self._accepted_index = None
+
+    def _strike(self, point_m: np.ndarray) -> None:
+        try:
+            self._on_strike(point_m)
+        except Exception:  # a failing scene must not stop the simulated controller
+            log.exception("sim boom controller: on_strike failed")
