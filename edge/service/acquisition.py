@@ -29,6 +29,12 @@ log = logging.getLogger(__name__)
 BEAT_SLICE_S = 0.25
 
 
+def backoff_s(failures: int, min_s: float, max_s: float) -> float:
+    """Wait before the next reopen after `failures` failed ones: doubling, capped, so a
+    camera that is gone for long costs one attempt per `max_s` instead of a busy loop."""
+    return min(max_s, min_s * 2.0 ** min(failures, 30))
+
+
 class LatestFrames:
     """Bounded queue of the newest frames of every sensor, with one condition to wait on.
 
@@ -90,16 +96,17 @@ class Acquisition(threading.Thread):
         heartbeats.register(self.stage)
 
     def run(self) -> None:
-        backoff_s = self._service.reconnect_min_s
+        failures = 0
         try:
             while not self._halt.is_set():
                 self._heartbeats.beat(self.stage)
                 if not self._open:
                     if self._try_open():
-                        backoff_s = self._service.reconnect_min_s
+                        failures = 0
                     else:
-                        self._wait(backoff_s)
-                        backoff_s = min(backoff_s * 2, self._service.reconnect_max_s)
+                        self._wait(backoff_s(failures, self._service.reconnect_min_s,
+                                             self._service.reconnect_max_s))
+                        failures += 1
                     continue
                 self._read_once()
         finally:
