@@ -212,3 +212,22 @@ def test_vectorized_flood_fill_equals_the_sequential_algorithm(domes):
                                 voxels.linear % nz])
         expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, ranks, p)
         np.testing.assert_array_equal(geometric._flood_fill(voxels, ranks, p), expected)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), rounded=st.booleans())
+def test_box_candidates_include_every_touching_pair_once(seed, rounded):
+    from edge.perception.geometric import _touching_boxes
+
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(0, 2, (200, 3))
+    size = np.where(rng.random((200, 1)) < 0.2, rng.uniform(0.1, 0.8, (200, 3)),
+                    rng.uniform(0, 0.08, (200, 3)))
+    if rounded:  # boxes that touch exactly, on cell boundaries
+        lo, size = np.round(lo, 2), np.round(size, 2)
+    hi = lo + size
+    first, second = _touching_boxes(lo, hi, 0.08)
+    pairs = {(min(a, b), max(a, b)) for a, b in zip(first.tolist(), second.tolist(), strict=True)}
+    assert len(pairs) == len(first) and all(a != b for a, b in pairs)
+    touch = np.all((lo[:, None] <= hi[None]) & (hi[:, None] >= lo[None]), axis=2)
+    assert {(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(touch, 1)), strict=True)} <= pairs

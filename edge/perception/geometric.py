@@ -44,7 +44,8 @@ from edge.config import Config, GeometricConfig
 from edge.model import FusedCloud, Rock, Segmentation
 from edge.perception.normals import kdtree_normals
 
-_NO_LABEL = np.iinfo(np.int32).max
+#: boxes no side of which is longer than this many voxels are paired by grid buckets
+SMALL_BOX_VOXELS = 4
 
 
 
@@ -287,22 +288,25 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.nd
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.ndarray:
     """Cluster index per voxel after the merges, -1 where the cluster is too small.
 
-    Boxes are the axis-aligned bounds of the clusters' voxels.
+    Boxes are the axis-aligned bounds of the clusters' voxels. The rounds work on
+    the clusters' boxes, sizes and coordinate sums, so a round costs the number of
+    clusters, not of voxels.
     """
     _, member = np.unique(roots, return_inverse=True)
     voxel = voxels.voxel_m
     cells = voxels.position_m
+    count = int(member.max()) + 1
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    for axis in range(3):
+        np.minimum.at(lo[:, axis], member, cells[:, axis] - voxel / 2)
+        np.maximum.at(hi[:, axis], member, cells[:, axis] + voxel / 2)
+    size = np.bincount(member, minlength=count).astype(np.float64)
+    total = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
+                      for axis in range(3)], axis=1)
     while True:
-        count = int(member.max()) + 1
-        lo = np.full((count, 3), np.inf)
-        hi = np.full((count, 3), -np.inf)
-        for axis in range(3):
-            np.minimum.at(lo[:, axis], member, cells[:, axis] - voxel / 2)
-            np.maximum.at(hi[:, axis], member, cells[:, axis] + voxel / 2)
-        size = np.bincount(member, minlength=count).astype(np.float64)
-        centroid = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
-                             for axis in range(3)], axis=1) / size[:, None]
-        first, second = _x_overlaps(lo[:, 0], hi[:, 0])
+        centroid = total / size[:, None]
+        first, second = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
         overlap = np.minimum(hi[first], hi[second]) - np.maximum(lo[first], lo[second])
         touch = (overlap >= 0).all(axis=1)
         first, second, overlap = first[touch], second[touch], overlap[touch]
@@ -313,36 +317,94 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
                  < p.merge_distance_m)
         merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
         first, second, fraction = first[merge], second[merge], (shared / smaller)[merge]
+        if not first.size:
+            break
         # Pairwise, as the seed merges: each round the smaller cluster of every pair
         # joins only its best partner (largest overlap), so merged boxes cannot chain a
         # whole pile together in one round through the fragments between boulders.
         small = np.where(size[first] <= size[second], first, second)
         best = np.lexsort((-fraction, small))
-        best = best[np.r_[True, small[best][1:] != small[best][:-1]]] if best.size else best
-        merge = best
-        if not merge.size:
-            break
-        group = _components(count, first[merge], second[merge])
-        _, renumbered = np.unique(group, return_inverse=True)
-        member = renumbered[member]
-    size = np.bincount(member)
+        best = best[np.r_[True, small[best][1:] != small[best][:-1]]]
+        _, group = np.unique(_components(count, first[best], second[best]),
+                             return_inverse=True)
+        count = int(group.max()) + 1
+        merged_lo = np.full((count, 3), np.inf)
+        merged_hi = np.full((count, 3), -np.inf)
+        np.minimum.at(merged_lo, group, lo)
+        np.maximum.at(merged_hi, group, hi)
+        lo, hi = merged_lo, merged_hi
+        size = np.bincount(group, weights=size, minlength=count)
+        total = np.stack([np.bincount(group, weights=total[:, axis], minlength=count)
+                          for axis in range(3)], axis=1)
+        member = group[member]
     big = size >= p.min_cluster_points
     renumber = np.full(len(size), -1, dtype=np.int32)
     renumber[big] = np.arange(int(big.sum()), dtype=np.int32)
     return renumber[member]
 
 
-def _x_overlaps(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (i, j) of intervals that overlap, by sort and sweep: no C x C matrix."""
-    order = np.argsort(lo, kind="stable")
-    lo_sorted = lo[order]
-    end = np.searchsorted(lo_sorted, hi[order], side="right")  # candidates: (k, end)
-    start = np.arange(len(lo)) + 1
-    count = np.maximum(end - start, 0)
+def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs (each once) of boxes that may touch, without a C x C matrix.
+
+    Boxes are bucketed by the grid cell (side `cell_m`) of their low corner. A small
+    box (no side longer than `cell_m`) can touch another small one only in the
+    same or a neighbouring cell; a large box looks up every cell its box (grown by
+    one cell below) covers, and the few large boxes are paired with each other
+    directly. Dust and fragments make thousands of small clusters, so this keeps
+    the candidates near the number of boxes that are really close.
+    """
+    step = cell_m * (1 + 1e-9)
+    cell = np.floor(lo / step).astype(np.int64)
+    base = cell.min(axis=0) - 1
+    cell -= base
+    top = np.floor(hi / step).astype(np.int64) - base
+    dims = np.maximum(cell.max(axis=0), top.max(axis=0)) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    large = (hi - lo).max(axis=1) > cell_m
+    small = np.flatnonzero(~large)
+    order = small[np.argsort(key[small], kind="stable")]
+    sorted_key = key[order]
+    firsts, seconds = [], []
+    for dx, dy, dz in [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                       if (i, j, k) >= (0, 0, 0)]:
+        target = key[small] + (dx * dims[1] + dy) * dims[2] + dz
+        begin = np.searchsorted(sorted_key, target, side="left")
+        count = np.searchsorted(sorted_key, target, side="right") - begin
+        owner, position = _expand(begin, count)
+        left, right = small[owner], order[position]
+        if (dx, dy, dz) == (0, 0, 0):
+            left, right = left[left < right], right[left < right]
+        firsts.append(left)
+        seconds.append(right)
+    big = np.flatnonzero(large)
+    if big.size:
+        # Every cell from one below the low corner to the high corner of each large box.
+        low_cell = cell[big] - 1
+        span = top[big] - low_cell + 1
+        per_box = np.prod(span, axis=1)
+        owner, index = _expand(np.zeros(len(big), dtype=np.int64), per_box)
+        ix, rest = np.divmod(index, span[owner, 1] * span[owner, 2])
+        iy, iz = np.divmod(rest, span[owner, 2])
+        covered = ((low_cell[owner, 0] + ix) * dims[1] + low_cell[owner, 1] + iy) * dims[2] \
+            + low_cell[owner, 2] + iz
+        begin = np.searchsorted(sorted_key, covered, side="left")
+        count = np.searchsorted(sorted_key, covered, side="right") - begin
+        cell_owner, position = _expand(begin, count)
+        firsts.append(big[owner[cell_owner]])
+        seconds.append(order[position])
+        left, right = np.triu_indices(len(big), 1)
+        firsts.append(big[left])
+        seconds.append(big[right])
+    return np.concatenate(firsts), np.concatenate(seconds)
+
+
+def _expand(begin: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(owner, position) for every position in the ranges [begin, begin + count)."""
     total = int(count.sum())
-    left = np.repeat(np.arange(len(lo)), count)
-    right = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + start[left]
-    return order[left], order[right]
+    owner = np.repeat(np.arange(len(begin)), count)
+    position = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + begin[owner]
+    return owner, position
 
 
 def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
