@@ -68,6 +68,8 @@ SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
 #: socketcan error frame class bit for bus-off (linux/can/error.h CAN_ERR_BUSOFF)
 CAN_ERR_BUSOFF = 0x40
 RX_POLL_S = 0.05
+#: frames handled back to back before silence is judged anyway
+RX_FLOOD_POLLS = 100
 
 
 def classify_can_error(exc: BaseException) -> str:
@@ -283,13 +285,17 @@ class BoomLink:
     def _ready_locked(self, timestamp_s: float, now: float) -> bool:
         boom = self._boom
         return (
-            self._alive
+            self._heard_locked(now)
             and boom is not None
             and boom.state == BoomState.PARKED
             and not boom.in_view
             and timestamp_s > self._park_s
             and now - timestamp_s <= self._cfg.plan_hold_s
         )
+
+    def _heard_locked(self, now: float) -> bool:
+        """Controller alive, judged from here too: a starved receiver must not vouch for it."""
+        return self._alive and now - self._last_rx_s <= self._cfg.controller_timeout_s
 
     def _refusal_locked(self, plan: Plan, now: float) -> str | None:
         if self._stopping.is_set():
@@ -524,9 +530,14 @@ class BoomLink:
 
     def _rx_loop(self) -> None:
         backoff = self._cfg.retry_initial_s
+        busy_polls = 0
         while not self._stopping.is_set():
             bus = self._bus
             msg = None
+            # Silence is judged at the time a poll started that came back empty: every frame
+            # that arrived before it has been handled, so a thread that was itself starved
+            # (queued frames, late wake-up) does not mistake its own stall for silence.
+            polled_s = time.monotonic()
             if bus is None:
                 self._stopping.wait(RX_POLL_S)
             else:
@@ -543,7 +554,10 @@ class BoomLink:
                     self._rx_failing_since = None
             if msg is not None:
                 self._guarded(lambda msg=msg: self._receive(msg))
-            self._check_timeout(time.monotonic())
+                busy_polls += 1
+            if msg is None or busy_polls >= RX_FLOOD_POLLS:  # a flood still gets judged
+                busy_polls = 0
+                self._check_timeout(polled_s)
 
     def _receive(self, msg: can.Message) -> None:
         if self._log is not None:
