@@ -254,7 +254,8 @@ class BoomLink:
         """Counters (since start) and the current link and boom state, for metrics and logs."""
         now = time.monotonic()
         with self._lock:
-            boom = self._boom if self._alive else None
+            heard = self._heard_locked(now)
+            boom = self._boom if heard else None
             plan = self._plan
             return {
                 "frames_sent": dict(self._frames_sent),
@@ -271,7 +272,7 @@ class BoomLink:
                 "plans_withdrawn": self._plans_withdrawn,
                 "status_overruns": self._status_overruns,
                 "log_errors": self._log.errors if self._log else 0,
-                "controller_alive": self._alive,
+                "controller_alive": heard,
                 "boom_state": boom.state.name if boom else "UNKNOWN",
                 "boom_in_view": bool(boom and boom.in_view),
                 "accepted_plan_id": boom.accepted_plan_id if boom else 0,
@@ -397,7 +398,7 @@ class BoomLink:
                 dust=self._dust,
                 plan_id=plan.plan_id if plan else 0,
                 target_count=plan.count if plan else 0,
-                controller_silent=not self._alive,
+                controller_silent=not self._heard_locked(time.monotonic()),
             )
             payload = encode_status(status, self._status_counter)
         if self._send(self._status_id, payload):
