@@ -66,7 +66,8 @@ def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config
     pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
     points = world.reshape(-1, 3)[pixels].astype(np.float64)
     # Normals of the world image: differences do not see the translation.
-    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px))
+    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
+                                          config.fusion.normal_max_step_m))
     source = np.column_stack([np.full(len(pixels), index, np.int64), pixels])
     truth = (np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32)
              if with_truth else None)

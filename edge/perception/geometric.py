@@ -307,14 +307,19 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
     while True:
         centroid = total / size[:, None]
         first, second = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
-        overlap = np.minimum(hi[first], hi[second]) - np.maximum(lo[first], lo[second])
-        touch = (overlap >= 0).all(axis=1)
-        first, second, overlap = first[touch], second[touch], overlap[touch]
+        # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
+        shared = np.ones(len(first))
+        for low, high in zip(lo.T.copy(), hi.T.copy(), strict=True):
+            side = np.minimum(high[first], high[second]) - np.maximum(low[first], low[second])
+            shared *= np.maximum(side, 0.0)
+            keep = side >= 0  # touching (or overlapping) on this axis
+            first, second, shared = first[keep], second[keep], shared[keep]
         volume = np.prod(hi - lo, axis=1)
-        shared = np.prod(overlap, axis=1)
         smaller = np.minimum(volume[first], volume[second])
-        close = (np.linalg.norm(centroid[first] - centroid[second], axis=1)
-                 < p.merge_distance_m)
+        gap = 0.0
+        for axis in centroid.T.copy():
+            gap = gap + (axis[first] - axis[second]) ** 2
+        close = gap < p.merge_distance_m ** 2
         merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
         first, second, fraction = first[merge], second[merge], (shared / smaller)[merge]
         if not first.size:
@@ -323,8 +328,12 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
         # joins only its best partner (largest overlap), so merged boxes cannot chain a
         # whole pile together in one round through the fragments between boulders.
         small = np.where(size[first] <= size[second], first, second)
-        best = np.lexsort((-fraction, small))
-        best = best[np.r_[True, small[best][1:] != small[best][:-1]]]
+        top = np.full(count, -1.0)
+        np.maximum.at(top, small, fraction)
+        pick = np.full(count, len(small))
+        np.minimum.at(pick, small, np.where(fraction == top[small], np.arange(len(small)),
+                                            len(small)))  # the first of equal best pairs
+        best = pick[pick < len(small)]
         _, group = np.unique(_components(count, first[best], second[best]),
                              return_inverse=True)
         count = int(group.max()) + 1
@@ -364,14 +373,14 @@ def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
     large = (hi - lo).max(axis=1) > cell_m
     small = np.flatnonzero(~large)
     order = small[np.argsort(key[small], kind="stable")]
-    sorted_key = key[order]
+    # Boxes per cell and where each cell's run starts in `order`: O(1) look-ups.
+    in_cell = np.bincount(key[small], minlength=int(np.prod(dims)))
+    run = np.cumsum(in_cell) - in_cell
     firsts, seconds = [], []
     for dx, dy, dz in [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
                        if (i, j, k) >= (0, 0, 0)]:
         target = key[small] + (dx * dims[1] + dy) * dims[2] + dz
-        begin = np.searchsorted(sorted_key, target, side="left")
-        count = np.searchsorted(sorted_key, target, side="right") - begin
-        owner, position = _expand(begin, count)
+        owner, position = _expand(run[target], in_cell[target])
         left, right = small[owner], order[position]
         if (dx, dy, dz) == (0, 0, 0):
             left, right = left[left < right], right[left < right]
@@ -388,9 +397,7 @@ def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
         iy, iz = np.divmod(rest, span[owner, 2])
         covered = ((low_cell[owner, 0] + ix) * dims[1] + low_cell[owner, 1] + iy) * dims[2] \
             + low_cell[owner, 2] + iz
-        begin = np.searchsorted(sorted_key, covered, side="left")
-        count = np.searchsorted(sorted_key, covered, side="right") - begin
-        cell_owner, position = _expand(begin, count)
+        cell_owner, position = _expand(run[covered], in_cell[covered])
         firsts.append(big[owner[cell_owner]])
         seconds.append(order[position])
         left, right = np.triu_indices(len(big), 1)

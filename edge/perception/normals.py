@@ -17,9 +17,13 @@ import numpy as np
 import open3d as o3d
 
 
-def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int) -> np.ndarray:
-    """Normals (sensor frame, unit, float32) at the flat pixel indices `pixels` of an
-    H x W x 3 image; NaN where a window has no valid pixel on one side.
+def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
+                      max_step_m: float = 0.0) -> np.ndarray:
+    """Normals (unit, float32, in the image's frame) at the flat pixel indices `pixels`
+    of an H x W x 3 image; NaN where a window has no valid pixel on one side, and,
+    with `max_step_m` > 0, where the two sides of the window differ by more than that
+    in a coordinate: the window straddles a depth edge (a boulder's outline), whose
+    mixed normal would join the surfaces on both sides (PCL's depth-change test).
 
     The sign is left as the cross product gives it; `orient_up` fixes it after
     the rotation to the world frame.
@@ -48,6 +52,9 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int) -> 
     vertical = (mean(np.minimum(row + half, height - 1) * width + col)
                 - mean(np.maximum(row - half, 0) * width + col))
     normals = np.cross(horizontal, vertical)
+    if max_step_m > 0:
+        step = np.maximum(np.abs(horizontal).max(axis=1), np.abs(vertical).max(axis=1))
+        normals[step > max_step_m] = np.nan
     return _unit(normals)
 
 
