@@ -118,3 +118,15 @@ def test_kdtree_normals_point_up():
     assert normals.shape == points.shape and (normals[:, 2] >= 0).all()
     flat = points[:, 2] == 0
     assert np.median(normals[flat, 2]) > 0.999
+
+
+def test_organized_normals_are_nan_across_a_depth_edge_when_asked():
+    image = np.zeros((20, 20, 3), np.float32)
+    rows, cols = np.mgrid[0:20, 0:20]
+    image[..., 0], image[..., 1] = cols * 0.005, rows * 0.005
+    image[:, 10:, 2] = 0.3  # a 30 cm step between columns 9 and 10
+    edge, inside = np.array([5 * 20 + 9]), np.array([5 * 20 + 3])
+    assert np.isfinite(organized_normals(image, edge, 3)).all()
+    assert np.isnan(organized_normals(image, edge, 3, max_step_m=0.06)).all()
+    np.testing.assert_allclose(np.abs(organized_normals(image, inside, 3, max_step_m=0.06)),
+                               [[0, 0, 1]], atol=1e-6)
