@@ -4,6 +4,7 @@ boom controller, scripted with the fault schema; the bus is observed on a second
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 import uuid
@@ -36,6 +37,7 @@ class BusObserver:
         self.db = cantools.database.load_file(str(dbc_path()))
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.events: list[BusEvent] = []
+        self.transitions: list[str] = []
         self._lock = threading.Lock()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -119,10 +121,26 @@ port = 0
     return load_config(path)
 
 
+class _Transitions(logging.Handler):
+    """The supervisor's "state A -> B (reason)" lines, for assertion messages."""
+
+    def __init__(self, into: list[str]) -> None:
+        super().__init__(logging.INFO)
+        self.into = into
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.into.append(record.getMessage())
+
+
 @contextlib.contextmanager
 def running(config: Config, environ: dict[str, str] | None = None
             ) -> Iterator[tuple[App, BusObserver]]:
     observer = BusObserver(config.can.channel)
+    handler = _Transitions(observer.transitions)
+    supervisor_log = logging.getLogger("edge.service.supervisor")
+    supervisor_log.addHandler(handler)
+    level = supervisor_log.level
+    supervisor_log.setLevel(logging.INFO)
     app = App(config, environ=environ or {})
     try:
         app.start()
@@ -131,6 +149,8 @@ def running(config: Config, environ: dict[str, str] | None = None
         app.stop()
         time.sleep(0.1)
         observer.close()
+        supervisor_log.removeHandler(handler)
+        supervisor_log.setLevel(level)
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -159,7 +179,7 @@ for_s = 6.0
                  and bus.last_state() == ServiceState.OK, 25.0, "reconnect and OK again")
         plans_when_back = app.last_plan
     states = bus.states()
-    assert states[:2] == [ServiceState.BOOT, ServiceState.OK]
+    assert states[:2] == [ServiceState.BOOT, ServiceState.OK], bus.transitions
     degraded = states.index(ServiceState.DEGRADED)
     assert ServiceState.OK in states[degraded:]
     assert states[-1] == ServiceState.STOPPING
@@ -194,8 +214,9 @@ for_s = 4.0
 def test_dust_ramp_goes_blind_without_targets_and_recovers_through_degraded(
         tmp_path: Path) -> None:
     ramp = ""
-    steps = ((3.0, 1.0, 0.2), (4.0, 1.0, 0.5), (5.0, 3.0, 0.8), (8.0, 1.0, 0.5),
-             (9.0, 2.0, 0.25))
+    # sim dust 0.25 scores ~0.35 (DEGRADED band), 0.5 ~0.9 and 0.8 ~1.0 (BLIND)
+    steps = ((3.0, 1.5, 0.25), (4.5, 1.0, 0.5), (5.5, 3.0, 0.8), (8.5, 1.0, 0.5),
+             (9.5, 2.0, 0.25))
     for sensor in ("left", "right"):
         for at_s, for_s, level in steps:
             ramp += f"""
@@ -214,8 +235,9 @@ level = {level}
     blind = states.index(ServiceState.BLIND)
     # up through DEGRADED into BLIND, and down again through DEGRADED to OK
     assert states[:blind + 1] == [ServiceState.BOOT, ServiceState.OK, ServiceState.DEGRADED,
-                                  ServiceState.BLIND]
-    assert states[blind + 1:] == [ServiceState.DEGRADED, ServiceState.OK, ServiceState.STOPPING]
+                                  ServiceState.BLIND], bus.transitions
+    assert states[blind + 1:] == [ServiceState.DEGRADED, ServiceState.OK,
+                                  ServiceState.STOPPING], bus.transitions
     assert bus.targets_by_state().get(ServiceState.BLIND, 0) == 0
     assert app.metrics.registry.get_sample_value("rockbreaker_dust_index",
                                                  {"sensor": "left"}) < 0.25
