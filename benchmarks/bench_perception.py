@@ -4,8 +4,9 @@ Scenes come from the simulator (two blaze-101 sensors of service.toml, piles
 with overlap), clean and with dust; both segmenters run in this process on the
 same fused clouds. Printed per condition: boulders clustered one-to-one (seed
 002 criterion, see edge.perception.scoring), XY centroid error mean/median and
-MAE per axis (seed 001), median milliseconds per fused frame set, and the
-ratio of our segmentation time to the baseline's.
+MAE per axis (seed 001), milliseconds per fused frame set (median over the
+scenes of the fastest of --repeat runs, since the machine may be shared), and
+the ratio of our segmentation time to the baseline's.
 
     .venv/bin/python benchmarks/bench_perception.py --scenes 20 --seed 1
 """
@@ -13,10 +14,12 @@ ratio of our segmentation time to the baseline's.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--dust", type=float, nargs="+", default=[0.0, 0.03])
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="runs per scene and stage; the fastest counts (the machine is shared)")
     parser.add_argument("--config", help="site config merged over service.toml")
     args = parser.parse_args(argv)
     config = load_config(args.config)
@@ -58,14 +63,13 @@ def main(argv: list[str] | None = None) -> int:
                                          dust=dust)
                       for name, transform in transforms.items()}
             raw = sum(int(np.isfinite(f.xyz_m[..., 2]).sum()) for f in frames.values())
-            started = time.perf_counter()
-            cloud = fuse(FrameSet(index, frames), transforms, config)
-            times["fusion"].append((time.perf_counter() - started) * 1e3)
+            frame_set = FrameSet(index, frames)
+            cloud, elapsed = _fastest(partial(fuse, frame_set, transforms, config), args.repeat)
+            times["fusion"].append(elapsed)
             points.append((raw, len(cloud.points_m)))
             for name, segmenter in (("ours", ours), ("baseline", baseline)):
-                started = time.perf_counter()
-                segmentation = segmenter.segment(cloud)
-                times[name].append((time.perf_counter() - started) * 1e3)
+                segmentation, elapsed = _fastest(partial(segmenter.segment, cloud), args.repeat)
+                times[name].append(elapsed)
                 scores[name] = scores[name] + score(cloud.points_m, segmentation.labels,
                                                     cloud.truth_ids, boulders,
                                                     MIN_VISIBLE_POINTS)
@@ -74,9 +78,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _fastest(run, repeat: int):
+    """(result, milliseconds of the fastest of `repeat` runs)."""
+    best = float("inf")
+    for _ in range(max(repeat, 1)):
+        started = time.perf_counter()
+        result = run()
+        best = min(best, (time.perf_counter() - started) * 1e3)
+    return result, best
+
+
 def _print(rows: list, args: argparse.Namespace) -> None:
     print(f"machine: {platform.processor() or platform.machine()}, "
-          f"{_cpu_model()}, scenes per condition: {args.scenes}, seed {args.seed}")
+          f"{_cpu_model()}, {os.cpu_count()} CPUs, load average "
+          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}, scenes per condition: "
+          f"{args.scenes}, seed {args.seed}, times: median over scenes of the fastest of "
+          f"{args.repeat} runs")
     header = ("| dust | pipeline | one-to-one | XY err mean / median (mm) | MAE x / y / z (mm) "
               "| median ms per frame set | ratio to baseline |")
     print(header)
