@@ -47,6 +47,9 @@ class Metrics:
                           ["sensor"], registry=r)
         self.sensor_up = Gauge("rockbreaker_sensor_up",
                                "1 while the sensor delivers frames", ["sensor"], registry=r)
+        self.sensor_rate = Gauge("rockbreaker_sensor_frame_rate_hertz",
+                                 "Frames per second delivered, over the last 5 s",
+                                 ["sensor"], registry=r)
         self.reconnects = Counter("rockbreaker_sensor_reconnects",
                                   "Successful reconnections after a sensor was lost",
                                   ["sensor"], registry=r)
@@ -86,6 +89,7 @@ class Metrics:
             self.frames.labels(sensor)
             self.dust.labels(sensor).set(float("nan"))
             self.sensor_up.labels(sensor).set(0)
+            self.sensor_rate.labels(sensor).set(0)
             self.reconnects.labels(sensor)
             self.temperature.labels(sensor).set(0)
             for reason in DROP_REASONS:

@@ -184,6 +184,7 @@ for_s = 6.0
     assert ServiceState.OK in states[degraded:]
     assert states[-1] == ServiceState.STOPPING
     assert counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 0
+    assert 2.0 < counter(app, "rockbreaker_sensor_frame_rate_hertz", sensor="left") < 15.0
     # frame sets of the left sensor alone went through perception while right was out
     assert plans_when_back is not None
     assert app.metrics.registry.get_sample_value("rockbreaker_frame_sets_processed_total") > 3

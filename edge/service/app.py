@@ -22,7 +22,7 @@ import numpy as np
 from drivers import create_sensor
 from drivers.base import Sensor, SensorDisconnected
 from edge.config import Config, ConfigError
-from edge.health.checks import TimestampCheck, temperature_check
+from edge.health.checks import FrequencyCheck, Level, TimestampCheck, temperature_check
 from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, Plan, ServiceState
@@ -37,6 +37,9 @@ from edge.service.sync import FrameSynchronizer
 log = logging.getLogger(__name__)
 
 SYNC_STAGE = "sync"
+#: sliding window and allowed shortfall of the per-sensor frame-rate check
+RATE_WINDOW_S = 5.0
+RATE_TOLERANCE = 0.2
 #: how long stop() waits for each thread before giving up on it
 JOIN_TIMEOUT_S = 5.0
 
@@ -48,13 +51,18 @@ class SensorHealth:
                  metrics: Metrics) -> None:
         self.name = name
         self.seen = TimestampCheck(f"sensor {name}", error_s=config.health.sensor_lost_s)
+        self.rate = FrequencyCheck(f"sensor {name} rate", min_hz=config.sensors[name].rate_hz,
+                                   window_s=RATE_WINDOW_S, tolerance=RATE_TOLERANCE)
+        self.rate_level = Level.OK
         self.dust = DustMonitor(config, sensor_to_world)
         self.level = DustHysteresis(config)
         self.temperature: str | None = None
         self._metrics = metrics
 
     def on_frame(self, frame: Frame) -> None:
-        self.seen.update(time.monotonic())
+        now_s = time.monotonic()
+        self.seen.update(now_s)
+        self.rate.tick(now_s)
         reading = self.dust.update(frame)
         self.level.update(None if reading is None else reading.index)
         self._metrics.dust.labels(self.name).set(float("nan") if reading is None
@@ -69,6 +77,16 @@ class SensorHealth:
     def up(self, now_s: float) -> bool:
         age = self.seen.age_s(now_s)
         return age is not None and age <= self.seen.error_s
+
+    def check_rate(self, now_s: float) -> None:
+        """Export the measured frame rate; log when it falls below the configured one (a
+        slow link or an overloaded host shows here before frames are lost)."""
+        result = self.rate.result(now_s)
+        self._metrics.sensor_rate.labels(self.name).set(result.values["rate_hz"])
+        if result.level != self.rate_level and result.level != Level.ERROR:
+            log.log(logging.WARNING if result.level else logging.INFO, "%s: %s",
+                    result.name, result.message)
+            self.rate_level = result.level
 
 
 class App:
@@ -258,8 +276,10 @@ class App:
         )
 
     def _publish(self, state: ServiceState, facts: Facts) -> None:
+        now_s = time.monotonic()
         for name, is_up in facts.sensors_up.items():
             self.metrics.sensor_up.labels(name).set(1 if is_up else 0)
+            self._health[name].check_rate(now_s)
         if self.link is not None and not self._stopping.is_set():
             self.link.set_status(state, facts.sensors_up, self._dusty())
 
