@@ -25,6 +25,8 @@ reg = o3d.pipelines.registration
 _NORMAL_RADIUS_VOXELS = 2.5
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
+#: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
+_CHECK_VOXEL_M = 0.04
 _MIN_NORMAL_SPREAD = 0.01
 _SOR_NEIGHBOURS = 16
 _SOR_STD_RATIO = 1.0
@@ -154,7 +156,8 @@ def normal_spread(cloud: Prepared, voxel_m: float) -> float:
 
 def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                   guesses: Sequence[tuple[str, np.ndarray]] = ()) -> Alignment:
-    """Best alignment of source onto target from rough guesses, else from features.
+    """Best alignment of source onto target from the rough guesses, or without any from
+    features.
 
     Every start gets the coarsest ICP scale; the one that leaves the least
     surface in the target's free space (then the highest fitness) is refined
@@ -162,7 +165,7 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     """
     coarse_voxel = config.icp_voxels_m[0]
     for role, cloud in (("source", source), ("target", target)):
-        spread = normal_spread(cloud, coarse_voxel)
+        spread = normal_spread(cloud, _CHECK_VOXEL_M)
         if spread < _MIN_NORMAL_SPREAD:
             raise RegistrationError(
                 f"the {role} sensor sees almost only one plane (normal spread {spread:.4f} < "
@@ -173,12 +176,12 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     scored = []
     for name, start in starts:
         transform = np.asarray(_icp(source, target, start, coarse_voxel).transformation)
-        scored.append((see_through_fraction(source, target, transform, coarse_voxel),
+        scored.append((see_through_fraction(source, target, transform, _CHECK_VOXEL_M),
                        name, transform))
     _, name, start = min(scored, key=lambda item: item[0])
     alignment = refine(source, target, start, config.icp_voxels_m[1:] or config.icp_voxels_m,
                        name)
-    through = see_through_fraction(source, target, alignment.transform, coarse_voxel)
+    through = see_through_fraction(source, target, alignment.transform, _CHECK_VOXEL_M)
     problem = ""
     if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:
         problem = (
@@ -193,8 +196,8 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"symmetric scene; give a rough pose (--init FILE, or position_m/look_at_m)")
     if not problem:
         return alignment
-    if guesses:  # a rough pose that is too rough: let the features have a go
-        return register_pair(source, target, config)
+    if guesses:  # never swap a given rough pose for a feature match that contradicts it
+        problem += " (started from the rough pose: is it right? else try --coarse features)"
     raise RegistrationError(problem)
 
 

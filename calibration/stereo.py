@@ -163,7 +163,8 @@ def run_stereo(args: argparse.Namespace, config: Config) -> int:
             raise CalibrationError("--left and --right need the same number of images")
         paths = list(zip(args.left, args.right, strict=True))
     images = [(_read_image(left), _read_image(right)) for left, right in paths]
-    with tqdm(total=len(images), desc="finding corners", file=sys.stderr, leave=False, disable=None) as bar:
+    with tqdm(total=len(images), desc="finding corners", file=sys.stderr, leave=False,
+              disable=None) as bar:
         stereo = calibrate_pair(images, args.board, args.square_m,
                                 config.calibration.stereo_max_rms_px, lambda: bar.update(1))
     stereo = replace(stereo, sensor=args.sensor)

@@ -146,7 +146,7 @@ class CalibrationConfig(Section):
     reference: str = ""
     frames: Annotated[int, Field(ge=1)] = 5
     feature_voxel_m: PositiveFloat = 0.05
-    icp_voxels_m: tuple[PositiveFloat, ...] = (0.04, 0.02, 0.015)
+    icp_voxels_m: tuple[PositiveFloat, ...] = (0.08, 0.04, 0.02, 0.015)
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.015
     max_see_through: Fraction = 0.08
