@@ -272,3 +272,19 @@ for_s = 4.0
                    reason="sequence_gap") == 0
     assert counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 0
     assert ServiceState.DEGRADED in bus.states()
+
+
+def test_frame_sets_older_than_the_deadline_are_dropped_as_stale(tmp_path: Path) -> None:
+    # every frame is older than 1 ms by the time perception sees it (rendering alone takes
+    # longer), so nothing may be processed and every frame set counts as stale
+    config = service_config(tmp_path, "[service]\ndeadline_s = 0.001\n")
+    with running(config) as (app, bus):
+        wait_for(lambda: counter(app, "rockbreaker_frame_sets_total") >= 10, 15.0,
+                 "frame sets")
+        time.sleep(0.3)
+        formed = counter(app, "rockbreaker_frame_sets_total")
+    stale = counter(app, "rockbreaker_frames_dropped_total", sensor="left", reason="stale")
+    assert counter(app, "rockbreaker_frame_sets_processed_total") == 0
+    assert stale >= formed - 2  # the last sets may still be in flight at stop
+    assert not app.first_set_done.is_set()
+    assert bus.targets_by_state() == {}
