@@ -106,13 +106,13 @@ class PerceptionWorker(threading.Thread):
     def _log_failure(self, frame_set: FrameSet, exc: Exception) -> None:
         """Traceback for a new kind of failure; a repeating one only every LOG_EVERY times,
         so a systematic failure at 30 fps cannot flood the journal."""
-        key = f"{type(exc).__name__}: {exc}"
-        self._failures[key] = self._failures.get(key, 0) + 1
-        count = self._failures[key]
+        kind = type(exc).__name__  # by type: messages may carry numbers and never repeat
+        self._failures[kind] = self._failures.get(kind, 0) + 1
+        count = self._failures[kind]
         if count == 1:
             log.exception("perception failed on frame set %d", frame_set.id)
         elif count % LOG_EVERY == 0:
-            log.error("perception failed %d times: %s", count, key)
+            log.error("perception failed %d times with %s, latest: %s", count, kind, exc)
 
     def process(self, frame_set: FrameSet) -> Plan | None:
         """Run one frame set through the pipeline; None when it was dropped as stale."""
@@ -127,9 +127,8 @@ class PerceptionWorker(threading.Thread):
         segmented_s = time.monotonic()
         plan = self._make_plan(cloud, segmentation, self._config)
         planned_s = time.monotonic()
-        now_s = time.monotonic()
         allowed = self._targets_allowed() and self._link.ready_for_plan(plan.timestamp_s)
-        gated = self._gate.update(plan, now_s, allowed=allowed)
+        gated = self._gate.update(plan, planned_s, allowed=allowed)
         if gated.targets and self._targets_allowed():
             plan_id = self._link.offer_plan(gated)
             if plan_id is not None:
