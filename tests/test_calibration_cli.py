@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,7 @@ from calibration.calfile import Calibration, SensorCalibration, read_calibration
 from calibration.check import registration_rmse_m
 from drivers.sim import shared_world
 from edge.cli import main
-from edge.config import load_config
+from edge.config import GrateConfig, load_config
 from edge.model import Frame, FrameSet
 from edge.poses import look_at_transform
 
@@ -66,10 +67,13 @@ def test_calibrate_from_ply_files_writes_the_file_and_prints_grate_lines(ply_mm,
     out = tmp_path / "cal.toml"
     code = main(["calibrate", "--ply", f"left={ply_mm['left']}", "--ply",
                  f"right={ply_mm['right']}", "--units", "mm", "--init", str(rough),
-                 "--out", str(out)])
+                 "--origin", "0,-1.4,0", "--out", str(out)])
     printed = capsys.readouterr().out
     assert code == 0
-    assert "[site.grate]" in printed and "x_range = [" in printed
+    pasted = tomllib.loads(printed[printed.index("[site.grate]"):])["site"]["grate"]
+    grate = GrateConfig(**pasted)  # valid config as printed
+    assert grate.y_range[0] == pytest.approx(1.4 - 1.5, abs=0.1)  # origin moved to the front
+    assert grate.x_range == pytest.approx((-1.5, 1.5), abs=0.1)
     stored = read_calibration(out)
     assert stored.sensors["left"].serial == "SIM-LEFT"  # from the config's sensors
     assert stored.sensors["right"].registered_to == "left"
@@ -78,6 +82,9 @@ def test_calibrate_from_ply_files_writes_the_file_and_prints_grate_lines(ply_mm,
     relative = np.linalg.inv(stored.sensors["left"].transform) @ stored.sensors["right"].transform
     truth = np.linalg.inv(POSES["left"]) @ POSES["right"]
     assert np.linalg.norm(relative[:3, 3] - truth[:3, 3]) < 0.002
+    # the sim's world has its origin at the grate centre; --origin moved it 1.4 m to -y
+    assert stored.sensors["left"].transform[:3, 3] == pytest.approx([-1.2, -0.4 + 1.4, 3.0],
+                                                                     abs=0.05)
 
 
 @pytest.mark.parametrize(("case", "message"), [
