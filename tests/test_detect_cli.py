@@ -114,6 +114,23 @@ def test_a_frame_of_a_sensor_without_pose_is_a_bad_input(scene, tmp_path, capsys
     assert str(strange) in err and "'middle'" in err
 
 
+def test_a_cloud_the_pipeline_cannot_take_is_reported_and_the_rest_processed(tmp_path, capsys):
+    huge = tmp_path / "huge.ply"
+    o3d.io.write_point_cloud(str(huge), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        np.array([[-1.0, -1.0, 0.5], [1.0, 1.0, 1.5]]))))
+    config = tmp_path / "site.toml"
+    config.write_text("[pipeline.geometric]\nvoxel_m = 0.001\n")
+    good = tmp_path / "good.ply"
+    o3d.io.write_point_cloud(str(good), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        np.random.default_rng(0).uniform(0.1, 0.11, (50, 3)))))
+    code = main(["detect", str(huge), str(good), "--config", str(config),
+                 "--out", str(tmp_path / "out")])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(huge) in err[0] and "too large" in err[0]
+    assert (tmp_path / "out" / "good.json").exists()
+
+
 def test_a_bad_config_exits_2(tmp_path, capsys):
     config = tmp_path / "site.toml"
     config.write_text("[pipeline.geometric]\nvoxel = 0.02\n")

@@ -92,6 +92,12 @@ def test_clusters_under_the_minimum_size_are_dropped():
     assert result.rocks == [] and (result.labels == -1).all()
 
 
+def test_a_cloud_too_large_for_the_voxel_grid_is_a_clear_error():
+    points = np.array([[0.0, 0.0, 0.0], [100.0, 100.0, 10.0]])
+    with pytest.raises(ValueError, match="spans 100.0 x 100.0 x 10.0 m"):
+        GeometricSegmenter(load_config()).segment(FusedCloud(0, 0.0, points))
+
+
 def test_empty_cloud_gives_no_rocks():
     cloud = FusedCloud(0, 0.0, np.empty((0, 3)))
     result = GeometricSegmenter(load_config()).segment(cloud)

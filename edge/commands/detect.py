@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
         except InputError as exc:
             print(f"edge detect: {exc}", file=sys.stderr)
             failed += 1
+        except ValueError as exc:  # data the pipeline cannot take (e.g. a cloud far too big)
+            print(f"edge detect: {path}: {exc}", file=sys.stderr)
+            failed += 1
     return 1 if failed else 0
 
 

@@ -46,7 +46,8 @@ from edge.perception.normals import kdtree_normals
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
 SMALL_BOX_VOXELS = 4
-
+#: the dense voxel index costs 12 bytes per cell: refuse grids beyond ~0.5 GB
+MAX_GRID_CELLS = 40_000_000
 
 
 class GeometricSegmenter:
@@ -122,8 +123,14 @@ class _VoxelGrid:
         self.origin = xyz.min(axis=0) - margin * voxel_m
         ijk = ((xyz - self.origin) / voxel_m).astype(np.int64)
         self.shape = tuple(int(n) for n in ijk.max(axis=0) + 1 + margin)
-        self.ijk = ijk
         nx, ny, nz = self.shape
+        if nx * ny * nz > MAX_GRID_CELLS:
+            span = np.ptp(xyz, axis=0)
+            raise ValueError(
+                f"geometric: the cloud spans {span[0]:.1f} x {span[1]:.1f} x {span[2]:.1f} m, "
+                f"too large for {voxel_m} m voxels; crop it ([site.grate], "
+                f"fusion.max_height_m) or raise pipeline.geometric.voxel_m")
+        self.ijk = ijk
         self.linear = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
         self.counts = np.bincount(self.linear, minlength=nx * ny * nz)  # points per voxel
 
