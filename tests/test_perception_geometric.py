@@ -130,15 +130,19 @@ _BASE_RESULT = GeometricSegmenter(_CONFIG).segment(_BASE)
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(dx=st.floats(-0.4, 0.4), dy=st.floats(-0.4, 0.4), yaw=st.floats(-math.pi, math.pi))
 def test_a_rigid_motion_of_the_input_moves_every_output_with_it(dx, dy, yaw):
-    """The voxel grid stays axis-aligned, so only the rims may change a little."""
+    """The voxel grid stays axis-aligned, so only the rims may change a little (a
+    fragment of a few voxels there may come or go)."""
     rotation = np.array([[math.cos(yaw), -math.sin(yaw), 0.0],
                          [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
     moved_points = _BASE.points_m @ rotation.T + [dx, dy, 0.0]
     moved = FusedCloud(0, 0.0, moved_points,
                        normals=(_BASE.normals @ rotation.T).astype(np.float32))
     result = GeometricSegmenter(_CONFIG).segment(moved)
-    assert len(result.rocks) == len(_BASE_RESULT.rocks) == 3
-    for rock in result.rocks:
+    major = [rock for rock in result.rocks if rock.n_points > 0.02 * len(moved_points)]
+    assert len(major) == len(_BASE_RESULT.rocks) == 3
+    fragments = sum(rock.n_points for rock in result.rocks) - sum(r.n_points for r in major)
+    assert fragments < 0.01 * len(moved_points)
+    for rock in major:
         members = set(rock.point_indices.tolist())
         ious = [len(members & set(b.point_indices.tolist()))
                 / len(members | set(b.point_indices.tolist())) for b in _BASE_RESULT.rocks]
