@@ -283,7 +283,9 @@ def test_frame_sets_older_than_the_deadline_are_dropped_as_stale(tmp_path: Path)
                  "frame sets")
         time.sleep(0.3)
         formed = counter(app, "rockbreaker_frame_sets_total")
-    stale = counter(app, "rockbreaker_frames_dropped_total", sensor="left", reason="stale")
+    # a frame set holds one or both sensors (the first sensor to deliver goes alone)
+    stale = sum(counter(app, "rockbreaker_frames_dropped_total", sensor=name, reason="stale")
+                for name in app.names)
     assert counter(app, "rockbreaker_frame_sets_processed_total") == 0
     assert stale >= formed - 2  # the last sets may still be in flight at stop
     assert not app.first_set_done.is_set()

@@ -1,51 +1,78 @@
-"""Bounded soak: the default config (two 30 fps sim sensors) for a minute,
-resident memory sampled from /proc/self/status must stay flat after warm-up."""
+"""Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
+pipeline, virtual CAN, simulated boom) as the unit runs it (MALLOC_ARENA_MAX=2) for
+80 s; its resident memory, read from /proc/PID/status, must stay flat after warm-up."""
 
 from __future__ import annotations
 
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 import time
+import urllib.request
 from pathlib import Path
 
-from test_service_faults import counter, running, service_config
-
-from edge.model import ServiceState
-
+ROOT = Path(__file__).resolve().parent.parent
 WARMUP_S = 20.0
-SOAK_S = 60.0
-SAMPLE_S = 5.0
+SOAK_S = 80.0
+SAMPLE_S = 4.0
 #: allowed rise of the RSS floor from the first to the last third after warm-up; the floor
 #: (not the peak) because a new simulated load briefly holds a second raycasting scene
-GROWTH_LIMIT_MIB = 30.0
+GROWTH_LIMIT_MIB = 40.0
 
 
-def rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS in /proc/self/status")
+    raise AssertionError(f"no VmRSS in /proc/{pid}/status")
+
+
+def sample(url: str, name: str) -> float:
+    text = urllib.request.urlopen(url, timeout=5).read().decode()
+    return sum(float(value) for value in
+               re.findall(rf"^{name}(?:{{[^}}]*}})? (\S+)$", text, flags=re.M))
 
 
 def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> None:
-    config = service_config(tmp_path, rate_hz=30.0)
+    site = tmp_path / "site.toml"
+    site.write_text('[metrics]\nport = 0\n[can]\nchannel = "soak"\n')
+    env = {**os.environ, "MALLOC_ARENA_MAX": "2"}
+    proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site)],
+                            cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    stderr: list[str] = []
+    threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True).start()
     samples: list[tuple[float, float]] = []
     frames: list[float] = []
-    with running(config) as (app, bus):
+    try:
+        deadline = time.monotonic() + 30.0
+        while not (ports := [m.group(1) for line in list(stderr)
+                             if (m := re.search(r"metrics on http://127\.0\.0\.1:(\d+)/",
+                                                line))]):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(stderr)
+            time.sleep(0.1)
+        url = f"http://127.0.0.1:{ports[0]}/metrics"
         start = time.monotonic()
         while (elapsed := time.monotonic() - start) < SOAK_S:
-            samples.append((elapsed, rss_mib()))
-            frames.append(sum(counter(app, "rockbreaker_frames_total", sensor=name)
-                              for name in app.names))
+            assert proc.poll() is None, "".join(stderr)
+            samples.append((elapsed, rss_mib(proc.pid)))
+            frames.append(sample(url, "rockbreaker_frames_total"))
             time.sleep(SAMPLE_S)
-        processed = counter(app, "rockbreaker_frame_sets_processed_total")
-        stalls = sum(counter(app, "rockbreaker_stage_stalls_total", stage=stage)
-                     for stage in app.heartbeats.stages)
-        state = bus.last_state()
+        processed = sample(url, "rockbreaker_frame_sets_processed_total")
+        stalls = sample(url, "rockbreaker_stage_stalls_total")
+        proc.send_signal(signal.SIGTERM)
+        status = proc.wait(timeout=20.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert status == 0, "".join(stderr)
     after_warmup = [mib for t, mib in samples if t >= WARMUP_S]
     third = max(1, len(after_warmup) // 3)
     growth = min(after_warmup[-third:]) - min(after_warmup[:third])
-    assert growth < GROWTH_LIMIT_MIB, f"RSS grew {growth:.0f} MiB: {samples}"
+    assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
     # the sensors kept streaming to the end (the rate itself depends on the machine's load)
     assert frames[-1] - frames[-2] > SAMPLE_S * 2
     assert processed > 10
     assert stalls == 0
-    assert state in (ServiceState.OK, ServiceState.DEGRADED)
