@@ -22,7 +22,7 @@ from edge.config import CalibrationConfig
 
 reg = o3d.pipelines.registration
 
-_NORMAL_RADIUS_VOXELS = 2.5
+_NORMAL_RADIUS_VOXELS = 4.0
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
 #: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
@@ -67,7 +67,7 @@ class Prepared:
             # seed 001's statistical outlier removal: drops flying pixels at depth edges
             cloud, _ = cloud.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=20))
+                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=30))
             cloud.orient_normals_towards_camera_location(np.zeros(3))
             self._thinned[voxel_m] = cloud
         return self._thinned[voxel_m]

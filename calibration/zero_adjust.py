@@ -23,7 +23,8 @@ from edge.config import CalibrationConfig, GrateConfig
 _MAX_PLANES = 8
 #: the plane search runs on a sparser cloud than the final fit (RANSAC cost ~ points)
 _SEARCH_VOXELS = 3
-_REFITS = 3
+_REFITS = 5
+_MIN_RELATIVE_INLIERS = 0.2
 _RANSAC_ITERATIONS = 1000
 _MIN_PLANE_FRACTION = 0.02
 _EXTENT_PERCENTILES = (0.5, 99.5)
@@ -212,7 +213,10 @@ def zero_adjust(views: Sequence[tuple[np.ndarray, np.ndarray]], config: Calibrat
             f"no near-horizontal plane at least {config.min_grate_size_m} m across (of "
             f"{len(planes)} planes found): check that the sensors see the grate, the units, "
             f"and [calibration] max_tilt_deg")
-    top = max(candidates, key=lambda plane: plane.height_m)
+    # the highest plane that is not a sliver: far noisy floor leaves thin parallel bands
+    largest = max(len(plane.points) for plane in candidates)
+    substantial = [p for p in candidates if len(p.points) >= _MIN_RELATIVE_INLIERS * largest]
+    top = max(substantial, key=lambda plane: plane.height_m)
     z_axis, centroid, rmse = _fit_plane(top.points, up)
     for _ in range(_REFITS):  # refit on all points near the plane until the band settles
         near = np.abs((thinned - centroid) @ z_axis) <= config.plane_distance_m
