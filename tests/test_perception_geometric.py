@@ -47,6 +47,27 @@ def test_touching_domes_of_different_height_are_split_at_the_valley():
     assert len(result.rocks) == 2
     assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
 
+#: a boulder and a gravel stone leaning on it, inside the boulder's bounding box
+GRAVEL_AGAINST = ((0.0, 0.0, 0.45, 0.4, 0.45), (0.3, 0.25, 0.12, 0.12, 0.3))
+
+
+def test_gravel_in_a_boulders_box_is_kept_apart_by_the_concave_valley_between_them():
+    cloud, result = _segment(GRAVEL_AGAINST)
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
+    # The seed's box rules alone (no boundary test) absorb the stone into the boulder.
+    cloud, seed_rule = _segment(GRAVEL_AGAINST, merge_max_concave=1.0)
+    assert len(seed_rule.rocks) == 1
+
+
+def test_rim_fragments_join_their_rock_instead_of_being_dropped():
+    # Merges off, so only the fragment rule decides what happens to the rim voxels
+    # whose normals were dropped at the depth edge.
+    cloud, dropped = _segment(fragment_rounds=0, merge_overlap=1.0, merge_distance_m=0.0)
+    cloud, attached = _segment(fragment_rounds=4, merge_overlap=1.0, merge_distance_m=0.0)
+    assert (attached.labels < 0).sum() < (dropped.labels < 0).sum() / 2
+    assert len(attached.rocks) == 3
+    assert score(cloud.points_m, attached.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
+
 
 def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
     cloud, result = _segment()
@@ -221,7 +242,8 @@ def test_vectorized_flood_fill_equals_the_sequential_algorithm(domes):
         cell = np.column_stack([voxels.linear // (ny * nz), voxels.linear // nz % ny,
                                 voxels.linear % nz])
         expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, ranks, p)
-        np.testing.assert_array_equal(geometric._flood_fill(voxels, ranks, p), expected)
+        edges = geometric._edges(voxels, p)[:2]
+        np.testing.assert_array_equal(geometric._flood_fill(voxels, ranks, p, edges), expected)
 
 
 @settings(max_examples=15, deadline=None)

@@ -28,7 +28,11 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
    `merge_overlap` of the smaller box, or touch with centroids closer than
    `merge_distance_m`, merge pairwise (each round a cluster joins only its best
    partner) until none do; clusters of fewer than `min_cluster_points` voxels
-   are dropped.
+   are dropped. Beyond the seed (both switchable back to it): a merge also needs
+   a common boundary that is not mostly a concave valley (`merge_max_concave`,
+   `convexity_tolerance_deg`), and clusters under `min_cluster_points` are
+   fragments that skip the merges and join the nearest kept cluster voxel by
+   voxel (`fragment_rounds`); only those that touch none are dropped.
 6. Every input point takes its voxel's cluster (outliers: -1).
 """
 
@@ -81,9 +85,10 @@ class GeometricSegmenter:
         clock.lap("voxels")
         ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
         clock.lap("seeds")
-        roots = _flood_fill(voxels, ranks, p)
+        source, target, *contacts = _edges(voxels, p)
+        roots = _flood_fill(voxels, ranks, p, (source, target))
         clock.lap("flood_fill")
-        voxel_label = _post_process(voxels, roots, p)
+        voxel_label = _post_process(voxels, roots, p, contacts)
         clock.lap("post_process")
         node = voxels.node_of_point
         labelled = node >= 0
@@ -217,8 +222,10 @@ class _Voxels:
         return ranks
 
 
-def _edges(voxels: _Voxels, p: GeometricConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(source, target) voxel pairs where Algorithm 2 lets the source admit the target.
+def _edges(voxels: _Voxels, p: GeometricConfig
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(source, target) voxel pairs where Algorithm 2 lets the source admit the target,
+    then (first, second): every pair of voxels within the search radius, once.
 
     Neighbourhood is symmetric, so only half the offsets are looked up and each pair
     is tested in both directions.
@@ -242,13 +249,14 @@ def _edges(voxels: _Voxels, p: GeometricConfig) -> tuple[np.ndarray, np.ndarray]
     drop = pz[first] - pz[second]  # how far the first lies above the second
     gap2 = (px[first] - px[second]) ** 2 + (py[first] - py[second]) ** 2 + drop * drop
     cosine = nx_[first] * nx_[second] + ny_[first] * ny_[second] + nz_[first] * nz_[second]
-    near = ((gap2 <= np.float32(p.search_radius_m ** 2))
-            & (cosine > np.float32(math.cos(math.radians(p.angle_threshold_deg)))))
+    within = gap2 <= np.float32(p.search_radius_m ** 2)
+    contacts = (first[within], second[within])
+    near = within & (cosine > np.float32(math.cos(math.radians(p.angle_threshold_deg))))
     first, second, drop = first[near], second[near], drop[near]
     forward = _lower(nz_[first], drop, p)
     backward = _lower(nz_[second], -drop, p)
     return (np.concatenate([first[forward], second[backward]]),
-            np.concatenate([second[forward], first[backward]]))
+            np.concatenate([second[forward], first[backward]]), *contacts)
 
 
 def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.ndarray:
@@ -259,8 +267,10 @@ def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.n
     return np.where(upright, drop_m > -p.height_tolerance_m, drop_m > p.depth_threshold_m)
 
 
-def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Index of the voxel whose cluster claims each voxel (its root).
+def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig,
+                edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Index of the voxel whose cluster claims each voxel (its root), over the admitted
+    (source, target) `edges`.
 
     Min-label propagation from the frontier (voxels whose label just dropped) along
     the admitted edges, plus pointer jumping: the voxel that a label names reaches
@@ -269,7 +279,7 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.nd
     diameter on large smooth surfaces instead of the diameter itself.
     """
     size = len(voxels)
-    source, target = _edges(voxels, p)
+    source, target = edges
     by_rank = np.empty(size, dtype=np.int64)
     by_rank[ranks] = np.arange(size)
     label = ranks.copy()
@@ -292,16 +302,59 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig) -> np.nd
     return by_rank[label]
 
 
-def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.ndarray:
+def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
+                  contacts: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Cluster index per voxel after the merges, -1 where the cluster is too small.
 
+    With `fragment_rounds` 0 this is the seed: every cluster takes part in the box
+    merges and those still under `min_cluster_points` are dropped. Otherwise the
+    clusters under `min_cluster_points` (rims whose normals were dropped at a depth
+    edge, dust, slivers) are fragments: they take no part in the merges and each of
+    their voxels joins the nearest voxel of a kept cluster within `search_radius_m`,
+    over at most `fragment_rounds` rounds, so that a boulder's rim stays with it
+    instead of being dropped or dragging a neighbour's box into a merge.
+    """
+    _, member = np.unique(roots, return_inverse=True)
+    size = np.bincount(member)
+    first, second = contacts
+    if p.fragment_rounds == 0:
+        label = _merge(voxels.position_m, voxels.normal, member, first, second,
+                       voxels.voxel_m, p)
+        kept = np.bincount(label) >= p.min_cluster_points
+        label = np.where(kept[label], label, -1)
+    else:
+        core = size[member] >= p.min_cluster_points
+        label = np.full(len(member), -1, dtype=np.int64)
+        if core.any():
+            _, compact = np.unique(member[core], return_inverse=True)
+            index = np.full(len(member), -1, dtype=np.int64)
+            index[core] = np.arange(int(core.sum()))
+            both = core[first] & core[second]
+            label[core] = _merge(voxels.position_m[core], voxels.normal[core], compact,
+                                 index[first[both]], index[second[both]], voxels.voxel_m, p)
+            label = _attach_fragments(voxels.position_m, label, first, second,
+                                      p.fragment_rounds)
+    _, renumber = np.unique(label, return_inverse=True)
+    if (label < 0).any():
+        renumber -= 1
+    return np.where(label >= 0, renumber, -1).astype(np.int32)
+
+
+def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
+           second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
+    """Merged cluster per voxel: seed 002's box rules, and with `merge_max_concave` below
+    1 only clusters whose common boundary (the `first`/`second` voxel pairs within the
+    search radius) is not mostly a concave valley.
+
+    A boundary pair (a, b) is concave when the normals turn towards each other by
+    more than `convexity_tolerance_deg` (LCCP's convexity test; for unit normals
+    (n_a - n_b) . (p_a - p_b) / |p_a - p_b| < -2 sin(tolerance / 2)): the valley
+    between two boulders, or between a boulder and the gravel against it; the pieces
+    of one boulder meet at a ridge or a smooth bend.
     Boxes are the axis-aligned bounds of the clusters' voxels. The rounds work on
     the clusters' boxes, sizes and coordinate sums, so a round costs the number of
     clusters, not of voxels.
     """
-    _, member = np.unique(roots, return_inverse=True)
-    voxel = voxels.voxel_m
-    cells = voxels.position_m
     count = int(member.max()) + 1
     lo = np.full((count, 3), np.inf)
     hi = np.full((count, 3), -np.inf)
@@ -311,38 +364,48 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
     size = np.bincount(member, minlength=count).astype(np.float64)
     total = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
                       for axis in range(3)], axis=1)
+    boundary = p.merge_max_concave < 1.0
+    if boundary:
+        apart = member[first] != member[second]
+        first, second = first[apart], second[apart]
+        offset = cells[first] - cells[second]
+        turn = np.einsum("ij,ij->i", normal[first] - normal[second], offset)
+        concave = turn < -2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2) \
+            * np.linalg.norm(offset, axis=1)
     while True:
         centroid = total / size[:, None]
-        first, second = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
+        a, b = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
         # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
-        shared = np.ones(len(first))
+        shared = np.ones(len(a))
         for low, high in zip(lo.T.copy(), hi.T.copy(), strict=True):
-            side = np.minimum(high[first], high[second]) - np.maximum(low[first], low[second])
+            side = np.minimum(high[a], high[b]) - np.maximum(low[a], low[b])
             shared *= np.maximum(side, 0.0)
             keep = side >= 0  # touching (or overlapping) on this axis
-            first, second, shared = first[keep], second[keep], shared[keep]
+            a, b, shared = a[keep], b[keep], shared[keep]
         volume = np.prod(hi - lo, axis=1)
-        smaller = np.minimum(volume[first], volume[second])
+        smaller = np.minimum(volume[a], volume[b])
         gap = 0.0
         for axis in centroid.T.copy():
-            gap = gap + (axis[first] - axis[second]) ** 2
+            gap = gap + (axis[a] - axis[b]) ** 2
         close = gap < p.merge_distance_m ** 2
         merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
-        first, second, fraction = first[merge], second[merge], (shared / smaller)[merge]
-        if not first.size:
+        if boundary:
+            merge &= _convex_boundary(member, first, second, concave, a, b, count,
+                                      p.merge_max_concave)
+        a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
+        if not a.size:
             break
         # Pairwise, as the seed merges: each round the smaller cluster of every pair
         # joins only its best partner (largest overlap), so merged boxes cannot chain a
         # whole pile together in one round through the fragments between boulders.
-        small = np.where(size[first] <= size[second], first, second)
+        small = np.where(size[a] <= size[b], a, b)
         top = np.full(count, -1.0)
         np.maximum.at(top, small, fraction)
         pick = np.full(count, len(small))
         np.minimum.at(pick, small, np.where(fraction == top[small], np.arange(len(small)),
                                             len(small)))  # the first of equal best pairs
         best = pick[pick < len(small)]
-        _, group = np.unique(_components(count, first[best], second[best]),
-                             return_inverse=True)
+        _, group = np.unique(_components(count, a[best], b[best]), return_inverse=True)
         count = int(group.max()) + 1
         merged_lo = np.full((count, 3), np.inf)
         merged_hi = np.full((count, 3), -np.inf)
@@ -353,10 +416,45 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig) -> np.
         total = np.stack([np.bincount(group, weights=total[:, axis], minlength=count)
                           for axis in range(3)], axis=1)
         member = group[member]
-    big = size >= p.min_cluster_points
-    renumber = np.full(len(size), -1, dtype=np.int32)
-    renumber[big] = np.arange(int(big.sum()), dtype=np.int32)
-    return renumber[member]
+    return member
+
+
+def _convex_boundary(member: np.ndarray, first: np.ndarray, second: np.ndarray,
+                     concave: np.ndarray, a: np.ndarray, b: np.ndarray, count: int,
+                     max_concave: float) -> np.ndarray:
+    """Mask over the cluster pairs (a, b): they share boundary voxel pairs, and at most
+    `max_concave` of those are concave."""
+    left, right = member[first], member[second]
+    pair = np.minimum(left, right) * count + np.maximum(left, right)
+    keys, where = np.unique(pair, return_inverse=True)
+    contacts = np.bincount(where, minlength=len(keys))
+    valleys = np.bincount(where, weights=concave, minlength=len(keys))
+    wanted = np.minimum(a, b) * count + np.maximum(a, b)
+    at = np.minimum(np.searchsorted(keys, wanted), max(len(keys) - 1, 0))
+    if not len(keys):
+        return np.zeros(len(a), dtype=bool)
+    found = keys[at] == wanted
+    return found & (valleys[at] <= max_concave * contacts[at])
+
+
+def _attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
+                      second: np.ndarray, rounds: int) -> np.ndarray:
+    """`label` with each unlabelled voxel next to a labelled one (a `first`/`second`
+    pair) given the label of the nearest such voxel, repeated `rounds` times."""
+    label = label.copy()
+    source = np.concatenate([first, second])
+    target = np.concatenate([second, first])
+    gap = np.linalg.norm(cells[source] - cells[target], axis=1)
+    for _ in range(rounds):
+        open_ = (label[source] < 0) & (label[target] >= 0)
+        if not open_.any():
+            break
+        src, dst, dist = source[open_], target[open_], gap[open_]
+        order = np.lexsort((dist, src))
+        src, dst = src[order], dst[order]
+        head = np.concatenate([[True], src[1:] != src[:-1]])
+        label[src[head]] = label[dst[head]]
+    return label
 
 
 def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
