@@ -1,6 +1,11 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
-pipeline, virtual CAN, simulated boom) as the unit runs it (MALLOC_ARENA_MAX=2) for
-80 s; its resident memory, read from /proc/PID/status, must stay flat after warm-up."""
+pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 80 s; its resident
+memory, read from /proc/PID/status, must stay flat after warm-up.
+
+The scene is held still (no simulated strikes, no new loads): every new load makes the
+simulator and Open3D build differently sized scenes and trees, which raises the
+allocator's high-water mark over the first loads and would hide a leak of the loop
+itself (docs/operations.md has both measurements)."""
 
 from __future__ import annotations
 
@@ -18,9 +23,9 @@ ROOT = Path(__file__).resolve().parent.parent
 WARMUP_S = 20.0
 SOAK_S = 80.0
 SAMPLE_S = 4.0
-#: allowed rise of the RSS floor from the first to the last third after warm-up; the floor
-#: (not the peak) because a new simulated load briefly holds a second raycasting scene
-GROWTH_LIMIT_MIB = 40.0
+#: allowed rise of the RSS floor (not the peak: allocator noise) from the first to the last
+#: third after warm-up; measured on a still scene: about +11 MiB in 100 s
+GROWTH_LIMIT_MIB = 30.0
 
 
 def rss_mib(pid: int) -> float:
@@ -38,7 +43,11 @@ def sample(url: str, name: str) -> float:
 
 def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> None:
     site = tmp_path / "site.toml"
-    site.write_text('[metrics]\nport = 0\n[can]\nchannel = "soak"\n')
+    # the registration residual every 10 s: its first full-resolution computation sets
+    # the allocator's high-water mark inside the warm-up, the later ones must not grow it
+    site.write_text('[metrics]\nport = 0\nregistration_interval_s = 10.0\n'
+                    '[can]\nchannel = "soak"\n'
+                    '[boom_sim]\nenabled = false\n[sim]\nload_interval_s = 1000000.0\n')
     env = {**os.environ, "MALLOC_ARENA_MAX": "2"}
     proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site)],
                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
