@@ -15,6 +15,11 @@ break point's height, so the point lies on the rock's surface.
 
 A rock without a flat patch (a pyramid, a ridge) is aimed at its highest
 region instead and flagged hard.
+
+Everything after the normals is numpy on the voxel grid (neighbour look-ups in
+a dense array over the rock's grid span, connected components by union-find
+on those pairs): Open3D calls hold the GIL for their whole duration and would
+stall the service's CAN status thread.
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ _MIN_PLANE_NZ = 0.2
 _MAX_PATCH_TRIES = 3
 #: voxel grids up to this many cells are indexed densely (a few MB), larger ones by sorting
 _DENSE_GRID_CELLS = 4_000_000
+#: below this fraction of known normals a rock's normals are estimated (Open3D) instead
+_MIN_KNOWN_NORMALS = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,15 +55,22 @@ class BreakPoint:
 def _oriented_normals(
     points_m: np.ndarray, normals: np.ndarray | None, radius_m: float
 ) -> np.ndarray:
-    """Unit normals with z >= 0 (normals may be oriented towards a sensor): the given ones,
-    estimated with Open3D where unknown."""
+    """Unit normals with z >= 0 (normals may be oriented towards a sensor), zero where unknown.
+
+    The fused cloud leaves normals unknown (NaN) across depth edges, i.e. on a rock's
+    outline, where no face can be told anyway: such a point is no evidence of an upward
+    face. Only a rock with mostly unknown normals (a cloud without normals) gets them
+    estimated, with Open3D (the only non-numpy step, off the service's path).
+    """
     if normals is None:
         normals = np.full(points_m.shape, np.nan)
-    missing = ~np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
-    if missing.any():
+    known = np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
+    if known.sum() < _MIN_KNOWN_NORMALS * len(points_m):
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
-        normals = np.where(missing[:, None], np.asarray(cloud.normals), normals)
+        normals = np.where(known[:, None], normals, np.asarray(cloud.normals))
+        known = np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
+    normals = np.where(known[:, None], normals, 0.0)
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
     sign = np.where(normals[:, 2] < 0, -1.0, 1.0) / np.where(length > 0, length, 1.0)
     return normals * sign[:, None]
@@ -89,11 +103,55 @@ def _voxel_sums(values: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarra
     return np.stack([np.bincount(voxel, values[:, i], voxels) for i in range(3)], axis=1)
 
 
-def _voxel_centres(points_m: np.ndarray, size_m: float) -> np.ndarray:
-    """Mean of the points in each occupied voxel of edge `size_m`."""
-    voxel, grid = _voxel_index(points_m, size_m)
-    counts = np.bincount(voxel, minlength=len(grid))
-    return _voxel_sums(points_m, voxel, len(grid)) / counts[:, None]
+class _CellLookup:
+    """Which of a set of voxels (integer grid coordinates) sits at a coordinate: a dense
+    array over the set's span when that is small, else a sorted search. Look-ups are valid
+    for a cell within `reach` of the set's box (`near`) plus an offset of up to `reach`."""
+
+    def __init__(self, grid: np.ndarray, reach: int) -> None:
+        self._box = grid.min(axis=0) - reach, grid.max(axis=0) + reach
+        self._low = self._box[0] - reach
+        self._span = self._box[1] + reach - self._low + 1
+        codes = self.codes(grid)
+        cells = int(np.prod(self._span))
+        if cells <= _DENSE_GRID_CELLS:
+            self._dense: np.ndarray | None = np.full(cells, -1, dtype=np.int64)
+            self._dense[codes] = np.arange(len(grid))
+        else:
+            self._dense = None
+            self._order = np.argsort(codes)
+            self._sorted = codes[self._order]
+
+    def near(self, grid: np.ndarray) -> np.ndarray:
+        """Which rows of `grid` lie within `reach` of the set's box."""
+        return np.all((grid >= self._box[0]) & (grid <= self._box[1]), axis=1)
+
+    def codes(self, grid: np.ndarray) -> np.ndarray:
+        """Flat cell numbers of grid coordinates (N x 3, or any shape ending in 3)."""
+        shifted = grid - self._low
+        return (shifted[..., 0] * self._span[1] + shifted[..., 1]) * self._span[2] + shifted[
+            ..., 2
+        ]
+
+    def offset_codes(self, offsets: np.ndarray) -> np.ndarray:
+        """What adding each grid offset (K x 3) adds to a cell number."""
+        return (offsets[:, 0] * self._span[1] + offsets[:, 1]) * self._span[2] + offsets[:, 2]
+
+    def find(self, codes: np.ndarray) -> np.ndarray:
+        """Index into the set of the voxel at each cell number, -1 where none."""
+        if self._dense is not None:
+            return self._dense[codes]
+        at = np.minimum(np.searchsorted(self._sorted, codes), len(self._sorted) - 1)
+        return np.where(self._sorted[at] == codes, self._order[at], -1)
+
+
+def _offsets(reach: int, half: bool) -> np.ndarray:
+    """Grid offsets within `reach` in every axis, without (0, 0, 0); with `half`, only one
+    of each pair +d/-d (enough for symmetric neighbour pairs)."""
+    steps = np.arange(-reach, reach + 1)
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    key = (offsets[:, 0] * (2 * reach + 1) + offsets[:, 1]) * (2 * reach + 1) + offsets[:, 2]
+    return offsets[key > 0] if half else offsets[key != 0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,12 +165,15 @@ class _FlatVoxels:
 
 
 def _flat_voxels(
-    points_m: np.ndarray, normals: np.ndarray, size_m: float, normal_z_min: float
+    points_m: np.ndarray,
+    normals: np.ndarray,
+    voxel: np.ndarray,
+    grid: np.ndarray,
+    normal_z_min: float,
 ) -> _FlatVoxels:
     """The upward-facing voxels: those whose mean normal is within acos(normal_z_min) of
     vertical. A voxel's centre is the mean of its own upward points, so a voxel on the rim
     of a face sits on the face, not between it and the side below."""
-    voxel, grid = _voxel_index(points_m, size_m)
     voxels = len(grid)
     mean_normal = _voxel_sums(normals, voxel, voxels)
     squared = np.einsum("ij,ij->i", mean_normal, mean_normal)
@@ -134,41 +195,68 @@ def _with_rim(patch: np.ndarray, voxels: _FlatVoxels) -> np.ndarray:
     sides the grid happens to cut, and its centroid would shift."""
     if not len(voxels.rim_grid):
         return voxels.centres_m[patch]
-    codes = _codes(voxels.grid[patch])
-    offsets = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
-    neighbours = _codes((voxels.rim_grid[:, None, :] + offsets[None, :, :]).reshape(-1, 3))
-    touching = np.isin(neighbours, codes).reshape(len(voxels.rim_grid), -1).any(axis=1)
+    lookup = _CellLookup(voxels.grid[patch], reach=1)
+    rim = voxels.rim_grid
+    near = np.flatnonzero(lookup.near(rim))
+    neighbours = lookup.codes(rim[near])[:, None] + lookup.offset_codes(_offsets(1, False))
+    touching = near[(lookup.find(neighbours) >= 0).any(axis=1)]
     return np.vstack([voxels.centres_m[patch], voxels.rim_centres_m[touching]])
 
 
-def _codes(grid: np.ndarray) -> np.ndarray:
-    """One int64 per voxel coordinate triple (coordinates may be -1 at the grid's edge)."""
-    shifted = grid + 1
-    return (shifted[:, 0] << 42) | (shifted[:, 1] << 21) | shifted[:, 2]
-
-
-def _components(points_m: np.ndarray, radius_m: float) -> np.ndarray:
-    """Connected-component label per point, neighbours within `radius_m` (single linkage)."""
-    if len(points_m) == 1:
+def _components(
+    centres_m: np.ndarray, grid: np.ndarray, radius_m: float, voxel_m: float
+) -> np.ndarray:
+    """Connected-component label (0..K-1) per voxel, neighbours with centres within
+    `radius_m` (single linkage). Candidate pairs come from the grid (centres lie inside
+    their voxels, so a partner is at most ceil(radius / voxel) cells away); the components
+    are found by union-find with path halving over all pairs at once."""
+    count = len(centres_m)
+    if count == 1:
         return np.zeros(1, dtype=np.int64)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
-    return np.asarray(cloud.cluster_dbscan(eps=radius_m, min_points=1, print_progress=False))
+    reach = int(np.ceil(radius_m / voxel_m))
+    lookup = _CellLookup(grid, reach)
+    partners = lookup.find(lookup.codes(grid)[:, None] + lookup.offset_codes(_offsets(reach, True)))
+    first, slot = np.nonzero(partners >= 0)
+    second = partners[first, slot]
+    gap = centres_m[first] - centres_m[second]
+    close = np.einsum("ij,ij->i", gap, gap) <= radius_m**2
+    first, second = first[close], second[close]
+    parent = np.arange(count)
+    while True:
+        root_a, root_b = parent[first], parent[second]
+        differ = root_a != root_b
+        if not differ.any():
+            break
+        first, second = first[differ], second[differ]
+        low, high = np.minimum(root_a[differ], root_b[differ]), np.maximum(
+            root_a[differ], root_b[differ]
+        )
+        np.minimum.at(parent, high, low)  # a root hooks under a smaller one: no cycles
+        while True:  # compress to roots
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    return np.unique(parent, return_inverse=True)[1].reshape(-1)
 
 
-def _patches_by_size(flat_m: np.ndarray, radius_m: float) -> list[np.ndarray]:
-    """Indices of the connected groups of `flat_m`, largest first (ties: higher first)."""
-    labels = _components(flat_m, radius_m)
+def _patches_by_size(flat: _FlatVoxels, radius_m: float, voxel_m: float) -> list[np.ndarray]:
+    """Indices of the connected groups of flat voxels, largest first (ties: higher first)."""
+    labels = _components(flat.centres_m, flat.grid, radius_m, voxel_m)
     sizes = np.bincount(labels)
-    heights = np.bincount(labels, flat_m[:, 2]) / sizes
-    ranked = sorted(range(len(sizes)), key=lambda label: (-sizes[label], -heights[label]))
+    heights = np.bincount(labels, flat.centres_m[:, 2]) / sizes
+    ranked = np.lexsort((-heights, -sizes))[:_MAX_PATCH_TRIES]
     return [np.flatnonzero(labels == label) for label in ranked]
 
 
-def _highest_region(voxels_m: np.ndarray, band_m: float, radius_m: float) -> np.ndarray:
+def _highest_region(
+    centres_m: np.ndarray, grid: np.ndarray, band_m: float, radius_m: float, voxel_m: float
+) -> np.ndarray:
     """The connected voxels within `band_m` below the top that hold the top."""
-    z = voxels_m[:, 2]
-    near_top = voxels_m[z >= z.max() - band_m]
-    labels = _components(near_top, radius_m)
+    z = centres_m[:, 2]
+    near = z >= z.max() - band_m
+    near_top, near_grid = centres_m[near], grid[near]
+    labels = _components(near_top, near_grid, radius_m, voxel_m)
     return near_top[labels == labels[int(np.argmax(near_top[:, 2]))]]
 
 
@@ -180,7 +268,7 @@ def _aim(
     voxel_m = config.patch_radius_m / 2
     centre = patch_m.mean(axis=0)
     # An L- or ring-shaped patch has its centroid off the patch: move onto the nearest voxel.
-    xy_distance = np.linalg.norm(patch_m[:, :2] - centre[:2], axis=1)
+    xy_distance = np.hypot(patch_m[:, 0] - centre[0], patch_m[:, 1] - centre[1])
     nearest = int(np.argmin(xy_distance))
     point = patch_m[nearest].copy()
     if xy_distance[nearest] <= voxel_m:
@@ -206,9 +294,10 @@ def find_break_point(
         raise ValueError("cannot plan a rock without points")
     voxel_m = config.patch_radius_m / 2
     unit_normals = _oriented_normals(points_m, normals, config.patch_radius_m)
-    flat = _flat_voxels(points_m, unit_normals, voxel_m, config.flat_normal_z_min)
-    patches = _patches_by_size(flat.centres_m, config.patch_radius_m) if len(flat.grid) else []
-    for patch in patches[:_MAX_PATCH_TRIES]:
+    voxel, grid = _voxel_index(points_m, voxel_m)
+    flat = _flat_voxels(points_m, unit_normals, voxel, grid, config.flat_normal_z_min)
+    patches = _patches_by_size(flat, config.patch_radius_m, voxel_m) if len(flat.grid) else []
+    for patch in patches:
         if len(patch) * voxel_m**2 < config.min_patch_area_m2:
             break
         centres = _with_rim(patch, flat)
@@ -218,8 +307,9 @@ def find_break_point(
         # through the patch tells.
         if normal[2] >= config.flat_normal_z_min:
             return BreakPoint(point_m=point, normal=normal, patch_area_m2=area, hard=False)
-    surface = _voxel_centres(points_m, voxel_m)
-    region = _highest_region(surface, config.patch_radius_m, config.patch_radius_m)
+    counts = np.bincount(voxel, minlength=len(grid))
+    surface = _voxel_sums(points_m, voxel, len(grid)) / counts[:, None]
+    region = _highest_region(surface, grid, config.patch_radius_m, config.patch_radius_m, voxel_m)
     point, normal = _aim(region, surface, config)
     return BreakPoint(point_m=point, normal=normal, patch_area_m2=0.0, hard=True)
 
@@ -228,5 +318,6 @@ def _nearest(points_m: np.ndarray, query_m: np.ndarray, count: int) -> np.ndarra
     """The `count` points nearest `query_m` (all of them when there are fewer)."""
     if len(points_m) <= count:
         return points_m
-    distances = np.linalg.norm(points_m - query_m, axis=1)
+    gap = points_m - query_m
+    distances = np.einsum("ij,ij->i", gap, gap)
     return points_m[np.argpartition(distances, count - 1)[:count]]
