@@ -199,6 +199,7 @@ class GeometricConfig(Section):
     merge_max_concave: Fraction = 0.2
     convexity_tolerance_deg: Annotated[float, Field(ge=0, lt=180)] = 20.0
     fragment_rounds: Annotated[int, Field(ge=0)] = 4
+    fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
 
 
 class PipelineConfig(Section):

@@ -69,6 +69,24 @@ def test_rim_fragments_join_their_rock_instead_of_being_dropped():
     assert score(cloud.points_m, attached.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
 
 
+def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
+    # A 31 deg slope running down onto a gentle one: every step is "lower" and within
+    # the angle threshold, so the seed's fill crosses the concave crease at x = 0.
+    axis = np.arange(-0.6, 0.6, 0.008)
+    x, y = np.meshgrid(axis, axis)
+    z = np.where(x < 0, 0.4 - 0.6 * x, 0.4 - 0.05 * x)
+    points = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    seed_rule = _config(fill_concavity_deg=180.0)
+    assert len(GeometricSegmenter(seed_rule).segment(prepare_points(points, seed_rule)).rocks) == 1
+    config = _config()
+    cloud = prepare_points(points, config)
+    result = GeometricSegmenter(config).segment(cloud)
+    assert len(result.rocks) == 2
+    for rock in result.rocks:
+        side = np.sign(cloud.points_m[rock.point_indices, 0])
+        assert abs(side.mean()) > 0.95  # each rock lies on one side of the crease
+
+
 def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
     cloud, result = _segment()
     assert result.labels.shape == (len(cloud.points_m),) and result.labels.dtype == np.int32

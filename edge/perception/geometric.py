@@ -19,7 +19,10 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
    voxel c admits a neighbour n within `search_radius_m` when the angle between
    their normals is below `angle_threshold_deg` and n is lower than c (with
    `height_tolerance_m` of slack) if c's normal z exceeds `normal_z_threshold`,
-   else lower by `depth_threshold_m`. A voxel is claimed by the first entry of
+   else lower by `depth_threshold_m`. Not in the seed: nor across a concave bend,
+   where the two normals turn towards each other by more than
+   `fill_concavity_deg` (the valley between touching boulders, which the
+   angle test alone lets the fill run down through). A voxel is claimed by the first entry of
    the index list from which it can be reached (an earlier claim on the way
    would have claimed it too), so the sequential fill equals "each voxel takes
    the smallest rank among the voxels that reach it", computed here by
@@ -252,6 +255,12 @@ def _edges(voxels: _Voxels, p: GeometricConfig
     within = gap2 <= np.float32(p.search_radius_m ** 2)
     contacts = (first[within], second[within])
     near = within & (cosine > np.float32(math.cos(math.radians(p.angle_threshold_deg))))
+    if p.fill_concavity_deg < 180:
+        turn = ((nx_[first] - nx_[second]) * (px[first] - px[second])
+                + (ny_[first] - ny_[second]) * (py[first] - py[second])
+                + (nz_[first] - nz_[second]) * drop)
+        limit = np.float32(2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2))
+        near &= turn >= -limit * np.sqrt(gap2)
     first, second, drop = first[near], second[near], drop[near]
     forward = _lower(nz_[first], drop, p)
     backward = _lower(nz_[second], -drop, p)
