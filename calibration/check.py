@@ -18,8 +18,10 @@ import open3d as o3d
 
 from edge.model import FrameSet
 
-#: voxel the clouds are thinned to first: keeps the service's metric cheap (~20k points)
+#: voxel the clouds are thinned to first, then at most this many points each: keeps the
+#: service's metric cheap
 CHECK_VOXEL_M = 0.02
+MAX_POINTS = 20_000
 #: a point farther than this from the other cloud is outside the overlap
 OVERLAP_RADIUS_M = 0.05
 #: fewer overlapping points than this is "no overlap" (a residual of a handful means nothing)
@@ -39,7 +41,12 @@ class PairResidual:
 def _thinned(points_m: np.ndarray, voxel_m: float) -> o3d.geometry.PointCloud:
     finite = points_m[np.all(np.isfinite(points_m), axis=1)]
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(finite.astype(np.float64)))
-    return cloud.voxel_down_sample(voxel_m) if len(finite) else cloud
+    if not len(finite):
+        return cloud
+    cloud = cloud.voxel_down_sample(voxel_m)
+    if len(cloud.points) > MAX_POINTS:  # far floor makes many voxels; an even sample suffices
+        cloud = cloud.uniform_down_sample(int(np.ceil(len(cloud.points) / MAX_POINTS)))
+    return cloud
 
 
 def nearest(target_m: np.ndarray, query_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
