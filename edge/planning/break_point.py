@@ -24,6 +24,7 @@ stall the service's CAN status thread.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,13 +146,16 @@ class _CellLookup:
         return np.where(self._sorted[at] == codes, self._order[at], -1)
 
 
+@functools.cache
 def _offsets(reach: int, half: bool) -> np.ndarray:
     """Grid offsets within `reach` in every axis, without (0, 0, 0); with `half`, only one
     of each pair +d/-d (enough for symmetric neighbour pairs)."""
     steps = np.arange(-reach, reach + 1)
     offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
     key = (offsets[:, 0] * (2 * reach + 1) + offsets[:, 1]) * (2 * reach + 1) + offsets[:, 2]
-    return offsets[key > 0] if half else offsets[key != 0]
+    chosen = offsets[key > 0] if half else offsets[key != 0]
+    chosen.flags.writeable = False  # cached: shared by every call
+    return chosen
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,11 +219,13 @@ def _components(
         return np.zeros(1, dtype=np.int64)
     reach = int(np.ceil(radius_m / voxel_m))
     lookup = _CellLookup(grid, reach)
-    partners = lookup.find(lookup.codes(grid)[:, None] + lookup.offset_codes(_offsets(reach, True)))
-    first, slot = np.nonzero(partners >= 0)
-    second = partners[first, slot]
-    gap = centres_m[first] - centres_m[second]
-    close = np.einsum("ij,ij->i", gap, gap) <= radius_m**2
+    offsets = lookup.offset_codes(_offsets(reach, half=True))
+    partners = lookup.find(lookup.codes(grid)[:, None] + offsets).reshape(-1)
+    hits = np.flatnonzero(partners >= 0)
+    first, second = hits // len(offsets), partners[hits]
+    # column by column: numpy reduces (N, 3) along axis 1 slowly
+    squared = sum((centres_m[first, i] - centres_m[second, i]) ** 2 for i in range(3))
+    close = squared <= radius_m**2
     first, second = first[close], second[close]
     parent = np.arange(count)
     while True:
@@ -228,11 +234,11 @@ def _components(
         if not differ.any():
             break
         first, second = first[differ], second[differ]
-        low, high = np.minimum(root_a[differ], root_b[differ]), np.maximum(
-            root_a[differ], root_b[differ]
-        )
-        np.minimum.at(parent, high, low)  # a root hooks under a smaller one: no cycles
-        while True:  # compress to roots
+        root_a, root_b = root_a[differ], root_b[differ]
+        # A root hooks under a smaller root it touches (any one of them when several do:
+        # all are in its component): indices only decrease along parents, so no cycles.
+        parent[np.maximum(root_a, root_b)] = np.minimum(root_a, root_b)
+        while True:  # compress every path to its root
             grand = parent[parent]
             if np.array_equal(grand, parent):
                 break
