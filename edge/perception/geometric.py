@@ -451,18 +451,23 @@ def _attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
     """`label` with each unlabelled voxel next to a labelled one (a `first`/`second`
     pair) given the label of the nearest such voxel, repeated `rounds` times."""
     label = label.copy()
+    loose = label < 0
+    touching = loose[first] | loose[second]  # pairs between two kept voxels never matter
+    first, second = first[touching], second[touching]
     source = np.concatenate([first, second])
     target = np.concatenate([second, first])
-    gap = np.linalg.norm(cells[source] - cells[target], axis=1)
+    px, py, pz = np.ascontiguousarray(cells.T, dtype=np.float32)
+    gap2 = (px[source] - px[target]) ** 2 + (py[source] - py[target]) ** 2 \
+        + (pz[source] - pz[target]) ** 2
     for _ in range(rounds):
         open_ = (label[source] < 0) & (label[target] >= 0)
         if not open_.any():
             break
-        src, dst, dist = source[open_], target[open_], gap[open_]
-        order = np.lexsort((dist, src))
-        src, dst = src[order], dst[order]
-        head = np.concatenate([[True], src[1:] != src[:-1]])
-        label[src[head]] = label[dst[head]]
+        src, dst, dist = source[open_], target[open_], gap2[open_]
+        nearest = np.full(len(label), np.inf, dtype=np.float32)
+        np.minimum.at(nearest, src, dist)
+        best = dist == nearest[src]  # ties: the last pair written wins, deterministically
+        label[src[best]] = label[dst[best]]
     return label
 
 
