@@ -36,24 +36,30 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     valid = cv2.compare(depth, depth, cv2.CMP_EQ)  # 255 where not NaN
     cv2.patchNaNs(image, 0.0)
     size = (window_px, window_px)
-    sums = cv2.boxFilter(image, -1, size, normalize=False,
-                         borderType=cv2.BORDER_CONSTANT).reshape(-1, 3)
+    sums = cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
                            borderType=cv2.BORDER_CONSTANT).reshape(-1)
+    # One plane per axis: 1-D gathers at the pixels are several times faster than
+    # gathering rows of an N x 3 array, and so are the per-axis reductions below.
+    planes = [plane.reshape(-1) for plane in cv2.split(sums)]
     half = window_px // 2
     row, col = np.divmod(pixels, width)
-
-    def mean(at: np.ndarray) -> np.ndarray:  # NaN where the window holds no valid pixel
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return sums[at] * (np.float32(255.0) / counts[at, None])
-
-    horizontal = (mean(row * width + np.minimum(col + half, width - 1))
-                  - mean(row * width + np.maximum(col - half, 0)))
-    vertical = (mean(np.minimum(row + half, height - 1) * width + col)
-                - mean(np.maximum(row - half, 0) * width + col))
-    normals = np.cross(horizontal, vertical)
+    right = row * width + np.minimum(col + half, width - 1)
+    left = row * width + np.maximum(col - half, 0)
+    down = np.minimum(row + half, height - 1) * width + col
+    up = np.maximum(row - half, 0) * width + col
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN: no valid pixel in a window
+        scale = [np.float32(255.0) / counts[at] for at in (right, left, down, up)]
+        h = [plane[right] * scale[0] - plane[left] * scale[1] for plane in planes]
+        v = [plane[down] * scale[2] - plane[up] * scale[3] for plane in planes]
+    normals = np.empty((len(pixels), 3), dtype=np.float32)
+    normals[:, 0] = h[1] * v[2] - h[2] * v[1]
+    normals[:, 1] = h[2] * v[0] - h[0] * v[2]
+    normals[:, 2] = h[0] * v[1] - h[1] * v[0]
     if max_step_m > 0:
-        step = np.maximum(np.abs(horizontal).max(axis=1), np.abs(vertical).max(axis=1))
+        step = np.abs(h[0])
+        for component in (h[1], h[2], v[0], v[1], v[2]):
+            np.maximum(step, np.abs(component), out=step)
         normals[step > max_step_m] = np.nan
     return _unit(normals)
 
@@ -78,6 +84,8 @@ def orient_up(normals: np.ndarray) -> np.ndarray:
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
+    """Unit rows of an N x 3 float32 array (NaN rows stay NaN), scaled in place."""
+    x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        unit = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
-    return unit.astype(np.float32, copy=False)
+        vectors /= np.sqrt(x * x + y * y + z * z)[:, None]
+    return vectors
