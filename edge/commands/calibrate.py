@@ -92,9 +92,10 @@ def _clouds(args: argparse.Namespace, config: Config, bar: tqdm) -> dict[str, Se
             serial = config.sensors[name].serial if name in config.sensors else ""
             clouds[name] = read_cloud_file(name, path, args.units, serial)
         return clouds
-    names = list(config.sensors)
+    # stereo pairs deliver images, not points: `edge calibrate stereo` is theirs
+    names = [name for name, sensor in config.sensors.items() if sensor.driver != "stereo"]
     if not names:
-        raise ConfigError("no [sensors.NAME] configured and no --ply given")
+        raise ConfigError("no ToF [sensors.NAME] configured and no --ply given")
     frames = config.calibration.frames
 
     def tick(what: str) -> None:
