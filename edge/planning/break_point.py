@@ -99,6 +99,12 @@ def _voxel_index(points_m: np.ndarray, size_m: float) -> tuple[np.ndarray, np.nd
     return voxel, grid
 
 
+def _rows(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The rows of `values` where `mask` is True (np.compress: several times faster than
+    boolean indexing of a 2-D array)."""
+    return np.compress(mask, values, axis=0)
+
+
 def _voxel_sums(values: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
     """Per-voxel sums of the rows of `values` (N x 3)."""
     return np.stack([np.bincount(voxel, values[:, i], voxels) for i in range(3)], axis=1)
@@ -130,9 +136,7 @@ class _CellLookup:
     def codes(self, grid: np.ndarray) -> np.ndarray:
         """Flat cell numbers of grid coordinates (N x 3, or any shape ending in 3)."""
         shifted = grid - self._low
-        return (shifted[..., 0] * self._span[1] + shifted[..., 1]) * self._span[2] + shifted[
-            ..., 2
-        ]
+        return (shifted[..., 0] * self._span[1] + shifted[..., 1]) * self._span[2] + shifted[..., 2]
 
     def offset_codes(self, offsets: np.ndarray) -> np.ndarray:
         """What adding each grid offset (K x 3) adds to a cell number."""
@@ -185,11 +189,13 @@ def _flat_voxels(
     point_up = normals[:, 2] >= normal_z_min
     kept = voxel[point_up]
     counts = np.bincount(kept, minlength=voxels)
-    sums = _voxel_sums(points_m[point_up], kept, voxels)
+    sums = _voxel_sums(_rows(point_up, points_m), kept, voxels)
     centres = sums / np.maximum(counts, 1)[:, None]
     rim = ~flat & (counts > 0)
     flat &= counts > 0
-    return _FlatVoxels(centres[flat], grid[flat], centres[rim], grid[rim])
+    return _FlatVoxels(
+        _rows(flat, centres), _rows(flat, grid), _rows(rim, centres), _rows(rim, grid)
+    )
 
 
 def _with_rim(patch: np.ndarray, voxels: _FlatVoxels) -> np.ndarray:
@@ -197,14 +203,17 @@ def _with_rim(patch: np.ndarray, voxels: _FlatVoxels) -> np.ndarray:
     them. A voxel on a face's edge mixes the face with the side below and fails the
     mean-normal test; without it the patch would shrink by up to one voxel on whichever
     sides the grid happens to cut, and its centroid would shift."""
+    own = np.take(voxels.centres_m, patch, axis=0)
     if not len(voxels.rim_grid):
-        return voxels.centres_m[patch]
-    lookup = _CellLookup(voxels.grid[patch], reach=1)
+        return own
+    lookup = _CellLookup(np.take(voxels.grid, patch, axis=0), reach=1)
     rim = voxels.rim_grid
     near = np.flatnonzero(lookup.near(rim))
-    neighbours = lookup.codes(rim[near])[:, None] + lookup.offset_codes(_offsets(1, False))
+    neighbours = lookup.codes(np.take(rim, near, axis=0))[:, None] + lookup.offset_codes(
+        _offsets(1, False)
+    )
     touching = near[(lookup.find(neighbours) >= 0).any(axis=1)]
-    return np.vstack([voxels.centres_m[patch], voxels.rim_centres_m[touching]])
+    return np.vstack([own, np.take(voxels.rim_centres_m, touching, axis=0)])
 
 
 def _components(
@@ -224,7 +233,7 @@ def _components(
     hits = np.flatnonzero(partners >= 0)
     first, second = hits // len(offsets), partners[hits]
     # column by column: numpy reduces (N, 3) along axis 1 slowly
-    squared = sum((centres_m[first, i] - centres_m[second, i]) ** 2 for i in range(3))
+    squared = sum((np.take(column, first) - np.take(column, second)) ** 2 for column in centres_m.T)
     close = squared <= radius_m**2
     first, second = first[close], second[close]
     parent = np.arange(count)
@@ -261,7 +270,7 @@ def _highest_region(
     """The connected voxels within `band_m` below the top that hold the top."""
     z = centres_m[:, 2]
     near = z >= z.max() - band_m
-    near_top, near_grid = centres_m[near], grid[near]
+    near_top, near_grid = _rows(near, centres_m), _rows(near, grid)
     labels = _components(near_top, near_grid, radius_m, voxel_m)
     return near_top[labels == labels[int(np.argmax(near_top[:, 2]))]]
 
@@ -326,4 +335,4 @@ def _nearest(points_m: np.ndarray, query_m: np.ndarray, count: int) -> np.ndarra
         return points_m
     gap = points_m - query_m
     distances = np.einsum("ij,ij->i", gap, gap)
-    return points_m[np.argpartition(distances, count - 1)[:count]]
+    return np.take(points_m, np.argpartition(distances, count - 1)[:count], axis=0)

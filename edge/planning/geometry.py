@@ -45,7 +45,7 @@ def _outline_xy(xy: np.ndarray) -> np.ndarray:
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
             interior &= grid[1 + dr : grid.shape[0] - 1 + dr, 1 + dc : grid.shape[1] - 1 + dc]
-    return xy[~interior[row - 1, column - 1]]
+    return np.compress(~interior[row - 1, column - 1], xy, axis=0)  # faster than xy[mask]
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,21 +16,44 @@ from edge.planning.order import breaking_order
 from edge.planning.oversize import is_oversize
 
 
-def _rock_points(
-    cloud: FusedCloud, normals: np.ndarray | None, rock: Rock, max_points: int
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The rock's finite points and their normals (None when the cloud has none), a fixed
+def _rock_point_sets(
+    cloud: FusedCloud, normals: np.ndarray | None, rocks: list[Rock], max_points: int
+) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """Each rock's finite points and their normals (None when the cloud has none), a fixed
     random subset of about `max_points` of them for a larger rock (sizes and patches are areas,
-    so thinning a dense rock changes them little and bounds the time per rock)."""
-    indices = np.asarray(rock.point_indices)
-    if len(indices) > max_points:
-        keep = np.random.default_rng(0).random(len(indices)) < max_points / len(indices)
-        indices = indices[keep]
-    points = cloud.points_m[indices]
+    so thinning a dense rock changes them little and bounds the time per rock).
+
+    The cloud is indexed once for all rocks; each rock gets a slice of that. Every rock's
+    subset uses the start of the same fixed random stream.
+    """
+    if not rocks:
+        return []
+    picked = [np.asarray(rock.point_indices).reshape(-1) for rock in rocks]
+    longest = max(len(indices) for indices in picked)
+    if longest > max_points:
+        stream = np.random.default_rng(0).random(longest)
+        picked = [
+            indices[stream[: len(indices)] < max_points / len(indices)]
+            if len(indices) > max_points
+            else indices
+            for indices in picked
+        ]
+    indices = np.concatenate(picked).astype(np.int64, copy=False)
+    rock_of = np.repeat(np.arange(len(rocks)), [len(part) for part in picked])
+    points = np.take(cloud.points_m, indices, axis=0)  # a third of the time of [indices]
     finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
     if not finite.all():
-        indices, points = indices[finite], points[finite]
-    return points, None if normals is None else normals[indices]
+        indices, points, rock_of = indices[finite], points[finite], rock_of[finite]
+    rock_normals = None if normals is None else np.take(normals, indices, axis=0)
+    ends = np.cumsum(np.bincount(rock_of, minlength=len(rocks)))
+    starts = ends - np.bincount(rock_of, minlength=len(rocks))
+    return [
+        (
+            points[start:end],
+            None if rock_normals is None else rock_normals[start:end],
+        )
+        for start, end in zip(starts.tolist(), ends.tolist(), strict=True)
+    ]
 
 
 def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> Plan:
@@ -42,8 +65,8 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     normals = segmentation.normals if segmentation.normals is not None else cloud.normals
     oversize: list[bool] = []
     candidates: list[tuple[float, Target]] = []
-    for rock in segmentation.rocks:
-        points, rock_normals = _rock_points(cloud, normals, rock, planning.max_rock_points)
+    point_sets = _rock_point_sets(cloud, normals, segmentation.rocks, planning.max_rock_points)
+    for rock, (points, rock_normals) in zip(segmentation.rocks, point_sets, strict=True):
         if len(points) == 0:
             oversize.append(False)
             continue
