@@ -56,14 +56,14 @@ class Prepared:
 
     def __init__(self, points_m: np.ndarray) -> None:
         self.points_m = points_m
+        self._raw = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(points_m.astype(np.float64)))
         self._thinned: dict[float, o3d.geometry.PointCloud] = {}
 
     def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
         """Voxel-thinned cloud with normals facing the sensor (at the origin)."""
         if voxel_m not in self._thinned:
-            cloud = o3d.geometry.PointCloud(
-                o3d.utility.Vector3dVector(self.points_m.astype(np.float64)))
-            cloud = cloud.voxel_down_sample(voxel_m)
+            cloud = self._raw.voxel_down_sample(voxel_m)
             # seed 001's statistical outlier removal: drops flying pixels at depth edges
             cloud, _ = cloud.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
