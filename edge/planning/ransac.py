@@ -8,6 +8,8 @@ input gives the same normal (plans must be reproducible offline).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 #: hypotheses with a triangle area below this (square metres, doubled) are degenerate
@@ -16,12 +18,22 @@ _MIN_CROSS = 1e-9
 
 def fit_plane(points_m: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through `points_m`: (unit normal with z >= 0, offset d), n.x + d = 0."""
-    centre = points_m.mean(axis=0)
+    centre = np.array([column.mean() for column in points_m.T])  # faster than mean(axis=0)
     _, _, vt = np.linalg.svd(points_m - centre, full_matrices=False)
     normal = vt[-1]
     if normal[2] < 0:
         normal = -normal
     return normal, float(-normal @ centre)
+
+
+@functools.cache
+def _hypotheses(iterations: int, count: int, seed: int) -> np.ndarray:
+    """Three distinct point indices (< count) per hypothesis, the same for the same arguments
+    (cached: drawing them cost as much as testing them)."""
+    rng = np.random.default_rng(seed)
+    picks = np.argsort(rng.random((iterations, count)), axis=1)[:, :3]
+    picks.flags.writeable = False
+    return picks
 
 
 def ransac_plane(
@@ -34,11 +46,17 @@ def ransac_plane(
     """
     if len(points_m) < 3:
         raise ValueError("a plane needs at least 3 points")
-    rng = np.random.default_rng(seed)
-    picks = np.argsort(rng.random((iterations, len(points_m))), axis=1)[:, :3]
-    a, b, c = points_m[picks[:, 0]], points_m[picks[:, 1]], points_m[picks[:, 2]]
-    normals = np.cross(b - a, c - a)
-    lengths = np.linalg.norm(normals, axis=1)
+    picks = _hypotheses(iterations, len(points_m), seed)
+    a, b, c = (np.take(points_m, picks[:, i], axis=0) for i in range(3))
+    u, v = b - a, c - a
+    normals = np.column_stack(  # u x v, column by column (np.cross is slow on small arrays)
+        (
+            u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+            u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+            u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+        )
+    )
+    lengths = np.sqrt(np.einsum("ij,ij->i", normals, normals))
     usable = lengths > _MIN_CROSS
     if not usable.any():
         normal, offset = fit_plane(points_m)
