@@ -76,7 +76,7 @@ class GeometricSegmenter:
                                      self._fusion.normal_max_neighbors)
             clock.lap("normals")
         labels = np.full(len(points), -1, dtype=np.int32)
-        finite = np.isfinite(points).all(axis=1)
+        finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])  # NaN/inf anywhere
         if not finite.any():
             return Segmentation(labels, [], normals, clock.done())
         p = self._params
@@ -127,10 +127,11 @@ class _VoxelGrid:
         self.voxel_m = voxel_m
         self.margin = margin
         self.index = np.flatnonzero(finite)
-        xyz = points[self.index]
-        self.origin = xyz.min(axis=0) - margin * voxel_m
+        xyz = points if len(self.index) == len(points) else points[self.index]
+        # Per column: reductions along the short axis of an N x 3 array are slow.
+        self.origin = np.array([xyz[:, axis].min() for axis in range(3)]) - margin * voxel_m
         ijk = ((xyz - self.origin) / voxel_m).astype(np.int64)
-        self.shape = tuple(int(n) for n in ijk.max(axis=0) + 1 + margin)
+        self.shape = tuple(int(ijk[:, axis].max()) + 1 + margin for axis in range(3))
         nx, ny, nz = self.shape
         if nx * ny * nz > MAX_GRID_CELLS:
             span = np.ptp(xyz, axis=0)
@@ -180,19 +181,20 @@ class _Voxels:
         linear = grid.linear[keep]
         index = grid.index[keep]
         counts = grid.counts
-        occupied = np.flatnonzero(counts)
+        occupied = np.flatnonzero(counts > 0)  # a bool scan is four times faster
         self.linear = occupied
         compact = np.full(nx * ny * nz, -1, dtype=np.int32)
         compact[occupied] = np.arange(len(occupied), dtype=np.int32)
         self.compact = compact
         node = compact[linear]
         size = counts[occupied].astype(np.float64)
-        xyz = points[index]
+        xyz = points if len(index) == len(points) else points[index]
         self.position_m = np.stack([np.bincount(node, weights=xyz[:, axis],
                                                 minlength=len(occupied))
                                     for axis in range(3)], axis=1) / size[:, None]
-        normal = np.nan_to_num(normals[index].astype(np.float64))
-        summed = np.stack([np.bincount(node, weights=normal[:, axis], minlength=len(occupied))
+        normal = normals if len(index) == len(normals) else normals[index]
+        summed = np.stack([np.bincount(node, weights=np.nan_to_num(normal[:, axis]),
+                                       minlength=len(occupied))
                            for axis in range(3)], axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             self.normal = summed / np.linalg.norm(summed, axis=1, keepdims=True)
@@ -243,8 +245,9 @@ def _edges(voxels: _Voxels, p: GeometricConfig
                      if (i, j, k) > (0, 0, 0) and i * i + j * j + k * k <= reach * reach],
                     dtype=np.int64)
     neighbour = voxels.compact[voxels.linear[:, None] + step[None, :]]
-    first, column = np.nonzero(neighbour >= 0)
-    second = neighbour[first, column]
+    hit = np.flatnonzero(neighbour >= 0)
+    first = (hit // len(step)).astype(np.int32)
+    second = neighbour.reshape(-1)[hit]
     # One contiguous float32 array per axis: 1-D gathers are several times faster
     # than gathering rows of an N x 3 float64 array.
     px, py, pz = np.ascontiguousarray(voxels.position_m.T, dtype=np.float32)
@@ -262,18 +265,19 @@ def _edges(voxels: _Voxels, p: GeometricConfig
         limit = np.float32(2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2))
         near &= turn >= -limit * np.sqrt(gap2)
     first, second, drop = first[near], second[near], drop[near]
-    forward = _lower(nz_[first], drop, p)
-    backward = _lower(nz_[second], -drop, p)
+    upright = nz_ > np.float32(p.normal_z_threshold)
+    forward = _lower(upright[first], drop, p)
+    backward = _lower(upright[second], -drop, p)
     return (np.concatenate([first[forward], second[backward]]),
             np.concatenate([second[forward], first[backward]]), *contacts)
 
 
-def _lower(normal_z: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Algorithm 2's height test for a current point with `normal_z` and a candidate
-    `drop_m` below it: upright points need the candidate lower (within the tolerance),
-    inclined ones lower by the depth threshold."""
-    upright = normal_z > p.normal_z_threshold
-    return np.where(upright, drop_m > -p.height_tolerance_m, drop_m > p.depth_threshold_m)
+def _lower(upright: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.ndarray:
+    """Algorithm 2's height test for a current point (`upright`: its normal z exceeds
+    `normal_z_threshold`) and a candidate `drop_m` below it: upright points need the
+    candidate lower (within the tolerance), inclined ones lower by the depth threshold."""
+    return (drop_m > np.float32(p.depth_threshold_m)) \
+        | (upright & (drop_m > np.float32(-p.height_tolerance_m)))
 
 
 def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig,
