@@ -81,6 +81,8 @@ def test_plan_keeps_the_rocks_flags_oversize_and_targets_each_oversize_rock_high
     assert plan.frame_set_id == 42 and plan.timestamp_s == 12.5
     assert plan.timing_ms["segment"] == 3.0
     assert plan.timing_ms["total"] == 5.0 + plan.timing_ms["planning"]
+    stages = ("planning_points", "planning_measure", "planning_break_points")
+    assert sum(plan.timing_ms[stage] for stage in stages) <= plan.timing_ms["planning"]
     np.testing.assert_allclose(plan.targets[0].break_point_m, (0.6, 0.6, 0.8), atol=0.01)
     np.testing.assert_allclose(plan.targets[1].break_point_m, (-0.2, 0.4, 0.4), atol=0.03)
     for target in plan.targets:

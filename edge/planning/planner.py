@@ -63,17 +63,19 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     planning = config.planning
     grate = config.site.grate
     normals = segmentation.normals if segmentation.normals is not None else cloud.normals
-    oversize: list[bool] = []
-    candidates: list[tuple[float, Target]] = []
     point_sets = _rock_point_sets(cloud, normals, segmentation.rocks, planning.max_rock_points)
-    for rock, (points, rock_normals) in zip(segmentation.rocks, point_sets, strict=True):
-        if len(points) == 0:
-            oversize.append(False)
-            continue
-        shape = measure_rock(points, grate.top_z, planning.hidden_base_m)
-        big = is_oversize(shape, grate.mesh_m)
-        oversize.append(big)
-        if not big:
+    gathered = time.perf_counter()
+    shapes = [
+        measure_rock(points, grate.top_z, planning.hidden_base_m) if len(points) else None
+        for points, _ in point_sets
+    ]
+    oversize = [shape is not None and is_oversize(shape, grate.mesh_m) for shape in shapes]
+    measured = time.perf_counter()
+    candidates: list[tuple[float, Target]] = []
+    for rock, (points, rock_normals), shape, big in zip(
+        segmentation.rocks, point_sets, shapes, oversize, strict=True
+    ):
+        if not big or shape is None:  # break points only where the boom has work
             continue
         spot = find_break_point(points, rock_normals, planning)
         target = Target(
@@ -85,6 +87,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
             hard=spot.hard,
         )
         candidates.append((shape.top_z_m, target))
+    aimed = time.perf_counter()
     sequence = breaking_order(
         [top for top, _ in candidates],
         [target.difficulty for _, target in candidates],
@@ -96,6 +99,10 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     ]
     elapsed_ms = (time.perf_counter() - started) * 1000.0
     timing = dict(segmentation.timing_ms)
+    # planning's own stages, so a slow frame set shows where (`planning` is their sum + order)
+    timing["planning_points"] = (gathered - started) * 1000.0
+    timing["planning_measure"] = (measured - gathered) * 1000.0
+    timing["planning_break_points"] = (aimed - measured) * 1000.0
     timing["planning"] = elapsed_ms
     if "total" in timing:
         timing["total"] += elapsed_ms
