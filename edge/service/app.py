@@ -82,11 +82,17 @@ class SensorHealth:
         """Export the measured frame rate; log when it falls below the configured one (a
         slow link or an overloaded host shows here before frames are lost)."""
         result = self.rate.result(now_s)
-        self._metrics.sensor_rate.labels(self.name).set(result.values["rate_hz"])
-        if result.level != self.rate_level and result.level != Level.ERROR:
-            log.log(logging.WARNING if result.level else logging.INFO, "%s: %s",
-                    result.name, result.message)
-            self.rate_level = result.level
+        rate_hz = result.values["rate_hz"]
+        self._metrics.sensor_rate.labels(self.name).set(rate_hz)
+        if result.level == Level.ERROR or result.level == self.rate_level:
+            return
+        # hysteresis: a rate hovering at the limit must not flood the journal
+        recovered_hz = self.rate.min_hz * (1 - RATE_TOLERANCE / 2)
+        if result.level == Level.OK and rate_hz < recovered_hz:
+            return
+        log.log(logging.WARNING if result.level else logging.INFO, "%s: %s",
+                result.name, result.message)
+        self.rate_level = result.level
 
 
 class App:

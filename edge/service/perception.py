@@ -84,6 +84,7 @@ class PerceptionWorker(threading.Thread):
         self._on_processed = on_processed
         self._halt = threading.Event()
         self._failures: dict[str, int] = {}
+        self._nothing_to_break_sent = False
         heartbeats.register(STAGE)
 
     def stop(self) -> None:
@@ -114,6 +115,16 @@ class PerceptionWorker(threading.Thread):
         elif count % LOG_EVERY == 0:
             log.error("perception failed %d times with %s, latest: %s", count, kind, exc)
 
+    def _should_offer(self, plan: Plan, gated: Plan, allowed: bool) -> bool:
+        """Confirmed targets go out; so does an empty plan ("nothing to break") when this
+        frame set saw no oversize rock at all, once, until targets are sent again.
+        Unconfirmed rocks produce no plan: an empty plan would claim they are not there."""
+        if not (allowed and self._targets_allowed()):
+            return False
+        if gated.targets:
+            return True
+        return not plan.targets and not self._nothing_to_break_sent
+
     def process(self, frame_set: FrameSet) -> Plan | None:
         """Run one frame set through the pipeline; None when it was dropped as stale."""
         start_s = time.monotonic()
@@ -129,9 +140,10 @@ class PerceptionWorker(threading.Thread):
         planned_s = time.monotonic()
         allowed = self._targets_allowed() and self._link.ready_for_plan(plan.timestamp_s)
         gated = self._gate.update(plan, planned_s, allowed=allowed)
-        if gated.targets and self._targets_allowed():
+        if self._should_offer(plan, gated, allowed):
             plan_id = self._link.offer_plan(gated)
             if plan_id is not None:
+                self._nothing_to_break_sent = not gated.targets
                 self._metrics.last_plan_time.set(time.time())
         done_s = time.monotonic()
         latency = self._metrics.latency
