@@ -49,8 +49,9 @@ ETC="$ROOT/etc/rockbreaker"
 UNIT_DIR="$ROOT/etc/systemd/system"
 NETWORK_DIR="$ROOT/etc/systemd/network"
 SYSCTL_DIR="$ROOT/etc/sysctl.d"
+UDEV_DIR="$ROOT/etc/udev/rules.d"
 
-install -d -m 0755 "$OPT" "$OPT/docs" "$UNIT_DIR" "$NETWORK_DIR" "$SYSCTL_DIR"
+install -d -m 0755 "$OPT" "$OPT/docs" "$UNIT_DIR" "$NETWORK_DIR" "$SYSCTL_DIR" "$UDEV_DIR"
 install -d -m 0750 "$ETC"
 
 if [ "$MAKE_VENV" -eq 1 ]; then
@@ -89,10 +90,15 @@ LinkLocalAddressing=ipv4
 NETWORK
 done
 
-# CAN: the boom link's socketcan interface, configured by systemd-networkd.
+# CAN: the boom link's socketcan interface, configured by systemd-networkd; its
+# transmit queue length (networkd has no key for it) by a udev rule.
 for network in "$SOURCE_DIR"/deploy/can0.network "$SOURCE_DIR"/deploy/network/*.network; do
     [ -f "$network" ] || continue
     install -m 0644 "$network" "$NETWORK_DIR/$(basename "$network")"
+done
+for rule in "$SOURCE_DIR"/deploy/network/*.rules; do
+    [ -f "$rule" ] || continue
+    install -m 0644 "$rule" "$UDEV_DIR/$(basename "$rule")"
 done
 
 if [ "$LIVE_HOST" -eq 1 ]; then
@@ -101,6 +107,8 @@ if [ "$LIVE_HOST" -eq 1 ]; then
         --home-dir /var/lib/rockbreaker --no-create-home --shell /usr/sbin/nologin rockbreaker
     chgrp rockbreaker "$ETC" "$ETC/service.toml"
     sysctl --quiet --load "$SYSCTL_DIR/60-rockbreaker-gige.conf"
+    udevadm control --reload
+    udevadm trigger --subsystem-match=net --action=add
     systemctl enable --quiet systemd-networkd
     systemctl restart systemd-networkd
     systemctl daemon-reload

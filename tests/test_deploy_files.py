@@ -118,6 +118,10 @@ def test_staged_install_lays_out_opt_and_etc_and_is_idempotent(tmp_path: Path) -
     assert "net.core.rmem_max" in sysctl
     assert (tmp_path / "etc/systemd/system/rockbreaker-edge.service").read_text() == \
         UNIT.read_text()
+    assert (tmp_path / "etc/systemd/network/can0.network").read_text() == \
+        (DEPLOY / "can0.network").read_text()
+    rule = tmp_path / "etc/udev/rules.d/80-can0-txqueuelen.rules"
+    assert rule.read_text() == (DEPLOY / "network/80-can0-txqueuelen.rules").read_text()
 
 
 def test_install_script_rejects_an_unknown_option() -> None:
