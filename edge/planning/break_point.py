@@ -56,7 +56,8 @@ class BreakPoint:
 def _oriented_normals(
     points_m: np.ndarray, normals: np.ndarray | None, radius_m: float
 ) -> np.ndarray:
-    """Unit normals with z >= 0 (normals may be oriented towards a sensor), zero where unknown.
+    """Unit normals with z >= 0 (normals may be oriented towards a sensor), zero where
+    unknown, as 3 x N (one contiguous row per axis: the steps below work axis by axis).
 
     The fused cloud leaves normals unknown (NaN) across depth edges, i.e. on a rock's
     outline, where no face can be told anyway: such a point is no evidence of an upward
@@ -65,30 +66,33 @@ def _oriented_normals(
     """
     if normals is None:
         normals = np.full(points_m.shape, np.nan)
-    known = np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
+    axes = np.array(normals.T, dtype=np.float64, order="C")
+    known = np.isfinite(axes[0] + axes[1] + axes[2])
     if known.sum() < _MIN_KNOWN_NORMALS * len(points_m):
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
-        normals = np.where(known[:, None], normals, np.asarray(cloud.normals))
-        known = np.isfinite(normals[:, 0] + normals[:, 1] + normals[:, 2])
-    normals = np.where(known[:, None], normals, 0.0)
-    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
-    sign = np.where(normals[:, 2] < 0, -1.0, 1.0) / np.where(length > 0, length, 1.0)
-    return normals * sign[:, None]
+        axes = np.where(known, axes, np.asarray(cloud.normals).T)
+        known = np.isfinite(axes[0] + axes[1] + axes[2])
+    if not known.all():
+        axes[:, ~known] = 0.0
+    length = np.sqrt(axes[0] * axes[0] + axes[1] * axes[1] + axes[2] * axes[2])
+    axes *= np.where(axes[2] < 0, -1.0, 1.0) / np.where(length > 0, length, 1.0)
+    return axes
 
 
-def _voxel_index(points_m: np.ndarray, size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """The voxel (of edge `size_m`) of every point, numbered 0..V-1, and the integer grid
-    coordinates of the V voxels (V x 3)."""
+def _voxel_index(axes_m: np.ndarray, size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The voxel (of edge `size_m`) of every point (3 x N coordinates), numbered 0..V-1, and
+    the integer grid coordinates of the V voxels (V x 3)."""
     # The grid starts at the lowest point so that a face lying on a grid plane is not split
-    # into two layers by rounding; column by column, as numpy reduces (N, 3) along axis 0
-    # slowly.
-    keys = [((points_m[:, i] - points_m[:, i].min()) / size_m).astype(np.int64) for i in range(3)]
+    # into two layers by rounding.
+    keys = [((axis - axis.min()) / size_m).astype(np.int64) for axis in axes_m]
     span = [int(key.max()) + 1 for key in keys]
     flat = (keys[0] * span[1] + keys[1]) * span[2] + keys[2]
     cells = span[0] * span[1] * span[2]
     if cells <= _DENSE_GRID_CELLS:  # counting sort: no O(N log N) unique
-        occupied = np.flatnonzero(np.bincount(flat, minlength=cells))
+        seen = np.zeros(cells, dtype=bool)
+        seen[flat] = True
+        occupied = np.flatnonzero(seen)
         slot = np.empty(cells, dtype=np.int64)
         slot[occupied] = np.arange(len(occupied))
         voxel = slot[flat]
@@ -105,9 +109,9 @@ def _rows(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
     return np.compress(mask, values, axis=0)
 
 
-def _voxel_sums(values: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
-    """Per-voxel sums of the rows of `values` (N x 3)."""
-    return np.stack([np.bincount(voxel, values[:, i], voxels) for i in range(3)], axis=1)
+def _voxel_sums(axes: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
+    """Per-voxel sums (V x 3) of per-point values given as 3 x N."""
+    return np.column_stack([np.bincount(voxel, axis, voxels) for axis in axes])
 
 
 class _CellLookup:
@@ -173,23 +177,24 @@ class _FlatVoxels:
 
 
 def _flat_voxels(
-    points_m: np.ndarray,
+    axes_m: np.ndarray,
     normals: np.ndarray,
     voxel: np.ndarray,
     grid: np.ndarray,
     normal_z_min: float,
 ) -> _FlatVoxels:
     """The upward-facing voxels: those whose mean normal is within acos(normal_z_min) of
-    vertical. A voxel's centre is the mean of its own upward points, so a voxel on the rim
-    of a face sits on the face, not between it and the side below."""
+    vertical (points and normals given as 3 x N). A voxel's centre is the mean of its own
+    upward points, so a voxel on the rim of a face sits on the face, not between it and the
+    side below."""
     voxels = len(grid)
     mean_normal = _voxel_sums(normals, voxel, voxels)
     squared = np.einsum("ij,ij->i", mean_normal, mean_normal)
     flat = (mean_normal[:, 2] ** 2 >= normal_z_min**2 * squared) & (squared > 0)
-    point_up = normals[:, 2] >= normal_z_min
+    point_up = normals[2] >= normal_z_min
     kept = voxel[point_up]
     counts = np.bincount(kept, minlength=voxels)
-    sums = _voxel_sums(_rows(point_up, points_m), kept, voxels)
+    sums = _voxel_sums(np.compress(point_up, axes_m, axis=1), kept, voxels)
     centres = sums / np.maximum(counts, 1)[:, None]
     rim = ~flat & (counts > 0)
     flat &= counts > 0
@@ -309,8 +314,9 @@ def find_break_point(
         raise ValueError("cannot plan a rock without points")
     voxel_m = config.patch_radius_m / 2
     unit_normals = _oriented_normals(points_m, normals, config.patch_radius_m)
-    voxel, grid = _voxel_index(points_m, voxel_m)
-    flat = _flat_voxels(points_m, unit_normals, voxel, grid, config.flat_normal_z_min)
+    axes_m = np.array(points_m.T, dtype=np.float64, order="C")
+    voxel, grid = _voxel_index(axes_m, voxel_m)
+    flat = _flat_voxels(axes_m, unit_normals, voxel, grid, config.flat_normal_z_min)
     patches = _patches_by_size(flat, config.patch_radius_m, voxel_m) if len(flat.grid) else []
     for patch in patches:
         if len(patch) * voxel_m**2 < config.min_patch_area_m2:
@@ -323,7 +329,7 @@ def find_break_point(
         if normal[2] >= config.flat_normal_z_min:
             return BreakPoint(point_m=point, normal=normal, patch_area_m2=area, hard=False)
     counts = np.bincount(voxel, minlength=len(grid))
-    surface = _voxel_sums(points_m, voxel, len(grid)) / counts[:, None]
+    surface = _voxel_sums(axes_m, voxel, len(grid)) / counts[:, None]
     region = _highest_region(surface, grid, config.patch_radius_m, config.patch_radius_m, voxel_m)
     point, normal = _aim(region, surface, config)
     return BreakPoint(point_m=point, normal=normal, patch_area_m2=0.0, hard=True)

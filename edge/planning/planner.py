@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -14,6 +15,20 @@ from edge.planning.difficulty import break_difficulty
 from edge.planning.geometry import measure_rock
 from edge.planning.order import breaking_order
 from edge.planning.oversize import is_oversize
+
+
+@functools.cache
+def _fixed_stream(length: int) -> np.ndarray:
+    """`length` uniform numbers from a fixed seed (read-only: shared by every call)."""
+    stream = np.random.default_rng(0).random(length)
+    stream.flags.writeable = False
+    return stream
+
+
+def _subset_stream(length: int) -> np.ndarray:
+    """The first `length` numbers of the fixed stream, drawn in power-of-two lengths and
+    cached: drawing 25 000 cost 0.4 ms per frame set, and every prefix is the same."""
+    return _fixed_stream(1 << max(length - 1, 0).bit_length())[:length]
 
 
 def _rock_point_sets(
@@ -31,7 +46,7 @@ def _rock_point_sets(
     picked = [np.asarray(rock.point_indices).reshape(-1) for rock in rocks]
     longest = max(len(indices) for indices in picked)
     if longest > max_points:
-        stream = np.random.default_rng(0).random(longest)
+        stream = _subset_stream(longest)
         picked = [
             indices[stream[: len(indices)] < max_points / len(indices)]
             if len(indices) > max_points
