@@ -252,16 +252,19 @@ def _edges(voxels: _Voxels, p: GeometricConfig
     # than gathering rows of an N x 3 float64 array.
     px, py, pz = np.ascontiguousarray(voxels.position_m.T, dtype=np.float32)
     nx_, ny_, nz_ = np.ascontiguousarray(voxels.normal.T, dtype=np.float32)
+    dx, dy = px[first] - px[second], py[first] - py[second]
     drop = pz[first] - pz[second]  # how far the first lies above the second
-    gap2 = (px[first] - px[second]) ** 2 + (py[first] - py[second]) ** 2 + drop * drop
-    cosine = nx_[first] * nx_[second] + ny_[first] * ny_[second] + nz_[first] * nz_[second]
+    gap2 = dx * dx + dy * dy + drop * drop
     within = gap2 <= np.float32(p.search_radius_m ** 2)
     contacts = (first[within], second[within])
-    near = within & (cosine > np.float32(math.cos(math.radians(p.angle_threshold_deg))))
+    first, second = contacts
+    dx, dy, drop, gap2 = dx[within], dy[within], drop[within], gap2[within]
+    # Unit normals: |n1 - n2|^2 = 2 - 2 cos, so the differences serve both tests.
+    mx, my, mz = nx_[first] - nx_[second], ny_[first] - ny_[second], nz_[first] - nz_[second]
+    spread = mx * mx + my * my + mz * mz
+    near = spread < np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg)))
     if p.fill_concavity_deg < 180:
-        turn = ((nx_[first] - nx_[second]) * (px[first] - px[second])
-                + (ny_[first] - ny_[second]) * (py[first] - py[second])
-                + (nz_[first] - nz_[second]) * drop)
+        turn = mx * dx + my * dy + mz * drop
         limit = np.float32(2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2))
         near &= turn >= -limit * np.sqrt(gap2)
     first, second, drop = first[near], second[near], drop[near]
@@ -456,15 +459,17 @@ def _attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
     pair) given the label of the nearest such voxel, repeated `rounds` times."""
     label = label.copy()
     loose = label < 0
-    touching = loose[first] | loose[second]  # pairs between two kept voxels never matter
-    first, second = first[touching], second[touching]
-    source = np.concatenate([first, second])
-    target = np.concatenate([second, first])
+    # Only pairs from a fragment voxel matter, in either direction.
+    forward, backward = loose[first], loose[second]
+    source = np.concatenate([first[forward], second[backward]])
+    target = np.concatenate([second[forward], first[backward]])
     px, py, pz = np.ascontiguousarray(cells.T, dtype=np.float32)
     gap2 = (px[source] - px[target]) ** 2 + (py[source] - py[target]) ** 2 \
         + (pz[source] - pz[target]) ** 2
     for _ in range(rounds):
-        open_ = (label[source] < 0) & (label[target] >= 0)
+        still = label[source] < 0  # the sources labelled last round are done
+        source, target, gap2 = source[still], target[still], gap2[still]
+        open_ = label[target] >= 0
         if not open_.any():
             break
         src, dst, dist = source[open_], target[open_], gap2[open_]
