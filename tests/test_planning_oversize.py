@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from edge.planning.geometry import measure_rock
-from edge.planning.oversize import is_oversize, sieve_dimensions_m
+from edge.planning.oversize import is_oversize, may_be_oversize, sieve_dimensions_m
 
 MESH_M = 0.5
 HIDDEN_M = 0.1
@@ -105,3 +107,29 @@ def test_large_rock_is_measured_from_its_outline_as_from_all_its_points():
 def test_rock_without_points_cannot_be_measured():
     with pytest.raises(ValueError, match="without points"):
         measure_rock(np.empty((0, 3)), top_z=0.0, hidden_base_m=HIDDEN_M)
+
+
+def _bound(points: np.ndarray, top_z: float = 0.0) -> bool:
+    low, high = points.min(axis=0)[None], points.max(axis=0)[None]
+    return bool(may_be_oversize(low, high, top_z, HIDDEN_M, MESH_M)[0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    size=st.tuples(*[st.floats(0.05, 1.2)] * 3),
+    yaw_deg=st.floats(0.0, 90.0),
+    base_z=st.floats(-0.2, 0.5),
+    count=st.integers(3, 3000),
+)
+def test_a_rock_the_box_bound_clears_is_never_oversize(size, yaw_deg, base_z, count):
+    """The planner measures only rocks the bound keeps: the bound must never drop one."""
+    points = _visible_box(size, yaw_deg=yaw_deg, base_z=base_z, points=4 * count)
+    if len(points) < 3:
+        return
+    if not _bound(points):
+        assert not is_oversize(measure_rock(points, 0.0, HIDDEN_M), MESH_M)
+
+
+def test_box_bound_keeps_a_cube_above_the_mesh_and_clears_gravel():
+    assert _bound(_visible_box((0.6, 0.6, 0.6)))
+    assert not _bound(_visible_box((0.3, 0.25, 0.2)))

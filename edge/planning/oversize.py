@@ -13,7 +13,12 @@ sits partly in an opening its height is underestimated, which errs towards
 
 from __future__ import annotations
 
+import numpy as np
+
 from edge.planning.geometry import RockShape
+
+#: slack on the bound for float32 rounding in the hull and rectangle (metres)
+_BOUND_SLACK_M = 1e-3
 
 
 def sieve_dimensions_m(shape: RockShape) -> tuple[float, float, float]:
@@ -27,3 +32,22 @@ def sieve_dimensions_m(shape: RockShape) -> tuple[float, float, float]:
 def is_oversize(shape: RockShape, mesh_m: float) -> bool:
     """True when the rock cannot pass an opening of `mesh_m`."""
     return sieve_dimensions_m(shape)[1] > mesh_m
+
+
+def may_be_oversize(
+    low_m: np.ndarray, high_m: np.ndarray, top_z: float, hidden_base_m: float, mesh_m: float
+) -> np.ndarray:
+    """False where a rock certainly passes, judged from its axis-aligned bounds alone
+    (R x 3 lowest and highest coordinates), so that it need not be measured.
+
+    The bound: the minimum-area rectangle is no larger than the axis-aligned one, so its
+    shorter side is at most sqrt(dx * dy) and its longer side at most the diagonal; the
+    height (`geometry.measure_rock`) is at most the highest point minus
+    max(top_z, lowest point - hidden_base_m). The intermediate of (length, width, height)
+    is at most max(width bound, min(length bound, height bound)).
+    """
+    dx, dy = high_m[:, 0] - low_m[:, 0], high_m[:, 1] - low_m[:, 1]
+    width = np.sqrt(dx * dy)
+    length = np.hypot(dx, dy)
+    height = high_m[:, 2] - np.maximum(top_z, low_m[:, 2] - hidden_base_m)
+    return np.maximum(width, np.minimum(length, height)) > mesh_m - _BOUND_SLACK_M

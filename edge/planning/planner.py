@@ -14,7 +14,7 @@ from edge.planning.break_point import find_break_point
 from edge.planning.difficulty import break_difficulty
 from edge.planning.geometry import measure_rock
 from edge.planning.order import breaking_order
-from edge.planning.oversize import is_oversize
+from edge.planning.oversize import is_oversize, may_be_oversize
 
 
 @functools.cache
@@ -33,16 +33,17 @@ def _subset_stream(length: int) -> np.ndarray:
 
 def _rock_point_sets(
     cloud: FusedCloud, normals: np.ndarray | None, rocks: list[Rock], max_points: int
-) -> list[tuple[np.ndarray, np.ndarray | None]]:
+) -> tuple[list[tuple[np.ndarray, np.ndarray | None]], np.ndarray, np.ndarray]:
     """Each rock's finite points and their normals (None when the cloud has none), a fixed
     random subset of about `max_points` of them for a larger rock (sizes and patches are areas,
     so thinning a dense rock changes them little and bounds the time per rock).
 
     The cloud is indexed once for all rocks; each rock gets a slice of that. Every rock's
-    subset uses the start of the same fixed random stream.
+    subset uses the start of the same fixed random stream. Also returned: each rock's lowest
+    and highest coordinates (R x 3 each; NaN for a rock without finite points).
     """
     if not rocks:
-        return []
+        return [], np.empty((0, 3)), np.empty((0, 3))
     picked = [np.asarray(rock.point_indices).reshape(-1) for rock in rocks]
     longest = max(len(indices) for indices in picked)
     if longest > max_points:
@@ -60,15 +61,24 @@ def _rock_point_sets(
     if not finite.all():
         indices, points, rock_of = indices[finite], points[finite], rock_of[finite]
     rock_normals = None if normals is None else np.take(normals, indices, axis=0)
-    ends = np.cumsum(np.bincount(rock_of, minlength=len(rocks)))
-    starts = ends - np.bincount(rock_of, minlength=len(rocks))
-    return [
+    sizes = np.bincount(rock_of, minlength=len(rocks))
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    sets = [
         (
             points[start:end],
             None if rock_normals is None else rock_normals[start:end],
         )
         for start, end in zip(starts.tolist(), ends.tolist(), strict=True)
     ]
+    low, high = np.full((len(rocks), 3), np.nan), np.full((len(rocks), 3), np.nan)
+    filled = sizes > 0
+    if filled.any():  # reduceat needs non-empty segments
+        for axis in range(3):
+            column = np.ascontiguousarray(points[:, axis])
+            low[filled, axis] = np.minimum.reduceat(column, starts[filled])
+            high[filled, axis] = np.maximum.reduceat(column, starts[filled])
+    return sets, low, high
 
 
 def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> Plan:
@@ -78,11 +88,15 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     planning = config.planning
     grate = config.site.grate
     normals = segmentation.normals if segmentation.normals is not None else cloud.normals
-    point_sets = _rock_point_sets(cloud, normals, segmentation.rocks, planning.max_rock_points)
+    point_sets, low, high = _rock_point_sets(
+        cloud, normals, segmentation.rocks, planning.max_rock_points
+    )
+    # Only rocks that may be oversize are measured: the others' shapes would go unused.
+    candidate = may_be_oversize(low, high, grate.top_z, planning.hidden_base_m, grate.mesh_m)
     gathered = time.perf_counter()
     shapes = [
-        measure_rock(points, grate.top_z, planning.hidden_base_m) if len(points) else None
-        for points, _ in point_sets
+        measure_rock(points, grate.top_z, planning.hidden_base_m) if maybe else None
+        for (points, _), maybe in zip(point_sets, candidate.tolist(), strict=True)
     ]
     oversize = [shape is not None and is_oversize(shape, grate.mesh_m) for shape in shapes]
     measured = time.perf_counter()
