@@ -330,7 +330,7 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
     over at most `fragment_rounds` rounds, so that a boulder's rim stays with it
     instead of being dropped or dragging a neighbour's box into a merge.
     """
-    _, member = np.unique(roots, return_inverse=True)
+    member = _dense(roots)
     size = np.bincount(member)
     first, second = contacts
     if p.fragment_rounds == 0:
@@ -342,7 +342,7 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
         core = size[member] >= p.min_cluster_points
         label = np.full(len(member), -1, dtype=np.int64)
         if core.any():
-            _, compact = np.unique(member[core], return_inverse=True)
+            compact = _dense(member[core])
             index = np.full(len(member), -1, dtype=np.int64)
             index[core] = np.arange(int(core.sum()))
             both = core[first] & core[second]
@@ -350,10 +350,17 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
                                  index[first[both]], index[second[both]], voxels.voxel_m, p)
             label = _attach_fragments(voxels.position_m, label, first, second,
                                       p.fragment_rounds)
-    _, renumber = np.unique(label, return_inverse=True)
-    if (label < 0).any():
-        renumber -= 1
-    return np.where(label >= 0, renumber, -1).astype(np.int32)
+    kept = label >= 0
+    label[kept] = _dense(label[kept])
+    return label.astype(np.int32)
+
+
+def _dense(ids: np.ndarray) -> np.ndarray:
+    """Non-negative ids renumbered 0, 1, ... in their order (np.unique's inverse, by a
+    presence table instead of a sort)."""
+    present = np.zeros(int(ids.max()) + 1 if ids.size else 0, dtype=bool)
+    present[ids] = True
+    return (np.cumsum(present) - 1)[ids]
 
 
 def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
@@ -421,7 +428,7 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
         np.minimum.at(pick, small, np.where(fraction == top[small], np.arange(len(small)),
                                             len(small)))  # the first of equal best pairs
         best = pick[pick < len(small)]
-        _, group = np.unique(_components(count, a[best], b[best]), return_inverse=True)
+        group = _dense(_components(count, a[best], b[best]))
         count = int(group.max()) + 1
         merged_lo = np.full((count, 3), np.inf)
         merged_hi = np.full((count, 3), -np.inf)
