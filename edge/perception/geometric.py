@@ -309,10 +309,13 @@ def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig,
         np.minimum.at(label, dst, offered[better])
         changed = np.zeros(size, dtype=bool)
         changed[dst] = True
-        jumped = label[by_rank[label]]
-        shorter = jumped < label
-        label[shorter] = jumped[shorter]
-        changed |= shorter
+        while True:  # jump until no label shortens: cheap passes over the voxels only
+            jumped = label[by_rank[label]]
+            shorter = jumped < label
+            if not shorter.any():
+                break
+            label[shorter] = jumped[shorter]
+            changed |= shorter
         if not changed.any():
             break
     return by_rank[label]
