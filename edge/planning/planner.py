@@ -32,11 +32,11 @@ def _subset_stream(length: int) -> np.ndarray:
 
 
 def _rock_point_sets(
-    cloud: FusedCloud, normals: np.ndarray | None, rocks: list[Rock], max_points: int
-) -> tuple[list[tuple[np.ndarray, np.ndarray | None]], np.ndarray, np.ndarray]:
-    """Each rock's finite points and their normals (None when the cloud has none), a fixed
-    random subset of about `max_points` of them for a larger rock (sizes and patches are areas,
-    so thinning a dense rock changes them little and bounds the time per rock).
+    cloud: FusedCloud, rocks: list[Rock], max_points: int
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    """Each rock's finite points and their indices into the cloud, a fixed random subset of
+    about `max_points` of them for a larger rock (sizes and patches are areas, so thinning a
+    dense rock changes them little and bounds the time per rock).
 
     The cloud is indexed once for all rocks; each rock gets a slice of that. Every rock's
     subset uses the start of the same fixed random stream. Also returned: each rock's lowest
@@ -59,16 +59,13 @@ def _rock_point_sets(
     points = np.take(cloud.points_m, indices, axis=0)  # a third of the time of [indices]
     finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
     if not finite.all():
-        indices, points, rock_of = indices[finite], points[finite], rock_of[finite]
-    rock_normals = None if normals is None else np.take(normals, indices, axis=0)
+        indices, rock_of = indices[finite], rock_of[finite]
+        points = np.compress(finite, points, axis=0)
     sizes = np.bincount(rock_of, minlength=len(rocks))
     ends = np.cumsum(sizes)
     starts = ends - sizes
     sets = [
-        (
-            points[start:end],
-            None if rock_normals is None else rock_normals[start:end],
-        )
+        (points[start:end], indices[start:end])
         for start, end in zip(starts.tolist(), ends.tolist(), strict=True)
     ]
     low, high = np.full((len(rocks), 3), np.nan), np.full((len(rocks), 3), np.nan)
@@ -88,9 +85,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     planning = config.planning
     grate = config.site.grate
     normals = segmentation.normals if segmentation.normals is not None else cloud.normals
-    point_sets, low, high = _rock_point_sets(
-        cloud, normals, segmentation.rocks, planning.max_rock_points
-    )
+    point_sets, low, high = _rock_point_sets(cloud, segmentation.rocks, planning.max_rock_points)
     # Only rocks that may be oversize are measured: the others' shapes would go unused.
     candidate = may_be_oversize(low, high, grate.top_z, planning.hidden_base_m, grate.mesh_m)
     gathered = time.perf_counter()
@@ -101,11 +96,12 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     oversize = [shape is not None and is_oversize(shape, grate.mesh_m) for shape in shapes]
     measured = time.perf_counter()
     candidates: list[tuple[float, Target]] = []
-    for rock, (points, rock_normals), shape, big in zip(
+    for rock, (points, indices), shape, big in zip(
         segmentation.rocks, point_sets, shapes, oversize, strict=True
     ):
         if not big or shape is None:  # break points only where the boom has work
             continue
+        rock_normals = None if normals is None else np.take(normals, indices, axis=0)
         spot = find_break_point(points, rock_normals, planning)
         target = Target(
             rock_id=rock.id,
