@@ -103,6 +103,20 @@ def test_unknown_normals_are_estimated_like_missing_ones():
     np.testing.assert_allclose(with_nan.normal, without.normal)
 
 
+def test_partly_unknown_normals_are_planned_from_the_known_ones_without_open3d(monkeypatch):
+    # the fused cloud drops normals across depth edges; Open3D would hold the GIL per rock
+    import edge.planning.break_point as break_point
+
+    monkeypatch.setattr(break_point, "o3d", None)  # any Open3D use would raise
+    points, normals = _sample(_box((0.8, 0.6, 0.5), at_m=(0.3, -0.2, 0.0)))
+    normals = normals.copy()
+    normals[np.random.default_rng(4).random(len(normals)) < 0.6] = np.nan
+    spot = find_break_point(points, normals, CONFIG)
+    np.testing.assert_allclose(spot.point_m, (0.3, -0.2, 0.5), atol=0.005)
+    assert _angle_deg(spot.normal, np.array([0.0, 0.0, 1.0])) < 1.0
+    assert not spot.hard
+
+
 def test_larger_patch_radius_needs_more_area_before_a_patch_counts():
     points, normals = _sample(_box((0.6, 0.6, 0.6)))
     strict = PlanningConfig(min_patch_area_m2=1.0)

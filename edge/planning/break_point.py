@@ -39,8 +39,6 @@ _MIN_PLANE_NZ = 0.2
 _MAX_PATCH_TRIES = 3
 #: voxel grids up to this many cells are indexed densely (a few MB), larger ones by sorting
 _DENSE_GRID_CELLS = 4_000_000
-#: below this fraction of known normals a rock's normals are estimated (Open3D) instead
-_MIN_KNOWN_NORMALS = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,14 +59,15 @@ def _oriented_normals(
 
     The fused cloud leaves normals unknown (NaN) across depth edges, i.e. on a rock's
     outline, where no face can be told anyway: such a point is no evidence of an upward
-    face. Only a rock with mostly unknown normals (a cloud without normals) gets them
-    estimated, with Open3D (the only non-numpy step, off the service's path).
+    face. Only a rock without any known normal (no normals given) gets them estimated, with
+    Open3D: that call holds the GIL for its whole duration (tens of ms on 10 000 points),
+    and the service, whose segmenter always supplies normals, never makes it.
     """
     if normals is None:
         normals = np.full(points_m.shape, np.nan)
     axes = np.array(normals.T, dtype=np.float64, order="C")
     known = np.isfinite(axes[0] + axes[1] + axes[2])
-    if known.sum() < _MIN_KNOWN_NORMALS * len(points_m):
+    if not known.any():
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
         axes = np.where(known, axes, np.asarray(cloud.normals).T)
