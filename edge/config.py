@@ -176,6 +176,7 @@ class FusionConfig(Section):
     ransac_iterations: Annotated[int, Field(ge=10)] = 200
     normal_window_px: Annotated[int, Field(ge=3, le=31)] = 5
     normal_max_step_m: NonNegativeFloat = 0.06
+    normal_speckle_m: NonNegativeFloat = 0.06
     normal_radius_m: PositiveFloat = 0.05
     normal_max_neighbors: Annotated[int, Field(ge=3)] = 30
 

@@ -130,3 +130,17 @@ def test_organized_normals_are_nan_across_a_depth_edge_when_asked():
     assert np.isnan(organized_normals(image, edge, 3, max_step_m=0.06)).all()
     np.testing.assert_allclose(np.abs(organized_normals(image, inside, 3, max_step_m=0.06)),
                                [[0, 0, 1]], atol=1e-6)
+
+
+def test_a_dust_speckle_loses_its_normal_and_leaves_its_neighbours_theirs():
+    image = np.zeros((20, 20, 3), np.float32)
+    rows, cols = np.mgrid[0:20, 0:20]
+    image[..., 0], image[..., 1] = cols * 0.005, rows * 0.005
+    image[10, 10, 2] = 2.0  # one return from a dust particle in the air, 2 m above the plane
+    speck, beside = np.array([10 * 20 + 10]), np.array([10 * 20 + 11, 9 * 20 + 10])
+    # The depth-edge test alone drops every normal whose window sees the speckle.
+    assert np.isnan(organized_normals(image, beside, 5, max_step_m=0.06)).all()
+    cleaned = organized_normals(image, np.concatenate([speck, beside]), 5, max_step_m=0.06,
+                                speckle_m=0.06)
+    assert np.isnan(cleaned[0]).all()
+    np.testing.assert_allclose(np.abs(cleaned[1:]), [[0, 0, 1], [0, 0, 1]], atol=1e-6)

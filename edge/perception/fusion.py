@@ -67,7 +67,8 @@ def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config
     points = world.reshape(-1, 3)[pixels].astype(np.float64)
     # Normals of the world image: differences do not see the translation.
     normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
-                                          config.fusion.normal_max_step_m))
+                                          config.fusion.normal_max_step_m,
+                                          config.fusion.normal_speckle_m))
     source = np.column_stack([np.full(len(pixels), index, np.int64), pixels])
     truth = (np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32)
              if with_truth else None)

@@ -18,12 +18,17 @@ import open3d as o3d
 
 
 def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
-                      max_step_m: float = 0.0) -> np.ndarray:
+                      max_step_m: float = 0.0, speckle_m: float = 0.0) -> np.ndarray:
     """Normals (unit, float32, in the image's frame) at the flat pixel indices `pixels`
     of an H x W x 3 image; NaN where a window has no valid pixel on one side, and,
     with `max_step_m` > 0, where the two sides of the window differ by more than that
     in a coordinate: the window straddles a depth edge (a boulder's outline), whose
     mixed normal would join the surfaces on both sides (PCL's depth-change test).
+
+    With `speckle_m` > 0, a pixel further than that from its 3 x 3 median in a
+    coordinate (a dust return in the air, a flying pixel at a depth edge) counts in
+    no window and gets no normal: at 3 % dust half the 5 x 5 windows hold one, and
+    the depth-edge test would otherwise drop their normals.
 
     The sign is left as the cross product gives it; `orient_up` fixes it after
     the rotation to the world frame.
@@ -35,6 +40,13 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     depth = cv2.extractChannel(image, 2)
     valid = cv2.compare(depth, depth, cv2.CMP_EQ)  # 255 where not NaN
     cv2.patchNaNs(image, 0.0)
+    speckle = None
+    if speckle_m > 0:
+        deviation = cv2.absdiff(image, cv2.medianBlur(image, 3))
+        worst = cv2.max(cv2.max(deviation[..., 0], deviation[..., 1]), deviation[..., 2])
+        speckle = worst > np.float32(speckle_m)
+        valid[speckle] = 0
+        image[speckle] = 0.0
     size = (window_px, window_px)
     sums = cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
@@ -61,6 +73,8 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
         for component in (h[1], h[2], v[0], v[1], v[2]):
             np.maximum(step, np.abs(component), out=step)
         normals[step > max_step_m] = np.nan
+    if speckle is not None:
+        normals[speckle.reshape(-1)[pixels]] = np.nan
     return _unit(normals)
 
 
