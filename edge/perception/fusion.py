@@ -22,6 +22,9 @@ from edge.config import Config
 from edge.model import Frame, FrameSet, FusedCloud
 from edge.perception.normals import kdtree_normals, organized_normals, orient_up
 
+#: voxel of the thinned copy the RANSAC floor plane is fitted on
+RANSAC_VOXEL_M = 0.05
+
 
 def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config) -> FusedCloud:
     """The frame set's world-frame cloud; `source` rows are (sensor index, flat pixel)."""
@@ -121,8 +124,10 @@ def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:
         return cloud
     fusion = config.fusion
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    # The fit runs on a thinned cloud: the plane is the same, the cost a fraction.
-    sample = pcd.voxel_down_sample(max(fusion.ransac_distance_m, 0.01))
+    # The fit runs on a thinned cloud: the plane is the same, the cost a fraction. Open3D
+    # holds the GIL for a whole call, which stalls the service's other threads: at 2 cm
+    # voxels segment_plane took ~150 ms on a two-sensor frame set, at 5 cm ~17 ms.
+    sample = pcd.voxel_down_sample(max(fusion.ransac_distance_m, RANSAC_VOXEL_M))
     if len(sample.points) < 3:
         return cloud
     plane, _ = sample.segment_plane(distance_threshold=fusion.ransac_distance_m,
