@@ -25,9 +25,8 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     in a coordinate: the window straddles a depth edge (a boulder's outline), whose
     mixed normal would join the surfaces on both sides (PCL's depth-change test).
 
-    With `speckle_m` > 0, a pixel further than that from its 3 x 3 median (the
-    coordinates' absolute differences summed: a dust return in the air, a flying
-    pixel at a depth edge) counts in
+    With `speckle_m` > 0, a pixel further than that from its 3 x 3 median in a
+    coordinate (a dust return in the air, a flying pixel at a depth edge) counts in
     no window and gets no normal: at 3 % dust half the 5 x 5 windows hold one, and
     the depth-edge test would otherwise drop their normals.
 
@@ -44,18 +43,17 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     speckle = None
     if speckle_m > 0:
         deviation = cv2.absdiff(image, cv2.medianBlur(image, 3))
-        # Summed over the coordinates in one OpenCV call (an L1 distance).
-        spread = cv2.transform(deviation, np.ones((1, 3), np.float32))
-        speckle = spread > np.float32(speckle_m)
+        worst = cv2.max(cv2.max(deviation[..., 0], deviation[..., 1]), deviation[..., 2])
+        speckle = worst > np.float32(speckle_m)
         valid[speckle] = 0
         image[speckle] = 0.0
     size = (window_px, window_px)
     sums = cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
                            borderType=cv2.BORDER_CONSTANT).reshape(-1)
-    # One 1-D gather per axis from the interleaved sums: several times faster than
+    # One plane per axis: 1-D gathers at the pixels are several times faster than
     # gathering rows of an N x 3 array, and so are the per-axis reductions below.
-    flat = sums.reshape(-1)
+    planes = [plane.reshape(-1) for plane in cv2.split(sums)]
     half = window_px // 2
     row, col = np.divmod(pixels, width)
     right = row * width + np.minimum(col + half, width - 1)
@@ -63,12 +61,9 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     down = np.minimum(row + half, height - 1) * width + col
     up = np.maximum(row - half, 0) * width + col
     with np.errstate(invalid="ignore", divide="ignore"):  # NaN: no valid pixel in a window
-        means = []
-        for at in (right, left, down, up):
-            scale, first = np.float32(255.0) / counts[at], 3 * at
-            means.append([flat[first + axis] * scale for axis in range(3)])
-        h = [a - b for a, b in zip(means[0], means[1], strict=True)]
-        v = [a - b for a, b in zip(means[2], means[3], strict=True)]
+        scale = [np.float32(255.0) / counts[at] for at in (right, left, down, up)]
+        h = [plane[right] * scale[0] - plane[left] * scale[1] for plane in planes]
+        v = [plane[down] * scale[2] - plane[up] * scale[3] for plane in planes]
     normals = np.empty((len(pixels), 3), dtype=np.float32)
     normals[:, 0] = h[1] * v[2] - h[2] * v[1]
     normals[:, 1] = h[2] * v[0] - h[0] * v[2]
