@@ -201,6 +201,7 @@ class GeometricConfig(Section):
     convexity_tolerance_deg: Annotated[float, Field(ge=0, lt=180)] = 20.0
     fragment_rounds: Annotated[int, Field(ge=0)] = 4
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
+    merge_min_contacts: Annotated[int, Field(ge=0)] = 30
 
 
 class PipelineConfig(Section):

@@ -87,6 +87,34 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
         assert abs(side.mean()) > 0.95  # each rock lies on one side of the crease
 
 
+def _two_patches(tilt: float):
+    """Voxel centres of two 0.4 m square patches meeting along x = 0, each tilted by
+    `tilt` (slope) up towards the seam (> 0: a ridge) or away from it (< 0: a valley),
+    with their normals, cluster per voxel and every voxel pair within 45 mm."""
+    axis = np.arange(-0.39, 0.4, 0.02)
+    x, y = (grid.reshape(-1) for grid in np.meshgrid(axis, axis[axis > 0]))
+    z = 0.5 - tilt * np.abs(x)
+    normal = np.column_stack([tilt * np.sign(x), np.zeros_like(x), np.ones_like(x)])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    cells = np.column_stack([x, y, z])
+    first, second = np.nonzero(np.triu(
+        np.linalg.norm(cells[:, None] - cells[None], axis=2) <= 0.045, 1))
+    return cells, normal, (x > 0).astype(np.int64), first, second
+
+
+@pytest.mark.parametrize(("tilt", "merged"), [(0.3, True), (-0.3, False)])
+def test_pieces_with_a_long_convex_seam_merge_beyond_the_seed_distance(tilt, merged):
+    from edge.perception import geometric
+    cells, normal, member, first, second = _two_patches(tilt)
+    # Centroids 0.4 m apart (> merge_distance_m) and boxes that barely touch: the
+    # seed's rules keep the pieces apart; the long seam merges them unless a valley.
+    p = _config().pipeline.geometric
+    assert len(set(geometric._merge(cells, normal, member, first, second, 0.02,
+                                    p.model_copy(update={"merge_min_contacts": 0})))) == 2
+    label = geometric._merge(cells, normal, member, first, second, 0.02, p)
+    assert (len(set(label)) == 1) is merged
+
+
 def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
     cloud, result = _segment()
     assert result.labels.shape == (len(cloud.points_m),) and result.labels.dtype == np.int32

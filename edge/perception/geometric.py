@@ -370,7 +370,10 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
            second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
     """Merged cluster per voxel: seed 002's box rules, and with `merge_max_concave` below
     1 only clusters whose common boundary (the `first`/`second` voxel pairs within the
-    search radius) is not mostly a concave valley.
+    search radius) is not mostly a concave valley. With `merge_min_contacts`, clusters
+    sharing at least that many boundary pairs also merge when the box rules would not
+    (a large boulder split on its flanks, the pieces' centroids too far apart for
+    `merge_distance_m`), under the same boundary test.
 
     A boundary pair (a, b) is concave when the normals turn towards each other by
     more than `convexity_tolerance_deg` (LCCP's convexity test; for unit normals
@@ -390,7 +393,7 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     size = np.bincount(member, minlength=count).astype(np.float64)
     total = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
                       for axis in range(3)], axis=1)
-    boundary = p.merge_max_concave < 1.0
+    boundary = p.merge_max_concave < 1.0 or p.merge_min_contacts > 0
     if boundary:
         apart = member[first] != member[second]
         first, second = first[apart], second[apart]
@@ -400,6 +403,8 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
             * np.linalg.norm(offset, axis=1)
     while True:
         centroid = total / size[:, None]
+        if boundary:
+            keys, contacts, valleys = _seams(member, first, second, concave, count)
         a, b = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
         # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
         shared = np.ones(len(a))
@@ -408,6 +413,13 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
             shared *= np.maximum(side, 0.0)
             keep = side >= 0  # touching (or overlapping) on this axis
             a, b, shared = a[keep], b[keep], shared[keep]
+        if p.merge_min_contacts:
+            # Clusters in contact need not have touching boxes (voxel centres up to
+            # search_radius_m apart): their pairs join the candidates, sharing no volume.
+            left, right = np.divmod(keys, count)
+            extra = (left != right) & ~np.isin(keys, np.minimum(a, b) * count + np.maximum(a, b))
+            a, b = np.concatenate([a, left[extra]]), np.concatenate([b, right[extra]])
+            shared = np.concatenate([shared, np.zeros(int(extra.sum()))])
         volume = np.prod(hi - lo, axis=1)
         smaller = np.minimum(volume[a], volume[b])
         gap = 0.0
@@ -416,8 +428,11 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
         close = gap < p.merge_distance_m ** 2
         merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
         if boundary:
-            merge &= _convex_boundary(member, first, second, concave, a, b, count,
-                                      p.merge_max_concave)
+            convex, seam = _boundary(keys, contacts, valleys, a, b, count,
+                                     p.merge_max_concave)
+            if p.merge_min_contacts:
+                merge |= seam >= p.merge_min_contacts
+            merge &= convex
         a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
         if not a.size:
             break
@@ -445,22 +460,27 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     return member
 
 
-def _convex_boundary(member: np.ndarray, first: np.ndarray, second: np.ndarray,
-                     concave: np.ndarray, a: np.ndarray, b: np.ndarray, count: int,
-                     max_concave: float) -> np.ndarray:
-    """Mask over the cluster pairs (a, b): they share boundary voxel pairs, and at most
-    `max_concave` of those are concave."""
+def _seams(member: np.ndarray, first: np.ndarray, second: np.ndarray, concave: np.ndarray,
+           count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster pair key min * count + max, boundary voxel pairs, concave ones among
+    them) for every pair of clusters that the `first`/`second` voxel pairs join."""
     left, right = member[first], member[second]
     pair = np.minimum(left, right) * count + np.maximum(left, right)
     keys, where = np.unique(pair, return_inverse=True)
-    contacts = np.bincount(where, minlength=len(keys))
-    valleys = np.bincount(where, weights=concave, minlength=len(keys))
-    wanted = np.minimum(a, b) * count + np.maximum(a, b)
-    at = np.minimum(np.searchsorted(keys, wanted), max(len(keys) - 1, 0))
+    return (keys, np.bincount(where, minlength=len(keys)),
+            np.bincount(where, weights=concave, minlength=len(keys)))
+
+
+def _boundary(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, a: np.ndarray,
+              b: np.ndarray, count: int, max_concave: float) -> tuple[np.ndarray, np.ndarray]:
+    """For the cluster pairs (a, b): whether they share boundary voxel pairs with at
+    most `max_concave` of them concave, and how many boundary pairs they share."""
     if not len(keys):
-        return np.zeros(len(a), dtype=bool)
+        return np.zeros(len(a), dtype=bool), np.zeros(len(a), dtype=np.int64)
+    wanted = np.minimum(a, b) * count + np.maximum(a, b)
+    at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
     found = keys[at] == wanted
-    return found & (valleys[at] <= max_concave * contacts[at])
+    return found & (valleys[at] <= max_concave * contacts[at]), np.where(found, contacts[at], 0)
 
 
 def _attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
