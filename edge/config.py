@@ -202,6 +202,7 @@ class GeometricConfig(Section):
     fragment_rounds: Annotated[int, Field(ge=0)] = 4
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
     merge_min_contacts: Annotated[int, Field(ge=0)] = 30
+    merge_seam_max_concave: Fraction = 0.02
 
 
 class PipelineConfig(Section):

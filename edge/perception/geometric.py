@@ -430,9 +430,13 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
         if boundary:
             convex, seam = _boundary(keys, contacts, valleys, a, b, count,
                                      p.merge_max_concave)
-            if p.merge_min_contacts:
-                merge |= seam >= p.merge_min_contacts
             merge &= convex
+            if p.merge_min_contacts:
+                # A long seam alone needs to be nearly free of valleys: two boulders
+                # side by side can meet along a long, mostly convex line too.
+                smooth, _ = _boundary(keys, contacts, valleys, a, b, count,
+                                      p.merge_seam_max_concave)
+                merge |= smooth & (seam >= p.merge_min_contacts)
         a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
         if not a.size:
             break
