@@ -35,7 +35,9 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
    a common boundary that is not mostly a concave valley (`merge_max_concave`,
    `convexity_tolerance_deg`), and clusters under `min_cluster_points` are
    fragments that skip the merges and join the nearest kept cluster voxel by
-   voxel (`fragment_rounds`); only those that touch none are dropped.
+   voxel (`fragment_rounds`); only those that touch none are dropped. Clusters
+   sharing a long (`merge_min_contacts`), nearly valley-free
+   (`merge_seam_max_concave`) seam merge even where the box rules would not.
 6. Every input point takes its voxel's cluster (outliers: -1).
 """
 
