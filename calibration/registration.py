@@ -22,7 +22,15 @@ from edge.config import CalibrationConfig
 
 reg = o3d.pipelines.registration
 
-_NORMAL_RADIUS_VOXELS = 4.0
+#: normals are fitted once, on cells of this many finest voxels, over this radius (in
+#: finest voxels), and handed to every scale: wide support keeps the range noise (along
+#: the rays) from tilting them, and a tilted target normal biases point-to-plane ICP
+_NORMAL_CELL_VOXELS = 2.5
+_NORMAL_RADIUS_VOXELS = 8.0
+_NORMAL_NEIGHBOURS = 30
+#: source points per ICP call at most (an even stride): on the benchmark layouts the
+#: pose from 40k points is within 0.5 mm of the pose from all, at a third of the time
+_ICP_SOURCE_POINTS = 40_000
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
 #: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
@@ -52,25 +60,68 @@ class Alignment:
 
 
 class Prepared:
-    """One sensor's cloud (sensor frame) with its voxel-thinned versions cached."""
+    """One sensor's cloud (sensor frame), thinned to each voxel size from one cleaned base.
 
-    def __init__(self, points_m: np.ndarray) -> None:
+    The base is thinned to the finest ICP voxel, cleaned once (seed 001's
+    statistical outlier removal drops the flying pixels at depth edges) and
+    given normals once; coarser scales are voxel averages of the base, normals
+    included, so no scale repeats the outlier removal or a KD-tree normal fit.
+    """
+
+    def __init__(self, points_m: np.ndarray, finest_voxel_m: float) -> None:
         self.points_m = points_m
-        self._raw = o3d.geometry.PointCloud(
-            o3d.utility.Vector3dVector(points_m.astype(np.float64)))
-        self._thinned: dict[float, o3d.geometry.PointCloud] = {}
+        self.finest_voxel_m = finest_voxel_m
+        raw = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m.astype(np.float64)))
+        base = raw.voxel_down_sample(finest_voxel_m)
+        base, _ = base.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
+        base.normals = o3d.utility.Vector3dVector(_cell_normals(
+            np.asarray(base.points), _NORMAL_CELL_VOXELS * finest_voxel_m,
+            _NORMAL_RADIUS_VOXELS * finest_voxel_m))
+        self._thinned: dict[float, o3d.geometry.PointCloud] = {finest_voxel_m: base}
+        self._sparse: dict[float, o3d.geometry.PointCloud] = {}
 
     def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
-        """Voxel-thinned cloud with normals facing the sensor (at the origin)."""
+        """Voxel-thinned cloud with unit normals facing the sensor (at the origin)."""
+        voxel_m = max(voxel_m, self.finest_voxel_m)
         if voxel_m not in self._thinned:
-            cloud = self._raw.voxel_down_sample(voxel_m)
-            # seed 001's statistical outlier removal: drops flying pixels at depth edges
-            cloud, _ = cloud.remove_statistical_outlier(_SOR_NEIGHBOURS, _SOR_STD_RATIO)
-            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-                radius=_NORMAL_RADIUS_VOXELS * voxel_m, max_nn=30))
-            cloud.orient_normals_towards_camera_location(np.zeros(3))
+            cloud = self._thinned[self.finest_voxel_m].voxel_down_sample(voxel_m)
+            cloud.normalize_normals()
             self._thinned[voxel_m] = cloud
         return self._thinned[voxel_m]
+
+    def sparse(self, voxel_m: float) -> o3d.geometry.PointCloud:
+        """`at(voxel_m)` with at most _ICP_SOURCE_POINTS points (an even stride)."""
+        if voxel_m not in self._sparse:
+            cloud = self.at(voxel_m)
+            count = len(cloud.points)
+            if count > _ICP_SOURCE_POINTS:
+                keep = np.arange(_ICP_SOURCE_POINTS) * count // _ICP_SOURCE_POINTS
+                cloud = cloud.select_by_index(keep.tolist())
+            self._sparse[voxel_m] = cloud
+        return self._sparse[voxel_m]
+
+
+def _cell_normals(points_m: np.ndarray, cell_m: float, radius_m: float) -> np.ndarray:
+    """Per point, the normal fitted at its cell's centroid over `radius_m` (hybrid KD-tree,
+    capped neighbours), flipped to face the sensor at the origin.
+
+    Fitting on cell centroids instead of every point costs a fraction and
+    averages the range noise before the fit.
+    """
+    cells = np.floor(points_m / cell_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    key = (cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]) * (cells[:, 2].max() + 1) \
+        + cells[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    centroids = np.zeros((len(counts), 3))
+    for axis in range(3):
+        centroids[:, axis] = np.bincount(inverse, points_m[:, axis]) / counts
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centroids))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m,
+                                                                max_nn=_NORMAL_NEIGHBOURS))
+    normals = np.asarray(cloud.normals)[inverse]
+    normals *= np.where(np.einsum("ij,ij->i", normals, points_m) > 0, -1.0, 1.0)[:, None]
+    return normals
 
 
 def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float) -> np.ndarray:
@@ -96,7 +147,7 @@ def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float
          ) -> reg.RegistrationResult:
     estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m))
     return reg.registration_icp(
-        source.at(voxel_m), target.at(voxel_m), _MAX_DISTANCE_VOXELS * voxel_m, init,
+        source.sparse(voxel_m), target.at(voxel_m), _MAX_DISTANCE_VOXELS * voxel_m, init,
         estimation, reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                                max_iteration=_ICP_ITERATIONS))
 
@@ -214,7 +265,8 @@ def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
     """
     if reference not in clouds_m:
         raise RegistrationError(f"reference sensor {reference!r} has no cloud")
-    prepared = {name: Prepared(points) for name, points in clouds_m.items()}
+    finest_m = min(config.icp_voxels_m)
+    prepared = {name: Prepared(points, finest_m) for name, points in clouds_m.items()}
     done: dict[str, tuple[np.ndarray, Alignment | None, str]] = {
         reference: (np.eye(4), None, "")}
     pending = [name for name in clouds_m if name != reference]
