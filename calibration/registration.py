@@ -196,6 +196,14 @@ def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarr
     return float(np.mean(through))
 
 
+def mutual_see_through(source: Prepared, target: Prepared, transform: np.ndarray,
+                       voxel_m: float) -> float:
+    """The larger see-through fraction of the two directions: a wrong alignment can keep
+    out of one sensor's free space and still cut deep into the other's."""
+    return max(see_through_fraction(source, target, transform, voxel_m),
+               see_through_fraction(target, source, np.linalg.inv(transform), voxel_m))
+
+
 def normal_spread(cloud: Prepared, voxel_m: float) -> float:
     """Smallest eigenvalue of the normals' second moment: ~0 when the view is one plane
     (floor only), so that point-to-plane ICP is free to slide along it."""
@@ -227,12 +235,12 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     scored = []
     for name, start in starts:
         transform = np.asarray(_icp(source, target, start, coarse_voxel).transformation)
-        scored.append((see_through_fraction(source, target, transform, _CHECK_VOXEL_M),
+        scored.append((mutual_see_through(source, target, transform, _CHECK_VOXEL_M),
                        name, transform))
     _, name, start = min(scored, key=lambda item: item[0])
     alignment = refine(source, target, start, config.icp_voxels_m[1:] or config.icp_voxels_m,
                        name)
-    through = see_through_fraction(source, target, alignment.transform, _CHECK_VOXEL_M)
+    through = mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M)
     problem = ""
     if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:
         problem = (
@@ -242,7 +250,7 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"right (--units), and that no sensor looks elsewhere")
     elif through > config.max_see_through:
         problem = (
-            f"best alignment puts {through:.0%} of the points where the other sensor sees "
+            f"best alignment puts {through:.0%} of one sensor's points where the other sees "
             f"through (max {config.max_see_through:.0%}): probably the mirror image of a "
             f"symmetric scene; give a rough pose (--init FILE, or position_m/look_at_m)")
     if not problem:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from calibration.calfile import CalibrationError
+from calibration.registration import Prepared, mutual_see_through, see_through_fraction
 from calibration.sources import SensorCloud
 from drivers.sim import shared_world
 from edge.commands.calibrate import solve
@@ -113,3 +114,16 @@ def test_a_sensor_that_sees_only_floor_is_refused_with_what_to_check(tmp_path):
     with pytest.raises(CalibrationError, match="looks elsewhere"):
         solve(_clouds(config, poses), config, rough=None)
 
+
+def test_an_alignment_hidden_behind_one_sensors_surface_is_caught_from_the_other_side():
+    """B's patch moved 0.5 m behind the wall A sees is not in A's free space, but A's wall
+    then stands in front of what B measured: only the check from both sides refuses it."""
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 120)), -1)
+    wall = np.column_stack([grid.reshape(-1, 2), np.full(grid[..., 0].size, 3.0)])
+    patch = wall[np.all(np.abs(wall[:, :2]) < 0.4, axis=1)]
+    behind = np.eye(4)
+    behind[2, 3] = 0.5
+    a, b = Prepared(wall, 0.015), Prepared(patch, 0.015)
+    assert see_through_fraction(b, a, behind, 0.04) == 0.0
+    assert mutual_see_through(b, a, behind, 0.04) > 0.9
+    assert mutual_see_through(b, a, np.eye(4), 0.04) == 0.0
