@@ -1,13 +1,16 @@
 """Calibration accuracy and time on full-resolution simulated blaze pairs (drivers.sim).
 
     .venv/bin/python benchmarks/bench_calibration.py [--layouts NAME ...] [--seed S]
+                                                     [--repeats N]
 
 For each layout two sim sensors at known poses render the loaded grate
-(640 x 480, ~300k valid points each); `edge.commands.calibrate.solve` runs
+(640 x 480, ~300k valid points each; "empty-" layouts: no rocks, no gravel);
+`edge.commands.calibrate.solve` runs
 the registration and zero adjustment as `edge calibrate` does, from a rough
 pose a few cm / degrees off ("pose") or from features alone ("features").
 Reports the relative pose error, the grate top's height error over the grate
-corners, the world z tilt, and wall / CPU seconds.
+corners, the world z tilt, and wall / CPU seconds (medians over --repeats runs:
+the result is deterministic, the time on a shared machine is not).
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from edge.poses import look_at_transform
 #: name -> (a position, a look-at, b position, b look-at, coarse start)
 LAYOUTS = {
     "opposite-2.6m-pose": ((-1.2, -0.4, 3.0), (0, 0, 0), (1.2, 0.4, 3.0), (0, 0, 0), "pose"),
+    "empty-opposite-2.6m-pose": ((-1.2, -0.4, 3.0), (0, 0, 0), (1.2, 0.4, 3.0), (0, 0, 0),
+                                 "pose"),
     "same-side-1.1m-features": ((-0.6, -1.2, 3.2), (0, 0.2, 0), (0.5, -1.3, 3.0), (0.2, 0, 0),
                                 "features"),
     "side-by-side-1.0m-pose": ((-0.5, -1.6, 3.0), (0, 0, 0), (0.5, -1.6, 3.0), (0, 0, 0), "pose"),
@@ -57,7 +62,8 @@ def run_layout(name: str, seed: int) -> dict[str, float]:
     a_pos, a_at, b_pos, b_at, coarse = LAYOUTS[name]
     with tempfile.TemporaryDirectory() as folder:
         site = Path(folder) / "site.toml"
-        site.write_text(f"[sim]\nseed = {seed}\nrocks = [4, 10]\n")
+        load = "rocks = [0, 0]\ngravel = 0" if name.startswith("empty") else "rocks = [4, 10]"
+        site.write_text(f"[sim]\nseed = {seed}\n{load}\n")
         config = load_config(site)
     truth = {"a": look_at_transform(np.array(a_pos), np.array(a_at)),
              "b": look_at_transform(np.array(b_pos), np.array(b_at))}
@@ -96,16 +102,18 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--layouts", nargs="+", choices=sorted(LAYOUTS), default=list(LAYOUTS))
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'layout':26s} {'points':>7s} {'pose mm':>8s} {'pose deg':>9s} {'top mm':>7s} "
           f"{'tilt deg':>9s} {'wall s':>7s} {'cpu s':>6s}")
     for name in args.layouts:
         try:
-            result = run_layout(name, args.seed)
+            runs = [run_layout(name, args.seed) for _ in range(args.repeats)]
         except Exception as exc:  # a refused layout is a result too
             print(f"{name:26s} refused: {exc}")
             continue
+        result = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
         print(f"{name:26s} {result['points']:7.0f} {result['pose_mm']:8.3f} "
               f"{result['pose_deg']:9.4f} {result['top_mm']:7.2f} {result['tilt_deg']:9.4f} "
               f"{result['wall_s']:7.1f} {result['cpu_s']:6.1f}")
