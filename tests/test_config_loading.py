@@ -59,7 +59,8 @@ def test_wrong_type_is_rejected_with_its_path(tmp_path: Path) -> None:
 
 
 def test_out_of_range_value_is_rejected_with_its_path(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"site\.toml:2: config key site\.grate\.mesh_m: .*greater"):
+    expected = r"site\.toml:2: config key site\.grate\.mesh_m: .*greater"
+    with pytest.raises(ConfigError, match=expected):
         load_config(write(tmp_path, "[site.grate]\nmesh_m = -0.5\n"))
 
 
