@@ -16,13 +16,13 @@ the result is deterministic, the time on a shared machine is not).
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from machine import describe_machine
 
 from calibration.sources import SensorCloud
 from drivers.sim import shared_world
@@ -104,7 +104,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
-    print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}")
+    print(f"machine: {describe_machine()}")
     print(f"{'layout':26s} {'points':>7s} {'pose mm':>8s} {'pose deg':>9s} {'top mm':>7s} "
           f"{'tilt deg':>9s} {'wall s':>7s} {'cpu s':>6s}")
     for name in args.layouts:

@@ -14,8 +14,6 @@ the ratio of our segmentation time to the baseline's.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
@@ -25,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
 from edge.config import load_config  # noqa: E402
@@ -89,9 +89,7 @@ def _fastest(run, repeat: int):
 
 
 def _print(rows: list, args: argparse.Namespace) -> None:
-    print(f"machine: {platform.processor() or platform.machine()}, "
-          f"{_cpu_model()}, {os.cpu_count()} CPUs, load average "
-          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}, scenes per condition: "
+    print(f"machine: {describe_machine()}, scenes per condition: "
           f"{args.scenes}, seed {args.seed}, times: median over scenes of the fastest of "
           f"{args.repeat} runs")
     header = ("| dust | pipeline | one-to-one | XY err mean / median (mm) | MAE x / y / z (mm) "
@@ -125,15 +123,6 @@ def _mean(values: np.ndarray) -> float:
 def _median(values: np.ndarray) -> float:
     return float(np.median(values)) if len(values) else float("nan")
 
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ through make_plan. Printed:
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
@@ -31,6 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
 from edge.config import load_config  # noqa: E402
@@ -134,8 +135,7 @@ class _Agreement:
 
 def _print(args: argparse.Namespace, fastest: dict[str, list[float]], every_run: list[float],
            cpu: list[float], rocks: list[tuple[int, int]], agreement: _Agreement) -> None:
-    print(f"machine: {_cpu_model()}, {os.cpu_count()} CPUs, load average "
-          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}; {args.scenes} scenes, seed "
+    print(f"machine: {describe_machine()}; {args.scenes} scenes, seed "
           f"{args.seed}; rocks per frame set median {statistics.median(r for r, _ in rocks)}, "
           f"oversize {statistics.median(o for _, o in rocks)}")
     print(f"| stage | ms per frame set (median of scenes; planning: fastest of {args.repeat}, "
@@ -165,15 +165,6 @@ def _percentiles(values: list[float], at: tuple[int, ...] = (10, 50, 90)) -> str
         return "none"
     return " / ".join(f"{v:.3f}" for v in np.percentile(values, at))
 
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+from machine import describe_machine
 
 from edge.config import load_config
 from edge.service.app import App
@@ -79,7 +78,7 @@ def main() -> None:
     lat = np.array(latencies) if latencies else np.array([np.nan])
     warm = [m for t, m in rss if t >= min(60.0, args.duration / 3)]
     result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "machine": describe_machine(),
         "duration_s": args.duration,
         "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
         "frames": frames,
