@@ -106,6 +106,7 @@ def test_a_sensor_rate_hovering_at_the_limit_logs_one_warning_not_a_flood(caplog
     caplog.set_level(logging.INFO, logger="edge.service.app")
     health = SensorHealth("left", load_config(), np.eye(4), Metrics(["left"]))
     now_s = 100.0
+    health.first_frame_s = now_s
     for rate_hz in (23.0, 24.4, 23.0, 24.4, 23.0, 29.0):  # limit 24 Hz, recovery at 27 Hz
         for tick in range(int(rate_hz * RATE_WINDOW_S)):
             health.rate.tick(now_s + tick / rate_hz)
@@ -115,3 +116,14 @@ def test_a_sensor_rate_hovering_at_the_limit_logs_one_warning_not_a_flood(caplog
     assert len(messages) == 2
     assert "below 30 Hz" in messages[0]
     assert "below" not in messages[1]
+
+
+def test_the_rate_window_filling_at_start_up_is_not_reported_as_a_slow_sensor(caplog) -> None:
+    from edge.service.app import SensorHealth
+
+    health = SensorHealth("left", load_config(), np.eye(4), Metrics(["left"]))
+    health.first_frame_s = 100.0
+    for tick in range(30):  # one second of frames at 30 Hz in a 5 s window reads 6 Hz
+        health.rate.tick(100.0 + tick / 30)
+    health.check_rate(101.0)
+    assert caplog.records == []

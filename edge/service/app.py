@@ -54,6 +54,7 @@ class SensorHealth:
         self.rate = FrequencyCheck(f"sensor {name} rate", min_hz=config.sensors[name].rate_hz,
                                    window_s=RATE_WINDOW_S, tolerance=RATE_TOLERANCE)
         self.rate_level = Level.OK
+        self.first_frame_s: float | None = None
         self.dust = DustMonitor(config, sensor_to_world)
         self.level = DustHysteresis(config)
         self.temperature: str | None = None
@@ -61,6 +62,8 @@ class SensorHealth:
 
     def on_frame(self, frame: Frame) -> None:
         now_s = time.monotonic()
+        if self.first_frame_s is None:
+            self.first_frame_s = now_s
         self.seen.update(now_s)
         self.rate.tick(now_s)
         reading = self.dust.update(frame)
@@ -86,6 +89,8 @@ class SensorHealth:
         self._metrics.sensor_rate.labels(self.name).set(rate_hz)
         if result.level == Level.ERROR or result.level == self.rate_level:
             return
+        if self.first_frame_s is None or now_s - self.first_frame_s < RATE_WINDOW_S:
+            return  # a window not yet full of frames reads low: no warning at start-up
         # hysteresis: a rate hovering at the limit must not flood the journal
         recovered_hz = self.rate.min_hz * (1 - RATE_TOLERANCE / 2)
         if result.level == Level.OK and rate_hz < recovered_hz:
