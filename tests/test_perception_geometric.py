@@ -241,11 +241,13 @@ def test_open3d_baseline_finds_separate_domes():
 
 
 def _sequential_algorithm_1(position, normal, cell, ranks, p):
-    """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point.
-    Neighbours: within the search radius, among the voxels whose grid offset is."""
+    """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point,
+    plus the fill's concave-bend stop. Neighbours: within the search radius, among the
+    voxels whose grid offset is."""
     order = np.argsort(ranks)
     claimed = np.full(len(position), -1)
     cosine = math.cos(math.radians(p.angle_threshold_deg))
+    bend = 2 * math.sin(math.radians(p.fill_concavity_deg) / 2)
     for start in order:
         if claimed[start] >= 0:
             continue
@@ -263,24 +265,29 @@ def _sequential_algorithm_1(position, normal, cell, ranks, p):
                     lower = drop > -p.height_tolerance_m
                 else:
                     lower = drop > p.depth_threshold_m
-                if normal[current] @ normal[candidate] > cosine and lower:
+                step = position[current] - position[candidate]
+                turn = (normal[current] - normal[candidate]) @ step
+                convex = turn >= -bend * np.linalg.norm(step)
+                if normal[current] @ normal[candidate] > cosine and lower and convex:
                     claimed[candidate] = start
                     cluster.append(candidate)
     return claimed
 
 
 @pytest.mark.parametrize("domes", [None, TOUCHING])
-def test_vectorized_flood_fill_equals_the_sequential_algorithm(domes):
+@pytest.mark.parametrize("fill_concavity_deg", [5.0, 180.0])
+def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavity_deg):
     from edge.perception import geometric
 
-    config = _config()
+    config = _config(fill_concavity_deg=fill_concavity_deg)
     frame, transform = overhead_frame(domes=domes, spacing_m=0.03) if domes else overhead_frame(
         spacing_m=0.03)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     p = config.pipeline.geometric
-    grid = geometric._VoxelGrid(cloud.points_m, np.ones(len(cloud.points_m), bool), p.voxel_m, 3)
-    keep = grid.inliers(p.outlier_radius_m, 0)
-    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals, keep)
+    grid = geometric._VoxelGrid(cloud.points_m, p.voxel_m, 3)
+    grid.inliers(p.outlier_radius_m, 0)
+    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals)
+    voxels.neighbours(p.search_radius_m)
     rng = np.random.default_rng(3)
     for ranks in (voxels.priority(p.seed_radius_m, p.seed_normal_z_min),
                   rng.permutation(len(voxels))):
@@ -288,8 +295,7 @@ def test_vectorized_flood_fill_equals_the_sequential_algorithm(domes):
         cell = np.column_stack([voxels.linear // (ny * nz), voxels.linear // nz % ny,
                                 voxels.linear % nz])
         expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, ranks, p)
-        edges = geometric._edges(voxels, p)[:2]
-        np.testing.assert_array_equal(geometric._flood_fill(voxels, ranks, p, edges), expected)
+        np.testing.assert_array_equal(voxels.flood_fill(ranks, p), expected)
 
 
 @settings(max_examples=15, deadline=None)

@@ -51,6 +51,7 @@ import numpy as np
 
 from edge.config import Config, GeometricConfig
 from edge.model import FusedCloud, Rock, Segmentation
+from edge.perception import voxel_kernels as kernels
 from edge.perception.normals import kdtree_normals
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
@@ -78,22 +79,21 @@ class GeometricSegmenter:
                                      self._fusion.normal_max_neighbors)
             clock.lap("normals")
         labels = np.full(len(points), -1, dtype=np.int32)
-        finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])  # NaN/inf anywhere
-        if not finite.any():
+        if kernels.finite_bounds(points)[2] == 0:  # NaN/inf anywhere in every row
             return Segmentation(labels, [], normals, clock.done())
         p = self._params
         margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m) / p.voxel_m))
-        grid = _VoxelGrid(points, finite, p.voxel_m, margin)
-        keep = grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
+        grid = _VoxelGrid(points, p.voxel_m, margin)
+        grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
-        voxels = _Voxels(grid, points, normals, keep)
+        voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
         ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
         clock.lap("seeds")
-        source, target, *contacts = _edges(voxels, p)
-        roots = _flood_fill(voxels, ranks, p, (source, target))
+        voxels.neighbours(p.search_radius_m)
+        roots = voxels.flood_fill(ranks, p)
         clock.lap("flood_fill")
-        voxel_label = _post_process(voxels, roots, p, contacts)
+        voxel_label = _post_process(voxels, roots, p, voxels.contacts)
         clock.lap("post_process")
         node = voxels.node_of_point
         labelled = node >= 0
@@ -124,85 +124,60 @@ class _VoxelGrid:
     """Integer voxel coordinates of the finite points, with a `margin` of empty voxels
     on every side so that neighbour offsets never leave the grid."""
 
-    def __init__(self, points: np.ndarray, finite: np.ndarray, voxel_m: float,
-                 margin: int) -> None:
+    def __init__(self, points: np.ndarray, voxel_m: float, margin: int) -> None:
         self.voxel_m = voxel_m
         self.margin = margin
-        self.index = np.flatnonzero(finite)
-        xyz = points if len(self.index) == len(points) else points[self.index]
-        # Per column: reductions along the short axis of an N x 3 array are slow.
-        self.origin = np.array([xyz[:, axis].min() for axis in range(3)]) - margin * voxel_m
-        ijk = ((xyz - self.origin) / voxel_m).astype(np.int64)
-        self.shape = tuple(int(ijk[:, axis].max()) + 1 + margin for axis in range(3))
+        low, high, _ = kernels.finite_bounds(points)
+        self.origin = low - margin * voxel_m
+        top = ((high - self.origin) / voxel_m).astype(np.int64)
+        self.shape = tuple(int(top[axis]) + 1 + margin for axis in range(3))
         nx, ny, nz = self.shape
         if nx * ny * nz > MAX_GRID_CELLS:
-            span = np.ptp(xyz, axis=0)
+            span = high - low
             raise ValueError(
                 f"geometric: the cloud spans {span[0]:.1f} x {span[1]:.1f} x {span[2]:.1f} m, "
                 f"too large for {voxel_m} m voxels; crop it ([site.grate], "
                 f"fusion.max_height_m) or raise pipeline.geometric.voxel_m")
-        self.ijk = ijk
-        self.linear = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
-        self.counts = np.bincount(self.linear, minlength=nx * ny * nz)  # points per voxel
+        self.counts = np.zeros(nx * ny * nz, dtype=np.int32)  # points per voxel
+        self.index, self.linear = kernels.bin_points(points, self.origin, voxel_m, ny, nz,
+                                                     self.counts)
+
+    def offsets(self, radius_m: float, half: bool = False) -> np.ndarray:
+        """Linear offsets of the voxels whose grid distance is within the radius (at most
+        the margin); `half`: only those after (0, 0, 0), each neighbour pair once."""
+        _, ny, nz = self.shape
+        reach = min(radius_m / self.voxel_m, float(self.margin))
+        span = int(math.floor(reach))
+        cube = [(i, j, k) for i in range(-span, span + 1) for j in range(-span, span + 1)
+                for k in range(-span, span + 1) if i * i + j * j + k * k <= reach * reach]
+        return np.array([(i * ny + j) * nz + k for i, j, k in cube
+                         if not half or (i, j, k) > (0, 0, 0)], dtype=np.int64)
 
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
         """Mask over `index`: points with enough neighbours within the radius. The verdict
         is per voxel; `counts` of rejected voxels are set to zero."""
-        if min_neighbors == 0:
-            return np.ones(len(self.index), dtype=bool)
-        _, ny, nz = self.shape
-        counts = self.counts
-        keep = counts[self.linear] > min_neighbors  # own voxel suffices (module docstring)
-        doubt = np.flatnonzero(~keep)
-        if doubt.size == 0:
-            return keep
-        voxels, which = np.unique(self.linear[doubt], return_inverse=True)
-        reach = min(radius_m / self.voxel_m, float(self.margin))
-        span = int(math.floor(reach))
-        step = np.array([(i * ny + j) * nz + k
-                         for i in range(-span, span + 1)
-                         for j in range(-span, span + 1)
-                         for k in range(-span, span + 1)
-                         if i * i + j * j + k * k <= reach * reach], dtype=np.int64)
-        around = counts[voxels[:, None] + step[None, :]].sum(axis=1) - 1
-        accepted = around >= min_neighbors
-        keep[doubt] = accepted[which]
-        counts[voxels[~accepted]] = 0
-        return keep
+        return kernels.radius_inliers(self.linear, self.counts, self.offsets(radius_m),
+                                      min_neighbors)
 
 
 class _Voxels:
     """The voxel-grid cloud the clustering works on: one node per occupied voxel (centroid
     and mean normal of its inlier points), with a dense index for neighbour offsets."""
 
-    def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray,
-                 keep: np.ndarray) -> None:
-        nx, ny, nz = grid.shape
-        self.grid_shape = grid.shape
+    def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray) -> None:
+        self.grid = grid
         self.voxel_m = grid.voxel_m
-        linear = grid.linear[keep]
-        index = grid.index[keep]
-        counts = grid.counts
-        occupied = np.flatnonzero(counts > 0)  # a bool scan is four times faster
-        self.linear = occupied
-        compact = np.full(nx * ny * nz, -1, dtype=np.int32)
-        compact[occupied] = np.arange(len(occupied), dtype=np.int32)
-        self.compact = compact
-        node = compact[linear]
-        size = counts[occupied].astype(np.float64)
-        xyz = points if len(index) == len(points) else points[index]
-        self.position_m = np.stack([np.bincount(node, weights=xyz[:, axis],
-                                                minlength=len(occupied))
-                                    for axis in range(3)], axis=1) / size[:, None]
-        normal = normals if len(index) == len(normals) else normals[index]
-        summed = np.stack([np.bincount(node, weights=np.nan_to_num(normal[:, axis]),
-                                       minlength=len(occupied))
-                           for axis in range(3)], axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            self.normal = summed / np.linalg.norm(summed, axis=1, keepdims=True)
-        self.column = occupied // nz  # flat (ix * ny + iy) of the voxel's grid column
+        self.grid_shape = grid.shape
+        self.compact = np.full(len(grid.counts), -1, dtype=np.int32)
+        self.linear, node = kernels.voxel_nodes(grid.linear, grid.counts, self.compact)
+        self.position_m, self.normal = kernels.voxel_means(
+            points, np.asarray(normals, dtype=np.float32), grid.index, node, len(self.linear))
+        # One contiguous float32 row per axis for the neighbour tests.
+        self.position32 = np.ascontiguousarray(self.position_m.T, dtype=np.float32)
+        self.normal32 = np.ascontiguousarray(self.normal.T, dtype=np.float32)
+        self.column = self.linear // grid.shape[2]  # flat (ix * ny + iy) of the grid column
         self.node_of_point = np.full(len(points), -1, dtype=np.int64)
-        self.node_of_point[index] = node
+        self.node_of_point[grid.index] = node
 
     def __len__(self) -> int:
         return len(self.linear)
@@ -228,99 +203,26 @@ class _Voxels:
         ranks[order] = np.arange(len(self))
         return ranks
 
+    def neighbours(self, radius_m: float) -> None:
+        """Pairs of voxels whose centroids are within the radius: `contacts` (each pair
+        once) and the adjacency lists (`start`, `adjacent`) the flood fill walks."""
+        first, second, self.start, self.adjacent = kernels.neighbours(
+            self.linear, self.compact, self.grid.offsets(radius_m, half=True),
+            self.position32, np.float32(radius_m ** 2))
+        self.contacts = (first, second)
 
-def _edges(voxels: _Voxels, p: GeometricConfig
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(source, target) voxel pairs where Algorithm 2 lets the source admit the target,
-    then (first, second): every pair of voxels within the search radius, once.
-
-    Neighbourhood is symmetric, so only half the offsets are looked up and each pair
-    is tested in both directions.
-    """
-    _, ny, nz = voxels.grid_shape
-    reach = p.search_radius_m / voxels.voxel_m
-    span = int(math.floor(reach))
-    step = np.array([(i * ny + j) * nz + k
-                     for i in range(-span, span + 1)
-                     for j in range(-span, span + 1)
-                     for k in range(-span, span + 1)
-                     if (i, j, k) > (0, 0, 0) and i * i + j * j + k * k <= reach * reach],
-                    dtype=np.int64)
-    neighbour = voxels.compact[voxels.linear[:, None] + step[None, :]]
-    hit = np.flatnonzero(neighbour >= 0)
-    first = (hit // len(step)).astype(np.int32)
-    second = neighbour.reshape(-1)[hit]
-    # One contiguous float32 array per axis: 1-D gathers are several times faster
-    # than gathering rows of an N x 3 float64 array.
-    px, py, pz = np.ascontiguousarray(voxels.position_m.T, dtype=np.float32)
-    nx_, ny_, nz_ = np.ascontiguousarray(voxels.normal.T, dtype=np.float32)
-    dx, dy = px[first] - px[second], py[first] - py[second]
-    drop = pz[first] - pz[second]  # how far the first lies above the second
-    gap2 = dx * dx + dy * dy + drop * drop
-    within = gap2 <= np.float32(p.search_radius_m ** 2)
-    contacts = (first[within], second[within])
-    first, second = contacts
-    dx, dy, drop, gap2 = dx[within], dy[within], drop[within], gap2[within]
-    # Unit normals: |n1 - n2|^2 = 2 - 2 cos, so the differences serve both tests.
-    mx, my, mz = nx_[first] - nx_[second], ny_[first] - ny_[second], nz_[first] - nz_[second]
-    spread = mx * mx + my * my + mz * mz
-    near = spread < np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg)))
-    if p.fill_concavity_deg < 180:
-        turn = mx * dx + my * dy + mz * drop
-        limit = np.float32(2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2))
-        near &= turn >= -limit * np.sqrt(gap2)
-    first, second, drop = first[near], second[near], drop[near]
-    upright = nz_ > np.float32(p.normal_z_threshold)
-    forward = _lower(upright[first], drop, p)
-    backward = _lower(upright[second], -drop, p)
-    return (np.concatenate([first[forward], second[backward]]),
-            np.concatenate([second[forward], first[backward]]), *contacts)
-
-
-def _lower(upright: np.ndarray, drop_m: np.ndarray, p: GeometricConfig) -> np.ndarray:
-    """Algorithm 2's height test for a current point (`upright`: its normal z exceeds
-    `normal_z_threshold`) and a candidate `drop_m` below it: upright points need the
-    candidate lower (within the tolerance), inclined ones lower by the depth threshold."""
-    return (drop_m > np.float32(p.depth_threshold_m)) \
-        | (upright & (drop_m > np.float32(-p.height_tolerance_m)))
-
-
-def _flood_fill(voxels: _Voxels, ranks: np.ndarray, p: GeometricConfig,
-                edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Index of the voxel whose cluster claims each voxel (its root), over the admitted
-    (source, target) `edges`.
-
-    Min-label propagation from the frontier (voxels whose label just dropped) along
-    the admitted edges, plus pointer jumping: the voxel that a label names reaches
-    this voxel, so whatever reaches that voxel reaches this one too and its label
-    may be taken over. That keeps the passes near the logarithm of a cluster's
-    diameter on large smooth surfaces instead of the diameter itself.
-    """
-    size = len(voxels)
-    source, target = edges
-    by_rank = np.empty(size, dtype=np.int64)
-    by_rank[ranks] = np.arange(size)
-    label = ranks.copy()
-    changed = np.ones(size, dtype=bool)
-    while True:
-        active = changed[source]  # edges leaving a voxel whose label just dropped
-        src, dst = source[active], target[active]
-        offered = label[src]
-        better = offered < label[dst]
-        dst = dst[better]
-        np.minimum.at(label, dst, offered[better])
-        changed = np.zeros(size, dtype=bool)
-        changed[dst] = True
-        while True:  # jump until no label shortens: cheap passes over the voxels only
-            jumped = label[by_rank[label]]
-            shorter = jumped < label
-            if not shorter.any():
-                break
-            label[shorter] = jumped[shorter]
-            changed |= shorter
-        if not changed.any():
-            break
-    return by_rank[label]
+    def flood_fill(self, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
+        """Index of the voxel whose cluster claims each voxel (its root): Algorithm 1 in
+        the order of `ranks` over the `neighbours` lists, Algorithm 2's merge condition
+        read as intended (module docstring), and no step across a concave bend of more
+        than `fill_concavity_deg`."""
+        concave = (2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2)
+                   if p.fill_concavity_deg < 180 else -1.0)
+        return kernels.seeded_flood_fill(
+            np.argsort(ranks), self.start, self.adjacent, self.position32, self.normal32,
+            np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg))),
+            np.float32(concave), np.float32(p.normal_z_threshold),
+            np.float32(p.depth_threshold_m), np.float32(p.height_tolerance_m))
 
 
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,

@@ -1,0 +1,229 @@
+"""Compiled loops over the geometric segmenter's voxel grid (numba).
+
+The seed's flood fill is sequential by nature (a voxel belongs to the first
+seed that reaches it), and binning, outlier counts and voxel means are one
+pass over the points each: as numpy array programs they cost a large
+temporary per step (a 12-byte cell per voxel of the whole grid, a row per
+neighbour offset). As compiled loops they touch each point and each
+neighbour once, release the GIL (the service's other threads keep running)
+and are cached on disk after the first compile (`cache=True`; the systemd
+unit points NUMBA_CACHE_DIR at its cache directory).
+
+Arithmetic mirrors the numpy formulation it replaced operation by operation
+(float64 for binning and means, float32 for the neighbour tests), so results
+are the same to the bit.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+#: error_model "numpy": 0 / 0 is NaN (a voxel without normals), as in numpy, not an exception
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def finite_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(per-axis minimum, maximum, count) of the rows of an N x 3 array with no NaN/inf."""
+    low = np.full(3, np.inf)
+    high = np.full(3, -np.inf)
+    count = 0
+    for row in range(points.shape[0]):
+        x, y, z = points[row, 0], points[row, 1], points[row, 2]
+        if not np.isfinite(x + y + z):
+            continue
+        count += 1
+        low[0], high[0] = min(low[0], x), max(high[0], x)
+        low[1], high[1] = min(low[1], y), max(high[1], y)
+        low[2], high[2] = min(low[2], z), max(high[2], z)
+    return low, high, count
+
+
+@_jit
+def bin_points(points: np.ndarray, origin: np.ndarray, voxel_m: float, ny: int, nz: int,
+               counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row index, linear voxel index) of every finite point; `counts` (zero on entry,
+    one cell per voxel) gets the points per voxel."""
+    index = np.empty(points.shape[0], dtype=np.int64)
+    linear = np.empty(points.shape[0], dtype=np.int64)
+    kept = 0
+    for row in range(points.shape[0]):
+        x, y, z = points[row, 0], points[row, 1], points[row, 2]
+        if not np.isfinite(x + y + z):
+            continue
+        i = np.int64((x - origin[0]) / voxel_m)
+        j = np.int64((y - origin[1]) / voxel_m)
+        k = np.int64((z - origin[2]) / voxel_m)
+        cell = (i * ny + j) * nz + k
+        counts[cell] += 1
+        index[kept] = row
+        linear[kept] = cell
+        kept += 1
+    return index[:kept], linear[:kept]
+
+
+@_jit
+def radius_inliers(linear: np.ndarray, counts: np.ndarray, steps: np.ndarray,
+                   min_neighbors: int) -> np.ndarray:
+    """Points with at least `min_neighbors` other points in the voxels at `steps` around
+    theirs (the offsets within the outlier radius, own voxel included). A voxel holding
+    more than `min_neighbors` points needs no look-up. The counts of rejected voxels are
+    set to zero afterwards, so every verdict sees the counts as binned."""
+    keep = np.empty(linear.shape[0], dtype=np.bool_)
+    for point in range(linear.shape[0]):
+        cell = linear[point]
+        if counts[cell] > min_neighbors:
+            keep[point] = True
+            continue
+        around = -1
+        for step in steps:
+            around += counts[cell + step]
+        keep[point] = around >= min_neighbors
+    for point in range(linear.shape[0]):
+        if not keep[point]:
+            counts[linear[point]] = 0
+    return keep
+
+
+@_jit
+def voxel_nodes(linear: np.ndarray, counts: np.ndarray, compact: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(occupied voxels in ascending linear order, node of each point): `compact`
+    (-1 on entry, one cell per voxel) gets the node index of every occupied voxel."""
+    occupied = np.empty(linear.shape[0], dtype=np.int64)
+    found = 0
+    for cell in linear:
+        if counts[cell] > 0 and compact[cell] == -1:
+            compact[cell] = 0
+            occupied[found] = cell
+            found += 1
+    occupied = np.sort(occupied[:found])
+    for node in range(found):
+        compact[occupied[node]] = node
+    node_of_point = np.empty(linear.shape[0], dtype=np.int32)
+    for point in range(linear.shape[0]):
+        node_of_point[point] = compact[linear[point]] if counts[linear[point]] > 0 else -1
+    return occupied, node_of_point
+
+
+@_jit
+def voxel_means(points: np.ndarray, normals: np.ndarray, index: np.ndarray,
+                node: np.ndarray, nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, unit mean normal) per node over its points (`node` -1: not counted);
+    NaN normal components count as zero, a node without any normal gets NaN."""
+    total = np.zeros((nodes, 3))
+    summed = np.zeros((nodes, 3))
+    size = np.zeros(nodes)
+    for point in range(index.shape[0]):
+        at = node[point]
+        if at < 0:
+            continue
+        row = index[point]
+        size[at] += 1.0
+        for axis in range(3):
+            total[at, axis] += points[row, axis]
+            value = np.float64(normals[row, axis])
+            summed[at, axis] += value if np.isfinite(value) else 0.0
+    position = np.empty((nodes, 3))
+    normal = np.empty((nodes, 3))
+    for at in range(nodes):
+        length = np.sqrt(summed[at, 0] ** 2 + summed[at, 1] ** 2 + summed[at, 2] ** 2)
+        for axis in range(3):
+            position[at, axis] = total[at, axis] / size[at]
+            normal[at, axis] = summed[at, axis] / length
+    return position, normal
+
+
+@_jit
+def neighbours(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray,
+               position: np.ndarray, radius2: np.float32
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The voxels whose centroids (float32, 3 x N) lie within the search radius of each
+    other: (first, second) every such pair once (the second at one of `half_steps`
+    from the first, in the order of the nodes and then the steps), and the same as
+    adjacency lists in both directions (`start` N + 1 offsets into `adjacent`).
+
+    Walking the grid in linear order keeps the dense index in cache; the flood fill
+    then only reads these lists."""
+    first = np.empty(occupied.shape[0] * half_steps.shape[0], dtype=np.int32)
+    second = np.empty_like(first)
+    degree = np.zeros(occupied.shape[0] + 1, dtype=np.int64)
+    pairs = 0
+    px, py, pz = position[0], position[1], position[2]
+    for node in range(occupied.shape[0]):
+        for step in half_steps:
+            other = compact[occupied[node] + step]
+            if other < 0:
+                continue
+            dx, dy, dz = px[node] - px[other], py[node] - py[other], pz[node] - pz[other]
+            if dx * dx + dy * dy + dz * dz <= radius2:
+                first[pairs] = node
+                second[pairs] = other
+                degree[node + 1] += 1
+                degree[other + 1] += 1
+                pairs += 1
+    start = np.cumsum(degree)
+    fill = start[:-1].copy()
+    adjacent = np.empty(2 * pairs, dtype=np.int32)
+    for pair in range(pairs):
+        a, b = first[pair], second[pair]
+        adjacent[fill[a]] = b
+        fill[a] += 1
+        adjacent[fill[b]] = a
+        fill[b] += 1
+    return first[:pairs], second[:pairs], start, adjacent
+
+
+@_jit
+def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray,
+                      position: np.ndarray, normal: np.ndarray, spread_max: np.float32,
+                      concave_limit: np.float32, normal_z_threshold: np.float32,
+                      depth_threshold_m: np.float32, height_tolerance_m: np.float32
+                      ) -> np.ndarray:
+    """Seed 002 Algorithm 1: the root voxel of the cluster that claims each voxel.
+
+    Voxels are taken in `order`; an unclaimed one starts a cluster that grows
+    breadth-first through its neighbours (the adjacency lists of `neighbours`: within
+    the search radius) that the current voxel admits (Algorithm 2: normals closer than
+    `spread_max` = |n1 - n2|^2, not turning towards each other by more than
+    `concave_limit` per metre of distance (negative: test off), and the candidate
+    lower as the current voxel's normal z demands). `position`, `normal`: 3 x N float32.
+    Which voxels a cluster claims does not depend on the order it visits them in.
+    """
+    size = start.shape[0] - 1
+    root = np.full(size, -1, dtype=np.int64)
+    queue = np.empty(size, dtype=np.int64)
+    px, py, pz = position[0], position[1], position[2]
+    qx, qy, qz = normal[0], normal[1], normal[2]
+    for seed in order:
+        if root[seed] >= 0:
+            continue
+        root[seed] = seed
+        queue[0] = seed
+        head, tail = 0, 1
+        while head < tail:
+            current = queue[head]
+            head += 1
+            upright = qz[current] > normal_z_threshold
+            for edge in range(start[current], start[current + 1]):
+                candidate = adjacent[edge]
+                if root[candidate] >= 0:
+                    continue
+                mx = qx[current] - qx[candidate]
+                my = qy[current] - qy[candidate]
+                mz = qz[current] - qz[candidate]
+                if not mx * mx + my * my + mz * mz < spread_max:
+                    continue
+                dx = px[current] - px[candidate]
+                dy = py[current] - py[candidate]
+                drop = pz[current] - pz[candidate]
+                if concave_limit >= 0 and not (
+                        mx * dx + my * dy + mz * drop
+                        >= -concave_limit * np.sqrt(dx * dx + dy * dy + drop * drop)):
+                    continue
+                if drop > depth_threshold_m or (upright and drop > -height_tolerance_m):
+                    root[candidate] = seed
+                    queue[tail] = candidate
+                    tail += 1
+    return root
