@@ -252,11 +252,10 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
             compact = _dense(member[core])
             index = np.full(len(member), -1, dtype=np.int64)
             index[core] = np.arange(int(core.sum()))
-            both = core[first] & core[second]
             label[core] = _merge(voxels.position_m[core], voxels.normal[core], compact,
-                                 index[first[both]], index[second[both]], voxels.voxel_m, p)
-            label = _attach_fragments(voxels.position_m, label, first, second,
-                                      p.fragment_rounds)
+                                 *kernels.core_pairs(index, first, second), voxels.voxel_m, p)
+            label = kernels.attach_fragments(voxels.position_m, label, first, second,
+                                             p.fragment_rounds)
     kept = label >= 0
     label[kept] = _dense(label[kept])
     return label.astype(np.int32)
@@ -289,26 +288,16 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     clusters, not of voxels.
     """
     count = int(member.max()) + 1
-    lo = np.full((count, 3), np.inf)
-    hi = np.full((count, 3), -np.inf)
-    for axis in range(3):
-        np.minimum.at(lo[:, axis], member, cells[:, axis] - voxel / 2)
-        np.maximum.at(hi[:, axis], member, cells[:, axis] + voxel / 2)
-    size = np.bincount(member, minlength=count).astype(np.float64)
-    total = np.stack([np.bincount(member, weights=cells[:, axis], minlength=count)
-                      for axis in range(3)], axis=1)
+    lo, hi, size, total = kernels.cluster_boxes(cells, member, count, voxel / 2)
     boundary = p.merge_max_concave < 1.0 or p.merge_min_contacts > 0
     if boundary:
-        apart = member[first] != member[second]
-        first, second = first[apart], second[apart]
-        offset = cells[first] - cells[second]
-        turn = np.einsum("ij,ij->i", normal[first] - normal[second], offset)
-        concave = turn < -2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2) \
-            * np.linalg.norm(offset, axis=1)
+        left, right, concave = kernels.boundary_pairs(
+            cells, normal, member, first, second,
+            2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2))
+        keys, contacts, valleys = _seams(left, right, np.ones(len(left)),
+                                         concave.astype(np.float64), count)
     while True:
         centroid = total / size[:, None]
-        if boundary:
-            keys, contacts, valleys = _seams(member, first, second, concave, count)
         a, b = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
         # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
         shared = np.ones(len(a))
@@ -355,6 +344,12 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
                                             len(small)))  # the first of equal best pairs
         best = pick[pick < len(small)]
         group = _dense(_components(count, a[best], b[best]))
+        if boundary:  # the seams of merged clusters are the sums of their parts' seams
+            left, right = np.divmod(keys, count)
+            left, right = group[left], group[right]
+            apart = left != right
+            keys, contacts, valleys = _seams(left[apart], right[apart], contacts[apart],
+                                             valleys[apart], int(group.max()) + 1)
         count = int(group.max()) + 1
         merged_lo = np.full((count, 3), np.inf)
         merged_hi = np.full((count, 3), -np.inf)
@@ -368,15 +363,15 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     return member
 
 
-def _seams(member: np.ndarray, first: np.ndarray, second: np.ndarray, concave: np.ndarray,
+def _seams(left: np.ndarray, right: np.ndarray, contacts: np.ndarray, valleys: np.ndarray,
            count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cluster pair key min * count + max, boundary voxel pairs, concave ones among
-    them) for every pair of clusters that the `first`/`second` voxel pairs join."""
-    left, right = member[first], member[second]
+    them) for every pair of clusters: the sums of `contacts`/`valleys` over the rows
+    whose clusters (`left`, `right`) are that pair."""
     pair = np.minimum(left, right) * count + np.maximum(left, right)
     keys, where = np.unique(pair, return_inverse=True)
-    return (keys, np.bincount(where, minlength=len(keys)),
-            np.bincount(where, weights=concave, minlength=len(keys)))
+    return (keys, np.bincount(where, weights=contacts, minlength=len(keys)),
+            np.bincount(where, weights=valleys, minlength=len(keys)))
 
 
 def _boundary(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, a: np.ndarray,
@@ -389,33 +384,6 @@ def _boundary(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, a: np
     at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
     found = keys[at] == wanted
     return found & (valleys[at] <= max_concave * contacts[at]), np.where(found, contacts[at], 0)
-
-
-def _attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
-                      second: np.ndarray, rounds: int) -> np.ndarray:
-    """`label` with each unlabelled voxel next to a labelled one (a `first`/`second`
-    pair) given the label of the nearest such voxel, repeated `rounds` times."""
-    label = label.copy()
-    loose = label < 0
-    # Only pairs from a fragment voxel matter, in either direction.
-    forward, backward = loose[first], loose[second]
-    source = np.concatenate([first[forward], second[backward]])
-    target = np.concatenate([second[forward], first[backward]])
-    px, py, pz = np.ascontiguousarray(cells.T, dtype=np.float32)
-    gap2 = (px[source] - px[target]) ** 2 + (py[source] - py[target]) ** 2 \
-        + (pz[source] - pz[target]) ** 2
-    for _ in range(rounds):
-        still = label[source] < 0  # the sources labelled last round are done
-        source, target, gap2 = source[still], target[still], gap2[still]
-        open_ = label[target] >= 0
-        if not open_.any():
-            break
-        src, dst, dist = source[open_], target[open_], gap2[open_]
-        nearest = np.full(len(label), np.inf, dtype=np.float32)
-        np.minimum.at(nearest, src, dist)
-        best = dist == nearest[src]  # ties: the last pair written wins, deterministically
-        label[src[best]] = label[dst[best]]
-    return label
 
 
 def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float

@@ -227,3 +227,109 @@ def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray
                     queue[tail] = candidate
                     tail += 1
     return root
+
+
+@_jit
+def cluster_boxes(cells: np.ndarray, member: np.ndarray, count: int, half_m: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(low corner, high corner, voxels, coordinate sums) per cluster of voxels
+    (`cells`: N x 3 centroids, `member`: cluster per voxel; boxes grown by `half_m`)."""
+    low = np.full((count, 3), np.inf)
+    high = np.full((count, 3), -np.inf)
+    size = np.zeros(count)
+    total = np.zeros((count, 3))
+    for voxel in range(member.shape[0]):
+        at = member[voxel]
+        size[at] += 1.0
+        for axis in range(3):
+            value = cells[voxel, axis]
+            low[at, axis] = min(low[at, axis], value - half_m)
+            high[at, axis] = max(high[at, axis], value + half_m)
+            total[at, axis] += value
+    return low, high, size, total
+
+
+@_jit
+def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
+                   first: np.ndarray, second: np.ndarray, concave_limit: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster, cluster, concave) for the voxel pairs that join two different clusters.
+    A pair is concave when the normals turn towards each other by more than
+    `concave_limit` per metre: (n_a - n_b) . (p_a - p_b) < -limit |p_a - p_b|."""
+    left = np.empty(first.shape[0], dtype=np.int64)
+    right = np.empty(first.shape[0], dtype=np.int64)
+    concave = np.empty(first.shape[0], dtype=np.bool_)
+    pairs = 0
+    for pair in range(first.shape[0]):
+        a, b = first[pair], second[pair]
+        if member[a] == member[b]:
+            continue
+        ox, oy, oz = cells[a, 0] - cells[b, 0], cells[a, 1] - cells[b, 1], cells[a, 2] - cells[b, 2]
+        turn = ((normal[a, 0] - normal[b, 0]) * ox + (normal[a, 1] - normal[b, 1]) * oy
+                + (normal[a, 2] - normal[b, 2]) * oz)
+        left[pairs], right[pairs] = member[a], member[b]
+        concave[pairs] = turn < -concave_limit * np.sqrt(ox * ox + oy * oy + oz * oz)
+        pairs += 1
+    return left[:pairs], right[:pairs], concave[:pairs]
+
+
+@_jit
+def core_pairs(core_index: np.ndarray, first: np.ndarray, second: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The voxel pairs with both voxels in the core, renumbered by `core_index` (-1:
+    not in the core)."""
+    a = np.empty(first.shape[0], dtype=np.int64)
+    b = np.empty(first.shape[0], dtype=np.int64)
+    pairs = 0
+    for pair in range(first.shape[0]):
+        left, right = core_index[first[pair]], core_index[second[pair]]
+        if left >= 0 and right >= 0:
+            a[pairs], b[pairs] = left, right
+            pairs += 1
+    return a[:pairs], b[:pairs]
+
+
+@_jit
+def attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
+                     second: np.ndarray, rounds: int) -> np.ndarray:
+    """`label` with each unlabelled voxel next to a labelled one (a `first`/`second`
+    pair, either way round) given the label of the nearest such voxel (float32
+    distances; of equal ones the last pair, forward pairs before backward ones),
+    repeated `rounds` times: a fragment grows into its rock from the rim inwards."""
+    label = label.copy()
+    source = np.empty(2 * first.shape[0], dtype=np.int64)
+    target = np.empty_like(source)
+    gap2 = np.empty(2 * first.shape[0], dtype=np.float32)
+    pairs = 0
+    for direction in range(2):  # only pairs from an unlabelled voxel matter
+        for pair in range(first.shape[0]):
+            src, dst = (first[pair], second[pair]) if direction == 0 else \
+                (second[pair], first[pair])
+            if label[src] >= 0:
+                continue
+            dx = np.float32(cells[src, 0]) - np.float32(cells[dst, 0])
+            dy = np.float32(cells[src, 1]) - np.float32(cells[dst, 1])
+            dz = np.float32(cells[src, 2]) - np.float32(cells[dst, 2])
+            source[pairs], target[pairs] = src, dst
+            gap2[pairs] = dx * dx + dy * dy + dz * dz
+            pairs += 1
+    nearest = np.empty(label.shape[0], dtype=np.float32)
+    taken = np.full(label.shape[0], -1, dtype=np.int64)
+    for _ in range(rounds):
+        found = False
+        for pair in range(pairs):
+            src, dst = source[pair], target[pair]
+            if label[src] >= 0 or label[dst] < 0:
+                continue
+            if taken[src] < 0 or gap2[pair] <= nearest[src]:
+                nearest[src] = gap2[pair]
+                taken[src] = label[dst]
+                found = True
+        if not found:
+            break
+        for pair in range(pairs):
+            src = source[pair]
+            if taken[src] >= 0:
+                label[src] = taken[src]
+                taken[src] = -1
+    return label
