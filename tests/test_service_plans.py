@@ -12,7 +12,7 @@ from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
 from edge.service.heartbeat import Heartbeats
-from edge.service.perception import LatestFrameSet, PerceptionWorker
+from edge.service.perception import PerceptionWorker
 
 
 class RecordingLink:
@@ -56,8 +56,7 @@ def make_worker(gate: object, link: RecordingLink, allowed: bool = True) -> Perc
     config = load_config()
     return PerceptionWorker(
         config=config, transforms={}, segmenter=None, gate=gate, link=link,
-        metrics=Metrics(["left"]), heartbeats=Heartbeats(8.0),
-        mailbox=LatestFrameSet(lambda frame_set: None), targets_allowed=lambda: allowed,
+        metrics=Metrics(["left"]), heartbeats=Heartbeats(8.0), targets_allowed=lambda: allowed,
         on_processed=lambda frame_set, plan: None)
 
 

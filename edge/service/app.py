@@ -1,11 +1,11 @@
 """The service as the breaker PC runs it: configuration in, threads wired, clean stop out.
 
 Threads: one acquisition thread per sensor, the frame synchroniser, the
-perception worker, the supervisor (state, status, metrics, watchdog), the
-boom link's own scheduler and receiver, and the metrics endpoint. Every
-sensor is created through `drivers.create_sensor` with one shared context, so
-simulated sensors share one simulated world (which the simulated boom
-controller then breaks rocks in).
+perception worker's two stages (fusion; segmentation to plan), the supervisor
+(state, status, metrics, watchdog), the boom link's own scheduler and
+receiver, and the metrics endpoint. Every sensor is created through
+`drivers.create_sensor` with one shared context, so simulated sensors share
+one simulated world (which the simulated boom controller then breaks rocks in).
 """
 
 from __future__ import annotations
@@ -28,9 +28,10 @@ from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, Plan, ServiceState
 from edge.service.acquisition import Acquisition, LatestFrames
 from edge.service.heartbeat import Heartbeats
+from edge.service.mailbox import Mailbox
 from edge.service.notify import Notifier
-from edge.service.perception import STAGE as PERCEPTION_STAGE
-from edge.service.perception import LatestFrameSet, PerceptionWorker
+from edge.service.perception import STAGES as PERCEPTION_STAGES
+from edge.service.perception import PerceptionWorker
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
 
@@ -113,7 +114,7 @@ class App:
         self.names = list(config.sensors)
         self.context: dict[str, Any] = {"start_monotonic_s": time.monotonic()}
         self.metrics = Metrics(self.names, [f"acquire:{n}" for n in self.names]
-                               + [SYNC_STAGE, PERCEPTION_STAGE])
+                               + [SYNC_STAGE, *PERCEPTION_STAGES])
         self.notifier = Notifier(environ)
         self.heartbeats = Heartbeats(config.health.stage_hang_s)
         self.metrics_port: int | None = None
@@ -162,30 +163,32 @@ class App:
             self.controller.start()
         frames = LatestFrames(self.names, config.service.queue_size,
                               lambda sensor: self.metrics.drop(sensor, "queue_overflow"))
-        mailbox = LatestFrameSet(self._frame_set_overtaken)
+        self.worker = PerceptionWorker(
+            config=config, transforms=self.transforms, segmenter=create_segmenter(config),
+            gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
+            heartbeats=self.heartbeats, targets_allowed=self.targets_allowed,
+            on_processed=self._processed)
         for name in self.names:
             health = SensorHealth(name, config, self.transforms[name], self.metrics)
             self._health[name] = health
             self._threads.append(Acquisition(self._sensors[name], config, frames, self.metrics,
                                              self.heartbeats, self._stop, health.on_frame,
                                              opened=name in opened))
-        self._threads.append(threading.Thread(target=self._sync_loop, args=(frames, mailbox),
+        self._threads.append(threading.Thread(target=self._sync_loop,
+                                              args=(frames, self.worker.inbox),
                                               name="sync", daemon=True))
         if len(self.names) > 1:
             self._threads.append(threading.Thread(target=self._registration_loop,
                                                   name="registration", daemon=True))
         self.heartbeats.register(SYNC_STAGE)
-        self.worker = PerceptionWorker(
-            config=config, transforms=self.transforms, segmenter=create_segmenter(config),
-            gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
-            heartbeats=self.heartbeats, mailbox=mailbox, targets_allowed=self.targets_allowed,
-            on_processed=self._processed)
         self.supervisor = Supervisor(
             interval_s=config.service.status_interval_s, heartbeats=self.heartbeats,
             metrics=self.metrics, notifier=self.notifier, sample=self._facts,
             publish=self._publish)
-        for thread in [*self._threads, self.worker, self.supervisor]:
+        for thread in self._threads:
             thread.start()
+        self.worker.start()
+        self.supervisor.start()
         log.info("started: sensors %s, boom link %s:%s, metrics port %s",
                  ", ".join(self.names), config.can.interface, config.can.channel,
                  self.metrics_port)
@@ -208,7 +211,7 @@ class App:
             self.worker.stop()
         owned = {thread.sensor.name for thread in self._threads
                  if isinstance(thread, Acquisition) and thread.ident is not None}
-        for thread in [*self._threads, *([self.worker] if self.worker else [])]:
+        for thread in [*self._threads, *(self.worker.threads if self.worker else ())]:
             if thread.ident is None:
                 continue  # start() failed before it was started
             thread.join(JOIN_TIMEOUT_S)
@@ -325,7 +328,7 @@ class App:
 
         return strike
 
-    def _sync_loop(self, frames: LatestFrames, mailbox: LatestFrameSet) -> None:
+    def _sync_loop(self, frames: LatestFrames, mailbox: Mailbox[FrameSet]) -> None:
         sync = FrameSynchronizer(self.config.service.sync_tolerance_s,
                                  lambda sensor: self.metrics.drop(sensor, "sync_miss"))
         while not self._stop.is_set():
@@ -339,10 +342,6 @@ class App:
                     self.metrics.frame_sets.inc()
                     mailbox.put(frame_set)
         self.heartbeats.unregister(SYNC_STAGE)
-
-    def _frame_set_overtaken(self, frame_set: FrameSet) -> None:
-        for sensor in frame_set.frames:
-            self.metrics.drop(sensor, "stale")
 
     def _processed(self, frame_set: FrameSet, plan: Plan) -> None:
         self._last_set = frame_set

@@ -1,10 +1,14 @@
-"""The perception worker: frame set -> fusion -> segmentation -> plan -> gate -> boom link.
+"""The perception pipeline: two stage threads, so that the two cores overlap work.
 
-It always works on the newest frame set. A set that waited while perception
-was busy and was overtaken by a newer one, or that is older than
-`service.deadline_s` when perception gets to it, is dropped as `stale`
-(counted once per sensor in it): processing old data would only produce a
-plan that the gate has to refuse anyway, and it would delay the fresh one.
+    frame sets ─mailbox─> fusion stage ─mailbox─> segmentation stage
+                          (fuse)                  (segment → plan → gate → boom link)
+
+Frame set N+1 is fused while N is segmented (numpy, cv2 and the numba kernels
+release the GIL in their big loops). Each stage takes the newest item waiting
+for it: one overtaken while the stage was busy is dropped as `stale` (once per
+sensor in it) by the mailbox, and so is one older than `service.deadline_s`
+when the stage gets to it: processing old data would only produce a plan that
+the gate has to refuse anyway, and it would delay the fresh one.
 """
 
 from __future__ import annotations
@@ -13,22 +17,29 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from edge.config import Config
 from edge.metrics import Metrics
-from edge.model import FrameSet, Plan
+from edge.model import FrameSet, FusedCloud, Plan
 from edge.service.heartbeat import Heartbeats
+from edge.service.mailbox import Mailbox
 
 log = logging.getLogger(__name__)
 
-STAGE = "perception"
-#: the longest the idle worker waits without a heartbeat
+#: heartbeat names of the two stage threads (stage-hang detection, stall metrics)
+FUSION_STAGE = "perception:fusion"
+SEGMENTATION_STAGE = "perception:segmentation"
+STAGES = (FUSION_STAGE, SEGMENTATION_STAGE)
+#: the longest an idle stage waits without a heartbeat
 IDLE_WAIT_S = 0.25
 #: a repeating perception failure is logged once per this many occurrences
 LOG_EVERY = 100
+
+T = TypeVar("T")
 
 
 class Link(Protocol):
@@ -36,37 +47,70 @@ class Link(Protocol):
     def offer_plan(self, plan: Plan) -> int | None: ...
 
 
-class LatestFrameSet:
-    """A one-slot mailbox: a new frame set replaces the waiting one (counted stale)."""
+@dataclass(frozen=True, slots=True)
+class Fused:
+    """What the fusion stage hands on: the frame set and its world-frame cloud."""
 
-    def __init__(self, on_replaced: Callable[[FrameSet], None]) -> None:
-        self._slot: FrameSet | None = None
-        self._on_replaced = on_replaced
-        self._ready = threading.Condition()
-
-    def put(self, frame_set: FrameSet) -> None:
-        with self._ready:
-            if self._slot is not None:
-                self._on_replaced(self._slot)
-            self._slot = frame_set
-            self._ready.notify()
-
-    def take(self, timeout_s: float) -> FrameSet | None:
-        with self._ready:
-            if self._slot is None:
-                self._ready.wait(timeout_s)
-            frame_set, self._slot = self._slot, None
-            return frame_set
+    frame_set: FrameSet
+    cloud: FusedCloud
 
 
-class PerceptionWorker(threading.Thread):
-    """Runs the pipeline on the newest frame set and offers gated plans to the boom link."""
+class Stage(threading.Thread, Generic[T]):
+    """One pipeline thread: the newest item from `inbox`, through `step`, heartbeat each way.
+
+    An exception in `step` costs that item only (counted, logged by `on_error`).
+    """
+
+    def __init__(self, name: str, *, inbox: Mailbox[T], step: Callable[[T], None],
+                 frame_set_of: Callable[[T], FrameSet], deadline_s: float,
+                 on_stale: Callable[[FrameSet], None],
+                 on_error: Callable[[FrameSet, Exception], None],
+                 heartbeats: Heartbeats) -> None:
+        super().__init__(name=name, daemon=True)
+        self.stage = name
+        self._inbox = inbox
+        self._step = step
+        self._frame_set_of = frame_set_of
+        self._deadline_s = deadline_s
+        self._on_stale = on_stale
+        self._on_error = on_error
+        self._heartbeats = heartbeats
+        self._halt = threading.Event()
+        heartbeats.register(name)
+
+    def stop(self) -> None:
+        self._halt.set()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            self._heartbeats.beat(self.stage)
+            item = self._inbox.take(IDLE_WAIT_S)
+            if item is None or self._halt.is_set():
+                continue
+            if not self.in_time(item, time.monotonic()):
+                continue
+            try:
+                self._step(item)
+            except Exception as exc:
+                # One bad frame set (degenerate cloud, planner bug) costs that set, not the loop.
+                self._on_error(self._frame_set_of(item), exc)
+            self._heartbeats.beat(self.stage)
+
+    def in_time(self, item: T, now_s: float) -> bool:
+        """False, and the item dropped as stale, when it is past the deadline at `now_s`."""
+        if now_s - self._frame_set_of(item).timestamp_s <= self._deadline_s:
+            return True
+        self._on_stale(self._frame_set_of(item))
+        return False
+
+
+class PerceptionWorker:
+    """The two stages, wired: frame sets in through `inbox`, gated plans out to the link."""
 
     def __init__(self, *, config: Config, transforms: dict[str, np.ndarray], segmenter: Any,
                  gate: Any, link: Link, metrics: Metrics, heartbeats: Heartbeats,
-                 mailbox: LatestFrameSet, targets_allowed: Callable[[], bool],
+                 targets_allowed: Callable[[], bool],
                  on_processed: Callable[[FrameSet, Plan], None]) -> None:
-        super().__init__(name="perception", daemon=True)
         from edge.perception.fusion import fuse
         from edge.planning import make_plan
 
@@ -78,40 +122,48 @@ class PerceptionWorker(threading.Thread):
         self._gate = gate
         self._link = link
         self._metrics = metrics
-        self._heartbeats = heartbeats
-        self._mailbox = mailbox
         self._targets_allowed = targets_allowed
         self._on_processed = on_processed
-        self._halt = threading.Event()
         self._failures: dict[str, int] = {}
+        self._failures_lock = threading.Lock()
         self._nothing_to_break_sent = False
-        heartbeats.register(STAGE)
+        #: where the synchroniser puts frame sets
+        self.inbox: Mailbox[FrameSet] = Mailbox(self.drop_stale)
+        self._fused: Mailbox[Fused] = Mailbox(lambda fused: self.drop_stale(fused.frame_set))
+        deadline_s = config.service.deadline_s
+        self.threads: tuple[Stage[FrameSet], Stage[Fused]] = (
+            Stage(FUSION_STAGE, inbox=self.inbox, step=lambda frame_set: self._fused.put(
+                      self.fuse(frame_set)),
+                  frame_set_of=lambda frame_set: frame_set, deadline_s=deadline_s,
+                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats),
+            Stage(SEGMENTATION_STAGE, inbox=self._fused, step=self.plan,
+                  frame_set_of=lambda fused: fused.frame_set, deadline_s=deadline_s,
+                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats),
+        )
+
+    def start(self) -> None:
+        for thread in self.threads:
+            thread.start()
 
     def stop(self) -> None:
-        self._halt.set()
+        for thread in self.threads:
+            thread.stop()
 
-    def run(self) -> None:
-        while not self._halt.is_set():
-            self._heartbeats.beat(STAGE)
-            frame_set = self._mailbox.take(IDLE_WAIT_S)
-            if frame_set is None or self._halt.is_set():
-                continue
-            try:
-                self.process(frame_set)
-            except Exception as exc:
-                # One bad frame set (degenerate cloud, planner bug) costs that set, not the loop.
-                self._metrics.perception_errors.inc()
-                self._log_failure(frame_set, exc)
-            self._heartbeats.beat(STAGE)
+    def drop_stale(self, frame_set: FrameSet) -> None:
+        """A frame set given up for a newer one: one `stale` drop per sensor in it."""
+        for sensor in frame_set.frames:
+            self._metrics.drop(sensor, "stale")
 
-    def _log_failure(self, frame_set: FrameSet, exc: Exception) -> None:
-        """Traceback for a new kind of failure; a repeating one only every LOG_EVERY times,
-        so a systematic failure at 30 fps cannot flood the journal."""
+    def _failed(self, frame_set: FrameSet, exc: Exception) -> None:
+        """Count the lost frame set; traceback for a new kind of failure, a repeating one
+        only every LOG_EVERY times, so a systematic failure at 30 fps cannot flood the
+        journal."""
+        self._metrics.perception_errors.inc()
         kind = type(exc).__name__  # by type: messages may carry numbers and never repeat
-        self._failures[kind] = self._failures.get(kind, 0) + 1
-        count = self._failures[kind]
+        with self._failures_lock:
+            self._failures[kind] = count = self._failures.get(kind, 0) + 1
         if count == 1:
-            log.exception("perception failed on frame set %d", frame_set.id)
+            log.error("perception failed on frame set %d", frame_set.id, exc_info=exc)
         elif count % LOG_EVERY == 0:
             log.error("perception failed %d times with %s, latest: %s", count, kind, exc)
 
@@ -125,18 +177,24 @@ class PerceptionWorker(threading.Thread):
             return True
         return not plan.targets and not self._nothing_to_break_sent
 
-    def process(self, frame_set: FrameSet) -> Plan | None:
-        """Run one frame set through the pipeline; None when it was dropped as stale."""
+    def process(self, frame_set: FrameSet) -> Plan:
+        """Both stages on one frame set in the caller's thread: its gated plan."""
+        return self.plan(self.fuse(frame_set))
+
+    def fuse(self, frame_set: FrameSet) -> Fused:
+        """The fusion stage's work on one frame set."""
         start_s = time.monotonic()
-        if start_s - frame_set.timestamp_s > self._config.service.deadline_s:
-            for sensor in frame_set.frames:
-                self._metrics.drop(sensor, "stale")
-            return None
         cloud = self._fuse(frame_set, self._transforms, self._config)
-        fused_s = time.monotonic()
-        segmentation = self.segmenter.segment(cloud)
+        self._metrics.latency.labels("fusion").observe(time.monotonic() - start_s)
+        return Fused(frame_set, cloud)
+
+    def plan(self, fused: Fused) -> Plan:
+        """The segmentation stage's work: segment, plan, gate, offer; the gated plan."""
+        frame_set = fused.frame_set
+        start_s = time.monotonic()
+        segmentation = self.segmenter.segment(fused.cloud)
         segmented_s = time.monotonic()
-        plan = self._make_plan(cloud, segmentation, self._config)
+        plan = self._make_plan(fused.cloud, segmentation, self._config)
         planned_s = time.monotonic()
         allowed = self._targets_allowed() and self._link.ready_for_plan(plan.timestamp_s)
         gated = self._gate.update(plan, planned_s, allowed=allowed)
@@ -147,8 +205,7 @@ class PerceptionWorker(threading.Thread):
                 self._metrics.last_plan_time.set(time.time())
         done_s = time.monotonic()
         latency = self._metrics.latency
-        latency.labels("fusion").observe(fused_s - start_s)
-        latency.labels("segmentation").observe(segmented_s - fused_s)
+        latency.labels("segmentation").observe(segmented_s - start_s)
         latency.labels("planning").observe(planned_s - segmented_s)
         latency.labels("gate").observe(done_s - planned_s)
         latency.labels("total").observe(done_s - frame_set.timestamp_s)
