@@ -51,7 +51,7 @@ import numpy as np
 
 from edge.config import Config, GeometricConfig
 from edge.model import FusedCloud, Rock, Segmentation
-from edge.perception import voxel_kernels as kernels
+from edge.perception import geometric_kernels as kernels
 from edge.perception.normals import kdtree_normals
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
@@ -464,25 +464,9 @@ def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray
 
 def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:
     """One Rock per label, ordered largest first (labels are renumbered to match)."""
-    valid = labels >= 0
-    if not valid.any():
-        return []
-    count = np.bincount(labels[valid])
-    order = np.argsort(-count, kind="stable")
-    order = order[count[order] > 0]
-    renumber = np.full(len(count), -1, dtype=np.int32)
-    renumber[order] = np.arange(len(order), dtype=np.int32)
-    labels[valid] = renumber[labels[valid]]
-    members = np.flatnonzero(valid)
-    # A stable sort of small integers is a radix sort in numpy: linear in the points.
-    key = labels[members].astype(np.int16 if len(order) < 2**15 else np.int32)
-    members = members[np.argsort(key, kind="stable")]
-    bounds = np.concatenate([[0], np.cumsum(count[order])])
-    xyz = points[members]
-    low = np.minimum.reduceat(xyz, bounds[:-1], axis=0)
-    high = np.maximum.reduceat(xyz, bounds[:-1], axis=0)
-    mean = np.add.reduceat(xyz, bounds[:-1], axis=0) / np.diff(bounds)[:, None]
+    members, bounds, low, high, mean = kernels.rock_members(
+        np.ascontiguousarray(points, dtype=np.float64), labels)
     return [Rock(id=rock, centroid_m=mean[rock], extent_m=high[rock] - low[rock],
                  n_points=int(bounds[rock + 1] - bounds[rock]),
                  point_indices=members[bounds[rock]:bounds[rock + 1]])
-            for rock in range(len(order))]
+            for rock in range(len(bounds) - 1)]

@@ -13,8 +13,13 @@ the boulders' tops face and the one the merge condition compares.
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 import open3d as o3d
+
+#: compiled per-pixel loops: one pass instead of a temporary image per numpy step;
+#: error_model "numpy": 0 / 0 is NaN (a window without valid pixels), not an exception
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
@@ -33,49 +38,81 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     The sign is left as the cross product gives it; `orient_up` fixes it after
     the rotation to the world frame.
     """
-    height, width = xyz_m.shape[:2]
     if pixels.size == 0:
         return np.empty((0, 3), dtype=np.float32)
-    image = np.array(xyz_m, dtype=np.float32, order="C")  # a copy: patchNaNs writes in place
-    depth = cv2.extractChannel(image, 2)
-    valid = cv2.compare(depth, depth, cv2.CMP_EQ)  # 255 where not NaN
-    cv2.patchNaNs(image, 0.0)
-    speckle = None
+    image, valid = _zero_invalid(np.ascontiguousarray(xyz_m, dtype=np.float32))
+    speckle = np.zeros(image.shape[:2], dtype=np.bool_)
     if speckle_m > 0:
-        deviation = cv2.absdiff(image, cv2.medianBlur(image, 3))
-        worst = cv2.max(cv2.max(deviation[..., 0], deviation[..., 1]), deviation[..., 2])
-        speckle = worst > np.float32(speckle_m)
-        valid[speckle] = 0
-        image[speckle] = 0.0
+        _drop_speckles(image, cv2.medianBlur(image, 3), valid, np.float32(speckle_m), speckle)
     size = (window_px, window_px)
     sums = cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
-                           borderType=cv2.BORDER_CONSTANT).reshape(-1)
-    # One plane per axis: 1-D gathers at the pixels are several times faster than
-    # gathering rows of an N x 3 array, and so are the per-axis reductions below.
-    planes = [plane.reshape(-1) for plane in cv2.split(sums)]
-    half = window_px // 2
-    row, col = np.divmod(pixels, width)
-    right = row * width + np.minimum(col + half, width - 1)
-    left = row * width + np.maximum(col - half, 0)
-    down = np.minimum(row + half, height - 1) * width + col
-    up = np.maximum(row - half, 0) * width + col
-    with np.errstate(invalid="ignore", divide="ignore"):  # NaN: no valid pixel in a window
-        scale = [np.float32(255.0) / counts[at] for at in (right, left, down, up)]
-        h = [plane[right] * scale[0] - plane[left] * scale[1] for plane in planes]
-        v = [plane[down] * scale[2] - plane[up] * scale[3] for plane in planes]
-    normals = np.empty((len(pixels), 3), dtype=np.float32)
-    normals[:, 0] = h[1] * v[2] - h[2] * v[1]
-    normals[:, 1] = h[2] * v[0] - h[0] * v[2]
-    normals[:, 2] = h[0] * v[1] - h[1] * v[0]
-    if max_step_m > 0:
-        step = np.abs(h[0])
-        for component in (h[1], h[2], v[0], v[1], v[2]):
-            np.maximum(step, np.abs(component), out=step)
-        normals[step > max_step_m] = np.nan
-    if speckle is not None:
-        normals[speckle.reshape(-1)[pixels]] = np.nan
-    return _unit(normals)
+                           borderType=cv2.BORDER_CONSTANT)
+    return _window_normals(sums, counts, speckle, np.asarray(pixels, dtype=np.int64),
+                           window_px // 2, np.float32(max_step_m))
+
+
+@_jit
+def _zero_invalid(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(copy of the image with invalid pixels zeroed, 255 where valid): box sums over
+    the copy and the mask give the valid pixels' sum and count per window."""
+    height, width = xyz.shape[:2]
+    image = np.empty_like(xyz)
+    valid = np.empty((height, width), dtype=np.uint8)
+    for row in range(height):
+        for col in range(width):
+            valid[row, col] = 255 if xyz[row, col, 2] == xyz[row, col, 2] else 0
+            for axis in range(3):
+                value = xyz[row, col, axis]
+                image[row, col, axis] = value if value == value else 0.0
+    return image, valid
+
+
+@_jit
+def _drop_speckles(image: np.ndarray, median: np.ndarray, valid: np.ndarray,
+                   speckle_m: np.float32, speckle: np.ndarray) -> None:
+    """Mark (`speckle`), zero and invalidate the pixels further than `speckle_m` from
+    their 3 x 3 median in some coordinate."""
+    height, width = image.shape[:2]
+    for row in range(height):
+        for col in range(width):
+            worst = np.float32(0.0)
+            for axis in range(3):
+                worst = max(worst, abs(image[row, col, axis] - median[row, col, axis]))
+            if worst > speckle_m:
+                speckle[row, col] = True
+                valid[row, col] = 0
+                image[row, col, :] = 0.0
+
+
+@_jit
+def _window_normals(sums: np.ndarray, counts: np.ndarray, speckle: np.ndarray,
+                    pixels: np.ndarray, half: int, max_step_m: np.float32) -> np.ndarray:
+    """Cross product of the horizontal and vertical differences of the window means
+    (PCL's AVERAGE_3D_GRADIENT) at each pixel, unit length; NaN as documented above."""
+    height, width = counts.shape
+    normals = np.empty((pixels.shape[0], 3), dtype=np.float32)
+    h = np.empty(3, dtype=np.float32)
+    v = np.empty(3, dtype=np.float32)
+    full = np.float32(255.0)
+    for at in range(pixels.shape[0]):
+        row, col = pixels[at] // width, pixels[at] % width
+        right, left = min(col + half, width - 1), max(col - half, 0)
+        down, up = min(row + half, height - 1), max(row - half, 0)
+        scale_right, scale_left = full / counts[row, right], full / counts[row, left]
+        scale_down, scale_up = full / counts[down, col], full / counts[up, col]
+        for axis in range(3):
+            h[axis] = sums[row, right, axis] * scale_right - sums[row, left, axis] * scale_left
+            v[axis] = sums[down, col, axis] * scale_down - sums[up, col, axis] * scale_up
+        x = h[1] * v[2] - h[2] * v[1]
+        y = h[2] * v[0] - h[0] * v[2]
+        z = h[0] * v[1] - h[1] * v[0]
+        if speckle[row, col] or (max_step_m > 0 and max(
+                abs(h[0]), abs(h[1]), abs(h[2]), abs(v[0]), abs(v[1]), abs(v[2])) > max_step_m):
+            x = y = z = np.float32(np.nan)
+        length = np.sqrt(x * x + y * y + z * z)
+        normals[at, 0], normals[at, 1], normals[at, 2] = x / length, y / length, z / length
+    return normals
 
 
 def kdtree_normals(points_m: np.ndarray, radius_m: float, max_neighbors: int) -> np.ndarray:
@@ -95,11 +132,3 @@ def orient_up(normals: np.ndarray) -> np.ndarray:
     """Flip every normal whose world z is negative (in place)."""
     normals *= np.where(normals[:, 2] < 0, -1.0, 1.0).astype(normals.dtype)[:, None]
     return normals
-
-
-def _unit(vectors: np.ndarray) -> np.ndarray:
-    """Unit rows of an N x 3 float32 array (NaN rows stay NaN), scaled in place."""
-    x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vectors /= np.sqrt(x * x + y * y + z * z)[:, None]
-    return vectors

@@ -1,4 +1,4 @@
-"""Compiled loops over the geometric segmenter's voxel grid (numba).
+"""Compiled loops of the geometric segmenter (numba): voxel grid, flood fill, merges, labels.
 
 The seed's flood fill is sequential by nature (a voxel belongs to the first
 seed that reaches it), and binning, outlier counts and voxel means are one
@@ -333,3 +333,49 @@ def attach_fragments(cells: np.ndarray, label: np.ndarray, first: np.ndarray,
                 label[src] = taken[src]
                 taken[src] = -1
     return label
+
+
+@_jit
+def rock_members(points: np.ndarray, labels: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rocks from point labels (-1: none), largest first (equal sizes: lower label
+    first); `labels` is renumbered to match in place. Returns (members: point
+    indices grouped by rock, ascending within a rock; bounds: rock r's members are
+    members[bounds[r]:bounds[r + 1]]; low and high corners; centroids)."""
+    top = -1
+    for label in labels:
+        top = max(top, label)
+    count = np.zeros(top + 1, dtype=np.int64)
+    for label in labels:
+        if label >= 0:
+            count[label] += 1
+    order = np.argsort(-count, kind="mergesort")
+    rocks = 0
+    while rocks < order.shape[0] and count[order[rocks]] > 0:
+        rocks += 1
+    renumber = np.full(top + 1, -1, dtype=np.int32)
+    bounds = np.zeros(rocks + 1, dtype=np.int64)
+    for rock in range(rocks):
+        renumber[order[rock]] = rock
+        bounds[rock + 1] = bounds[rock] + count[order[rock]]
+    members = np.empty(bounds[rocks], dtype=np.int64)
+    fill = bounds[:-1].copy()
+    low = np.full((rocks, 3), np.inf)
+    high = np.full((rocks, 3), -np.inf)
+    total = np.zeros((rocks, 3))
+    for point in range(labels.shape[0]):
+        if labels[point] < 0:
+            continue
+        rock = renumber[labels[point]]
+        labels[point] = rock
+        members[fill[rock]] = point
+        fill[rock] += 1
+        for axis in range(3):
+            value = points[point, axis]
+            low[rock, axis] = min(low[rock, axis], value)
+            high[rock, axis] = max(high[rock, axis], value)
+            total[rock, axis] += value
+    for rock in range(rocks):
+        for axis in range(3):
+            total[rock, axis] /= bounds[rock + 1] - bounds[rock]
+    return members, bounds, low, high, total
