@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 #: the smallest footprint we divide by, so that a degenerate (one-line) rock stays finite
@@ -26,26 +27,76 @@ _OUTLINE_MIN_POINTS = 2000
 #: the lowest visible point is this fraction up the sorted z (one stray return does not count)
 _LOWEST_FRACTION = 0.01
 
+#: compiled loops (release the GIL, cached on disk); error_model "numpy": IEEE division
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
-def _outline_xy(xy: np.ndarray) -> np.ndarray:
-    """The points of `xy` in cells on the rim of the top-view occupancy grid.
+
+@_jit
+def _outline_xy(points_m: np.ndarray) -> np.ndarray:
+    """The XY of the points (N x 3) in cells on the rim of the top-view occupancy grid, as
+    float32 (what OpenCV takes); every point's for a rock under `_OUTLINE_MIN_POINTS`.
 
     Only points near the rim can be hull vertices, so the hull of these equals the hull of
     all points (up to points hidden in a cell surrounded by occupied cells, i.e. within
-    a cell of the rim): a large rock's hull then costs a tenth.
+    a cell of the rim): a large rock's hull then costs a tenth. The cells are computed in
+    float32, from the float32 coordinates.
     """
-    if len(xy) < _OUTLINE_MIN_POINTS:
+    count = points_m.shape[0]
+    xy = np.empty((count, 2), dtype=np.float32)
+    for row in range(count):
+        xy[row, 0], xy[row, 1] = np.float32(points_m[row, 0]), np.float32(points_m[row, 1])
+    if count < _OUTLINE_MIN_POINTS:
         return xy
-    x, y = xy[:, 0], xy[:, 1]  # column by column: numpy reduces (N, 2) along axis 0 slowly
-    column = ((x - x.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
-    row = ((y - y.min()) / _OUTLINE_CELL_M).astype(np.int32) + 1
-    grid = np.zeros((row.max() + 2, column.max() + 2), dtype=bool)
-    grid[row, column] = True
-    interior = grid[1:-1, 1:-1].copy()
-    for dr in (-1, 0, 1):
-        for dc in (-1, 0, 1):
-            interior &= grid[1 + dr : grid.shape[0] - 1 + dr, 1 + dc : grid.shape[1] - 1 + dc]
-    return np.compress(~interior[row - 1, column - 1], xy, axis=0)  # faster than xy[mask]
+    low_x, low_y = xy[:, 0].min(), xy[:, 1].min()
+    cell_m = np.float32(_OUTLINE_CELL_M)
+    column = np.empty(count, dtype=np.int64)
+    line = np.empty(count, dtype=np.int64)
+    for row in range(count):  # cell + 1: the grid has an empty border
+        column[row] = np.int32((xy[row, 0] - low_x) / cell_m) + 1
+        line[row] = np.int32((xy[row, 1] - low_y) / cell_m) + 1
+    occupied = np.zeros((line.max() + 2, column.max() + 2), dtype=np.bool_)
+    for row in range(count):
+        occupied[line[row], column[row]] = True
+    rim = np.zeros_like(occupied)
+    for i in range(1, occupied.shape[0] - 1):
+        for j in range(1, occupied.shape[1] - 1):
+            if occupied[i, j] and not occupied[i - 1 : i + 2, j - 1 : j + 2].all():
+                rim[i, j] = True
+    kept = 0
+    for row in range(count):
+        if rim[line[row], column[row]]:
+            xy[kept] = xy[row]
+            kept += 1
+    return xy[:kept]
+
+
+@_jit
+def _z_range(points_m: np.ndarray, rank: int) -> tuple[float, float]:
+    """(the rank-th lowest z, 0 the lowest; the highest z) of N x 3 points, N > rank.
+
+    The rank + 1 lowest are kept in a max-heap: one pass, without numpy's copy and
+    partition of the strided z column (ten times the time)."""
+    size = rank + 1
+    heap = -np.sort(-points_m[:size, 2])  # descending: a valid max-heap
+    top = heap[0]
+    for row in range(size, points_m.shape[0]):
+        z = points_m[row, 2]
+        top = max(top, z)
+        if z >= heap[0]:
+            continue
+        at = 0  # replace the root by z and sift it down
+        while True:
+            child = 2 * at + 1
+            if child >= size:
+                break
+            if child + 1 < size and heap[child + 1] > heap[child]:
+                child += 1
+            if heap[child] <= z:
+                break
+            heap[at] = heap[child]
+            at = child
+        heap[at] = z
+    return heap[0], top
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,19 +115,16 @@ def measure_rock(points_m: np.ndarray, top_z: float, hidden_base_m: float) -> Ro
     """Measure a rock from its (finite, N x 3) world-frame points; `top_z` is the bar tops."""
     if len(points_m) == 0:
         raise ValueError("cannot measure a rock without points")
-    xy = np.ascontiguousarray(points_m[:, :2], dtype=np.float32)
-    hull = cv2.convexHull(_outline_xy(xy))
+    points = np.ascontiguousarray(points_m, dtype=np.float64)
+    hull = cv2.convexHull(_outline_xy(points))
     (_, _), (side_a, side_b), _ = cv2.minAreaRect(hull)
     area = float(cv2.contourArea(hull))
     moments = cv2.moments(hull)
     if moments["m00"] > MIN_AREA_M2:
         centroid_xy = np.array([moments["m10"], moments["m01"]]) / moments["m00"]
     else:
-        centroid_xy = points_m[:, :2].mean(axis=0)
-    z = points_m[:, 2]
-    top = float(z.max())
-    rank = int(len(z) * _LOWEST_FRACTION)
-    lowest = float(np.partition(z, rank)[rank])
+        centroid_xy = points[:, :2].mean(axis=0)
+    lowest, top = _z_range(points, int(len(points) * _LOWEST_FRACTION))
     bottom = max(top_z, lowest - hidden_base_m)
     return RockShape(
         length_m=float(max(side_a, side_b)),
