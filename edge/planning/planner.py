@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import time
 
+import numba
 import numpy as np
 
 from edge.config import Config
@@ -15,6 +16,9 @@ from edge.planning.difficulty import break_difficulty
 from edge.planning.geometry import measure_rock
 from edge.planning.order import breaking_order
 from edge.planning.oversize import is_oversize, may_be_oversize
+
+#: compiled loops (release the GIL, cached on disk)
+_jit = numba.njit(cache=True, nogil=True)
 
 
 @functools.cache
@@ -31,6 +35,55 @@ def _subset_stream(length: int) -> np.ndarray:
     return _fixed_stream(1 << max(length - 1, 0).bit_length())[:length]
 
 
+@_jit
+def _gather(
+    points_m: np.ndarray, indices: np.ndarray, starts: np.ndarray, stream: np.ndarray,
+    max_points: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """One pass over every rock's point indices (rock r's are indices[starts[r]:starts[r+1]]):
+    (the kept points, their indices, how many each rock kept, each rock's lowest and highest
+    coordinates (NaN where it kept none), whether an index was outside the cloud: then the
+    rest is incomplete). A rock of n > max_points keeps its t-th point where
+    stream[t] < max_points / n; a point that is not finite is dropped."""
+    rocks = len(starts) - 1
+    kept_m = np.empty((len(indices), 3))
+    kept = np.empty(len(indices), dtype=np.int64)
+    sizes = np.zeros(rocks, dtype=np.int64)
+    low = np.full((rocks, 3), np.nan)
+    high = np.full((rocks, 3), np.nan)
+    count = 0
+    for rock in range(rocks):
+        length = starts[rock + 1] - starts[rock]
+        thinned = length > max_points
+        share = max_points / length if thinned else 1.0
+        first = count
+        low_x = low_y = low_z = np.inf  # scalars, not low[rock]: kept in registers
+        high_x = high_y = high_z = -np.inf
+        for step in range(length):
+            if thinned and not stream[step] < share:
+                continue
+            index = indices[starts[rock] + step]
+            if index < 0 or index >= points_m.shape[0]:  # no raise: it slows the loop
+                return kept_m[:count], kept[:count], sizes, low, high, True
+            x, y, z = points_m[index, 0], points_m[index, 1], points_m[index, 2]
+            if not np.isfinite(x + y + z):
+                continue
+            low_x = x if x < low_x else low_x  # finite: no NaN-aware min needed
+            low_y = y if y < low_y else low_y
+            low_z = z if z < low_z else low_z
+            high_x = x if x > high_x else high_x
+            high_y = y if y > high_y else high_y
+            high_z = z if z > high_z else high_z
+            kept_m[count, 0], kept_m[count, 1], kept_m[count, 2] = x, y, z
+            kept[count] = index
+            count += 1
+        sizes[rock] = count - first
+        if count > first:
+            low[rock, 0], low[rock, 1], low[rock, 2] = low_x, low_y, low_z
+            high[rock, 0], high[rock, 1], high[rock, 2] = high_x, high_y, high_z
+    return kept_m[:count], kept[:count], sizes, low, high, False
+
+
 def _rock_point_sets(
     cloud: FusedCloud, rocks: list[Rock], max_points: int
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
@@ -38,43 +91,33 @@ def _rock_point_sets(
     about `max_points` of them for a larger rock (sizes and patches are areas, so thinning a
     dense rock changes them little and bounds the time per rock).
 
-    The cloud is indexed once for all rocks; each rock gets a slice of that. Every rock's
-    subset uses the start of the same fixed random stream. Also returned: each rock's lowest
-    and highest coordinates (R x 3 each; NaN for a rock without finite points).
+    The cloud is read once for all rocks (`_gather`); each rock gets a slice of that. Every
+    rock's subset uses the start of the same fixed random stream. Also returned: each rock's
+    lowest and highest coordinates (R x 3 each; NaN for a rock without finite points).
     """
     if not rocks:
         return [], np.empty((0, 3)), np.empty((0, 3))
     picked = [np.asarray(rock.point_indices).reshape(-1) for rock in rocks]
-    longest = max(len(indices) for indices in picked)
-    if longest > max_points:
-        stream = _subset_stream(longest)
-        picked = [
-            indices[stream[: len(indices)] < max_points / len(indices)]
-            if len(indices) > max_points
-            else indices
-            for indices in picked
-        ]
-    indices = np.concatenate(picked).astype(np.int64, copy=False)
-    rock_of = np.repeat(np.arange(len(rocks)), [len(part) for part in picked])
-    points = np.take(cloud.points_m, indices, axis=0)  # a third of the time of [indices]
-    finite = np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
-    if not finite.all():
-        indices, rock_of = indices[finite], rock_of[finite]
-        points = np.compress(finite, points, axis=0)
-    sizes = np.bincount(rock_of, minlength=len(rocks))
-    ends = np.cumsum(sizes)
-    starts = ends - sizes
+    lengths = [len(indices) for indices in picked]
+    starts = np.zeros(len(rocks) + 1, dtype=np.int64)
+    np.cumsum(lengths, out=starts[1:])
+    points = np.ascontiguousarray(cloud.points_m, dtype=np.float64)
+    points, indices, sizes, low, high, outside = _gather(
+        points,
+        np.concatenate(picked).astype(np.int64, copy=False),
+        starts,
+        _subset_stream(max(lengths)),
+        max_points,
+    )
+    if outside:
+        raise IndexError(
+            f"a rock's point index is outside the cloud of {len(cloud.points_m)} points"
+        )
+    ends = np.cumsum(sizes).tolist()
     sets = [
         (points[start:end], indices[start:end])
-        for start, end in zip(starts.tolist(), ends.tolist(), strict=True)
+        for start, end in zip([0, *ends[:-1]], ends, strict=True)
     ]
-    low, high = np.full((len(rocks), 3), np.nan), np.full((len(rocks), 3), np.nan)
-    filled = sizes > 0
-    if filled.any():  # reduceat needs non-empty segments
-        for axis in range(3):
-            column = np.ascontiguousarray(points[:, axis])
-            low[filled, axis] = np.minimum.reduceat(column, starts[filled])
-            high[filled, axis] = np.maximum.reduceat(column, starts[filled])
     return sets, low, high
 
 
