@@ -106,6 +106,13 @@ if [ "$LIVE_HOST" -eq 1 ]; then
     getent passwd rockbreaker >/dev/null || useradd --system --gid rockbreaker \
         --home-dir /var/lib/rockbreaker --no-create-home --shell /usr/sbin/nologin rockbreaker
     chgrp rockbreaker "$ETC" "$ETC/service.toml"
+    if [ "$MAKE_VENV" -eq 1 ]; then
+        # Compile the pipeline's numba loops into the unit's cache directory now, as the
+        # service user: otherwise the first start spends tens of seconds compiling.
+        install -d -m 0750 -o rockbreaker -g rockbreaker /var/cache/rockbreaker
+        runuser -u rockbreaker -- env NUMBA_CACHE_DIR=/var/cache/rockbreaker \
+            "$OPT/venv/bin/python" -m edge.warm_up
+    fi
     sysctl --quiet --load "$SYSCTL_DIR/60-rockbreaker-gige.conf"
     udevadm control --reload
     udevadm trigger --subsystem-match=net --action=add

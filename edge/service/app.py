@@ -150,6 +150,7 @@ class App:
         self.link = BoomLink(config, self.names)
         self.link.start()
         self.metrics.add_boomlink(self.link.stats)
+        self._warm_up()
         opened = self._create_sensors()
         serials = {name: sensor.serial for name, sensor in self._sensors.items()
                    if name in opened and sensor.serial}
@@ -192,6 +193,16 @@ class App:
         log.info("started: sensors %s, boom link %s:%s, metrics port %s",
                  ", ".join(self.names), config.can.interface, config.can.channel,
                  self.metrics_port)
+
+    def _warm_up(self) -> None:
+        """Load the compiled pipeline loops before the sensors start (edge.warm_up); a
+        failure here is logged and left to the frame sets, where it is counted."""
+        from edge.warm_up import warm_up
+
+        try:
+            log.info("compiled pipeline loops loaded in %.1f s", warm_up(self.config))
+        except Exception:
+            log.exception("pipeline warm-up failed")
 
     def stop(self) -> None:
         """STOPPING on the bus and to systemd, then acquisition, link and endpoint closed."""

@@ -1,0 +1,29 @@
+"""The start-up warm-up that loads the compiled pipeline loops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edge.config import load_config
+from edge.model import FrameSet
+from edge.perception import create_segmenter
+from edge.perception.fusion import fuse
+from edge.planning import make_plan
+from edge.warm_up import _dome_frame
+
+OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
+
+
+@pytest.mark.parametrize("site", [None, OFF_CENTRE], ids=["default", "off-centre grate"])
+def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None:
+    # Every compiled loop, the planner's included, only runs on an oversize rock.
+    path = None
+    if site:
+        path = tmp_path / "site.toml"
+        path.write_text(site)
+    config = load_config(path)
+    cloud = fuse(FrameSet(0, {"warm-up": _dome_frame(config)}), {"warm-up": np.eye(4)}, config)
+    segmentation = create_segmenter(config).segment(cloud)
+    assert len(segmentation.rocks) == 1
+    assert len(make_plan(cloud, segmentation, config).targets) == 1
