@@ -7,7 +7,8 @@ each neighbour is touched once, the GIL is released (the service's CAN status
 thread keeps running), and the compiled code is cached on disk (`cache=True`).
 
 Arithmetic mirrors the numpy formulation it replaced operation by operation
-(the same float64 expressions in the same order, sums in point order), and
+(the same float64 expressions in the same order, sums in point order, a
+3-term einsum as (x0 y0 + x2 y2) + x1 y1), and
 voxels keep their numbering (ascending grid cell), so the answers are the
 same to the bit.
 
@@ -142,7 +143,7 @@ def voxel_faces(
     rim = np.zeros(voxels, dtype=np.bool_)
     for at in range(voxels):
         nx, ny, nz = normal_sum[at, 0], normal_sum[at, 1], normal_sum[at, 2]
-        squared = nx * nx + ny * ny + nz * nz
+        squared = (nx * nx + nz * nz) + ny * ny  # the order numpy's einsum sums 3 terms in
         upward = nz * nz >= normal_z_min_sq * squared and squared > 0
         divisor = max(up_count[at], 1)
         for axis in range(3):

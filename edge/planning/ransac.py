@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 #: hypotheses with a triangle area below this (square metres, doubled) are degenerate
 _MIN_CROSS = 1e-9
+
+#: compiled loops (release the GIL, cached on disk)
+_jit = numba.njit(cache=True, nogil=True)
 
 
 def fit_plane(points_m: np.ndarray) -> tuple[np.ndarray, float]:
@@ -31,9 +35,35 @@ def _hypotheses(iterations: int, count: int, seed: int) -> np.ndarray:
     """Three distinct point indices (< count) per hypothesis, the same for the same arguments
     (cached: drawing them cost as much as testing them)."""
     rng = np.random.default_rng(seed)
-    picks = np.argsort(rng.random((iterations, count)), axis=1)[:, :3]
+    picks = np.argsort(rng.random((iterations, count)), axis=1)[:, :3].astype(np.int64)
     picks.flags.writeable = False
     return picks
+
+
+@_jit
+def _hypothesis_planes(points_m: np.ndarray, picks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The planes (unit normal, offset) through the three points of each hypothesis (`picks`,
+    H x 3 indices), in order, without the degenerate ones (twice the triangle's area at most
+    `_MIN_CROSS`). One compiled loop instead of a dozen small numpy steps."""
+    normals = np.empty((picks.shape[0], 3))
+    offsets = np.empty(picks.shape[0])
+    usable = 0
+    for hypothesis in range(picks.shape[0]):
+        a = points_m[picks[hypothesis, 0]]
+        b = points_m[picks[hypothesis, 1]]
+        c = points_m[picks[hypothesis, 2]]
+        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        v0, v1, v2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        n0, n1, n2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0  # u x v
+        # dot products summed as numpy's einsum sums 3 terms, (x0 y0 + x2 y2) + x1 y1
+        length = np.sqrt((n0 * n0 + n2 * n2) + n1 * n1)
+        if not length > _MIN_CROSS:
+            continue
+        n0, n1, n2 = n0 / length, n1 / length, n2 / length
+        normals[usable, 0], normals[usable, 1], normals[usable, 2] = n0, n1, n2
+        offsets[usable] = -((n0 * a[0] + n2 * a[2]) + n1 * a[1])
+        usable += 1
+    return normals[:usable], offsets[:usable]
 
 
 def ransac_plane(
@@ -46,29 +76,19 @@ def ransac_plane(
     """
     if len(points_m) < 3:
         raise ValueError("a plane needs at least 3 points")
-    picks = _hypotheses(iterations, len(points_m), seed)
-    a, b, c = (np.take(points_m, picks[:, i], axis=0) for i in range(3))
-    u, v = b - a, c - a
-    normals = np.column_stack(  # u x v, column by column (np.cross is slow on small arrays)
-        (
-            u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
-            u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
-            u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
-        )
-    )
-    lengths = np.sqrt(np.einsum("ij,ij->i", normals, normals))
-    usable = lengths > _MIN_CROSS
-    if not usable.any():
-        normal, offset = fit_plane(points_m)
-        return normal, offset, np.ones(len(points_m), dtype=bool)
-    normals = normals[usable] / lengths[usable, None]
-    offsets = -np.einsum("ij,ij->i", normals, a[usable])
-    distances = np.abs(points_m @ normals.T + offsets)  # K x hypotheses
+    points = np.ascontiguousarray(points_m, dtype=np.float64)
+    normals, offsets = _hypothesis_planes(points, _hypotheses(iterations, len(points), seed))
+    if not len(normals):
+        normal, offset = fit_plane(points)
+        return normal, offset, np.ones(len(points), dtype=bool)
+    # K x hypotheses by numpy's matrix product (BLAS), as the inlier tests were tuned with:
+    # a compiled loop rounds the distances differently and flips near-ties at distance_m
+    distances = np.abs(points @ normals.T + offsets)
     inliers = distances <= distance_m
     best = int(np.argmax(inliers.sum(axis=0)))
     mask = inliers[:, best]
     if mask.sum() >= 3:
-        normal, offset = fit_plane(points_m[mask])
+        normal, offset = fit_plane(np.compress(mask, points, axis=0))
     else:
         normal, offset = normals[best], float(offsets[best])
         if normal[2] < 0:
