@@ -60,7 +60,10 @@ class Sensor(abc.ABC):
         return ""
 
     def stats(self) -> dict[str, Any]:
-        """Backend counters (sequence gaps, incomplete buffers) for the health checks."""
+        """Backend counters, called from the owning thread only. The service exports
+        these keys per sensor (edge/metrics.py DRIVER_COUNTERS / DRIVER_GAUGES):
+        `reconnects` (device re-created), `lost` (device declared lost), `incomplete`
+        (incomplete buffers), `connected`, `last_frame_id` (the device's frame counter)."""
         return {}
 
     def __enter__(self) -> Sensor:

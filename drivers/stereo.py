@@ -138,6 +138,7 @@ class StereoSensor(Sensor):
         for side, device in self._devices.items():
             for key, value in device.stats().items():
                 stats[f"{side}_{key}"] = value
-        for key in ("timeout", "incomplete", "sequence_gap", "reconnects"):
+        for key in ("timeout", "incomplete", "sequence_gap", "reconnects", "lost"):
             stats[key] = stats[f"left_{key}"] + stats[f"right_{key}"]
+        stats["connected"] = stats["left_connected"] and stats["right_connected"]
         return stats

@@ -10,6 +10,8 @@ first event and `rate()` works from the first scrape (DESIGN.md, Health).
 from __future__ import annotations
 
 import logging
+import math
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -28,6 +30,25 @@ DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_ove
 STAGES = ("fusion", "segmentation", "planning", "gate", "total")
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
 TEMPERATURE_VALUES = {"Ok": 0.0, "Critical": 1.0, "Error": 2.0}
+#: driver counters (Sensor.stats()) exported per sensor: name, help, the stats keys that
+#: feed it (first present wins: the simulator names its device losses "disconnects").
+#: Counts the service sees as frame drops (timeouts, sequence gaps) are not repeated here.
+DRIVER_COUNTERS = (
+    ("rockbreaker_sensor_device_recreations",
+     "Times the driver destroyed and re-created the device's acquirer to recover it",
+     ("reconnects",)),
+    ("rockbreaker_sensor_device_losses", "Times the driver declared the device lost",
+     ("lost", "disconnects")),
+    ("rockbreaker_sensor_incomplete_buffers",
+     "Incomplete buffers reported by the transport layer (GenTL)", ("incomplete",)),
+)
+#: driver gauges: NaN where the driver does not report them
+DRIVER_GAUGES = (
+    ("rockbreaker_sensor_device_connected", "1 while the driver holds the device open",
+     ("connected",)),
+    ("rockbreaker_sensor_device_frame_id", "The device's frame counter in its last buffer",
+     ("last_frame_id",)),
+)
 
 
 class Metrics:
@@ -101,6 +122,8 @@ class Metrics:
         self.registration_rmse.set(float("nan"))
         self.start_time.set(time.time())
         self.set_state(ServiceState.BOOT)
+        self.driver_stats = DriverStatsCollector(self.sensors)
+        r.register(self.driver_stats)
         self._server: WSGIServer | None = None
 
     def drop(self, sensor: str, reason: str, count: int = 1) -> None:
@@ -179,6 +202,46 @@ class BoomLinkCollector(Collector):
         yield from _single(GaugeMetricFamily, "rockbreaker_can_link_fault",
                            "1 while sending or receiving on the bus keeps failing",
                            stats.get("link_fault"))
+
+
+class DriverStatsCollector(Collector):
+    """The drivers' own counters (Sensor.stats()), from the latest snapshot per sensor.
+
+    Each acquisition thread hands in its sensor's stats (a Sensor is not
+    thread-safe, so the scrape never calls into a driver); every configured
+    sensor has every series from the start, 0 or NaN until its first snapshot.
+    """
+
+    def __init__(self, sensors: Iterable[str]) -> None:
+        self._snapshots: dict[str, dict[str, Any]] = {sensor: {} for sensor in sensors}
+        self._lock = threading.Lock()
+
+    def update(self, sensor: str, stats: dict[str, Any]) -> None:
+        with self._lock:
+            self._snapshots[sensor] = stats
+
+    def describe(self) -> list:
+        return []
+
+    def collect(self) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
+        with self._lock:
+            snapshots = dict(self._snapshots)
+        for kind, table, missing in ((CounterMetricFamily, DRIVER_COUNTERS, 0.0),
+                                     (GaugeMetricFamily, DRIVER_GAUGES, math.nan)):
+            for name, documentation, keys in table:
+                family = kind(name, documentation, labels=["sensor"])
+                for sensor, stats in snapshots.items():
+                    family.add_metric([sensor], _stat(stats, keys, missing))
+                yield family
+
+
+def _stat(stats: dict[str, Any], keys: tuple[str, ...], missing: float) -> float:
+    """The first of `keys` that `stats` holds as a number (bools count as 0/1)."""
+    for key in keys:
+        value = stats.get(key)
+        if isinstance(value, bool | int | float):
+            return float(value)
+    return missing
 
 
 def _single(kind: type[CounterMetricFamily] | type[GaugeMetricFamily], name: str,

@@ -3,10 +3,13 @@ and one acquisition thread on a simulated sensor that is unplugged and replugged
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
+from unittest import mock
 
+from drivers.base import Sensor
 from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame
@@ -83,3 +86,53 @@ reconnect_max_s = 0.4
     assert metrics.reconnects.labels("left")._value.get() == 1
     assert len(delivered) > count_after  # frames flow again after the replug
     assert delivered == sorted(delivered)
+    # the driver's own count of the unplug reaches the metrics (handed in from this thread)
+    assert metrics.registry.get_sample_value("rockbreaker_sensor_device_losses_total",
+                                             {"sensor": "left"}) == 1
+
+
+class BrokenStatsSensor(Sensor):
+    """Delivers frames, but its stats() fails: a driver bug that must cost only the stats."""
+
+    def __init__(self) -> None:
+        super().__init__("left")
+        self.seq = 0
+
+    @classmethod
+    def from_config(cls, name, config, context):
+        raise NotImplementedError
+
+    def open(self) -> None:
+        pass
+
+    def read(self, timeout_s: float) -> Frame:
+        time.sleep(0.01)
+        self.seq += 1
+        return _frame("left", self.seq, time.monotonic())
+
+    def close(self) -> None:
+        pass
+
+    def stats(self) -> dict:
+        raise RuntimeError("counter node unreadable")
+
+
+def test_failing_driver_stats_are_logged_once_and_acquisition_goes_on(caplog) -> None:
+    metrics = Metrics(["left"])
+    frames = LatestFrames(["left"], 2, lambda name: None)
+    stop = threading.Event()
+    delivered: list[int] = []
+    thread = Acquisition(BrokenStatsSensor(), load_config(), frames, metrics, Heartbeats(5.0),
+                         stop, lambda frame: delivered.append(frame.seq), opened=True)
+    with mock.patch("edge.service.acquisition.STATS_INTERVAL_S", 0.0):
+        thread.start()
+        deadline = time.monotonic() + 10.0
+        while len(delivered) < 20:
+            assert time.monotonic() < deadline, "acquisition stopped"
+            time.sleep(0.01)
+        stop.set()
+        thread.join(5.0)
+    warnings = [r.getMessage() for r in caplog.records if "driver stats" in r.getMessage()]
+    assert warnings == ["left: driver stats unavailable: counter node unreadable"]
+    assert math.isnan(metrics.registry.get_sample_value("rockbreaker_sensor_device_frame_id",
+                                                        {"sensor": "left"}))

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import urllib.request
 
 import pytest
 
-from edge.metrics import DROP_REASONS, Metrics
+from edge.metrics import DRIVER_COUNTERS, DRIVER_GAUGES, DROP_REASONS, Metrics
 from edge.model import ServiceState
 
 
@@ -49,9 +50,40 @@ def test_every_sensor_and_drop_reason_exists_at_zero_before_any_event(served) ->
         assert f'rockbreaker_frames_total{{sensor="{sensor}"}} 0.0' in text
 
 
+def test_every_sensor_has_every_driver_series_before_its_first_stats(served) -> None:
+    metrics, port = served
+    text = scrape(port)
+    for sensor in ("left", "right"):
+        for name, _, _ in DRIVER_COUNTERS:
+            assert f'{name}_total{{sensor="{sensor}"}} 0.0' in text
+        for name, _, _ in DRIVER_GAUGES:
+            assert f'{name}{{sensor="{sensor}"}} NaN' in text
+
+
+def test_driver_stats_are_exported_under_the_common_names(served) -> None:
+    metrics, _ = served
+    # a GenICam device after one loss and recovery, and the simulator's own key names
+    metrics.driver_stats.update("left", {"reconnects": 2, "lost": 1, "incomplete": 7,
+                                         "connected": True, "last_frame_id": 4711,
+                                         "timeout": 3})
+    metrics.driver_stats.update("right", {"disconnects": 1, "last_frame_id": None})
+    value = metrics.registry.get_sample_value
+    assert value("rockbreaker_sensor_device_recreations_total", {"sensor": "left"}) == 2
+    assert value("rockbreaker_sensor_device_losses_total", {"sensor": "left"}) == 1
+    assert value("rockbreaker_sensor_incomplete_buffers_total", {"sensor": "left"}) == 7
+    assert value("rockbreaker_sensor_device_connected", {"sensor": "left"}) == 1
+    assert value("rockbreaker_sensor_device_frame_id", {"sensor": "left"}) == 4711
+    assert value("rockbreaker_sensor_device_losses_total", {"sensor": "right"}) == 1
+    assert value("rockbreaker_sensor_device_recreations_total", {"sensor": "right"}) == 0
+    assert math.isnan(value("rockbreaker_sensor_device_frame_id", {"sensor": "right"}))
+    assert math.isnan(value("rockbreaker_sensor_device_connected", {"sensor": "right"}))
+
+
 def test_exposition_passes_promtool_check_metrics(served) -> None:
     metrics, port = served
     metrics.drop("left", "timeout")
+    metrics.driver_stats.update("left", {"reconnects": 1, "lost": 1, "connected": False,
+                                         "last_frame_id": 12})
     metrics.latency.labels("total").observe(0.04)
     result = promtool_check_metrics(scrape(port))
     assert result.returncode == 0, result.stdout + result.stderr

@@ -27,6 +27,8 @@ log = logging.getLogger(__name__)
 
 #: the longest a backoff wait goes without a heartbeat
 BEAT_SLICE_S = 0.25
+#: how often the driver's own counters (Sensor.stats()) are handed to the metrics
+STATS_INTERVAL_S = 1.0
 
 
 def backoff_s(failures: int, min_s: float, max_s: float) -> float:
@@ -90,6 +92,8 @@ class Acquisition(threading.Thread):
         self._ever_delivered = False
         self._last_frame_s = time.monotonic()
         self._last_seq: int | None = None
+        self._stats_due_s = 0.0
+        self._stats_failed = False
         self.connected = threading.Event()
         if opened:
             self.connected.set()
@@ -100,6 +104,7 @@ class Acquisition(threading.Thread):
         try:
             while not self._halt.is_set():
                 self._heartbeats.beat(self.stage)
+                self._publish_stats()
                 if not self._open:
                     if self._try_open():
                         failures = 0
@@ -111,7 +116,21 @@ class Acquisition(threading.Thread):
                 self._read_once()
         finally:
             self._close()
+            self._publish_stats(force=True)
             self._heartbeats.unregister(self.stage)
+
+    def _publish_stats(self, force: bool = False) -> None:
+        """Hand the driver's counters to the metrics from this, the sensor's own, thread."""
+        now_s = time.monotonic()
+        if not force and now_s < self._stats_due_s:
+            return
+        self._stats_due_s = now_s + STATS_INTERVAL_S
+        try:
+            self._metrics.driver_stats.update(self.sensor.name, dict(self.sensor.stats()))
+        except Exception as exc:  # a driver bug costs its counters, not acquisition
+            if not self._stats_failed:
+                log.warning("%s: driver stats unavailable: %s", self.sensor.name, exc)
+            self._stats_failed = True
 
     def _try_open(self) -> bool:
         try:
