@@ -39,14 +39,22 @@ class PairResidual:
 
 
 def _thinned(points_m: np.ndarray, voxel_m: float) -> o3d.geometry.PointCloud:
-    finite = points_m[np.all(np.isfinite(points_m), axis=1)]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(finite.astype(np.float64)))
+    """The finite points' voxel means (as Open3D's voxel_down_sample, in numpy: the
+    Open3D call holds the GIL for ~0.15 s per full frame, which stalls the service's
+    perception threads while its residual thread runs), at most MAX_POINTS of them."""
+    finite = points_m[np.all(np.isfinite(points_m), axis=1)].astype(np.float64)
     if not len(finite):
-        return cloud
-    cloud = cloud.voxel_down_sample(voxel_m)
-    if len(cloud.points) > MAX_POINTS:  # far floor makes many voxels; an even sample suffices
-        cloud = cloud.uniform_down_sample(int(np.ceil(len(cloud.points) / MAX_POINTS)))
-    return cloud
+        return o3d.geometry.PointCloud()
+    origin = finite.min(axis=0) - voxel_m / 2
+    cell = np.floor((finite - origin) / voxel_m).astype(np.int64)
+    span = cell.max(axis=0) + 1
+    key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+    _, voxel, size = np.unique(key, return_inverse=True, return_counts=True)
+    means = np.stack([np.bincount(voxel, weights=finite[:, axis]) for axis in range(3)],
+                     axis=1) / size[:, None]
+    if len(means) > MAX_POINTS:  # far floor makes many voxels; an even sample suffices
+        means = means[::int(np.ceil(len(means) / MAX_POINTS))]
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(means))
 
 
 def nearest(target_m: np.ndarray, query_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
