@@ -47,25 +47,31 @@ def _outline_xy(points_m: np.ndarray) -> np.ndarray:
         xy[row, 0], xy[row, 1] = np.float32(points_m[row, 0]), np.float32(points_m[row, 1])
     if count < _OUTLINE_MIN_POINTS:
         return xy
-    low_x, low_y = xy[:, 0].min(), xy[:, 1].min()
+    low_x, low_y = xy[0, 0], xy[0, 1]
+    for row in range(count):  # scalars, not array reductions: kept in registers
+        low_x, low_y = min(low_x, xy[row, 0]), min(low_y, xy[row, 1])
     cell_m = np.float32(_OUTLINE_CELL_M)
     column = np.empty(count, dtype=np.int64)
     line = np.empty(count, dtype=np.int64)
     for row in range(count):  # cell + 1: the grid has an empty border
         column[row] = np.int32((xy[row, 0] - low_x) / cell_m) + 1
         line[row] = np.int32((xy[row, 1] - low_y) / cell_m) + 1
-    occupied = np.zeros((line.max() + 2, column.max() + 2), dtype=np.bool_)
+    occupied = np.zeros((line.max() + 2, column.max() + 2), dtype=np.uint8)
     for row in range(count):
-        occupied[line[row], column[row]] = True
+        occupied[line[row], column[row]] = 1
     rim = np.zeros_like(occupied)
     for i in range(1, occupied.shape[0] - 1):
         for j in range(1, occupied.shape[1] - 1):
-            if occupied[i, j] and not occupied[i - 1 : i + 2, j - 1 : j + 2].all():
-                rim[i, j] = True
+            around = (
+                occupied[i - 1, j - 1] + occupied[i - 1, j] + occupied[i - 1, j + 1]
+                + occupied[i, j - 1] + occupied[i, j + 1]
+                + occupied[i + 1, j - 1] + occupied[i + 1, j] + occupied[i + 1, j + 1]
+            )
+            rim[i, j] = occupied[i, j] and around < 8
     kept = 0
     for row in range(count):
         if rim[line[row], column[row]]:
-            xy[kept] = xy[row]
+            xy[kept, 0], xy[kept, 1] = xy[row, 0], xy[row, 1]
             kept += 1
     return xy[:kept]
 

@@ -39,21 +39,23 @@ def voxel_index(
     """The voxel grid of N x 3 finite points: (voxel of each point, numbered 0..V-1 in
     ascending code; sorted codes (V); span (3, margins included); slot table)."""
     count = points_m.shape[0]
-    low = points_m[0].copy()
-    high = points_m[0].copy()
-    for row in range(count):
-        for axis in range(3):
-            low[axis] = min(low[axis], points_m[row, axis])
-            high[axis] = max(high[axis], points_m[row, axis])
+    low_x, low_y, low_z = points_m[0, 0], points_m[0, 1], points_m[0, 2]
+    high_x, high_y, high_z = low_x, low_y, low_z
+    for row in range(count):  # scalars, not arrays: kept in registers (a quarter of the time)
+        x, y, z = points_m[row, 0], points_m[row, 1], points_m[row, 2]
+        low_x, low_y, low_z = min(low_x, x), min(low_y, y), min(low_z, z)
+        high_x, high_y, high_z = max(high_x, x), max(high_y, y), max(high_z, z)
+    low = np.array([low_x, low_y, low_z])
+    high = np.array([high_x, high_y, high_z])
     # a cell index is monotonic in the coordinate, so the highest point has the highest
     span = np.empty(3, dtype=np.int64)
     for axis in range(3):
         span[axis] = np.int64((high[axis] - low[axis]) / voxel_m) + 1 + 2 * pad
     flat = np.empty(count, dtype=np.int64)
     for row in range(count):
-        i = np.int64((points_m[row, 0] - low[0]) / voxel_m) + pad
-        j = np.int64((points_m[row, 1] - low[1]) / voxel_m) + pad
-        k = np.int64((points_m[row, 2] - low[2]) / voxel_m) + pad
+        i = np.int64((points_m[row, 0] - low_x) / voxel_m) + pad
+        j = np.int64((points_m[row, 1] - low_y) / voxel_m) + pad
+        k = np.int64((points_m[row, 2] - low_z) / voxel_m) + pad
         flat[row] = (i * span[1] + j) * span[2] + k
     cells = span[0] * span[1] * span[2]
     if cells > dense_cells:

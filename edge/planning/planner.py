@@ -84,6 +84,17 @@ def _gather(
     return kept_m[:count], kept[:count], sizes, low, high, False
 
 
+@_jit
+def _rows_as_float64(values: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """values[indices] (K x 3) as float64 in one pass: np.take copies 3-value rows slowly,
+    and the break point wants float64 (the segmenter's normals are float32)."""
+    rows = np.empty((len(indices), 3))
+    for row in range(len(indices)):
+        at = indices[row]
+        rows[row, 0], rows[row, 1], rows[row, 2] = values[at, 0], values[at, 1], values[at, 2]
+    return rows
+
+
 def _rock_point_sets(
     cloud: FusedCloud, rocks: list[Rock], max_points: int
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
@@ -128,6 +139,8 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     planning = config.planning
     grate = config.site.grate
     normals = segmentation.normals if segmentation.normals is not None else cloud.normals
+    if normals is not None:
+        normals = np.ascontiguousarray(normals)
     point_sets, low, high = _rock_point_sets(cloud, segmentation.rocks, planning.max_rock_points)
     # Only rocks that may be oversize are measured: the others' shapes would go unused.
     candidate = may_be_oversize(low, high, grate.top_z, planning.hidden_base_m, grate.mesh_m)
@@ -144,7 +157,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     ):
         if not big or shape is None:  # break points only where the boom has work
             continue
-        rock_normals = None if normals is None else np.take(normals, indices, axis=0)
+        rock_normals = None if normals is None else _rows_as_float64(normals, indices)
         spot = find_break_point(points, rock_normals, planning)
         target = Target(
             rock_id=rock.id,
