@@ -109,6 +109,15 @@ class _Grid:
         return patch_kernels.touching(patch, candidates, self.codes, self.span, self.slot)
 
 
+def _voxel_means(points_m: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
+    """The mean of every voxel's points (V x 3). numpy, not a kernel: only a hard rock needs
+    it, and a kernel that the start-up warm-up (one flat-topped dome) never runs would
+    compile or load on the service's first hard rock instead."""
+    counts = np.bincount(voxel, minlength=voxels)
+    sums = np.column_stack([np.bincount(voxel, column, voxels) for column in points_m.T])
+    return sums / counts[:, None]
+
+
 def _with_rim(
     patch: np.ndarray, rim: np.ndarray, centres_m: np.ndarray, grid: _Grid
 ) -> np.ndarray:
@@ -195,7 +204,7 @@ def find_break_point(
         # through the patch tells.
         if normal[2] >= config.flat_normal_z_min:
             return BreakPoint(point_m=point, normal=normal, patch_area_m2=area, hard=False)
-    surface = patch_kernels.voxel_means(points, voxel, len(codes))
+    surface = _voxel_means(points, voxel, len(codes))
     region = _highest_region(surface, grid, config.patch_radius_m)
     point, normal = _aim(region, surface, config)
     return BreakPoint(point_m=point, normal=normal, patch_area_m2=0.0, hard=True)

@@ -157,22 +157,6 @@ def voxel_faces(
 
 
 @_jit
-def voxel_means(points_m: np.ndarray, voxel: np.ndarray, voxels: int) -> np.ndarray:
-    """The mean of every voxel's points (V x 3)."""
-    sums = np.zeros((voxels, 3))
-    counts = np.zeros(voxels, dtype=np.int64)
-    for row in range(points_m.shape[0]):
-        at = voxel[row]
-        counts[at] += 1
-        for axis in range(3):
-            sums[at, axis] += points_m[row, axis]
-    for at in range(voxels):
-        for axis in range(3):
-            sums[at, axis] /= counts[at]
-    return sums
-
-
-@_jit
 def _root(parent: np.ndarray, node: int) -> int:
     """The root of `node`, halving the path on the way."""
     while parent[node] != node:
