@@ -1,9 +1,11 @@
 """Service benchmark: the whole loop with two simulated sensors and the geometric pipeline.
 
 Reports the fraction of frame sets dropped for lack of time (formed but never
-processed: overtaken while perception was busy, or past service.deadline_s),
-frame-to-plan latency percentiles (frame set timestamp = oldest frame's
-acquisition time, to the plan decision) and resident memory over time.
+processed: overtaken by a newer one while a perception stage was busy), those
+processed although past service.deadline_s (late), the mean time per stage and
+the mean age of frames at hand-over and at pairing, frame-to-plan latency
+percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
+decision) and resident memory over time.
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
 """
@@ -20,6 +22,7 @@ import numpy as np
 from machine import describe_machine
 
 from edge.config import load_config
+from edge.metrics import DROP_REASONS, STAGES
 from edge.service.app import App
 
 
@@ -62,14 +65,13 @@ def main() -> None:
               for name in app.names}
     drops = {}
     for name in app.names:
-        for reason in ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow",
-                       "stale"):
+        for reason in DROP_REASONS:
             value = registry.get_sample_value("rockbreaker_frames_dropped_total",
                                               {"sensor": name, "reason": reason})
             if value:
                 drops[f"{name}/{reason}"] = value
     stage_ms = {}
-    for stage in ("fusion", "segmentation", "planning", "gate", "total"):
+    for stage in STAGES:
         count = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_count",
                                           {"stage": stage}) or 0
         total = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_sum",
@@ -85,6 +87,7 @@ def main() -> None:
         "frame_sets_formed": formed,
         "frame_sets_processed": processed,
         "dropped_for_lack_of_time": round(1 - processed / formed, 4) if formed else None,
+        "processed_late": registry.get_sample_value("rockbreaker_frame_sets_late_total"),
         "latency_ms": {"p50": round(float(np.percentile(lat, 50)) * 1000, 1),
                        "p99": round(float(np.percentile(lat, 99)) * 1000, 1),
                        "max": round(float(lat.max()) * 1000, 1)},

@@ -26,8 +26,11 @@ from edge.model import ServiceState
 log = logging.getLogger(__name__)
 
 DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow", "stale")
-#: pipeline stages timed per frame set; "total" is frame acquisition to plan decision
-STAGES = ("fusion", "segmentation", "planning", "gate", "total")
+#: pipeline stages timed per frame set; "total" is frame acquisition to plan decision.
+#: "acquisition" (a frame's acquisition time to its hand-over by the driver) and "pairing"
+#: (a frame set's oldest frame to the set formed) are ages: where frames get old before
+#: perception sees them.
+STAGES = ("acquisition", "pairing", "fusion", "segmentation", "planning", "gate", "total")
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
 TEMPERATURE_VALUES = {"Ok": 0.0, "Critical": 1.0, "Error": 2.0}
 #: driver counters (Sensor.stats()) exported per sensor: name, help, the stats keys that
@@ -85,6 +88,10 @@ class Metrics:
         self.frame_sets_processed = Counter("rockbreaker_frame_sets_processed",
                                             "Frame sets that went through perception",
                                             registry=r)
+        self.frame_sets_late = Counter("rockbreaker_frame_sets_late",
+                                       "Frame sets processed although older than the deadline "
+                                       "(nothing newer was waiting): a starved CPU or a slow "
+                                       "sensor", registry=r)
         self.last_plan_time = Gauge("rockbreaker_last_plan_timestamp_seconds",
                                     "Unix time of the last plan sent (0: none yet)", registry=r)
         self.state = Gauge("rockbreaker_state",

@@ -274,19 +274,16 @@ for_s = 4.0
     assert ServiceState.DEGRADED in bus.states()
 
 
-def test_frame_sets_older_than_the_deadline_are_dropped_as_stale(tmp_path: Path) -> None:
-    # every frame is older than 1 ms by the time perception sees it (rendering alone takes
-    # longer), so nothing may be processed and every frame set counts as stale
+def test_frame_sets_all_past_the_deadline_are_still_processed_and_counted_late(
+        tmp_path: Path) -> None:
+    # every frame set is older than 1 ms when segmentation starts (fusing it alone takes
+    # longer), as on a starved CPU: the service must go on planning, not drop them all
     config = service_config(tmp_path, "[service]\ndeadline_s = 0.001\n")
     with running(config) as (app, bus):
-        wait_for(lambda: counter(app, "rockbreaker_frame_sets_total") >= 10, 15.0,
-                 "frame sets")
-        time.sleep(0.3)
-        formed = counter(app, "rockbreaker_frame_sets_total")
-    # a frame set holds one or both sensors (the first sensor to deliver goes alone)
-    stale = sum(counter(app, "rockbreaker_frames_dropped_total", sensor=name, reason="stale")
-                for name in app.names)
-    assert counter(app, "rockbreaker_frame_sets_processed_total") == 0
-    assert stale >= formed - 2  # the last sets may still be in flight at stop
-    assert not app.first_set_done.is_set()
-    assert bus.targets_by_state() == {}
+        wait_for(lambda: counter(app, "rockbreaker_frame_sets_processed_total") >= 10, 20.0,
+                 "frame sets processed")
+        wait_for(lambda: bus.last_state() == ServiceState.OK, 10.0, "OK")
+        processed = counter(app, "rockbreaker_frame_sets_processed_total")
+        late = counter(app, "rockbreaker_frame_sets_late_total")
+    assert app.first_set_done.is_set()
+    assert late >= processed  # counted while processing: the later ones while we read

@@ -1,6 +1,7 @@
 """The perception worker's two stages: fusion of frame set N+1 overlaps segmentation of N,
 each stage works on the newest item, drops are counted once per sensor, a failing stage
-costs one frame set, and a hung stage is the one named by the heartbeats."""
+costs one frame set, a hung stage is the one named by the heartbeats, and the newest
+frame set is never dropped for its age (ages are injected, so no test rides on timing)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,10 @@ from test_service_plans import PassGate, RecordingLink
 
 from edge.config import load_config
 from edge.metrics import Metrics
-from edge.model import Frame, FrameSet, FusedCloud, Plan, Segmentation
+from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
+from edge.planning import TargetGate
 from edge.service.heartbeat import Heartbeats
-from edge.service.perception import FUSION_STAGE, SEGMENTATION_STAGE, Fused, PerceptionWorker
+from edge.service.perception import FUSION_STAGE, SEGMENTATION_STAGE, PerceptionWorker
 
 SENSORS = ("left", "right")
 WAIT_S = 10.0  # generous: these waits end on events, the limit only catches a deadlock
@@ -182,12 +184,52 @@ def test_a_hung_fusion_stage_is_named_while_segmentation_keeps_beating() -> None
     assert set(heartbeats.stages) == {FUSION_STAGE, SEGMENTATION_STAGE}
 
 
-def test_a_frame_set_past_the_deadline_at_a_stage_entry_is_dropped_as_stale() -> None:
+def test_past_the_deadline_a_frame_set_gives_way_only_to_a_newer_one_already_waiting() -> None:
     metrics = Metrics(SENSORS)
-    worker, script = scripted_worker(metrics)
-    fusion, segmentation = worker.threads
+    worker, _ = scripted_worker(metrics)
+    fusion, _ = worker.threads
+    now_s = time.monotonic()
     old = frame_set(0, age_s=10.0)  # far beyond service.deadline_s (0.2 s): no timing luck
-    assert not fusion.in_time(old, time.monotonic())
-    assert not segmentation.in_time(Fused(old, script.fuse(old, {}, None)), time.monotonic())
-    assert fusion.in_time(frame_set(1), time.monotonic())
-    assert stale(metrics, "left") == stale(metrics, "right") == 2
+    assert fusion.newest_in_time(old, now_s) is old  # the newest data is never dropped for age
+    assert stale(metrics, "left") == 0
+    newer = frame_set(1, age_s=5.0)
+    worker.inbox.put(newer)
+    assert fusion.newest_in_time(old, now_s) is newer  # also past it, but the newest there is
+    assert stale(metrics, "left") == stale(metrics, "right") == 1
+    fresh, waiting = frame_set(2), frame_set(3)
+    worker.inbox.put(waiting)
+    assert fusion.newest_in_time(fresh, time.monotonic()) is fresh  # in time: kept
+    assert worker.inbox.take(0.0) is waiting
+
+
+def plan_with_a_target(cloud: FusedCloud, segmentation, config) -> Plan:
+    rock = Rock(0, np.zeros(3), np.ones(3), 10, np.arange(10))
+    return Plan(cloud.frame_set_id, cloud.timestamp_s, [rock], [True],
+                [Target(0, np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0)])
+
+
+def test_old_frame_sets_are_processed_and_counted_late_but_release_no_target() -> None:
+    config = load_config()
+    metrics = Metrics(SENSORS)
+    processed: list[int] = []
+    link = RecordingLink()
+    worker, _ = scripted_worker(metrics, processed=processed)
+    worker._gate = TargetGate(config.planning)  # the real gate: max_age_s 0.5, 3 confirmations
+    worker._link = link
+    worker._make_plan = plan_with_a_target
+    ages_s = [10.0 - number for number in range(5)] + [0.0] * 4  # five starved sets, then fresh
+    worker.start()
+    try:
+        for number, age_s in enumerate(ages_s):
+            worker.inbox.put(frame_set(number, age_s=age_s))
+            wait_until(lambda n=number: processed[-1:] == [n], f"set {number} through")
+            if number == 4:
+                offered_while_starved = list(link.offered)
+    finally:
+        worker.stop()
+    assert processed == list(range(len(ages_s)))
+    assert stale(metrics, "left") == 0
+    assert metrics.frame_sets_late._value.get() == 5
+    assert offered_while_starved == []  # the gate's rule: nothing from data past max_age_s
+    assert link.offered and all(plan.targets for plan in link.offered)
+    assert {plan.frame_set_id for plan in link.offered} <= {5, 6, 7, 8}

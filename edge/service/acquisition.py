@@ -182,6 +182,9 @@ class Acquisition(threading.Thread):
         self._ever_delivered = True
         self._metrics.frames.labels(name).inc()
         self._on_frame(frame)
+        # its age when queued for pairing (device clock mapped to the host's may lead by a hair)
+        self._metrics.latency.labels("acquisition").observe(
+            max(0.0, time.monotonic() - frame.timestamp_s))
         self._frames.put(frame)
 
     def _lost(self) -> None:

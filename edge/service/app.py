@@ -351,6 +351,8 @@ class App:
             for frame_set in sets:
                 if frame_set is not None:
                     self.metrics.frame_sets.inc()
+                    self.metrics.latency.labels("pairing").observe(
+                        max(0.0, time.monotonic() - frame_set.timestamp_s))
                     mailbox.put(frame_set)
         self.heartbeats.unregister(SYNC_STAGE)
 

@@ -6,9 +6,15 @@
 Frame set N+1 is fused while N is segmented (numpy, cv2 and the numba kernels
 release the GIL in their big loops). Each stage takes the newest item waiting
 for it: one overtaken while the stage was busy is dropped as `stale` (once per
-sensor in it) by the mailbox, and so is one older than `service.deadline_s`
-when the stage gets to it: processing old data would only produce a plan that
-the gate has to refuse anyway, and it would delay the fresh one.
+sensor in it) by the mailbox. Age alone never drops the newest data: a frame
+set older than `service.deadline_s` at a stage entry is dropped (stale) only
+when a newer one is already waiting for that stage; else it is processed and
+counted in `rockbreaker_frame_sets_late_total`. On a starved CPU every frame
+set can be older than the deadline before it is even paired (each GIL hand-over
+of the acquisition and sync threads waits for the scheduler; docs/operations.md
+has the measurements), and dropping them all left the service planning nothing
+while it still could. Whether targets may leave from old data is the gate's
+call (`planning.max_age_s`), not this one's.
 """
 
 from __future__ import annotations
@@ -87,8 +93,7 @@ class Stage(threading.Thread, Generic[T]):
             item = self._inbox.take(IDLE_WAIT_S)
             if item is None or self._halt.is_set():
                 continue
-            if not self.in_time(item, time.monotonic()):
-                continue
+            item = self.newest_in_time(item, time.monotonic())
             try:
                 self._step(item)
             except Exception as exc:
@@ -96,12 +101,17 @@ class Stage(threading.Thread, Generic[T]):
                 self._on_error(self._frame_set_of(item), exc)
             self._heartbeats.beat(self.stage)
 
-    def in_time(self, item: T, now_s: float) -> bool:
-        """False, and the item dropped as stale, when it is past the deadline at `now_s`."""
-        if now_s - self._frame_set_of(item).timestamp_s <= self._deadline_s:
-            return True
-        self._on_stale(self._frame_set_of(item))
-        return False
+    def newest_in_time(self, item: T, now_s: float) -> T:
+        """`item`, or when it is past the deadline at `now_s` and a newer one is already
+        waiting, that newer one (the older counts as stale). An item past the deadline
+        with nothing newer to take stays: the newest data is never dropped for age."""
+        while now_s - self._frame_set_of(item).timestamp_s > self._deadline_s:
+            newer = self._inbox.take(0.0)
+            if newer is None:
+                return item
+            self._on_stale(self._frame_set_of(item))
+            item = newer
+        return item
 
 
 class PerceptionWorker:
@@ -192,6 +202,8 @@ class PerceptionWorker:
         """The segmentation stage's work: segment, plan, gate, offer; the gated plan."""
         frame_set = fused.frame_set
         start_s = time.monotonic()
+        if start_s - frame_set.timestamp_s > self._config.service.deadline_s:
+            self._metrics.frame_sets_late.inc()
         segmentation = self.segmenter.segment(fused.cloud)
         segmented_s = time.monotonic()
         plan = self._make_plan(fused.cloud, segmentation, self._config)
