@@ -181,3 +181,45 @@ def test_ransac_normal_points_up_whatever_the_point_order():
 def test_ransac_needs_three_points():
     with pytest.raises(ValueError, match="at least 3"):
         ransac_plane(np.zeros((2, 3)), distance_m=0.01, iterations=8)
+
+
+def test_sparse_voxel_grid_gives_the_dense_grids_break_point(monkeypatch):
+    # A rock spread over a span too large for a dense cell table is looked up by binary
+    # search in its sorted cell codes instead; the answer must not depend on which.
+    import edge.planning.break_point as break_point
+
+    points, normals = _sample(_prism([(0.0, 0.0), (0.8, 0.0), (0.8, 0.7), (0.4, 0.4),
+                                      (0.0, 0.4)], depth_m=0.8))
+    dense = find_break_point(points, normals, CONFIG)
+    monkeypatch.setattr(break_point, "_DENSE_GRID_CELLS", 0)
+    sparse = find_break_point(points, normals, CONFIG)
+    np.testing.assert_array_equal(sparse.point_m, dense.point_m)
+    np.testing.assert_array_equal(sparse.normal, dense.normal)
+    assert (sparse.patch_area_m2, sparse.hard) == (dense.patch_area_m2, dense.hard)
+
+
+@pytest.mark.parametrize("dense_cells", [4_000_000, 0], ids=["dense", "sparse"])
+def test_patch_components_are_single_linkage_groups_within_the_radius(dense_cells):
+    from edge.planning import patch_kernels
+
+    rng = np.random.default_rng(8)
+    voxel_m, radius_m, reach = 0.02, 0.04, 2
+    # clumps of points: some voxels chain into groups, some stand alone
+    points = np.concatenate([rng.normal(centre, 0.03, (40, 3))
+                             for centre in rng.uniform(-0.3, 0.3, (12, 3))])
+    voxel, codes, span, slot = patch_kernels.voxel_index(points, voxel_m, reach, dense_cells)
+    centres = np.array([points[voxel == v].mean(axis=0) for v in range(len(codes))])
+    members = np.arange(0, len(codes), 2)  # every other voxel, as the flat ones are a subset
+    labels = patch_kernels.components(centres[members], members, codes, span, slot, reach,
+                                      radius_m**2)
+    # brute force: all pairs within the radius, components by repeated relabelling
+    close = np.linalg.norm(centres[members][:, None] - centres[members][None], axis=2) <= radius_m
+    expected = np.arange(len(members))
+    while True:
+        lowest = np.where(close, expected[None, :], len(members)).min(axis=1)
+        if np.array_equal(lowest, expected):
+            break
+        expected = np.minimum(expected, lowest)
+    _, expected = np.unique(expected, return_inverse=True)
+    np.testing.assert_array_equal(labels, expected)
+    assert labels.max() > 0  # more than one group: the test can tell groups apart

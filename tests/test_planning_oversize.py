@@ -133,3 +133,18 @@ def test_a_rock_the_box_bound_clears_is_never_oversize(size, yaw_deg, base_z, co
 def test_box_bound_keeps_a_cube_above_the_mesh_and_clears_gravel():
     assert _bound(_visible_box((0.6, 0.6, 0.6)))
     assert not _bound(_visible_box((0.3, 0.25, 0.2)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(count=st.integers(1, 5000), seed=st.integers(0, 2**16), rounded=st.booleans())
+def test_lowest_visible_point_is_the_first_percentile_of_z(count, seed, rounded):
+    # one pass with a heap of the lowest 1 % replaces numpy's partition: same value, ties too
+    from edge.planning.geometry import _LOWEST_FRACTION, _z_range
+
+    points = np.random.default_rng(seed).normal(size=(count, 3))
+    if rounded:
+        points = np.round(points, 1)
+    rank = int(count * _LOWEST_FRACTION)
+    lowest, top = _z_range(points, rank)
+    assert lowest == np.partition(points[:, 2], rank)[rank]
+    assert top == points[:, 2].max()

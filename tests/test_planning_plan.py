@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -196,3 +197,26 @@ def test_degenerate_rocks_never_break_planning_and_give_finite_targets(
     for target in plan.targets:
         assert np.isfinite(target.break_point_m).all() and np.isfinite(target.normal).all()
         assert np.isfinite(target.difficulty) and target.normal[2] >= 0
+
+
+def test_rock_index_outside_the_cloud_is_one_clear_error():
+    points, normals, rocks, labels = _scene(SCENE[:1])
+    rocks = [Rock(7, rocks[0].centroid_m, rocks[0].extent_m, 1, np.array([0, len(points)]))]
+    with pytest.raises(IndexError, match=f"outside the cloud of {len(points)} points"):
+        _plan(points, normals, rocks, labels)
+
+
+def test_points_that_are_not_finite_are_left_out_of_the_rock():
+    points, normals, rocks, labels = _scene(SCENE[:1])
+    clean = _plan(points, normals, rocks, labels)
+    dirty = points.copy()
+    dirty[::5] = np.nan
+    # the same rock without those points, as a reference
+    kept = np.flatnonzero(np.isfinite(dirty[:, 0]))
+    reference = _plan(points[kept], normals[kept],
+                      [Rock(0, rocks[0].centroid_m, rocks[0].extent_m, len(kept),
+                            np.arange(len(kept)))], labels[kept])
+    with_nan = _plan(dirty, normals, rocks, labels)
+    assert clean.oversize == with_nan.oversize == reference.oversize == [True]
+    np.testing.assert_array_equal(with_nan.targets[0].break_point_m,
+                                  reference.targets[0].break_point_m)
