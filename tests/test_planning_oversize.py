@@ -148,3 +148,31 @@ def test_lowest_visible_point_is_the_first_percentile_of_z(count, seed, rounded)
     lowest, top = _z_range(points, rank)
     assert lowest == np.partition(points[:, 2], rank)[rank]
     assert top == points[:, 2].max()
+
+
+@settings(max_examples=40, deadline=None)
+@given(count=st.integers(3000, 8000), seed=st.integers(0, 2**16), holes=st.booleans(),
+       boxy=st.booleans())
+def test_outline_points_have_the_hull_of_all_points(count, seed, holes, boxy):
+    # the outline drops only points strictly inside the hull of others: the hull is the same
+    import cv2
+
+    from edge.planning.geometry import _OUTLINE_MIN_POINTS, _outline_xy
+
+    rng = np.random.default_rng(seed)
+    if boxy:  # straight axis-aligned sides: many lines of cells end in the same column, and
+        # one point 1 mm out of the left side halfway up: a hull vertex whose neighbouring
+        # lines start in its own column
+        points = rng.uniform(-1, 1, (count, 3)) * rng.uniform(0.05, 0.5, 3)
+        points[0, :2] = points[:, 0].min() - 0.001, 0.0
+    else:
+        points = rng.normal(size=(count, 3)) * rng.uniform(0.05, 0.5, 3)
+    if holes:  # an occluded patch inside the footprint and a notch in its side
+        keep = np.hypot(points[:, 0], points[:, 1]) > 0.05
+        keep &= ~((points[:, 0] > 0.02) & (np.abs(points[:, 1]) < 0.03))
+        points = points[keep]
+    outline = _outline_xy(points)
+    everything = points[:, :2].astype(np.float32)
+    if len(everything) >= _OUTLINE_MIN_POINTS:  # smaller rocks go to the hull whole
+        assert len(outline) < len(everything)
+    np.testing.assert_array_equal(cv2.convexHull(outline), cv2.convexHull(everything))

@@ -33,13 +33,17 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 @_jit
 def _outline_xy(points_m: np.ndarray) -> np.ndarray:
-    """The XY of the points (N x 3) in cells on the rim of the top-view occupancy grid, as
-    float32 (what OpenCV takes); every point's for a rock under `_OUTLINE_MIN_POINTS`.
+    """The XY of the points (N x 3) that may be vertices of their convex hull, judged on a
+    top-view occupancy grid, as float32 (what OpenCV takes); every point's for a rock under
+    `_OUTLINE_MIN_POINTS`.
 
-    Only points near the rim can be hull vertices, so the hull of these equals the hull of
-    all points (up to points hidden in a cell surrounded by occupied cells, i.e. within
-    a cell of the rim): a large rock's hull then costs a tenth. The cells are computed in
-    float32, from the float32 coordinates.
+    A point whose cell has occupied cells strictly left and strictly right of its column in
+    both neighbouring rows (or strictly below and above its row in both neighbouring
+    columns) lies strictly inside the quadrilateral of four points in those cells, so it is
+    no hull vertex; the rest have the same hull as all points, exactly (a cell index is
+    monotonic in the coordinate). That drops the interior and most of the rim, and a large
+    rock's hull then costs a tenth. The cells are computed in float32, from the float32
+    coordinates.
     """
     count = points_m.shape[0]
     xy = np.empty((count, 2), dtype=np.float32)
@@ -56,21 +60,31 @@ def _outline_xy(points_m: np.ndarray) -> np.ndarray:
     for row in range(count):  # cell + 1: the grid has an empty border
         column[row] = np.int32((xy[row, 0] - low_x) / cell_m) + 1
         line[row] = np.int32((xy[row, 1] - low_y) / cell_m) + 1
-    occupied = np.zeros((line.max() + 2, column.max() + 2), dtype=np.uint8)
+    lines, columns = line.max() + 2, column.max() + 2
+    occupied = np.zeros((lines, columns), dtype=np.bool_)
     for row in range(count):
-        occupied[line[row], column[row]] = 1
-    rim = np.zeros_like(occupied)
-    for i in range(1, occupied.shape[0] - 1):
-        for j in range(1, occupied.shape[1] - 1):
-            around = (
-                occupied[i - 1, j - 1] + occupied[i - 1, j] + occupied[i - 1, j + 1]
-                + occupied[i, j - 1] + occupied[i, j + 1]
-                + occupied[i + 1, j - 1] + occupied[i + 1, j] + occupied[i + 1, j + 1]
-            )
-            rim[i, j] = occupied[i, j] and around < 8
+        occupied[line[row], column[row]] = True
+    # the occupied extent of every line (left, right) and column (bottom, top); empty: none
+    left = np.full(lines, columns)
+    right = np.full(lines, -1)
+    bottom = np.full(columns, lines)
+    top = np.full(columns, -1)
+    for i in range(lines):  # per cell, not per point: a tenth of the steps
+        for j in range(columns):
+            if occupied[i, j]:
+                left[i], right[i] = min(left[i], j), j
+                bottom[j], top[j] = min(bottom[j], i), i
+    vertex_cell = np.zeros((lines, columns), dtype=np.bool_)
+    for i in range(1, lines - 1):
+        for j in range(1, columns - 1):
+            if not occupied[i, j]:
+                continue
+            inside_lines = (left[i - 1] < j < right[i - 1]) and (left[i + 1] < j < right[i + 1])
+            inside_columns = (bottom[j - 1] < i < top[j - 1]) and (bottom[j + 1] < i < top[j + 1])
+            vertex_cell[i, j] = not (inside_lines or inside_columns)
     kept = 0
     for row in range(count):
-        if rim[line[row], column[row]]:
+        if vertex_cell[line[row], column[row]]:
             xy[kept, 0], xy[kept, 1] = xy[row, 0], xy[row, 1]
             kept += 1
     return xy[:kept]
