@@ -8,7 +8,10 @@ through make_plan. Printed:
   scale), and of make_plan and its own stages (Plan.timing_ms): median over
   the scenes of the fastest of --repeat runs (the machine may be shared), plus
   the median and p90 over all runs and make_plan's CPU time
-  (time.process_time), which waiting for a busy core does not inflate;
+  (time.process_time), which waiting for a busy core does not inflate; the
+  first scene is planned once untimed before, and that first call's time is
+  printed apart (it loads the compiled loops from numba's cache, or compiles
+  them: the service does it in its start-up warm-up);
 - how the targets agree with the simulator's truth rocks (each segmented rock
   stands for the truth rock most of its points belong to): the share of
   targets whose truth rock is oversize, of visible oversize truth rocks that
@@ -63,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     cpu: list[float] = []
     rocks = []
     agreement = _Agreement()
+    first_call_ms = float("nan")
     for index in range(args.scenes):
         world = SimWorld(config, seed=(args.seed, index))
         frames = {name: world.render(name, transform, seq=index, timestamp_s=1.0)
@@ -73,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
         segmentation = segmenter.segment(cloud)
         fastest["fusion"].append((fused - started) * 1e3)
         fastest["segmentation"].append((time.perf_counter() - fused) * 1e3)
+        if index == 0:
+            first_call_started = time.perf_counter()
+            make_plan(cloud, segmentation, config)
+            first_call_ms = (time.perf_counter() - first_call_started) * 1e3
         runs = []
         for _ in range(max(args.repeat, 1)):
             cpu_started = time.process_time()
@@ -86,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         rocks.append((len(plan.rocks), sum(plan.oversize)))
         agreement.add(cloud, plan, world)
     _print(args, fastest, every_run, cpu, rocks, agreement)
+    print(f"first make_plan call (loads or compiles the compiled loops): {first_call_ms:.0f} ms")
     return 0
 
 
