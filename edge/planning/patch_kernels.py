@@ -37,7 +37,9 @@ def voxel_index(
     points_m: np.ndarray, voxel_m: float, pad: int, dense_cells: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The voxel grid of N x 3 finite points: (voxel of each point, numbered 0..V-1 in
-    ascending code; sorted codes (V); span (3, margins included); slot table)."""
+    ascending code; sorted codes (V); span (3, margins included); slot table). The grid
+    starts at the lowest point so that a face lying on a grid plane is not split into two
+    layers by rounding."""
     count = points_m.shape[0]
     low_x, low_y, low_z = points_m[0, 0], points_m[0, 1], points_m[0, 2]
     high_x, high_y, high_z = low_x, low_y, low_z
