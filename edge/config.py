@@ -203,6 +203,7 @@ class GeometricConfig(Section):
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
     merge_min_contacts: Annotated[int, Field(ge=0)] = 30
     merge_seam_max_concave: Fraction = 0.02
+    seed_plane_margin_m: NonNegativeFloat = 0.01
 
 
 class PipelineConfig(Section):

@@ -87,6 +87,37 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
         assert abs(side.mean()) > 0.95  # each rock lies on one side of the crease
 
 
+#: a low broad boulder and a smaller, higher one resting against its top
+STACKED = ((0.0, 0.0, 0.45, 0.45, 0.3), (0.1, 0.1, 0.15, 0.15, 0.4))
+
+
+def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane():
+    from edge.perception import geometric
+
+    config = _config()
+    frame, transform = overhead_frame(domes=STACKED)
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    p = config.pipeline.geometric
+    grid = geometric._VoxelGrid(cloud.points_m, np.isfinite(cloud.points_m[:, 2]), p.voxel_m, 3)
+    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals,
+                               grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors))
+    tops = []
+    for rock in (0, 1):
+        mine = np.flatnonzero(cloud.truth_ids == rock)
+        tops.append(voxels.node_of_point[mine[np.argmax(cloud.points_m[mine, 2])]])
+    # Seed 002's local maximum: the higher rock within seed_radius_m takes the low
+    # boulder's seed, and the higher rock's fill runs down over the whole boulder.
+    ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
+    assert ranks[tops[0]] > ranks[tops[1]]
+    assert len(_segment(STACKED, seed_plane_margin_m=math.inf)[1].rocks) == 1
+    # That rock lies far above the boulder top's tangent plane: it is not the same
+    # surface, so the boulder keeps its seed, filled first (lowest seed first).
+    ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min, p.seed_plane_margin_m)
+    assert ranks[tops[0]] < ranks[tops[1]]
+    cloud, result = _segment(STACKED)
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
+
+
 def _two_patches(tilt: float):
     """Voxel centres of two 0.4 m square patches meeting along x = 0, each tilted by
     `tilt` (slope) up towards the seam (> 0: a ridge) or away from it (< 0: a valley),

@@ -88,7 +88,8 @@ class GeometricSegmenter:
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
-        ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
+        ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
+                                p.seed_plane_margin_m)
         clock.lap("seeds")
         voxels.neighbours(p.search_radius_m)
         roots = voxels.flood_fill(ranks, p)
@@ -182,8 +183,13 @@ class _Voxels:
     def __len__(self) -> int:
         return len(self.linear)
 
-    def priority(self, seed_radius_m: float, seed_normal_z_min: float) -> np.ndarray:
-        """Rank of each voxel in Algorithm 1's index list (0 = processed first)."""
+    def priority(self, seed_radius_m: float, seed_normal_z_min: float,
+                 plane_margin_m: float = math.inf) -> np.ndarray:
+        """Rank of each voxel in Algorithm 1's index list (0 = processed first).
+
+        With a finite `plane_margin_m`, a higher upright voxel within the radius
+        keeps a voxel from being a seed only when it lies at most that far above the
+        voxel's tangent plane (`_unshadowed_seeds`)."""
         nx, ny, _ = self.grid_shape
         height = self.position_m[:, 2]
         upright = self.normal[:, 2] >= seed_normal_z_min  # NaN normals are not seeds
@@ -195,6 +201,8 @@ class _Voxels:
         highest = cv2.dilate(image.reshape(nx, ny), disc, borderType=cv2.BORDER_CONSTANT,
                              borderValue=-1e9).reshape(-1)[self.column]
         seed = upright & (height.astype(np.float32) >= highest)
+        if math.isfinite(plane_margin_m):
+            seed[_unshadowed_seeds(self, upright & ~seed, upright, disc, plane_margin_m)] = True
         seeds = np.flatnonzero(seed)
         rest = np.flatnonzero(~seed)
         order = np.concatenate([seeds[np.argsort(height[seeds], kind="stable")],
@@ -223,6 +231,47 @@ class _Voxels:
             np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg))),
             np.float32(concave), np.float32(p.normal_z_threshold),
             np.float32(p.depth_threshold_m), np.float32(p.height_tolerance_m))
+
+
+def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarray,
+                      disc: np.ndarray, margin_m: float) -> np.ndarray:
+    """Voxels among `candidate` that are the highest upright voxel of the 3 x 3 grid
+    columns around them and that no higher upright voxel in the rest of the `disc` of
+    columns suppresses, where only one at most `margin_m` above the candidate's
+    tangent plane suppresses.
+
+    A convex boulder lies below the tangent plane at every point of its surface, so a
+    higher voxel well above that plane belongs to something else: a rock stacked on or
+    leaning against this one. Seed 002's local-maximum test lets such a neighbour take
+    the lower boulder's seed away, and the neighbour's fill then runs down onto the
+    seedless boulder. Next to the candidate (3 x 3 columns) the plain test stays: a
+    voxel in the valley between two rocks, whose normal is mixed, is no seed. Compared,
+    as the local-maximum test does, with the highest upright voxel of each column.
+    """
+    nx, ny, _ = voxels.grid_shape
+    reach = disc.shape[0] // 2
+    up = np.flatnonzero(upright)
+    by_column = up[np.lexsort((voxels.position_m[up, 2], voxels.column[up]))]
+    column = voxels.column[by_column]
+    top = by_column[np.append(column[1:] != column[:-1], True)]  # highest per column
+    width = ny + 2 * reach  # padded by the reach: disc offsets never leave the image
+    pad_i, pad_j = np.divmod(voxels.column, ny)
+    padded = (pad_i + reach) * width + pad_j + reach
+    surface = np.full((3, (nx + 2 * reach) * width), -1e9)
+    surface[:, padded[top]] = voxels.position_m[top].T
+    di, dj = np.nonzero(disc)
+    di, dj = di - reach, dj - reach
+    inner = (np.abs(di) <= 1) & (np.abs(dj) <= 1)
+    keep = np.flatnonzero(candidate)
+    pz = voxels.position_m[keep, 2]
+    z = surface[2][padded[keep][:, None] + (di[inner] * width + dj[inner])[None, :]]
+    keep = keep[~(z > pz[:, None]).any(axis=1)]
+    cell = padded[keep][:, None] + (di[~inner] * width + dj[~inner])[None, :]
+    x, y, z = surface[0][cell], surface[1][cell], surface[2][cell]
+    px, py, pz = (voxels.position_m[keep, axis][:, None] for axis in range(3))
+    n = voxels.normal[keep]
+    plane = pz - (n[:, 0:1] * (x - px) + n[:, 1:2] * (y - py)) / n[:, 2:3]
+    return keep[~((z > pz) & (z - plane <= margin_m)).any(axis=1)]
 
 
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
