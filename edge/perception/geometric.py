@@ -13,7 +13,11 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
 3. Seeds: voxels whose normal z >= `seed_normal_z_min` (inclined surfaces
    dropped), local maxima within `seed_radius_m` in the plane (PCL
    LocalMaximum), ordered from the lowest to the highest; then all other voxels
-   from the highest to the lowest (seed 002, Algorithm 1's index list).
+   from the highest to the lowest (seed 002, Algorithm 1's index list). Beyond the
+   seed (`seed_plane_margin_m`, inf = the seed): outside the 3 x 3 columns around a
+   voxel, a higher voxel suppresses it only when it lies at most that margin above
+   the voxel's tangent plane, so a rock stacked on or against a boulder does not take
+   the boulder's seed away.
 4. Seeded flood fill (Algorithm 1) with the merge condition of Algorithm 2,
    read as intended (the printed dot-product test is inverted): the current
    voxel c admits a neighbour n within `search_radius_m` when the angle between
