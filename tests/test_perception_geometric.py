@@ -98,9 +98,9 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     frame, transform = overhead_frame(domes=STACKED)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     p = config.pipeline.geometric
-    grid = geometric._VoxelGrid(cloud.points_m, np.isfinite(cloud.points_m[:, 2]), p.voxel_m, 3)
-    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals,
-                               grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors))
+    grid = geometric._VoxelGrid(cloud.points_m, p.voxel_m, 3)
+    grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
+    voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals)
     tops = []
     for rock in (0, 1):
         mine = np.flatnonzero(cloud.truth_ids == rock)
