@@ -16,6 +16,7 @@ from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
 from edge.planning import TargetGate
 from edge.service.heartbeat import Heartbeats
+from edge.service.mailbox import Mailbox
 from edge.service.perception import FUSION_STAGE, SEGMENTATION_STAGE, PerceptionWorker
 
 SENSORS = ("left", "right")
@@ -110,7 +111,7 @@ def test_the_next_frame_set_is_fused_while_the_previous_one_is_segmented() -> No
     assert stale(metrics, "left") == 0
 
 
-def test_a_fused_set_overtaken_while_segmentation_is_busy_is_stale_once_per_sensor() -> None:
+def test_fusion_waits_for_segmentation_instead_of_fusing_sets_it_would_overtake() -> None:
     metrics = Metrics(SENSORS)
     processed: list[int] = []
     worker, script = scripted_worker(metrics, processed=processed)
@@ -120,14 +121,18 @@ def test_a_fused_set_overtaken_while_segmentation_is_busy_is_stale_once_per_sens
     try:
         worker.inbox.put(frame_set(0))
         wait_until(lambda: script.fused == [0], "set 0 fused")
-        for number in (1, 2):  # both fused while set 0 is still being segmented
-            worker.inbox.put(frame_set(number))
-            wait_until(lambda n=number: script.fused[-1] == n, f"set {number} fused")
+        worker.inbox.put(frame_set(1))
+        wait_until(lambda: script.fused == [0, 1], "set 1 fused while 0 is segmented")
+        # set 1 waits for segmentation; a fusion that ran ahead would take 2 or 3 now and
+        # overtake 1 unread (then 1 is never processed)
+        worker.inbox.put(frame_set(2))
+        worker.inbox.put(frame_set(3))  # replaces 2 in the inbox
         release.set()
-        wait_until(lambda: processed[-1:] == [2], "set 2 through")
+        wait_until(lambda: processed[-1:] == [3], "set 3 through")
     finally:
         worker.stop()
-    assert processed == [0, 2]
+    assert script.fused == [0, 1, 3]
+    assert processed == [0, 1, 3]
     assert stale(metrics, "left") == stale(metrics, "right") == 1
 
 
@@ -233,3 +238,12 @@ def test_old_frame_sets_are_processed_and_counted_late_but_release_no_target() -
     assert offered_while_starved == []  # the gate's rule: nothing from data past max_age_s
     assert link.offered and all(plan.targets for plan in link.offered)
     assert {plan.frame_set_id for plan in link.offered} <= {5, 6, 7, 8}
+
+
+def test_a_mailbox_has_room_again_once_its_item_is_taken() -> None:
+    mailbox: Mailbox[int] = Mailbox(lambda item: None)
+    assert mailbox.wait_empty(0.0)
+    mailbox.put(1)
+    assert not mailbox.wait_empty(0.0)
+    threading.Timer(0.05, mailbox.take, args=(0.0,)).start()
+    assert mailbox.wait_empty(WAIT_S)

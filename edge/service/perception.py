@@ -4,8 +4,10 @@
                           (fuse)                  (segment → plan → gate → boom link)
 
 Frame set N+1 is fused while N is segmented (numpy, cv2 and the numba kernels
-release the GIL in their big loops). Each stage takes the newest item waiting
-for it: one overtaken while the stage was busy is dropped as `stale` (once per
+release the GIL in their big loops), but not N+2: fusion takes its next frame
+set only once segmentation has taken the last one, so it never fuses a set
+that would be overtaken unread. Each stage takes the newest item waiting for
+it: one overtaken while the stage was busy is dropped as `stale` (once per
 sensor in it) by the mailbox. Age alone never drops the newest data: a frame
 set older than `service.deadline_s` at a stage entry is dropped (stale) only
 when a newer one is already waiting for that stage; else it is processed and
@@ -64,14 +66,17 @@ class Fused:
 class Stage(threading.Thread, Generic[T]):
     """One pipeline thread: the newest item from `inbox`, through `step`, heartbeat each way.
 
-    An exception in `step` costs that item only (counted, logged by `on_error`).
+    With `outlet`, the stage takes its next item only once the outlet is empty: work
+    that would be replaced unread costs the CPU the next stage needs, and the item
+    taken later is the fresher one. An exception in `step` costs that item only
+    (counted, logged by `on_error`).
     """
 
     def __init__(self, name: str, *, inbox: Mailbox[T], step: Callable[[T], None],
                  frame_set_of: Callable[[T], FrameSet], deadline_s: float,
                  on_stale: Callable[[FrameSet], None],
                  on_error: Callable[[FrameSet, Exception], None],
-                 heartbeats: Heartbeats) -> None:
+                 heartbeats: Heartbeats, outlet: Mailbox[Any] | None = None) -> None:
         super().__init__(name=name, daemon=True)
         self.stage = name
         self._inbox = inbox
@@ -81,6 +86,7 @@ class Stage(threading.Thread, Generic[T]):
         self._on_stale = on_stale
         self._on_error = on_error
         self._heartbeats = heartbeats
+        self._outlet = outlet
         self._halt = threading.Event()
         heartbeats.register(name)
 
@@ -90,6 +96,8 @@ class Stage(threading.Thread, Generic[T]):
     def run(self) -> None:
         while not self._halt.is_set():
             self._heartbeats.beat(self.stage)
+            if self._outlet is not None and not self._outlet.wait_empty(IDLE_WAIT_S):
+                continue
             item = self._inbox.take(IDLE_WAIT_S)
             if item is None or self._halt.is_set():
                 continue
@@ -145,7 +153,8 @@ class PerceptionWorker:
             Stage(FUSION_STAGE, inbox=self.inbox, step=lambda frame_set: self._fused.put(
                       self.fuse(frame_set)),
                   frame_set_of=lambda frame_set: frame_set, deadline_s=deadline_s,
-                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats),
+                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats,
+                  outlet=self._fused),
             Stage(SEGMENTATION_STAGE, inbox=self._fused, step=self.plan,
                   frame_set_of=lambda fused: fused.frame_set, deadline_s=deadline_s,
                   on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats),
