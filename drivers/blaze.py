@@ -15,7 +15,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from drivers.base import Sensor
-from drivers.genicam import GenICamDevice, get_node, producers_for, set_node
+from drivers.genicam import GenICamDevice, execute_node, get_node, producers_for, set_node
 from drivers.pixel_formats import DISTANCE_UNITS_M, Scan3d, decode_tof
 from edge.model import Frame
 
@@ -134,6 +134,8 @@ class BlazeSensor(Sensor):
         if node_map.has_node("AcquisitionFrameRateEnable"):
             set_node(node_map, "AcquisitionFrameRateEnable", True, sensor=name)
         set_node(node_map, "AcquisitionFrameRate", s.rate_hz, sensor=name)
+        if s.sync_offset_s is not None:
+            _synchronised_free_run(node_map, name, s.rate_hz, s.sync_offset_s)
         self._scan3d = read_scan3d(node_map, name)
         self._temperature_read_s = 0.0
 
@@ -170,3 +172,18 @@ class BlazeSensor(Sensor):
         stats = self._device.stats()
         stats["temperature_state"] = self._temperature
         return stats
+
+
+def _synchronised_free_run(node_map: Any, name: str, rate_hz: float, offset_s: float) -> None:
+    """PTP-synchronised free run: the cameras trigger on one clock, so the two frames
+    of a frame set are taken `offset_s` apart instead of up to a period apart (the
+    set is as old as its older frame). Start time = offset into the PTP epoch's
+    periods; the timer runs at rate_hz."""
+    set_node(node_map, "PtpEnable", True, sensor=name)
+    set_node(node_map, "SyncFreeRunTimerEnable", False, sensor=name)
+    set_node(node_map, "SyncFreeRunTimerTriggerRateAbs", rate_hz, sensor=name)
+    start_ns = round(offset_s * 1e9)
+    set_node(node_map, "SyncFreeRunTimerStartTimeLow", start_ns & 0xFFFFFFFF, sensor=name)
+    set_node(node_map, "SyncFreeRunTimerStartTimeHigh", start_ns >> 32, sensor=name)
+    execute_node(node_map, "SyncFreeRunTimerUpdate", sensor=name)
+    set_node(node_map, "SyncFreeRunTimerEnable", True, sensor=name)

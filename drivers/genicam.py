@@ -626,6 +626,19 @@ def set_node(node_map: Any, name: str, value: Any, *, sensor: str) -> bool:
     return True
 
 
+def execute_node(node_map: Any, name: str, *, sensor: str) -> bool:
+    """Run a command feature if the device has it; one log line when it cannot."""
+    if not node_map.has_node(name):
+        log.info("%s: device has no %s; leaving it as it is", sensor, name)
+        return False
+    try:
+        node_map.get_node(name).execute()
+    except GenApiError as exc:
+        log.info("%s: cannot run %s (%s)", sensor, name, str(exc).split(":")[0])
+        return False
+    return True
+
+
 def _readable(node: Any) -> bool:
     try:
         node.value  # noqa: B018 - the read is the test

@@ -95,6 +95,9 @@ class SensorConfig(Section):
     operating_mode: Literal["ShortRange", "LongRange"] | None = None
     exposure_time_s: PositiveFloat | None = None
     multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
+    # blaze, sim: PTP-synchronised free run (every camera triggers at rate_hz on the
+    # shared PTP clock, this far into each period); None: free run on its own clock
+    sync_offset_s: NonNegativeFloat | None = None
     confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
     fetch_timeout_s: PositiveFloat = 1.0
     # blaze Range pixel format: ABC32f (x, y, z) or C16 (depth, a third of the GigE bandwidth)
@@ -116,6 +119,9 @@ class SensorConfig(Section):
         for key in required:
             if not getattr(self, key):
                 raise ValueError(f"driver {self.driver!r} needs {key!r}")
+        if self.sync_offset_s is not None and self.sync_offset_s >= 1.0 / self.rate_hz:
+            raise ValueError(f"sync_offset_s {self.sync_offset_s} is not within one period "
+                             f"of rate_hz {self.rate_hz} (< {1.0 / self.rate_hz:.6g} s)")
         return self
 
 

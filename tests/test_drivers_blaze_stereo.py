@@ -74,11 +74,13 @@ def test_two_blaze_sensors_stream_together_with_their_own_sequences(viky, sensor
 
 def test_blaze_settings_the_device_lacks_are_logged_once_each(viky, sensors, caplog):
     config = blaze_config(
-        viky, operating_mode="LongRange", exposure_time_s=0.001, multi_camera_channel=2
+        viky, operating_mode="LongRange", exposure_time_s=0.001, multi_camera_channel=2,
+        sync_offset_s=0.001,
     )
     with caplog.at_level("INFO"):
         sensors(config, "left")
-    for missing in ("OperatingMode", "ExposureTime", "MultiCameraChannel"):
+    for missing in ("OperatingMode", "ExposureTime", "MultiCameraChannel", "PtpEnable",
+                    "SyncFreeRunTimerStartTimeLow", "SyncFreeRunTimerUpdate"):
         assert caplog.text.count(f"left: device has no {missing}") == 1
     assert "left: device has no Confidence component" in caplog.text
 
@@ -158,3 +160,50 @@ def test_no_producer_on_the_gentl_path_stops_edge_record_with_exit_2(tmp_path, m
     assert (
         "config key sensors.left.cti: no GenTL producer (.cti) found in GENICAM_GENTL64_PATH" in err
     )
+
+
+class _Node:
+    def __init__(self, log: list, name: str) -> None:
+        self._log, self._name, self._value = log, name, None
+
+    @property
+    def value(self):
+        return self._value
+
+    @value.setter
+    def value(self, value) -> None:
+        self._value = value
+        self._log.append((self._name, value))
+
+    def execute(self) -> None:
+        self._log.append((self._name, "execute"))
+
+
+class _NodeMap:
+    """The blaze's synchronised-free-run features, recording what is written in order."""
+
+    def __init__(self) -> None:
+        self.log: list = []
+        self._nodes = {name: _Node(self.log, name) for name in (
+            "PtpEnable", "SyncFreeRunTimerEnable", "SyncFreeRunTimerTriggerRateAbs",
+            "SyncFreeRunTimerStartTimeLow", "SyncFreeRunTimerStartTimeHigh",
+            "SyncFreeRunTimerUpdate")}
+
+    def has_node(self, name: str) -> bool:
+        return name in self._nodes
+
+    def get_node(self, name: str) -> _Node:
+        return self._nodes[name]
+
+
+def test_synchronised_free_run_programs_the_ptp_timer_with_rate_and_offset():
+    from drivers.blaze import _synchronised_free_run
+
+    node_map = _NodeMap()
+    _synchronised_free_run(node_map, "left", 30.0, 4.5)  # 4.5e9 ns needs the high word
+    assert node_map.log == [
+        ("PtpEnable", True), ("SyncFreeRunTimerEnable", False),
+        ("SyncFreeRunTimerTriggerRateAbs", 30.0),
+        ("SyncFreeRunTimerStartTimeLow", 4_500_000_000 & 0xFFFFFFFF),
+        ("SyncFreeRunTimerStartTimeHigh", 1),
+        ("SyncFreeRunTimerUpdate", "execute"), ("SyncFreeRunTimerEnable", True)]

@@ -25,3 +25,10 @@ def test_bad_sim_values_are_rejected_with_their_key(tmp_path, body, key):
     site.write_text(f"[sim]\n{body}\n")
     with pytest.raises(ConfigError, match=rf"config key {key}\b"):
         load_config(site)
+
+
+def test_a_sync_offset_beyond_one_period_is_rejected_with_its_key(tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text("[sensors.right]\nsync_offset_s = 0.05\n")
+    with pytest.raises(ConfigError, match=r"sensors\.right.*sync_offset_s 0\.05"):
+        load_config(site)

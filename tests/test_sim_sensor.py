@@ -151,3 +151,20 @@ def test_faults_are_read_from_the_config_file(tmp_path):
     sensor = create_sensor("right", load_config(site), {"start_monotonic_s": time.monotonic()})
     with pytest.raises(SensorDisconnected):
         sensor.open()
+
+
+def test_synchronised_free_run_triggers_on_the_shared_clock_grid(world):
+    period_s = 1 / 40.0
+    pose = look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))
+    sensors = [SimSensor(name, world, pose, serial=name, rate_hz=40.0, faults=[],
+                         start_monotonic_s=world.start_s, sync_offset_s=offset)
+               for name, offset in (("left", 0.0), ("right", 0.004))]
+    for earliest_s in world.start_s + np.array([0.0, 0.0031, 0.0251, 7.77]):
+        left, right = (sensor._next_trigger_s(earliest_s) for sensor in sensors)
+        for trigger_s, offset in ((left, 0.0), (right, 0.004)):
+            assert earliest_s - 1e-9 <= trigger_s < earliest_s + period_s
+            assert (trigger_s - world.start_s - offset) / period_s == pytest.approx(
+                round((trigger_s - world.start_s - offset) / period_s), abs=1e-6)
+    # free run: the sensor's own clock, from whenever it is asked
+    assert _sensor(world)._next_trigger_s(12.345) == 12.345
+

@@ -14,6 +14,7 @@ else the world's creation) and act where a real device would:
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import zlib
@@ -45,7 +46,7 @@ class SimSensor(Sensor):
 
     def __init__(self, name: str, world: SimWorld, sensor_to_world: np.ndarray, *,
                  serial: str, rate_hz: float, faults: list[FaultConfig],
-                 start_monotonic_s: float) -> None:
+                 start_monotonic_s: float, sync_offset_s: float | None = None) -> None:
         super().__init__(name)
         check_faults(name, faults)
         self.world = world
@@ -54,6 +55,7 @@ class SimSensor(Sensor):
         self._period_s = 1.0 / rate_hz
         self._faults = list(faults)
         self._start_s = start_monotonic_s
+        self._sync_offset_s = sync_offset_s
         self._rng = np.random.default_rng([zlib.crc32(name.encode()), 0xD40B])
         self._open = False
         self._seq = 0
@@ -80,6 +82,7 @@ class SimSensor(Sensor):
             rate_hz=sensor.rate_hz,
             faults=sensor.faults,
             start_monotonic_s=float(context.get("start_monotonic_s", world.start_s)),
+            sync_offset_s=sensor.sync_offset_s,
         )
 
     @property
@@ -102,7 +105,17 @@ class SimSensor(Sensor):
         if "disconnect" in self.active_faults(time.monotonic()):
             raise SensorDisconnected(f"{self.name}: simulated sensor is unplugged")
         self._open = True
-        self._next_due_s = time.monotonic()
+        self._next_due_s = self._next_trigger_s(time.monotonic())
+
+    def _next_trigger_s(self, earliest_s: float) -> float:
+        """The first trigger at or after `earliest_s`: then, on its own clock; with
+        `sync_offset_s`, on the shared clock's grid (the world's start standing in for
+        the PTP epoch), as a blaze in synchronised free run triggers."""
+        if self._sync_offset_s is None:
+            return earliest_s
+        grid_s = self.world.start_s + self._sync_offset_s
+        periods = math.ceil((earliest_s - grid_s) / self._period_s - 1e-9)
+        return grid_s + periods * self._period_s
 
     def close(self) -> None:
         self._open = False
@@ -137,7 +150,7 @@ class SimSensor(Sensor):
                 self._timeout(deadline, "no frame due")
             time.sleep(max(due - now, 0.0))
             taken = time.monotonic()
-            self._next_due_s = max(due + self._period_s, taken)
+            self._next_due_s = self._next_trigger_s(max(due + self._period_s, taken))
             seq = self._seq
             self._seq += 1
             if "drop" in faults and self._rng.random() < faults["drop"].level:
