@@ -33,6 +33,9 @@ from functools import cached_property
 import numpy as np
 import open3d as o3d
 
+#: rays per Open3D call when a view is cast (a frame is 307 200): a few ms of GIL each
+CAST_CHUNK_RAYS = 32_768
+
 
 @dataclass(frozen=True)
 class Optics:
@@ -97,6 +100,24 @@ class CleanView:
     prepared: dict = field(default_factory=dict, compare=False, repr=False)
 
 
+def _cast_in_chunks(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_hit, geometry ids, primitive normals) of the rays, cast CAST_CHUNK_RAYS at a
+    time: Open3D holds the GIL for a whole call (~60 ms for a full frame), and the
+    service's other threads run between chunks instead of waiting that long after
+    every strike or new load."""
+    t_hit = np.empty(len(rays), dtype=np.float32)
+    geometry = np.empty(len(rays), dtype=np.uint32)
+    normals = np.empty((len(rays), 3), dtype=np.float32)
+    for start in range(0, len(rays), CAST_CHUNK_RAYS):
+        chunk = slice(start, start + CAST_CHUNK_RAYS)
+        hits = scene.cast_rays(o3d.core.Tensor(rays[chunk]))
+        t_hit[chunk] = hits["t_hit"].numpy()
+        geometry[chunk] = hits["geometry_ids"].numpy()
+        normals[chunk] = hits["primitive_normals"].numpy()
+    return t_hit, geometry, normals
+
+
 def cast(
     scene: o3d.t.geometry.RaycastingScene,
     optics: Optics,
@@ -111,14 +132,11 @@ def cast(
     rays = np.empty((len(directions_world), 6), dtype=np.float32)
     rays[:, :3] = np.asarray(sensor_to_world, dtype=np.float32)[:3, 3]
     rays[:, 3:] = directions_world
-    hits = scene.cast_rays(o3d.core.Tensor(rays))
-    t_hit = hits["t_hit"].numpy()
-    geometry = hits["geometry_ids"].numpy()
+    t_hit, geometry, normals = _cast_in_chunks(scene, rays)
     hit = np.isfinite(t_hit) & (t_hit >= optics.min_range_m) & (t_hit <= optics.max_range_m)
     hit &= geometry < len(geometry_rock_ids)
     safe_geometry = np.where(hit, geometry, 0).astype(np.int64)
     range_m = np.where(hit, t_hit, np.nan).astype(np.float32)
-    normals = hits["primitive_normals"].numpy()
     cos = np.abs(np.einsum("ij,ij->i", normals, directions_world)).astype(np.float32)
     cos = np.where(hit, np.clip(cos, 1e-3, 1.0), 1.0)
     reflectivity = np.where(hit, geometry_reflectivity[safe_geometry], 0.0)
