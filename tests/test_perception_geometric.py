@@ -98,7 +98,7 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     frame, transform = overhead_frame(domes=STACKED)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     p = config.pipeline.geometric
-    grid = geometric._VoxelGrid(cloud.points_m, p.voxel_m, 3)
+    grid = geometric._VoxelGrid(cloud.points_m, _bounds(cloud.points_m), p.voxel_m, 3)
     grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
     voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals)
     tops = []
@@ -271,6 +271,12 @@ def test_open3d_baseline_finds_separate_domes():
     assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1, 2}, 10).correct == 3
 
 
+def _bounds(points):
+    from edge.perception.geometric_kernels import finite_bounds
+
+    return finite_bounds(points)[:2]
+
+
 def _sequential_algorithm_1(position, normal, cell, ranks, p):
     """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point,
     plus the fill's concave-bend stop. Neighbours: within the search radius, among the
@@ -315,7 +321,7 @@ def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavi
         spacing_m=0.03)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     p = config.pipeline.geometric
-    grid = geometric._VoxelGrid(cloud.points_m, p.voxel_m, 3)
+    grid = geometric._VoxelGrid(cloud.points_m, _bounds(cloud.points_m), p.voxel_m, 3)
     grid.inliers(p.outlier_radius_m, 0)
     voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals)
     voxels.neighbours(p.search_radius_m)

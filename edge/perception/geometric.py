@@ -83,11 +83,12 @@ class GeometricSegmenter:
                                      self._fusion.normal_max_neighbors)
             clock.lap("normals")
         labels = np.full(len(points), -1, dtype=np.int32)
-        if kernels.finite_bounds(points)[2] == 0:  # NaN/inf anywhere in every row
+        low, high, finite = kernels.finite_bounds(points)
+        if finite == 0:  # NaN/inf anywhere in every row
             return Segmentation(labels, [], normals, clock.done())
         p = self._params
         margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m) / p.voxel_m))
-        grid = _VoxelGrid(points, p.voxel_m, margin)
+        grid = _VoxelGrid(points, (low, high), p.voxel_m, margin)
         grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals)
@@ -127,12 +128,14 @@ class _Clock:
 
 class _VoxelGrid:
     """Integer voxel coordinates of the finite points, with a `margin` of empty voxels
-    on every side so that neighbour offsets never leave the grid."""
+    on every side so that neighbour offsets never leave the grid. `bounds`: the finite
+    points' per-axis (minimum, maximum), `geometric_kernels.finite_bounds`."""
 
-    def __init__(self, points: np.ndarray, voxel_m: float, margin: int) -> None:
+    def __init__(self, points: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
+                 voxel_m: float, margin: int) -> None:
         self.voxel_m = voxel_m
         self.margin = margin
-        low, high, _ = kernels.finite_bounds(points)
+        low, high = bounds
         self.origin = low - margin * voxel_m
         top = ((high - self.origin) / voxel_m).astype(np.int64)
         self.shape = tuple(int(top[axis]) + 1 + margin for axis in range(3))
