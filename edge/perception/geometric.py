@@ -1,4 +1,4 @@
-"""The seed 002 geometric boulder segmenter, vectorized on the 20 mm voxel grid.
+"""The seed 002 geometric boulder segmenter on the 20 mm voxel grid.
 
 Stages (all parameters from `[pipeline.geometric]`, the seed's values by default):
 
@@ -26,11 +26,9 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
    else lower by `depth_threshold_m`. Not in the seed: nor across a concave bend,
    where the two normals turn towards each other by more than
    `fill_concavity_deg` (the valley between touching boulders, which the
-   angle test alone lets the fill run down through). A voxel is claimed by the first entry of
-   the index list from which it can be reached (an earlier claim on the way
-   would have claimed it too), so the sequential fill equals "each voxel takes
-   the smallest rank among the voxels that reach it", computed here by
-   frontier-based min-label propagation over the admitted edges.
+   angle test alone lets the fill run down through). Run as the literal,
+   sequential Algorithm 1 (compiled: `geometric_kernels.seeded_flood_fill`),
+   breadth-first over adjacency lists of the voxels within the search radius.
 5. Post-processing: clusters whose bounding boxes overlap by more than
    `merge_overlap` of the smaller box, or touch with centroids closer than
    `merge_distance_m`, merge pairwise (each round a cluster joins only its best
@@ -60,7 +58,7 @@ from edge.perception.normals import kdtree_normals
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
 SMALL_BOX_VOXELS = 4
-#: the dense voxel index costs 12 bytes per cell: refuse grids beyond ~0.5 GB
+#: the dense per-voxel arrays cost 8 bytes per cell: refuse grids beyond ~0.3 GB
 MAX_GRID_CELLS = 40_000_000
 
 
