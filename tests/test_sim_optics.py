@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from drivers.sim.grate import box
-from drivers.sim.optics import NoisePool, Optics, ToFModel, cast
+from drivers.sim.optics import NoisePool, Optics, ToFModel, cast, pixels_seeing
 from drivers.sim.tof import measure
 
 SMALL = Optics(width=160, height=120)
@@ -141,3 +141,37 @@ def test_same_frame_number_renders_identically_and_the_next_differs():
     a, b, c = _frame(view, SMALL, seq=4), _frame(view, SMALL, seq=4), _frame(view, SMALL, seq=5)
     np.testing.assert_array_equal(a.xyz_m, b.xyz_m)
     assert not np.array_equal(a.xyz_m, c.xyz_m, equal_nan=True)
+
+
+def test_pixels_seeing_a_box_cover_every_pixel_that_renders_it():
+    pose = _looking_down(3.0)
+    small_box = ([0.2, -0.3, 0.0], [0.5, 0.1, 0.4])
+    floor = ([-5.0, -5.0, -0.2], [5.0, 5.0, -0.1])
+    view = _view(_scene(floor, small_box), SMALL, pose, rock_ids=(-1, 7), reflectivity=(0.3, 0.4))
+    seeing = pixels_seeing(SMALL, pose, np.array([small_box]))
+    assert seeing is not None
+    rendered = np.flatnonzero(view.truth_ids == 7)
+    assert rendered.size > 0 and np.isin(rendered, seeing).all()
+    assert seeing.size < 0.1 * SMALL.width * SMALL.height
+
+
+def test_pixels_seeing_a_box_behind_the_camera_is_every_pixel():
+    assert pixels_seeing(SMALL, _looking_down(3.0), np.array([([0, 0, 2.0], [1, 1, 4.0])])) is None
+
+
+def test_recasting_only_the_changed_pixels_gives_the_full_cast():
+    pose = _looking_down(3.0)
+    floor = ([-5.0, -5.0, -0.2], [5.0, 5.0, -0.1])
+    before_box = ([0.2, -0.3, 0.0], [0.5, 0.1, 0.4])
+    after_box = ([-0.6, 0.2, 0.0], [-0.2, 0.5, 0.7])
+    ids, reflectivity = (-1, 7), (0.3, 0.4)
+    before = _view(_scene(floor, before_box), SMALL, pose, ids, reflectivity)
+    scene = _scene(floor, after_box)
+    changed = pixels_seeing(SMALL, pose, np.array([before_box, after_box]))
+    partial = cast(scene, SMALL, pose, np.array(ids, dtype=np.int32),
+                   np.array(reflectivity, dtype=np.float32), MODEL, previous=before, pixels=changed)
+    full = _view(scene, SMALL, pose, ids, reflectivity)
+    for name in ("range_m", "truth_ids", "sigma_m", "confidence", "intensity",
+                 "drop_probability", "edge_pixels", "edge_near_m", "edge_far_m"):
+        assert np.array_equal(getattr(partial, name), getattr(full, name), equal_nan=True), name
+    assert not np.array_equal(before.truth_ids, full.truth_ids)

@@ -350,3 +350,36 @@ def test_rendering_while_rocks_break_in_another_thread(config):
         world.break_rock_near(rock.centroid_m)
     thread.join()
     assert not errors
+
+
+def test_a_strike_recasts_the_views_as_a_full_cast_would(config):
+    world = SimWorld(config, seed=3, optics=SMALL)
+    poses = sensor_transforms(config)
+    for name, pose in poses.items():
+        world.render(name, pose, seq=0, timestamp_s=0.0)
+    for _ in range(3):
+        target = next(rock for rock in world.truth_rocks() if rock.oversize)
+        assert world.break_rock_near(np.r_[target.centroid_m[:2], target.bounds_m[1, 2]])
+    cached = {name: world.render(name, pose, seq=4, timestamp_s=0.0)
+              for name, pose in poses.items()}
+    world._views.clear()  # noqa: SLF001 - force full casts of the same geometry
+    for name, pose in poses.items():
+        fresh = world.render(name, pose, seq=4, timestamp_s=0.0)
+        assert np.array_equal(cached[name].xyz_m, fresh.xyz_m, equal_nan=True)
+        assert np.array_equal(cached[name].truth_ids, fresh.truth_ids)
+
+
+def test_rocks_clear_of_a_struck_rock_keep_their_place(config):
+    world = SimWorld(config, seed=3)
+    rocks = world.truth_rocks()
+    target = next(rock for rock in rocks if rock.oversize)
+    lo, hi = target.bounds_m
+    margin_m = 0.3  # beyond the reach of a chain of neighbours leaning on each other
+    clear = [rock for rock in rocks if rock.id != target.id and (
+        np.any(rock.bounds_m[0, :2] > hi[:2] + margin_m)
+        or np.any(rock.bounds_m[1, :2] < lo[:2] - margin_m))]
+    assert len(clear) >= 3
+    assert world.break_rock_near(np.r_[target.centroid_m[:2], hi[2]])
+    after = {rock.id: rock for rock in world.truth_rocks()}
+    for rock in clear:
+        assert np.array_equal(after[rock.id].centroid_m, rock.centroid_m)

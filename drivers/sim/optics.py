@@ -125,14 +125,46 @@ def cast(
     geometry_rock_ids: np.ndarray,
     geometry_reflectivity: np.ndarray,
     model: ToFModel,
+    *,
+    previous: CleanView | None = None,
+    pixels: np.ndarray | None = None,
 ) -> CleanView:
-    """Ray-cast the scene from a pose and derive everything that does not change per frame."""
+    """Ray-cast the scene from a pose and derive everything that does not change per frame.
+
+    With `previous` (this pose's view before a change) and `pixels` (flat indices of
+    the only pixels whose rays can meet the change, see `pixels_seeing`), only those
+    rays are cast and every other pixel keeps its value: a strike re-casts the
+    pixels around one rock instead of the whole image."""
+    everything = previous is None or pixels is None
+    chosen = slice(None) if everything else pixels
     rotation = np.asarray(sensor_to_world, dtype=np.float32)[:3, :3]
-    directions_world = optics.directions @ rotation.T
+    directions_world = optics.directions[chosen] @ rotation.T
     rays = np.empty((len(directions_world), 6), dtype=np.float32)
     rays[:, :3] = np.asarray(sensor_to_world, dtype=np.float32)[:3, 3]
     rays[:, 3:] = directions_world
     t_hit, geometry, normals = _cast_in_chunks(scene, rays)
+    terms = _surface_terms(optics, model, t_hit, geometry, normals, directions_world,
+                           geometry_rock_ids, geometry_reflectivity)
+    if not everything:
+        merged = {name: getattr(previous, name).copy() for name in terms}
+        for name, values in terms.items():
+            merged[name][pixels] = values
+        terms = merged
+    near, far, edges = _depth_edges(terms["range_m"].reshape(optics.height, optics.width), model)
+    return CleanView(**terms, edge_pixels=edges, edge_near_m=near, edge_far_m=far)
+
+
+def _surface_terms(
+    optics: Optics,
+    model: ToFModel,
+    t_hit: np.ndarray,
+    geometry: np.ndarray,
+    normals: np.ndarray,
+    directions_world: np.ndarray,
+    geometry_rock_ids: np.ndarray,
+    geometry_reflectivity: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The per-pixel fields of a `CleanView` from the hits of its rays."""
     hit = np.isfinite(t_hit) & (t_hit >= optics.min_range_m) & (t_hit <= optics.max_range_m)
     hit &= geometry < len(geometry_rock_ids)
     safe_geometry = np.where(hit, geometry, 0).astype(np.int64)
@@ -154,19 +186,37 @@ def cast(
     sigma = (model.noise_base_m + model.noise_quadratic_m_per_m2 * np.square(range_m)) / np.sqrt(
         np.maximum(cos, 0.1)
     )
-    truth = np.where(hit, geometry_rock_ids[safe_geometry], -1).astype(np.int32)
-    near, far, edges = _depth_edges(range_m.reshape(optics.height, optics.width), model)
-    return CleanView(
-        range_m=range_m,
-        truth_ids=truth,
-        sigma_m=np.nan_to_num(sigma, nan=0.0).astype(np.float32),
-        confidence=confidence.astype(np.float32),
-        intensity=intensity,
-        drop_probability=drop.astype(np.float32),
-        edge_pixels=edges,
-        edge_near_m=near,
-        edge_far_m=far,
-    )
+    return {
+        "range_m": range_m,
+        "truth_ids": np.where(hit, geometry_rock_ids[safe_geometry], -1).astype(np.int32),
+        "sigma_m": np.nan_to_num(sigma, nan=0.0).astype(np.float32),
+        "confidence": confidence.astype(np.float32),
+        "intensity": intensity,
+        "drop_probability": drop.astype(np.float32),
+    }
+
+
+def pixels_seeing(optics: Optics, sensor_to_world: np.ndarray, boxes_m: np.ndarray
+                  ) -> np.ndarray | None:
+    """Flat indices of the pixels whose rays can pass through any of the world boxes
+    (N x 2 x 3: [[x, y, z] min, [x, y, z] max]); None when a box reaches behind the
+    camera (then any pixel can). A ray meets a box only inside the box's projected
+    corners, so their bounding rectangle (one pixel wider) is a safe superset."""
+    mask = np.zeros((optics.height, optics.width), dtype=bool)
+    world_to_sensor = np.linalg.inv(np.asarray(sensor_to_world, dtype=float))
+    corner_index = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
+    for box in np.asarray(boxes_m, dtype=float).reshape(-1, 2, 3):
+        corners = box[corner_index, [0, 1, 2]]
+        sensor = corners @ world_to_sensor[:3, :3].T + world_to_sensor[:3, 3]
+        if np.any(sensor[:, 2] <= 1e-6):
+            return None
+        u = optics.fx * sensor[:, 0] / sensor[:, 2] + optics.width / 2
+        v = optics.fy * sensor[:, 1] / sensor[:, 2] + optics.height / 2
+        # pixel i's ray goes through u = i + 0.5
+        u0, u1 = int(np.floor(u.min() - 0.5)) - 1, int(np.ceil(u.max() - 0.5)) + 1
+        v0, v1 = int(np.floor(v.min() - 0.5)) - 1, int(np.ceil(v.max() - 0.5)) + 1
+        mask[max(v0, 0):max(v1 + 1, 0), max(u0, 0):max(u1 + 1, 0)] = True
+    return np.flatnonzero(mask)
 
 
 def _depth_edges(image: np.ndarray, model: ToFModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

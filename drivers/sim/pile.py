@@ -6,7 +6,8 @@ bars and on each other, overlapping and occluding): the contact distance is
 the shortest vertical gap between the falling rock and the support, measured
 both ways with Open3D ray casts (down from the rock's surface samples, up from
 the support's), so neither a rock corner nor a bar edge can pass through the
-other.
+other. A vertical ray from inside the rock's footprint can only meet a mesh
+whose footprint overlaps it, so the support scene holds only those.
 """
 
 from __future__ import annotations
@@ -62,14 +63,33 @@ class Pile:
     """The support a new rock can land on: fixed parts plus the rocks placed so far."""
 
     def __init__(self, fixed: Sequence[RockMesh], fixed_samples: np.ndarray) -> None:
-        self._meshes = list(fixed)
-        self._samples = [np.asarray(fixed_samples, dtype=float)]
+        self._meshes: list[RockMesh] = []
+        self._footprints: list[np.ndarray] = []  # per mesh: [[x, y] min, [x, y] max]
+        #: per mesh: its surface samples (the fixed parts share `fixed_samples`)
+        self._samples: list[np.ndarray | None] = []
+        self._fixed_samples = np.asarray(fixed_samples, dtype=float)
+        for mesh in fixed:
+            self._add_mesh(mesh, None)
+
+    def _add_mesh(self, mesh: RockMesh, samples: np.ndarray | None) -> None:
+        self._meshes.append(mesh)
+        self._footprints.append(np.array([mesh.vertices[:, :2].min(axis=0),
+                                          mesh.vertices[:, :2].max(axis=0)]))
+        self._samples.append(samples)
 
     def land(self, rock: RockMesh, samples: np.ndarray) -> tuple[RockMesh, np.ndarray] | None:
         """`rock` (and its samples) moved down until it rests on the pile; None when
         nothing is below it. The pile itself is unchanged (see `add`)."""
-        support = _scene(self._meshes)
-        distance = drop_distance(rock, samples, support, np.vstack(self._samples))
+        lo, hi = rock.vertices[:, :2].min(axis=0), rock.vertices[:, :2].max(axis=0)
+        footprints = np.array(self._footprints)
+        under = np.flatnonzero(np.all(footprints[:, 0] <= hi, axis=1)
+                               & np.all(footprints[:, 1] >= lo, axis=1))
+        if under.size == 0:
+            return None
+        support_samples = np.vstack([self._fixed_samples] + [
+            self._samples[i] for i in under if self._samples[i] is not None])
+        distance = drop_distance(rock, samples, _scene([self._meshes[i] for i in under]),
+                                 support_samples)
         if not np.isfinite(distance):
             return None
         offset = np.array([0.0, 0.0, -max(distance - CONTACT_GAP_M, 0.0)])
@@ -77,5 +97,4 @@ class Pile:
 
     def add(self, rock: RockMesh, samples: np.ndarray) -> None:
         """Make a placed rock part of the support for the rocks that follow."""
-        self._meshes.append(rock)
-        self._samples.append(np.asarray(samples, dtype=float))
+        self._add_mesh(rock, np.asarray(samples, dtype=float))

@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from drivers.sim.grate import grate_parts, support_samples
-from drivers.sim.optics import CleanView, NoisePool, Optics, ToFModel, cast
+from drivers.sim.optics import CleanView, NoisePool, Optics, ToFModel, cast, pixels_seeing
 from drivers.sim.pile import Pile
 from drivers.sim.rocks import RockMesh, make_rock, split
 from drivers.sim.tof import measure
@@ -40,6 +40,8 @@ ROLL_ABOVE_M = 0.25
 #: ... to this many positions this far away, and keeps the lowest
 ROLL_TRIES = 3
 ROLL_DISTANCE_M = 0.35
+#: a rock that falls again by no more than this stays where it was (rounding, not falling)
+UNMOVED_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -203,7 +205,7 @@ class SimWorld:
                        else int(np.argmin(distances)))
             struck = rocks.pop(nearest)
             pieces = self._break(struck, point) if self.is_oversize(struck) else []
-            self._commit(version + 1, tuple(self._settle(rocks + pieces)))
+            self._commit(version + 1, tuple(self._settle(rocks + pieces, removed=[struck])))
         return True
 
     def advance(self, now_s: float, *, wait: bool = True) -> bool:
@@ -263,19 +265,29 @@ class SimWorld:
                 self._loading = False
 
     def _commit(self, version: int, rocks: tuple[SimRock, ...]) -> None:
-        """Build the next geometry, ray-cast it for every sensor seen so far, swap both in."""
+        """Build the next geometry, ray-cast it for every sensor seen so far, swap both in.
+
+        Only the pixels that can see a rock that left, came or moved are cast again
+        (a strike: a few percent of the image); the others keep the last view's values."""
         geometry = self._build(version, rocks)
         with self._lock:
-            poses = {name: pose for name, (_, _, pose) in self._views.items()}
-        views = {
-            name: ((version, pose.tobytes()),
-                   cast(geometry.scene, self.optics, pose, geometry.rock_ids,
-                        geometry.reflectivity, self.model), pose)
-            for name, pose in poses.items()
-        }
+            old = self._geometry
+            views = dict(self._views)
+        before = {rock.id: rock for rock in old.rocks}
+        after = {rock.id: rock for rock in rocks}
+        changed = [rock for rock in old.rocks if after.get(rock.id) is not rock]
+        changed += [rock for rock in rocks if before.get(rock.id) is not rock]
+        boxes = np.array([_box(rock) for rock in changed]).reshape(-1, 2, 3)
+        updated = {}
+        for name, ((seen_version, _), view, pose) in views.items():
+            current = seen_version == old.version
+            updated[name] = ((version, pose.tobytes()), cast(
+                geometry.scene, self.optics, pose, geometry.rock_ids, geometry.reflectivity,
+                self.model, previous=view if current else None,
+                pixels=pixels_seeing(self.optics, pose, boxes) if current else None), pose)
         with self._lock:
             self._geometry = geometry
-            self._views.update(views)
+            self._views.update(updated)
 
     def _new_id(self) -> int:
         self._next_id += 1
@@ -295,8 +307,9 @@ class SimWorld:
             return present
         gravel_present = [rock for rock in present if rock.gravel]
         stay = {rock.id for rock in gravel_present[len(gravel_present) // 2:]}
+        pushed = [rock for rock in present if not self.is_oversize(rock) and rock.id not in stay]
         settled = self._settle([rock for rock in present
-                                if self.is_oversize(rock) or rock.id in stay])
+                                if self.is_oversize(rock) or rock.id in stay], removed=pushed)
         (x0, x1), (y0, y1) = grate.x_range, grate.y_range
         centre = np.array([rng.uniform(x0 + 0.3 * (x1 - x0), x1 - 0.3 * (x1 - x0)),
                            rng.uniform(y0 + 0.3 * (y1 - y0), y1 - 0.3 * (y1 - y0))])
@@ -356,15 +369,37 @@ class SimWorld:
                 landed = rolled
         return landed
 
-    def _settle(self, resting: list[SimRock], dropped: Sequence[SimRock] = ()) -> list[SimRock]:
-        """Let every rock fall (lowest first, then `dropped` in order) until it rests;
+    def _settle(self, resting: list[SimRock], dropped: Sequence[SimRock] = (),
+                removed: Sequence[SimRock] = ()) -> list[SimRock]:
+        """Let the rocks fall (lowest first, then `dropped` in order) until they rest;
         rocks that end below the bars fell through and rocks off the grate were
-        pushed off: both leave the scene."""
+        pushed off: both leave the scene.
+
+        Only the resting rocks that something changed may have held up fall again:
+        those over a `removed` rock, over those, and so on (footprints overlapping,
+        the lower one starting below the other's top). The others keep their place
+        and their `SimRock`, which is how `_commit` knows what to re-cast."""
         grate = self._grate
         pile = Pile([part.mesh for part in self._parts], self._part_samples)
+        changed = [_box(rock) for rock in removed]
         order = sorted(resting, key=lambda rock: float(rock.mesh.vertices[:, 2].min()))
-        kept: list[SimRock] = []
-        for rock, roll in [*((r, False) for r in order), *((r, True) for r in dropped)]:
+        still: list[SimRock] = []
+        falling: list[SimRock] = []
+        for rock in order:
+            (falling if _rests_on_any(rock, changed) else still).append(rock)
+        grown = True
+        while grown:  # the rocks over a falling rock may fall too
+            grown = False
+            for rock in list(still):
+                if _rests_on_any(rock, [_box(other) for other in falling]):
+                    still.remove(rock)
+                    falling.append(rock)
+                    grown = True
+        for rock in still:
+            pile.add(rock.mesh, rock.samples)
+        rested = {rock.id: rock for rock in still}
+        falling.sort(key=lambda rock: float(rock.mesh.vertices[:, 2].min()))
+        for rock, roll in [*((r, False) for r in falling), *((r, True) for r in dropped)]:
             landed = self._landing(pile, rock, roll=roll)
             if landed is None:
                 continue
@@ -376,8 +411,9 @@ class SimWorld:
                     and grate.y_range[0] <= y <= grate.y_range[1]):
                 continue
             pile.add(mesh, samples)
-            kept.append(replace(rock, mesh=mesh, samples=samples))
-        return kept
+            unmoved = np.abs(mesh.vertices - rock.mesh.vertices).max() <= UNMOVED_M
+            rested[rock.id] = rock if unmoved else replace(rock, mesh=mesh, samples=samples)
+        return [rested[rock.id] for rock in [*order, *dropped] if rock.id in rested]
 
     def _break(self, rock: SimRock, point_m: np.ndarray) -> list[SimRock]:
         """Split a struck boulder by near-vertical fracture planes through (close to)
@@ -416,6 +452,19 @@ class SimWorld:
         reflectivity = np.array([part.reflectivity for part in self._parts]
                                 + [rock.reflectivity for rock in rocks], dtype=np.float32)
         return _Geometry(version, tuple(rocks), scene, rock_ids, reflectivity)
+
+
+def _box(rock: SimRock) -> np.ndarray:
+    """A rock's axis-aligned box: [[x, y, z] min, [x, y, z] max]."""
+    return np.array([rock.mesh.vertices.min(axis=0), rock.mesh.vertices.max(axis=0)])
+
+
+def _rests_on_any(rock: SimRock, boxes: Sequence[np.ndarray]) -> bool:
+    """Whether any box could hold `rock` up: it overlaps the rock's footprint and
+    starts below the rock's top."""
+    lo, hi = _box(rock)
+    return any(np.all(box[0, :2] <= hi[:2]) and np.all(box[1, :2] >= lo[:2])
+               and box[0, 2] < hi[2] for box in boxes)
 
 
 def sim_serial(config: Config, sensor_name: str) -> str:
