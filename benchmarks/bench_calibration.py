@@ -25,7 +25,7 @@ import numpy as np
 from machine import describe_machine
 
 from calibration.sources import SensorCloud
-from drivers.sim import shared_world
+from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
 from edge.config import load_config
 from edge.poses import look_at_transform
@@ -67,7 +67,7 @@ def run_layout(name: str, seed: int) -> dict[str, float]:
         config = load_config(site)
     truth = {"a": look_at_transform(np.array(a_pos), np.array(a_at)),
              "b": look_at_transform(np.array(b_pos), np.array(b_at))}
-    world = shared_world(config, {})
+    world = SimWorld(config)
     clouds = {}
     for sensor, pose in truth.items():
         points = world.render(sensor, pose, seq=0, timestamp_s=0.0).xyz_m.reshape(-1, 3)

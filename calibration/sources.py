@@ -17,7 +17,7 @@ import numpy as np
 import open3d as o3d
 
 from calibration.calfile import CalibrationError
-from drivers import create_sensor
+from drivers import create_sensor, release_context
 from drivers.base import SensorError
 from edge.config import Config
 
@@ -98,31 +98,34 @@ def capture_live(config: Config, names: list[str], frames: int,
     """`frames` averaged frames of every named sensor, opened through the driver registry."""
     context = {"start_monotonic_s": time.monotonic()}
     clouds = {}
-    for name in names:
-        sensor = create_sensor(name, config, context)
-        try:
-            sensor.open()
-            taken, failures = [], 0
-            serial = sensor.serial
-            while len(taken) < frames:
-                try:
-                    frame = sensor.read(_READ_TIMEOUT_S)
-                except SensorError as exc:
-                    failures += 1
-                    if failures >= _READ_ATTEMPTS:
-                        raise CalibrationError(f"sensor {name!r}: no frames: {exc}") from None
-                    continue
-                if frame.xyz_m is None:
-                    raise CalibrationError(
-                        f"sensor {name!r} delivers no 3D points (a stereo pair?): use "
-                        f"`edge calibrate stereo` for its cameras")
-                serial = serial or frame.serial
-                taken.append(frame.xyz_m)
-                tick(f"{name}: frame {len(taken)}/{frames}")
-        except SensorError as exc:
-            raise CalibrationError(f"sensor {name!r}: {exc}") from None
-        finally:
-            sensor.close()
-        points = average_frames(taken).reshape(-1, 3)
-        clouds[name] = SensorCloud(name, serial, check_cloud(name, points, "live"), "live")
+    try:
+        for name in names:
+            sensor = create_sensor(name, config, context)
+            try:
+                sensor.open()
+                taken, failures = [], 0
+                serial = sensor.serial
+                while len(taken) < frames:
+                    try:
+                        frame = sensor.read(_READ_TIMEOUT_S)
+                    except SensorError as exc:
+                        failures += 1
+                        if failures >= _READ_ATTEMPTS:
+                            raise CalibrationError(f"sensor {name!r}: no frames: {exc}") from None
+                        continue
+                    if frame.xyz_m is None:
+                        raise CalibrationError(
+                            f"sensor {name!r} delivers no 3D points (a stereo pair?): use "
+                            f"`edge calibrate stereo` for its cameras")
+                    serial = serial or frame.serial
+                    taken.append(frame.xyz_m)
+                    tick(f"{name}: frame {len(taken)}/{frames}")
+            except SensorError as exc:
+                raise CalibrationError(f"sensor {name!r}: {exc}") from None
+            finally:
+                sensor.close()
+            points = average_frames(taken).reshape(-1, 3)
+            clouds[name] = SensorCloud(name, serial, check_cloud(name, points, "live"), "live")
+    finally:
+        release_context(context)
     return clouds

@@ -32,6 +32,14 @@ def backend_class(driver: str) -> type[Sensor]:
     return getattr(importlib.import_module(module_name), class_name)
 
 
+def release_context(context: dict[str, Any]) -> None:
+    """Release what the sensors of one context share, after they are closed: the
+    simulated world, whose station runs in a child process."""
+    world = context.pop("sim_world", None)
+    if world is not None:
+        world.close()
+
+
 def create_sensor(name: str, config: Config, context: dict[str, Any]) -> Sensor:
     """A sensor for `config.sensors[name]`. `context` is shared by all sensors of one
     service (the simulated world lives there so both sim sensors see the same scene)."""

@@ -135,6 +135,7 @@ class SimConfig(Section):
     dust: Fraction = 0.0
     load_interval_s: PositiveFloat = 30.0
     clear_delay_s: NonNegativeFloat = 3.0
+    process: bool = True
 
     @model_validator(mode="after")
     def _check(self) -> SimConfig:

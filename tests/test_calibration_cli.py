@@ -11,7 +11,7 @@ import pytest
 
 from calibration.calfile import Calibration, SensorCalibration, read_calibration, write_calibration
 from calibration.check import registration_rmse_m
-from drivers.sim import shared_world
+from drivers.sim import SimWorld
 from edge.cli import main
 from edge.config import GrateConfig, load_config
 from edge.model import Frame, FrameSet
@@ -35,7 +35,7 @@ def write_ply(path: Path, points: np.ndarray) -> Path:
 @pytest.fixture(scope="module")
 def frames() -> dict[str, np.ndarray]:
     """Organized sensor-frame clouds (quarter resolution) of the default sim station."""
-    world = shared_world(load_config(), {})
+    world = SimWorld(load_config())
     return {name: world.render(name, pose, seq=0, timestamp_s=0.0).xyz_m[::2, ::2]
             for name, pose in POSES.items()}
 

@@ -9,7 +9,7 @@ import pytest
 from calibration.calfile import CalibrationError
 from calibration.registration import Prepared, mutual_see_through, see_through_fraction
 from calibration.sources import SensorCloud
-from drivers.sim import shared_world
+from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
 from edge.config import Config, load_config
 from edge.poses import look_at_transform
@@ -25,7 +25,7 @@ def _config(tmp_path, rocks: tuple[int, int] = (4, 8)) -> Config:
 
 
 def _clouds(config: Config, poses: dict[str, np.ndarray]) -> dict[str, SensorCloud]:
-    world = shared_world(config, {})
+    world = SimWorld(config)
     clouds = {}
     for name, pose in poses.items():
         frame = world.render(name, pose, seq=0, timestamp_s=0.0)

@@ -324,6 +324,7 @@ def test_a_due_load_can_be_dumped_without_blocking_the_caller(config):
 
 
 def test_one_shared_world_per_context(config):
+    config = _with_sim(config, process=False)
     context_a: dict = {}
     world = shared_world(config, context_a)
     assert shared_world(config, context_a) is world

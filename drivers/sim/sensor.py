@@ -18,12 +18,15 @@ import math
 import threading
 import time
 import zlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
 from drivers.sim.world import SimWorld, shared_world, sim_serial
+
+if TYPE_CHECKING:
+    from drivers.sim.station import SimStation
 from edge.config import Config, ConfigError, FaultConfig
 from edge.model import Frame
 from edge.poses import look_at_transform
@@ -44,7 +47,7 @@ def check_faults(name: str, faults: list[FaultConfig]) -> None:
 class SimSensor(Sensor):
     """A simulated ToF camera looking at the shared `SimWorld` from a fixed pose."""
 
-    def __init__(self, name: str, world: SimWorld, sensor_to_world: np.ndarray, *,
+    def __init__(self, name: str, world: SimWorld | SimStation, sensor_to_world: np.ndarray, *,
                  serial: str, rate_hz: float, faults: list[FaultConfig],
                  start_monotonic_s: float, sync_offset_s: float | None = None) -> None:
         super().__init__(name)
@@ -162,10 +165,9 @@ class SimSensor(Sensor):
             if taken + delay > deadline:
                 self._timeout(deadline, "frame late")
             time.sleep(max(taken + delay - time.monotonic(), 0.0))
-        self.world.advance(taken, wait=False)
         dust = faults["dust"].level if "dust" in faults else None
-        frame = self.world.render(self.name, self.sensor_to_world, seq=seq, timestamp_s=taken,
-                                  dust=dust)
+        frame = self.world.frame(self.name, self.sensor_to_world, seq=seq, timestamp_s=taken,
+                                 dust=dust)
         self._count("frames")
         return frame
 

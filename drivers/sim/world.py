@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import open3d as o3d
@@ -27,6 +28,9 @@ from drivers.sim.rocks import RockMesh, make_rock, split
 from drivers.sim.tof import measure
 from edge.config import Config
 from edge.model import Frame
+
+if TYPE_CHECKING:
+    from drivers.sim.station import SimStation
 
 #: a strike further than this from every rock misses
 BREAK_REACH_M = 0.35
@@ -166,6 +170,17 @@ class SimWorld:
             confidence=measured.confidence,
             truth_ids=measured.truth_ids,
         )
+
+    def frame(self, sensor_name: str, sensor_to_world: np.ndarray, *, seq: int,
+              timestamp_s: float, dust: float | None = None) -> Frame:
+        """What a simulated sensor asks for: station life advanced to `timestamp_s` (a
+        due load dumped in the background), then that frame rendered."""
+        self.advance(timestamp_s, wait=False)
+        return self.render(sensor_name, sensor_to_world, seq=seq, timestamp_s=timestamp_s,
+                           dust=dust)
+
+    def close(self) -> None:
+        """Nothing to release: this world lives in the caller's process (see SimStation)."""
 
     def _shares_channel(self, sensor_name: str) -> bool:
         """Whether another simulated camera is set to this one's `multi_camera_channel`
@@ -476,11 +491,17 @@ def sim_serial(config: Config, sensor_name: str) -> str:
 _SHARED_LOCK = threading.Lock()
 
 
-def shared_world(config: Config, context: dict) -> SimWorld:
-    """The one world of a service: created on first use, kept in `context["sim_world"]`."""
+def shared_world(config: Config, context: dict) -> SimWorld | SimStation:
+    """The one world of a service: created on first use, kept in `context["sim_world"]`;
+    in a child process (`SimStation`) with `[sim] process = true`."""
     with _SHARED_LOCK:
         world = context.get("sim_world")
         if world is None:
-            world = SimWorld(config)
+            if config.sim.process:
+                from drivers.sim.station import SimStation
+
+                world = SimStation(config)
+            else:
+                world = SimWorld(config)
             context["sim_world"] = world
         return world

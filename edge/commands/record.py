@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from drivers import create_sensor
+    from drivers import create_sensor, release_context
     from drivers.base import FrameIncomplete, FrameTimeout, SensorError
     from drivers.recording import RecordingError, RecordingWriter
     from edge.config import load_config
@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sensor in opened:
             sensor.close()
+        release_context(context)
     print(
         f"recorded {args.frames} frame(s) of {len(sensors)} sensor(s) to {args.out} "
         f"(dropped: {dropped['timeout']} timeout, {dropped['incomplete']} incomplete)"

@@ -10,6 +10,7 @@ one simulated world (which the simulated boom controller then breaks rocks in).
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import threading
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers import create_sensor
+from drivers import create_sensor, release_context
 from drivers.base import Sensor, SensorDisconnected
 from edge.config import Config, ConfigError
 from edge.health.checks import FrequencyCheck, Level, TimestampCheck, temperature_check
@@ -186,6 +187,10 @@ class App:
             interval_s=config.service.status_interval_s, heartbeats=self.heartbeats,
             metrics=self.metrics, notifier=self.notifier, sample=self._facts,
             publish=self._publish)
+        # What is alive now (modules, compiled loops, the scene) lives until exit: frozen
+        # out of the collector, a full collection scans only what frame sets leave behind
+        # instead of holding the interpreter lock for 60 ms (measured) twice a minute.
+        gc.freeze()
         for thread in self._threads:
             thread.start()
         self.worker.start()
@@ -240,6 +245,7 @@ class App:
                 log.warning("%s: close failed: %s", name, exc)
         if self.controller is not None:
             self.controller.stop()
+        release_context(self.context)
         if self.link is not None:
             self.link.stop()
         self.metrics.close()

@@ -1,0 +1,126 @@
+"""SimStation: the simulated world in a child process, frames through shared memory."""
+
+from __future__ import annotations
+
+import time
+from multiprocessing.shared_memory import SharedMemory
+
+import numpy as np
+import pytest
+
+from drivers import create_sensor
+from drivers.base import SensorDisconnected
+from drivers.sim import SimWorld, shared_world
+from drivers.sim.station import SimStation
+from edge.config import Config, load_config
+from edge.poses import sensor_transforms
+from edge.service.app import App
+
+
+@pytest.fixture(scope="module")
+def config() -> Config:
+    return load_config()
+
+
+@pytest.fixture
+def station(config):
+    station = SimStation(config)
+    yield station
+    station.close()
+
+
+def test_the_default_config_runs_the_simulated_world_in_a_child_process(config):
+    context: dict = {}
+    world = shared_world(config, context)
+    try:
+        assert isinstance(world, SimStation)
+        assert shared_world(config, context) is world
+    finally:
+        world.close()
+    in_process = config.model_copy(update={"sim": config.sim.model_copy(update={"process": False})})
+    assert isinstance(shared_world(in_process, {}), SimWorld)
+
+
+def test_station_frames_are_the_in_process_worlds_frames(config, station):
+    world = SimWorld(config)
+    for name, pose in sensor_transforms(config).items():
+        for seq in (0, 7):
+            remote = station.frame(name, pose, seq=seq, timestamp_s=station.start_s + 0.1)
+            local = world.frame(name, pose, seq=seq, timestamp_s=world.start_s + 0.1)
+            assert remote.sensor == name and remote.serial == local.serial and remote.seq == seq
+            for field in ("xyz_m", "intensity", "confidence", "truth_ids"):
+                remote_array, local_array = getattr(remote, field), getattr(local, field)
+                assert remote_array.dtype == local_array.dtype, field
+                assert np.array_equal(remote_array, local_array, equal_nan=True), field
+
+
+def test_frames_handed_out_are_copies_that_the_next_frame_leaves_alone(config, station):
+    pose = sensor_transforms(config)["left"]
+    first = station.frame("left", pose, seq=1, timestamp_s=station.start_s)
+    kept = first.xyz_m.copy()
+    station.frame("left", pose, seq=2, timestamp_s=station.start_s)
+    assert np.array_equal(first.xyz_m, kept, equal_nan=True)
+
+
+def test_a_strike_through_the_station_breaks_the_rock_every_sensor_sees(config, station):
+    poses = sensor_transforms(config)
+    target = next(rock for rock in station.truth_rocks() if rock.oversize)
+    before = {name: station.frame(name, pose, seq=0, timestamp_s=station.start_s)
+              for name, pose in poses.items()}
+    assert any(target.id in frame.truth_ids for frame in before.values())
+    version = station.version
+    assert station.break_rock_near(np.r_[target.centroid_m[:2], target.bounds_m[1, 2]])
+    assert not station.break_rock_near(np.array([50.0, 50.0, 0.0]))
+    assert target.id not in {rock.id for rock in station.truth_rocks()}
+    for name, pose in poses.items():
+        frame = station.frame(name, pose, seq=1, timestamp_s=station.start_s)
+        assert target.id not in frame.truth_ids
+    assert station.version == version + 1
+
+
+def test_a_station_that_died_is_a_disconnected_sensor(config):
+    context: dict = {}
+    sensor = create_sensor("left", config, context)
+    station = context["sim_world"]
+    try:
+        sensor.open()
+        assert sensor.read(2.0).xyz_m is not None
+        station._process.kill()  # noqa: SLF001 - the child dies as a process can
+        station._process.join(5.0)  # noqa: SLF001
+        with pytest.raises(SensorDisconnected, match="simulated station process ended"):
+            sensor.read(2.0)
+    finally:
+        station.close()
+
+
+def test_close_ends_the_child_and_frees_the_frame_buffers(config):
+    station = SimStation(config)
+    station.frame("left", sensor_transforms(config)["left"], seq=0, timestamp_s=0.0)
+    names = [buffer.name for buffer in station._buffers.values()]  # noqa: SLF001
+    process = station._process  # noqa: SLF001
+    station.close()
+    assert not process.is_alive() and process.exitcode == 0
+    for name in names:
+        with pytest.raises(FileNotFoundError):
+            SharedMemory(name=name)
+    with pytest.raises(SensorDisconnected):
+        station.frame("left", sensor_transforms(config)["left"], seq=1, timestamp_s=0.0)
+
+
+def test_the_service_stops_its_simulated_station(config):
+    free_port = config.model_copy(update={"metrics": config.metrics.model_copy(update={"port": 0})})
+    app = App(free_port, environ={})
+    app.start()
+    try:
+        assert app.first_set_done.wait(30.0)
+        station = app.context["sim_world"]
+        assert isinstance(station, SimStation)
+        process = station._process  # noqa: SLF001
+        assert process.is_alive()
+    finally:
+        app.stop()
+    deadline = time.monotonic() + 10.0
+    while process.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not process.is_alive()
+    assert "sim_world" not in app.context
