@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 from multiprocessing.shared_memory import SharedMemory
 
@@ -44,7 +46,7 @@ def test_the_default_config_runs_the_simulated_world_in_a_child_process(config):
 def test_station_frames_are_the_in_process_worlds_frames(config, station):
     world = SimWorld(config)
     for name, pose in sensor_transforms(config).items():
-        for seq in (0, 7):
+        for seq in (0, 1, 2, 7, 8):  # foreseen (rendered ahead) and not
             remote = station.frame(name, pose, seq=seq, timestamp_s=station.start_s + 0.1)
             local = world.frame(name, pose, seq=seq, timestamp_s=world.start_s + 0.1)
             assert remote.sensor == name and remote.serial == local.serial and remote.seq == seq
@@ -124,3 +126,17 @@ def test_the_service_stops_its_simulated_station(config):
         time.sleep(0.05)
     assert not process.is_alive()
     assert "sim_world" not in app.context
+
+
+def test_the_child_ignores_a_terminal_interrupt_and_ends_when_closed(config):
+    station = SimStation(config)
+    pose = sensor_transforms(config)["left"]
+    station.frame("left", pose, seq=0, timestamp_s=0.0)
+    process = station._process  # noqa: SLF001
+    for signum in (signal.SIGINT, signal.SIGTERM):  # a Ctrl-C or systemd's stop reaches the group
+        os.kill(process.pid, signum)
+    time.sleep(0.3)
+    assert process.is_alive()
+    assert station.frame("left", pose, seq=1, timestamp_s=0.0).xyz_m is not None
+    station.close()
+    assert process.exitcode == 0
