@@ -5,7 +5,8 @@ processed: overtaken by a newer one while a perception stage was busy), those
 processed although past service.deadline_s (late), the mean time per stage and
 the mean age of frames at hand-over and at pairing, frame-to-plan latency
 percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
-decision) and resident memory over time.
+decision) and resident memory over time (the service's, and the simulated
+station's child process where there is one).
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import threading
 import time
 from pathlib import Path
@@ -26,12 +28,23 @@ from edge.metrics import DROP_REASONS, STAGES
 from edge.service.app import App
 
 
-def rss_mib() -> float:
-    """Resident set size of this process from /proc/self/status."""
-    for line in Path("/proc/self/status").read_text().splitlines():
+def rss_mib(pid: int | str = "self") -> float:
+    """Resident set size of a process (this one by default) from /proc/PID/status."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
+    raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
+
+
+def station_rss_mib() -> float | None:
+    """Resident set size of the simulated station's child process, if there is one."""
+    for child in multiprocessing.active_children():
+        if child.name == "sim-station" and child.pid is not None:
+            try:
+                return rss_mib(child.pid)
+            except (OSError, RuntimeError):
+                return None
+    return None
 
 
 def main() -> None:
@@ -53,10 +66,17 @@ def main() -> None:
     start = time.monotonic()
     app.start()
     rss: list[tuple[float, float]] = []
+    station_rss: list[tuple[float, float]] = []
+
+    def sample(elapsed_s: float) -> None:
+        rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
+        if (station := station_rss_mib()) is not None:
+            station_rss.append((round(elapsed_s, 1), round(station, 1)))
+
     while (elapsed := time.monotonic() - start) < args.duration:
-        rss.append((round(elapsed, 1), round(rss_mib(), 1)))
+        sample(elapsed)
         time.sleep(min(args.sample, max(0.0, args.duration - elapsed)))
-    rss.append((round(time.monotonic() - start, 1), round(rss_mib(), 1)))
+    sample(time.monotonic() - start)
     app.stop()
     registry = app.metrics.registry
     formed = registry.get_sample_value("rockbreaker_frame_sets_total") or 0.0
@@ -97,6 +117,7 @@ def main() -> None:
         "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
         "rss_mib": rss,
         "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
+        "station_rss_mib": station_rss,
     }
     text = json.dumps(result, indent=2)
     print(text)

@@ -136,30 +136,3 @@ def test_failing_driver_stats_are_logged_once_and_acquisition_goes_on(caplog) ->
     assert warnings == ["left: driver stats unavailable: counter node unreadable"]
     assert math.isnan(metrics.registry.get_sample_value("rockbreaker_sensor_device_frame_id",
                                                         {"sensor": "left"}))
-
-
-def test_dust_and_temperature_are_measured_after_the_frame_is_queued() -> None:
-    metrics = Metrics(["left"])
-    frames = LatestFrames(["left"], 2, lambda name: None)
-    stop = threading.Event()
-    order: list[tuple[str, int, bool]] = []
-    queued_seqs: set[int] = set()
-
-    def on_queued(frame: Frame) -> None:
-        queued_seqs.update(f.seq for f in frames.take_all(0.0))
-        order.append(("queued", frame.seq, frame.seq in queued_seqs))
-
-    thread = Acquisition(BrokenStatsSensor(), load_config(), frames, metrics, Heartbeats(5.0),
-                         stop, lambda frame: order.append(("arrived", frame.seq, False)),
-                         opened=True, on_queued=on_queued)
-    thread.start()
-    deadline = time.monotonic() + 10.0
-    while len(order) < 10 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    stop.set()
-    thread.join(5.0)
-    arrived = [seq for kind, seq, _ in order if kind == "arrived"]
-    queued = [(seq, was_queued) for kind, seq, was_queued in order if kind == "queued"]
-    assert len(queued) >= 4
-    assert all(was_queued for _, was_queued in queued)  # the frame was in the queue already
-    assert [seq for seq, _ in queued] == arrived[:len(queued)]

@@ -77,10 +77,7 @@ class Acquisition(threading.Thread):
 
     def __init__(self, sensor: Sensor, config: Config, frames: LatestFrames, metrics: Metrics,
                  heartbeats: Heartbeats, stop: threading.Event,
-                 on_frame: Callable[[Frame], None], *, opened: bool = False,
-                 on_queued: Callable[[Frame], None] | None = None) -> None:
-        """`on_frame` runs before a frame is queued (it must be quick: liveness);
-        `on_queued` after, off the frame's path to a plan (dust, temperature)."""
+                 on_frame: Callable[[Frame], None], *, opened: bool = False) -> None:
         super().__init__(name=f"acquire-{sensor.name}", daemon=True)
         self.sensor = sensor
         self.stage = f"acquire:{sensor.name}"
@@ -90,7 +87,6 @@ class Acquisition(threading.Thread):
         self._heartbeats = heartbeats
         self._halt = stop
         self._on_frame = on_frame
-        self._on_queued = on_queued
         self._open = opened
         self._lost_since: float | None = None if opened else time.monotonic()
         self._ever_delivered = False
@@ -190,8 +186,6 @@ class Acquisition(threading.Thread):
         self._metrics.latency.labels("acquisition").observe(
             max(0.0, time.monotonic() - frame.timestamp_s))
         self._frames.put(frame)
-        if self._on_queued is not None:
-            self._on_queued(frame)
 
     def _lost(self) -> None:
         self._close()

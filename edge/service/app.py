@@ -63,16 +63,11 @@ class SensorHealth:
         self._metrics = metrics
 
     def on_frame(self, frame: Frame) -> None:
-        """A frame arrived (before it is queued: the sensor is up for its frame set)."""
         now_s = time.monotonic()
         if self.first_frame_s is None:
             self.first_frame_s = now_s
         self.seen.update(now_s)
         self.rate.tick(now_s)
-
-    def measure(self, frame: Frame) -> None:
-        """Dust and temperature of a frame, after it is queued: a few ms of numpy kept off
-        the frame's path to a plan; the dust level it sets applies from the next frame set."""
         reading = self.dust.update(frame)
         self.level.update(None if reading is None else reading.index)
         self._metrics.dust.labels(self.name).set(float("nan") if reading is None
@@ -180,8 +175,7 @@ class App:
             self._health[name] = health
             self._threads.append(Acquisition(self._sensors[name], config, frames, self.metrics,
                                              self.heartbeats, self._stop, health.on_frame,
-                                             opened=name in opened,
-                                             on_queued=health.measure))
+                                             opened=name in opened))
         self._threads.append(threading.Thread(target=self._sync_loop,
                                               args=(frames, self.worker.inbox),
                                               name="sync", daemon=True))
