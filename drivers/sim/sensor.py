@@ -24,12 +24,12 @@ import numpy as np
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
 from drivers.sim.world import SimWorld, shared_world, sim_serial
-
-if TYPE_CHECKING:
-    from drivers.sim.station import SimStation
 from edge.config import Config, ConfigError, FaultConfig
 from edge.model import Frame
 from edge.poses import look_at_transform
+
+if TYPE_CHECKING:
+    from drivers.sim.station import SimStation
 
 _FRACTION_KINDS = ("drop", "dust")
 

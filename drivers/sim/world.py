@@ -396,19 +396,18 @@ class SimWorld:
         and their `SimRock`, which is how `_commit` knows what to re-cast."""
         grate = self._grate
         pile = Pile([part.mesh for part in self._parts], self._part_samples)
-        changed = [_box(rock) for rock in removed]
+        changed = [_box(rock) for rock in removed]  # grows with every rock that falls
         order = sorted(resting, key=lambda rock: float(rock.mesh.vertices[:, 2].min()))
-        still: list[SimRock] = []
+        still = list(order)
         falling: list[SimRock] = []
-        for rock in order:
-            (falling if _rests_on_any(rock, changed) else still).append(rock)
         grown = True
         while grown:  # the rocks over a falling rock may fall too
             grown = False
             for rock in list(still):
-                if _rests_on_any(rock, [_box(other) for other in falling]):
+                if _rests_on_any(rock, changed):
                     still.remove(rock)
                     falling.append(rock)
+                    changed.append(_box(rock))
                     grown = True
         for rock in still:
             pile.add(rock.mesh, rock.samples)
