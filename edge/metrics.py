@@ -29,8 +29,10 @@ DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_ove
 #: pipeline stages timed per frame set; "total" is frame acquisition to plan decision.
 #: "acquisition" (a frame's acquisition time to its hand-over by the driver) and "pairing"
 #: (a frame set's oldest frame to the set formed) are ages: where frames get old before
-#: perception sees them.
-STAGES = ("acquisition", "pairing", "fusion", "segmentation", "planning", "gate", "total")
+#: perception sees them. "crop" is per frame (its world-frame crop and normals, made by its
+#: sensor's thread on arrival); "fusion" then joins the frame set's crops.
+STAGES = ("acquisition", "crop", "pairing", "fusion", "segmentation", "planning", "gate",
+          "total")
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
 TEMPERATURE_VALUES = {"Ok": 0.0, "Critical": 1.0, "Error": 2.0}
 #: driver counters (Sensor.stats()) exported per sensor: name, help, the stats keys that

@@ -1,7 +1,7 @@
-"""The perception worker's two stages: fusion of frame set N+1 overlaps segmentation of N,
-each stage works on the newest item, drops are counted once per sensor, a failing stage
-costs one frame set, a hung stage is the one named by the heartbeats, and the newest
-frame set is never dropped for its age (ages are injected, so no test rides on timing)."""
+"""The perception worker: frames cropped on arrival are joined, not cropped again; the
+stage works on the newest frame set, drops are counted once per sensor, a failure costs
+one frame set, a hung stage is named by the heartbeats, and the newest frame set is
+never dropped for its age (ages are injected, so no test rides on timing)."""
 
 from __future__ import annotations
 
@@ -9,15 +9,18 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from test_service_plans import PassGate, RecordingLink
 
 from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
+from edge.perception.fusion import crop_frame, fuse
 from edge.planning import TargetGate
+from edge.service import perception
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
-from edge.service.perception import FUSION_STAGE, SEGMENTATION_STAGE, PerceptionWorker
+from edge.service.perception import PERCEPTION_STAGE, FrameCrops, PerceptionWorker
 
 SENSORS = ("left", "right")
 WAIT_S = 10.0  # generous: these waits end on events, the limit only catches a deadlock
@@ -81,37 +84,73 @@ def wait_until(predicate, what: str) -> None:
         time.sleep(0.01)
 
 
-def test_the_next_frame_set_is_fused_while_the_previous_one_is_segmented() -> None:
-    metrics = Metrics(SENSORS)
-    processed: list[int] = []
-    worker, script = scripted_worker(metrics, processed=processed)
-    second_fusing = threading.Event()
-    overlapped = threading.Event()
-
-    def fuse_hook(number: int) -> None:
-        if number == 1:
-            second_fusing.set()
-
-    def segment_hook(number: int) -> None:
-        # segmentation of set 0 only finishes once fusion of set 1 has begun: a worker that
-        # ran the stages one after the other would never get there
-        if number == 0 and second_fusing.wait(WAIT_S):
-            overlapped.set()
-
-    script.fuse_hook, script.segment_hook = fuse_hook, segment_hook
-    worker.start()
-    try:
-        worker.inbox.put(frame_set(0))
-        wait_until(lambda: script.fused == [0], "set 0 fused")
-        worker.inbox.put(frame_set(1))
-        wait_until(lambda: processed == [0, 1], "both sets through")
-    finally:
-        worker.stop()
-    assert overlapped.is_set()
-    assert stale(metrics, "left") == 0
+def grate_frame(sensor: str, seq: int, xyz_m: np.ndarray | None = None) -> Frame:
+    """A sensor frame (identity pose) of a flat patch 0.2 m above the grate's bars."""
+    config = load_config()
+    grate = config.site.grate
+    if xyz_m is None:
+        x, y = np.meshgrid(np.linspace(*grate.x_range, 40), np.linspace(*grate.y_range, 30))
+        xyz_m = np.stack([x, y, np.full_like(x, grate.top_z + 0.2)], axis=-1)
+    return Frame(sensor, "SIM", seq, 100.0 + seq / 30, xyz_m.astype(np.float32))
 
 
-def test_fusion_waits_for_segmentation_instead_of_fusing_sets_it_would_overtake() -> None:
+def test_a_frame_cropped_on_arrival_is_joined_without_being_cropped_again() -> None:
+    config = load_config()
+    transforms = {name: np.eye(4) for name in SENSORS}
+    crops = FrameCrops(transforms, config, Metrics(SENSORS))
+    frames = {name: grate_frame(name, 7) for name in SENSORS}
+    crops.add(frames["left"])  # "right" did not arrive through an acquisition thread
+    cropped_again = []
+
+    def counting(frame, transform, config):
+        cropped_again.append(frame.sensor)
+        return crops.crop(frame, transform, config)
+
+    cloud = fuse(FrameSet(0, frames), transforms, config, crop=counting)
+    expected = fuse(FrameSet(0, frames), transforms, config)
+    np.testing.assert_array_equal(cloud.points_m, expected.points_m)
+    np.testing.assert_array_equal(cloud.source, expected.source)
+    np.testing.assert_array_equal(cloud.normals, expected.normals)
+    assert len(cloud.points_m) == 2 * 40 * 30
+    left = grate_frame("left", 8)
+    crops.add(left)
+    made = crops.crop(left, transforms["left"], config)
+    assert crops.crop(left, transforms["left"], config) is not made  # taken: made anew
+
+
+def test_taking_a_crop_discards_the_older_crops_of_its_sensor(monkeypatch) -> None:
+    config = load_config()
+    crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
+    cropped: list[int] = []
+
+    def counting(frame, transform, config):
+        cropped.append(frame.seq)
+        return crop_frame(frame, transform, config)
+
+    monkeypatch.setattr(perception, "crop_frame", counting)
+    frames = [grate_frame("left", seq) for seq in range(3)]
+    for frame in frames:
+        crops.add(frame)
+    crops.crop(frames[2], np.eye(4), config)
+    assert cropped == [0, 1, 2]  # on arrival only
+    crops.crop(frames[0], np.eye(4), config)
+    crops.crop(frames[1], np.eye(4), config)
+    assert cropped == [0, 1, 2, 0, 1]  # discarded with the take of frame 2: cropped again
+
+
+def test_a_frame_that_cannot_be_cropped_on_arrival_fails_in_the_stage_instead() -> None:
+    config = load_config()
+    crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
+    broken = grate_frame("left", 0, np.zeros((4, 4), np.float32))
+    crops.add(broken)  # the acquisition thread goes on
+    with pytest.raises(ValueError, match="xyz has shape"):
+        crops.crop(broken, np.eye(4), config)
+    np.testing.assert_array_equal(
+        crops.crop(grate_frame("left", 1), np.eye(4), config).points_m,
+        crop_frame(grate_frame("left", 1), np.eye(4), config).points_m)
+
+
+def test_a_busy_stage_takes_the_newest_frame_set_waiting_and_the_others_are_stale() -> None:
     metrics = Metrics(SENSORS)
     processed: list[int] = []
     worker, script = scripted_worker(metrics, processed=processed)
@@ -120,20 +159,16 @@ def test_fusion_waits_for_segmentation_instead_of_fusing_sets_it_would_overtake(
     worker.start()
     try:
         worker.inbox.put(frame_set(0))
-        wait_until(lambda: script.fused == [0], "set 0 fused")
-        worker.inbox.put(frame_set(1))
-        wait_until(lambda: script.fused == [0, 1], "set 1 fused while 0 is segmented")
-        # set 1 waits for segmentation; a fusion that ran ahead would take 2 or 3 now and
-        # overtake 1 unread (then 1 is never processed)
-        worker.inbox.put(frame_set(2))
-        worker.inbox.put(frame_set(3))  # replaces 2 in the inbox
+        wait_until(lambda: script.fused == [0], "set 0 taken")
+        for number in (1, 2, 3):  # arrive while 0 is segmented: each replaces the last
+            worker.inbox.put(frame_set(number))
         release.set()
         wait_until(lambda: processed[-1:] == [3], "set 3 through")
     finally:
         worker.stop()
-    assert script.fused == [0, 1, 3]
-    assert processed == [0, 1, 3]
-    assert stale(metrics, "left") == stale(metrics, "right") == 1
+    assert script.fused == [0, 3]
+    assert processed == [0, 3]
+    assert stale(metrics, "left") == stale(metrics, "right") == 2
 
 
 def test_a_frame_set_replaced_before_fusion_is_stale_once_per_sensor() -> None:
@@ -166,7 +201,7 @@ def test_a_failing_fusion_costs_one_frame_set_and_the_next_goes_through() -> Non
     assert stale(metrics, "left") == 0
 
 
-def test_a_hung_fusion_stage_is_named_while_segmentation_keeps_beating() -> None:
+def test_a_hung_stage_is_named_by_the_heartbeats() -> None:
     heartbeats = Heartbeats(hang_s=1.0)
     worker, script = scripted_worker(Metrics(SENSORS), heartbeats)
     entered, release = threading.Event(), threading.Event()
@@ -180,30 +215,30 @@ def test_a_hung_fusion_stage_is_named_while_segmentation_keeps_beating() -> None
     try:
         worker.inbox.put(frame_set(0))
         assert entered.wait(WAIT_S)
-        time.sleep(2.0)  # twice the hang limit; the idle segmentation stage beats every 0.25 s
+        time.sleep(2.0)  # twice the hang limit
         hung = [result.name for result in heartbeats.hung(time.monotonic())]
     finally:
         release.set()
         worker.stop()
-    assert hung == [f"stage {FUSION_STAGE}"]
-    assert set(heartbeats.stages) == {FUSION_STAGE, SEGMENTATION_STAGE}
+    assert hung == [f"stage {PERCEPTION_STAGE}"]
+    assert set(heartbeats.stages) == {PERCEPTION_STAGE}
 
 
 def test_past_the_deadline_a_frame_set_gives_way_only_to_a_newer_one_already_waiting() -> None:
     metrics = Metrics(SENSORS)
     worker, _ = scripted_worker(metrics)
-    fusion, _ = worker.threads
+    (stage,) = worker.threads
     now_s = time.monotonic()
     old = frame_set(0, age_s=10.0)  # far beyond service.deadline_s (0.2 s): no timing luck
-    assert fusion.newest_in_time(old, now_s) is old  # the newest data is never dropped for age
+    assert stage.newest_in_time(old, now_s) is old  # the newest data is never dropped for age
     assert stale(metrics, "left") == 0
     newer = frame_set(1, age_s=5.0)
     worker.inbox.put(newer)
-    assert fusion.newest_in_time(old, now_s) is newer  # also past it, but the newest there is
+    assert stage.newest_in_time(old, now_s) is newer  # also past it, but the newest there is
     assert stale(metrics, "left") == stale(metrics, "right") == 1
     fresh, waiting = frame_set(2), frame_set(3)
     worker.inbox.put(waiting)
-    assert fusion.newest_in_time(fresh, time.monotonic()) is fresh  # in time: kept
+    assert stage.newest_in_time(fresh, time.monotonic()) is fresh  # in time: kept
     assert worker.inbox.take(0.0) is waiting
 
 

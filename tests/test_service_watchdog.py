@@ -80,14 +80,14 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
             time.sleep(2.0)
             pings_while_hung = [t for t in systemd.times("WATCHDOG=1") if t > fault_s]
             statuses = [text for _, text in systemd.messages
-                        if "stage hung: perception:segmentation" in text]
+                        if "stage hung: perception" in text]
             hanging.release.set()
             wait_for(lambda: bus.last_state() == ServiceState.OK, 10.0, "OK after the hang")
             resumed_s = time.monotonic()
             wait_for(lambda: any(t > resumed_s for t in systemd.times("WATCHDOG=1")), 3.0,
                      "pings to resume")
             stalls = counter(app, "rockbreaker_stage_stalls_total",
-                             stage="perception:segmentation")
+                             stage="perception")
             # a stage that fails (instead of hanging) costs frame sets, not the loop
             app.worker.segmenter = FailingSegmenter()
             wait_for(lambda: counter(app, "rockbreaker_perception_errors_total") >= 3, 10.0,

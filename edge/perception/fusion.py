@@ -14,6 +14,9 @@ Normals are estimated here while the image structure still exists (see
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import open3d as o3d
@@ -26,7 +29,24 @@ from edge.perception.normals import kdtree_normals, organized_normals, orient_up
 RANSAC_VOXEL_M = 0.05
 
 
-def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config) -> FusedCloud:
+@dataclass(frozen=True, slots=True)
+class FrameCrop:
+    """One frame's share of a fused cloud: its points on the grate in the world frame,
+    their normals, flat pixel indices and (simulated frames) truth ids. A frame is
+    cropped on its own, so the service crops each frame as it arrives (docs/operations.md)."""
+
+    points_m: np.ndarray  # N x 3 float64, world frame
+    normals: np.ndarray  # N x 3 float32, oriented up
+    pixels: np.ndarray  # N int64, flat index into the frame's image
+    truth_ids: np.ndarray | None  # N int32
+
+
+#: how `fuse` gets a frame's crop: `crop_frame`, or a cache of crops made earlier
+Cropper = Callable[[Frame, np.ndarray, Config], FrameCrop]
+
+
+def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config, *,
+         crop: Cropper | None = None) -> FusedCloud:
     """The frame set's world-frame cloud; `source` rows are (sensor index, flat pixel)."""
     names = tuple(name for name in sorted(frame_set.frames)
                   if frame_set.frames[name].xyz_m is not None)
@@ -34,30 +54,27 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config)
     for name in names:
         if name not in transforms:
             raise ValueError(f"fusion: no sensor -> world transform for sensor {name!r}")
-    jobs = [(index, frame_set.frames[name], transforms[name])
-            for index, name in enumerate(names)]
-    parts = [_sensor_part(*job, config, with_truth) for job in jobs]
-    points = [part[0] for part in parts]
-    normals = [part[1] for part in parts]
-    sources = [part[2] for part in parts]
-    truths = [part[3] for part in parts if part[3] is not None]
+    cropper = crop_frame if crop is None else crop
+    parts = [cropper(frame_set.frames[name], transforms[name], config) for name in names]
     cloud = FusedCloud(
         frame_set_id=frame_set.id,
         timestamp_s=frame_set.timestamp_s if frame_set.frames else 0.0,
-        points_m=_stack(points, (0, 3), np.float64),
+        points_m=_stack([part.points_m for part in parts], (0, 3), np.float64),
         sensors=names,
-        source=_stack(sources, (0, 2), np.int64),
-        normals=_stack(normals, (0, 3), np.float32),
-        truth_ids=_stack(truths, (0,), np.int32) if with_truth else None,
+        source=_stack([np.column_stack([np.full(len(part.pixels), index, np.int64),
+                                        part.pixels])
+                       for index, part in enumerate(parts)], (0, 2), np.int64),
+        normals=_stack([part.normals for part in parts], (0, 3), np.float32),
+        truth_ids=_stack([part.truth_ids for part in parts if part.truth_ids is not None],
+                         (0,), np.int32) if with_truth else None,
     )
     if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
     return cloud
 
 
-def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config,
-                 with_truth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    """(points, normals, source rows, truth ids) of one sensor's frame on the grate."""
+def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
+    """One sensor frame moved to the world frame and cropped, with its normals."""
     low, high = _roi_bounds(config)
     matrix = np.asarray(transform, dtype=np.float32)[:3]
     # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul.
@@ -72,10 +89,9 @@ def _sensor_part(index: int, frame: Frame, transform: np.ndarray, config: Config
     normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
                                           config.fusion.normal_max_step_m,
                                           config.fusion.normal_speckle_m))
-    source = np.column_stack([np.full(len(pixels), index, np.int64), pixels])
-    truth = (np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32)
-             if with_truth else None)
-    return points, normals, source, truth
+    truth = (None if frame.truth_ids is None
+             else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
+    return FrameCrop(points, normals, pixels.astype(np.int64), truth)
 
 
 def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,

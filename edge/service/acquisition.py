@@ -77,7 +77,10 @@ class Acquisition(threading.Thread):
 
     def __init__(self, sensor: Sensor, config: Config, frames: LatestFrames, metrics: Metrics,
                  heartbeats: Heartbeats, stop: threading.Event,
-                 on_frame: Callable[[Frame], None], *, opened: bool = False) -> None:
+                 on_frame: Callable[[Frame], None], *, opened: bool = False,
+                 prepare: Callable[[Frame], None] | None = None) -> None:
+        """`on_frame`: health bookkeeping of every frame delivered; `prepare`: work on the
+        frame in this thread before it is queued for pairing (perception's crop)."""
         super().__init__(name=f"acquire-{sensor.name}", daemon=True)
         self.sensor = sensor
         self.stage = f"acquire:{sensor.name}"
@@ -87,6 +90,7 @@ class Acquisition(threading.Thread):
         self._heartbeats = heartbeats
         self._halt = stop
         self._on_frame = on_frame
+        self._prepare = prepare
         self._open = opened
         self._lost_since: float | None = None if opened else time.monotonic()
         self._ever_delivered = False
@@ -182,9 +186,11 @@ class Acquisition(threading.Thread):
         self._ever_delivered = True
         self._metrics.frames.labels(name).inc()
         self._on_frame(frame)
-        # its age when queued for pairing (device clock mapped to the host's may lead by a hair)
+        # its age on arrival (device clock mapped to the host's may lead by a hair)
         self._metrics.latency.labels("acquisition").observe(
             max(0.0, time.monotonic() - frame.timestamp_s))
+        if self._prepare is not None:
+            self._prepare(frame)
         self._frames.put(frame)
 
     def _lost(self) -> None:

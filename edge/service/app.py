@@ -175,7 +175,8 @@ class App:
             self._health[name] = health
             self._threads.append(Acquisition(self._sensors[name], config, frames, self.metrics,
                                              self.heartbeats, self._stop, health.on_frame,
-                                             opened=name in opened))
+                                             opened=name in opened,
+                                             prepare=self.worker.crops.add))
         self._threads.append(threading.Thread(target=self._sync_loop,
                                               args=(frames, self.worker.inbox),
                                               name="sync", daemon=True))
