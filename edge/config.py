@@ -181,6 +181,7 @@ class FusionConfig(Section):
     max_height_m: PositiveFloat = 2.0
     ransac_distance_m: PositiveFloat = 0.02
     ransac_iterations: Annotated[int, Field(ge=10)] = 200
+    pixel_stride: Annotated[int, Field(ge=1, le=8)] = 2
     normal_window_px: Annotated[int, Field(ge=3, le=31)] = 5
     normal_max_step_m: NonNegativeFloat = 0.06
     normal_speckle_m: NonNegativeFloat = 0.06

@@ -346,7 +346,8 @@ def test_three_devices_survive_repeated_re_enumerations_while_streaming(viky, de
     shared = SharedHarvester.acquire([viky])
     try:
         for _ in range(5):
-            _wait_frames(devices[0], 3)
+            for device in devices:  # each streams again before the next re-creation
+                _wait_frames(device, 3)
             shared.reenumerate()
         for device in devices:
             _wait_frames(device, 3)

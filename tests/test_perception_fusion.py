@@ -30,6 +30,20 @@ def test_fused_points_are_world_points_of_their_source_pixels():
     np.testing.assert_array_equal(cloud.truth_ids, frame.truth_ids.reshape(-1)[cloud.source[:, 1]])
 
 
+@pytest.mark.parametrize("pixel_stride", [1, 2, 3])
+def test_only_the_sampled_pixels_become_points_with_normals_from_every_pixel(pixel_stride):
+    frame, transform = overhead_frame()
+    every = fuse(FrameSet(0, {"top": frame}), {"top": transform}, _config(pixel_stride=1))
+    cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform},
+                 _config(pixel_stride=pixel_stride))
+    row, col = np.divmod(every.source[:, 1], frame.xyz_m.shape[1])
+    kept = (row + col) % pixel_stride == 0
+    assert 0 < kept.sum() < len(kept) or pixel_stride == 1
+    np.testing.assert_array_equal(cloud.source, every.source[kept])
+    np.testing.assert_array_equal(cloud.points_m, every.points_m[kept])
+    np.testing.assert_array_equal(cloud.normals, every.normals[kept])
+
+
 def test_bars_floor_and_everything_outside_the_grate_are_cropped():
     config = _config()
     grate = config.site.grate

@@ -29,9 +29,12 @@ def _config(**geometric):
     return config.model_copy(update={"pipeline": pipeline})
 
 
-def _segment(domes=None, **geometric):
+def _segment(domes=None, pixel_stride=None, **geometric):
     frame, transform = overhead_frame(domes=domes) if domes else overhead_frame()
     config = _config(**geometric)
+    if pixel_stride is not None:
+        config = config.model_copy(update={"fusion": config.fusion.model_copy(
+            update={"pixel_stride": pixel_stride})})
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     return cloud, GeometricSegmenter(config).segment(cloud)
 
@@ -94,7 +97,12 @@ STACKED = ((0.0, 0.0, 0.45, 0.45, 0.3), (0.1, 0.1, 0.15, 0.15, 0.4))
 def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane():
     from edge.perception import geometric
 
+    # The seeds of the frame's every pixel (8 mm): thinned to the service's checkerboard,
+    # the voxel of a rock's highest point need not be its seed, and the seed's plain rule
+    # happens to keep both seeds on this scene; the segmentation is checked at both below.
     config = _config()
+    config = config.model_copy(update={"fusion": config.fusion.model_copy(
+        update={"pixel_stride": 1})})
     frame, transform = overhead_frame(domes=STACKED)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
     p = config.pipeline.geometric
@@ -107,15 +115,17 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
         tops.append(voxels.node_of_point[mine[np.argmax(cloud.points_m[mine, 2])]])
     # Seed 002's local maximum: the higher rock within seed_radius_m takes the low
     # boulder's seed, and the higher rock's fill runs down over the whole boulder.
-    ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min)
+    ranks = np.argsort(voxels.priority(p.seed_radius_m, p.seed_normal_z_min))
     assert ranks[tops[0]] > ranks[tops[1]]
-    assert len(_segment(STACKED, seed_plane_margin_m=math.inf)[1].rocks) == 1
+    assert len(_segment(STACKED, 1, seed_plane_margin_m=math.inf)[1].rocks) == 1
     # That rock lies far above the boulder top's tangent plane: it is not the same
     # surface, so the boulder keeps its seed, filled first (lowest seed first).
-    ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min, p.seed_plane_margin_m)
+    ranks = np.argsort(voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
+                                       p.seed_plane_margin_m))
     assert ranks[tops[0]] < ranks[tops[1]]
-    cloud, result = _segment(STACKED)
-    assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
+    for pixel_stride in (None, 1):
+        cloud, result = _segment(STACKED, pixel_stride)
+        assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
 
 
 def _two_patches(tilt: float):
@@ -277,11 +287,10 @@ def _bounds(points):
     return finite_bounds(points)[:2]
 
 
-def _sequential_algorithm_1(position, normal, cell, ranks, p):
+def _sequential_algorithm_1(position, normal, cell, order, p):
     """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point,
     plus the fill's concave-bend stop. Neighbours: within the search radius, among the
     voxels whose grid offset is."""
-    order = np.argsort(ranks)
     claimed = np.full(len(position), -1)
     cosine = math.cos(math.radians(p.angle_threshold_deg))
     bend = 2 * math.sin(math.radians(p.fill_concavity_deg) / 2)
@@ -326,13 +335,13 @@ def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavi
     voxels = geometric._Voxels(grid, cloud.points_m, cloud.normals)
     voxels.neighbours(p.search_radius_m)
     rng = np.random.default_rng(3)
-    for ranks in (voxels.priority(p.seed_radius_m, p.seed_normal_z_min),
+    for order in (voxels.priority(p.seed_radius_m, p.seed_normal_z_min),
                   rng.permutation(len(voxels))):
         _, ny, nz = voxels.grid_shape
         cell = np.column_stack([voxels.linear // (ny * nz), voxels.linear // nz % ny,
                                 voxels.linear % nz])
-        expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, ranks, p)
-        np.testing.assert_array_equal(voxels.flood_fill(ranks, p), expected)
+        expected = _sequential_algorithm_1(voxels.position_m, voxels.normal, cell, order, p)
+        np.testing.assert_array_equal(voxels.flood_fill(order, p), expected)
 
 
 @settings(max_examples=15, deadline=None)

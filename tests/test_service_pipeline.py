@@ -111,7 +111,7 @@ def test_a_frame_cropped_on_arrival_is_joined_without_being_cropped_again() -> N
     np.testing.assert_array_equal(cloud.points_m, expected.points_m)
     np.testing.assert_array_equal(cloud.source, expected.source)
     np.testing.assert_array_equal(cloud.normals, expected.normals)
-    assert len(cloud.points_m) == 2 * 40 * 30
+    assert len(cloud.points_m) == 2 * 40 * 30 // config.fusion.pixel_stride
     left = grate_frame("left", 8)
     crops.add(left)
     made = crops.crop(left, transforms["left"], config)

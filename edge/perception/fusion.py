@@ -14,6 +14,7 @@ Normals are estimated here while the image structure still exists (see
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -74,7 +75,14 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
 
 
 def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
-    """One sensor frame moved to the world frame and cropped, with its normals."""
+    """One sensor frame moved to the world frame and cropped, with its normals.
+
+    Only the pixels of `_sampled` become points (a checkerboard at `fusion.pixel_stride`
+    2): at 3-4 m a blaze pixel is about 7 mm, and the 20 mm voxels the segmenter and
+    the planner work on are as well filled by half the pixels, at half the per-point
+    work (docs/perception.md has the accuracy at 1 and 2). Every row and column keeps
+    points, so no extent shrinks by more than a pixel, and the normals' windows still
+    see every pixel."""
     low, high = _roi_bounds(config)
     matrix = np.asarray(transform, dtype=np.float32)[:3]
     # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul.
@@ -83,7 +91,10 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
         raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
                          f"{xyz.shape}, expected H x W x 3")
     world = cv2.transform(xyz, matrix)
-    pixels = np.flatnonzero(cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist())))
+    inside = cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist()))
+    if config.fusion.pixel_stride > 1:
+        inside &= _sampled(*inside.shape, config.fusion.pixel_stride)
+    pixels = np.flatnonzero(inside)
     points = world.reshape(-1, 3)[pixels].astype(np.float64)
     # Normals of the world image: differences do not see the translation.
     normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
@@ -92,6 +103,13 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
     return FrameCrop(points, normals, pixels.astype(np.int64), truth)
+
+
+@functools.lru_cache(maxsize=4)
+def _sampled(height: int, width: int, stride: int) -> np.ndarray:
+    """255 at the pixels whose row + column is a multiple of `stride`, else 0."""
+    rows, cols = np.indices((height, width))
+    return np.where((rows + cols) % stride == 0, 255, 0).astype(np.uint8)
 
 
 def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,

@@ -91,11 +91,11 @@ class GeometricSegmenter:
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
-        ranks = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
+        order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
                                 p.seed_plane_margin_m)
         clock.lap("seeds")
         voxels.neighbours(p.search_radius_m)
-        roots = voxels.flood_fill(ranks, p)
+        roots = voxels.flood_fill(order, p)
         clock.lap("flood_fill")
         voxel_label = _post_process(voxels, roots, p, voxels.contacts)
         clock.lap("post_process")
@@ -190,7 +190,7 @@ class _Voxels:
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float,
                  plane_margin_m: float = math.inf) -> np.ndarray:
-        """Rank of each voxel in Algorithm 1's index list (0 = processed first).
+        """Algorithm 1's index list: the voxels in the order the fill takes them.
 
         With a finite `plane_margin_m`, a higher upright voxel within the radius
         keeps a voxel from being a seed only when it lies at most that far above the
@@ -210,11 +210,8 @@ class _Voxels:
             seed[_unshadowed_seeds(self, upright & ~seed, upright, disc, plane_margin_m)] = True
         seeds = np.flatnonzero(seed)
         rest = np.flatnonzero(~seed)
-        order = np.concatenate([seeds[np.argsort(height[seeds], kind="stable")],
-                                rest[np.argsort(-height[rest], kind="stable")]])
-        ranks = np.empty(len(self), dtype=np.int64)
-        ranks[order] = np.arange(len(self))
-        return ranks
+        return np.concatenate([seeds[np.argsort(height[seeds], kind="stable")],
+                               rest[np.argsort(-height[rest], kind="stable")]])
 
     def neighbours(self, radius_m: float) -> None:
         """Pairs of voxels whose centroids are within the radius: `contacts` (each pair
@@ -224,15 +221,15 @@ class _Voxels:
             self.position32, np.float32(radius_m ** 2))
         self.contacts = (first, second)
 
-    def flood_fill(self, ranks: np.ndarray, p: GeometricConfig) -> np.ndarray:
+    def flood_fill(self, order: np.ndarray, p: GeometricConfig) -> np.ndarray:
         """Index of the voxel whose cluster claims each voxel (its root): Algorithm 1 in
-        the order of `ranks` over the `neighbours` lists, Algorithm 2's merge condition
+        the `order` of `priority` over the `neighbours` lists, Algorithm 2's merge condition
         read as intended (module docstring), and no step across a concave bend of more
         than `fill_concavity_deg`."""
         concave = (2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2)
                    if p.fill_concavity_deg < 180 else -1.0)
         return kernels.seeded_flood_fill(
-            np.argsort(ranks), self.start, self.adjacent, self.position32, self.normal32,
+            order, self.start, self.adjacent, self.position32, self.normal32,
             np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg))),
             np.float32(concave), np.float32(p.normal_z_threshold),
             np.float32(p.depth_threshold_m), np.float32(p.height_tolerance_m))
