@@ -46,7 +46,7 @@ def test_the_default_config_runs_the_simulated_world_in_a_child_process(config):
 def test_station_frames_are_the_in_process_worlds_frames(config, station):
     world = SimWorld(config)
     for name, pose in sensor_transforms(config).items():
-        for seq in (0, 1, 2, 7, 8):  # foreseen (rendered ahead) and not
+        for seq in (0, 1, 7):
             remote = station.frame(name, pose, seq=seq, timestamp_s=station.start_s + 0.1)
             local = world.frame(name, pose, seq=seq, timestamp_s=world.start_s + 0.1)
             assert remote.sensor == name and remote.serial == local.serial and remote.seq == seq

@@ -8,15 +8,10 @@ the service. With `[sim] process = true` the one `SimWorld` of a service runs
 in a child process instead and the service's side of a frame is a copy out of
 shared memory.
 
-Per simulated sensor one pipe and one shared buffer of two frame slots (a
-sensor thread waits only for its own frame, never behind a strike); one
-control pipe for strikes and ground truth. Like a camera, which images at
-its trigger and has the buffer ready when the host asks, the child renders
-the next frame (next sequence number, same dust) into the other slot while
-the service works on this one; a request it did not foresee (a skipped
-number, other dust, a scene changed since) is rendered on demand, so every
-frame is the one an in-process world would give. The child exits when the
-parent closes the pipes or dies (end of file on every pipe).
+Per simulated sensor one pipe and one shared frame buffer (a sensor thread
+waits only for its own frame, never behind a strike); one control pipe for
+strikes and ground truth. The child exits when the parent closes the pipes
+or dies (end of file on every pipe).
 """
 
 from __future__ import annotations
@@ -52,10 +47,10 @@ CLOSE_TIMEOUT_S = 5.0
 NICENESS = 10
 
 
-def _frame_views(buffer: memoryview, optics: Optics, slot: int = 0) -> dict[str, np.ndarray]:
-    """The arrays of frame slot `slot` laid out one after another in `buffer`. Made per
-    frame and dropped after use: a view kept alive would stop the buffer from closing."""
-    views, offset = {}, slot * _frame_bytes(optics)
+def _frame_views(buffer: memoryview, optics: Optics) -> dict[str, np.ndarray]:
+    """The arrays of one frame laid out one after another in `buffer`. Made per frame
+    and dropped after use: a view kept alive would stop the buffer from closing."""
+    views, offset = {}, 0
     for name, channels, dtype in _FIELDS:
         shape = (optics.height, optics.width, channels) if channels > 1 else (
             optics.height, optics.width)
@@ -82,7 +77,7 @@ class SimStation:
         self._version = 0
         names = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
         context = multiprocessing.get_context("spawn")
-        self._buffers = {name: SharedMemory(create=True, size=2 * _frame_bytes(self.optics))
+        self._buffers = {name: SharedMemory(create=True, size=_frame_bytes(self.optics))
                          for name in names}
         self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()))
         pipes = {name: context.Pipe() for name in names}
@@ -113,13 +108,11 @@ class SimStation:
         """As `SimWorld.frame`, rendered in the child; SensorDisconnected when it is gone."""
         pipe = self._pipes[sensor_name]
         with self._locks[sensor_name]:
-            slot, version = self._ask(pipe, (np.asarray(sensor_to_world, dtype=float), seq,
-                                             timestamp_s, dust))
-            # one array per field, as a driver hands them out: a view into one copied
-            # block would keep the whole frame alive for any one of its arrays
-            views = _frame_views(self._buffers[sensor_name].buf, self.optics, slot)
+            reply = self._ask(pipe, (np.asarray(sensor_to_world, dtype=float), seq,
+                                     timestamp_s, dust))
+            views = _frame_views(self._buffers[sensor_name].buf, self.optics)
             arrays = {name: view.copy() for name, view in views.items()}
-        self._version = version
+        self._version = reply
         return Frame(sensor=sensor_name, serial=self._serials[sensor_name], seq=seq,
                      timestamp_s=timestamp_s, **arrays)
 
@@ -210,40 +203,16 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
 
 
 def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMemory) -> None:
-    """Answer one sensor's frame requests, each with the slot its frame is in, and
-    render the next one ahead into the other slot."""
-    ahead: tuple[tuple, int] | None = None  # (the request foreseen, its slot)
     while True:
         try:
             pose, seq, timestamp_s, dust = pipe.recv()
         except (EOFError, OSError):
             return
         try:
-            world.advance(timestamp_s, wait=False)
-            version = world.version
-            request = (seq, dust, pose.tobytes(), version)
-            if ahead is not None and ahead[0] == request:
-                slot = ahead[1]
-            else:
-                slot = 0 if ahead is None else 1 - ahead[1]
-                _render_into(world, name, pose, seq, dust, buffer, slot)
+            frame = world.frame(name, pose, seq=seq, timestamp_s=timestamp_s, dust=dust)
+            for field, view in _frame_views(buffer.buf, world.optics).items():
+                view[...] = getattr(frame, field)
         except Exception as exc:
             pipe.send(("error", f"{type(exc).__name__}: {exc}"))
-            ahead = None
             continue
-        pipe.send(("ok", (slot, version)))
-        # the service copies `slot` before it asks again: the other one is free
-        try:
-            version = world.version
-            _render_into(world, name, pose, seq + 1, dust, buffer, 1 - slot)
-            ahead = ((seq + 1, dust, pose.tobytes(), version), 1 - slot)
-        except Exception:  # the request itself will render it and report what fails
-            ahead = None
-
-
-def _render_into(world: SimWorld, name: str, pose: np.ndarray, seq: int, dust: float | None,
-                 buffer: SharedMemory, slot: int) -> None:
-    """Frame `seq` of the current scene into a slot (its time stamp is the service's)."""
-    frame = world.render(name, pose, seq=seq, timestamp_s=0.0, dust=dust)
-    for field, view in _frame_views(buffer.buf, world.optics, slot).items():
-        view[...] = getattr(frame, field)
+        pipe.send(("ok", world.version))
