@@ -127,7 +127,7 @@ class FrameCrops:
 
     def add(self, frame: Frame) -> None:
         """Crop `frame` now (the acquisition thread). A frame that cannot be cropped is
-        left to the fusion stage, which crops it again and reports the failure."""
+        left to the perception stage, which crops it again and reports the failure."""
         transform = self._transforms.get(frame.sensor)
         if frame.xyz_m is None or transform is None:
             return
