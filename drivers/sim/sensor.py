@@ -23,10 +23,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
-from drivers.sim.world import SimWorld, shared_world, sim_serial
+from drivers.sim.world import SimWorld, shared_world, sim_pose, sim_serial
 from edge.config import Config, ConfigError, FaultConfig
 from edge.model import Frame
-from edge.poses import look_at_transform
 
 if TYPE_CHECKING:
     from drivers.sim.station import SimStation
@@ -69,13 +68,7 @@ class SimSensor(Sensor):
     @classmethod
     def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> SimSensor:
         sensor = config.sensors[name]
-        if sensor.position_m is None or sensor.look_at_m is None:
-            raise ConfigError(f"config key sensors.{name}: driver 'sim' needs position_m "
-                              f"and look_at_m")
-        try:
-            pose = look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m))
-        except ValueError as exc:
-            raise ConfigError(f"config key sensors.{name}.look_at_m: {exc}") from None
+        pose = sim_pose(config, name)
         world = shared_world(config, context)
         return cls(
             name,

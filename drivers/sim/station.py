@@ -30,10 +30,9 @@ import numpy as np
 
 from drivers.base import SensorDisconnected
 from drivers.sim.optics import Optics
-from drivers.sim.world import SimWorld, TruthRock, sim_serial
-from edge.config import Config
+from drivers.sim.world import SimWorld, TruthRock, sim_pose, sim_serial
+from edge.config import Config, ConfigError
 from edge.model import Frame
-from edge.poses import look_at_transform
 
 log = logging.getLogger(__name__)
 
@@ -173,11 +172,10 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
     world = SimWorld(config)
     world.start_s = start_s
     for name in pipes:  # cast every view before the first request: first frames come together
-        sensor = config.sensors[name]
         try:
-            pose = look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m))
-        except (TypeError, ValueError):
-            continue  # SimSensor.from_config reports the bad pose as a config error
+            pose = sim_pose(config, name)
+        except ConfigError:
+            continue  # SimSensor.from_config reports it to the service
         world.render(name, pose, seq=0, timestamp_s=start_s)
     buffers = {name: SharedMemory(name=buffer_name) for name, buffer_name in buffer_names.items()}
     threads = [threading.Thread(target=_serve_sensor, name=f"station-{name}", daemon=True,

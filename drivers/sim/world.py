@@ -26,8 +26,9 @@ from drivers.sim.optics import CleanView, NoisePool, Optics, ToFModel, cast, pix
 from drivers.sim.pile import Pile
 from drivers.sim.rocks import RockMesh, make_rock, split
 from drivers.sim.tof import measure
-from edge.config import Config
+from edge.config import Config, ConfigError
 from edge.model import Frame
+from edge.poses import look_at_transform
 
 if TYPE_CHECKING:
     from drivers.sim.station import SimStation
@@ -485,6 +486,19 @@ def sim_serial(config: Config, sensor_name: str) -> str:
     """The configured serial of a simulated sensor, or SIM-<NAME>."""
     sensor = config.sensors.get(sensor_name)
     return (sensor.serial if sensor and sensor.serial else f"SIM-{sensor_name.upper()}")
+
+
+def sim_pose(config: Config, sensor_name: str) -> np.ndarray:
+    """The sensor -> world pose of a simulated sensor from its position_m and look_at_m
+    (its true pose; calibration estimates it); ConfigError naming the key when unusable."""
+    sensor = config.sensors[sensor_name]
+    if sensor.position_m is None or sensor.look_at_m is None:
+        raise ConfigError(f"config key sensors.{sensor_name}: driver 'sim' needs position_m "
+                          f"and look_at_m")
+    try:
+        return look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m))
+    except ValueError as exc:
+        raise ConfigError(f"config key sensors.{sensor_name}.look_at_m: {exc}") from None
 
 
 _SHARED_LOCK = threading.Lock()

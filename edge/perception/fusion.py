@@ -102,7 +102,7 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
                                           config.fusion.normal_speckle_m))
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
-    return FrameCrop(points, normals, pixels.astype(np.int64), truth)
+    return FrameCrop(points, normals, pixels.astype(np.int64, copy=False), truth)
 
 
 @functools.lru_cache(maxsize=4)
