@@ -20,7 +20,12 @@ from edge.planning import TargetGate
 from edge.service import perception
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
-from edge.service.perception import PERCEPTION_STAGE, FrameCrops, PerceptionWorker
+from edge.service.perception import (
+    PERCEPTION_STAGE,
+    PLANNING_STAGE,
+    FrameCrops,
+    PerceptionWorker,
+)
 
 SENSORS = ("left", "right")
 WAIT_S = 10.0  # generous: these waits end on events, the limit only catches a deadlock
@@ -42,6 +47,7 @@ class Script:
         self.segmented: list[int] = []
         self.fuse_hook = lambda number: None
         self.segment_hook = lambda number: None
+        self.plan_hook = lambda number: None
 
     def fuse(self, frame_set: FrameSet, transforms, config) -> FusedCloud:
         self.fuse_hook(frame_set.id)
@@ -53,8 +59,8 @@ class Script:
         self.segmented.append(cloud.frame_set_id)
         return Segmentation(np.zeros(0, np.int32), [])
 
-    @staticmethod
-    def make_plan(cloud: FusedCloud, segmentation, config) -> Plan:
+    def make_plan(self, cloud: FusedCloud, segmentation, config) -> Plan:
+        self.plan_hook(cloud.frame_set_id)
         return Plan(cloud.frame_set_id, cloud.timestamp_s, [], [], [])
 
 
@@ -155,7 +161,14 @@ def test_a_busy_stage_takes_the_newest_frame_set_waiting_and_the_others_are_stal
     processed: list[int] = []
     worker, script = scripted_worker(metrics, processed=processed)
     release = threading.Event()
-    script.segment_hook = lambda number: release.wait(WAIT_S) if number == 0 else None
+
+    def segment_hook(number: int) -> None:
+        if number == 0:
+            release.wait(WAIT_S)
+        else:  # the planning stage has set 0 before the next segmented set could replace it
+            wait_until(lambda: processed == [0], "set 0 planned")
+
+    script.segment_hook = segment_hook
     worker.start()
     try:
         worker.inbox.put(frame_set(0))
@@ -169,6 +182,49 @@ def test_a_busy_stage_takes_the_newest_frame_set_waiting_and_the_others_are_stal
     assert script.fused == [0, 3]
     assert processed == [0, 3]
     assert stale(metrics, "left") == stale(metrics, "right") == 2
+
+
+def test_the_next_frame_set_is_segmented_while_the_last_one_is_planned() -> None:
+    metrics = Metrics(SENSORS)
+    processed: list[int] = []
+    worker, script = scripted_worker(metrics, processed=processed)
+    release = threading.Event()
+    script.plan_hook = lambda number: release.wait(WAIT_S) if number == 0 else None
+    worker.start()
+    try:
+        worker.inbox.put(frame_set(0))
+        wait_until(lambda: script.segmented == [0], "set 0 segmented")
+        worker.inbox.put(frame_set(1))
+        wait_until(lambda: script.segmented == [0, 1], "set 1 segmented while 0 is planned")
+        assert processed == []
+        release.set()
+        wait_until(lambda: processed == [0, 1], "both planned, in order")
+    finally:
+        release.set()
+        worker.stop()
+    assert stale(metrics, "left") == 0
+
+
+def test_a_segmented_set_overtaken_while_planning_is_busy_is_stale() -> None:
+    metrics = Metrics(SENSORS)
+    processed: list[int] = []
+    worker, script = scripted_worker(metrics, processed=processed)
+    release = threading.Event()
+    script.plan_hook = lambda number: release.wait(WAIT_S) if number == 0 else None
+    worker.start()
+    try:
+        worker.inbox.put(frame_set(0))
+        wait_until(lambda: script.segmented == [0], "set 0 segmented")
+        worker.inbox.put(frame_set(1))
+        wait_until(lambda: script.segmented == [0, 1], "set 1 segmented")
+        worker.inbox.put(frame_set(2))  # segmented while 0 is still planned: replaces 1
+        wait_until(lambda: script.segmented == [0, 1, 2], "set 2 segmented")
+        release.set()
+        wait_until(lambda: processed == [0, 2], "sets 0 and 2 planned")
+    finally:
+        release.set()
+        worker.stop()
+    assert stale(metrics, "left") == stale(metrics, "right") == 1
 
 
 def test_a_frame_set_replaced_before_fusion_is_stale_once_per_sensor() -> None:
@@ -220,14 +276,14 @@ def test_a_hung_stage_is_named_by_the_heartbeats() -> None:
     finally:
         release.set()
         worker.stop()
-    assert hung == [f"stage {PERCEPTION_STAGE}"]
-    assert set(heartbeats.stages) == {PERCEPTION_STAGE}
+    assert hung == [f"stage {PERCEPTION_STAGE}"]  # the idle planning stage keeps beating
+    assert set(heartbeats.stages) == {PERCEPTION_STAGE, PLANNING_STAGE}
 
 
 def test_past_the_deadline_a_frame_set_gives_way_only_to_a_newer_one_already_waiting() -> None:
     metrics = Metrics(SENSORS)
     worker, _ = scripted_worker(metrics)
-    (stage,) = worker.threads
+    stage, _ = worker.threads  # the perception stage: frame sets enter there
     now_s = time.monotonic()
     old = frame_set(0, age_s=10.0)  # far beyond service.deadline_s (0.2 s): no timing luck
     assert stage.newest_in_time(old, now_s) is old  # the newest data is never dropped for age

@@ -68,18 +68,22 @@ def radius_inliers(linear: np.ndarray, counts: np.ndarray, steps: np.ndarray,
                    min_neighbors: int) -> np.ndarray:
     """Points with at least `min_neighbors` other points in the voxels at `steps` around
     theirs (the offsets within the outlier radius, own voxel included). A voxel holding
-    more than `min_neighbors` points needs no look-up. The counts of rejected voxels are
-    set to zero afterwards, so every verdict sees the counts as binned."""
+    more than `min_neighbors` points needs no look-up; the others look up once per voxel
+    (the verdict is the voxel's, and a sparse voxel holds a few points). The counts of
+    rejected voxels are set to zero afterwards, so every verdict sees the counts as binned."""
     keep = np.empty(linear.shape[0], dtype=np.bool_)
+    verdict = np.zeros(counts.shape[0], dtype=np.int8)  # 0: not looked up, 1: keep, 2: reject
     for point in range(linear.shape[0]):
         cell = linear[point]
         if counts[cell] > min_neighbors:
             keep[point] = True
             continue
-        around = -1
-        for step in steps:
-            around += counts[cell + step]
-        keep[point] = around >= min_neighbors
+        if verdict[cell] == 0:
+            around = -1
+            for step in steps:
+                around += counts[cell + step]
+            verdict[cell] = 1 if around >= min_neighbors else 2
+        keep[point] = verdict[cell] == 1
     for point in range(linear.shape[0]):
         if not keep[point]:
             counts[linear[point]] = 0

@@ -1,7 +1,7 @@
 """The service as the breaker PC runs it: configuration in, threads wired, clean stop out.
 
 Threads: one acquisition thread per sensor, the frame synchroniser, the
-perception worker's two stages (fusion; segmentation to plan), the supervisor
+perception worker's two stages (fusion to segmentation; planning), the supervisor
 (state, status, metrics, watchdog), the boom link's own scheduler and
 receiver, and the metrics endpoint. Every sensor is created through
 `drivers.create_sensor` with one shared context, so simulated sensors share

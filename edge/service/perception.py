@@ -1,27 +1,31 @@
-"""The perception pipeline: frames cropped on arrival, frame sets through one stage.
+"""The perception pipeline: frames cropped on arrival, frame sets through two stages.
 
     frames ─> crop (each sensor's acquisition thread, `FrameCrops.add`)
-    frame sets ─mailbox─> perception stage
-                          (join the crops → segment → plan → gate → boom link)
+    frame sets ─mailbox─> perception stage (join the crops → segment)
+               ─mailbox─> planning stage (plan → gate → boom link)
 
 Each frame is moved to the world frame, cropped and given its normals by its own
 sensor's acquisition thread as it arrives (numpy, OpenCV and numba release the
 GIL): the two sensors' crops run side by side, the first while the second frame
 is still on its way. Joining the crops of a frame set then costs about a
-millisecond, so the stage fuses the frame set it takes: it always starts on the
-newest one. (A fusion thread of its own, ahead of segmentation, fused a set the
-moment segmentation took the previous one, and on heavy scenes that set then
-aged a whole segmentation time in a mailbox; docs/operations.md has the figures.)
+millisecond, so the perception stage fuses the frame set it takes: it always
+starts on the newest one. (A fusion thread of its own, ahead of segmentation,
+fused a set the moment segmentation took the previous one, and on heavy scenes
+that set then aged a whole segmentation time in a mailbox; docs/operations.md
+has the figures.) Planning is the other way round: it follows segmentation, so
+a segmented set never waits for it, and while it plans one frame set the
+perception stage already segments the next, on the other core. On a full pile
+the two in one thread took longer than a frame period, and frame sets waited.
 
-The stage takes the newest frame set waiting: one overtaken while the stage was
-busy is dropped as `stale` (once per sensor in it) by the mailbox. Age alone
-never drops the newest data: a frame set older than `service.deadline_s` at the
-stage entry is dropped (stale) only when a newer one is already waiting; else it
-is processed and counted in `rockbreaker_frame_sets_late_total`. On a starved CPU
-every frame set can be older than the deadline before it is even paired, and
-dropping them all left the service planning nothing while it still could.
-Whether targets may leave from old data is the gate's call (`planning.max_age_s`),
-not this one's.
+A stage takes the newest item waiting: one overtaken while the stage was busy
+is dropped as `stale` (once per sensor in its frame set) by the mailbox. Age
+alone never drops the newest data: a frame set older than `service.deadline_s`
+at the perception stage's entry is dropped (stale) only when a newer one is
+already waiting; else it is processed and counted in
+`rockbreaker_frame_sets_late_total`. On a starved CPU every frame set can be
+older than the deadline before it is even paired, and dropping them all left the
+service planning nothing while it still could. Whether targets may leave from
+old data is the gate's call (`planning.max_age_s`), not this one's.
 """
 
 from __future__ import annotations
@@ -31,39 +35,58 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from edge.config import Config
 from edge.metrics import Metrics
-from edge.model import Frame, FrameSet, Plan
+from edge.model import Frame, FrameSet, FusedCloud, Plan, Segmentation
 from edge.perception.fusion import FrameCrop, crop_frame
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
 
 log = logging.getLogger(__name__)
 
-#: heartbeat name of the stage thread (stage-hang detection, stall metrics)
+#: heartbeat names of the stage threads (stage-hang detection, stall metrics)
 PERCEPTION_STAGE = "perception"
-STAGES = (PERCEPTION_STAGE,)
+PLANNING_STAGE = "planning"
+STAGES = (PERCEPTION_STAGE, PLANNING_STAGE)
 #: the longest an idle stage waits without a heartbeat
 IDLE_WAIT_S = 0.25
 #: a repeating perception failure is logged once per this many occurrences
 LOG_EVERY = 100
+
+T = TypeVar("T")
+
 
 class Link(Protocol):
     def ready_for_plan(self, frame_set_timestamp_s: float) -> bool: ...
     def offer_plan(self, plan: Plan) -> int | None: ...
 
 
-class Stage(threading.Thread):
-    """The pipeline thread: the newest frame set from `inbox` through `step`, heartbeat
-    each way. An exception in `step` costs that frame set only (counted, logged by
-    `on_error`)."""
+@dataclass(frozen=True, slots=True)
+class Segmented:
+    """A frame set between the stages: its cloud and segmentation, with the perception
+    stage's clock readings (monotonic seconds) for the latency per stage."""
 
-    def __init__(self, name: str, *, inbox: Mailbox[FrameSet],
-                 step: Callable[[FrameSet], object], deadline_s: float,
+    frame_set: FrameSet
+    cloud: FusedCloud
+    segmentation: Segmentation
+    started_s: float
+    fused_s: float
+    segmented_s: float
+
+
+class Stage(threading.Thread, Generic[T]):
+    """A pipeline thread: the newest item from `inbox` through `step`, heartbeat each
+    way. An exception in `step` costs that item's frame set only (counted, logged by
+    `on_error`). `frame_set_of`: the frame set an item is of (its age, its drops);
+    `deadline_s` None: no item gives way to a newer one for age (it is the newest)."""
+
+    def __init__(self, name: str, *, inbox: Mailbox[T], step: Callable[[T], object],
+                 frame_set_of: Callable[[T], FrameSet], deadline_s: float | None,
                  on_stale: Callable[[FrameSet], None],
                  on_error: Callable[[FrameSet, Exception], None],
                  heartbeats: Heartbeats) -> None:
@@ -71,6 +94,7 @@ class Stage(threading.Thread):
         self.stage = name
         self._inbox = inbox
         self._step = step
+        self._frame_set_of = frame_set_of
         self._deadline_s = deadline_s
         self._on_stale = on_stale
         self._on_error = on_error
@@ -84,28 +108,31 @@ class Stage(threading.Thread):
     def run(self) -> None:
         while not self._halt.is_set():
             self._heartbeats.beat(self.stage)
-            frame_set = self._inbox.take(IDLE_WAIT_S)
-            if frame_set is None or self._halt.is_set():
+            item = self._inbox.take(IDLE_WAIT_S)
+            if item is None or self._halt.is_set():
                 continue
-            frame_set = self.newest_in_time(frame_set, time.monotonic())
+            item = self.newest_in_time(item, time.monotonic())
             try:
-                self._step(frame_set)
+                self._step(item)
             except Exception as exc:
                 # One bad frame set (degenerate cloud, planner bug) costs that set, not the loop.
-                self._on_error(frame_set, exc)
+                self._on_error(self._frame_set_of(item), exc)
             self._heartbeats.beat(self.stage)
 
-    def newest_in_time(self, frame_set: FrameSet, now_s: float) -> FrameSet:
-        """`frame_set`, or when it is past the deadline at `now_s` and a newer one is
-        already waiting, that newer one (the older counts as stale). One past the deadline
-        with nothing newer to take stays: the newest data is never dropped for age."""
-        while now_s - frame_set.timestamp_s > self._deadline_s:
+    def newest_in_time(self, item: T, now_s: float) -> T:
+        """`item`, or when its frame set is past the deadline at `now_s` and a newer item
+        is already waiting, that newer one (the older counts as stale). One past the
+        deadline with nothing newer to take stays: the newest data is never dropped for
+        age."""
+        if self._deadline_s is None:
+            return item
+        while now_s - self._frame_set_of(item).timestamp_s > self._deadline_s:
             newer = self._inbox.take(0.0)
             if newer is None:
-                return frame_set
-            self._on_stale(frame_set)
-            frame_set = newer
-        return frame_set
+                return item
+            self._on_stale(self._frame_set_of(item))
+            item = newer
+        return item
 
 
 class FrameCrops:
@@ -156,7 +183,7 @@ class FrameCrops:
 
 
 class PerceptionWorker:
-    """The stage, wired: frame sets in through `inbox`, gated plans out to the link."""
+    """The stages, wired: frame sets in through `inbox`, gated plans out to the link."""
 
     def __init__(self, *, config: Config, transforms: dict[str, np.ndarray], segmenter: Any,
                  gate: Any, link: Link, metrics: Metrics, heartbeats: Heartbeats,
@@ -182,9 +209,16 @@ class PerceptionWorker:
         self._nothing_to_break_sent = False
         #: where the synchroniser puts frame sets
         self.inbox: Mailbox[FrameSet] = Mailbox(self.drop_stale)
-        self.threads = (Stage(PERCEPTION_STAGE, inbox=self.inbox, step=self.process,
-                              deadline_s=config.service.deadline_s, on_stale=self.drop_stale,
-                              on_error=self._failed, heartbeats=heartbeats),)
+        self._segmented: Mailbox[Segmented] = Mailbox(
+            lambda item: self.drop_stale(item.frame_set))
+        self.threads: tuple[Stage[Any], ...] = (
+            Stage(PERCEPTION_STAGE, inbox=self.inbox, step=self._segment_into_mailbox,
+                  frame_set_of=lambda frame_set: frame_set,
+                  deadline_s=config.service.deadline_s, on_stale=self.drop_stale,
+                  on_error=self._failed, heartbeats=heartbeats),
+            Stage(PLANNING_STAGE, inbox=self._segmented, step=self.plan,
+                  frame_set_of=lambda item: item.frame_set, deadline_s=None,
+                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats))
 
     def start(self) -> None:
         for thread in self.threads:
@@ -223,15 +257,27 @@ class PerceptionWorker:
         return not plan.targets and not self._nothing_to_break_sent
 
     def process(self, frame_set: FrameSet) -> Plan:
-        """Fuse, segment, plan, gate and offer one frame set: its gated plan."""
+        """Both stages' work on one frame set, in this thread: its gated plan."""
+        return self.plan(self.segment(frame_set))
+
+    def segment(self, frame_set: FrameSet) -> Segmented:
+        """The perception stage's work: join the frame set's crops, segment the cloud."""
         start_s = time.monotonic()
         if start_s - frame_set.timestamp_s > self._config.service.deadline_s:
             self._metrics.frame_sets_late.inc()
         cloud = self._fuse(frame_set, self._transforms, self._config)
         fused_s = time.monotonic()
         segmentation = self.segmenter.segment(cloud)
-        segmented_s = time.monotonic()
-        plan = self._make_plan(cloud, segmentation, self._config)
+        return Segmented(frame_set, cloud, segmentation, start_s, fused_s, time.monotonic())
+
+    def _segment_into_mailbox(self, frame_set: FrameSet) -> None:
+        self._segmented.put(self.segment(frame_set))
+
+    def plan(self, segmented: Segmented) -> Plan:
+        """The planning stage's work: plan, gate and offer a segmented frame set."""
+        frame_set, cloud = segmented.frame_set, segmented.cloud
+        start_s = time.monotonic()
+        plan = self._make_plan(cloud, segmented.segmentation, self._config)
         planned_s = time.monotonic()
         allowed = self._targets_allowed() and self._link.ready_for_plan(plan.timestamp_s)
         gated = self._gate.update(plan, planned_s, allowed=allowed)
@@ -242,9 +288,9 @@ class PerceptionWorker:
                 self._metrics.last_plan_time.set(time.time())
         done_s = time.monotonic()
         latency = self._metrics.latency
-        latency.labels("fusion").observe(fused_s - start_s)
-        latency.labels("segmentation").observe(segmented_s - fused_s)
-        latency.labels("planning").observe(planned_s - segmented_s)
+        latency.labels("fusion").observe(segmented.fused_s - segmented.started_s)
+        latency.labels("segmentation").observe(segmented.segmented_s - segmented.fused_s)
+        latency.labels("planning").observe(planned_s - start_s)
         latency.labels("gate").observe(done_s - planned_s)
         latency.labels("total").observe(done_s - frame_set.timestamp_s)
         self._metrics.frame_sets_processed.inc()
