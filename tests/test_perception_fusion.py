@@ -9,7 +9,12 @@ from perception_support import cloud_points, overhead_frame
 from edge.config import load_config
 from edge.model import Frame, FrameSet
 from edge.perception.fusion import fuse, prepare_points
-from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+from edge.perception.normals import (
+    kdtree_normals,
+    organized_normals,
+    orient_up,
+    region_margin_px,
+)
 from edge.poses import look_at_transform
 
 
@@ -158,3 +163,26 @@ def test_a_dust_speckle_loses_its_normal_and_leaves_its_neighbours_theirs():
                                 speckle_m=0.06)
     assert np.isnan(cleaned[0]).all()
     np.testing.assert_allclose(np.abs(cleaned[1:]), [[0, 0, 1], [0, 0, 1]], atol=1e-6)
+
+
+@pytest.mark.parametrize("window_px", [3, 5, 7])
+def test_normals_worked_out_on_a_region_are_those_of_the_whole_image(window_px):
+    rng = np.random.default_rng(4)
+    rows, cols = np.mgrid[0:40, 0:50]
+    image = np.stack([cols * 0.007, rows * 0.007, 0.02 * np.sin(cols / 3.0)], axis=-1)
+    image = (image + rng.normal(0, 0.002, image.shape)).astype(np.float32)
+    image[rng.random((40, 50)) < 0.05] = np.nan  # lost returns
+    image[rng.random((40, 50)) < 0.03, 2] += 0.5  # dust speckles
+    image[12:30, 20:24, 2] += 0.2  # a depth edge
+    margin = region_margin_px(window_px)
+    # A region inside the image, and one at its top-left corner (the image's own edges).
+    for top, bottom, left, right in [(8, 34, 6, 45), (0, 25, 0, 30)]:
+        r, c = np.mgrid[top:bottom, left:right]
+        inner = ((r >= top + margin if top else r >= 0) & (r < bottom - margin)
+                 & (c >= left + margin if left else c >= 0) & (c < right - margin))
+        pixels = (r[inner] * 50 + c[inner]).ravel()
+        whole = organized_normals(image, pixels, window_px, 0.06, 0.06)
+        part = organized_normals(image, pixels, window_px, 0.06, 0.06,
+                                 region=(top, bottom, left, right))
+        np.testing.assert_array_equal(part, whole)
+        assert np.isnan(whole).any(axis=1).mean() < 0.6  # the test sees real normals

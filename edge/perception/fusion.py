@@ -14,20 +14,27 @@ Normals are estimated here while the image structure still exists (see
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 import open3d as o3d
 
 from edge.config import Config
 from edge.model import Frame, FrameSet, FusedCloud
-from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+from edge.perception.normals import (
+    kdtree_normals,
+    organized_normals,
+    orient_up,
+    region_margin_px,
+)
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
 RANSAC_VOXEL_M = 0.05
+#: compiled per-pixel loops (release the GIL, cached on disk)
+_jit = numba.njit(cache=True, nogil=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,12 +84,12 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
 def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
     """One sensor frame moved to the world frame and cropped, with its normals.
 
-    Only the pixels of `_sampled` become points (a checkerboard at `fusion.pixel_stride`
-    2): at 3-4 m a blaze pixel is about 7 mm, and the 20 mm voxels the segmenter and
-    the planner work on are as well filled by half the pixels, at half the per-point
-    work (docs/perception.md has the accuracy at 1 and 2). Every row and column keeps
-    points, so no extent shrinks by more than a pixel, and the normals' windows still
-    see every pixel."""
+    Only the pixels whose row + column is a multiple of `fusion.pixel_stride` become
+    points (a checkerboard at 2): at 3-4 m a blaze pixel is about 7 mm, and the 20 mm
+    voxels the segmenter and the planner work on are as well filled by half the pixels,
+    at half the per-point work (docs/perception.md has the accuracy at 1 and 2). Every
+    row and column keeps points, so no extent shrinks by more than a pixel, and the
+    normals' windows still see every pixel."""
     low, high = _roi_bounds(config)
     matrix = np.asarray(transform, dtype=np.float32)[:3]
     # OpenCV applies the 3 x 4 transform per pixel, 30x faster than a numpy matmul.
@@ -91,25 +98,49 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
         raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
                          f"{xyz.shape}, expected H x W x 3")
     world = cv2.transform(xyz, matrix)
-    inside = cv2.inRange(world, tuple(low.tolist()), tuple(high.tolist()))
-    if config.fusion.pixel_stride > 1:
-        inside &= _sampled(*inside.shape, config.fusion.pixel_stride)
-    pixels = np.flatnonzero(inside)
-    points = world.reshape(-1, 3)[pixels].astype(np.float64)
-    # Normals of the world image: differences do not see the translation.
-    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
+    pixels, points, (top, bottom, left, right) = _pixels_in_box(
+        world, low, high, config.fusion.pixel_stride)
+    # Normals of the world image (differences do not see the translation), worked out on
+    # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
+    window_px = config.fusion.normal_window_px
+    margin = region_margin_px(window_px)
+    height, width = world.shape[:2]
+    region = (max(top - margin, 0), min(bottom + 1 + margin, height),
+              max(left - margin, 0), min(right + 1 + margin, width))
+    normals = orient_up(organized_normals(world, pixels, window_px,
                                           config.fusion.normal_max_step_m,
-                                          config.fusion.normal_speckle_m))
+                                          config.fusion.normal_speckle_m, region=region))
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
-    return FrameCrop(points, normals, pixels.astype(np.int64, copy=False), truth)
+    return FrameCrop(points, normals, pixels, truth)
 
 
-@functools.lru_cache(maxsize=4)
-def _sampled(height: int, width: int, stride: int) -> np.ndarray:
-    """255 at the pixels whose row + column is a multiple of `stride`, else 0."""
-    rows, cols = np.indices((height, width))
-    return np.where((rows + cols) % stride == 0, 255, 0).astype(np.uint8)
+@_jit
+def _pixels_in_box(world: np.ndarray, low: np.ndarray, high: np.ndarray, stride: int
+                   ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+    """(flat indices, float64 points) of the pixels whose row + column is a multiple of
+    `stride` and whose point lies within [low, high] on every axis (NaN never does), and
+    the first and last row and column among them. One pass over the sampled pixels only,
+    where a mask, its sampling and its indices took four over the whole image."""
+    height, width = world.shape[:2]
+    pixels = np.empty(height * ((width + stride - 1) // stride), dtype=np.int64)
+    count = 0
+    top, bottom, left, right = height, -1, width, -1
+    for row in range(height):
+        for col in range((stride - row % stride) % stride, width, stride):
+            x, y, z = world[row, col, 0], world[row, col, 1], world[row, col, 2]
+            if (low[0] <= x <= high[0] and low[1] <= y <= high[1]
+                    and low[2] <= z <= high[2]):
+                pixels[count] = row * width + col
+                count += 1
+                top, bottom = min(top, row), max(bottom, row)
+                left, right = min(left, col), max(right, col)
+    points = np.empty((count, 3))
+    for at in range(count):
+        row, col = pixels[at] // width, pixels[at] % width
+        for axis in range(3):
+            points[at, axis] = world[row, col, axis]
+    return pixels[:count].copy(), points, (top, bottom, left, right)
 
 
 def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,

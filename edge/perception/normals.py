@@ -22,8 +22,15 @@ import open3d as o3d
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
+def region_margin_px(window_px: int) -> int:
+    """How far inside a `region`'s edges `organized_normals` needs its pixels: the window's
+    reach, its sums' reach and the 3 x 3 median's."""
+    return 2 * (window_px // 2) + 1
+
+
 def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
-                      max_step_m: float = 0.0, speckle_m: float = 0.0) -> np.ndarray:
+                      max_step_m: float = 0.0, speckle_m: float = 0.0, *,
+                      region: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """Normals (unit, float32, in the image's frame) at the flat pixel indices `pixels`
     of an H x W x 3 image; NaN where a window has no valid pixel on one side, and,
     with `max_step_m` > 0, where the two sides of the window differ by more than that
@@ -35,12 +42,20 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     no window and gets no normal: at 3 % dust half the 5 x 5 windows hold one, and
     the depth-edge test would otherwise drop their normals.
 
+    With `region` (first row, end row, first column, end column) the image work is
+    done on that rectangle only, where the pixels are (a camera sees the grate in
+    part of its image): every pixel at least `region_margin_px` inside each of its
+    edges that is not the image's own gets the normal the whole image gives it.
+
     The sign is left as the cross product gives it; `orient_up` fixes it after
     the rotation to the world frame.
     """
     if pixels.size == 0:
         return np.empty((0, 3), dtype=np.float32)
-    image, valid = _zero_invalid(np.ascontiguousarray(xyz_m, dtype=np.float32))
+    height, width = xyz_m.shape[:2]
+    top, bottom, left, right = region if region is not None else (0, height, 0, width)
+    image, valid = _zero_invalid(np.ascontiguousarray(xyz_m[top:bottom, left:right],
+                                                      dtype=np.float32))
     speckle = np.zeros(image.shape[:2], dtype=np.bool_)
     if speckle_m > 0:
         _drop_speckles(image, cv2.medianBlur(image, 3), valid, np.float32(speckle_m), speckle)
@@ -48,8 +63,8 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     sums = cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     counts = cv2.boxFilter(valid, cv2.CV_32F, size, normalize=False,  # 255 per valid pixel
                            borderType=cv2.BORDER_CONSTANT)
-    return _window_normals(sums, counts, speckle, np.asarray(pixels, dtype=np.int64),
-                           window_px // 2, np.float32(max_step_m))
+    return _window_normals(sums, counts, speckle, np.asarray(pixels, dtype=np.int64), width,
+                           top, left, window_px // 2, np.float32(max_step_m))
 
 
 @_jit
@@ -87,16 +102,19 @@ def _drop_speckles(image: np.ndarray, median: np.ndarray, valid: np.ndarray,
 
 @_jit
 def _window_normals(sums: np.ndarray, counts: np.ndarray, speckle: np.ndarray,
-                    pixels: np.ndarray, half: int, max_step_m: np.float32) -> np.ndarray:
+                    pixels: np.ndarray, image_width: int, row0: int, col0: int, half: int,
+                    max_step_m: np.float32) -> np.ndarray:
     """Cross product of the horizontal and vertical differences of the window means
-    (PCL's AVERAGE_3D_GRADIENT) at each pixel, unit length; NaN as documented above."""
+    (PCL's AVERAGE_3D_GRADIENT) at each pixel, unit length; NaN as documented above.
+    `pixels` index the whole image (`image_width` wide), the other arrays the region
+    from row `row0`, column `col0`."""
     height, width = counts.shape
     normals = np.empty((pixels.shape[0], 3), dtype=np.float32)
     h = np.empty(3, dtype=np.float32)
     v = np.empty(3, dtype=np.float32)
     full = np.float32(255.0)
     for at in range(pixels.shape[0]):
-        row, col = pixels[at] // width, pixels[at] % width
+        row, col = pixels[at] // image_width - row0, pixels[at] % image_width - col0
         right, left = min(col + half, width - 1), max(col - half, 0)
         down, up = min(row + half, height - 1), max(row - half, 0)
         scale_right, scale_left = full / counts[row, right], full / counts[row, left]
