@@ -252,28 +252,13 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
     """
     nx, ny, _ = voxels.grid_shape
     reach = disc.shape[0] // 2
-    up = np.flatnonzero(upright)
-    by_column = up[np.lexsort((voxels.position_m[up, 2], voxels.column[up]))]
-    column = voxels.column[by_column]
-    top = by_column[np.append(column[1:] != column[:-1], True)]  # highest per column
-    width = ny + 2 * reach  # padded by the reach: disc offsets never leave the image
-    pad_i, pad_j = np.divmod(voxels.column, ny)
-    padded = (pad_i + reach) * width + pad_j + reach
-    surface = np.full((3, (nx + 2 * reach) * width), -1e9)
-    surface[:, padded[top]] = voxels.position_m[top].T
     di, dj = np.nonzero(disc)
     di, dj = di - reach, dj - reach
     inner = (np.abs(di) <= 1) & (np.abs(dj) <= 1)
-    keep = np.flatnonzero(candidate)
-    pz = voxels.position_m[keep, 2]
-    z = surface[2][padded[keep][:, None] + (di[inner] * width + dj[inner])[None, :]]
-    keep = keep[~(z > pz[:, None]).any(axis=1)]
-    cell = padded[keep][:, None] + (di[~inner] * width + dj[~inner])[None, :]
-    x, y, z = surface[0][cell], surface[1][cell], surface[2][cell]
-    px, py, pz = (voxels.position_m[keep, axis][:, None] for axis in range(3))
-    n = voxels.normal[keep]
-    plane = pz - (n[:, 0:1] * (x - px) + n[:, 1:2] * (y - py)) / n[:, 2:3]
-    return keep[~((z > pz) & (z - plane <= margin_m)).any(axis=1)]
+    keep = kernels.unshadowed_seeds(
+        np.flatnonzero(candidate), np.flatnonzero(upright), voxels.column, voxels.position_m,
+        voxels.normal, nx, ny, di[inner], dj[inner], di[~inner], dj[~inner], margin_m)
+    return np.flatnonzero(keep)
 
 
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,

@@ -180,6 +180,49 @@ def neighbours(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray
 
 
 @_jit
+def unshadowed_seeds(candidates: np.ndarray, upright: np.ndarray, column: np.ndarray,
+                     position: np.ndarray, normal: np.ndarray, nx: int, ny: int,
+                     inner_i: np.ndarray, inner_j: np.ndarray, outer_i: np.ndarray,
+                     outer_j: np.ndarray, margin_m: float) -> np.ndarray:
+    """Mask over the voxels: the `candidates` that `geometric._unshadowed_seeds` keeps.
+    Each grid column is represented by its highest `upright` voxel (of equal heights the
+    last); a candidate is dropped by a higher one in an `inner` column, or in an `outer`
+    column by one higher and at most `margin_m` above the candidate's tangent plane. A
+    candidate stops at the first voxel that drops it."""
+    top = np.full(nx * ny, -1, dtype=np.int64)
+    for voxel in upright:
+        at = column[voxel]
+        if top[at] < 0 or position[voxel, 2] >= position[top[at], 2]:
+            top[at] = voxel
+    keep = np.zeros(position.shape[0], dtype=np.bool_)
+    for voxel in candidates:
+        ci, cj = column[voxel] // ny, column[voxel] % ny
+        px, py, pz = position[voxel, 0], position[voxel, 1], position[voxel, 2]
+        kept = True
+        for step in range(inner_i.shape[0]):
+            i, j = ci + inner_i[step], cj + inner_j[step]
+            if 0 <= i < nx and 0 <= j < ny and top[i * ny + j] >= 0 \
+                    and position[top[i * ny + j], 2] > pz:
+                kept = False
+                break
+        if not kept:
+            continue
+        n0, n1, n2 = normal[voxel, 0], normal[voxel, 1], normal[voxel, 2]
+        for step in range(outer_i.shape[0]):
+            i, j = ci + outer_i[step], cj + outer_j[step]
+            if not (0 <= i < nx and 0 <= j < ny) or top[i * ny + j] < 0:
+                continue
+            other = top[i * ny + j]
+            z = position[other, 2]
+            plane = pz - (n0 * (position[other, 0] - px) + n1 * (position[other, 1] - py)) / n2
+            if z > pz and z - plane <= margin_m:
+                kept = False
+                break
+        keep[voxel] = kept
+    return keep
+
+
+@_jit
 def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray,
                       position: np.ndarray, normal: np.ndarray, spread_max: np.float32,
                       concave_limit: np.float32, normal_z_threshold: np.float32,
