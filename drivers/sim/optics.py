@@ -30,11 +30,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import numba
 import numpy as np
 import open3d as o3d
 
 #: rays per Open3D call when a view is cast (a frame is 307 200): a few ms of GIL each
 CAST_CHUNK_RAYS = 32_768
+#: compiled per-pixel loops (release the GIL, cached on disk)
+_jit = numba.njit(cache=True, nogil=True)
 
 
 @dataclass(frozen=True)
@@ -221,23 +224,38 @@ def pixels_seeing(optics: Optics, sensor_to_world: np.ndarray, boxes_m: np.ndarr
 
 def _depth_edges(image: np.ndarray, model: ToFModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels next to a range jump, with the near and far range they straddle."""
-    height, width = image.shape
-    near = np.full(image.shape, np.inf, dtype=np.float32)
-    far = np.full(image.shape, -np.inf, dtype=np.float32)
-    for axis in (0, 1):
-        a = image[:-1, :] if axis == 0 else image[:, :-1]
-        b = image[1:, :] if axis == 0 else image[:, 1:]
-        with np.errstate(invalid="ignore"):
-            jump = np.abs(a - b) > model.edge_jump_m + model.edge_jump_relative * np.fmin(a, b)
-        low, high = np.fmin(a, b), np.fmax(a, b)
-        for view in (
-            (slice(0, -1), slice(None)) if axis == 0 else (slice(None), slice(0, -1)),
-            (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None)),
-        ):
-            near[view] = np.where(jump, np.minimum(near[view], low), near[view])
-            far[view] = np.where(jump, np.maximum(far[view], high), far[view])
+    near, far = _straddled_ranges(np.ascontiguousarray(image, dtype=np.float32),
+                                  np.float32(model.edge_jump_m),
+                                  np.float32(model.edge_jump_relative))
     edges = np.flatnonzero(np.isfinite(near.ravel()) & np.isfinite(far.ravel()))
     return near.ravel()[edges], far.ravel()[edges], edges
+
+
+@_jit
+def _straddled_ranges(image: np.ndarray, jump_m: np.float32, relative: np.float32
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the nearest and farthest range of the jumps to its four neighbours
+    (a jump: the two ranges differ by more than `jump_m` + `relative` x the nearer;
+    +inf / -inf where there is none). One pass, where numpy took eight over the image
+    (3.7 ms a sensor, twice per strike)."""
+    height, width = image.shape
+    near = np.full((height, width), np.inf, dtype=np.float32)
+    far = np.full((height, width), -np.inf, dtype=np.float32)
+    for row in range(height):
+        for col in range(width):
+            a = image[row, col]
+            for other_row, other_col in ((row + 1, col), (row, col + 1)):
+                if other_row == height or other_col == width:
+                    continue
+                b = image[other_row, other_col]
+                low, high = min(a, b), max(a, b)
+                if not abs(a - b) > jump_m + relative * low:  # NaN on either side: none
+                    continue
+                near[row, col] = min(near[row, col], low)
+                far[row, col] = max(far[row, col], high)
+                near[other_row, other_col] = min(near[other_row, other_col], low)
+                far[other_row, other_col] = max(far[other_row, other_col], high)
+    return near, far
 
 
 class NoisePool:

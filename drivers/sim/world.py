@@ -476,10 +476,15 @@ def _box(rock: SimRock) -> np.ndarray:
 
 def _rests_on_any(rock: SimRock, boxes: Sequence[np.ndarray]) -> bool:
     """Whether any box could hold `rock` up: it overlaps the rock's footprint and
-    starts below the rock's top."""
+    starts below the rock's top (all boxes at once: a strike asks this thousands of
+    times)."""
+    if not boxes:
+        return False
     lo, hi = _box(rock)
-    return any(np.all(box[0, :2] <= hi[:2]) and np.all(box[1, :2] >= lo[:2])
-               and box[0, 2] < hi[2] for box in boxes)
+    stacked = np.asarray(boxes)
+    return bool(np.any((stacked[:, 0, :2] <= hi[:2]).all(axis=1)
+                       & (stacked[:, 1, :2] >= lo[:2]).all(axis=1)
+                       & (stacked[:, 0, 2] < hi[2])))
 
 
 def sim_serial(config: Config, sensor_name: str) -> str:
