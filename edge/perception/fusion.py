@@ -120,8 +120,9 @@ def _pixels_in_box(world: np.ndarray, low: np.ndarray, high: np.ndarray, stride:
                    ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
     """(flat indices, float64 points) of the pixels whose row + column is a multiple of
     `stride` and whose point lies within [low, high] on every axis (NaN never does), and
-    the first and last row and column among them. One pass over the sampled pixels only,
-    where a mask, its sampling and its indices took four over the whole image."""
+    the first and last row and column among them (height, -1, width, -1 for none). One
+    pass over the sampled pixels only, where a mask, its sampling and its indices took
+    four over the whole image."""
     height, width = world.shape[:2]
     pixels = np.empty(height * ((width + stride - 1) // stride), dtype=np.int64)
     count = 0
