@@ -41,11 +41,8 @@ _FIELDS = (("xyz_m", 3, np.float32), ("intensity", 1, np.uint16),
            ("confidence", 1, np.uint16), ("truth_ids", 1, np.int32))
 #: how long close() waits for the child before terminating it
 CLOSE_TIMEOUT_S = 5.0
-#: the niceness of the child's strikes and loads: the simulated world's changes yield the
-#: processors to the service. Its sensor threads stay at the service's own: a camera
-#: images and delivers on its own hardware, whatever the host or the pile is doing, and a
-#: niced sensor thread delivered its frames late whenever the service kept both cores
-#: busy (most of the slowest frame round trips came during strikes).
+#: the child's niceness: simulated cameras yield the processors to the service, as real
+#: cameras, imaging on their own hardware, take nothing from it
 NICENESS = 10
 
 
@@ -167,6 +164,7 @@ def _release(buffers: list[SharedMemory]) -> None:
 
 def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
            pipes: dict[str, Connection], control: Connection) -> None:
+    os.nice(NICENESS)
     # Ctrl-C and systemd's SIGTERM reach the whole group: the child ends when the service
     # closes its pipes, not before, so the service's last frames and its stop stay clean.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -185,7 +183,6 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
                for name in pipes]
     for thread in threads:
         thread.start()
-    os.nice(NICENESS)  # this thread only (Linux: per thread), which serves the strikes
     while True:
         try:
             op, argument = control.recv()

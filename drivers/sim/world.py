@@ -12,7 +12,6 @@ sensor threads rendering never wait for a pile to settle.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Sequence
@@ -48,9 +47,6 @@ ROLL_TRIES = 3
 ROLL_DISTANCE_M = 0.35
 #: a rock that falls again by no more than this stays where it was (rounding, not falling)
 UNMOVED_M = 1e-6
-#: niceness added to the thread that dumps a new load in the background (about 150 ms of
-#: CPU): the sensors' frames and the service come first, as they would at a real station
-LOAD_NICENESS = 10
 
 
 @dataclass(frozen=True)
@@ -278,7 +274,6 @@ class SimWorld:
         return True
 
     def _dump_load_in_background(self) -> None:
-        os.nice(LOAD_NICENESS)  # this thread only (Linux): a new load yields to the sensors
         with self._mutate:
             try:
                 self._dump_load()
