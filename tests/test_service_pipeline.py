@@ -184,7 +184,7 @@ def test_a_busy_stage_takes_the_newest_frame_set_waiting_and_the_others_are_stal
     assert stale(metrics, "left") == stale(metrics, "right") == 2
 
 
-def test_the_next_frame_set_is_segmented_while_the_last_one_is_planned() -> None:
+def test_frame_sets_are_segmented_while_one_is_planned_and_the_newest_goes_next() -> None:
     metrics = Metrics(SENSORS)
     processed: list[int] = []
     worker, script = scripted_worker(metrics, processed=processed)
@@ -196,27 +196,7 @@ def test_the_next_frame_set_is_segmented_while_the_last_one_is_planned() -> None
         wait_until(lambda: script.segmented == [0], "set 0 segmented")
         worker.inbox.put(frame_set(1))
         wait_until(lambda: script.segmented == [0, 1], "set 1 segmented while 0 is planned")
-        assert processed == []
-        release.set()
-        wait_until(lambda: processed == [0, 1], "both planned, in order")
-    finally:
-        release.set()
-        worker.stop()
-    assert stale(metrics, "left") == 0
-
-
-def test_a_segmented_set_overtaken_while_planning_is_busy_is_stale() -> None:
-    metrics = Metrics(SENSORS)
-    processed: list[int] = []
-    worker, script = scripted_worker(metrics, processed=processed)
-    release = threading.Event()
-    script.plan_hook = lambda number: release.wait(WAIT_S) if number == 0 else None
-    worker.start()
-    try:
-        worker.inbox.put(frame_set(0))
-        wait_until(lambda: script.segmented == [0], "set 0 segmented")
-        worker.inbox.put(frame_set(1))
-        wait_until(lambda: script.segmented == [0, 1], "set 1 segmented")
+        assert processed == [] and stale(metrics, "left") == 0
         worker.inbox.put(frame_set(2))  # segmented while 0 is still planned: replaces 1
         wait_until(lambda: script.segmented == [0, 1, 2], "set 2 segmented")
         release.set()
