@@ -237,7 +237,9 @@ def test_a_failing_fusion_costs_one_frame_set_and_the_next_goes_through() -> Non
     assert stale(metrics, "left") == 0
 
 
-def test_a_hung_stage_is_named_by_the_heartbeats() -> None:
+@pytest.mark.parametrize(("hook", "stage"), [("fuse_hook", PERCEPTION_STAGE),
+                                             ("plan_hook", PLANNING_STAGE)])
+def test_a_hung_stage_is_named_by_the_heartbeats(hook: str, stage: str) -> None:
     heartbeats = Heartbeats(hang_s=1.0)
     worker, script = scripted_worker(Metrics(SENSORS), heartbeats)
     entered, release = threading.Event(), threading.Event()
@@ -246,7 +248,7 @@ def test_a_hung_stage_is_named_by_the_heartbeats() -> None:
         entered.set()
         release.wait(WAIT_S)
 
-    script.fuse_hook = hang
+    setattr(script, hook, hang)
     worker.start()
     try:
         worker.inbox.put(frame_set(0))
@@ -256,7 +258,7 @@ def test_a_hung_stage_is_named_by_the_heartbeats() -> None:
     finally:
         release.set()
         worker.stop()
-    assert hung == [f"stage {PERCEPTION_STAGE}"]  # the idle planning stage keeps beating
+    assert hung == [f"stage {stage}"]  # the other stage, idle, keeps beating
     assert set(heartbeats.stages) == {PERCEPTION_STAGE, PLANNING_STAGE}
 
 
