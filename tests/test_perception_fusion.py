@@ -9,12 +9,7 @@ from perception_support import cloud_points, overhead_frame
 from edge.config import load_config
 from edge.model import Frame, FrameSet
 from edge.perception.fusion import fuse, prepare_points
-from edge.perception.normals import (
-    kdtree_normals,
-    organized_normals,
-    orient_up,
-    region_margin_px,
-)
+from edge.perception.normals import kdtree_normals, organized_normals, orient_up
 from edge.poses import look_at_transform
 
 
@@ -166,7 +161,7 @@ def test_a_dust_speckle_loses_its_normal_and_leaves_its_neighbours_theirs():
 
 
 @pytest.mark.parametrize("window_px", [3, 5, 7])
-def test_normals_worked_out_on_a_region_are_those_of_the_whole_image(window_px):
+def test_normals_worked_out_around_their_pixels_are_those_of_the_whole_image(window_px):
     rng = np.random.default_rng(4)
     rows, cols = np.mgrid[0:40, 0:50]
     image = np.stack([cols * 0.007, rows * 0.007, 0.02 * np.sin(cols / 3.0)], axis=-1)
@@ -174,15 +169,12 @@ def test_normals_worked_out_on_a_region_are_those_of_the_whole_image(window_px):
     image[rng.random((40, 50)) < 0.05] = np.nan  # lost returns
     image[rng.random((40, 50)) < 0.03, 2] += 0.5  # dust speckles
     image[12:30, 20:24, 2] += 0.2  # a depth edge
-    margin = region_margin_px(window_px)
-    # A region inside the image, and one at its top-left corner (the image's own edges).
-    for top, bottom, left, right in [(8, 34, 6, 45), (0, 25, 0, 30)]:
-        r, c = np.mgrid[top:bottom, left:right]
-        inner = ((r >= top + margin if top else r >= 0) & (r < bottom - margin)
-                 & (c >= left + margin if left else c >= 0) & (c < right - margin))
-        pixels = (r[inner] * 50 + c[inner]).ravel()
+    # Pixels inside the image, and pixels at its top-left corner (the image's own edges).
+    for first_row, last_row, first_col, last_col in [(14, 27, 12, 39), (0, 19, 0, 24)]:
+        r, c = np.mgrid[first_row:last_row + 1, first_col:last_col + 1]
+        pixels = (r * 50 + c).ravel()
         whole = organized_normals(image, pixels, window_px, 0.06, 0.06)
         part = organized_normals(image, pixels, window_px, 0.06, 0.06,
-                                 region=(top, bottom, left, right))
+                                 pixel_bounds=(first_row, last_row, first_col, last_col))
         np.testing.assert_array_equal(part, whole)
         assert np.isnan(whole).any(axis=1).mean() < 0.6  # the test sees real normals

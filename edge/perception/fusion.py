@@ -24,12 +24,7 @@ import open3d as o3d
 
 from edge.config import Config
 from edge.model import Frame, FrameSet, FusedCloud
-from edge.perception.normals import (
-    kdtree_normals,
-    organized_normals,
-    orient_up,
-    region_margin_px,
-)
+from edge.perception.normals import kdtree_normals, organized_normals, orient_up
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
 RANSAC_VOXEL_M = 0.05
@@ -98,18 +93,13 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
         raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
                          f"{xyz.shape}, expected H x W x 3")
     world = cv2.transform(xyz, matrix)
-    pixels, points, (top, bottom, left, right) = _pixels_in_box(
-        world, low, high, config.fusion.pixel_stride)
+    pixels, points, bounds = _pixels_in_box(world, low, high, config.fusion.pixel_stride)
     # Normals of the world image (differences do not see the translation), worked out on
     # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
-    window_px = config.fusion.normal_window_px
-    margin = region_margin_px(window_px)
-    height, width = world.shape[:2]
-    region = (max(top - margin, 0), min(bottom + 1 + margin, height),
-              max(left - margin, 0), min(right + 1 + margin, width))
-    normals = orient_up(organized_normals(world, pixels, window_px,
+    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
                                           config.fusion.normal_max_step_m,
-                                          config.fusion.normal_speckle_m, region=region))
+                                          config.fusion.normal_speckle_m,
+                                          pixel_bounds=bounds))
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
     return FrameCrop(points, normals, pixels, truth)

@@ -22,15 +22,15 @@ import open3d as o3d
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
-def region_margin_px(window_px: int) -> int:
-    """How far inside a `region`'s edges `organized_normals` needs its pixels: the window's
-    reach, its sums' reach and the 3 x 3 median's."""
+def _region_margin_px(window_px: int) -> int:
+    """How far beyond its pixels `organized_normals` needs the image: the window's reach,
+    its sums' reach and the 3 x 3 median's."""
     return 2 * (window_px // 2) + 1
 
 
 def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
                       max_step_m: float = 0.0, speckle_m: float = 0.0, *,
-                      region: tuple[int, int, int, int] | None = None) -> np.ndarray:
+                      pixel_bounds: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """Normals (unit, float32, in the image's frame) at the flat pixel indices `pixels`
     of an H x W x 3 image; NaN where a window has no valid pixel on one side, and,
     with `max_step_m` > 0, where the two sides of the window differ by more than that
@@ -42,10 +42,10 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     no window and gets no normal: at 3 % dust half the 5 x 5 windows hold one, and
     the depth-edge test would otherwise drop their normals.
 
-    With `region` (first row, end row, first column, end column) the image work is
-    done on that rectangle only, where the pixels are (a camera sees the grate in
-    part of its image): every pixel at least `region_margin_px` inside each of its
-    edges that is not the image's own gets the normal the whole image gives it.
+    With `pixel_bounds` (the pixels' first and last row, first and last column) the
+    image work is done only on the rectangle around them, grown by the reach of the
+    window, its sums and the median (a camera sees the grate in part of its image);
+    every pixel gets the normal the whole image gives it.
 
     The sign is left as the cross product gives it; `orient_up` fixes it after
     the rotation to the world frame.
@@ -53,7 +53,12 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     if pixels.size == 0:
         return np.empty((0, 3), dtype=np.float32)
     height, width = xyz_m.shape[:2]
-    top, bottom, left, right = region if region is not None else (0, height, 0, width)
+    top, bottom, left, right = 0, height, 0, width
+    if pixel_bounds is not None:
+        margin = _region_margin_px(window_px)
+        first_row, last_row, first_col, last_col = pixel_bounds
+        top, bottom = max(first_row - margin, 0), min(last_row + 1 + margin, height)
+        left, right = max(first_col - margin, 0), min(last_col + 1 + margin, width)
     image, valid = _zero_invalid(np.ascontiguousarray(xyz_m[top:bottom, left:right],
                                                       dtype=np.float32))
     speckle = np.zeros(image.shape[:2], dtype=np.bool_)
