@@ -71,6 +71,10 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
         with running(config, environ) as (app, bus):
             wait_for(lambda: systemd.times("READY=1"), 10.0, "READY=1")
             wait_for(lambda: len(systemd.times("WATCHDOG=1")) >= 2, 5.0, "watchdog pings")
+            # A cold numba cache can keep the first frames (compiled in the simulated
+            # station) longer than this test's 2 s hang limit: that FAULT must be over
+            # before the one this test makes, or it would be taken for it.
+            wait_for(lambda: bus.last_state() == ServiceState.OK, 10.0, "OK before the hang")
             hanging = HangingSegmenter(app.worker.segmenter)
             app.worker.segmenter = hanging
             assert hanging.entered.wait(10.0)
