@@ -5,8 +5,8 @@ processed: overtaken by a newer one while a perception stage was busy), those
 processed although past service.deadline_s (late), the mean time per stage and
 the mean age of frames at hand-over and at pairing, frame-to-plan latency
 percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
-decision) and resident memory over time (the service's, and the simulated
-station's child process where there is one).
+decision) and resident memory over time (the service's, and its helper processes':
+the simulated station and the registration residual's worker, while they run).
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
 """
@@ -36,15 +36,20 @@ def rss_mib(pid: int | str = "self") -> float:
     raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
 
 
-def station_rss_mib() -> float | None:
-    """Resident set size of the simulated station's child process, if there is one."""
+#: the service's helper processes, by their multiprocessing names
+HELPERS = ("sim-station", "registration-residual")
+
+
+def helper_rss_mib() -> dict[str, float]:
+    """Resident set size of each of the service's helper processes that is running."""
+    sizes = {}
     for child in multiprocessing.active_children():
-        if child.name == "sim-station" and child.pid is not None:
+        if child.name in HELPERS and child.pid is not None:
             try:
-                return rss_mib(child.pid)
+                sizes[child.name] = rss_mib(child.pid)
             except (OSError, RuntimeError):
-                return None
-    return None
+                continue  # ended meanwhile
+    return sizes
 
 
 def main() -> None:
@@ -66,12 +71,12 @@ def main() -> None:
     start = time.monotonic()
     app.start()
     rss: list[tuple[float, float]] = []
-    station_rss: list[tuple[float, float]] = []
+    helpers_rss: dict[str, list[tuple[float, float]]] = {name: [] for name in HELPERS}
 
     def sample(elapsed_s: float) -> None:
         rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
-        if (station := station_rss_mib()) is not None:
-            station_rss.append((round(elapsed_s, 1), round(station, 1)))
+        for name, mib in helper_rss_mib().items():
+            helpers_rss[name].append((round(elapsed_s, 1), round(mib, 1)))
 
     while (elapsed := time.monotonic() - start) < args.duration:
         sample(elapsed)
@@ -117,7 +122,8 @@ def main() -> None:
         "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
         "rss_mib": rss,
         "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
-        "station_rss_mib": station_rss,
+        "station_rss_mib": helpers_rss["sim-station"],
+        "residual_worker_rss_mib": helpers_rss["registration-residual"],
     }
     text = json.dumps(result, indent=2)
     print(text)

@@ -125,11 +125,21 @@ def registration_rmse_m(frame_set: FrameSet, transforms: dict[str, np.ndarray]) 
 
     None with fewer than two ToF frames that have a transform, or no overlap.
     """
-    clouds = {
-        name: world_points(frame.xyz_m, transforms[name])
-        for name, frame in frame_set.frames.items()
-        if frame.xyz_m is not None and name in transforms
-    }
-    if len(clouds) < 2:
+    return clouds_rmse_m(sensor_clouds(frame_set, transforms), transforms)
+
+
+def sensor_clouds(frame_set: FrameSet, transforms: dict[str, np.ndarray]
+                  ) -> dict[str, np.ndarray]:
+    """The sensor-frame points of the frame set's ToF frames that have a transform."""
+    return {name: frame.xyz_m for name, frame in frame_set.frames.items()
+            if frame.xyz_m is not None and name in transforms}
+
+
+def clouds_rmse_m(xyz_by_sensor_m: dict[str, np.ndarray],
+                  transforms: dict[str, np.ndarray]) -> float | None:
+    """`registration_rmse_m` of sensor-frame clouds (what the service's residual worker
+    process is sent: the points, not the whole frames)."""
+    if len(xyz_by_sensor_m) < 2:
         return None
-    return combined_rmse_m(pair_residuals(clouds))
+    return combined_rmse_m(pair_residuals({
+        name: world_points(xyz_m, transforms[name]) for name, xyz_m in xyz_by_sensor_m.items()}))

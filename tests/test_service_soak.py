@@ -1,6 +1,7 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
 pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 80 s; its resident
-memory, read from /proc/PID/status, must stay flat after warm-up.
+memory and its helper processes', read from /proc/PID/status, must stay flat after
+warm-up.
 
 The scene is held still (no simulated strikes, no new loads): every new load makes the
 simulator and Open3D build differently sized scenes and trees, which raises the
@@ -35,6 +36,27 @@ def rss_mib(pid: int) -> float:
     raise AssertionError(f"no VmRSS in /proc/{pid}/status")
 
 
+def children_rss_mib(pid: int) -> float:
+    """Summed RSS of the service's spawned helper processes: the simulated station and
+    the registration residual's worker (not multiprocessing's resource tracker)."""
+    total = 0.0
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            parent = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if parent == pid and b"spawn_main" in (proc / "cmdline").read_bytes():
+                total += rss_mib(int(proc.name))
+        except (OSError, AssertionError):
+            continue  # ended meanwhile
+    return total
+
+
+def floor_growth_mib(samples: list[tuple[float, float]]) -> float:
+    """Rise of the RSS floor from the first to the last third after warm-up."""
+    after_warmup = [mib for t, mib in samples if t >= WARMUP_S]
+    third = max(1, len(after_warmup) // 3)
+    return min(after_warmup[-third:]) - min(after_warmup[:third])
+
+
 def sample(url: str, name: str) -> float:
     text = urllib.request.urlopen(url, timeout=5).read().decode()
     return sum(float(value) for value in
@@ -54,6 +76,7 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     stderr: list[str] = []
     threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True).start()
     samples: list[tuple[float, float]] = []
+    helpers: list[tuple[float, float]] = []
     frames: list[float] = []
     try:
         deadline = time.monotonic() + 30.0
@@ -67,20 +90,25 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
         while (elapsed := time.monotonic() - start) < SOAK_S:
             assert proc.poll() is None, "".join(stderr)
             samples.append((elapsed, rss_mib(proc.pid)))
+            helpers.append((elapsed, children_rss_mib(proc.pid)))
             frames.append(sample(url, "rockbreaker_frames_total"))
             time.sleep(SAMPLE_S)
         processed = sample(url, "rockbreaker_frame_sets_processed_total")
         stalls = sample(url, "rockbreaker_stage_stalls_total")
+        residual_m = sample(url, "rockbreaker_registration_rmse_meters")
         proc.send_signal(signal.SIGTERM)
         status = proc.wait(timeout=20.0)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert status == 0, "".join(stderr)
-    after_warmup = [mib for t, mib in samples if t >= WARMUP_S]
-    third = max(1, len(after_warmup) // 3)
-    growth = min(after_warmup[-third:]) - min(after_warmup[:third])
+    growth = floor_growth_mib(samples)
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
+    assert all(mib > 0 for t, mib in helpers if t >= WARMUP_S), helpers  # the station
+    growth = floor_growth_mib(helpers)
+    assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS floor rose {growth:.0f} MiB: {helpers}"
+    # the residual worker answered (the two sensors' noise, not misalignment)
+    assert 0.0 < residual_m < 0.02
     # the sensors kept streaming to the end (the rate itself depends on the machine's load)
     assert frames[-1] - frames[-2] > SAMPLE_S * 2
     assert processed > 10

@@ -33,6 +33,7 @@ from edge.service.mailbox import Mailbox
 from edge.service.notify import Notifier
 from edge.service.perception import STAGES as PERCEPTION_STAGES
 from edge.service.perception import PerceptionWorker
+from edge.service.residual import ResidualWorker
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
 
@@ -44,6 +45,8 @@ RATE_WINDOW_S = 5.0
 RATE_TOLERANCE = 0.2
 #: how long stop() waits for each thread before giving up on it
 JOIN_TIMEOUT_S = 5.0
+#: the least a registration residual is waited for (the worker's first one imports Open3D)
+RESIDUAL_TIMEOUT_MIN_S = 30.0
 
 
 class SensorHealth:
@@ -128,6 +131,7 @@ class App:
         self._health: dict[str, SensorHealth] = {}
         self._threads: list[threading.Thread] = []
         self._last_set: FrameSet | None = None
+        self._residual = ResidualWorker()
         self.transforms: dict[str, np.ndarray] = {}
         self.link: Any = None
         self.controller: Any = None
@@ -244,6 +248,7 @@ class App:
                 sensor.close()
             except Exception as exc:
                 log.warning("%s: close failed: %s", name, exc)
+        self._residual.close()
         if self.controller is not None:
             self.controller.stop()
         release_context(self.context)
@@ -373,18 +378,20 @@ class App:
             self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")
 
     def _registration_loop(self) -> None:
-        """The registration residual, off the supervisor's thread: it costs seconds of CPU
-        on two full frames, and supervision (state, watchdog) must not wait for it."""
-        from calibration.check import registration_rmse_m
-
+        """The registration residual every interval, off the supervisor's thread and out
+        of this process (`ResidualWorker`): supervision and perception never wait for it."""
         interval_s = self.config.metrics.registration_interval_s
+        timeout_s = max(interval_s, RESIDUAL_TIMEOUT_MIN_S)
         while not self._stop.wait(interval_s):
             frame_set = self._last_set
             if frame_set is None or len(frame_set.frames) < 2:
                 continue
             try:
-                rmse = registration_rmse_m(frame_set, self.transforms)
+                rmse = self._residual.rmse_m(frame_set, self.transforms, timeout_s=timeout_s,
+                                             halt=self._stop)
             except Exception:
                 log.exception("registration residual of frame set %d failed", frame_set.id)
                 continue
+            if self._stop.is_set():
+                return
             self.metrics.registration_rmse.set(float("nan") if rmse is None else rmse)

@@ -1,0 +1,114 @@
+"""The registration residual, worked out in a worker process at idle priority.
+
+In the service's own interpreter the residual (`calibration.check`) held the
+interpreter lock in Open3D's normal estimation and neighbour search for up to
+20 ms at a time, 0.2 s of CPU per computation and 0.4-0.5 s of wall time on
+the busy cores, and the frame sets in flight waited for it: in a 240-s run, 19
+of the 70 slowest 1 % frame-to-plan latencies came within 0.7 s of one
+(docs/operations.md). In a process of its own, niced to the bottom, it takes
+the processors only when perception leaves them idle and never the lock.
+
+The worker starts on the first computation, not with the service (importing
+Open3D costs it a second or two of CPU), and is replaced when it dies or
+overruns: a residual that takes longer than `timeout_s` is not worth waiting
+for, and the next one starts fresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+
+import numpy as np
+
+from calibration.check import clouds_rmse_m, sensor_clouds
+from edge.model import FrameSet
+
+log = logging.getLogger(__name__)
+
+#: the worker's niceness: the residual is a metric, perception comes first
+NICENESS = 19
+#: how often a waiting caller looks at its halt event
+POLL_S = 0.25
+
+
+def _serve(requests: Connection) -> None:
+    """The worker: one residual per request, until the service closes the pipe."""
+    os.nice(NICENESS)
+    # Ctrl-C reaches the whole process group; the service ends the worker when it stops.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
+        try:
+            clouds, transforms = requests.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            reply = ("ok", clouds_rmse_m(clouds, transforms))
+        except Exception as exc:  # bad data costs this residual, not the worker
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        requests.send(reply)
+
+
+class ResidualWorker:
+    """`rmse_m` of a frame set, computed in the worker process. Called from one thread
+    (the service's registration loop) at a time."""
+
+    def __init__(self) -> None:
+        self._process: BaseProcess | None = None
+        self._pipe: Connection | None = None
+
+    def rmse_m(self, frame_set: FrameSet, transforms: dict[str, np.ndarray], *,
+               timeout_s: float, halt: threading.Event) -> float | None:
+        """`calibration.check.registration_rmse_m` of the frame set; None as it is, or
+        without an answer within `timeout_s` (logged, worker replaced) or once `halt`
+        is set (worker left for `close`). RuntimeError when the computation failed."""
+        clouds = sensor_clouds(frame_set, transforms)
+        if len(clouds) < 2 or halt.is_set():
+            return None
+        pipe = self._pipe or self._start()
+        try:
+            # the worker waits in recv between requests: this returns once it reads
+            pipe.send((clouds, {name: transforms[name] for name in clouds}))
+            deadline_s = time.monotonic() + timeout_s
+            while not pipe.poll(min(POLL_S, max(0.0, deadline_s - time.monotonic()))):
+                if halt.is_set():
+                    return None
+                if time.monotonic() >= deadline_s:
+                    log.warning("registration residual of frame set %d: no answer from the "
+                                "worker process in %.0f s; replacing it", frame_set.id,
+                                timeout_s)
+                    self.close()
+                    return None
+            status, value = pipe.recv()
+        except (EOFError, OSError):
+            log.warning("registration residual worker ended (exit code %s); replacing it",
+                        self._process.exitcode if self._process else None)
+            self.close()
+            return None
+        if status == "error":
+            raise RuntimeError(f"registration residual worker: {value}")
+        return value
+
+    def _start(self) -> Connection:
+        context = multiprocessing.get_context("spawn")
+        self._pipe, child = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child,),
+                                        name="registration-residual", daemon=True)
+        self._process.start()
+        child.close()
+        return self._pipe
+
+    def close(self) -> None:
+        """End the worker process (a computation in progress is abandoned)."""
+        if self._process is None or self._pipe is None:
+            return
+        self._pipe.close()
+        self._process.kill()
+        self._process.join()
+        self._process = self._pipe = None

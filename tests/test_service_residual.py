@@ -1,0 +1,92 @@
+"""The registration residual's worker process: the same figure as computed in-process,
+at idle priority, never waited for past its time or a stop, replaced after an overrun."""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.check import registration_rmse_m
+from drivers.sim.world import SimWorld, sim_pose
+from edge.config import load_config
+from edge.model import FrameSet
+from edge.service.residual import NICENESS, ResidualWorker
+
+#: long enough for a cold worker (spawn, Open3D import) on a loaded 2-core machine
+PATIENT_S = 60.0
+
+
+@pytest.fixture(scope="module")
+def scene() -> tuple[FrameSet, dict[str, np.ndarray]]:
+    """A frame set of the default station's two sensors and their true poses."""
+    config = load_config()
+    world = SimWorld(config)
+    transforms = {name: sim_pose(config, name) for name in ("left", "right")}
+    frames = {name: world.render(name, pose, seq=1, timestamp_s=0.0)
+              for name, pose in transforms.items()}
+    return FrameSet(1, frames), transforms
+
+
+@pytest.fixture
+def worker():
+    residual = ResidualWorker()
+    yield residual
+    residual.close()
+
+
+def _niceness_of_workers() -> list[int]:
+    """The niceness of this process's spawned worker processes (not multiprocessing's
+    resource tracker): field 19 of /proc/PID/stat."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            spawned = b"spawn_main" in (proc / "cmdline").read_bytes()
+        except OSError:
+            continue  # ended meanwhile
+        if spawned and int(fields[1]) == os.getpid():  # [0] is the state, [1] the parent
+            found.append(int(fields[16]))
+    return found
+
+
+def test_worker_gives_the_in_process_residual_from_an_idle_priority_process(scene, worker):
+    frame_set, transforms = scene
+    rmse = worker.rmse_m(frame_set, transforms, timeout_s=PATIENT_S, halt=threading.Event())
+    assert rmse is not None
+    assert rmse == registration_rmse_m(frame_set, transforms)
+    assert _niceness_of_workers() == [NICENESS]
+
+
+def test_an_overrunning_worker_is_replaced_and_the_next_residual_arrives(scene, worker,
+                                                                          caplog):
+    frame_set, transforms = scene
+    with caplog.at_level(logging.WARNING, logger="edge.service.residual"):
+        # no cold worker answers within no time at all
+        assert worker.rmse_m(frame_set, transforms, timeout_s=0.0,
+                             halt=threading.Event()) is None
+    assert "no answer from the worker process" in caplog.text
+    assert worker.rmse_m(frame_set, transforms, timeout_s=PATIENT_S,
+                         halt=threading.Event()) == registration_rmse_m(frame_set, transforms)
+
+
+def test_a_stop_ends_the_wait_at_once(scene, worker):
+    frame_set, transforms = scene
+    halt = threading.Event()
+    halt.set()
+    start_s = time.monotonic()
+    assert worker.rmse_m(frame_set, transforms, timeout_s=PATIENT_S, halt=halt) is None
+    assert time.monotonic() - start_s < 1.0
+
+
+def test_one_sensor_has_no_residual_and_starts_no_worker(scene, worker):
+    frame_set, transforms = scene
+    alone = FrameSet(1, {"left": frame_set.frames["left"]})
+    assert worker.rmse_m(alone, transforms, timeout_s=PATIENT_S,
+                         halt=threading.Event()) is None
+    assert _niceness_of_workers() == []
