@@ -22,6 +22,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WARMUP_S = 20.0
+#: the residual worker starts with the first residual (10 s) and imports Open3D: on a
+#: loaded machine it can still be growing at WARMUP_S
+HELPERS_WARMUP_S = 40.0
 SOAK_S = 80.0
 SAMPLE_S = 4.0
 #: allowed rise of the RSS floor (not the peak: allocator noise) from the first to the last
@@ -37,8 +40,8 @@ def rss_mib(pid: int) -> float:
 
 
 def children_rss_mib(pid: int) -> float:
-    """Summed RSS of the service's spawned helper processes: the simulated station and
-    the registration residual's worker (not multiprocessing's resource tracker)."""
+    """Summed RSS of the service's spawned helper processes: the simulated station's two
+    and the registration residual's worker (not multiprocessing's resource tracker)."""
     total = 0.0
     for proc in Path("/proc").glob("[0-9]*"):
         try:
@@ -50,9 +53,9 @@ def children_rss_mib(pid: int) -> float:
     return total
 
 
-def floor_growth_mib(samples: list[tuple[float, float]]) -> float:
+def floor_growth_mib(samples: list[tuple[float, float]], warmup_s: float) -> float:
     """Rise of the RSS floor from the first to the last third after warm-up."""
-    after_warmup = [mib for t, mib in samples if t >= WARMUP_S]
+    after_warmup = [mib for t, mib in samples if t >= warmup_s]
     third = max(1, len(after_warmup) // 3)
     return min(after_warmup[-third:]) - min(after_warmup[:third])
 
@@ -102,10 +105,10 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
         if proc.poll() is None:
             proc.kill()
     assert status == 0, "".join(stderr)
-    growth = floor_growth_mib(samples)
+    growth = floor_growth_mib(samples, WARMUP_S)
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
     assert all(mib > 0 for t, mib in helpers if t >= WARMUP_S), helpers  # the station
-    growth = floor_growth_mib(helpers)
+    growth = floor_growth_mib(helpers, HELPERS_WARMUP_S)
     assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS floor rose {growth:.0f} MiB: {helpers}"
     # the residual worker answered (the two sensors' noise, not misalignment)
     assert 0.0 < residual_m < 0.02

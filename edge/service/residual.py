@@ -45,7 +45,7 @@ def _serve(requests: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
-            clouds, transforms = requests.recv()
+            clouds, transforms = _receive_clouds(requests)
         except (EOFError, OSError):
             return
         try:
@@ -53,6 +53,27 @@ def _serve(requests: Connection) -> None:
         except Exception as exc:  # bad data costs this residual, not the worker
             reply = ("error", f"{type(exc).__name__}: {exc}")
         requests.send(reply)
+
+
+def _send_clouds(pipe: Connection, clouds: dict[str, np.ndarray],
+                 transforms: dict[str, np.ndarray]) -> None:
+    """The clouds' layout and poses, then each cloud's bytes straight from its frame's
+    buffer: pickling them made a 7 MB copy per residual in the service, and its heap
+    kept the high-water mark (RSS floor +28 MiB in 100 s at one residual every 10 s)."""
+    arrays = {name: np.ascontiguousarray(xyz) for name, xyz in clouds.items()}
+    pipe.send([(name, array.shape, array.dtype.str, transforms[name])
+               for name, array in arrays.items()])
+    for array in arrays.values():
+        pipe.send_bytes(array)
+
+
+def _receive_clouds(pipe: Connection) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    clouds, transforms = {}, {}
+    for name, shape, dtype, transform in pipe.recv():
+        clouds[name] = np.empty(shape, dtype=dtype)
+        pipe.recv_bytes_into(memoryview(clouds[name]).cast("B"))
+        transforms[name] = transform
+    return clouds, transforms
 
 
 class ResidualWorker:
@@ -74,7 +95,7 @@ class ResidualWorker:
         pipe = self._pipe or self._start()
         try:
             # the worker waits in recv between requests: this returns once it reads
-            pipe.send((clouds, {name: transforms[name] for name in clouds}))
+            _send_clouds(pipe, clouds, transforms)
             deadline_s = time.monotonic() + timeout_s
             while not pipe.poll(min(POLL_S, max(0.0, deadline_s - time.monotonic()))):
                 if halt.is_set():
