@@ -1,4 +1,4 @@
-"""`SimStation`: the simulated world in its own process, frames through shared memory.
+"""`SimStation`: the simulated world in processes of its own, frames through shared memory.
 
 A blaze images on its own hardware; the host only receives finished buffers.
 With the simulated world inside the service, its noise (2 ms a frame per
@@ -8,9 +8,18 @@ the service. With `[sim] process = true` the one `SimWorld` of a service runs
 in a child process instead and the service's side of a frame is a copy out of
 shared memory.
 
+Two children: the render process (`sim-station`: the cameras) and the physics
+process (`sim-physics`: strikes, settling, new loads on the station's clock).
+With the physics in the render process, a strike's settle held that process's
+interpreter lock and its share of the processors, and the frames taken in the
+0.1 s after a strike reached the service 20 ms later on average than the
+others (docs/operations.md): a camera does not wait for the boom. The physics
+process, niced below the cameras, sends each change as the rocks that changed;
+the render process casts them (`SimWorld.adopt`) while it goes on imaging.
+
 Per simulated sensor one pipe and one shared frame buffer (a sensor thread
 waits only for its own frame, never behind a strike); one control pipe for
-strikes and ground truth. The child exits when the parent closes the pipes
+strikes and ground truth. The children exit when the parent closes the pipes
 or dies (end of file on every pipe).
 """
 
@@ -19,6 +28,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import queue
 import signal
 import threading
 import time
@@ -41,9 +51,13 @@ _FIELDS = (("xyz_m", 3, np.float32), ("intensity", 1, np.uint16),
            ("confidence", 1, np.uint16), ("truth_ids", 1, np.int32))
 #: how long close() waits for the child before terminating it
 CLOSE_TIMEOUT_S = 5.0
-#: the child's niceness: simulated cameras yield the processors to the service, as real
-#: cameras, imaging on their own hardware, take nothing from it
+#: the render child's niceness: simulated cameras yield the processors to the service, as
+#: real cameras, imaging on their own hardware, take nothing from it
 NICENESS = 10
+#: the physics child's: below the cameras, which must not wait for a strike
+PHYSICS_NICENESS = 19
+#: how often the physics process looks at the clock for a load that is due
+ADVANCE_PERIOD_S = 0.05
 
 
 def _frame_views(buffer: memoryview, optics: Optics) -> dict[str, np.ndarray]:
@@ -81,20 +95,26 @@ class SimStation:
         self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()))
         pipes = {name: context.Pipe() for name in names}
         control, child_control = context.Pipe()
+        to_physics, physics_end = context.Pipe()
         self._pipes = {name: parent for name, (parent, _) in pipes.items()}
         self._locks = {name: threading.Lock() for name in names}
         self._control = control
         self._control_lock = threading.Lock()
         self._serials = {name: sim_serial(config, name) for name in names}
         buffer_names = {name: buffer.name for name, buffer in self._buffers.items()}
+        self._physics = context.Process(target=_serve_physics, name="sim-physics",
+                                        daemon=True, args=(config, self.start_s, physics_end))
         self._process = context.Process(
             target=_serve, name="sim-station", daemon=True,
             args=(config, self.start_s, buffer_names,
-                  {name: child for name, (_, child) in pipes.items()}, child_control))
+                  {name: child for name, (_, child) in pipes.items()}, child_control,
+                  to_physics))
+        self._physics.start()
         self._process.start()
         for _, child in pipes.values():
             child.close()
-        child_control.close()
+        for end in (child_control, to_physics, physics_end):
+            end.close()
 
     @property
     def version(self) -> int:
@@ -138,15 +158,17 @@ class SimStation:
         return value
 
     def close(self) -> None:
-        """End the child and release the frame buffers."""
+        """End the children (the physics process follows the render process) and release
+        the frame buffers."""
         for pipe in [*self._pipes.values(), self._control]:
             pipe.close()
-        self._process.join(CLOSE_TIMEOUT_S)
-        if self._process.is_alive():
-            log.warning("simulated station did not end within %.0f s; terminating",
-                        CLOSE_TIMEOUT_S)
-            self._process.terminate()
-            self._process.join(CLOSE_TIMEOUT_S)
+        for process in (self._process, self._physics):
+            process.join(CLOSE_TIMEOUT_S)
+            if process.is_alive():
+                log.warning("simulated station's %s did not end within %.0f s; terminating",
+                            process.name, CLOSE_TIMEOUT_S)
+                process.terminate()
+                process.join(CLOSE_TIMEOUT_S)
         self._finalizer()
 
 
@@ -159,17 +181,21 @@ def _release(buffers: list[SharedMemory]) -> None:
             pass  # a view still exported, or already gone: the OS frees it at exit
 
 
-# --- the child process -----------------------------------------------------------------
+# --- the render process ---------------------------------------------------------------
 
 
-def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
-           pipes: dict[str, Connection], control: Connection) -> None:
-    os.nice(NICENESS)
-    # Ctrl-C and systemd's SIGTERM reach the whole group: the child ends when the service
+def _ignore_interrupts() -> None:
+    # Ctrl-C and systemd's SIGTERM reach the whole group: a child ends when the service
     # closes its pipes, not before, so the service's last frames and its stop stay clean.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    world = SimWorld(config)
+
+
+def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
+           pipes: dict[str, Connection], control: Connection, to_physics: Connection) -> None:
+    os.nice(NICENESS)
+    _ignore_interrupts()
+    world = SimWorld(config)  # its first load is the physics process's: same seed, same rocks
     world.start_s = start_s
     for name in pipes:  # cast every view before the first request: first frames come together
         try:
@@ -177,6 +203,7 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
         except ConfigError:
             continue  # SimSensor.from_config reports it to the service
         world.render(name, pose, seq=0, timestamp_s=start_s)
+    physics = _PhysicsLink(world, to_physics)
     buffers = {name: SharedMemory(name=buffer_name) for name, buffer_name in buffer_names.items()}
     threads = [threading.Thread(target=_serve_sensor, name=f"station-{name}", daemon=True,
                                 args=(world, name, pipes[name], buffers[name]))
@@ -189,11 +216,12 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
         except (EOFError, OSError):
             break
         try:
-            value = world.break_rock_near(argument) if op == "break" else world.truth_rocks()
+            value = physics.strike(argument) if op == "break" else world.truth_rocks()
         except Exception as exc:  # a simulator bug is the caller's error, not the child's end
             control.send(("error", f"{type(exc).__name__}: {exc}"))
             continue
         control.send(("ok", value))
+    to_physics.close()
     for thread in threads:
         thread.join(CLOSE_TIMEOUT_S)
     for buffer in buffers.values():
@@ -207,10 +235,89 @@ def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMe
         except (EOFError, OSError):
             return
         try:
-            frame = world.frame(name, pose, seq=seq, timestamp_s=timestamp_s, dust=dust)
+            frame = world.render(name, pose, seq=seq, timestamp_s=timestamp_s, dust=dust)
             for field, view in _frame_views(buffer.buf, world.optics).items():
                 view[...] = getattr(frame, field)
         except Exception as exc:
             pipe.send(("error", f"{type(exc).__name__}: {exc}"))
             continue
         pipe.send(("ok", world.version))
+
+
+class _PhysicsLink:
+    """The render process's end of the physics process: each change it sends is adopted
+    by the world as it arrives (a listening thread), a strike answered after its change."""
+
+    def __init__(self, world: SimWorld, pipe: Connection) -> None:
+        self._world = world
+        self._pipe = pipe
+        self._replies: queue.Queue[tuple[str, object]] = queue.Queue()
+        threading.Thread(target=self._listen, name="physics-link", daemon=True).start()
+
+    def strike(self, point_m: np.ndarray) -> bool:
+        """`SimWorld.break_rock_near` in the physics process; its change is cast here
+        before this returns. Called by the control loop only (one request at a time)."""
+        try:
+            self._pipe.send(point_m)
+        except OSError:
+            raise RuntimeError("simulated physics process ended") from None
+        status, value = self._replies.get()
+        if status == "error":
+            raise RuntimeError(str(value))
+        return bool(value)
+
+    def _listen(self) -> None:
+        while True:
+            try:
+                kind, payload = self._pipe.recv()
+            except (EOFError, OSError):
+                self._replies.put(("error", "simulated physics process ended"))
+                return
+            if kind == "change":
+                version, order, changed = payload
+                current = {rock.id: rock for rock in self._world.rocks}
+                try:
+                    self._world.adopt(version, tuple(
+                        changed[i] if i in changed else current[i] for i in order))
+                except Exception:  # a simulator bug: the cameras keep the last scene
+                    log.exception("simulated station: change to version %d not cast", version)
+            else:
+                self._replies.put(payload)
+
+
+# --- the physics process --------------------------------------------------------------
+
+
+def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
+    """Strikes on request, loads when due on the station's clock; every change sent to
+    the render process as the rocks' order and those rocks that are new or moved."""
+    os.nice(PHYSICS_NICENESS)
+    _ignore_interrupts()
+    world = SimWorld(config, renders=False)
+    world.start_s = start_s
+    sent = world.rocks
+    while True:
+        try:
+            point_m = pipe.recv() if pipe.poll(ADVANCE_PERIOD_S) else None
+        except (EOFError, OSError):
+            return
+        reply: tuple[str, object] | None = None
+        try:
+            if point_m is None:
+                world.advance(time.monotonic())
+            else:
+                reply = ("ok", world.break_rock_near(point_m))
+        except Exception as exc:  # a simulator bug costs that change, not the station
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        rocks = world.rocks
+        try:
+            if rocks is not sent:
+                before = {rock.id: rock for rock in sent}
+                pipe.send(("change", (world.version, [rock.id for rock in rocks],
+                                      {rock.id: rock for rock in rocks
+                                       if before.get(rock.id) is not rock})))
+                sent = rocks
+            if reply is not None:
+                pipe.send(("reply", reply))
+        except OSError:
+            return

@@ -75,7 +75,7 @@ class TruthRock:
 class _Geometry:
     version: int
     rocks: tuple[SimRock, ...]
-    scene: o3d.t.geometry.RaycastingScene
+    scene: o3d.t.geometry.RaycastingScene | None  # None where the world does not render
     rock_ids: np.ndarray  # per Open3D geometry id: rock id or -1
     reflectivity: np.ndarray  # per Open3D geometry id
 
@@ -84,8 +84,12 @@ class SimWorld:
     """Rocks on a grizzly, rendered through simulated blaze-101 optics."""
 
     def __init__(self, config: Config, *, seed: int | Sequence[int] | None = None,
-                 optics: Optics | None = None, model: ToFModel | None = None) -> None:
+                 optics: Optics | None = None, model: ToFModel | None = None,
+                 renders: bool = True) -> None:
+        """`renders` False: a world that only works out its rocks (the simulated
+        station's physics process): no ray-casting scene is built per change."""
         self._config = config
+        self._renders = renders
         self._grate = config.site.grate
         seed = config.sim.seed if seed is None else seed
         self._seed = [int(seed)] if isinstance(seed, int | np.integer) else [int(s) for s in seed]
@@ -113,6 +117,12 @@ class SimWorld:
         """Increments whenever the geometry changes (a load dumped, a rock broken)."""
         with self._lock:
             return self._geometry.version
+
+    @property
+    def rocks(self) -> tuple[SimRock, ...]:
+        """The rocks of the current geometry."""
+        with self._lock:
+            return self._geometry.rocks
 
     def is_oversize(self, rock: SimRock) -> bool:
         return (not rock.gravel) and float(rock.mesh.dims_m[1]) > self._grate.mesh_m
@@ -242,6 +252,13 @@ class SimWorld:
                 threading.Thread(target=self._dump_load_in_background, name="sim-load",
                                  daemon=True).start()
             return False
+
+    def adopt(self, version: int, rocks: tuple[SimRock, ...]) -> None:
+        """Take rocks worked out by another world (the station's physics process) as
+        this world's geometry `version`, cast as a change of its own would be: rocks
+        that did not change must be this world's own `SimRock` objects."""
+        with self._mutate:
+            self._commit(version, rocks)
 
     # --- internals --------------------------------------------------------------------
 
@@ -456,6 +473,9 @@ class SimWorld:
         ]
 
     def _build(self, version: int, rocks: tuple[SimRock, ...]) -> _Geometry:
+        if not self._renders:
+            return _Geometry(version, tuple(rocks), None, np.empty(0, dtype=np.int32),
+                             np.empty(0, dtype=np.float32))
         scene = o3d.t.geometry.RaycastingScene()
         for part in self._parts:
             scene.add_triangles(part.mesh.to_tensor_mesh())
