@@ -78,9 +78,11 @@ class Acquisition(threading.Thread):
     def __init__(self, sensor: Sensor, config: Config, frames: LatestFrames, metrics: Metrics,
                  heartbeats: Heartbeats, stop: threading.Event,
                  on_frame: Callable[[Frame], None], *, opened: bool = False,
-                 prepare: Callable[[Frame], None] | None = None) -> None:
-        """`on_frame`: health bookkeeping of every frame delivered; `prepare`: work on the
-        frame in this thread before it is queued for pairing (perception's crop)."""
+                 prepare: Callable[[Frame], None] | None = None,
+                 after_queued: Callable[[Frame], None] | None = None) -> None:
+        """`on_frame`: health bookkeeping of every frame delivered (liveness); `prepare`:
+        work on the frame in this thread before it is queued for pairing (perception's
+        crop); `after_queued`: work perception need not wait for (the dust scores)."""
         super().__init__(name=f"acquire-{sensor.name}", daemon=True)
         self.sensor = sensor
         self.stage = f"acquire:{sensor.name}"
@@ -91,6 +93,7 @@ class Acquisition(threading.Thread):
         self._halt = stop
         self._on_frame = on_frame
         self._prepare = prepare
+        self._after_queued = after_queued
         self._open = opened
         self._lost_since: float | None = None if opened else time.monotonic()
         self._ever_delivered = False
@@ -192,6 +195,8 @@ class Acquisition(threading.Thread):
         if self._prepare is not None:
             self._prepare(frame)
         self._frames.put(frame)
+        if self._after_queued is not None:
+            self._after_queued(frame)
 
     def _lost(self) -> None:
         self._close()

@@ -50,7 +50,8 @@ RESIDUAL_TIMEOUT_MIN_S = 30.0
 
 
 class SensorHealth:
-    """Liveness, dust and temperature of one sensor, updated by its acquisition thread."""
+    """Liveness, dust and temperature of one sensor, updated by its acquisition thread:
+    `on_frame` before the frame is queued for perception, `score_dust` after it."""
 
     def __init__(self, name: str, config: Config, sensor_to_world: np.ndarray,
                  metrics: Metrics) -> None:
@@ -71,16 +72,20 @@ class SensorHealth:
             self.first_frame_s = now_s
         self.seen.update(now_s)
         self.rate.tick(now_s)
-        reading = self.dust.update(frame)
-        self.level.update(None if reading is None else reading.index)
-        self._metrics.dust.labels(self.name).set(float("nan") if reading is None
-                                                 else reading.index)
         if frame.temperature_state != self.temperature:
             self.temperature = frame.temperature_state
             check = temperature_check(self.name, frame.temperature_state)
             log.log(logging.WARNING if check.level else logging.INFO, "%s: %s",
                     self.name, check.message)
             self._metrics.set_temperature(self.name, frame.temperature_state)
+
+    def score_dust(self, frame: Frame) -> None:
+        """The frame's dust index and level (0.5 ms a frame, idle machine: not on perception's path;
+        the state that gates targets follows at the supervisor's rate anyway)."""
+        reading = self.dust.update(frame)
+        self.level.update(None if reading is None else reading.index)
+        self._metrics.dust.labels(self.name).set(float("nan") if reading is None
+                                                 else reading.index)
 
     def up(self, now_s: float) -> bool:
         age = self.seen.age_s(now_s)
@@ -180,7 +185,8 @@ class App:
             self._threads.append(Acquisition(self._sensors[name], config, frames, self.metrics,
                                              self.heartbeats, self._stop, health.on_frame,
                                              opened=name in opened,
-                                             prepare=self.worker.crops.add))
+                                             prepare=self.worker.crops.add,
+                                             after_queued=health.score_dust))
         self._threads.append(threading.Thread(target=self._sync_loop,
                                               args=(frames, self.worker.inbox),
                                               name="sync", daemon=True))
