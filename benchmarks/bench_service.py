@@ -6,7 +6,8 @@ processed although past service.deadline_s (late), the mean time per stage and
 the mean age of frames at hand-over and at pairing, frame-to-plan latency
 percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
 decision) and resident memory over time (the service's, and its helper processes':
-the simulated station and the registration residual's worker, while they run).
+the simulated station's render and physics processes and the registration
+residual's worker, while they run).
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
 """
@@ -37,7 +38,7 @@ def rss_mib(pid: int | str = "self") -> float:
 
 
 #: the service's helper processes, by their multiprocessing names
-HELPERS = ("sim-station", "registration-residual")
+HELPERS = ("sim-station", "sim-physics", "registration-residual")
 
 
 def helper_rss_mib() -> dict[str, float]:
@@ -123,6 +124,7 @@ def main() -> None:
         "rss_mib": rss,
         "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
         "station_rss_mib": helpers_rss["sim-station"],
+        "physics_rss_mib": helpers_rss["sim-physics"],
         "residual_worker_rss_mib": helpers_rss["registration-residual"],
     }
     text = json.dumps(result, indent=2)

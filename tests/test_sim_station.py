@@ -6,6 +6,7 @@ import os
 import signal
 import time
 from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -78,6 +79,37 @@ def test_a_strike_through_the_station_breaks_the_rock_every_sensor_sees(config, 
         frame = station.frame(name, pose, seq=1, timestamp_s=station.start_s)
         assert target.id not in frame.truth_ids
     assert station.version == version + 1
+
+
+def _niceness(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+
+
+def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
+    """The physics process dumps loads by itself (no frame asks for them), below the
+    cameras' priority, and the render process shows them."""
+    often = config.model_copy(update={"sim": config.sim.model_copy(  # seed 9: a load adds
+        update={"load_interval_s": 0.5, "rocks": (2, 12), "seed": 9})})   # (test_sim_world)
+    station = SimStation(often)
+    try:
+        pose = sensor_transforms(config)["left"]
+        first = station.frame("left", pose, seq=0, timestamp_s=station.start_s)
+        before = {rock.id for rock in station.truth_rocks()}
+        deadline = time.monotonic() + 30.0
+        while station.version == 0 and time.monotonic() < deadline:
+            station.frame("left", pose, seq=1, timestamp_s=0.0)  # the version comes with it
+            time.sleep(0.1)
+        assert station.version > 0
+        after = {rock.id for rock in station.truth_rocks()}
+        assert after - before  # new rocks, not only fewer
+        latest = station.frame("left", pose, seq=0, timestamp_s=station.start_s)
+        assert not np.array_equal(latest.truth_ids, first.truth_ids)
+        assert set(np.unique(latest.truth_ids)) - {-1} <= after
+        physics = station._physics  # noqa: SLF001 - its priority is the point
+        assert _niceness(physics.pid) > _niceness(station._process.pid)  # noqa: SLF001
+    finally:
+        station.close()
+    assert station._physics.exitcode == 0  # noqa: SLF001
 
 
 def test_a_station_that_died_is_a_disconnected_sensor(config):

@@ -80,8 +80,8 @@ def _frame_bytes(optics: Optics) -> int:
 
 
 class SimStation:
-    """The SimWorld calls a simulated sensor and the simulated boom make, served by a
-    child process: `frame`, `break_rock_near`, `truth_rocks`, `version`, `start_s`."""
+    """The SimWorld calls a simulated sensor and the simulated boom make, served by the
+    child processes: `frame`, `break_rock_near`, `truth_rocks`, `version`, `start_s`."""
 
     def __init__(self, config: Config) -> None:
         self.optics = Optics()
