@@ -302,13 +302,16 @@ def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
         except (EOFError, OSError):
             return
         reply: tuple[str, object] | None = None
-        try:
-            if point_m is None:
+        if point_m is None:
+            try:
                 world.advance(time.monotonic())
-            else:
+            except Exception:  # a simulator bug costs that load, not the station
+                log.exception("simulated station: a load failed")
+        else:
+            try:
                 reply = ("ok", world.break_rock_near(point_m))
-        except Exception as exc:  # a simulator bug costs that change, not the station
-            reply = ("error", f"{type(exc).__name__}: {exc}")
+            except Exception as exc:  # the caller's error, not the station's end
+                reply = ("error", f"{type(exc).__name__}: {exc}")
         rocks = world.rocks
         try:
             if rocks is not sent:
