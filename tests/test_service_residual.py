@@ -7,10 +7,10 @@ import logging
 import os
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from process_support import niceness, spawned_children
 
 from calibration.check import registration_rmse_m
 from drivers.sim.world import SimWorld, sim_pose
@@ -41,18 +41,7 @@ def worker():
 
 
 def _niceness_of_workers() -> list[int]:
-    """The niceness of this process's spawned worker processes (not multiprocessing's
-    resource tracker): field 19 of /proc/PID/stat."""
-    found = []
-    for proc in Path("/proc").glob("[0-9]*"):
-        try:
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            spawned = b"spawn_main" in (proc / "cmdline").read_bytes()
-        except OSError:
-            continue  # ended meanwhile
-        if spawned and int(fields[1]) == os.getpid():  # [0] is the state, [1] the parent
-            found.append(int(fields[16]))
-    return found
+    return [niceness(child) for child in spawned_children(os.getpid())]
 
 
 def test_worker_gives_the_in_process_residual_from_an_idle_priority_process(scene, worker):

@@ -20,6 +20,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from process_support import rss_mib, spawned_children
+
 ROOT = Path(__file__).resolve().parent.parent
 WARMUP_S = 20.0
 #: the residual worker starts with the first residual (10 s) and imports Open3D: on a
@@ -32,24 +34,15 @@ SAMPLE_S = 4.0
 GROWTH_LIMIT_MIB = 30.0
 
 
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(f"no VmRSS in /proc/{pid}/status")
-
-
 def children_rss_mib(pid: int) -> float:
     """Summed RSS of the service's spawned helper processes: the simulated station's two
-    and the registration residual's worker (not multiprocessing's resource tracker)."""
+    and the registration residual's worker."""
     total = 0.0
-    for proc in Path("/proc").glob("[0-9]*"):
+    for child in spawned_children(pid):
         try:
-            parent = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            if parent == pid and b"spawn_main" in (proc / "cmdline").read_bytes():
-                total += rss_mib(int(proc.name))
+            total += rss_mib(child)
         except (OSError, AssertionError):
-            continue  # ended meanwhile
+            continue  # ended meanwhile (a zombie has no VmRSS)
     return total
 
 

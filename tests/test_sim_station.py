@@ -6,10 +6,10 @@ import os
 import signal
 import time
 from multiprocessing.shared_memory import SharedMemory
-from pathlib import Path
 
 import numpy as np
 import pytest
+from process_support import niceness
 
 from drivers import create_sensor
 from drivers.base import SensorDisconnected
@@ -81,10 +81,6 @@ def test_a_strike_through_the_station_breaks_the_rock_every_sensor_sees(config, 
     assert station.version == version + 1
 
 
-def _niceness(pid: int) -> int:
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
-
-
 def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
     """The physics process dumps loads by itself (no frame asks for them), below the
     cameras' priority, and the render process shows them."""
@@ -106,7 +102,7 @@ def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
         assert not np.array_equal(latest.truth_ids, first.truth_ids)
         assert set(np.unique(latest.truth_ids)) - {-1} <= after
         physics = station._physics  # noqa: SLF001 - its priority is the point
-        assert _niceness(physics.pid) > _niceness(station._process.pid)  # noqa: SLF001
+        assert niceness(physics.pid) > niceness(station._process.pid)  # noqa: SLF001
     finally:
         station.close()
     assert station._physics.exitcode == 0  # noqa: SLF001
