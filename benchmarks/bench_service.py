@@ -5,9 +5,9 @@ processed: overtaken by a newer one while a perception stage was busy), those
 processed although past service.deadline_s (late), the mean time per stage and
 the mean age of frames at hand-over and at pairing, frame-to-plan latency
 percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
-decision) and resident memory over time (the service's, and its helper processes':
-the simulated station's render and physics processes and the registration
-residual's worker, while they run).
+decision; over the run and per --window) and resident memory over time (the
+service's, and its helper processes': the simulated station's render and physics
+processes and the registration residual's worker, while they run).
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
 """
@@ -58,15 +58,19 @@ def main() -> None:
     parser.add_argument("--config", default=None, help="site config (default: built-in)")
     parser.add_argument("--duration", type=float, default=180.0, help="seconds to run")
     parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, s")
+    parser.add_argument("--window", type=float, default=300.0,
+                        help="latency percentiles also per window of this many seconds")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = parser.parse_args()
     config = load_config(args.config)
     latencies: list[float] = []
+    planned_at_s: list[float] = []
     lock = threading.Lock()
 
     def on_plan(_frame_set, _plan, latency_s: float) -> None:
         with lock:
             latencies.append(latency_s)
+            planned_at_s.append(time.monotonic() - start)
 
     app = App(config, environ={}, on_plan=on_plan)
     start = time.monotonic()
@@ -117,6 +121,7 @@ def main() -> None:
         "latency_ms": {"p50": round(float(np.percentile(lat, 50)) * 1000, 1),
                        "p99": round(float(np.percentile(lat, 99)) * 1000, 1),
                        "max": round(float(lat.max()) * 1000, 1)},
+        "latency_ms_by_window": _by_window(np.array(planned_at_s), lat, args.window),
         "stage_mean_ms": stage_ms,
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
@@ -131,6 +136,19 @@ def main() -> None:
     print(text)
     if args.json:
         args.json.write_text(text + "\n")
+
+
+def _by_window(at_s: np.ndarray, latency_s: np.ndarray, window_s: float) -> list[dict]:
+    """p50 / p99 of the frame sets planned in each window: a tail that comes in episodes
+    (heavy piles, a busy boom) shows in some windows, not in all."""
+    rows = []
+    for start_s in np.arange(0.0, float(at_s.max()) if at_s.size else 0.0, window_s):
+        inside = latency_s[(at_s >= start_s) & (at_s < start_s + window_s)]
+        if inside.size:
+            rows.append({"from_s": round(float(start_s)), "frame_sets": int(inside.size),
+                         "p50": round(float(np.percentile(inside, 50)) * 1000, 1),
+                         "p99": round(float(np.percentile(inside, 99)) * 1000, 1)})
+    return rows
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from drivers.sim import Optics, SimWorld, ToFModel, shared_world
 from drivers.sim.grate import bar_centres_x
+from drivers.sim.optics import ViewUpdate
 from drivers.sim.rocks import make_rock, split, volume_centroid
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
@@ -368,6 +369,42 @@ def test_a_strike_recasts_the_views_as_a_full_cast_would(config):
         fresh = world.render(name, pose, seq=4, timestamp_s=0.0)
         assert np.array_equal(cached[name].xyz_m, fresh.xyz_m, equal_nan=True)
         assert np.array_equal(cached[name].truth_ids, fresh.truth_ids)
+
+
+def test_a_world_adopting_a_change_with_its_view_updates_images_it_without_casting(
+        config, monkeypatch):
+    """The station's render process applies the pixels the physics process re-cast."""
+    physics, cameras = SimWorld(config, seed=3, optics=SMALL), SimWorld(config, seed=3,
+                                                                        optics=SMALL)
+    poses = sensor_transforms(config)
+    for name, pose in poses.items():
+        physics.view(name, pose)
+        cameras.render(name, pose, seq=0, timestamp_s=0.0)
+    base_version, before = physics.views()
+    sent = {rock.id: rock for rock in physics.rocks}
+    target = next(rock for rock in physics.truth_rocks() if rock.oversize)
+    assert physics.break_rock_near(np.r_[target.centroid_m[:2], target.bounds_m[1, 2]])
+    own = {rock.id: rock for rock in cameras.rocks}  # as the render process's link does
+    rocks = tuple(rock if sent.get(rock.id) is not rock else own[rock.id]
+                  for rock in physics.rocks)
+
+    def no_cast(*_args, **_kwargs):
+        raise AssertionError("a view given for the sensor's pose was cast again")
+
+    monkeypatch.setattr("drivers.sim.world.cast", no_cast)
+    version, after = physics.views()
+    updates = {name: (pose, base_version, ViewUpdate.between(before[name][1], view))
+               for name, (pose, view) in after.items()}
+    assert all(0 < len(update.pixels) < len(view.range_m) / 2
+               for (_, _, update), (_, view) in zip(updates.values(), after.values(),
+                                                    strict=True))
+    cameras.adopt(version, rocks, updates)
+    assert cameras.version == physics.version
+    for name, pose in poses.items():
+        mine = cameras.render(name, pose, seq=5, timestamp_s=0.0)
+        theirs = physics.render(name, pose, seq=5, timestamp_s=0.0)
+        assert np.array_equal(mine.xyz_m, theirs.xyz_m, equal_nan=True)
+        assert np.array_equal(mine.truth_ids, theirs.truth_ids)
 
 
 def test_rocks_clear_of_a_struck_rock_keep_their_place(config):

@@ -103,6 +103,46 @@ class CleanView:
     prepared: dict = field(default_factory=dict, compare=False, repr=False)
 
 
+#: the per-pixel fields of a `CleanView` (its depth edges are lists of pixels)
+PIXEL_FIELDS = ("range_m", "truth_ids", "sigma_m", "confidence", "intensity",
+                "drop_probability")
+
+
+@dataclass(frozen=True)
+class ViewUpdate:
+    """What a change did to one view: the pixels it altered with their new values, and
+    the view's new depth edges. The station's physics process sends these instead of
+    whole views (14 MB for two cameras, 16-30 ms of the receiver's interpreter lock)."""
+
+    pixels: np.ndarray  # int64 flat indices
+    values: dict[str, np.ndarray]  # PIXEL_FIELDS at those pixels
+    edge_pixels: np.ndarray
+    edge_near_m: np.ndarray
+    edge_far_m: np.ndarray
+
+    @classmethod
+    def between(cls, old: CleanView, new: CleanView) -> ViewUpdate:
+        altered = np.zeros(len(new.range_m), dtype=bool)
+        for name in PIXEL_FIELDS:
+            before, after = getattr(old, name), getattr(new, name)
+            differs = before != after
+            if after.dtype.kind == "f":
+                differs &= ~(np.isnan(before) & np.isnan(after))
+            altered |= differs
+        pixels = np.flatnonzero(altered)
+        return cls(pixels, {name: getattr(new, name)[pixels] for name in PIXEL_FIELDS},
+                   new.edge_pixels, new.edge_near_m, new.edge_far_m)
+
+    def applied_to(self, view: CleanView) -> CleanView:
+        """`view` (the one this update was worked out from) as the change left it."""
+        fields = {}
+        for name in PIXEL_FIELDS:
+            fields[name] = getattr(view, name).copy()
+            fields[name][self.pixels] = self.values[name]
+        return CleanView(**fields, edge_pixels=self.edge_pixels,
+                         edge_near_m=self.edge_near_m, edge_far_m=self.edge_far_m)
+
+
 def _cast_in_chunks(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t_hit, geometry ids, primitive normals) of the rays, cast CAST_CHUNK_RAYS at a

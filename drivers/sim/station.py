@@ -14,8 +14,11 @@ With the physics in the render process, a strike's settle held that process's
 interpreter lock and its share of the processors, and the frames taken in the
 0.1 s after a strike reached the service 20 ms later on average than the
 others (docs/operations.md): a camera does not wait for the boom. The physics
-process, niced below the cameras, sends each change as the rocks that changed;
-the render process casts them (`SimWorld.adopt`) while it goes on imaging.
+process, niced below the cameras, also ray-casts every change for the cameras'
+poses and sends it as the rocks that changed and the pixels of the cameras' views
+that it altered (`ViewUpdate`); the render process applies them (`SimWorld.adopt`)
+and only images. (Cast in the render process, a load's views held its interpreter
+lock 40-55 ms on both processors, the frames waiting behind it.)
 
 Per simulated sensor one pipe and one shared frame buffer (a sensor thread
 waits only for its own frame, never behind a strike); one control pipe for
@@ -39,7 +42,7 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from drivers.base import SensorDisconnected
-from drivers.sim.optics import Optics
+from drivers.sim.optics import Optics, ViewUpdate
 from drivers.sim.world import SimWorld, TruthRock, sim_pose, sim_serial
 from edge.config import Config, ConfigError
 from edge.model import Frame
@@ -255,7 +258,7 @@ class _PhysicsLink:
         threading.Thread(target=self._listen, name="physics-link", daemon=True).start()
 
     def strike(self, point_m: np.ndarray) -> bool:
-        """`SimWorld.break_rock_near` in the physics process; its change is cast here
+        """`SimWorld.break_rock_near` in the physics process; its change is adopted here
         before this returns. Called by the control loop only (one request at a time)."""
         try:
             self._pipe.send(point_m)
@@ -274,11 +277,11 @@ class _PhysicsLink:
                 self._replies.put(("error", "simulated physics process ended"))
                 return
             if kind == "change":
-                version, order, changed = payload
+                version, order, changed, updates = payload
                 current = {rock.id: rock for rock in self._world.rocks}
                 try:
                     self._world.adopt(version, tuple(
-                        changed[i] if i in changed else current[i] for i in order))
+                        changed[i] if i in changed else current[i] for i in order), updates)
                 except Exception:  # a simulator bug: the cameras keep the last scene
                     log.exception("simulated station: change to version %d not cast", version)
             else:
@@ -290,12 +293,20 @@ class _PhysicsLink:
 
 def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
     """Strikes on request, loads when due on the station's clock; every change sent to
-    the render process as the rocks' order and those rocks that are new or moved."""
+    the render process as the rocks' order, those rocks that are new or moved, and what
+    it did to the cameras' views (cast here, at this process's priority)."""
     os.nice(PHYSICS_NICENESS)
     _ignore_interrupts()
-    world = SimWorld(config, renders=False)
+    world = SimWorld(config)
     world.start_s = start_s
+    for name, sensor in config.sensors.items():  # the views every change keeps current
+        if sensor.driver == "sim":
+            try:
+                world.view(name, sim_pose(config, name))
+            except ConfigError:
+                continue  # SimSensor.from_config reports it to the service
     sent = world.rocks
+    sent_version, sent_views = world.views()
     while True:
         try:
             point_m = pipe.recv() if pipe.poll(ADVANCE_PERIOD_S) else None
@@ -316,10 +327,14 @@ def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
         try:
             if rocks is not sent:
                 before = {rock.id: rock for rock in sent}
-                pipe.send(("change", (world.version, [rock.id for rock in rocks],
+                version, views = world.views()
+                updates = {name: (pose, sent_version, ViewUpdate.between(sent_views[name][1],
+                                                                         view))
+                           for name, (pose, view) in views.items() if name in sent_views}
+                pipe.send(("change", (version, [rock.id for rock in rocks],
                                       {rock.id: rock for rock in rocks
-                                       if before.get(rock.id) is not rock})))
-                sent = rocks
+                                       if before.get(rock.id) is not rock}, updates)))
+                sent, sent_version, sent_views = rocks, version, views
             if reply is not None:
                 pipe.send(("reply", reply))
         except OSError:

@@ -22,7 +22,15 @@ import numpy as np
 import open3d as o3d
 
 from drivers.sim.grate import grate_parts, support_samples
-from drivers.sim.optics import CleanView, NoisePool, Optics, ToFModel, cast, pixels_seeing
+from drivers.sim.optics import (
+    CleanView,
+    NoisePool,
+    Optics,
+    ToFModel,
+    ViewUpdate,
+    cast,
+    pixels_seeing,
+)
 from drivers.sim.pile import Pile
 from drivers.sim.rocks import RockMesh, make_rock, split
 from drivers.sim.tof import measure
@@ -75,7 +83,7 @@ class TruthRock:
 class _Geometry:
     version: int
     rocks: tuple[SimRock, ...]
-    scene: o3d.t.geometry.RaycastingScene | None  # None where the world does not render
+    scene: o3d.t.geometry.RaycastingScene
     rock_ids: np.ndarray  # per Open3D geometry id: rock id or -1
     reflectivity: np.ndarray  # per Open3D geometry id
 
@@ -84,12 +92,8 @@ class SimWorld:
     """Rocks on a grizzly, rendered through simulated blaze-101 optics."""
 
     def __init__(self, config: Config, *, seed: int | Sequence[int] | None = None,
-                 optics: Optics | None = None, model: ToFModel | None = None,
-                 renders: bool = True) -> None:
-        """`renders` False: a world that only works out its rocks (the simulated
-        station's physics process): no ray-casting scene is built per change."""
+                 optics: Optics | None = None, model: ToFModel | None = None) -> None:
         self._config = config
-        self._renders = renders
         self._grate = config.site.grate
         seed = config.sim.seed if seed is None else seed
         self._seed = [int(seed)] if isinstance(seed, int | np.integer) else [int(s) for s in seed]
@@ -147,20 +151,9 @@ class SimWorld:
                timestamp_s: float, dust: float | None = None) -> Frame:
         """One frame of `sensor_name` at a pose: ray cast once per geometry version and
         pose, then this frame's noise, dropout, flying pixels and dust."""
-        transform = np.asarray(sensor_to_world, dtype=float)
+        view = self.view(sensor_name, sensor_to_world)
         with self._lock:
-            geometry = self._geometry
-            cached = self._views.get(sensor_name)
             pool = self._pools.get(sensor_name)
-        key = (geometry.version, transform.tobytes())
-        if cached is None or cached[0] != key:
-            view = cast(geometry.scene, self.optics, transform, geometry.rock_ids,
-                        geometry.reflectivity, self.model)
-            with self._lock:
-                if self._geometry is geometry:  # not overtaken by a change meanwhile
-                    self._views[sensor_name] = (key, view, transform)
-        else:
-            view = cached[1]
         if pool is None:
             pool = NoisePool(self._seed, sensor_name, self.optics.width * self.optics.height)
             with self._lock:
@@ -181,6 +174,31 @@ class SimWorld:
             confidence=measured.confidence,
             truth_ids=measured.truth_ids,
         )
+
+    def view(self, sensor_name: str, sensor_to_world: np.ndarray) -> CleanView:
+        """`sensor_name`'s noise-free view of the current geometry from a pose: cast once
+        per geometry version and pose, and kept current by every change from then on."""
+        transform = np.asarray(sensor_to_world, dtype=float)
+        with self._lock:
+            geometry = self._geometry
+            cached = self._views.get(sensor_name)
+        key = (geometry.version, transform.tobytes())
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        view = cast(geometry.scene, self.optics, transform, geometry.rock_ids,
+                    geometry.reflectivity, self.model)
+        with self._lock:
+            if self._geometry is geometry:  # not overtaken by a change meanwhile
+                self._views[sensor_name] = (key, view, transform)
+        return view
+
+    def views(self) -> tuple[int, dict[str, tuple[np.ndarray, CleanView]]]:
+        """(geometry version, the kept views of it by sensor: (pose, view)), from which
+        another world's `adopt` is given `ViewUpdate`s."""
+        with self._lock:
+            version = self._geometry.version
+            return version, {name: (pose, view) for name, ((seen, _), view, pose)
+                             in self._views.items() if seen == version}
 
     def frame(self, sensor_name: str, sensor_to_world: np.ndarray, *, seq: int,
               timestamp_s: float, dust: float | None = None) -> Frame:
@@ -253,12 +271,16 @@ class SimWorld:
                                  daemon=True).start()
             return False
 
-    def adopt(self, version: int, rocks: tuple[SimRock, ...]) -> None:
+    def adopt(self, version: int, rocks: tuple[SimRock, ...],
+              updates: dict[str, tuple[np.ndarray, int, ViewUpdate]] | None = None) -> None:
         """Take rocks worked out by another world (the station's physics process) as
-        this world's geometry `version`, cast as a change of its own would be: rocks
-        that did not change must be this world's own `SimRock` objects."""
+        this world's geometry `version`, with what the change did to that world's views
+        (per sensor: pose, the version the update starts from, the update). A sensor's
+        view of that pose and version is updated without a cast; any other is cast as
+        a change of this world's own would be. Rocks that did not change must be this
+        world's own `SimRock` objects."""
         with self._mutate:
-            self._commit(version, rocks)
+            self._commit(version, rocks, updates or {})
 
     # --- internals --------------------------------------------------------------------
 
@@ -297,12 +319,16 @@ class SimWorld:
             finally:
                 self._loading = False
 
-    def _commit(self, version: int, rocks: tuple[SimRock, ...]) -> None:
-        """Build the next geometry, ray-cast it for every sensor seen so far, swap both in.
+    def _commit(self, version: int, rocks: tuple[SimRock, ...],
+                updates: dict[str, tuple[np.ndarray, int, ViewUpdate]] | None = None
+                ) -> None:
+        """Build the next geometry, ray-cast it for every sensor seen so far (but those
+        given an update of their view, see `adopt`), swap both in.
 
         Only the pixels that can see a rock that left, came or moved are cast again
         (a strike: a few percent of the image); the others keep the last view's values."""
         geometry = self._build(version, rocks)
+        updates = updates or {}
         with self._lock:
             old = self._geometry
             views = dict(self._views)
@@ -312,7 +338,12 @@ class SimWorld:
         changed += [rock for rock in rocks if before.get(rock.id) is not rock]
         boxes = np.array([_box(rock) for rock in changed]).reshape(-1, 2, 3)
         updated = {}
-        for name, ((seen_version, _), view, pose) in views.items():
+        for name, ((seen_version, pose_bytes), view, pose) in views.items():
+            update_pose, base_version, update = updates.get(name, (None, None, None))
+            if (update is not None and seen_version == base_version
+                    and np.asarray(update_pose, dtype=float).tobytes() == pose_bytes):
+                updated[name] = ((version, pose_bytes), update.applied_to(view), pose)
+                continue
             current = seen_version == old.version
             updated[name] = ((version, pose.tobytes()), cast(
                 geometry.scene, self.optics, pose, geometry.rock_ids, geometry.reflectivity,
@@ -473,9 +504,6 @@ class SimWorld:
         ]
 
     def _build(self, version: int, rocks: tuple[SimRock, ...]) -> _Geometry:
-        if not self._renders:
-            return _Geometry(version, tuple(rocks), None, np.empty(0, dtype=np.int32),
-                             np.empty(0, dtype=np.float32))
         scene = o3d.t.geometry.RaycastingScene()
         for part in self._parts:
             scene.add_triangles(part.mesh.to_tensor_mesh())
