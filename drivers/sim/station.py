@@ -36,6 +36,7 @@ import signal
 import threading
 import time
 import weakref
+from collections.abc import Iterable
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 
@@ -194,17 +195,26 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+def _poses(config: Config, names: Iterable[str]) -> dict[str, np.ndarray]:
+    """The simulated sensors' poses; one the config cannot give is left out here
+    (`SimSensor.from_config` reports it to the service)."""
+    poses = {}
+    for name in names:
+        try:
+            poses[name] = sim_pose(config, name)
+        except ConfigError:
+            continue
+    return poses
+
+
 def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
            pipes: dict[str, Connection], control: Connection, to_physics: Connection) -> None:
     os.nice(NICENESS)
     _ignore_interrupts()
     world = SimWorld(config)  # its first load is the physics process's: same seed, same rocks
     world.start_s = start_s
-    for name in pipes:  # cast every view before the first request: first frames come together
-        try:
-            pose = sim_pose(config, name)
-        except ConfigError:
-            continue  # SimSensor.from_config reports it to the service
+    # cast every view before the first request: first frames come together
+    for name, pose in _poses(config, pipes).items():
         world.render(name, pose, seq=0, timestamp_s=start_s)
     physics = _PhysicsLink(world, to_physics)
     buffers = {name: SharedMemory(name=buffer_name) for name, buffer_name in buffer_names.items()}
@@ -283,7 +293,8 @@ class _PhysicsLink:
                     self._world.adopt(version, tuple(
                         changed[i] if i in changed else current[i] for i in order), updates)
                 except Exception:  # a simulator bug: the cameras keep the last scene
-                    log.exception("simulated station: change to version %d not cast", version)
+                    log.exception("simulated station: change to version %d not adopted",
+                                  version)
             else:
                 self._replies.put(payload)
 
@@ -299,12 +310,9 @@ def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
     _ignore_interrupts()
     world = SimWorld(config)
     world.start_s = start_s
-    for name, sensor in config.sensors.items():  # the views every change keeps current
-        if sensor.driver == "sim":
-            try:
-                world.view(name, sim_pose(config, name))
-            except ConfigError:
-                continue  # SimSensor.from_config reports it to the service
+    simulated = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
+    for name, pose in _poses(config, simulated).items():
+        world.view(name, pose)  # from now on every change keeps it current
     sent = world.rocks
     sent_version, sent_views = world.views()
     while True:
