@@ -135,12 +135,18 @@ class ViewUpdate:
 
     def applied_to(self, view: CleanView) -> CleanView:
         """`view` (the one this update was worked out from) as the change left it."""
-        fields = {}
-        for name in PIXEL_FIELDS:
-            fields[name] = getattr(view, name).copy()
-            fields[name][self.pixels] = self.values[name]
-        return CleanView(**fields, edge_pixels=self.edge_pixels,
-                         edge_near_m=self.edge_near_m, edge_far_m=self.edge_far_m)
+        return CleanView(**_with_pixels(view, self.pixels, self.values),
+                         edge_pixels=self.edge_pixels, edge_near_m=self.edge_near_m,
+                         edge_far_m=self.edge_far_m)
+
+
+def _with_pixels(view: CleanView, pixels: np.ndarray, values: dict[str, np.ndarray]
+                 ) -> dict[str, np.ndarray]:
+    """Copies of the view's per-pixel fields with `values` (a field each) at `pixels`."""
+    fields = {name: getattr(view, name).copy() for name in values}
+    for name, at_pixels in values.items():
+        fields[name][pixels] = at_pixels
+    return fields
 
 
 def _cast_in_chunks(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray
@@ -189,10 +195,7 @@ def cast(
     terms = _surface_terms(optics, model, t_hit, geometry, normals, directions_world,
                            geometry_rock_ids, geometry_reflectivity)
     if not everything:
-        merged = {name: getattr(previous, name).copy() for name in terms}
-        for name, values in terms.items():
-            merged[name][pixels] = values
-        terms = merged
+        terms = _with_pixels(previous, pixels, terms)
     near, far, edges = _depth_edges(terms["range_m"].reshape(optics.height, optics.width), model)
     return CleanView(**terms, edge_pixels=edges, edge_near_m=near, edge_far_m=far)
 
