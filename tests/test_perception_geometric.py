@@ -347,7 +347,7 @@ def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavi
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), rounded=st.booleans())
 def test_box_candidates_include_every_touching_pair_once(seed, rounded):
-    from edge.perception.geometric import _touching_boxes
+    from edge.perception.geometric_kernels import touching_boxes
 
     rng = np.random.default_rng(seed)
     lo = rng.uniform(0, 2, (200, 3))
@@ -356,7 +356,7 @@ def test_box_candidates_include_every_touching_pair_once(seed, rounded):
     if rounded:  # boxes that touch exactly, on cell boundaries
         lo, size = np.round(lo, 2), np.round(size, 2)
     hi = lo + size
-    first, second = _touching_boxes(lo, hi, 0.08)
+    first, second = touching_boxes(lo, hi, 0.08)
     pairs = {(min(a, b), max(a, b)) for a, b in zip(first.tolist(), second.tolist(), strict=True)}
     assert len(pairs) == len(first) and all(a != b for a, b in pairs)
     touch = np.all((lo[:, None] <= hi[None]) & (hi[:, None] >= lo[None]), axis=2)

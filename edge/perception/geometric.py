@@ -45,6 +45,7 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -152,18 +153,27 @@ class _VoxelGrid:
         """Linear offsets of the voxels whose grid distance is within the radius (at most
         the margin); `half`: only those after (0, 0, 0), each neighbour pair once."""
         _, ny, nz = self.shape
-        reach = min(radius_m / self.voxel_m, float(self.margin))
-        span = int(math.floor(reach))
-        cube = [(i, j, k) for i in range(-span, span + 1) for j in range(-span, span + 1)
-                for k in range(-span, span + 1) if i * i + j * j + k * k <= reach * reach]
-        return np.array([(i * ny + j) * nz + k for i, j, k in cube
-                         if not half or (i, j, k) > (0, 0, 0)], dtype=np.int64)
+        ball = _ball(min(radius_m / self.voxel_m, float(self.margin)), half)
+        return (ball[:, 0] * ny + ball[:, 1]) * nz + ball[:, 2]
 
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
         """Mask over `index`: points with enough neighbours within the radius. The verdict
         is per voxel; `counts` of rejected voxels are set to zero."""
         return kernels.radius_inliers(self.linear, self.counts, self.offsets(radius_m),
                                       min_neighbors)
+
+
+@functools.lru_cache(maxsize=8)
+def _ball(reach: float, half: bool) -> np.ndarray:
+    """(i, j, k) grid steps (K x 3) within `reach` cells, in (i, j, k) order; `half`:
+    only those after (0, 0, 0). Cached: the radii are the config's, the same every cloud."""
+    span = int(math.floor(reach))
+    steps = [(i, j, k) for i in range(-span, span + 1) for j in range(-span, span + 1)
+             for k in range(-span, span + 1) if i * i + j * j + k * k <= reach * reach
+             and (not half or (i, j, k) > (0, 0, 0))]
+    ball = np.array(steps, dtype=np.int64).reshape(-1, 3)
+    ball.flags.writeable = False
+    return ball
 
 
 class _Voxels:
@@ -334,7 +344,7 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
                                          concave.astype(np.float64), count)
     while True:
         centroid = total / size[:, None]
-        a, b = _touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
+        a, b = kernels.touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
         # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
         shared = np.ones(len(a))
         for low, high in zip(lo.T.copy(), hi.T.copy(), strict=True):
@@ -420,68 +430,6 @@ def _boundary(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, a: np
     at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
     found = keys[at] == wanted
     return found & (valleys[at] <= max_concave * contacts[at]), np.where(found, contacts[at], 0)
-
-
-def _touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate pairs (each once) of boxes that may touch, without a C x C matrix.
-
-    Boxes are bucketed by the grid cell (side `cell_m`) of their low corner. A small
-    box (no side longer than `cell_m`) can touch another small one only in the
-    same or a neighbouring cell; a large box looks up every cell its box (grown by
-    one cell below) covers, and the few large boxes are paired with each other
-    directly. Dust and fragments make thousands of small clusters, so this keeps
-    the candidates near the number of boxes that are really close.
-    """
-    step = cell_m * (1 + 1e-9)
-    cell = np.floor(lo / step).astype(np.int64)
-    base = cell.min(axis=0) - 1
-    cell -= base
-    top = np.floor(hi / step).astype(np.int64) - base
-    dims = np.maximum(cell.max(axis=0), top.max(axis=0)) + 2
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    large = (hi - lo).max(axis=1) > cell_m
-    small = np.flatnonzero(~large)
-    order = small[np.argsort(key[small], kind="stable")]
-    # Boxes per cell and where each cell's run starts in `order`: O(1) look-ups.
-    in_cell = np.bincount(key[small], minlength=int(np.prod(dims)))
-    run = np.cumsum(in_cell) - in_cell
-    firsts, seconds = [], []
-    for dx, dy, dz in [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                       if (i, j, k) >= (0, 0, 0)]:
-        target = key[small] + (dx * dims[1] + dy) * dims[2] + dz
-        owner, position = _expand(run[target], in_cell[target])
-        left, right = small[owner], order[position]
-        if (dx, dy, dz) == (0, 0, 0):
-            left, right = left[left < right], right[left < right]
-        firsts.append(left)
-        seconds.append(right)
-    big = np.flatnonzero(large)
-    if big.size:
-        # Every cell from one below the low corner to the high corner of each large box.
-        low_cell = cell[big] - 1
-        span = top[big] - low_cell + 1
-        per_box = np.prod(span, axis=1)
-        owner, index = _expand(np.zeros(len(big), dtype=np.int64), per_box)
-        ix, rest = np.divmod(index, span[owner, 1] * span[owner, 2])
-        iy, iz = np.divmod(rest, span[owner, 2])
-        covered = ((low_cell[owner, 0] + ix) * dims[1] + low_cell[owner, 1] + iy) * dims[2] \
-            + low_cell[owner, 2] + iz
-        cell_owner, position = _expand(run[covered], in_cell[covered])
-        firsts.append(big[owner[cell_owner]])
-        seconds.append(order[position])
-        left, right = np.triu_indices(len(big), 1)
-        firsts.append(big[left])
-        seconds.append(big[right])
-    return np.concatenate(firsts), np.concatenate(seconds)
-
-
-def _expand(begin: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(owner, position) for every position in the ranges [begin, begin + count)."""
-    total = int(count.sum())
-    owner = np.repeat(np.arange(len(begin)), count)
-    position = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + begin[owner]
-    return owner, position
 
 
 def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:

@@ -297,6 +297,101 @@ def cluster_boxes(cells: np.ndarray, member: np.ndarray, count: int, half_m: flo
 
 
 @_jit
+def touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs (each once) of the boxes (`lo`, `hi`: C x 3 corners) that may
+    touch, without a C x C matrix.
+
+    Boxes are bucketed by the grid cell (side `cell_m`) of their low corner. A small
+    box (no side longer than `cell_m`) can touch another small one only in the same
+    or a neighbouring cell; a large box looks up every cell its box (grown by one cell
+    below) covers, and the few large boxes are paired with each other directly. Dust
+    and fragments make thousands of small clusters, so this keeps the candidates near
+    the number of boxes that are really close. (Compiled: as numpy array steps it held
+    the interpreter lock for a quarter of the segmentation's Python time.)
+
+    In the order the merge rounds rely on (of equal best partners the first pair
+    wins): per neighbour direction (i, j, k) >= (0, 0, 0) in lexicographic order, the
+    small boxes in index order, each with the boxes of the cell in that direction in
+    (cell, index) order, pairs within one cell only as (lower, higher); then each large
+    box with the boxes of every cell its box covers from one cell below its low corner,
+    cells in (x, y, z) order; then the large boxes with each other, (i, j) for i < j."""
+    count = lo.shape[0]
+    if count == 0:
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    step = cell_m * (1 + 1e-9)
+    cell = np.empty((count, 3), dtype=np.int64)
+    top = np.empty((count, 3), dtype=np.int64)
+    for box in range(count):
+        for axis in range(3):
+            cell[box, axis] = np.int64(np.floor(lo[box, axis] / step))
+            top[box, axis] = np.int64(np.floor(hi[box, axis] / step))
+    dims = np.zeros(3, dtype=np.int64)
+    for axis in range(3):
+        base = cell[:, axis].min() - 1
+        cell[:, axis] -= base
+        top[:, axis] -= base
+        dims[axis] = max(cell[:, axis].max(), top[:, axis].max()) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    large = np.zeros(count, dtype=np.bool_)
+    for box in range(count):
+        side = max(hi[box, 0] - lo[box, 0], hi[box, 1] - lo[box, 1], hi[box, 2] - lo[box, 2])
+        large[box] = side > cell_m
+    small = np.flatnonzero(~large)
+    big = np.flatnonzero(large)
+    order = small[np.argsort(key[small], kind="mergesort")]
+    in_cell = np.zeros(dims[0] * dims[1] * dims[2], dtype=np.int64)
+    for box in small:
+        in_cell[key[box]] += 1
+    run = np.cumsum(in_cell) - in_cell
+    # upper bound of the pairs: every small box against 14 cells, every large box
+    # against the cells it covers, the large boxes against each other
+    bound = 0
+    for box in small:
+        for i in range(0, 2):
+            for j in range(-1, 2):
+                for k in range(-1, 2):
+                    if (i, j, k) >= (0, 0, 0):
+                        bound += in_cell[key[box] + (i * dims[1] + j) * dims[2] + k]
+    for box in big:
+        for ix in range(cell[box, 0] - 1, top[box, 0] + 1):
+            for iy in range(cell[box, 1] - 1, top[box, 1] + 1):
+                for iz in range(cell[box, 2] - 1, top[box, 2] + 1):
+                    bound += in_cell[(ix * dims[1] + iy) * dims[2] + iz]
+    bound += len(big) * (len(big) - 1) // 2
+    first = np.empty(bound, dtype=np.int64)
+    second = np.empty(bound, dtype=np.int64)
+    pairs = 0
+    for i in range(-1, 2):
+        for j in range(-1, 2):
+            for k in range(-1, 2):
+                if not (i, j, k) >= (0, 0, 0):
+                    continue
+                offset = (i * dims[1] + j) * dims[2] + k
+                for box in small:
+                    target = key[box] + offset
+                    for position in range(run[target], run[target] + in_cell[target]):
+                        other = order[position]
+                        if offset == 0 and not box < other:
+                            continue
+                        first[pairs], second[pairs] = box, other
+                        pairs += 1
+    for box in big:
+        for ix in range(cell[box, 0] - 1, top[box, 0] + 1):
+            for iy in range(cell[box, 1] - 1, top[box, 1] + 1):
+                for iz in range(cell[box, 2] - 1, top[box, 2] + 1):
+                    covered = (ix * dims[1] + iy) * dims[2] + iz
+                    for position in range(run[covered], run[covered] + in_cell[covered]):
+                        first[pairs], second[pairs] = box, order[position]
+                        pairs += 1
+    for a in range(len(big)):
+        for b in range(a + 1, len(big)):
+            first[pairs], second[pairs] = big[a], big[b]
+            pairs += 1
+    return first[:pairs], second[:pairs]
+
+
+@_jit
 def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
                    first: np.ndarray, second: np.ndarray, concave_limit: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
