@@ -63,14 +63,11 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = parser.parse_args()
     config = load_config(args.config)
-    latencies: list[float] = []
-    planned_at_s: list[float] = []
-    lock = threading.Lock()
+    fastest_hz = max((sensor.rate_hz for sensor in config.sensors.values()), default=30.0)
+    record = PlanRecord(int(args.duration * fastest_hz * 1.1) + 1000)
 
     def on_plan(_frame_set, _plan, latency_s: float) -> None:
-        with lock:
-            latencies.append(latency_s)
-            planned_at_s.append(time.monotonic() - start)
+        record.add(time.monotonic() - start, latency_s)
 
     app = App(config, environ={}, on_plan=on_plan)
     start = time.monotonic()
@@ -107,7 +104,9 @@ def main() -> None:
         total = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_sum",
                                           {"stage": stage}) or 0
         stage_ms[stage] = round(1000 * total / count, 1) if count else None
-    lat = np.array(latencies) if latencies else np.array([np.nan])
+    planned_at_s, lat = record.filled()
+    if not lat.size:
+        lat = np.array([np.nan])
     warm = [m for t, m in rss if t >= min(60.0, args.duration / 3)]
     result = {
         "machine": describe_machine(),
@@ -121,13 +120,14 @@ def main() -> None:
         "latency_ms": {"p50": round(float(np.percentile(lat, 50)) * 1000, 1),
                        "p99": round(float(np.percentile(lat, 99)) * 1000, 1),
                        "max": round(float(lat.max()) * 1000, 1)},
-        "latency_ms_by_window": _by_window(np.array(planned_at_s), lat, args.window),
+        "latency_ms_by_window": _by_window(planned_at_s, lat, args.window),
         "stage_mean_ms": stage_ms,
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
         "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
         "rss_mib": rss,
         "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
+        "plan_record_grew": record.grown,
         "station_rss_mib": helpers_rss["sim-station"],
         "physics_rss_mib": helpers_rss["sim-physics"],
         "residual_worker_rss_mib": helpers_rss["registration-residual"],
@@ -136,6 +136,35 @@ def main() -> None:
     print(text)
     if args.json:
         args.json.write_text(text + "\n")
+
+
+class PlanRecord:
+    """Each plan's (seconds since start, frame-to-plan latency), in arrays filled in
+    place: written before the run, so the record's own memory is resident from the
+    start and does not show as growth of the service's (a list of floats grew by
+    3.4 MB in 30 minutes). Past its capacity it grows, and says so in the figures."""
+
+    def __init__(self, capacity: int) -> None:
+        self.at_s = np.full(capacity, np.nan)
+        self.latency_s = np.full(capacity, np.nan)
+        self.grown = False
+        self._count = 0
+        self._lock = threading.Lock()
+
+    def add(self, at_s: float, latency_s: float) -> None:
+        with self._lock:
+            if self._count == len(self.at_s):
+                self.at_s = np.concatenate([self.at_s, np.full(len(self.at_s), np.nan)])
+                self.latency_s = np.concatenate([self.latency_s,
+                                                 np.full(len(self.latency_s), np.nan)])
+                self.grown = True
+            self.at_s[self._count] = at_s
+            self.latency_s[self._count] = latency_s
+            self._count += 1
+
+    def filled(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            return self.at_s[:self._count].copy(), self.latency_s[:self._count].copy()
 
 
 def _by_window(at_s: np.ndarray, latency_s: np.ndarray, window_s: float) -> list[dict]:
