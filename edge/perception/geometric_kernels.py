@@ -344,25 +344,23 @@ def touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
     for box in small:
         in_cell[key[box]] += 1
     run = np.cumsum(in_cell) - in_cell
-    # upper bound of the pairs: every small box against 14 cells, every large box
-    # against the cells it covers, the large boxes against each other
-    bound = 0
-    for box in small:
-        for i in range(0, 2):
-            for j in range(-1, 2):
-                for k in range(-1, 2):
-                    if (i, j, k) >= (0, 0, 0):
-                        bound += in_cell[key[box] + (i * dims[1] + j) * dims[2] + k]
-    for box in big:
-        for ix in range(cell[box, 0] - 1, top[box, 0] + 1):
-            for iy in range(cell[box, 1] - 1, top[box, 1] + 1):
-                for iz in range(cell[box, 2] - 1, top[box, 2] + 1):
-                    bound += in_cell[(ix * dims[1] + iy) * dims[2] + iz]
-    bound += len(big) * (len(big) - 1) // 2
+    empty = np.empty(0, dtype=np.int64)
+    bound = _box_pairs(key, cell, top, small, big, order, run, in_cell, dims, empty, empty)
     first = np.empty(bound, dtype=np.int64)
     second = np.empty(bound, dtype=np.int64)
+    _box_pairs(key, cell, top, small, big, order, run, in_cell, dims, first, second)
+    return first, second
+
+
+@_jit
+def _box_pairs(key: np.ndarray, cell: np.ndarray, top: np.ndarray, small: np.ndarray,
+               big: np.ndarray, order: np.ndarray, run: np.ndarray, in_cell: np.ndarray,
+               dims: np.ndarray, first: np.ndarray, second: np.ndarray) -> int:
+    """`touching_boxes`' pairs, in its order, written to `first` / `second` when they
+    have room (empty: only counted, to size them); returns how many there are."""
+    write = first.shape[0] > 0
     pairs = 0
-    for i in range(-1, 2):
+    for i in range(0, 2):
         for j in range(-1, 2):
             for k in range(-1, 2):
                 if not (i, j, k) >= (0, 0, 0):
@@ -374,7 +372,8 @@ def touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
                         other = order[position]
                         if offset == 0 and not box < other:
                             continue
-                        first[pairs], second[pairs] = box, other
+                        if write:
+                            first[pairs], second[pairs] = box, other
                         pairs += 1
     for box in big:
         for ix in range(cell[box, 0] - 1, top[box, 0] + 1):
@@ -382,13 +381,15 @@ def touching_boxes(lo: np.ndarray, hi: np.ndarray, cell_m: float
                 for iz in range(cell[box, 2] - 1, top[box, 2] + 1):
                     covered = (ix * dims[1] + iy) * dims[2] + iz
                     for position in range(run[covered], run[covered] + in_cell[covered]):
-                        first[pairs], second[pairs] = box, order[position]
+                        if write:
+                            first[pairs], second[pairs] = box, order[position]
                         pairs += 1
     for a in range(len(big)):
         for b in range(a + 1, len(big)):
-            first[pairs], second[pairs] = big[a], big[b]
+            if write:
+                first[pairs], second[pairs] = big[a], big[b]
             pairs += 1
-    return first[:pairs], second[:pairs]
+    return pairs
 
 
 @_jit
