@@ -361,3 +361,84 @@ def test_box_candidates_include_every_touching_pair_once(seed, rounded):
     assert len(pairs) == len(first) and all(a != b for a, b in pairs)
     touch = np.all((lo[:, None] <= hi[None]) & (hi[:, None] >= lo[None]), axis=2)
     assert {(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(touch, 1)), strict=True)} <= pairs
+
+
+def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, small_box_m):
+    """The merge rounds as the numpy array steps they were before they were compiled:
+    the reference `merge_rounds` must equal, pair order and ties included."""
+    from edge.perception.geometric_kernels import touching_boxes
+
+    count, merged = len(lo), np.arange(len(lo))
+    while True:
+        a, b = touching_boxes(lo, hi, small_box_m)
+        side = np.minimum(hi[a], hi[b]) - np.maximum(lo[a], lo[b])
+        keep = np.all(side >= 0, axis=1)
+        a, b, shared = a[keep], b[keep], np.prod(side[keep], axis=1)
+        left, right = np.divmod(keys, count)
+        extra = (left != right) & ~np.isin(keys, np.minimum(a, b) * count + np.maximum(a, b))
+        a, b = np.concatenate([a, left[extra]]), np.concatenate([b, right[extra]])
+        shared = np.concatenate([shared, np.zeros(int(extra.sum()))])
+        volume = np.prod(hi - lo, axis=1)
+        smaller = np.minimum(volume[a], volume[b])
+        gap = np.sum((total[a] / size[a, None] - total[b] / size[b, None]) ** 2, axis=1)
+        at = np.minimum(np.searchsorted(keys, np.minimum(a, b) * count + np.maximum(a, b)),
+                        len(keys) - 1)
+        found = keys[at] == np.minimum(a, b) * count + np.maximum(a, b)
+        merge = ((shared > p.merge_overlap * smaller)
+                 | ((gap < p.merge_distance_m ** 2) & (shared > 0)))
+        merge &= found & (valleys[at] <= p.merge_max_concave * contacts[at])
+        merge |= (found & (valleys[at] <= p.merge_seam_max_concave * contacts[at])
+                  & (contacts[at] >= p.merge_min_contacts))
+        a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
+        if not len(a):
+            return merged
+        small = np.where(size[a] <= size[b], a, b)
+        best = {}
+        for pair in range(len(a)):  # the first of the largest fractions per smaller cluster
+            if small[pair] not in best or fraction[pair] > fraction[best[small[pair]]]:
+                best[small[pair]] = pair
+        label = np.arange(count)
+        for pair in sorted(best.values()):
+            low, high = sorted((label[a[pair]], label[b[pair]]))
+            label[label == high] = low
+        group = np.unique(label, return_inverse=True)[1]
+        groups = int(group.max()) + 1
+        left, right = group[left], group[right]
+        apart = left != right
+        keys, where = np.unique(np.minimum(left, right)[apart] * groups
+                                + np.maximum(left, right)[apart], return_inverse=True)
+        contacts = np.bincount(where, contacts[apart], len(keys))
+        valleys = np.bincount(where, valleys[apart], len(keys))
+        merged_lo, merged_hi = np.full((groups, 3), np.inf), np.full((groups, 3), -np.inf)
+        np.minimum.at(merged_lo, group, lo)
+        np.maximum.at(merged_hi, group, hi)
+        lo, hi = merged_lo, merged_hi
+        size = np.bincount(group, size, groups)
+        total = np.stack([np.bincount(group, total[:, axis], groups) for axis in range(3)], 1)
+        merged, count = group[merged], groups
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_compiled_merge_rounds_equal_the_numpy_rounds(seed):
+    from edge.perception.geometric_kernels import merge_rounds
+
+    rng = np.random.default_rng(seed)
+    count = 150
+    lo = np.round(rng.uniform(0, 1.5, (count, 3)), 2)
+    hi = lo + np.round(np.where(rng.random((count, 1)) < 0.2, rng.uniform(0.1, 0.5, (count, 3)),
+                                rng.uniform(0.01, 0.08, (count, 3))), 2)
+    size = rng.integers(10, 400, count).astype(float)
+    total = (lo + hi) / 2 * size[:, None]
+    pairs = rng.integers(0, count, (400, 2))
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    keys, where = np.unique(pairs.min(axis=1) * count + pairs.max(axis=1), return_inverse=True)
+    contacts = np.bincount(where, rng.integers(1, 60, len(pairs)).astype(float), len(keys))
+    valleys = np.floor(contacts * rng.choice([0.0, 0.01, 0.05, 0.5], len(keys)))
+    p = _config().pipeline.geometric
+    expected = _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, 0.08)
+    merged = merge_rounds(lo, hi, size, total, keys, contacts, valleys, True, 0.08,
+                          p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave,
+                          p.merge_min_contacts, p.merge_seam_max_concave)
+    assert len(np.unique(expected)) < count  # the case merges something
+    np.testing.assert_array_equal(merged, expected)

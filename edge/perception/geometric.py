@@ -329,121 +329,23 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     (n_a - n_b) . (p_a - p_b) / |p_a - p_b| < -2 sin(tolerance / 2)): the valley
     between two boulders, or between a boulder and the gravel against it; the pieces
     of one boulder meet at a ridge or a smooth bend.
-    Boxes are the axis-aligned bounds of the clusters' voxels. The rounds work on
-    the clusters' boxes, sizes and coordinate sums, so a round costs the number of
-    clusters, not of voxels.
+    Boxes are the axis-aligned bounds of the clusters' voxels. The rounds
+    (`kernels.merge_rounds`, compiled) work on the clusters' boxes, sizes, coordinate
+    sums and seams, so a round costs the number of clusters, not of voxels.
     """
     count = int(member.max()) + 1
     lo, hi, size, total = kernels.cluster_boxes(cells, member, count, voxel / 2)
     boundary = p.merge_max_concave < 1.0 or p.merge_min_contacts > 0
+    keys, contacts, valleys = np.empty(0, dtype=np.int64), np.empty(0), np.empty(0)
     if boundary:
-        left, right, concave = kernels.boundary_pairs(
+        keys, contacts, valleys = kernels.cluster_seams(*kernels.boundary_pairs(
             cells, normal, member, first, second,
-            2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2))
-        keys, contacts, valleys = _seams(left, right, np.ones(len(left)),
-                                         concave.astype(np.float64), count)
-    while True:
-        centroid = total / size[:, None]
-        a, b = kernels.touching_boxes(lo, hi, SMALL_BOX_VOXELS * voxel)
-        # Per axis on 1-D arrays: gathers of single columns are the cheap ones.
-        shared = np.ones(len(a))
-        for low, high in zip(lo.T.copy(), hi.T.copy(), strict=True):
-            side = np.minimum(high[a], high[b]) - np.maximum(low[a], low[b])
-            shared *= np.maximum(side, 0.0)
-            keep = side >= 0  # touching (or overlapping) on this axis
-            a, b, shared = a[keep], b[keep], shared[keep]
-        if p.merge_min_contacts:
-            # Clusters in contact need not have touching boxes (voxel centres up to
-            # search_radius_m apart): their pairs join the candidates, sharing no volume.
-            left, right = np.divmod(keys, count)
-            extra = (left != right) & ~np.isin(keys, np.minimum(a, b) * count + np.maximum(a, b))
-            a, b = np.concatenate([a, left[extra]]), np.concatenate([b, right[extra]])
-            shared = np.concatenate([shared, np.zeros(int(extra.sum()))])
-        volume = np.prod(hi - lo, axis=1)
-        smaller = np.minimum(volume[a], volume[b])
-        gap = 0.0
-        for axis in centroid.T.copy():
-            gap = gap + (axis[a] - axis[b]) ** 2
-        close = gap < p.merge_distance_m ** 2
-        merge = (shared > p.merge_overlap * smaller) | (close & (shared > 0))
-        if boundary:
-            convex, seam = _boundary(keys, contacts, valleys, a, b, count,
-                                     p.merge_max_concave)
-            merge &= convex
-            if p.merge_min_contacts:
-                # A long seam alone needs to be nearly free of valleys: two boulders
-                # side by side can meet along a long, mostly convex line too.
-                smooth, _ = _boundary(keys, contacts, valleys, a, b, count,
-                                      p.merge_seam_max_concave)
-                merge |= smooth & (seam >= p.merge_min_contacts)
-        a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
-        if not a.size:
-            break
-        # Pairwise, as the seed merges: each round the smaller cluster of every pair
-        # joins only its best partner (largest overlap), so merged boxes cannot chain a
-        # whole pile together in one round through the fragments between boulders.
-        small = np.where(size[a] <= size[b], a, b)
-        top = np.full(count, -1.0)
-        np.maximum.at(top, small, fraction)
-        pick = np.full(count, len(small))
-        np.minimum.at(pick, small, np.where(fraction == top[small], np.arange(len(small)),
-                                            len(small)))  # the first of equal best pairs
-        best = pick[pick < len(small)]
-        group = _dense(_components(count, a[best], b[best]))
-        if boundary:  # the seams of merged clusters are the sums of their parts' seams
-            left, right = np.divmod(keys, count)
-            left, right = group[left], group[right]
-            apart = left != right
-            keys, contacts, valleys = _seams(left[apart], right[apart], contacts[apart],
-                                             valleys[apart], int(group.max()) + 1)
-        count = int(group.max()) + 1
-        merged_lo = np.full((count, 3), np.inf)
-        merged_hi = np.full((count, 3), -np.inf)
-        np.minimum.at(merged_lo, group, lo)
-        np.maximum.at(merged_hi, group, hi)
-        lo, hi = merged_lo, merged_hi
-        size = np.bincount(group, weights=size, minlength=count)
-        total = np.stack([np.bincount(group, weights=total[:, axis], minlength=count)
-                          for axis in range(3)], axis=1)
-        member = group[member]
-    return member
-
-
-def _seams(left: np.ndarray, right: np.ndarray, contacts: np.ndarray, valleys: np.ndarray,
-           count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(cluster pair key min * count + max, boundary voxel pairs, concave ones among
-    them) for every pair of clusters: the sums of `contacts`/`valleys` over the rows
-    whose clusters (`left`, `right`) are that pair."""
-    pair = np.minimum(left, right) * count + np.maximum(left, right)
-    keys, where = np.unique(pair, return_inverse=True)
-    return (keys, np.bincount(where, weights=contacts, minlength=len(keys)),
-            np.bincount(where, weights=valleys, minlength=len(keys)))
-
-
-def _boundary(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, a: np.ndarray,
-              b: np.ndarray, count: int, max_concave: float) -> tuple[np.ndarray, np.ndarray]:
-    """For the cluster pairs (a, b): whether they share boundary voxel pairs with at
-    most `max_concave` of them concave, and how many boundary pairs they share."""
-    if not len(keys):
-        return np.zeros(len(a), dtype=bool), np.zeros(len(a), dtype=np.int64)
-    wanted = np.minimum(a, b) * count + np.maximum(a, b)
-    at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
-    found = keys[at] == wanted
-    return found & (valleys[at] <= max_concave * contacts[at]), np.where(found, contacts[at], 0)
-
-
-def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
-    """Connected components of `count` nodes joined by the edge pairs (min node label)."""
-    label = np.arange(count)
-    while True:
-        low = np.minimum(label[first], label[second])
-        new = label.copy()
-        np.minimum.at(new, first, low)
-        np.minimum.at(new, second, low)
-        new = new[new]  # pointer jumping: a label is a node of the same component
-        if np.array_equal(new, label):
-            return label
-        label = new
+            2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2)), count)
+    merged = kernels.merge_rounds(
+        lo, hi, size, total, keys, contacts, valleys, boundary, SMALL_BOX_VOXELS * voxel,
+        p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
+        p.merge_seam_max_concave)
+    return merged[member]
 
 
 def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:

@@ -393,6 +393,227 @@ def _box_pairs(key: np.ndarray, cell: np.ndarray, top: np.ndarray, small: np.nda
 
 
 @_jit
+def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.ndarray,
+                 keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
+                 small_box_m: float, overlap: float, distance_sq_m2: float,
+                 max_concave: float, min_contacts: int, seam_max_concave: float
+                 ) -> np.ndarray:
+    """`geometric._merge`'s rounds: the merged cluster (0, 1, ... in the order of each
+    group's lowest cluster) of every cluster, from their boxes (`lo`, `hi`), voxel counts,
+    coordinate sums and, with `boundary`, seams (`cluster_seams`). Each round merges the
+    pairs `_round_merges` finds, each smaller cluster with its best partner only, until a
+    round finds none. (Compiled: as a dozen numpy steps per round on a few thousand
+    clusters the rounds held the interpreter lock for half the perception stage's share.)"""
+    count = lo.shape[0]
+    merged = np.arange(count)
+    while True:
+        a, b, fraction = _round_merges(lo, hi, size, total, keys, contacts, valleys,
+                                       boundary, small_box_m, overlap, distance_sq_m2,
+                                       max_concave, min_contacts, seam_max_concave)
+        if a.shape[0] == 0:
+            return merged
+        group = _best_partner_groups(size, a, b, fraction)
+        groups = group.max() + 1
+        if boundary:  # the seams of merged clusters are the sums of their parts' seams
+            keys, contacts, valleys = _regrouped_seams(keys, contacts, valleys, count,
+                                                       group, groups)
+        lo, hi, size, total = _regrouped_boxes(lo, hi, size, total, group, groups)
+        merged = group[merged]
+        count = groups
+
+
+@_jit
+def _round_merges(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.ndarray,
+                  keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
+                  small_box_m: float, overlap: float, distance_sq_m2: float,
+                  max_concave: float, min_contacts: int, seam_max_concave: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster, cluster, shared volume / smaller volume) of the pairs that merge this
+    round, in candidate order: boxes touching on every axis (`touching_boxes`) and, with
+    `min_contacts`, the seam pairs whose boxes do not touch (sharing no volume), where
+    the overlap rule, the centroid distance rule or a long smooth seam holds and, with
+    `boundary`, the seam is not mostly concave (`geometric._merge` has the rules)."""
+    count = lo.shape[0]
+    first, second = touching_boxes(lo, hi, small_box_m)
+    room = first.shape[0] + (keys.shape[0] if min_contacts > 0 else 0)
+    a = np.empty(room, dtype=np.int64)
+    b = np.empty(room, dtype=np.int64)
+    shared = np.empty(room)
+    pairs = 0
+    for candidate in range(first.shape[0]):
+        i, j = first[candidate], second[candidate]
+        volume = 1.0
+        touching = True
+        for axis in range(3):
+            side = min(hi[i, axis], hi[j, axis]) - max(lo[i, axis], lo[j, axis])
+            touching = touching and side >= 0
+            volume *= side
+        if touching:
+            a[pairs], b[pairs], shared[pairs] = i, j, volume
+            pairs += 1
+    if min_contacts > 0:  # clusters in contact whose boxes do not touch join the candidates
+        boxed = np.empty(pairs, dtype=np.int64)
+        for pair in range(pairs):
+            boxed[pair] = min(a[pair], b[pair]) * count + max(a[pair], b[pair])
+        boxed.sort()
+        for seam in range(keys.shape[0]):
+            left, right = keys[seam] // count, keys[seam] % count
+            at = np.searchsorted(boxed, keys[seam])
+            if left == right or (at < pairs and boxed[at] == keys[seam]):
+                continue
+            a[pairs], b[pairs], shared[pairs] = left, right, 0.0
+            pairs += 1
+    volume = np.empty(count)
+    centroid = np.empty((count, 3))
+    for cluster in range(count):
+        volume[cluster] = ((hi[cluster, 0] - lo[cluster, 0]) * (hi[cluster, 1] - lo[cluster, 1])
+                           * (hi[cluster, 2] - lo[cluster, 2]))
+        for axis in range(3):
+            centroid[cluster, axis] = total[cluster, axis] / size[cluster]
+    merges = 0
+    for pair in range(pairs):
+        i, j = a[pair], b[pair]
+        smaller = min(volume[i], volume[j])
+        gap = 0.0
+        for axis in range(3):
+            gap += (centroid[i, axis] - centroid[j, axis]) ** 2
+        merge = (shared[pair] > overlap * smaller
+                 or (gap < distance_sq_m2 and shared[pair] > 0))
+        if boundary:
+            at = -1
+            if keys.shape[0]:
+                wanted = min(i, j) * count + max(i, j)
+                at = min(np.searchsorted(keys, wanted), keys.shape[0] - 1)
+                at = at if keys[at] == wanted else -1
+            merge = merge and at >= 0 and valleys[at] <= max_concave * contacts[at]
+            if min_contacts > 0 and at >= 0:
+                # A long seam alone needs to be nearly free of valleys: two boulders side
+                # by side can meet along a long, mostly convex line too.
+                merge = merge or (valleys[at] <= seam_max_concave * contacts[at]
+                                  and contacts[at] >= min_contacts)
+        if merge:
+            a[merges], b[merges], shared[merges] = i, j, shared[pair] / smaller
+            merges += 1
+    return a[:merges], b[:merges], shared[:merges]
+
+
+@_jit
+def _best_partner_groups(size: np.ndarray, a: np.ndarray, b: np.ndarray,
+                         fraction: np.ndarray) -> np.ndarray:
+    """The group (0, 1, ... in the order of each group's lowest cluster) of every cluster
+    when the smaller cluster of each pair (a, b) joins only its best partner: the largest
+    `fraction`, of equal ones the first pair. Pairwise, as the seed merges, so merged
+    boxes cannot chain a whole pile together in one round through the fragments between
+    boulders."""
+    count = size.shape[0]
+    pairs = a.shape[0]
+    small = np.empty(pairs, dtype=np.int64)
+    top = np.full(count, -1.0)
+    for pair in range(pairs):
+        small[pair] = a[pair] if size[a[pair]] <= size[b[pair]] else b[pair]
+        top[small[pair]] = max(top[small[pair]], fraction[pair])
+    pick = np.full(count, pairs)
+    for pair in range(pairs):
+        if pick[small[pair]] == pairs and fraction[pair] == top[small[pair]]:
+            pick[small[pair]] = pair
+    parent = np.arange(count)  # union-find whose root is always the lowest member
+    for cluster in range(count):
+        if pick[cluster] < pairs:
+            first, second = _root(parent, a[pick[cluster]]), _root(parent, b[pick[cluster]])
+            parent[max(first, second)] = min(first, second)
+    group = np.empty(count, dtype=np.int64)
+    groups = 0
+    for cluster in range(count):
+        root = _root(parent, cluster)
+        if root == cluster:
+            group[cluster] = groups
+            groups += 1
+        else:
+            group[cluster] = group[root]  # root < cluster: numbered already
+    return group
+
+
+@_jit
+def _root(parent: np.ndarray, node: int) -> int:
+    """The root of `node` in the union-find `parent`, halving the path on the way."""
+    while parent[node] != node:
+        parent[node] = parent[parent[node]]
+        node = parent[node]
+    return node
+
+
+@_jit
+def _regrouped_boxes(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.ndarray,
+                     group: np.ndarray, groups: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Box, voxel count and coordinate sums of every group (sums in cluster order)."""
+    merged_lo = np.full((groups, 3), np.inf)
+    merged_hi = np.full((groups, 3), -np.inf)
+    merged_size = np.zeros(groups)
+    merged_total = np.zeros((groups, 3))
+    for cluster in range(lo.shape[0]):
+        at = group[cluster]
+        merged_size[at] += size[cluster]
+        for axis in range(3):
+            merged_lo[at, axis] = min(merged_lo[at, axis], lo[cluster, axis])
+            merged_hi[at, axis] = max(merged_hi[at, axis], hi[cluster, axis])
+            merged_total[at, axis] += total[cluster, axis]
+    return merged_lo, merged_hi, merged_size, merged_total
+
+
+@_jit
+def cluster_seams(left: np.ndarray, right: np.ndarray, concave: np.ndarray, count: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster pair key min * count + max, ascending; boundary voxel pairs; concave ones
+    among them) of every pair of clusters with a common boundary, from the voxel pairs
+    of `boundary_pairs`."""
+    pairs = left.shape[0]
+    key = np.empty(pairs, dtype=np.int64)
+    for pair in range(pairs):
+        key[pair] = min(left[pair], right[pair]) * count + max(left[pair], right[pair])
+    return _summed_seams(key, np.ones(pairs), concave.astype(np.float64))
+
+
+@_jit
+def _regrouped_seams(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, count: int,
+                     group: np.ndarray, groups: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The seams between groups: those of their clusters summed, seams within a group
+    gone (`keys` over `count` clusters; the result's over `groups`)."""
+    key = np.empty(keys.shape[0], dtype=np.int64)
+    kept = np.empty(keys.shape[0], dtype=np.int64)
+    seams = 0
+    for seam in range(keys.shape[0]):
+        left, right = group[keys[seam] // count], group[keys[seam] % count]
+        if left != right:
+            key[seams] = min(left, right) * groups + max(left, right)
+            kept[seams] = seam
+            seams += 1
+    kept = kept[:seams]
+    return _summed_seams(key[:seams], contacts[kept], valleys[kept])
+
+
+@_jit
+def _summed_seams(key: np.ndarray, contacts: np.ndarray, valleys: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distinct keys ascending, sums of `contacts`, sums of `valleys` per key), each sum
+    in the rows' order."""
+    order = np.argsort(key, kind="mergesort")
+    keys = np.empty(key.shape[0], dtype=np.int64)
+    summed_contacts = np.zeros(key.shape[0])
+    summed_valleys = np.zeros(key.shape[0])
+    distinct = -1
+    for row in order:
+        if distinct < 0 or keys[distinct] != key[row]:
+            distinct += 1
+            keys[distinct] = key[row]
+        summed_contacts[distinct] += contacts[row]
+        summed_valleys[distinct] += valleys[row]
+    distinct += 1
+    return keys[:distinct], summed_contacts[:distinct], summed_valleys[:distinct]
+
+
+@_jit
 def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
                    first: np.ndarray, second: np.ndarray, concave_limit: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
