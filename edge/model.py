@@ -120,7 +120,11 @@ class Target:
 
 @dataclass(frozen=True, slots=True)
 class Plan:
-    """The answer for one frame set: every rock, and the targets in striking order."""
+    """The answer for one frame set: every rock, and the targets in striking order.
+
+    `aimed` False: planned without break points, because no target could leave from
+    this frame set (the boom was not ready for one): no targets, only which rocks are
+    oversize, which is what the target gate tracks."""
 
     frame_set_id: int
     timestamp_s: float
@@ -129,3 +133,4 @@ class Plan:
     targets: list[Target]
     timing_ms: dict[str, float] = field(default_factory=dict)
     plan_id: int = 0
+    aimed: bool = True

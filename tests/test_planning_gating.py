@@ -43,6 +43,24 @@ def test_released_target_carries_this_frame_sets_break_point_and_a_track_id():
     assert plan.rocks and plan.oversize == [True]
 
 
+def _unaimed(time_s: float, centroids) -> Plan:
+    """`_plan` as the service makes it while the boom is busy: no break points, no targets."""
+    plan = _plan(time_s, centroids)
+    return Plan(plan.frame_set_id, time_s, plan.rocks, plan.oversize, [], aimed=False)
+
+
+def test_a_plan_without_break_points_keeps_the_oversize_rocks_tracks_and_releases_nothing():
+    gate = TargetGate(CONFIG)
+    rocks = [(0, 0, 0.3), (1.0, 0.5, 0.3)]
+    first = [target.track_id for target in
+             [_feed(gate, rocks, 0.1 * k) for k in range(3)][-1].targets]
+    for k in range(3, 3 + 2 * CONFIG.track_forget_frames):  # longer than tracks are kept unseen
+        assert gate.update(_unaimed(0.1 * k, rocks), 0.1 * k + 0.05, allowed=True).targets == []
+    confirming = [_feed(gate, rocks, 0.1 * k) for k in range(7, 10)]
+    assert [len(plan.targets) for plan in confirming] == [0, 0, 2]  # confirmed afresh
+    assert [target.track_id for target in confirming[-1].targets] == first
+
+
 def test_one_missed_frame_set_restarts_confirmation():
     gate = TargetGate(CONFIG)
     _feed(gate, [(0, 0, 0.3)], 0.0)

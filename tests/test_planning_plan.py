@@ -92,6 +92,15 @@ def test_plan_keeps_the_rocks_flags_oversize_and_targets_each_oversize_rock_high
         assert target.difficulty < 10 and not target.hard
 
 
+def test_a_plan_without_aim_flags_the_same_oversize_rocks_and_has_no_targets():
+    points, normals, rocks, labels = _scene(SCENE)
+    cloud = FusedCloud(frame_set_id=42, timestamp_s=12.5, points_m=points)
+    plan = make_plan(cloud, Segmentation(labels, rocks, normals), CONFIG, aim=False)
+    assert plan.oversize == [True, False, True, False, True]
+    assert plan.targets == [] and not plan.aimed
+    assert plan.timing_ms["planning_break_points"] < 0.1 * plan.timing_ms["planning"] + 0.05
+
+
 def test_rock_with_only_invalid_points_is_not_oversize_and_gets_no_target():
     points, normals, rocks, labels = _scene(SCENE[:1])
     points[:] = np.nan

@@ -59,7 +59,7 @@ class Script:
         self.segmented.append(cloud.frame_set_id)
         return Segmentation(np.zeros(0, np.int32), [])
 
-    def make_plan(self, cloud: FusedCloud, segmentation, config) -> Plan:
+    def make_plan(self, cloud: FusedCloud, segmentation, config, aim: bool = True) -> Plan:
         self.plan_hook(cloud.frame_set_id)
         return Plan(cloud.frame_set_id, cloud.timestamp_s, [], [], [])
 
@@ -280,10 +280,10 @@ def test_past_the_deadline_a_frame_set_gives_way_only_to_a_newer_one_already_wai
     assert worker.inbox.take(0.0) is waiting
 
 
-def plan_with_a_target(cloud: FusedCloud, segmentation, config) -> Plan:
+def plan_with_a_target(cloud: FusedCloud, segmentation, config, aim: bool = True) -> Plan:
     rock = Rock(0, np.zeros(3), np.ones(3), 10, np.arange(10))
-    return Plan(cloud.frame_set_id, cloud.timestamp_s, [rock], [True],
-                [Target(0, np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0)])
+    targets = [Target(0, np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0)] if aim else []
+    return Plan(cloud.frame_set_id, cloud.timestamp_s, [rock], [True], targets, aimed=aim)
 
 
 def test_old_frame_sets_are_processed_and_counted_late_but_release_no_target() -> None:

@@ -49,7 +49,7 @@ def scripted_plans(worker: PerceptionWorker, plans: list[Plan]) -> None:
     worker.segmenter = type("S", (), {"segment": lambda self, c: Segmentation(
         np.zeros(0, np.int32), [])})()
     queue = list(plans)
-    worker._make_plan = lambda cloud, segmentation, config: queue.pop(0)
+    worker._make_plan = lambda cloud, segmentation, config, aim=True: queue.pop(0)
 
 
 def make_worker(gate: object, link: RecordingLink, allowed: bool = True) -> PerceptionWorker:
@@ -97,6 +97,35 @@ def test_nothing_is_offered_while_targets_are_not_allowed() -> None:
     worker.process(frame_set(0))
     worker.process(frame_set(1))
     assert link.offered == []
+
+
+class BusyBoomLink(RecordingLink):
+    """A boom that takes plans only while `ready` (parked, out of view)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ready = False
+
+    def ready_for_plan(self, frame_set_timestamp_s: float) -> bool:
+        return self.ready
+
+
+def test_frame_sets_the_boom_cannot_take_are_planned_without_break_points() -> None:
+    link = BusyBoomLink()
+    worker = make_worker(PassGate(), link)
+    aims: list[bool] = []
+
+    def recording_plan(cloud, segmentation, config, aim=True):
+        aims.append(aim)
+        return plan_with(2) if aim else Plan(0, time.monotonic(), [], [], [], aimed=False)
+
+    scripted_plans(worker, [])
+    worker._make_plan = recording_plan
+    for number, ready in enumerate((False, True, False)):
+        link.ready = ready
+        worker.process(frame_set(number))
+    assert aims == [False, True, False]
+    assert [len(plan.targets) for plan in link.offered] == [2]
 
 
 def test_a_sensor_rate_hovering_at_the_limit_logs_one_warning_not_a_flood(caplog) -> None:

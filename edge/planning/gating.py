@@ -10,7 +10,8 @@ rock is unseen for up to `track_forget_frames` frame sets, but any miss
 restarts its confirmation.
 
 A frame set that may not be acted on (the caller says `allowed=False`:
-BLIND, FAULT, boom in view or moving) is no evidence either: it releases
+BLIND, FAULT, boom in view or moving; or its plan was made without break
+points for that reason, `Plan.aimed`) is no evidence either: it releases
 nothing and restarts every confirmation, so targets after a strike are
 confirmed on fresh data only. A plan older than `max_age_s` releases nothing;
 a plan not newer than the last one (a repeat, or out of order), or without a
@@ -53,7 +54,7 @@ class TargetGate:
             return dataclasses.replace(plan, targets=[])
         self._last_timestamp_s = plan.timestamp_s
         matched = self._track(plan)
-        if not allowed:
+        if not allowed or not plan.aimed:
             for track in self._tracks:
                 track.confirmations = 0
             return dataclasses.replace(plan, targets=[])
@@ -76,9 +77,16 @@ class TargetGate:
         self._last_timestamp_s = -math.inf
 
     def _track(self, plan: Plan) -> list[_Track]:
-        """Match the plan's targets to tracks; one track per target, in target order."""
+        """Match the plan's targets to tracks; one track per target, in target order. A
+        plan made without break points (`Plan.aimed`) has no targets: its oversize rocks
+        keep their tracks instead, so ids stay stable while the boom is busy."""
         centroids = {rock.id: np.asarray(rock.centroid_m, dtype=float) for rock in plan.rocks}
-        positions = [centroids.get(t.rock_id, np.asarray(t.break_point_m)) for t in plan.targets]
+        if plan.aimed:
+            positions = [centroids.get(t.rock_id, np.asarray(t.break_point_m))
+                         for t in plan.targets]
+        else:
+            positions = [centroids[rock.id]
+                         for rock, big in zip(plan.rocks, plan.oversize, strict=True) if big]
         pairs = sorted(
             (float(np.linalg.norm(position - track.position_m)), target_index, track_index)
             for target_index, position in enumerate(positions)

@@ -132,9 +132,11 @@ def _rock_point_sets(
     return sets, low, high
 
 
-def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> Plan:
+def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
+              aim: bool = True) -> Plan:
     """The plan for `cloud`: `segmentation.rocks` in order, one oversize flag each, and a
-    target per oversize rock, sorted by striking order."""
+    target per oversize rock, sorted by striking order. `aim` False: no targets, so no
+    break points (the most of a plan's time), for a frame set no target may leave from."""
     started = time.perf_counter()
     planning = config.planning
     grate = config.site.grate
@@ -155,7 +157,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
     for rock, (points, indices), shape, big in zip(
         segmentation.rocks, point_sets, shapes, oversize, strict=True
     ):
-        if not big or shape is None:  # break points only where the boom has work
+        if not aim or not big or shape is None:  # break points only where the boom has work
             continue
         rock_normals = None if normals is None else _rows_as_float64(normals, indices)
         spot = find_break_point(points, rock_normals, planning)
@@ -194,4 +196,5 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config) -> 
         oversize=oversize,
         targets=targets,
         timing_ms=timing,
+        aimed=aim,
     )

@@ -246,6 +246,10 @@ class PerceptionWorker:
         elif count % LOG_EVERY == 0:
             log.error("perception failed %d times with %s, latest: %s", count, kind, exc)
 
+    def _sendable(self, timestamp_s: float) -> bool:
+        """Whether targets of a frame set taken at `timestamp_s` may leave now."""
+        return self._targets_allowed() and self._link.ready_for_plan(timestamp_s)
+
     def _should_offer(self, plan: Plan, gated: Plan, allowed: bool) -> bool:
         """Confirmed targets go out; so does an empty plan ("nothing to break") when this
         frame set saw no oversize rock at all, once, until targets are sent again.
@@ -254,7 +258,7 @@ class PerceptionWorker:
             return False
         if gated.targets:
             return True
-        return not plan.targets and not self._nothing_to_break_sent
+        return not any(plan.oversize) and not self._nothing_to_break_sent
 
     def process(self, frame_set: FrameSet) -> Plan:
         """Both stages' work on one frame set, in this thread: its gated plan."""
@@ -277,9 +281,14 @@ class PerceptionWorker:
         """The planning stage's work: plan, gate and offer a segmented frame set."""
         frame_set, cloud = segmented.frame_set, segmented.cloud
         start_s = time.monotonic()
-        plan = self._make_plan(cloud, segmented.segmentation, self._config)
+        # The boom is not ready for a plan from this frame set (busy, in view, not heard):
+        # no target can leave, so the plan is made without break points. Checked again
+        # after planning: readiness can only be lost meanwhile (it needs a frame set taken
+        # after the boom parked), the state can change either way.
+        aim = self._sendable(cloud.timestamp_s)
+        plan = self._make_plan(cloud, segmented.segmentation, self._config, aim=aim)
         planned_s = time.monotonic()
-        allowed = self._targets_allowed() and self._link.ready_for_plan(plan.timestamp_s)
+        allowed = aim and self._sendable(plan.timestamp_s)
         gated = self._gate.update(plan, planned_s, allowed=allowed)
         if self._should_offer(plan, gated, allowed):
             plan_id = self._link.offer_plan(gated)
