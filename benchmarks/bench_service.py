@@ -5,7 +5,9 @@ processed: overtaken by a newer one while a perception stage was busy), those
 processed although past service.deadline_s (late), the mean time per stage and
 the mean age of frames at hand-over and at pairing, frame-to-plan latency
 percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
-decision; over the run and per --window) and resident memory over time (the
+decision; over the run, per --window, and over the plans made with break points:
+those of frame sets the boom could take, `Plan.aimed`), the plans over the 100 ms
+target and the seconds with most of them, and resident memory over time (the
 service's, and its helper processes': the simulated station's render and physics
 processes and the registration residual's worker, while they run).
 
@@ -27,6 +29,9 @@ from machine import describe_machine
 from edge.config import load_config
 from edge.metrics import DROP_REASONS, STAGES
 from edge.service.app import App
+
+#: the frame-to-plan p99 target (docs/operations.md)
+TARGET_LATENCY_S = 0.1
 
 
 def rss_mib(pid: int | str = "self") -> float:
@@ -66,8 +71,8 @@ def main() -> None:
     fastest_hz = max((sensor.rate_hz for sensor in config.sensors.values()), default=30.0)
     record = PlanRecord(int(args.duration * fastest_hz * 1.1) + 1000)
 
-    def on_plan(_frame_set, _plan, latency_s: float) -> None:
-        record.add(time.monotonic() - start, latency_s)
+    def on_plan(_frame_set, plan, latency_s: float) -> None:
+        record.add(time.monotonic() - start, latency_s, plan.aimed)
 
     app = App(config, environ={}, on_plan=on_plan)
     start = time.monotonic()
@@ -104,9 +109,9 @@ def main() -> None:
         total = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_sum",
                                           {"stage": stage}) or 0
         stage_ms[stage] = round(1000 * total / count, 1) if count else None
-    planned_at_s, lat = record.filled()
+    planned_at_s, lat, aimed = record.filled()
     if not lat.size:
-        lat = np.array([np.nan])
+        lat, aimed = np.array([np.nan]), np.array([True])
     warm = [m for t, m in rss if t >= min(60.0, args.duration / 3)]
     result = {
         "machine": describe_machine(),
@@ -117,10 +122,14 @@ def main() -> None:
         "frame_sets_processed": processed,
         "dropped_for_lack_of_time": round(1 - processed / formed, 4) if formed else None,
         "processed_late": registry.get_sample_value("rockbreaker_frame_sets_late_total"),
-        "latency_ms": {"p50": round(float(np.percentile(lat, 50)) * 1000, 1),
-                       "p99": round(float(np.percentile(lat, 99)) * 1000, 1),
-                       "max": round(float(lat.max()) * 1000, 1)},
+        "latency_ms": _percentiles(lat),
+        "latency_ms_aimed": _percentiles(lat[aimed]),
+        "plans_aimed": int(aimed.sum()),
         "latency_ms_by_window": _by_window(planned_at_s, lat, args.window),
+        "plans_over_target": int((lat > TARGET_LATENCY_S).sum()),
+        "max_latency_at_s": round(float(planned_at_s[np.argmax(lat)]), 1) if planned_at_s.size
+        else None,
+        "seconds_with_most_plans_over_target": _slowest_seconds(planned_at_s, lat),
         "stage_mean_ms": stage_ms,
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
@@ -139,32 +148,47 @@ def main() -> None:
 
 
 class PlanRecord:
-    """Each plan's (seconds since start, frame-to-plan latency), in arrays filled in
-    place: written before the run, so the record's own memory is resident from the
-    start and does not show as growth of the service's (a list of floats grew by
-    3.4 MB in 30 minutes). Past its capacity it grows, and says so in the figures."""
+    """Each plan's (seconds since start, frame-to-plan latency, whether it was aimed), in
+    arrays filled in place: written before the run, so the record's own memory is
+    resident from the start and does not show as growth of the service's (a list of
+    floats grew by 3.4 MB in 30 minutes). Past its capacity it grows, and says so in
+    the figures."""
 
     def __init__(self, capacity: int) -> None:
         self.at_s = np.full(capacity, np.nan)
         self.latency_s = np.full(capacity, np.nan)
+        self.aimed = np.zeros(capacity, dtype=bool)
         self.grown = False
         self._count = 0
         self._lock = threading.Lock()
 
-    def add(self, at_s: float, latency_s: float) -> None:
+    def add(self, at_s: float, latency_s: float, aimed: bool) -> None:
         with self._lock:
             if self._count == len(self.at_s):
                 self.at_s = np.concatenate([self.at_s, np.full(len(self.at_s), np.nan)])
                 self.latency_s = np.concatenate([self.latency_s,
                                                  np.full(len(self.latency_s), np.nan)])
+                self.aimed = np.concatenate([self.aimed, np.zeros(len(self.aimed), bool)])
                 self.grown = True
             self.at_s[self._count] = at_s
             self.latency_s[self._count] = latency_s
+            self.aimed[self._count] = aimed
             self._count += 1
 
-    def filled(self) -> tuple[np.ndarray, np.ndarray]:
+    def filled(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         with self._lock:
-            return self.at_s[:self._count].copy(), self.latency_s[:self._count].copy()
+            count = self._count
+            return (self.at_s[:count].copy(), self.latency_s[:count].copy(),
+                    self.aimed[:count].copy())
+
+
+def _percentiles(latency_s: np.ndarray) -> dict[str, float | None]:
+    """p50 / p99 / max in milliseconds (None without plans)."""
+    if not latency_s.size:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": round(float(np.percentile(latency_s, 50)) * 1000, 1),
+            "p99": round(float(np.percentile(latency_s, 99)) * 1000, 1),
+            "max": round(float(latency_s.max()) * 1000, 1)}
 
 
 def _by_window(at_s: np.ndarray, latency_s: np.ndarray, window_s: float) -> list[dict]:
@@ -177,6 +201,22 @@ def _by_window(at_s: np.ndarray, latency_s: np.ndarray, window_s: float) -> list
             rows.append({"from_s": round(float(start_s)), "frame_sets": int(inside.size),
                          "p50": round(float(np.percentile(inside, 50)) * 1000, 1),
                          "p99": round(float(np.percentile(inside, 99)) * 1000, 1)})
+    return rows
+
+
+def _slowest_seconds(at_s: np.ndarray, latency_s: np.ndarray, count: int = 5) -> list[dict]:
+    """The seconds of the run with the most plans over the target, and their worst
+    latency: whether the 1 % the p99 allows goes to stalls of seconds or is spread."""
+    slow = latency_s > TARGET_LATENCY_S
+    seconds = np.floor(at_s[slow]).astype(np.int64)
+    if not seconds.size:
+        return []
+    present, counts = np.unique(seconds, return_counts=True)
+    rows = []
+    for index in np.argsort(-counts, kind="stable")[:count]:
+        inside = latency_s[slow][seconds == present[index]]
+        rows.append({"second": int(present[index]), "plans_over_target": int(counts[index]),
+                     "max_ms": round(float(inside.max()) * 1000, 1)})
     return rows
 
 
