@@ -80,7 +80,7 @@ def test_controller_accepts_only_a_plan_that_edge_status_names_while_the_service
         assert link.offer_plan(make_plan([])) == 1
         assert wait_for(lambda: link.stats()["plan_acked"])
         assert controller.status().accepted_plan_id == 1
-        assert controller.strikes == []  # nothing to break: acknowledged, boom stays parked
+        assert not controller.strikes  # nothing to break: acknowledged, boom stays parked
         assert link.stats()["boom_state"] == "PARKED"
     finally:
         link.stop()

@@ -12,6 +12,7 @@ goes out at 10 Hz with its own alive counter and CRC.
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -43,6 +44,8 @@ from edge.model import ServiceState
 log = logging.getLogger(__name__)
 
 SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
+#: strikes kept in `SimBoomController.strikes`
+STRIKES_KEPT = 100
 
 
 class SimBoomController:
@@ -87,7 +90,9 @@ class SimBoomController:
 
         self.rejects = dict.fromkeys(REJECT_REASONS, 0)
         self.plans_accepted = 0
-        self.strikes: list[np.ndarray] = []
+        #: the latest strikes' world points, oldest first (bounded: `edge run` on the
+        #: simulated station may run for days)
+        self.strikes: collections.deque[np.ndarray] = collections.deque(maxlen=STRIKES_KEPT)
 
     def start(self) -> None:
         self._bus = self._bus_factory()
