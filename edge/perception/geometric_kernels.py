@@ -19,6 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from edge.union_find import find_root
+
 #: error_model "numpy": 0 / 0 is NaN (a voxel without normals), as in numpy, not an exception
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -519,27 +521,19 @@ def _best_partner_groups(size: np.ndarray, a: np.ndarray, b: np.ndarray,
     parent = np.arange(count)  # union-find whose root is always the lowest member
     for cluster in range(count):
         if pick[cluster] < pairs:
-            first, second = _root(parent, a[pick[cluster]]), _root(parent, b[pick[cluster]])
+            first = find_root(parent, a[pick[cluster]])
+            second = find_root(parent, b[pick[cluster]])
             parent[max(first, second)] = min(first, second)
     group = np.empty(count, dtype=np.int64)
     groups = 0
     for cluster in range(count):
-        root = _root(parent, cluster)
+        root = find_root(parent, cluster)
         if root == cluster:
             group[cluster] = groups
             groups += 1
         else:
             group[cluster] = group[root]  # root < cluster: numbered already
     return group
-
-
-@_jit
-def _root(parent: np.ndarray, node: int) -> int:
-    """The root of `node` in the union-find `parent`, halving the path on the way."""
-    while parent[node] != node:
-        parent[node] = parent[parent[node]]
-        node = parent[node]
-    return node
 
 
 @_jit

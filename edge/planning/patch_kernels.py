@@ -28,6 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from edge.union_find import find_root
+
 #: error_model "numpy": float division by zero follows IEEE, as in the numpy it replaced
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -159,15 +161,6 @@ def voxel_faces(
 
 
 @_jit
-def _root(parent: np.ndarray, node: int) -> int:
-    """The root of `node`, halving the path on the way."""
-    while parent[node] != node:
-        parent[node] = parent[parent[node]]
-        node = parent[node]
-    return node
-
-
-@_jit
 def components(
     centres_m: np.ndarray,
     members: np.ndarray,
@@ -197,7 +190,7 @@ def components(
             at = _voxel_at(code + step, slot, codes)
             found[occupied] = at
             occupied += at >= 0
-        root = _root(parent, first)
+        root = find_root(parent, first)
         for index in range(occupied):
             second = member_of[found[index]]
             if second < 0:
@@ -207,7 +200,7 @@ def components(
             gap_z = centres_m[first, 2] - centres_m[second, 2]
             if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > radius_sq:
                 continue
-            other = _root(parent, second)
+            other = find_root(parent, second)
             if other > root:  # the lower root stays: roots are lowest members
                 parent[other] = root
             elif other < root:
@@ -216,7 +209,7 @@ def components(
     labels = np.empty(count, dtype=np.int64)
     next_label = 0
     for index in range(count):
-        root = _root(parent, index)
+        root = find_root(parent, index)
         if root == index:
             labels[index] = next_label
             next_label += 1
