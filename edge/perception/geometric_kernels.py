@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from edge.union_find import find_root
+from edge.union_find import component_labels, find_root
 
 #: error_model "numpy": 0 / 0 is NaN (a voxel without normals), as in numpy, not an exception
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -524,16 +524,7 @@ def _best_partner_groups(size: np.ndarray, a: np.ndarray, b: np.ndarray,
             first = find_root(parent, a[pick[cluster]])
             second = find_root(parent, b[pick[cluster]])
             parent[max(first, second)] = min(first, second)
-    group = np.empty(count, dtype=np.int64)
-    groups = 0
-    for cluster in range(count):
-        root = find_root(parent, cluster)
-        if root == cluster:
-            group[cluster] = groups
-            groups += 1
-        else:
-            group[cluster] = group[root]  # root < cluster: numbered already
-    return group
+    return component_labels(parent)
 
 
 @_jit

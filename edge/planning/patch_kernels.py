@@ -28,7 +28,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from edge.union_find import find_root
+from edge.union_find import component_labels, find_root
 
 #: error_model "numpy": float division by zero follows IEEE, as in the numpy it replaced
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -206,16 +206,7 @@ def components(
             elif other < root:
                 parent[root] = other
                 root = other
-    labels = np.empty(count, dtype=np.int64)
-    next_label = 0
-    for index in range(count):
-        root = find_root(parent, index)
-        if root == index:
-            labels[index] = next_label
-            next_label += 1
-        else:
-            labels[index] = labels[root]
-    return labels
+    return component_labels(parent)
 
 
 @_jit
