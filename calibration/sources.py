@@ -14,11 +14,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 
 from calibration.calfile import CalibrationError
 from drivers import create_sensor, release_context
 from drivers.base import SensorError
+from edge.cloud_file import CloudFileError, read_cloud
 from edge.config import Config
 
 #: blaze-101 working range is 0.3 .. 10 m; a median range outside this band means wrong units
@@ -66,18 +66,13 @@ def check_cloud(name: str, points_m: np.ndarray, origin: str, units: Units = "m"
 
 
 def read_cloud_file(name: str, path: str | Path, units: Units, serial: str = "") -> SensorCloud:
-    """A PLY/PCD file of one sensor's points in its own frame, in `units`."""
-    path = Path(path)
-    if not path.is_file():
-        raise CalibrationError(f"sensor {name!r}: {path}: no such file")
-    if path.suffix.lower() not in (".ply", ".pcd"):
-        raise CalibrationError(f"sensor {name!r}: {path}: not a .ply or .pcd point cloud")
-    cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False,
-                                    remove_infinite_points=False)
-    points = np.asarray(cloud.points, dtype=np.float64)
-    scale = 0.001 if units == "mm" else 1.0
-    return SensorCloud(name, serial, check_cloud(name, points * scale, str(path), units),
-                       str(path))
+    """A PLY/PCD file of one sensor's points in its own frame, in `units`; a truncated,
+    zero-padded or corrupt file is refused by the shared reader (edge.cloud_file)."""
+    try:
+        points = read_cloud(path, 0.001 if units == "mm" else 1.0)
+    except CloudFileError as exc:
+        raise CalibrationError(f"sensor {name!r}: {exc}") from None
+    return SensorCloud(name, serial, check_cloud(name, points, str(path), units), str(path))
 
 
 def average_frames(xyz_frames: list[np.ndarray]) -> np.ndarray:

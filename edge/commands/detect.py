@@ -25,14 +25,13 @@ from typing import Any
 import numpy as np
 
 from drivers.recording import RecordingError, frame_files, read_frame, read_meta
+from edge.cloud_file import SUFFIXES, CloudFileError, read_cloud
 from edge.config import Config, load_config
 from edge.model import Frame, FrameSet, FusedCloud, Plan
 from edge.perception import SEGMENTERS, create_segmenter
 from edge.perception.fusion import fuse, prepare_points
 from edge.planning import make_plan
 from edge.poses import sensor_transforms
-
-CLOUD_SUFFIXES = (".ply", ".pcd")
 
 
 class InputError(Exception):
@@ -133,7 +132,7 @@ def _jobs(path: Path, config: Config) -> Iterator[Job]:
         yield from _recording_jobs(path, config)
     elif not path.exists():
         raise InputError(f"{path}: no such file or directory")
-    elif path.suffix.lower() in CLOUD_SUFFIXES:
+    elif path.suffix.lower() in SUFFIXES:
         yield _cloud_job(path, config)
     elif path.suffix.lower() == ".npz":
         frame = _read_frame(path)
@@ -153,37 +152,11 @@ def _cloud_job(path: Path, config: Config) -> Job:
 
 
 def _read_cloud(path: Path) -> np.ndarray:
-    """The file's points in file order; Open3D returns an empty cloud rather than
-    raising on a bad file, so emptiness is the error signal."""
-    import open3d as o3d
-
-    _check_header(path)
+    """The file's points in file order, checked by the shared reader (edge.cloud_file)."""
     try:
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False,
-                                            remove_infinite_points=False)
-    except (RuntimeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: unreadable point cloud ({exc})") from None
-    points = np.asarray(cloud.points, dtype=np.float64)
-    if len(points) == 0:
-        raise InputError(f"{path}: no points (empty or unreadable {path.suffix} file)")
-    return points
-
-
-def _check_header(path: Path) -> None:
-    """Reject files that are not PLY/PCD before Open3D's reader prints its own complaint."""
-    try:
-        with path.open("rb") as handle:
-            head = handle.read(4096)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
-    if path.suffix.lower() == ".ply":
-        ok = head.startswith(b"ply")
-    else:
-        lines = [line.strip().split(b" ", 1)[0] for line in head.splitlines()]
-        ok = b"FIELDS" in lines and b"DATA" in lines
-    if not ok:
-        raise InputError(f"{path}: not a {path.suffix.lower()[1:].upper()} file (bad header)")
+        return read_cloud(path)
+    except CloudFileError as exc:
+        raise InputError(str(exc)) from None
 
 
 def _read_frame(path: Path) -> Frame:
