@@ -1,7 +1,14 @@
 """The calibration file (TOML, schema in DESIGN.md): sensor -> world transforms and quality.
 
-Written atomically (temp file + rename) with the previous file kept as
-`NAME.bak`, so an interrupted `edge calibrate` never leaves a half file.
+Written atomically (temp file, fsync, rename, directory fsync), so an
+interrupted `edge calibrate` never leaves a half file. The file it replaces is
+kept beside it as `STEM.YYYYMMDDTHHMMSSZ.SUFFIX` (dated with its own
+modification time, UTC), the newest `HISTORY_KEPT` of those are kept and older
+ones pruned: one `.bak` would be overwritten by the next calibration, which is
+exactly the one that may be wrong. The service runs as the `rockbreaker` user
+(deploy/install.sh) while `edge calibrate` usually runs as root, so a new file
+is written 0640 with group `SERVICE_GROUP` when that group exists, and a
+replaced file's owner, group and mode are kept.
 Besides `[sensors.NAME]` it holds provenance at the top level (software
 version, date), the zero adjustment's figures in `[zero_adjust]` and a stereo
 pair's intrinsics and extrinsics in `[stereo]`.
@@ -9,8 +16,12 @@ pair's intrinsics and extrinsics in `[stereo]`.
 
 from __future__ import annotations
 
+import contextlib
+import grp
 import os
+import re
 import shutil
+import stat
 import tempfile
 import tomllib
 from dataclasses import dataclass, field
@@ -204,20 +215,97 @@ def format_calibration(calibration: Calibration) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+#: dated previous calibrations kept beside the current file
+HISTORY_KEPT = 5
+#: the service's group (deploy/install.sh): a new calibration file is readable by it
+SERVICE_GROUP = "rockbreaker"
+NEW_FILE_MODE = 0o640
+_STAMP = "%Y%m%dT%H%M%SZ"
+
+
+def history_files(path: str | Path) -> list[Path]:
+    """The dated previous calibrations of `path`, oldest first."""
+    path = Path(path)
+    pattern = re.compile(re.escape(path.stem) + r"\.\d{8}T\d{6}Z(?:-\d+)?"
+                         + re.escape(path.suffix) + "$")
+    if not path.parent.is_dir():
+        return []
+    found = [entry for entry in path.parent.iterdir() if pattern.fullmatch(entry.name)]
+    return sorted(found, key=lambda entry: _history_key(entry, path))
+
+
+def _history_key(entry: Path, path: Path) -> tuple[str, int]:
+    stamp, _, serial = entry.name[len(path.stem) + 1: -len(path.suffix) or None].partition("-")
+    return stamp, int(serial or 0)
+
+
+def _keep_history(path: Path) -> Path:
+    """Link the current file under its dated name (returned)."""
+    stamp = datetime.fromtimestamp(path.stat().st_mtime, UTC).strftime(_STAMP)
+    target = path.with_name(f"{path.stem}.{stamp}{path.suffix}")
+    serial = 0
+    while target.exists():
+        serial += 1
+        target = path.with_name(f"{path.stem}.{stamp}-{serial}{path.suffix}")
+    try:  # a hard link keeps content, owner, group and mode, and costs nothing
+        os.link(path, target)
+    except OSError:
+        shutil.copy2(path, target)
+        _chown_like(target, path.stat())
+    return target
+
+
+def _chown_like(path: Path | int, like: os.stat_result) -> None:
+    """Give `path` (or an open descriptor) the owner and group of `like` where allowed."""
+    with contextlib.suppress(PermissionError):
+        if isinstance(path, int):
+            os.fchown(path, like.st_uid, like.st_gid)
+        else:
+            os.chown(path, like.st_uid, like.st_gid)
+
+
+def _set_access(handle: int, previous: os.stat_result | None) -> None:
+    """Owner, group and mode of the new file: those of the file it replaces, else 0640
+    with the service's group when the group exists and may be given."""
+    if previous is not None:
+        _chown_like(handle, previous)
+        os.fchmod(handle, stat.S_IMODE(previous.st_mode))
+        return
+    os.fchmod(handle, NEW_FILE_MODE)
+    try:
+        gid = grp.getgrnam(SERVICE_GROUP).gr_gid
+    except KeyError:
+        return
+    with contextlib.suppress(PermissionError):
+        os.fchown(handle, -1, gid)
+
+
 def write_calibration(path: str | Path, calibration: Calibration) -> None:
-    """Atomic write: temp file in the same directory, fsync, keep `.bak`, rename."""
+    """Atomic write keeping the replaced file in the dated history (module docstring)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = format_calibration(calibration)
+    previous = path.stat() if path.exists() else None
     handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    kept: Path | None = None
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as temp:
             temp.write(text)
             temp.flush()
+            _set_access(temp.fileno(), previous)
             os.fsync(temp.fileno())
-        if path.exists():
-            shutil.copy2(path, path.with_name(path.name + ".bak"))
+        if previous is not None:
+            kept = _keep_history(path)
         os.replace(temp_name, path)
     except BaseException:
         Path(temp_name).unlink(missing_ok=True)
+        if kept is not None:  # the current file is still the old one
+            kept.unlink(missing_ok=True)
         raise
+    for old in history_files(path)[:-HISTORY_KEPT]:
+        old.unlink(missing_ok=True)
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)

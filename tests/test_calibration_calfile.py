@@ -1,8 +1,11 @@
-"""The calibration file: round trip, atomic replacement, backup, serial check at start."""
+"""The calibration file: round trip, atomic replacement, dated history, owner and mode,
+serial check at start."""
 
 from __future__ import annotations
 
+import grp
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -72,17 +75,61 @@ def test_interrupted_write_leaves_the_old_file_intact_and_no_temp_file(tmp_path,
     with pytest.raises(OSError, match="power cut"):
         write_calibration(path, _calibration(2.0))
     assert path.read_text() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.toml", "cal.toml.bak"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.toml"]
 
 
-def test_rewrite_keeps_the_previous_file_as_backup(tmp_path):
+def test_rewrites_keep_the_last_five_calibrations_as_dated_files(tmp_path):
+    path = tmp_path / "cal.toml"
+    texts = []
+    for step in range(8):
+        write_calibration(path, _calibration(1.0 + step / 10))
+        os.utime(path, (1_700_000_000 + step * 3600,) * 2)  # calibrated an hour apart
+        texts.append(path.read_text())
+    history = calfile.history_files(path)
+    assert [p.name for p in history] == [
+        f"cal.20231115T{hour:02d}1320Z.toml" for hour in range(5)]
+    assert [p.read_text() for p in history] == texts[2:7]  # the five before the current
+    assert read_calibration(path).sensors["right"].transform[0, 3] == pytest.approx(1.7)
+    assert len(list(tmp_path.iterdir())) == 6
+
+
+def test_two_calibrations_in_one_second_are_both_kept(tmp_path):
+    path = tmp_path / "cal.toml"
+    for step in range(3):
+        write_calibration(path, _calibration(1.0 + step))
+        os.utime(path, (1_700_000_000,) * 2)
+    assert [p.name for p in calfile.history_files(path)] == [
+        "cal.20231114T221320Z.toml", "cal.20231114T221320Z-1.toml"]
+
+
+def test_a_new_file_is_readable_by_the_service_group_only(tmp_path, monkeypatch):
+    group = grp.getgrgid(os.getgid()).gr_name
+    monkeypatch.setattr(calfile, "SERVICE_GROUP", group)
+    path = tmp_path / "cal.toml"
+    write_calibration(path, _calibration())
+    info = os.stat(path)
+    assert stat.S_IMODE(info.st_mode) == 0o640 and info.st_gid == os.getgid()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="giving a file away needs root")
+def test_a_rewrite_as_root_keeps_the_owner_group_and_mode(tmp_path):
     path = tmp_path / "cal.toml"
     write_calibration(path, _calibration(1.2))
-    first = path.read_text()
+    os.chown(path, 65534, 65534)  # e.g. the service user, set up by hand
+    os.chmod(path, 0o604)
     write_calibration(path, _calibration(2.0))
-    assert (tmp_path / "cal.toml.bak").read_text() == first
-    assert read_calibration(path).sensors["right"].transform[0, 3] == pytest.approx(2.0)
-    assert os.stat(path).st_size > 0
+    info = os.stat(path)
+    assert (info.st_uid, info.st_gid, stat.S_IMODE(info.st_mode)) == (65534, 65534, 0o604)
+    kept = os.stat(calfile.history_files(path)[0])
+    assert (kept.st_uid, kept.st_gid, stat.S_IMODE(kept.st_mode)) == (65534, 65534, 0o604)
+
+
+def test_a_rewrite_keeps_the_mode_for_any_user(tmp_path):
+    path = tmp_path / "cal.toml"
+    write_calibration(path, _calibration(1.2))
+    os.chmod(path, 0o600)
+    write_calibration(path, _calibration(2.0))
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
 
 
 def test_service_start_refuses_a_connected_serial_that_differs_from_the_file(tmp_path):

@@ -174,7 +174,7 @@ def _out_path(args: argparse.Namespace, config: Config) -> Path:
 
 def _calibrate(args: argparse.Namespace, config: Config) -> int:
     out = _out_path(args, config)
-    try:  # only to keep its [stereo] table; an unreadable old file is still in NAME.bak
+    try:  # only to keep its [stereo] table; an unreadable old file stays in the history
         previous = read_calibration(out) if out.exists() else None
     except CalibrationError:
         previous = None
