@@ -27,6 +27,7 @@ DBC_RESOURCE = "protocol.dbc"
 STATUS = "EDGE_STATUS"
 TARGET = "EDGE_TARGET"
 BOOM = "BOOM_STATUS"
+TOOL = "BOOM_TOOL"
 COUNTER_MODULO = 16
 MAX_PLAN_ID = 4095
 MAX_SENSOR_FLAGS = 4
@@ -121,6 +122,15 @@ class BoomStatus:
     accepted_index: int | None
 
 
+@dataclass(frozen=True, slots=True)
+class ToolSample:
+    """BOOM_TOOL: the latest recorded tool tip position (boom base frame, metres on this
+    side of the wire, whole millimetres on it) and the count of samples recorded."""
+
+    sample_id: int
+    position_m: tuple[float, float, float]
+
+
 def _protect(name: str, signals: dict[str, object], counter: int) -> bytes:
     msg = message(name)
     payload = msg.encode({"Crc": 0, "AliveCounter": counter % COUNTER_MODULO, **signals},
@@ -182,6 +192,22 @@ def encode_boom_status(status: BoomStatus, counter: int) -> bytes:
         "AcceptedIndex": index,
     }
     return _protect(BOOM, signals, counter)
+
+
+def encode_boom_tool(sample: ToolSample, counter: int) -> bytes:
+    """BOOM_TOOL payload (the controller's side; used by the simulated controller); raises
+    cantools EncodeError for a position beyond the wire's +-32.767 m."""
+    x, y, z = (round(float(value) * 1000.0) for value in sample.position_m)
+    return _protect(TOOL, {"SampleId": sample.sample_id % COUNTER_MODULO, "X": x, "Y": y,
+                           "Z": z}, counter)
+
+
+def decode_boom_tool(arbitration_id: int, payload: bytes) -> tuple[int, ToolSample]:
+    """(alive counter, ToolSample in metres) of a checked BOOM_TOOL frame; RejectedFrame
+    otherwise."""
+    counter, values = check_frame(TOOL, arbitration_id, payload)
+    position = (values["X"] / 1000.0, values["Y"] / 1000.0, values["Z"] / 1000.0)
+    return counter, ToolSample(int(values["SampleId"]), position)
 
 
 def _known_data_ids() -> tuple[int, ...]:

@@ -17,6 +17,7 @@ from edge.boomlink.codec import (
     STATUS,
     TARGET,
     TARGET_PAGES,
+    TOOL,
     EdgeStatus,
     cycle_time_s,
     data_id,
@@ -149,6 +150,7 @@ def bus_load(max_targets: int) -> list[str]:
         (STATUS, 1 / cycle_time_s(STATUS)),
         (BOOM, 1 / cycle_time_s(BOOM)),
         (TARGET, max_targets * len(TARGET_PAGES) / period_s),
+        (TOOL, 1 / cycle_time_s(TOOL)),  # only in tool calibration mode; counted anyway
     ]
     total_fps = sum(fps for _, fps in rows)
     lines = [
@@ -158,7 +160,8 @@ def bus_load(max_targets: int) -> list[str]:
         "(54 + 64 stuffable bits, (54 + 64 - 1) // 4 stuff bits, 13 for CRC delimiter, ACK, "
         "EOF and intermission). The plan is sent at most once per "
         f"{period_s * 1000:.0f} ms period; the worst case is a plan of {max_targets} targets "
-        f"x {len(TARGET_PAGES)} pages repeated every period because it is never acknowledged.",
+        f"x {len(TARGET_PAGES)} pages repeated every period because it is never acknowledged, "
+        f"with {TOOL} counted too although it is sent only in tool calibration mode.",
         "",
         "| Message | Frames/s | bit/s |",
         "|---|---|---|",
