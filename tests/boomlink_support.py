@@ -38,6 +38,24 @@ def boom_frame(config: Config, state: codec.BoomState = codec.BoomState.PARKED, 
                        data=payload, is_extended_id=True)
 
 
+class FakeClock:
+    """A Clock that moves only when the test says (monotonic and wall time together)."""
+
+    def __init__(self, monotonic_s: float = 1000.0, wall_s: float = 1.7e9) -> None:
+        self.monotonic_s = monotonic_s
+        self.wall_s = wall_s
+
+    def monotonic(self) -> float:
+        return self.monotonic_s
+
+    def time(self) -> float:
+        return self.wall_s
+
+    def advance(self, seconds: float) -> None:
+        self.monotonic_s += seconds
+        self.wall_s += seconds
+
+
 class ScriptedController:
     """A controller whose BOOM_STATUS the test sets; sends it with a correct counter."""
 

@@ -252,12 +252,3 @@ def test_target_pages_are_encoded_in_page_order_with_consecutive_counters_that_w
     frames = codec.encode_target_pages(record, first_counter=14)
     decoded = [codec.decode_target_page(TARGET_ID, payload) for payload in frames]
     assert [(counter, page) for counter, page, _ in decoded] == [(14, 0), (15, 1), (0, 2), (1, 3)]
-
-
-def test_ready_for_plan_judges_controller_silence_itself_when_the_receiver_is_starved():
-    config = make_config({"controller_timeout_s": 0.1})
-    link = BoomLink(config, ["left"])  # not started: no receiver thread runs the timeout
-    link.handle_frame(boom_frame(config, counter=0))
-    assert link.ready_for_plan(time.monotonic())
-    time.sleep(0.15)
-    assert not link.ready_for_plan(time.monotonic())

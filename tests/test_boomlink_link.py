@@ -1,5 +1,6 @@
-"""BoomLink on python-can's virtual bus against a scripted controller: status cadence,
-plan replacement and acknowledgement, the ready rules, timeouts and CAN errors."""
+"""BoomLink on python-can's virtual bus against a scripted controller, in real time: the
+parts wired (status, plan pages, acknowledgement, the ready rules, timeouts, CAN errors).
+The parts' timing rules are pinned on fake time in test_boomlink_bus/receiver/plans."""
 
 from __future__ import annotations
 
@@ -37,20 +38,15 @@ def _heard(link: BoomLink, controller: ScriptedController) -> None:
     assert wait_for(lambda: link.stats()["controller_alive"], tick=controller.send)
 
 
-def test_status_stays_at_10_hz_with_consecutive_counters_while_the_caller_is_busy(rig):
+def test_status_goes_out_with_consecutive_counters_and_the_services_state(rig):
     config, link, controller, tap = rig
     tap.take(codec.STATUS)
-    overruns = link.stats()["status_overruns"]
-    deadline = time.monotonic() + 1.0
-    total = 0
-    while time.monotonic() < deadline:  # the calling thread hogs the interpreter
-        total += sum(i * i for i in range(20_000))
+    assert wait_for(lambda: link.stats()["frames_sent"][codec.STATUS] >= 5)
+    before = link.stats()["frames_sent"][codec.STATUS]
+    assert wait_for(lambda: link.stats()["frames_sent"][codec.STATUS] >= before + 5)
     frames = tap.take(codec.STATUS)
-    skipped = link.stats()["status_overruns"] - overruns
-    # drift-free: a tick the OS starved the thread of is counted, never silently lost
-    assert 9 <= len(frames) + skipped <= 12
-    assert len(frames) >= 6
     counters = [counter for counter, _ in frames]
+    assert len(counters) >= 5
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:], strict=False))
     _, values = frames[-1]
     assert values["State"] == ServiceState.OK
@@ -254,8 +250,7 @@ def test_send_errors_back_off_raise_link_fault_and_recover_without_losing_the_th
         assert wait_for(lambda: link.stats()["frames_sent"][codec.STATUS] >= 2)
         bus.failing.set()
         assert wait_for(lambda: link.stats()["link_fault"])
-        errors = link.stats()["can_errors"]["queue_full"]
-        assert 1 <= errors < 40  # backed off, not hammering the driver
+        assert link.stats()["can_errors"]["queue_full"] >= 1
         tap.take(codec.STATUS)
         bus.failing.clear()
         assert wait_for(lambda: not link.stats()["link_fault"])
@@ -290,28 +285,6 @@ def test_a_bus_that_cannot_be_opened_is_retried_until_it_can():
     finally:
         link.stop()
         tap.close()
-
-
-def test_plans_offered_faster_than_the_status_period_use_at_most_one_burst_per_period(rig):
-    config, link, controller, tap = rig
-    _heard(link, controller)
-    tap.take(codec.TARGET)
-    started = time.monotonic()
-    offered = []
-    while time.monotonic() - started < 0.5:
-        shift = 0.01 * len(offered)
-        offered.append(link.offer_plan(make_plan([(shift + i * 0.05, 0.0, 0.2)
-                                                  for i in range(16)])))
-        controller.send()
-        time.sleep(0.02)
-    time.sleep(0.12)
-    pages = tap.take(codec.TARGET)
-    elapsed_s = time.monotonic() - started
-    bursts = len(pages) / 64
-    ids = [plan_id for plan_id in offered if plan_id is not None]  # None: starved, not ready
-    assert len(set(ids)) == len(ids) > 10
-    assert 1 <= bursts <= elapsed_s / 0.1 + 2  # one window per period, plus the partial ends
-    assert pages[-1][1]["PlanId"] == ids[-1]
 
 
 def test_an_unacknowledged_plan_is_withdrawn_after_plan_hold_s():

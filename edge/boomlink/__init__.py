@@ -4,9 +4,11 @@ the hydraulic boom controller, and a simulated controller for tests and the defa
 See docs/boom-link.md for the wire contract a controller vendor implements.
 """
 
+from edge.boomlink.admission import REFUSE_REASONS
+from edge.boomlink.bus import CAN_ERROR_KINDS
 from edge.boomlink.codec import REJECT_REASONS, BoomState, dbc_path
 from edge.boomlink.controller_sim import SimBoomController
-from edge.boomlink.link import CAN_ERROR_KINDS, REFUSE_REASONS, BoomLink
+from edge.boomlink.link import BoomLink
 
 __all__ = [
     "CAN_ERROR_KINDS",
