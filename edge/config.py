@@ -107,6 +107,10 @@ class SensorConfig(Section):
     path: str = ""
     loop: bool = False
     replay_pace: Literal["recorded", "rate_hz"] = "recorded"  # recorded timestamps or rate_hz
+    preload: bool = False  # decode every frame once at start and hold it in memory
+    preload_budget_mib: PositiveFloat = 1024.0  # refuse a preload that would hold more
+    replay_latency_s: NonNegativeFloat = 0.0  # trigger to delivery, as a camera's transfer
+    replay_jitter_s: NonNegativeFloat = 0.0  # scale of a half-normal extra delivery delay
 
     @model_validator(mode="after")
     def _check(self) -> SensorConfig:

@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="site config merged over service.toml")
     parser.add_argument("--frames", type=int, required=True, help="frames to record per sensor")
     parser.add_argument("--out", required=True, type=Path, help="recording directory")
+    parser.add_argument("--preload", action="store_true",
+                        help="replay sensors decode their recording once at start "
+                             "(config key sensors.NAME.preload)")
     parser.add_argument(
         "--timeout", type=float, default=2.0, help="seconds to wait for one frame (default 2)"
     )
@@ -36,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
         print("edge record: --frames must be at least 1", file=sys.stderr)
         return 2
     config = load_config(args.config)
+    if args.preload:
+        from drivers.replay import preloaded
+
+        config = preloaded(config)
     if not config.sensors:
         print("edge record: the config names no sensors", file=sys.stderr)
         return 2

@@ -16,12 +16,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="site config merged over the built-in service.toml")
     parser.add_argument("--duration", metavar="SECONDS", type=float, default=None,
                         help="stop after this many seconds (default: run until signalled)")
+    parser.add_argument("--preload", action="store_true",
+                        help="replay sensors decode their recording once at start and hold it "
+                             "in memory (config key sensors.NAME.preload)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         raise SystemExit("edge run: --duration must be positive")
     config = load_config(args.config)
+    if args.preload:
+        from drivers.replay import preloaded
+
+        config = preloaded(config)
     from edge.service.app import App
 
     return App(config).run(args.duration)
