@@ -1,24 +1,47 @@
-"""Service benchmark: the whole loop with two simulated sensors and the geometric pipeline.
+"""Service benchmark: the whole loop, driven by a preloaded replay and by the simulator.
 
-Reports the fraction of frame sets dropped for lack of time (formed but never
+Two modes, in one command (`--mode both`, the default: each in a process of its own,
+one after the other, their figures side by side in one results file):
+
+- `replay`, the production-like case: a recording is made from the simulator first
+  (`--scenes` piles of `--frames-per-scene` frames, both sensors; `--recording DIR`
+  makes it there once and reuses it), then the service runs with both sensors on the
+  replay driver, preloaded, at rate_hz on the shared trigger grid (sync_offset_s),
+  each frame delivered `--replay-latency` after its trigger plus a half-normal
+  `--replay-jitter`: the service alone on the cores, as on the breaker PC, where the
+  cameras image on their own hardware. The docs' targets are stated for this mode.
+- `sim`: the built-in default, the simulated station rendering on the same cores.
+
+Per mode: the fraction of frame sets dropped for lack of time (formed but never
 processed: overtaken by a newer one while a perception stage was busy), those
-processed although past service.deadline_s (late), the mean time per stage and
-the mean age of frames at hand-over and at pairing, frame-to-plan latency
-percentiles (frame set timestamp = oldest frame's acquisition time, to the plan
-decision; over the run, per --window, and over the plans made with break points:
-those of frame sets the boom could take, `Plan.aimed`), the plans over the 100 ms
-target and the seconds with most of them, and resident memory over time (the
-service's, and its helper processes': the simulated station's render and physics
-processes and the registration residual's worker, while they run).
+processed although past service.deadline_s (late), the mean time per stage and the
+mean age of frames at hand-over and at pairing, frame-to-plan latency percentiles
+(frame set timestamp = oldest frame's trigger time, to the plan decision; over the
+run, per --window, and over the plans made with break points: `Plan.aimed`), the
+plans over the 100 ms target and the seconds with most of them, resident memory over
+time (the service's and its helper processes': the simulated station's render and
+physics processes and the registration residual's worker) with its growth and slope
+after `--warmup`, and CPU: the service process's and each of its threads' (percent of
+one core), the helper processes' (the simulator's beside the service's), and the
+share of the machine's processors busy over the run (what other jobs took).
+`--profile S` samples the interpreter lock with py-spy for S seconds in the middle of
+the run (`pip install .[bench]`): samples by thread and the functions holding it.
 
-    .venv/bin/python benchmarks/bench_service.py --duration 300 [--config FILE] [--json OUT]
+    .venv/bin/python benchmarks/bench_service.py --duration 300 [--mode both|replay|sim]
+        [--config FILE] [--profile 20] [--json OUT] [--results DIR | --no-results]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import multiprocessing
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,12 +49,17 @@ from pathlib import Path
 import numpy as np
 from machine import describe_machine
 
-from edge.config import load_config
+from edge.config import Config, load_config
 from edge.metrics import DROP_REASONS, STAGES
 from edge.service.app import App
 
-#: the frame-to-plan p99 target (docs/operations.md)
+#: the frame-to-plan p99 target of the simulator-driven mode (docs/operations.md)
 TARGET_LATENCY_S = 0.1
+#: the replay-driven mode's targets: p50, p99 (docs/operations.md)
+REPLAY_TARGETS_S = (0.03, 0.05)
+MODES = ("replay", "sim")
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mib(pid: int | str = "self") -> float:
@@ -42,32 +70,171 @@ def rss_mib(pid: int | str = "self") -> float:
     raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
 
 
+def cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
+    """User + system CPU seconds of a process, or of one of its threads."""
+    path = f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat"
+    fields = Path(path).read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
+
+
+def machine_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies of all processors since boot, from /proc/stat."""
+    values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = values[3] + values[4]  # idle + iowait
+    return sum(values) - idle, sum(values)
+
+
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds of each thread of this process, by thread name."""
+    seconds: dict[str, float] = {}
+    for thread in threading.enumerate():
+        if thread.native_id is None:
+            continue
+        name = thread.name if thread.name not in seconds else f"{thread.name}#{thread.native_id}"
+        try:
+            seconds[name] = cpu_s("self", thread.native_id)
+        except OSError:
+            continue  # ended meanwhile
+    return seconds
+
+
 #: the service's helper processes, by their multiprocessing names
 HELPERS = ("sim-station", "sim-physics", "registration-residual")
+
+
+def helper_pids() -> dict[str, int]:
+    return {child.name: child.pid for child in multiprocessing.active_children()
+            if child.name in HELPERS and child.pid is not None}
 
 
 def helper_rss_mib() -> dict[str, float]:
     """Resident set size of each of the service's helper processes that is running."""
     sizes = {}
-    for child in multiprocessing.active_children():
-        if child.name in HELPERS and child.pid is not None:
-            try:
-                sizes[child.name] = rss_mib(child.pid)
-            except (OSError, RuntimeError):
-                continue  # ended meanwhile
+    for name, pid in helper_pids().items():
+        try:
+            sizes[name] = rss_mib(pid)
+        except (OSError, RuntimeError):
+            continue  # ended meanwhile
     return sizes
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=None, help="site config (default: built-in)")
-    parser.add_argument("--duration", type=float, default=180.0, help="seconds to run")
-    parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, s")
-    parser.add_argument("--window", type=float, default=300.0,
-                        help="latency percentiles also per window of this many seconds")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
-    args = parser.parse_args()
+def helper_cpu_s() -> dict[str, float]:
+    seconds = {}
+    for name, pid in helper_pids().items():
+        try:
+            seconds[name] = cpu_s(pid)
+        except OSError:
+            continue
+    return seconds
+
+
+# --- the recording of the replay-driven mode -------------------------------------------
+
+
+def write_recording(directory: str, config_path: str | None, scenes: int, frames: int,
+                    seed: int) -> None:
+    """`scenes` simulated piles, `frames` frames of each by every simulated sensor, as one
+    recording (seq increasing, timestamps a period apart). Run in a child process, so the
+    simulator's memory and compiled code are not the service's."""
+    from drivers.recording import RecordingWriter
+    from drivers.sim.world import SimWorld, sim_pose, sim_serial
+
+    config = load_config(config_path)
+    names = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
+    if not names:
+        raise SystemExit("bench_service: the config has no simulated sensor to record")
+    poses = {name: sim_pose(config, name) for name in names}
+    rate_hz = min(config.sensors[name].rate_hz for name in names)
+    writer = RecordingWriter(Path(directory), {name: sim_serial(config, name) for name in names})
+    for scene in range(scenes):
+        world = SimWorld(config, seed=[seed, scene])
+        for index in range(frames):
+            seq = scene * frames + index
+            for name in names:
+                writer.write(world.render(name, poses[name], seq=seq, timestamp_s=seq / rate_hz))
+
+
+def ensure_recording(args: argparse.Namespace) -> Path:
+    """The recording the replay mode plays: `--recording` if it holds one, else made there
+    (or in a temporary directory) by a child process."""
+    target = Path(args.recording) if args.recording else Path(
+        tempfile.mkdtemp(prefix="bench-service-"))
+    if (target / "meta.json").is_file():
+        return target
+    building = Path(tempfile.mkdtemp(prefix="recording-", dir=target.parent))
+    child = multiprocessing.get_context("spawn").Process(
+        target=write_recording, name="bench-recording",
+        args=(str(building), args.config, args.scenes, args.frames_per_scene, args.seed))
+    child.start()
+    child.join()
+    if child.exitcode != 0:
+        raise SystemExit(f"bench_service: making the recording failed (exit {child.exitcode})")
+    if target.exists():
+        target.rmdir()
+    building.rename(target)
+    return target
+
+
+def replay_config(config: Config, recording: Path, args: argparse.Namespace) -> Config:
+    """`config` with its sensors replaying `recording`, preloaded, at rate_hz."""
+    from drivers.recording import read_meta
+
+    data = config.model_dump()
+    for name in read_meta(recording).sensors:
+        if name not in data["sensors"]:
+            continue
+        data["sensors"][name].update(
+            driver="replay", path=str(recording), preload=True, loop=True,
+            replay_pace="rate_hz", replay_latency_s=args.replay_latency,
+            replay_jitter_s=args.replay_jitter)
+    return Config.model_validate(data)
+
+
+# --- the interpreter-lock profile ------------------------------------------------------
+
+
+def start_profile(seconds: float, out: Path) -> subprocess.Popen:
+    """py-spy sampling which thread holds the interpreter lock, without stopping them."""
+    spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    if not Path(spy).is_file():
+        raise SystemExit("bench_service: --profile needs py-spy (pip install .[bench])")
+    return subprocess.Popen(
+        [spy, "record", "--gil", "--threads", "--nonblocking", "-r", "100",
+         "-d", str(max(1, round(seconds))), "-f", "raw", "-o", str(out),
+         "--pid", str(os.getpid())],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def summarize_profile(path: Path, seconds: float, top: int = 15) -> dict:
+    """Samples with the lock held by thread, and the functions holding it (self samples)."""
+    by_thread: collections.Counter[str] = collections.Counter()
+    by_function: collections.Counter[str] = collections.Counter()
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        frames = stack.split(";")
+        thread = frames[0].split(":", 1)[-1].strip()
+        by_thread[thread.split("#")[0]] += int(count)
+        if len(frames) > 1:
+            by_function[frames[-1].split(" (")[0] + f" [{thread}]"] += int(count)
+    total = sum(by_thread.values())
+    possible = 100 * seconds
+    return {"seconds": seconds, "rate_hz": 100,
+            "lock_held_share": round(total / possible, 3) if possible else None,
+            "samples_by_thread": dict(by_thread.most_common()),
+            "top_functions": dict(by_function.most_common(top))}
+
+
+# --- one mode --------------------------------------------------------------------------
+
+
+def run_mode(mode: str, args: argparse.Namespace) -> dict:
     config = load_config(args.config)
+    recording = None
+    if mode == "replay":
+        recording = ensure_recording(args)
+        config = replay_config(config, recording, args)
     fastest_hz = max((sensor.rate_hz for sensor in config.sensors.values()), default=30.0)
     record = PlanRecord(int(args.duration * fastest_hz * 1.1) + 1000)
 
@@ -77,8 +244,14 @@ def main() -> None:
     app = App(config, environ={}, on_plan=on_plan)
     start = time.monotonic()
     app.start()
+    started = time.monotonic()
+    service_cpu0, threads_cpu0, helpers_cpu0 = cpu_s(), thread_cpu_s(), helper_cpu_s()
+    busy0, total0 = machine_jiffies()
     rss: list[tuple[float, float]] = []
     helpers_rss: dict[str, list[tuple[float, float]]] = {name: [] for name in HELPERS}
+    profile_at_s = max(0.0, args.duration / 2 - args.profile / 2) if args.profile else None
+    profiler: subprocess.Popen | None = None
+    profile_file = Path(tempfile.mkstemp(prefix="bench-gil-", suffix=".txt")[1])
 
     def sample(elapsed_s: float) -> None:
         rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
@@ -87,9 +260,52 @@ def main() -> None:
 
     while (elapsed := time.monotonic() - start) < args.duration:
         sample(elapsed)
-        time.sleep(min(args.sample, max(0.0, args.duration - elapsed)))
+        if profile_at_s is not None and profiler is None and elapsed >= profile_at_s:
+            profiler = start_profile(args.profile, profile_file)
+        next_s = min(args.sample, max(0.0, args.duration - elapsed))
+        if profile_at_s is not None and profiler is None:
+            next_s = min(next_s, max(0.0, profile_at_s - elapsed))
+        time.sleep(next_s)
     sample(time.monotonic() - start)
+    wall_s = time.monotonic() - started
+    service_cpu, threads_cpu, helpers_cpu = cpu_s(), thread_cpu_s(), helper_cpu_s()
+    busy1, total1 = machine_jiffies()
     app.stop()
+    profile = None
+    if profiler is not None:
+        profiler.wait()
+        profile = summarize_profile(profile_file, args.profile)
+    profile_file.unlink(missing_ok=True)
+    if recording is not None and not args.recording:
+        shutil.rmtree(recording, ignore_errors=True)
+    result = figures(app, config, record, args)
+    result.update({
+        "mode": mode,
+        "recording": None if recording is None else {
+            "path": str(recording),
+            "frames_per_sensor": len(list(recording.glob("*.npz"))) // max(len(app.names), 1),
+            "replay_latency_s": args.replay_latency, "replay_jitter_s": args.replay_jitter},
+        "cpu_percent_of_one_core": {
+            "service": round(100 * (service_cpu - service_cpu0) / wall_s, 1),
+            "service_threads": {name: round(100 * (seconds - threads_cpu0.get(name, 0.0))
+                                            / wall_s, 1)
+                                for name, seconds in sorted(threads_cpu.items())},
+            "helpers": {name: round(100 * (seconds - helpers_cpu0.get(name, 0.0)) / wall_s, 1)
+                        for name, seconds in helpers_cpu.items()},
+        },
+        "machine_busy_percent": round(100 * (busy1 - busy0) / max(total1 - total0, 1), 1),
+        "gil_profile": profile,
+        "rss_mib": rss,
+        "station_rss_mib": helpers_rss["sim-station"],
+        "physics_rss_mib": helpers_rss["sim-physics"],
+        "residual_worker_rss_mib": helpers_rss["registration-residual"],
+    })
+    result.update(rss_after_warmup(rss, args.warmup))
+    return result
+
+
+def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespace) -> dict:
+    """The service's own counters and the plans' latency."""
     registry = app.metrics.registry
     formed = registry.get_sample_value("rockbreaker_frame_sets_total") or 0.0
     processed = registry.get_sample_value("rockbreaker_frame_sets_processed_total") or 0.0
@@ -112,12 +328,13 @@ def main() -> None:
     planned_at_s, lat, aimed = record.filled()
     if not lat.size:
         lat, aimed = np.array([np.nan]), np.array([True])
-    warm = [m for t, m in rss if t >= min(60.0, args.duration / 3)]
-    result = {
+    return {
         "machine": describe_machine(),
         "duration_s": args.duration,
         "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
         "frames": frames,
+        "frame_rate_hz": {name: round((count or 0) / args.duration, 1)
+                          for name, count in frames.items()},
         "frame_sets_formed": formed,
         "frame_sets_processed": processed,
         "dropped_for_lack_of_time": round(1 - processed / formed, 4) if formed else None,
@@ -134,17 +351,144 @@ def main() -> None:
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
         "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
-        "rss_mib": rss,
-        "rss_growth_after_warmup_mib": round(max(warm) - min(warm), 1) if warm else None,
         "plan_record_grew": record.grown,
-        "station_rss_mib": helpers_rss["sim-station"],
-        "physics_rss_mib": helpers_rss["sim-physics"],
-        "residual_worker_rss_mib": helpers_rss["registration-residual"],
+        "faults": faults(registry, app, config, frames, args.duration),
     }
-    text = json.dumps(result, indent=2)
-    print(text)
+
+
+#: drop reasons that are faults of a sensor or of the loop, not lack of time
+FAULT_DROPS = ("timeout", "incomplete", "sequence_gap", "queue_overflow")
+
+
+def faults(registry, app: App, config: Config, frames: dict, duration_s: float) -> list[str]:
+    """What went wrong besides lack of time, one line each: a mode whose figures look good
+    must still say that a sensor ran slow, reconnected, or a stage failed or stalled."""
+    found = []
+    errors = registry.get_sample_value("rockbreaker_perception_errors_total") or 0
+    if errors:
+        found.append(f"{errors:.0f} frame sets lost to perception errors")
+    for name in app.names:
+        rate_hz = (frames.get(name) or 0) / duration_s
+        if rate_hz < 0.95 * config.sensors[name].rate_hz:
+            found.append(f"sensor {name}: {rate_hz:.1f} Hz, below its "
+                         f"{config.sensors[name].rate_hz:g} Hz")
+        reconnects = registry.get_sample_value("rockbreaker_sensor_reconnects_total",
+                                               {"sensor": name}) or 0
+        if reconnects:
+            found.append(f"sensor {name}: {reconnects:.0f} reconnects")
+        for reason in FAULT_DROPS:
+            count = registry.get_sample_value("rockbreaker_frames_dropped_total",
+                                              {"sensor": name, "reason": reason}) or 0
+            if count:
+                found.append(f"sensor {name}: {count:.0f} frames dropped ({reason})")
+    for metric in registry.collect():
+        for sample in metric.samples:
+            if sample.name == "rockbreaker_stage_stalls_total" and sample.value:
+                found.append(f"stage {sample.labels['stage']}: {sample.value:.0f} stalls")
+    return found
+
+
+def rss_after_warmup(rss: list[tuple[float, float]], warmup_s: float) -> dict:
+    """Growth (max - min) and least-squares slope of the service's RSS after the warm-up."""
+    warm = np.array([(t, m) for t, m in rss if t >= warmup_s])
+    if len(warm) < 2:
+        return {"rss_warmup_s": warmup_s, "rss_growth_after_warmup_mib": None,
+                "rss_slope_after_warmup_mib_per_min": None}
+    slope = np.polyfit(warm[:, 0], warm[:, 1], 1)[0] * 60
+    return {"rss_warmup_s": warmup_s,
+            "rss_growth_after_warmup_mib": round(float(np.ptp(warm[:, 1])), 1),
+            "rss_slope_after_warmup_mib_per_min": round(float(slope), 3)}
+
+
+# --- the command -----------------------------------------------------------------------
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", choices=("both", *MODES), default="both")
+    parser.add_argument("--config", default=None, help="site config (default: built-in)")
+    parser.add_argument("--duration", type=float, default=180.0, help="seconds per mode")
+    parser.add_argument("--sample", type=float, default=10.0, help="RSS sample period, s")
+    parser.add_argument("--warmup", type=float, default=60.0,
+                        help="seconds after which the resident set must be flat")
+    parser.add_argument("--window", type=float, default=300.0,
+                        help="latency percentiles also per window of this many seconds")
+    parser.add_argument("--recording", default=None,
+                        help="replay mode: this recording, made here first if absent")
+    parser.add_argument("--scenes", type=int, default=4, help="replay mode: piles recorded")
+    parser.add_argument("--frames-per-scene", type=int, default=15,
+                        help="replay mode: frames recorded of each pile per sensor")
+    parser.add_argument("--seed", type=int, default=11, help="replay mode: piles' seed")
+    parser.add_argument("--replay-latency", type=float, default=0.005,
+                        help="replay mode: seconds from trigger to delivery")
+    parser.add_argument("--replay-jitter", type=float, default=0.002,
+                        help="replay mode: scale of the half-normal extra delay, s")
+    parser.add_argument("--profile", type=float, default=0.0,
+                        help="seconds of py-spy interpreter-lock samples mid-run (0: none)")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR,
+                        help="write the run's figures as one new file in this directory")
+    parser.add_argument("--no-results", action="store_true", help="no results file")
+    return parser.parse_args(argv)
+
+
+def commit() -> str:
+    """The checked-out commit, `-dirty` with uncommitted changes to tracked files."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    begun = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if args.mode == "both":
+        modes = {}
+        forwarded = [arg for arg in (argv if argv is not None else sys.argv[1:])]
+        for mode in MODES:
+            with tempfile.NamedTemporaryFile(suffix=".json") as out:
+                subprocess.run([sys.executable, __file__, *forwarded, "--mode", mode,
+                                "--json", out.name, "--no-results"], check=True,
+                               stdout=subprocess.DEVNULL)
+                modes[mode] = json.loads(Path(out.name).read_text())
+    else:
+        modes = {args.mode: run_mode(args.mode, args)}
+    document = {"command": " ".join(["benchmarks/bench_service.py",
+                                     *(argv if argv is not None else sys.argv[1:])]),
+                "commit": commit(), "started": begun,
+                "machine": describe_machine(), "modes": modes,
+                "summary": {mode: summary(result) for mode, result in modes.items()}}
+    text = json.dumps(document if args.mode == "both" else modes[args.mode], indent=2)
+    print(json.dumps(document["summary"], indent=2))
     if args.json:
         args.json.write_text(text + "\n")
+    if not args.no_results:
+        args.results.mkdir(parents=True, exist_ok=True)
+        stamp = begun.replace(":", "").replace("-", "")
+        path = args.results / f"service-{stamp}-{args.mode}.json"
+        path.write_text(json.dumps(document, indent=2) + "\n")
+        print(f"results: {path}", file=sys.stderr)
+
+
+def summary(result: dict) -> dict:
+    """The figures the targets are stated in, one line per mode."""
+    cpu = result["cpu_percent_of_one_core"]
+    return {"dropped": result["dropped_for_lack_of_time"],
+            "latency_ms": result["latency_ms"],
+            "frame_rate_hz": result["frame_rate_hz"],
+            "stage_mean_ms": result["stage_mean_ms"],
+            "rss_growth_after_warmup_mib": result["rss_growth_after_warmup_mib"],
+            "rss_slope_after_warmup_mib_per_min": result["rss_slope_after_warmup_mib_per_min"],
+            "cpu_service_percent": cpu["service"], "cpu_helpers_percent": cpu["helpers"],
+            "machine_busy_percent": result["machine_busy_percent"],
+            "gil_lock_held_share": (result["gil_profile"] or {}).get("lock_held_share"),
+            "faults": result["faults"]}
 
 
 class PlanRecord:
