@@ -347,6 +347,34 @@ class MetricsConfig(Section):
     registration_interval_s: PositiveFloat = 60.0
 
 
+class UiConfig(Section):
+    """The operator's page and JSON API (edge/ui/)."""
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 9110
+    token: str = ""
+    resolution_m: Annotated[float, Field(gt=0.002, le=0.1)] = 0.01
+
+    @model_validator(mode="after")
+    def _check(self) -> UiConfig:
+        from edge.ui.access import is_loopback
+
+        if self.enabled and not is_loopback(self.bind) and not self.token:
+            raise ValueError(f"bind {self.bind!r} is not a loopback address: set token")
+        return self
+
+
+class BlackBoxConfig(Section):
+    """The last seconds of frame sets, written as a recording on FAULT, BLIND or request."""
+
+    enabled: bool = True
+    directory: str = "/tmp/rockbreaker-blackbox"
+    seconds: Annotated[float, Field(gt=0, le=120)] = 10.0
+    rate_hz: Annotated[float, Field(gt=0, le=30)] = 1.0
+    disk_budget_mb: PositiveFloat = 1000.0
+
+
 class Config(Section):
     site: SiteConfig = SiteConfig()
     sensors: dict[str, SensorConfig] = {}
@@ -360,6 +388,8 @@ class Config(Section):
     health: HealthConfig = HealthConfig()
     service: ServiceConfig = ServiceConfig()
     metrics: MetricsConfig = MetricsConfig()
+    ui: UiConfig = UiConfig()
+    blackbox: BlackBoxConfig = BlackBoxConfig()
 
 
 # --- loading --------------------------------------------------------------------------

@@ -34,6 +34,8 @@ DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_ove
 STAGES = ("acquisition", "crop", "pairing", "fusion", "segmentation", "planning", "gate",
           "total")
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
+#: what may ask for a black-box recording (edge.service.blackbox)
+BLACKBOX_REASONS = ("fault", "blind", "request", "signal")
 TEMPERATURE_VALUES = {"Ok": 0.0, "Critical": 1.0, "Error": 2.0}
 #: driver counters (Sensor.stats()) exported per sensor: name, help, the stats keys that
 #: feed it (first present wins: the simulator names its device losses "disconnects").
@@ -115,6 +117,18 @@ class Metrics:
                                     ["stage"], registry=r)
         self.start_time = Gauge("rockbreaker_start_timestamp_seconds",
                                 "Unix time the service started", registry=r)
+        self.blackbox_snapshots = Counter("rockbreaker_blackbox_snapshots",
+                                          "Black-box recordings written, by what asked",
+                                          ["reason"], registry=r)
+        self.blackbox_refused = Counter("rockbreaker_blackbox_refused",
+                                        "Black-box requests refused (one being written)",
+                                        registry=r)
+        self.blackbox_disk = Gauge("rockbreaker_blackbox_disk_bytes",
+                                   "Bytes the black-box recordings occupy", registry=r)
+        self.blackbox_held = Gauge("rockbreaker_blackbox_frame_sets",
+                                   "Frame sets the black box holds in memory", registry=r)
+        for reason in BLACKBOX_REASONS:
+            self.blackbox_snapshots.labels(reason)
         for sensor in self.sensors:
             self.frames.labels(sensor)
             self.dust.labels(sensor).set(float("nan"))

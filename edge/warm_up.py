@@ -12,7 +12,10 @@ first start after an install compiles.
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -26,17 +29,91 @@ WARM_UP_DOME_RADIUS_M = 0.45
 WARM_UP_DOME_HEIGHT_M = 0.4
 
 
-def warm_up(config: Config) -> float:
-    """Run the whole pipeline once on a dome in the middle of the grate; seconds taken."""
+log = logging.getLogger(__name__)
+
+#: a stage running longer than this is compiling (loading from the cache takes tenths)
+COMPILING_AFTER_S = 2.0
+#: how often a compiling stage says it is still at it
+PROGRESS_EVERY_S = 10.0
+
+
+def warm_up(config: Config, on_stage: Callable[[str], None] | None = None) -> float:
+    """Run the whole pipeline once on a dome in the middle of the grate; seconds taken.
+    `on_stage(name)` is called as each stage (fusion, segmentation, planning) begins."""
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
     from edge.planning import make_plan
 
+    announce = on_stage or (lambda _name: None)
     start_s = time.monotonic()
     frame_set = FrameSet(0, {"warm-up": _dome_frame(config)})
+    announce("fusion")
     cloud = fuse(frame_set, {"warm-up": np.eye(4)}, config)
-    make_plan(cloud, create_segmenter(config).segment(cloud), config)
+    announce(f"segmentation ({config.pipeline.name})")
+    segmentation = create_segmenter(config).segment(cloud)
+    announce("planning")
+    make_plan(cloud, segmentation, config)
     return time.monotonic() - start_s
+
+
+class WarmUpProgress:
+    """Says what the warm-up is doing when it is compiling, and nothing when it is not.
+
+    A stage past `COMPILING_AFTER_S` is compiling (the first run after an install):
+    one line then, and one every `PROGRESS_EVERY_S` while it lasts. A warm start
+    loads every stage in well under that and logs nothing here.
+    """
+
+    def __init__(self, say: Callable[[str], None] = log.info,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._say, self._clock = say, clock
+        self._lock = threading.Lock()
+        self._stage: str | None = None
+        self._stage_s = 0.0
+        self._start_s = clock()
+        self._said_s: float | None = None
+        self._stages_done = 0
+
+    def stage(self, name: str) -> None:
+        with self._lock:
+            self._stage, self._stage_s, self._said_s = name, self._clock(), None
+            self._stages_done += 1
+
+    def poll(self) -> None:
+        """Called about once a second while the warm-up runs."""
+        with self._lock:
+            if self._stage is None:
+                return
+            now_s = self._clock()
+            running_s = now_s - self._stage_s
+            if running_s < COMPILING_AFTER_S:
+                return
+            if self._said_s is not None and now_s - self._said_s < PROGRESS_EVERY_S:
+                return
+            first = self._said_s is None
+            self._said_s = now_s
+            stage, done, total_s = self._stage, self._stages_done, now_s - self._start_s
+        if first:
+            self._say(f"compiling the pipeline's loops (first run after an install only, "
+                      f"cached afterwards): stage {done}/3, {stage}")
+        else:
+            self._say(f"still compiling: stage {done}/3, {stage}, {total_s:.0f} s so far")
+
+    def run_with(self, work: Callable[[Callable[[str], None]], float]) -> float:
+        """Run `work(on_stage)`, polling from a helper thread until it returns."""
+        done = threading.Event()
+
+        def ticker() -> None:
+            while not done.wait(1.0):
+                self.poll()
+
+        thread = threading.Thread(target=ticker, name="warm-up progress", daemon=True)
+        thread.start()
+        try:
+            return work(self.stage)
+        finally:
+            done.set()
+            thread.join(2.0)
 
 
 def _dome_frame(config: Config) -> Frame:
@@ -59,4 +136,6 @@ def _dome_frame(config: Config) -> Frame:
 if __name__ == "__main__":  # install.sh: fill the service's cache once, as its user
     from edge.config import load_config
 
-    print(f"compiled pipeline loops ready in {warm_up(load_config()):.1f} s")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    seconds = WarmUpProgress().run_with(lambda on_stage: warm_up(load_config(), on_stage))
+    print(f"compiled pipeline loops ready in {seconds:.1f} s")

@@ -116,6 +116,10 @@ rate_hz = {rate_hz}
 channel = "svc-{uuid.uuid4().hex[:12]}"
 [metrics]
 port = 0
+[ui]
+port = 0
+[blackbox]
+directory = "{tmp_path / 'blackbox'}"
 {extra}
 """)
     return load_config(path)

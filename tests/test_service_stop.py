@@ -76,7 +76,7 @@ def test_edge_run_process_is_ok_within_5_s_serves_clean_metrics_and_stops_on_sig
     """The default config (30 fps sim sensors) as systemd runs it: notify socket, CAN log."""
     can_log = tmp_path / "can.log"
     site = tmp_path / "site.toml"
-    site.write_text(f'[metrics]\nport = 0\n[can]\nlog = "{can_log}"\n')
+    site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[can]\nlog = "{can_log}"\n')
     sock = _notify_socket(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
            "WATCHDOG_USEC": "4000000"}
@@ -132,7 +132,7 @@ def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Pa
         taken.listen()
         port = taken.getsockname()[1]
         site = tmp_path / "site.toml"
-        site.write_text(f"[metrics]\nport = {port}\n")
+        site.write_text(f"[metrics]\nport = {port}\n[ui]\nport = 0\n")
         result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
                                  "--config", str(site), "--duration", "1"],
                                 cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
@@ -145,7 +145,7 @@ def test_edge_run_with_a_missing_calibration_file_exits_2_after_cleaning_up(
         tmp_path: Path) -> None:
     site = tmp_path / "site.toml"
     missing = tmp_path / "nowhere" / "calibration.toml"
-    site.write_text(f'[metrics]\nport = 0\n[calibration]\nfile = "{missing}"\n')
+    site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[calibration]\nfile = "{missing}"\n')
     result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
                              "--config", str(site), "--duration", "5"],
                             cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)

@@ -138,7 +138,9 @@ def test_close_ends_the_child_and_frees_the_frame_buffers(config):
 
 
 def test_the_service_stops_its_simulated_station(config):
-    free_port = config.model_copy(update={"metrics": config.metrics.model_copy(update={"port": 0})})
+    free_port = config.model_copy(update={
+        "metrics": config.metrics.model_copy(update={"port": 0}),
+        "ui": config.ui.model_copy(update={"port": 0})})
     app = App(free_port, environ={})
     app.start()
     try:

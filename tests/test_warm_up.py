@@ -27,3 +27,41 @@ def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None
     segmentation = create_segmenter(config).segment(cloud)
     assert len(segmentation.rocks) == 1
     assert len(make_plan(cloud, segmentation, config).targets) == 1
+
+
+class _FakeClock:
+    def __init__(self) -> None:
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def test_progress_says_nothing_when_every_stage_loads_from_the_cache() -> None:
+    from edge.warm_up import WarmUpProgress
+
+    said: list[str] = []
+    clock = _FakeClock()
+    progress = WarmUpProgress(said.append, clock)
+    for stage in ("fusion", "segmentation (geometric)", "planning"):
+        progress.stage(stage)
+        clock.now_s += 0.3
+        progress.poll()
+    assert said == []
+
+
+def test_progress_names_the_compiling_stage_once_then_every_ten_seconds() -> None:
+    from edge.warm_up import WarmUpProgress
+
+    said: list[str] = []
+    clock = _FakeClock()
+    progress = WarmUpProgress(said.append, clock)
+    progress.stage("fusion")
+    clock.now_s += 0.5
+    progress.stage("segmentation (geometric)")
+    for _ in range(25):
+        clock.now_s += 1.0
+        progress.poll()
+    assert len(said) == 3
+    assert "first run after an install" in said[0] and "stage 2/3, segmentation" in said[0]
+    assert said[1].startswith("still compiling: stage 2/3")

@@ -57,6 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", choices=sorted(SEGMENTERS),
                         help="segmenter (default: [pipeline] name)")
     parser.add_argument("--out", required=True, help="directory for STEM.json and labels")
+    parser.add_argument("--render", action="store_true",
+                        help="also write STEM.png: the grate from above with rocks and targets")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         path = Path(raw)
         try:
             for job in _jobs(path, config):
-                _detect(job, segmenter, pipeline, config, out)
+                _detect(job, segmenter, pipeline, config, out, render=args.render)
         except InputError as exc:
             print(f"edge detect: {exc}", file=sys.stderr)
             failed += 1
@@ -80,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path) -> None:
+def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, *,
+            render: bool = False) -> None:
     started = time.perf_counter()
     segmentation = segmenter.segment(job.cloud)
     plan = make_plan(job.cloud, segmentation, config)
@@ -102,6 +105,13 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path) 
     }
     (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
     np.save(out / f"{job.stem}.labels.npy", labels)
+    if render:
+        from edge.ui.render import png_bytes, render_view
+        from edge.ui.scene import build_scene
+
+        scene = build_scene(job.cloud.points_m, plan, config.site.grate, config.ui.resolution_m)
+        image = render_view(scene, config.site.grate.top_z)
+        (out / f"{job.stem}.png").write_bytes(png_bytes(image))
 
 
 def _rocks_json(plan: Plan) -> list[dict[str, Any]]:

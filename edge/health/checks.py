@@ -115,7 +115,7 @@ TEMPERATURE_LEVELS: dict[str, Level] = {"Ok": Level.OK, "Critical": Level.WARN,
 def temperature_check(name: str, state: str | None) -> CheckResult:
     """The sensor's reported temperature state; sensors that report none are OK."""
     if state is None:
-        return CheckResult(name, Level.OK, "not reported")
+        return CheckResult(name, Level.OK, "temperature not reported")
     level = TEMPERATURE_LEVELS.get(state)
     if level is None:
         return CheckResult(name, Level.WARN, f"unknown temperature state {state!r}")

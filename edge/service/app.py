@@ -23,19 +23,29 @@ import numpy as np
 from drivers import create_sensor, release_context
 from drivers.base import Sensor, SensorDisconnected
 from edge.config import Config, ConfigError
-from edge.health.checks import FrequencyCheck, Level, TimestampCheck, temperature_check
+from edge.health.checks import (
+    CheckResult,
+    FrequencyCheck,
+    Level,
+    TimestampCheck,
+    temperature_check,
+)
 from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, Plan, ServiceState
 from edge.service.acquisition import Acquisition, LatestFrames
+from edge.service.blackbox import BlackBox, SnapshotRefused
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
 from edge.service.notify import Notifier
 from edge.service.perception import STAGES as PERCEPTION_STAGES
 from edge.service.perception import PerceptionWorker
 from edge.service.residual import ResidualWorker
+from edge.service.summary import RunRecord, summary_lines
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
+from edge.ui.live import LiveView
+from edge.ui.server import OperatorServer, SnapshotUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +55,16 @@ RATE_WINDOW_S = 5.0
 RATE_TOLERANCE = 0.2
 #: how long stop() waits for each thread before giving up on it
 JOIN_TIMEOUT_S = 5.0
+#: states whose start writes the black box
+BLACKBOX_STATES = {ServiceState.FAULT: "fault", ServiceState.BLIND: "blind"}
+#: the longest stop() waits for a black box being written
+BLACKBOX_WAIT_S = 30.0
 #: the least a registration residual is waited for (the worker's first one imports Open3D)
 RESIDUAL_TIMEOUT_MIN_S = 30.0
+
+
+DUST_CHECK_LEVELS = {DustLevel.CLEAR: Level.OK, DustLevel.DEGRADED: Level.WARN,
+                     DustLevel.BLIND: Level.ERROR}
 
 
 class SensorHealth:
@@ -63,6 +81,7 @@ class SensorHealth:
         self.first_frame_s: float | None = None
         self.dust = DustMonitor(config, sensor_to_world)
         self.level = DustHysteresis(config)
+        self.dust_index: float | None = None
         self.temperature: str | None = None
         self._metrics = metrics
 
@@ -83,9 +102,22 @@ class SensorHealth:
         """The frame's dust index and level (0.5 ms a frame, idle machine: not on perception's path;
         the state that gates targets follows at the supervisor's rate anyway)."""
         reading = self.dust.update(frame)
-        self.level.update(None if reading is None else reading.index)
+        self.dust_index = None if reading is None else float(reading.index)
+        self.level.update(self.dust_index)
         self._metrics.dust.labels(self.name).set(float("nan") if reading is None
                                                  else reading.index)
+
+    def checks(self, now_s: float) -> list[CheckResult]:
+        """This sensor's named checks: frames seen, rate, dust, temperature."""
+        dust = self.level.level
+        return [
+            self.seen.result(now_s),
+            self.rate.result(now_s),
+            CheckResult(f"sensor {self.name} dust", DUST_CHECK_LEVELS[dust],
+                        f"dust {dust.name.lower()}"
+                        + ("" if self.dust_index is None else f" (index {self.dust_index:.2f})")),
+            temperature_check(f"sensor {self.name} temperature", self.temperature),
+        ]
 
     def up(self, now_s: float) -> bool:
         age = self.seen.age_s(now_s)
@@ -108,6 +140,11 @@ class SensorHealth:
         log.log(logging.WARNING if result.level else logging.INFO, "%s: %s",
                 result.name, result.message)
         self.rate_level = result.level
+
+
+#: the boom link's facts on the operator's page (`/api/health` "link")
+LINK_FIELDS = ("controller_alive", "boom_state", "boom_in_view", "accepted_plan_id", "plan_id",
+               "plan_acked", "plans_sent", "targets_sent", "link_fault")
 
 
 class App:
@@ -142,6 +179,11 @@ class App:
         self.controller: Any = None
         self.worker: PerceptionWorker | None = None
         self.supervisor: Supervisor | None = None
+        self.view = LiveView(config.site.grate, config.ui.resolution_m)
+        self.record = RunRecord()
+        self.ui: OperatorServer | None = None
+        self.blackbox: BlackBox | None = None
+        self._previous_state = ServiceState.BOOT
 
     # --- life cycle ---------------------------------------------------------------------
 
@@ -157,16 +199,23 @@ class App:
             raise ConfigError(f"config key metrics.port: cannot listen on "
                               f"{config.metrics.host}:{config.metrics.port}: "
                               f"{exc.strerror or exc}") from None
+        self._start_ui()
         self.link = BoomLink(config, self.names)
         self.link.start()
         self.metrics.add_boomlink(self.link.stats)
         self._warm_up()
+        # Start-up is timed from here, after the compiled loops are loaded (a first run
+        # compiles for a minute or more): the boot grace and the simulator's scripted
+        # faults count from the sensors' start, not from the process's.
+        self.context["start_monotonic_s"] = time.monotonic()
         opened = self._create_sensors()
         serials = {name: sensor.serial for name, sensor in self._sensors.items()
                    if name in opened and sensor.serial}
         from edge.poses import sensor_transforms
 
         self.transforms = sensor_transforms(config, serials)
+        if config.blackbox.enabled:
+            self.blackbox = BlackBox(config.blackbox, serials, self._blackbox_written)
         if config.boom_sim.enabled:
             from edge.boomlink import SimBoomController
 
@@ -210,13 +259,27 @@ class App:
                  ", ".join(self.names), config.can.interface, config.can.channel,
                  self.metrics_port)
 
+    def _start_ui(self) -> None:
+        ui = self.config.ui
+        if not ui.enabled:
+            return
+        try:
+            self.ui = OperatorServer(ui.bind, ui.port, ui.token, self.view, self.health,
+                                     self.snapshot)
+        except OSError as exc:
+            raise ConfigError(f"config key ui.port: cannot listen on {ui.bind}:{ui.port}: "
+                              f"{exc.strerror or exc}") from None
+        self.ui.start()
+        log.info("operator page on http://%s:%d/", ui.bind, self.ui.port)
+
     def _warm_up(self) -> None:
         """Load the compiled pipeline loops before the sensors start (edge.warm_up); a
         failure here is logged and left to the frame sets, where it is counted."""
-        from edge.warm_up import warm_up
+        from edge.warm_up import WarmUpProgress, warm_up
 
         try:
-            log.info("compiled pipeline loops loaded in %.1f s", warm_up(self.config))
+            seconds = WarmUpProgress().run_with(lambda on_stage: warm_up(self.config, on_stage))
+            log.info("compiled pipeline loops loaded in %.1f s", seconds)
         except Exception:
             log.exception("pipeline warm-up failed")
 
@@ -255,6 +318,10 @@ class App:
             except Exception as exc:
                 log.warning("%s: close failed: %s", name, exc)
         self._residual.close()
+        if self.blackbox is not None and not self.blackbox.wait(BLACKBOX_WAIT_S):
+            log.error("black box still being written after %.0f s", BLACKBOX_WAIT_S)
+        if self.ui is not None:
+            self.ui.close()
         if self.controller is not None:
             self.controller.stop()
         release_context(self.context)
@@ -271,6 +338,8 @@ class App:
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT):
                 previous[signum] = signal.signal(signum, lambda *_: requested.set())
+            previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self._snapshot_on_signal)
+        started_s = time.monotonic()
         try:
             self.start()
             requested.wait(duration_s)
@@ -278,7 +347,84 @@ class App:
             self.stop()
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
+        for line in self.summary(time.monotonic() - started_s):
+            log.info("summary: %s", line)
         return 0
+
+    def summary(self, duration_s: float) -> list[str]:
+        """The end-of-run summary (`edge run` logs it after a clean stop)."""
+        addresses = {}
+        if self.ui is not None:
+            addresses["operator page"] = f"http://{self.config.ui.bind}:{self.ui.port}/"
+        if self.metrics_port is not None:
+            addresses["metrics"] = f"http://{self.config.metrics.host}:{self.metrics_port}/metrics"
+        if self.blackbox is not None:
+            addresses["black box"] = str(self.blackbox.directory)
+        stats = self.link.stats() if self.link is not None else {}
+        return summary_lines(self.record, self.metrics.registry, stats, duration_s, addresses)
+
+    # --- the operator's view and the black box ------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        """`/api/health`: state and reason, every named check, sensors, link, plan age."""
+        now_s = time.monotonic()
+        checks = [result for name in self.names if name in self._health
+                  for result in self._health[name].checks(now_s)]
+        checks += self.heartbeats.results(now_s)
+        stats = self.link.stats() if self.link is not None else {}
+        alive = bool(stats.get("controller_alive", False))
+        checks.append(CheckResult("boom controller", Level.OK if alive else Level.ERROR,
+                                  "heard" if alive else "silent"))
+        supervisor = self.supervisor
+        up = self.sensors_up()
+        sensors = {}
+        for name in self.names:
+            health = self._health.get(name)
+            sensors[name] = {
+                "up": up[name],
+                "rate_hz": None if health is None else round(health.rate.rate_hz(now_s), 2),
+                "dust_index": None if health is None or health.dust_index is None
+                else round(health.dust_index, 3),
+                "dust_level": None if health is None else health.level.level.name.lower(),
+            }
+        plan = self.last_plan
+        return {
+            "state": self.state.name,
+            "reason": "starting" if supervisor is None else supervisor.reason,
+            "checks": [{"name": c.name, "level": c.level.name, "message": c.message}
+                       for c in checks],
+            "sensors": sensors,
+            "link": {key: stats.get(key) for key in LINK_FIELDS},
+            "plan_age_s": None if plan is None else round(now_s - plan.timestamp_s, 3),
+            "blackbox": None if self.blackbox is None else {
+                "directory": str(self.blackbox.directory),
+                "frame_sets_held": self.blackbox.held()},
+        }
+
+    def snapshot(self, reason: str) -> str:
+        """Write the black box now; the recording's directory."""
+        if self.blackbox is None:
+            raise SnapshotUnavailable("the black box is disabled ([blackbox] enabled)")
+        try:
+            return str(self.blackbox.snapshot(reason))
+        except SnapshotRefused as exc:
+            self.metrics.blackbox_refused.inc()
+            raise SnapshotUnavailable(str(exc)) from None
+
+    def _snapshot_on_signal(self, *_: object) -> None:
+        threading.Thread(target=self._snapshot_quietly, args=("signal",),
+                         name="blackbox request", daemon=True).start()
+
+    def _snapshot_quietly(self, reason: str) -> None:
+        try:
+            log.info("black box requested (%s): %s", reason, self.snapshot(reason))
+        except SnapshotUnavailable as exc:
+            log.warning("black box not written (%s): %s", reason, exc)
+
+    def _blackbox_written(self, reason: str, path: object, size: int) -> None:
+        self.metrics.blackbox_snapshots.labels(reason).inc()
+        if self.blackbox is not None:
+            self.metrics.blackbox_disk.set(self.blackbox.disk_bytes())
 
     # --- facts and decisions ------------------------------------------------------------
 
@@ -320,6 +466,13 @@ class App:
 
     def _publish(self, state: ServiceState, facts: Facts) -> None:
         now_s = time.monotonic()
+        reason = self.supervisor.reason if self.supervisor is not None else ""
+        self.record.state(facts.uptime_s, state, reason)
+        if state != self._previous_state and state in BLACKBOX_STATES:
+            self._snapshot_quietly(BLACKBOX_STATES[state])
+        self._previous_state = state
+        if self.blackbox is not None:
+            self.metrics.blackbox_held.set(self.blackbox.held())
         for name, is_up in facts.sensors_up.items():
             self.metrics.sensor_up.labels(name).set(1 if is_up else 0)
             self._health[name].check_rate(now_s)
@@ -372,13 +525,20 @@ class App:
                     self.metrics.latency.labels("pairing").observe(
                         max(0.0, time.monotonic() - frame_set.timestamp_s))
                     mailbox.put(frame_set)
+                    if self.blackbox is not None:
+                        self.blackbox.offer(frame_set)
         self.heartbeats.unregister(SYNC_STAGE)
 
     def _processed(self, frame_set: FrameSet, plan: Plan) -> None:
         self._last_set = frame_set
         self.last_plan = plan
+        latency_s = time.monotonic() - frame_set.timestamp_s
+        self.record.plan(latency_s, len(plan.rocks))
+        cloud = self.worker.last_cloud if self.worker is not None else None
+        if cloud is not None:
+            self.view.update(cloud.points_m, plan, frame_set.timestamp_s)
         if self._on_plan is not None:
-            self._on_plan(frame_set, plan, time.monotonic() - frame_set.timestamp_s)
+            self._on_plan(frame_set, plan, latency_s)
         if not self.first_set_done.is_set():
             self.first_set_done.set()
             self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")

@@ -37,6 +37,12 @@ class Heartbeats:
         with self._lock:
             return list(self._checks)
 
+    def results(self, now_s: float) -> list[CheckResult]:
+        """Every registered stage's check (the operator's page lists them all)."""
+        with self._lock:
+            checks = list(self._checks.values())
+        return [check.result(now_s) for check in checks]
+
     def hung(self, now_s: float) -> list[CheckResult]:
         """The stages silent for longer than the hang limit."""
         with self._lock:

@@ -204,6 +204,7 @@ class PerceptionWorker:
         self._metrics = metrics
         self._targets_allowed = targets_allowed
         self._on_processed = on_processed
+        self.last_cloud: FusedCloud | None = None
         self._failures: dict[str, int] = {}
         self._failures_lock = threading.Lock()
         self._nothing_to_break_sent = False
@@ -303,5 +304,6 @@ class PerceptionWorker:
         latency.labels("gate").observe(done_s - planned_s)
         latency.labels("total").observe(done_s - frame_set.timestamp_s)
         self._metrics.frame_sets_processed.inc()
+        self.last_cloud = cloud  # read by on_processed (the operator's view), same thread
         self._on_processed(frame_set, gated)
         return gated

@@ -1,0 +1,138 @@
+"""The black box: the last seconds of frame sets, kept in memory and written as a
+recording when something goes wrong or someone asks.
+
+Frame sets are kept at `[blackbox] rate_hz` (not every one: two 640 x 480 ToF
+frames are 7.4 MB) for `seconds`, so memory is bounded by `seconds x rate_hz`
+frame sets. A snapshot (on a transition to FAULT or BLIND, `POST /api/snapshot`,
+SIGUSR1) copies that list and writes it on a thread of its own into
+`directory/STAMP_REASON/` as a recording `edge detect` reads; it is written
+under a dot-name and renamed when whole. Then the oldest snapshots are removed
+until the directory is within `disk_budget_mb`. One snapshot is written at a
+time; a request meanwhile, or before any frame set is held, is refused
+(and counted), not queued.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+from drivers.recording import RecordingWriter
+from edge.config import BlackBoxConfig
+from edge.metrics import BLACKBOX_REASONS as REASONS
+from edge.model import FrameSet
+
+log = logging.getLogger(__name__)
+
+class SnapshotRefused(Exception):
+    """No snapshot now: one is being written, or nothing is held yet; the message says."""
+
+
+class BlackBox:
+    def __init__(self, config: BlackBoxConfig, serials: dict[str, str],
+                 on_written: Callable[[str, Path, int], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """`on_written(reason, path, bytes)` after each snapshot (metrics)."""
+        self.directory = Path(config.directory)
+        self._config = config
+        self._serials = serials
+        self._on_written = on_written
+        self._clock = clock
+        self._sets: collections.deque[tuple[float, FrameSet]] = collections.deque()
+        self._lock = threading.Lock()
+        self._last_kept_s = -float("inf")
+        self._writer: threading.Thread | None = None
+
+    def offer(self, frame_set: FrameSet) -> None:
+        """Keep `frame_set` if one is due (`rate_hz`); forget those older than `seconds`."""
+        now_s = self._clock()
+        if now_s - self._last_kept_s < 1.0 / self._config.rate_hz:
+            return
+        with self._lock:
+            self._last_kept_s = now_s
+            self._sets.append((now_s, frame_set))
+            while self._sets and now_s - self._sets[0][0] > self._config.seconds:
+                self._sets.popleft()
+
+    def held(self) -> int:
+        with self._lock:
+            return len(self._sets)
+
+    def snapshot(self, reason: str) -> Path:
+        """Start writing what is held; the directory it will have once whole."""
+        if reason not in REASONS:
+            raise ValueError(f"unknown black-box reason {reason!r}")
+        with self._lock:
+            if self._writer is not None and self._writer.is_alive():
+                raise SnapshotRefused(f"a snapshot is being written ({self._writer.name})")
+            sets = [frame_set for _, frame_set in self._sets]
+            if not sets:
+                raise SnapshotRefused("no frame set held yet")
+            stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%f")[:-3]
+            target = self.directory / f"{stamp}Z_{reason}"
+            suffix = 1
+            while target.exists():  # two requests within one millisecond
+                target = self.directory / f"{stamp}Z_{reason}-{suffix}"
+                suffix += 1
+            self._writer = threading.Thread(target=self._write, args=(sets, target, reason),
+                                            name=f"blackbox {target.name}", daemon=True)
+            self._writer.start()
+        return target
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait for the snapshot being written (tests, clean stop); True when none is."""
+        writer = self._writer
+        if writer is not None:
+            writer.join(timeout_s)
+        return writer is None or not writer.is_alive()
+
+    def _write(self, sets: list[FrameSet], target: Path, reason: str) -> None:
+        partial = target.with_name(f".{target.name}.partial")
+        try:
+            sensors = sorted({name for s in sets for name in s.frames})
+            writer = RecordingWriter(partial, {n: self._serials.get(n, "") for n in sensors})
+            for frame_set in sets:
+                for frame in frame_set.frames.values():
+                    if frame.xyz_m is not None:
+                        writer.write(frame)
+            partial.rename(target)
+        except OSError as exc:
+            log.error("black box %s not written: %s", target, exc)
+            shutil.rmtree(partial, ignore_errors=True)
+            return
+        size = _size_bytes(target)
+        log.warning("black box: %d frame sets (%s) written to %s, %.1f MB", len(sets), reason,
+                    target, size / 1e6)
+        self._prune()
+        if self._on_written is not None:
+            self._on_written(reason, target, size)
+
+    def _prune(self) -> None:
+        """Remove the oldest snapshots until the directory is within the budget."""
+        budget = self._config.disk_budget_mb * 1e6
+        snapshots = sorted(p for p in self.directory.iterdir()
+                           if p.is_dir() and not p.name.startswith("."))
+        sizes = {p: _size_bytes(p) for p in snapshots}
+        total = sum(sizes.values())
+        for path in snapshots[:-1]:  # the newest stays, even alone over the budget
+            if total <= budget:
+                break
+            shutil.rmtree(path, ignore_errors=True)
+            total -= sizes[path]
+            log.info("black box: removed %s (disk budget %.0f MB)", path.name,
+                     self._config.disk_budget_mb)
+
+    def disk_bytes(self) -> int:
+        if not self.directory.is_dir():
+            return 0
+        return sum(_size_bytes(p) for p in self.directory.iterdir() if p.is_dir())
+
+
+def _size_bytes(directory: Path) -> int:
+    return sum(f.stat().st_size for f in directory.iterdir() if f.is_file())

@@ -1,0 +1,101 @@
+"""The black box: recent frame sets in bounded memory, written as a recording on demand,
+within a disk budget, readable by `edge detect`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.config import BlackBoxConfig
+from edge.model import Frame, FrameSet
+from edge.service.blackbox import BlackBox, SnapshotRefused
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def _frame_set(seq: int, size: int = 48) -> FrameSet:
+    rng = np.random.default_rng(seq)
+    frames = {}
+    for sensor in ("left", "right"):
+        xyz = rng.uniform(-1, 1, (size, size, 3)).astype(np.float32)
+        frames[sensor] = Frame(sensor=sensor, serial=f"S-{sensor}", seq=seq,
+                               timestamp_s=seq / 30, xyz_m=xyz,
+                               intensity=rng.integers(0, 4000, (size, size)).astype(np.uint16))
+    return FrameSet(seq, frames)
+
+
+def _box(tmp_path: Path, clock: _Clock, **overrides: float) -> tuple[BlackBox, list]:
+    config = BlackBoxConfig(directory=str(tmp_path / "bb"), **{"seconds": 3.0, "rate_hz": 2.0,
+                                                                 **overrides})
+    written: list = []
+    box = BlackBox(config, {"left": "S-left", "right": "S-right"},
+                   lambda reason, path, size: written.append((reason, path, size)), clock)
+    return box, written
+
+
+def test_frame_sets_are_kept_at_the_configured_rate_for_the_configured_seconds(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock)
+    for seq in range(300):  # 10 s at 30 Hz
+        box.offer(_frame_set(seq, 4))
+        clock.now_s += 1 / 30
+    assert box.held() in (6, 7)  # 3 s at 2 Hz
+
+
+def test_a_snapshot_is_a_recording_that_edge_detect_reads(tmp_path):
+    clock = _Clock()
+    box, written = _box(tmp_path, clock)
+    for seq in range(3):
+        box.offer(_frame_set(seq))
+        clock.now_s += 0.5
+    target = box.snapshot("request")
+    assert box.wait(30.0)
+    assert written and written[0][0] == "request" and written[0][1] == target
+    assert sorted(p.name for p in target.iterdir()) == [
+        "000000_left.npz", "000000_right.npz", "000001_left.npz", "000001_right.npz",
+        "000002_left.npz", "000002_right.npz", "meta.json"]
+    assert json.loads((target / "meta.json").read_text())["sensors"] == {
+        "left": "S-left", "right": "S-right"}
+    out = tmp_path / "detect"
+    result = subprocess.run([sys.executable, "-m", "edge", "detect", str(target), "--out",
+                             str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert len(list(out.glob("*.json"))) == 3
+
+
+def test_nothing_held_is_refused_and_nothing_written(tmp_path):
+    box, written = _box(tmp_path, _Clock())
+    with pytest.raises(SnapshotRefused, match="no frame set"):
+        box.snapshot("fault")
+    assert not written and not (tmp_path / "bb").exists()
+
+
+def test_the_oldest_snapshots_go_first_to_keep_the_disk_budget(tmp_path):
+    clock = _Clock()
+    measure, written = _box(tmp_path, clock)
+    measure.offer(_frame_set(0))
+    measure.snapshot("request")
+    assert measure.wait(30.0)
+    one_mb = written[0][2] / 1e6
+    box, written = _box(tmp_path, clock, disk_budget_mb=2.5 * one_mb)  # room for two
+    box.offer(_frame_set(0))
+    for _ in range(3):
+        clock.now_s += 0.001
+        box.snapshot("request")
+        assert box.wait(30.0)
+    kept = sorted(p.name for p in (tmp_path / "bb").iterdir())
+    assert kept == sorted(path.name for _, path, _ in written[-2:])
+    assert box.disk_bytes() <= 2.5 * one_mb * 1e6
