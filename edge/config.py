@@ -52,6 +52,8 @@ class GrateConfig(Section):
     mesh_m: PositiveFloat = 0.5
     bar_width_m: PositiveFloat = 0.12
     floor_z: float = -1.2
+    #: grizzly: parallel bars along world y; grid: cross bars along x too (square openings)
+    kind: Literal["grizzly", "grid"] = "grizzly"
 
     @model_validator(mode="after")
     def _check(self) -> GrateConfig:
@@ -87,6 +89,8 @@ class SensorConfig(Section):
     # sim: mounting pose in the world frame
     position_m: Vector3 | None = None
     look_at_m: Vector3 | None = None
+    #: turn of the image about the optical axis from the look-at pose (image up ~ world +y)
+    roll_deg: float = 0.0
     faults: list[FaultConfig] = []
     # blaze / stereo (GenICam)
     cti: str = ""
@@ -129,6 +133,60 @@ class SensorConfig(Section):
         return self
 
 
+class SimSiteConfig(Section):
+    """What surrounds the simulated grate ([sim.site]); see docs/simulator.md.
+
+    station: a floor flush with the bar tops around the grate, a walled pit below;
+    floor: the grate stands free over an open floor at [site.grate] floor_z that
+    reaches `floor_margin_m` past it (a bin, ore, a crusher floor); deck: that floor
+    and a deck beside the grate on `deck_side`, its top `deck_offset_m` from the bars'.
+    """
+
+    surround: Literal["station", "floor", "deck"] = "station"
+    floor_margin_m: PositiveFloat = 3.0
+    deck_offset_m: float = 0.4
+    deck_side: Literal["+x", "-x", "+y", "-y"] = "+x"
+    deck_width_m: PositiveFloat = 3.0
+    deck_gap_m: NonNegativeFloat = 0.2
+
+    @model_validator(mode="after")
+    def _check(self) -> SimSiteConfig:
+        if self.surround == "deck" and abs(self.deck_offset_m) < 0.05:
+            raise ValueError("deck_offset_m must be at least 0.05 m from the bar tops")
+        return self
+
+
+class SimLayoutsConfig(Section):
+    """Ranges `edge simulate` samples a site and a sensor layout from per scene when
+    `vary` is true ([sim.layouts]); see docs/simulator.md."""
+
+    vary: bool = False
+    kinds: tuple[Literal["grizzly", "grid"], ...] = ("grizzly", "grid")
+    surrounds: tuple[Literal["station", "floor", "deck"], ...] = ("station", "floor", "deck")
+    bar_width_m: tuple[PositiveFloat, PositiveFloat] = (0.08, 0.16)
+    mesh_m: tuple[PositiveFloat, PositiveFloat] = (0.35, 0.6)
+    floor_drop_m: tuple[PositiveFloat, PositiveFloat] = (0.8, 2.0)
+    deck_offset_m: tuple[PositiveFloat, PositiveFloat] = (0.2, 0.8)  # either sign
+    sensor_height_m: tuple[PositiveFloat, PositiveFloat] = (2.5, 5.0)
+    baseline_m: tuple[PositiveFloat, PositiveFloat] = (0.5, 3.0)
+    yaw_deg: tuple[float, float] = (0.0, 360.0)
+    roll_deg: tuple[float, float] = (-180.0, 180.0)
+    centre_offset_m: tuple[NonNegativeFloat, NonNegativeFloat] = (0.0, 1.2)
+    aim_scatter_m: NonNegativeFloat = 0.3
+
+    @model_validator(mode="after")
+    def _check(self) -> SimLayoutsConfig:
+        if not self.kinds or not self.surrounds:
+            raise ValueError("kinds and surrounds must not be empty")
+        for key in ("bar_width_m", "mesh_m", "floor_drop_m", "deck_offset_m",
+                    "sensor_height_m", "baseline_m", "yaw_deg", "roll_deg",
+                    "centre_offset_m"):
+            low, high = getattr(self, key)
+            if low > high:
+                raise ValueError(f"{key} must be [min, max] with min <= max")
+        return self
+
+
 class SimConfig(Section):
     """The simulated station (driver "sim", `edge simulate`); see docs/simulator.md."""
 
@@ -140,6 +198,8 @@ class SimConfig(Section):
     load_interval_s: PositiveFloat = 30.0
     clear_delay_s: NonNegativeFloat = 3.0
     process: bool = True
+    site: SimSiteConfig = SimSiteConfig()
+    layouts: SimLayoutsConfig = SimLayoutsConfig()
 
     @model_validator(mode="after")
     def _check(self) -> SimConfig:

@@ -11,11 +11,13 @@ from calibration.calfile import CalibrationError, read_calibration
 from edge.config import Config, ConfigError
 
 
-def look_at_transform(position_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+def look_at_transform(position_m: np.ndarray, target_m: np.ndarray,
+                      roll_deg: float = 0.0) -> np.ndarray:
     """Sensor -> world transform of a camera at `position_m` looking at `target_m`.
 
     Camera axes follow the blaze: x right, y down, z along the optical axis.
-    The image's "up" is kept as close to world +y as the view direction allows.
+    The image's "up" is kept as close to world +y as the view direction allows,
+    then turned by `roll_deg` about the optical axis (a camera mounted rotated).
     """
     position = np.asarray(position_m, dtype=float)
     forward = np.asarray(target_m, dtype=float) - position
@@ -30,6 +32,10 @@ def look_at_transform(position_m: np.ndarray, target_m: np.ndarray) -> np.ndarra
     x_axis /= np.linalg.norm(x_axis)
     y_axis = np.cross(z_axis, x_axis)
     transform = np.eye(4)
+    if roll_deg:
+        turn = np.radians(roll_deg)
+        x_axis, y_axis = (np.cos(turn) * x_axis + np.sin(turn) * y_axis,
+                          -np.sin(turn) * x_axis + np.cos(turn) * y_axis)
     transform[:3, 0], transform[:3, 1], transform[:3, 2] = x_axis, y_axis, z_axis
     transform[:3, 3] = position
     return transform
@@ -70,5 +76,5 @@ def sensor_transforms(config: Config, connected_serials: dict[str, str] | None =
                 f"(run `edge calibrate`) or position_m and look_at_m"
             )
         transforms[name] = look_at_transform(np.array(sensor.position_m),
-                                             np.array(sensor.look_at_m))
+                                             np.array(sensor.look_at_m), sensor.roll_deg)
     return transforms

@@ -1,11 +1,17 @@
-"""The grizzly: steel bars along world y over a pit, in a station floor.
+"""The grate and what surrounds it: steel bars over a pit, a floor or beside a deck.
 
 Bars of `bar_width_m` with openings of `mesh_m` between them span the grate
-area ([site.grate] x_range, y_range), their tops at `top_z`, 0.2 m deep.
-A frame of 0.25 m beams surrounds the grate; the station floor around it is
-at `top_z`, and the pit (or crusher mouth) below it, walled, has its floor at
-`floor_z`. Everything a camera can see is closed, so every ray ends on a
-surface.
+area ([site.grate] x_range, y_range) along world y, their tops at `top_z`,
+0.2 m deep; a grid ([site.grate] kind = "grid") has cross bars along x at the
+same pitch and height, so its openings are square. A frame of 0.25 m beams
+surrounds the grate. What lies around it is [sim.site] surround: "station",
+a floor flush with the bar tops and a walled pit below with its floor at
+`floor_z`; "floor", the grate standing free over an open floor at `floor_z`
+that reaches `floor_margin_m` past it on every side (the floor is the largest
+plane in view and lies below the bars); "deck", that floor plus a deck on
+`deck_side`, `deck_offset_m` above or below the bar tops and larger than the
+grate. A ray that misses everything returns nothing, as out of a ToF camera's
+range.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.sim.rocks import RockMesh
-from edge.config import GrateConfig
+from edge.config import GrateConfig, SimSiteConfig
 
 BAR_DEPTH_M = 0.2
 FRAME_WIDTH_M = 0.25
@@ -62,23 +68,28 @@ def bar_centres_x(grate: GrateConfig) -> np.ndarray:
     return centre - 0.5 * span + pitch * np.arange(count)
 
 
+def bar_centres_y(grate: GrateConfig) -> np.ndarray:
+    """y of each cross bar's centre (a grid's): at the same pitch as the bars, centred."""
+    return bar_centres_x(grate.model_copy(update={"x_range": grate.y_range}))
+
+
 @dataclass(frozen=True)
 class GratePart:
     mesh: RockMesh
     reflectivity: float
 
 
-def grate_parts(grate: GrateConfig) -> list[GratePart]:
-    """Bars, frame, station floor, pit floor and pit walls as closed meshes."""
+def grate_parts(grate: GrateConfig, site: SimSiteConfig | None = None) -> list[GratePart]:
+    """Bars (and cross bars), frame and the surroundings of `site` as closed meshes."""
+    site = site or SimSiteConfig()
     (x0, x1), (y0, y1), top = grate.x_range, grate.y_range, grate.top_z
     bottom = top - BAR_DEPTH_M
-    parts = [
-        GratePart(
-            box([x - grate.bar_width_m / 2, y0, bottom], [x + grate.bar_width_m / 2, y1, top]),
-            STEEL_REFLECTIVITY,
-        )
-        for x in bar_centres_x(grate)
-    ]
+    half = grate.bar_width_m / 2
+    parts = [GratePart(box([x - half, y0, bottom], [x + half, y1, top]), STEEL_REFLECTIVITY)
+             for x in bar_centres_x(grate)]
+    if grate.kind == "grid":
+        parts += [GratePart(box([x0, y - half, bottom], [x1, y + half, top]),
+                            STEEL_REFLECTIVITY) for y in bar_centres_y(grate)]
     f = FRAME_WIDTH_M
     for lo, hi in (
         ([x0 - f, y0 - f, bottom], [x0, y1 + f, top]),
@@ -87,7 +98,37 @@ def grate_parts(grate: GrateConfig) -> list[GratePart]:
         ([x0, y1, bottom], [x1, y1 + f, top]),
     ):
         parts.append(GratePart(box(lo, hi), STEEL_REFLECTIVITY))
-    s, slab = STATION_HALF_SIZE_M, 0.3
+    if site.surround == "station":
+        return parts + _station(grate)
+    m, slab = site.floor_margin_m, 0.3
+    parts.append(GratePart(box([x0 - f - m, y0 - f - m, grate.floor_z - slab],
+                               [x1 + f + m, y1 + f + m, grate.floor_z]), PIT_REFLECTIVITY))
+    if site.surround == "deck":
+        parts.append(GratePart(_deck(grate, site), CONCRETE_REFLECTIVITY))
+    return parts
+
+
+def _deck(grate: GrateConfig, site: SimSiteConfig) -> RockMesh:
+    """The deck beside the grate: a block from the floor up to its top, `deck_gap_m`
+    from the frame on `deck_side`, `deck_width_m` deep and 2 m longer than the grate."""
+    (x0, x1), (y0, y1), f = grate.x_range, grate.y_range, FRAME_WIDTH_M
+    near, far = f + site.deck_gap_m, f + site.deck_gap_m + site.deck_width_m
+    low, high = grate.floor_z, grate.top_z + site.deck_offset_m
+    along_x, along_y = (x0 - f - 1.0, x1 + f + 1.0), (y0 - f - 1.0, y1 + f + 1.0)
+    lo, hi = {
+        "+x": ([x1 + near, along_y[0], low], [x1 + far, along_y[1], high]),
+        "-x": ([x0 - far, along_y[0], low], [x0 - near, along_y[1], high]),
+        "+y": ([along_x[0], y1 + near, low], [along_x[1], y1 + far, high]),
+        "-y": ([along_x[0], y0 - far, low], [along_x[1], y0 - near, high]),
+    }[site.deck_side]
+    return box(lo, hi)
+
+
+def _station(grate: GrateConfig) -> list[GratePart]:
+    """A station floor flush with the bar tops around the grate, a walled pit below."""
+    (x0, x1), (y0, y1), top = grate.x_range, grate.y_range, grate.top_z
+    f, s, slab = FRAME_WIDTH_M, STATION_HALF_SIZE_M, 0.3
+    parts = []
     for lo, hi in (
         ([-s, -s, top - slab], [x0 - f, s, top]),
         ([x1 + f, -s, top - slab], [s, s, top]),
@@ -129,10 +170,12 @@ def support_samples(grate: GrateConfig, spacing_m: float = 0.02) -> np.ndarray:
             [np.linspace(y0 - FRAME_WIDTH_M, y0, 5), np.linspace(y1, y1 + FRAME_WIDTH_M, 5)]
         ),
     )
-    points = np.column_stack(
-        [
-            np.concatenate([grid_x.ravel(), ends_x.ravel()]),
-            np.concatenate([grid_y.ravel(), ends_y.ravel()]),
-        ]
-    )
+    parts_x, parts_y = [grid_x.ravel(), ends_x.ravel()], [grid_y.ravel(), ends_y.ravel()]
+    if grate.kind == "grid":  # the cross bars' tops
+        ys_cross = np.concatenate([bar + across * grate.bar_width_m
+                                   for bar in bar_centres_y(grate)])
+        cross_x, cross_y = np.meshgrid(np.arange(x0, x1, spacing_m), ys_cross)
+        parts_x.append(cross_x.ravel())
+        parts_y.append(cross_y.ravel())
+    points = np.column_stack([np.concatenate(parts_x), np.concatenate(parts_y)])
     return np.column_stack([points, np.full(len(points), grate.top_z)])

@@ -101,7 +101,7 @@ class SimWorld:
         self.optics = optics or Optics()
         self.model = model or ToFModel()
         self.start_s = time.monotonic()
-        self._parts = grate_parts(self._grate)
+        self._parts = grate_parts(self._grate, config.sim.site)
         self._part_samples = support_samples(self._grate)
         self._lock = threading.Lock()
         self._mutate = threading.Lock()
@@ -549,7 +549,8 @@ def sim_pose(config: Config, sensor_name: str) -> np.ndarray:
         raise ConfigError(f"config key sensors.{sensor_name}: driver 'sim' needs position_m "
                           f"and look_at_m")
     try:
-        return look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m))
+        return look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m),
+                                 sensor.roll_deg)
     except ValueError as exc:
         raise ConfigError(f"config key sensors.{sensor_name}.look_at_m: {exc}") from None
 

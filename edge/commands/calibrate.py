@@ -117,7 +117,7 @@ def _rough_poses(args: argparse.Namespace, config: Config,
         sensor = config.sensors.get(name)
         if sensor and sensor.position_m is not None and sensor.look_at_m is not None:
             poses[name] = look_at_transform(np.array(sensor.position_m),
-                                            np.array(sensor.look_at_m))
+                                            np.array(sensor.look_at_m), sensor.roll_deg)
     return poses or None
 
 

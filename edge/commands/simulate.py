@@ -6,6 +6,8 @@ grate, floor, flying pixels and dust), DIR/scene_XXXX.json (the rocks seen: id,
 visible centroid, extent and point count, oversize flag by the sieve rule; the sensor
 poses) and DIR/scene_XXXX/ (one frame per sensor in the recording format). Scene i is
 generated from the seed pair (SEED, i), so each scene can be regenerated on its own.
+With `[sim.layouts] vary = true` each scene is also on its own station: grate, what
+surrounds it and the sensor poses drawn from the seed triple (SEED, i, 1).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from tqdm import tqdm
 
 from drivers.recording import RecordingWriter
 from drivers.sim import SimWorld
+from drivers.sim.layout import sample_layout
 from drivers.sim.world import sim_serial
 from edge import __version__
 from edge.config import Config, ConfigError, load_config
@@ -80,7 +83,7 @@ def sim_poses(config: Config) -> dict[str, np.ndarray]:
                               f"and look_at_m")
         try:
             poses[name] = look_at_transform(np.array(sensor.position_m),
-                                            np.array(sensor.look_at_m))
+                                            np.array(sensor.look_at_m), sensor.roll_deg)
         except ValueError as exc:
             raise ConfigError(f"config key sensors.{name}.look_at_m: {exc}") from None
     if not poses:
@@ -122,9 +125,24 @@ def ground_truth(world: SimWorld, points: np.ndarray, labels: np.ndarray) -> lis
     return rocks
 
 
+#: third seed word of a scene's layout draw (the scene's rocks use the pair alone)
+LAYOUT_STREAM = 1
+
+
+def scene_config(config: Config, seed: int, index: int) -> Config:
+    """The config scene `index` is generated with: `config` itself, or with
+    `[sim.layouts] vary` a station drawn for that scene alone."""
+    if not config.sim.layouts.vary:
+        return config
+    return sample_layout(config, np.random.default_rng([seed, index, LAYOUT_STREAM]))
+
+
 def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
-                poses: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Generate and write scene `index`; returns its ground-truth document."""
+                poses: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Generate and write scene `index`; returns its ground-truth document. `poses`
+    default to the sim sensors' configured (or, varied, drawn) mounting poses."""
+    config = scene_config(config, seed, index)
+    poses = sim_poses(config) if poses is None or config.sim.layouts.vary else poses
     world = SimWorld(config, seed=[seed, index])
     frames = {name: world.render(name, pose, seq=0, timestamp_s=0.0, dust=dust)
               for name, pose in poses.items()}
@@ -145,6 +163,7 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
         "software_version": __version__,
         "n_points": len(points),
         "grate": grate.model_dump(mode="json"),
+        "site": config.sim.site.model_dump(mode="json"),
         "sensors": {
             name: {
                 "serial": frames[name].serial,

@@ -1,0 +1,75 @@
+"""Random sites and sensor layouts drawn from the ranges of [sim.layouts].
+
+Real stations differ in their grate (grizzly or grid, bar width, opening),
+in what surrounds it (a flush floor, an open floor or bin below, a deck
+beside at another height) and in where the cameras hang (height, baseline,
+which side, how each is turned). `sample_layout` draws one such station: a
+copy of the config with [site.grate], [sim.site] and every sim sensor's
+`position_m`, `look_at_m` and `roll_deg` replaced. `edge simulate` draws one
+per scene when `[sim.layouts] vary = true`; benchmarks draw them to measure
+calibration and perception on stations they were not tuned on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from edge.config import Config
+
+DECK_SIDES = ("+x", "-x", "+y", "-y")
+
+
+def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    return float(rng.uniform(bounds[0], bounds[1]))
+
+
+def sample_layout(config: Config, rng: np.random.Generator) -> Config:
+    """`config` with a site and sim-sensor layout drawn from `[sim.layouts]`.
+
+    The sim sensors lie on one line (the baseline, `baseline_m` from the first
+    to the last) at `yaw_deg` about world z, its middle `centre_offset_m` from
+    the grate centre in a random direction; each hangs `sensor_height_m` above
+    the bar tops, looks at a point within `aim_scatter_m` of the grate centre
+    and is turned by `roll_deg` about its optical axis. The grate area
+    ([site.grate] x_range, y_range) is kept.
+    """
+    ranges = config.sim.layouts
+    grate = config.site.grate
+    kind = ranges.kinds[int(rng.integers(len(ranges.kinds)))]
+    surround = ranges.surrounds[int(rng.integers(len(ranges.surrounds)))]
+    grate = grate.model_copy(update={
+        "kind": kind,
+        "bar_width_m": _uniform(rng, ranges.bar_width_m),
+        "mesh_m": _uniform(rng, ranges.mesh_m),
+        "floor_z": grate.top_z - _uniform(rng, ranges.floor_drop_m),
+    })
+    site = config.sim.site.model_copy(update={
+        "surround": surround,
+        "deck_offset_m": float(rng.choice([-1.0, 1.0])) * _uniform(rng, ranges.deck_offset_m),
+        "deck_side": DECK_SIDES[int(rng.integers(len(DECK_SIDES)))],
+    })
+    centre = np.array([np.mean(grate.x_range), np.mean(grate.y_range)])
+    away = rng.uniform(0.0, 2 * np.pi)
+    middle = centre + _uniform(rng, ranges.centre_offset_m) * np.array([np.cos(away),
+                                                                        np.sin(away)])
+    yaw = np.radians(_uniform(rng, ranges.yaw_deg))
+    along = np.array([np.cos(yaw), np.sin(yaw)])
+    baseline = _uniform(rng, ranges.baseline_m)
+    names = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
+    sensors = dict(config.sensors)
+    for index, name in enumerate(names):
+        share = index / (len(names) - 1) - 0.5 if len(names) > 1 else 0.0
+        xy = middle + share * baseline * along
+        height = grate.top_z + _uniform(rng, ranges.sensor_height_m)
+        aim = centre + rng.uniform(-ranges.aim_scatter_m, ranges.aim_scatter_m, 2)
+        sensors[name] = sensors[name].model_copy(update={
+            "position_m": (float(xy[0]), float(xy[1]), float(height)),
+            "look_at_m": (float(aim[0]), float(aim[1]), float(grate.top_z)),
+            "roll_deg": _uniform(rng, ranges.roll_deg),
+        })
+    sim = config.sim.model_copy(update={"site": site})
+    return config.model_copy(update={
+        "site": config.site.model_copy(update={"grate": grate}),
+        "sim": sim,
+        "sensors": sensors,
+    })
