@@ -4,6 +4,7 @@ served by a running service on the simulator."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from collections.abc import Iterator
@@ -119,3 +120,23 @@ def test_the_page_shows_the_plan_updates_with_it_and_logs_no_console_error(
         assert _console_errors(browser) == []
     finally:
         server.close()
+
+
+def test_the_exit_summary_states_the_metrics_own_counts(service: App) -> None:
+    wait_for(lambda: service.record.latency_quantiles_s() is not None, 30.0, "a plan")
+    registry = service.metrics.registry
+
+    def counts() -> tuple[int, int]:
+        return (int(registry.get_sample_value("rockbreaker_frame_sets_total")),
+                int(registry.get_sample_value("rockbreaker_frame_sets_processed_total")))
+
+    before = counts()
+    summary = "\n".join(service.summary(12.0))
+    after = counts()
+    formed, processed = (int(n) for n in re.findall(
+        r"(\d+) frame sets formed, (\d+) processed", summary)[0])
+    # the service runs on: the summary's counts lie between a scrape before and one after
+    assert before[0] <= formed <= after[0] and before[1] <= processed <= after[1]
+    assert processed > 0
+    assert "frame to plan: p50" in summary and "states: BOOT at" in summary
+    assert f"operator page: http://127.0.0.1:{service.ui.port}/" in summary
