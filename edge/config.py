@@ -8,6 +8,7 @@ of a silently ignored setting. Each subsystem owns one section model here.
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -18,6 +19,8 @@ DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
+#: the one kind of float that may be infinite: a margin whose `inf` means "no margin rule"
+NonNegativeOrInf = Annotated[float, Field(ge=0, allow_inf_nan=True)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 Vector3 = tuple[float, float, float]
 Matrix4 = tuple[
@@ -33,7 +36,12 @@ class ConfigError(Exception):
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """A config table: unknown keys are errors, and every float (alone, in a range, vector
+    or matrix) must be finite, because an infinite timeout or a NaN bound silently turns
+    off the check that uses it; a field whose `inf` means something says so by its type
+    (NonNegativeOrInf)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _ordered_range(value: tuple[float, float], what: str) -> tuple[float, float]:
@@ -275,7 +283,7 @@ class GeometricConfig(Section):
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
     merge_min_contacts: Annotated[int, Field(ge=0)] = 30
     merge_seam_max_concave: Fraction = 0.02
-    seed_plane_margin_m: NonNegativeFloat = 0.01
+    seed_plane_margin_m: NonNegativeOrInf = 0.01
 
 
 class PipelineConfig(Section):
@@ -513,6 +521,8 @@ def _describe(exc: ValidationError, sources: list[Path]) -> str:
     for source in reversed(sources):
         line = _find_line(source, loc)
         if line is not None:
+    elif error["type"] == "finite_number":
+        message = f"must be a finite number, got {error['input']!r}"
             where = f"{source}:{line}: "
             break
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
@@ -523,6 +533,15 @@ def load_config(path: str | Path | None = None) -> Config:
     """The built-in defaults, merged with the file at `path` when one is given."""
     sources = [DEFAULT_CONFIG_PATH]
     data = _read_toml(DEFAULT_CONFIG_PATH)
+def positive_seconds(value: float | None, option: str) -> float | None:
+    """A command-line duration: None, or a positive finite number (ConfigError otherwise:
+    `nan` compares false with everything and would pass a plain `> 0` test)."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{option}: must be a positive finite number of seconds, "
+                          f"got {value!r}")
+    return value
+
+
     if path is not None:
         site_path = Path(path)
         sources.append(site_path)

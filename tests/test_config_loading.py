@@ -1,13 +1,18 @@
-"""The config contract: defaults embedded, site files merged key by key, errors name the key."""
+"""The config contract: defaults embedded, site files merged key by key, errors name the key,
+every float finite."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+from pydantic import ValidationError
 
 from edge.cli import main
-from edge.config import ConfigError, load_config, merge_tables
+from edge.config import Config, ConfigError, load_config, merge_tables
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -90,3 +95,72 @@ def test_cli_exits_2_with_one_line_on_bad_config(tmp_path: Path,
     assert main(["run", "--config", str(path), "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"edge run: {path}:2: config key can.bitrat: unknown key"]
+
+
+def _float_leaves(data: Any, path: tuple = ()) -> Iterator[tuple]:
+    """Every float in a dumped config, with its key path (ints index into lists)."""
+    if isinstance(data, dict):
+        for key, value in data.items():
+            yield from _float_leaves(value, (*path, key))
+    elif isinstance(data, list | tuple):
+        for index, value in enumerate(data):
+            yield from _float_leaves(value, (*path, index))
+    elif isinstance(data, float):
+        yield path
+
+
+def _replaced(data: Any, path: tuple, value: float) -> Any:
+    if not path:
+        return value
+    copy = list(data) if isinstance(data, list | tuple) else dict(data)
+    copy[path[0]] = _replaced(data[path[0]], path[1:], value)
+    return copy
+
+
+#: the one float whose inf has a meaning (the published seed rule: no tangent-plane margin)
+INF_MEANS_SOMETHING = {("pipeline", "geometric", "seed_plane_margin_m")}
+
+
+def test_every_float_of_every_table_must_be_finite() -> None:
+    data = load_config().model_dump()
+    leaves = list(_float_leaves(data))
+    assert len(leaves) > 100  # sensors, ranges, matrices and vectors included
+    for path in leaves:
+        for bad in (math.inf, -math.inf, math.nan):
+            if path in INF_MEANS_SOMETHING and bad == math.inf:
+                continue
+            with pytest.raises(ValidationError) as error:
+                Config.model_validate(_replaced(data, path, bad))
+            assert error.value.errors()[0]["loc"][: len(path)] == path, path
+
+
+@pytest.mark.parametrize("table,key,text", [
+    ("can", "controller_timeout_s", "inf"),
+    ("can", "plan_hold_s", "inf"),
+    ("planning", "max_age_s", "inf"),
+    ("health", "stage_hang_s", "inf"),
+    ("site.grate", "top_z", "nan"),
+    ("site.grate", "x_range", "[-1.0, nan]"),
+])
+def test_an_infinite_or_nan_value_is_one_line_naming_the_key_and_the_line(
+        tmp_path: Path, table: str, key: str, text: str) -> None:
+    path = write(tmp_path, f"# site\n[{table}]\n{key} = {text}\n")
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    leaf = f"{table}.{key}" + (".1" if text.startswith("[") else "")
+    assert str(error.value) == (f"{path}:3: config key {leaf}: must be a finite number, "
+                                f"got {'nan' if 'nan' in text else 'inf'}")
+
+
+def test_an_infinite_seed_plane_margin_still_means_the_seed_rule(tmp_path: Path) -> None:
+    path = write(tmp_path, "[pipeline.geometric]\nseed_plane_margin_m = inf\n")
+    assert load_config(path).pipeline.geometric.seed_plane_margin_m == math.inf
+
+
+@pytest.mark.parametrize("duration", ["nan", "inf", "0", "-1"])
+def test_run_duration_must_be_a_positive_finite_number(
+        duration: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", f"--duration={duration}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"edge run: --duration: must be a positive finite number of seconds, "
+                   f"got {float(duration)!r}"]

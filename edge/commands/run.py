@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from edge.config import load_config
+from edge.config import load_config, positive_seconds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and args.duration <= 0:
-        raise SystemExit("edge run: --duration must be positive")
+    duration_s = positive_seconds(args.duration, "--duration")
     config = load_config(args.config)
     if args.preload:
         from drivers.replay import preloaded
@@ -31,4 +30,4 @@ def run(args: argparse.Namespace) -> int:
         config = preloaded(config)
     from edge.service.app import App
 
-    return App(config).run(args.duration)
+    return App(config).run(duration_s)
