@@ -333,6 +333,8 @@ class CanConfig(Section):
     )
     log: str = ""
     controller_timeout_s: PositiveFloat = 0.5
+    trust_after_frames: Annotated[int, Field(ge=2, le=16)] = 3
+    future_tolerance_s: PositiveFloat = 0.1
     max_targets: Annotated[int, Field(ge=1, le=16)] = 16
     plan_hold_s: PositiveFloat = 2.0
     send_timeout_s: PositiveFloat = 0.01
@@ -356,6 +358,8 @@ class BoomSimConfig(Section):
     enabled: bool = True
     strike_delay_s: PositiveFloat = 2.0
     strike_s: PositiveFloat = 0.5
+    fault: Literal["none", "frozen", "stepping", "future", "silent"] = "none"
+    fault_at_s: NonNegativeFloat = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> BoomSimConfig:
@@ -517,22 +521,18 @@ def _describe(exc: ValidationError, sources: list[Path]) -> str:
     message = error["msg"]
     if error["type"] == "extra_forbidden":
         message = "unknown key"
+    elif error["type"] == "finite_number":
+        message = f"must be a finite number, got {error['input']!r}"
     where = ""
     for source in reversed(sources):
         line = _find_line(source, loc)
         if line is not None:
-    elif error["type"] == "finite_number":
-        message = f"must be a finite number, got {error['input']!r}"
             where = f"{source}:{line}: "
             break
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     return f"{where}config key {key}: {message}{more}"
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """The built-in defaults, merged with the file at `path` when one is given."""
-    sources = [DEFAULT_CONFIG_PATH]
-    data = _read_toml(DEFAULT_CONFIG_PATH)
 def positive_seconds(value: float | None, option: str) -> float | None:
     """A command-line duration: None, or a positive finite number (ConfigError otherwise:
     `nan` compares false with everything and would pass a plain `> 0` test)."""
@@ -542,6 +542,10 @@ def positive_seconds(value: float | None, option: str) -> float | None:
     return value
 
 
+def load_config(path: str | Path | None = None) -> Config:
+    """The built-in defaults, merged with the file at `path` when one is given."""
+    sources = [DEFAULT_CONFIG_PATH]
+    data = _read_toml(DEFAULT_CONFIG_PATH)
     if path is not None:
         site_path = Path(path)
         sources.append(site_path)

@@ -219,9 +219,13 @@ class BoomLinkCollector(Collector):
         yield from _single(CounterMetricFamily, "rockbreaker_controller_timeouts",
                            "Times the boom controller fell silent",
                            stats.get("controller_timeouts"))
+        yield from _single(CounterMetricFamily, "rockbreaker_controller_trust_losses",
+                           "Times a trusted boom controller repeated or skipped its alive "
+                           "counter or stamped a frame in the future",
+                           stats.get("controller_trust_losses"))
         yield from _single(GaugeMetricFamily, "rockbreaker_controller_alive",
-                           "1 while the boom controller's BOOM_STATUS arrives in time",
-                           stats.get("controller_alive"))
+                           "1 while the boom controller is trusted and its BOOM_STATUS "
+                           "arrives in time", stats.get("controller_alive"))
         yield from _single(GaugeMetricFamily, "rockbreaker_can_link_fault",
                            "1 while sending or receiving on the bus keeps failing",
                            stats.get("link_fault"))

@@ -3,8 +3,6 @@ E2E profile 2 failures are told apart, and the receiver survives any frame."""
 
 from __future__ import annotations
 
-import time
-
 import can
 import pytest
 from boomlink_support import boom_frame, make_config
@@ -184,27 +182,14 @@ def test_receiver_counts_each_e2e_failure_by_reason():
     wrong_id = can.Message(arbitration_id=BOOM_ID, is_extended_id=True,
                            data=codec.encode_status(codec.EdgeStatus(
                                ServiceState.OK, (), False, 0, 0, False), 4))
-    for msg in (good[0], good[1], good[1], good[3], bad_crc, foreign, wrong_id):
+    for msg in (*good, good[3], bad_crc, foreign, wrong_id, boom_frame(config, counter=6)):
         link.handle_frame(msg)
     stats = link.stats()
+    assert stats["frames_syncing"] == 2  # trust comes with the third in-sequence frame
     assert stats["frames_received"] == 2
     assert stats["rx_rejects"] == {"length": 0, "crc": 1, "data_id": 1, "decode": 0,
-                                   "range": 0, "repeat": 1, "jump": 1, "source": 1, "late": 0}
-
-
-def test_a_frame_older_than_the_controller_timeout_is_rejected_as_late_without_a_jump():
-    config = make_config()
-    link = BoomLink(config, ["left"])
-    link.handle_frame(boom_frame(config, counter=0))
-    stale = boom_frame(config, counter=1)
-    stale.timestamp = time.time() - 2 * config.can.controller_timeout_s
-    link.handle_frame(stale)
-    fresh = boom_frame(config, counter=2)
-    fresh.timestamp = time.time()
-    link.handle_frame(fresh)
-    stats = link.stats()
-    assert stats["rx_rejects"]["late"] == 1 and stats["rx_rejects"]["jump"] == 0
-    assert stats["frames_received"] == 2
+                                   "range": 0, "repeat": 1, "jump": 1, "source": 1, "future": 0,
+                                   "late": 0}
 
 
 def test_receiver_ignores_other_traffic_without_counting_it_as_a_reject():

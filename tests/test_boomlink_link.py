@@ -16,7 +16,11 @@ from boomlink_support import ScriptedController, Tap, make_config, make_plan, wa
 
 from edge.boomlink import BoomLink, codec
 from edge.config import ConfigError
+from edge.metrics import Metrics
 from edge.model import ServiceState
+from edge.service.heartbeat import Heartbeats
+from edge.service.notify import Notifier
+from edge.service.supervisor import Facts, Supervisor
 
 
 @pytest.fixture
@@ -338,3 +342,62 @@ def test_a_bug_in_one_tick_is_counted_and_the_scheduler_keeps_running():
         assert link.stats()["can_errors"]["internal"] == 1
     finally:
         link.stop()
+
+
+class DyingBus(FlakyBus):
+    """A virtual bus whose receive raises what no CAN error handler expects once `dying` is
+    set (a backend bug): the receive thread dies of it."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel)
+        self.dying = threading.Event()
+
+    def _recv_internal(self, timeout: float | None):
+        if self.dying.is_set():
+            raise RuntimeError("backend bug")
+        return super()._recv_internal(timeout)
+
+
+class _Watchdog(Notifier):
+    def __init__(self) -> None:
+        super().__init__({"WATCHDOG_USEC": "100000"})
+        self.pings = 0
+
+    def watchdog(self) -> None:
+        self.pings += 1
+
+
+def test_a_dead_link_thread_goes_silent_as_a_stage_the_supervisor_sees_and_faults_the_link():
+    config = make_config({"controller_timeout_s": 0.3})
+    bus = DyingBus(config.can.channel)
+    heartbeats = Heartbeats(hang_s=0.5)
+    link = BoomLink(config, ["left"], bus_factory=lambda: bus, on_beat=heartbeats.beat)
+    for stage in link.threads:
+        heartbeats.register(stage)
+    notifier = _Watchdog()
+    supervisor = Supervisor(
+        interval_s=0.1, heartbeats=heartbeats, metrics=Metrics(["left"], link.threads),
+        notifier=notifier, publish=lambda state, facts: None,
+        sample=lambda: Facts({"left": True}, {}, link_fault=bool(link.stats()["link_fault"])))
+    controller = ScriptedController(config)
+    link.start()
+    try:
+        link.set_status(ServiceState.OK, {"left": True}, False)
+        _heard(link, controller)
+        assert supervisor.step(time.monotonic()) == ServiceState.OK
+        assert notifier.pings == 1
+        bus.dying.set()
+        assert wait_for(lambda: link.stats()["dead_threads"] == ["boomlink-rx"])
+        stats = link.stats()
+        assert stats["link_fault"]
+        assert link.offer_plan(make_plan([(0.1, 0.1, 0.1)])) is None
+        assert link.stats()["plans_refused"]["link_fault"] == 1
+        assert wait_for(lambda: supervisor.step(time.monotonic()) == ServiceState.FAULT
+                        and supervisor.reason == "stage hung: boomlink-rx")
+        pings = notifier.pings
+        for _ in range(3):
+            supervisor.step(time.monotonic() + 1.0)
+        assert notifier.pings == pings  # systemd's watchdog restarts the service
+    finally:
+        link.stop()
+        controller.close()

@@ -36,7 +36,7 @@ TARGET_PAGES = (0, 1, 2, 3)
 NO_INDEX = 255
 #: reasons a received frame is rejected, in the order they are checked
 REJECT_REASONS = ("source", "length", "crc", "data_id", "decode", "range", "repeat", "jump",
-                  "late")
+                  "future", "late")
 
 
 class BoomState(enum.IntEnum):

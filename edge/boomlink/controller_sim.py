@@ -8,6 +8,14 @@ the sensors' view, strikes the first target after strike_delay_s (the last
 strike_s of it STRIKING), calls `on_strike` with the world point (converting
 back from the boom frame when TargetFrame says BOOM), and parks. BOOM_STATUS
 goes out at 10 Hz with its own alive counter and CRC.
+
+`[boom_sim] fault` makes it a hostile controller from `fault_at_s` after
+start on, for the link's fault tests: `frozen` repeats its last BOOM_STATUS
+frame byte for byte (same alive counter) forever, `stepping` steps the alive
+counter by 2, `future` stamps every frame FUTURE_S ahead of the wall clock
+(python-can's virtual bus keeps a sender's timestamp; on a real bus the
+receiving host stamps frames, and a clock stepped back looks the same),
+`silent` sends nothing.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from edge.boomlink.codec import (
     encode_boom_status,
     frame_id,
 )
-from edge.config import Config
+from edge.config import Config, ConfigError
 from edge.model import ServiceState
 
 log = logging.getLogger(__name__)
@@ -46,6 +54,8 @@ log = logging.getLogger(__name__)
 SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
 #: strikes kept in `SimBoomController.strikes`
 STRIKES_KEPT = 100
+#: how far ahead of the wall clock `fault = "future"` stamps its frames
+FUTURE_S = 3600.0
 
 
 class SimBoomController:
@@ -61,9 +71,14 @@ class SimBoomController:
         self._can = config.can
         self._sim = config.boom_sim
         self._on_strike = on_strike
+        if self._sim.fault == "future" and bus_factory is None and \
+                self._can.interface != "virtual":
+            raise ConfigError("config key boom_sim.fault: \"future\" needs can.interface = "
+                              "\"virtual\" (only it keeps the sender's timestamps)")
+        virtual = {"preserve_timestamps": True} if self._can.interface == "virtual" else {}
         self._bus_factory = bus_factory or (
             lambda: can.Bus(interface=self._can.interface, channel=self._can.channel,
-                            bitrate=self._can.bitrate)
+                            bitrate=self._can.bitrate, **virtual)
         )
         self._own_id = frame_id(BOOM, self._can.controller_address)
         self._status_id = frame_id(STATUS, self._can.source_address)
@@ -80,6 +95,8 @@ class SimBoomController:
         self._accepted_plan_id = 0
         self._accepted_index: int | None = None
         self._counter = 0
+        self._started_s = time.monotonic()
+        self._last_payload: bytes | None = None
         self._edge: EdgeStatus | None = None
         self._edge_rx_s = -np.inf
         self._checks = {STATUS: AliveCounterCheck(), TARGET: AliveCounterCheck()}
@@ -95,6 +112,7 @@ class SimBoomController:
         self.strikes: collections.deque[np.ndarray] = collections.deque(maxlen=STRIKES_KEPT)
 
     def start(self) -> None:
+        self._started_s = time.monotonic()
         self._bus = self._bus_factory()
         self._thread = threading.Thread(target=self._loop, name="boom-sim", daemon=True)
         self._thread.start()
@@ -146,13 +164,28 @@ class SimBoomController:
         except Exception:
             log.exception("sim boom controller: step failed")
 
+    def _fault(self) -> str:
+        """The hostile mode in force now ("none" before fault_at_s)."""
+        if time.monotonic() - self._started_s < self._sim.fault_at_s:
+            return "none"
+        return self._sim.fault
+
     def _send_status(self) -> None:
-        payload = encode_boom_status(self.status(), self._counter)
-        msg = can.Message(arbitration_id=self._own_id, data=payload, is_extended_id=True)
+        fault = self._fault()
+        if fault == "silent":
+            return
+        if fault == "frozen" and self._last_payload is not None:
+            payload = self._last_payload
+        else:
+            payload = encode_boom_status(self.status(), self._counter)
+        stamp = time.time() + (FUTURE_S if fault == "future" else 0.0)
+        msg = can.Message(arbitration_id=self._own_id, data=payload, is_extended_id=True,
+                          timestamp=stamp)
         try:
             if self._bus is not None:
                 self._bus.send(msg, timeout=self._can.send_timeout_s)
-                self._counter += 1
+                self._counter += 2 if fault == "stepping" else 1
+                self._last_payload = payload
         except can.CanError as exc:
             log.warning("sim boom controller: send failed: %s", exc)
 

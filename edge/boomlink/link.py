@@ -10,6 +10,10 @@ The bus itself, its back-off, reopening and link fault are the BusKeeper's.
 
 One lock guards the parts; no lock is held while python-can sends. All
 times come from the injected Clock; only the threads' sleeps are real waits.
+A bug in one step of a thread is logged and counted (`internal`) and the
+thread lives on; a thread that dies anyway is logged, stops beating
+(`on_beat`, the service's stage heartbeats: FAULT and no watchdog ping) and
+puts the link in fault (no plan is accepted).
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ from edge.model import Plan, ServiceState
 
 log = logging.getLogger(__name__)
 
+TX_THREAD = "boomlink-tx"
+RX_THREAD = "boomlink-rx"
+#: the link's threads, each beating through `on_beat` while it runs
+LINK_THREADS = (TX_THREAD, RX_THREAD)
 #: frames handled back to back before silence is judged anyway
 RX_FLOOD_POLLS = 100
 
@@ -57,12 +65,16 @@ class BoomLink:
         *,
         bus_factory: Callable[[], can.BusABC] | None = None,
         clock: Clock = SYSTEM_CLOCK,
+        on_beat: Callable[[str], None] = lambda thread: None,
     ) -> None:
+        """`on_beat(thread_name)` is called by each of the link's threads (LINK_THREADS) on
+        every round of its loop, for the service's stage heartbeats."""
         self._cfg: CanConfig = config.can
         if bus_factory is None and self._cfg.interface not in can.VALID_INTERFACES:
             raise ConfigError(f"config key can.interface: unknown python-can interface "
                               f"{self._cfg.interface!r} (one of {sorted(can.VALID_INTERFACES)})")
         self._clock = clock
+        self._on_beat = on_beat
         self._sensor_names = list(sensor_names)
         self._status_id = frame_id(STATUS, self._cfg.source_address)
         self._target_id = frame_id(TARGET, self._cfg.source_address)
@@ -102,10 +114,22 @@ class BoomLink:
         with self._lock:
             self._receiver.restart(self._clock.monotonic())
         self._bus.open()
-        for name, target in (("boomlink-tx", self._tx_loop), ("boomlink-rx", self._rx_loop)):
-            thread = threading.Thread(target=target, name=name, daemon=True)
+        for name, loop in ((TX_THREAD, self._tx_loop), (RX_THREAD, self._rx_loop)):
+            thread = threading.Thread(target=self._run_thread, args=(name, loop), name=name,
+                                      daemon=True)
             thread.start()
             self._threads.append(thread)
+
+    @property
+    def threads(self) -> tuple[str, ...]:
+        """The names of the link's threads (the stages it beats for)."""
+        return LINK_THREADS
+
+    def dead_threads(self) -> list[str]:
+        """The link's threads that ended before stop(): the link is then in fault."""
+        if self._stopping.is_set():
+            return []
+        return [thread.name for thread in self._threads if not thread.is_alive()]
 
     def stop(self) -> None:
         """Send STOPPING once, stop both threads, close the bus and the log."""
@@ -144,7 +168,7 @@ class BoomLink:
         A plan whose wire content equals the unacknowledged current plan keeps
         that plan's id (PlanSlot).
         """
-        link_fault = self._bus.link_fault()
+        link_fault = self._bus.link_fault() or bool(self.dead_threads())
         with self._lock:
             reason = self._admission.refusal(
                 stopping=self._stopping.is_set(), state=self._state,
@@ -174,6 +198,7 @@ class BoomLink:
         """Counters (since start) and the current link and boom state, for metrics and logs."""
         errors = self._bus.errors()
         link_fault = self._bus.link_fault()
+        dead = self.dead_threads()
         with self._lock:
             now = self._clock.monotonic()
             receiver = self._receiver
@@ -187,6 +212,7 @@ class BoomLink:
                 "frames_skipped": self._bus.frames_skipped(),
                 "frames_received": receiver.frames_received,
                 "frames_ignored": receiver.frames_ignored,
+                "frames_syncing": receiver.frames_syncing,
                 "can_errors": errors,
                 "rx_rejects": dict(receiver.rejects),
                 "plans_refused": dict(self._refused),
@@ -198,19 +224,31 @@ class BoomLink:
                 "status_overruns": self._status_overruns,
                 "log_errors": self._log.errors if self._log else 0,
                 "controller_alive": boom is not None,
+                "controller_trust": receiver.trust,
+                "controller_trust_losses": receiver.trust_losses,
+                "dead_threads": dead,
                 "boom_state": boom.state.name if boom else "UNKNOWN",
                 "boom_in_view": bool(boom and boom.in_view),
                 "accepted_plan_id": boom.accepted_plan_id if boom else 0,
                 "plan_id": plan.plan_id if plan else 0,
                 "plan_acked": bool(plan and plan.acked),
-                "link_fault": link_fault,
+                "link_fault": link_fault or bool(dead),
             }
 
     # --- transmit -----------------------------------------------------------------------
 
+    def _run_thread(self, name: str, loop: Callable[[], None]) -> None:
+        """A link thread's body: whatever ends it before stop() is logged; its beats stop
+        (`on_beat`), so the supervisor sees it as a hung stage, and stats() says link_fault."""
+        try:
+            loop()
+        except BaseException:  # the thread ends either way; say so, once
+            log.critical("boom link thread %s died; link in fault", name, exc_info=True)
+
     def _tx_loop(self) -> None:
         schedule = TickSchedule(self._period_s, self._clock.monotonic())
         while not self._stopping.is_set():
+            self._on_beat(TX_THREAD)
             while not self._stopping.is_set():
                 remaining = schedule.deadline_s() - self._clock.monotonic()
                 if remaining <= 0:
@@ -299,6 +337,7 @@ class BoomLink:
     def _rx_loop(self) -> None:
         busy_polls = 0
         while not self._stopping.is_set():
+            self._on_beat(RX_THREAD)
             # Silence is judged at the time a poll started that came back empty: every frame
             # that arrived before it has been handled, so a thread that was itself starved
             # (queued frames, late wake-up) does not mistake its own stall for silence.

@@ -1,10 +1,16 @@
 """BoomReceiver: what the edge knows about the boom controller, from its BOOM_STATUS frames.
 
 Pure logic (the caller passes the time): `handle` E2E-checks one received
-frame (source address, length, CRC, data id, DBC decode and range, alive
-counter, age) and applies a valid BOOM_STATUS; `check_timeout` declares the
-controller silent after controller_timeout_s without a valid frame. Not
-thread-safe: the link calls it under its lock.
+frame (source address, length, CRC, data id, DBC decode and range), runs its
+alive counter through SequenceTrust, judges its reception timestamp (older
+than controller_timeout_s: `late`; ahead of the wall clock by more than
+future_tolerance_s: `future`, which also breaks trust) and applies a
+BOOM_STATUS only while the controller is trusted; `check_timeout` declares
+the controller silent after controller_timeout_s without an applied frame and
+forgets the counter sequence after as long without an E2E-valid one. Until
+trust is back the controller counts as not heard: no plan goes out and
+EDGE_STATUS says ControllerSilent. Not thread-safe: the link calls it under
+its lock.
 """
 
 from __future__ import annotations
@@ -17,13 +23,13 @@ import can
 from edge.boomlink.codec import (
     BOOM,
     REJECT_REASONS,
-    AliveCounterCheck,
     BoomState,
     BoomStatus,
     RejectedFrame,
     decode_boom_status,
     frame_id,
 )
+from edge.boomlink.trust import SYNCING, SequenceTrust
 from edge.config import CanConfig
 
 log = logging.getLogger(__name__)
@@ -43,15 +49,18 @@ class BoomReceiver:
     def __init__(self, cfg: CanConfig, started_s: float) -> None:
         self._cfg = cfg
         self._boom_id = frame_id(BOOM, cfg.controller_address)
-        self._counter_check = AliveCounterCheck()
+        self._trust = SequenceTrust(cfg.trust_after_frames)
         self._boom: BoomStatus | None = None
         self._alive = False
         self._last_rx_s = started_s
+        self._last_valid_s = started_s
         self._startup_timeout_counted = False
         #: when the boom last became parked and clear (monotonic); plans need later frame sets
         self.park_s = math.inf
         self.frames_received = 0
         self.frames_ignored = 0
+        #: E2E-valid, in-sequence frames not applied because trust was not yet back
+        self.frames_syncing = 0
         self.error_frames = 0
         self.bus_off = 0
         self.rejects = dict.fromkeys(REJECT_REASONS, 0)
@@ -61,6 +70,17 @@ class BoomReceiver:
     def restart(self, now: float) -> None:
         """Start the silence timer afresh (the link started listening at `now`)."""
         self._last_rx_s = now
+        self._last_valid_s = now
+
+    @property
+    def trust(self) -> str:
+        """The controller's trust state (NO_DATA, SYNCING, TRUSTED)."""
+        return self._trust.state.name
+
+    @property
+    def trust_losses(self) -> int:
+        """Times trust was lost to a repeated or skipped counter or a future timestamp."""
+        return self._trust.losses
 
     def heard(self, now: float) -> bool:
         """Controller alive, judged from here too: a starved receiver must not vouch for it."""
@@ -93,9 +113,20 @@ class BoomReceiver:
             log.debug("BOOM_STATUS rejected: %s", exc)
             return None
         age_s = wall_now - msg.timestamp if msg.timestamp else 0.0
-        reason = self._counter_check.check(counter)
-        if reason is None and age_s > self._cfg.controller_timeout_s:
-            reason = "late"  # in sequence, but too old to say where the boom is now
+        self._last_valid_s = now
+        reason = self._trust.step(counter)
+        if reason in (None, SYNCING):
+            if age_s < -self._cfg.future_tolerance_s:
+                self._trust.break_run()  # stamped ahead of our clock: its age is unknown
+                reason = "future"
+            elif age_s > self._cfg.controller_timeout_s:
+                reason = "late"  # in sequence, but too old to say where the boom is now
+        if self._alive and not self._trust.trusted:
+            self._alive = False
+            log.warning("boom controller no longer trusted (%s)", reason)
+        if reason == SYNCING:
+            self.frames_syncing += 1
+            return None
         if reason is not None:
             self.rejects[reason] += 1
             return None
@@ -103,13 +134,15 @@ class BoomReceiver:
         return status
 
     def check_timeout(self, now: float) -> None:
-        """Declare the controller silent when no valid frame came for controller_timeout_s."""
+        """Declare the controller silent when no frame was applied for controller_timeout_s;
+        forget the counter sequence when no E2E-valid frame came for as long."""
+        if now - self._last_valid_s > self._cfg.controller_timeout_s:
+            self._trust.reset()
         if now - self._last_rx_s <= self._cfg.controller_timeout_s:
             return
         if self._alive:
             self._alive = False
             self.timeouts += 1
-            self._counter_check.reset()
             log.warning("boom controller silent for %.2f s", now - self._last_rx_s)
         elif not self._startup_timeout_counted and self._boom is None:
             self._startup_timeout_counted = True

@@ -154,13 +154,15 @@ class App:
                  on_plan: Callable[[FrameSet, Plan, float], None] | None = None) -> None:
         """`environ` replaces os.environ for the notify protocol; `on_plan(frame_set, plan,
         latency_s)` is called after every processed frame set (benchmarks, tests)."""
+        from edge.boomlink.link import LINK_THREADS
+
         if not config.sensors:
             raise ConfigError("config key sensors: no sensor configured")
         self.config = config
         self.names = list(config.sensors)
         self.context: dict[str, Any] = {"start_monotonic_s": time.monotonic()}
         self.metrics = Metrics(self.names, [f"acquire:{n}" for n in self.names]
-                               + [SYNC_STAGE, *PERCEPTION_STAGES])
+                               + [SYNC_STAGE, *PERCEPTION_STAGES, *LINK_THREADS])
         self.notifier = Notifier(environ)
         self.heartbeats = Heartbeats(config.health.stage_hang_s)
         self.metrics_port: int | None = None
@@ -200,7 +202,9 @@ class App:
                               f"{config.metrics.host}:{config.metrics.port}: "
                               f"{exc.strerror or exc}") from None
         self._start_ui()
-        self.link = BoomLink(config, self.names)
+        self.link = BoomLink(config, self.names, on_beat=self.heartbeats.beat)
+        for stage in self.link.threads:
+            self.heartbeats.register(stage)
         self.link.start()
         self.metrics.add_boomlink(self.link.stats)
         self._warm_up()

@@ -1,0 +1,87 @@
+"""Hostile boom controllers over the virtual bus (SimBoomController's `[boom_sim] fault`
+modes): a controller that is frozen, steps its counter by 2, stamps its frames an hour
+ahead, or falls silent gets zero targets, from the start or from the moment it turns."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from boomlink_support import make_config, make_plan, wait_for
+
+from edge.boomlink import BoomLink, SimBoomController
+from edge.model import ServiceState
+
+FAST_BOOM = {"strike_delay_s": 0.3, "strike_s": 0.1}
+FAULTS = ("frozen", "stepping", "future", "silent")
+
+
+def _rig(fault: str, fault_at_s: float):
+    config = make_config(boom_sim={**FAST_BOOM, "fault": fault, "fault_at_s": fault_at_s})
+    controller = SimBoomController(config, lambda point: None)
+    link = BoomLink(config, ["left"])
+    controller.start()
+    link.start()
+    link.set_status(ServiceState.OK, {"left": True}, False)
+    return link, controller
+
+
+def _offer_for(link: BoomLink, seconds: float) -> int:
+    """Offer a fresh plan every 50 ms for `seconds`; how many the link took."""
+    taken = 0
+    deadline = time.monotonic() + seconds
+    frame_set = 0
+    while time.monotonic() < deadline:
+        frame_set += 1
+        if link.offer_plan(make_plan([(0.1 * (frame_set % 5), 0.2, 0.3)],
+                                     frame_set_id=frame_set)) is not None:
+            taken += 1
+        time.sleep(0.05)
+    return taken
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_controller_hostile_from_the_start_is_never_trusted_and_gets_no_target(fault):
+    link, controller = _rig(fault, 0.0)
+    try:
+        assert _offer_for(link, 2.0) == 0
+        stats = link.stats()
+        assert stats["targets_sent"] == 0 and stats["frames_sent"]["EDGE_TARGET"] == 0
+        assert not stats["controller_alive"] and stats["controller_trust"] != "TRUSTED"
+        assert controller.plans_accepted == 0
+    finally:
+        link.stop()
+        controller.stop()
+
+
+def test_the_same_rig_with_a_healthy_controller_sends_targets():
+    link, controller = _rig("none", 0.0)
+    try:
+        assert wait_for(lambda: link.stats()["controller_trust"] == "TRUSTED")
+        assert _offer_for(link, 1.0) > 0
+        assert wait_for(lambda: controller.plans_accepted >= 1)
+    finally:
+        link.stop()
+        controller.stop()
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(fault):
+    link, controller = _rig(fault, 1.0)
+    try:
+        assert wait_for(lambda: link.stats()["controller_alive"])
+        assert wait_for(lambda: not link.stats()["controller_alive"], timeout_s=5.0,
+                        tick=lambda: link.offer_plan(make_plan([(0.1, 0.2, 0.3)])))
+        before = link.stats()
+        assert _offer_for(link, 2.0) == 0
+        after = link.stats()
+        assert after["targets_sent"] == before["targets_sent"]
+        assert after["frames_sent"]["EDGE_TARGET"] == before["frames_sent"]["EDGE_TARGET"]
+        assert not after["controller_alive"]
+        if fault == "silent":
+            assert after["controller_timeouts"] >= 1
+        else:
+            assert after["controller_trust_losses"] == 1
+    finally:
+        link.stop()
+        controller.stop()
