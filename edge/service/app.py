@@ -143,8 +143,9 @@ class SensorHealth:
 
 
 #: the boom link's facts on the operator's page (`/api/health` "link")
-LINK_FIELDS = ("controller_alive", "boom_state", "boom_in_view", "accepted_plan_id", "plan_id",
-               "plan_acked", "plans_sent", "targets_sent", "link_fault")
+LINK_FIELDS = ("controller_alive", "controller_trust", "boom_state", "boom_in_view",
+               "accepted_plan_id", "plan_id", "plan_acked", "plans_sent", "targets_sent",
+               "link_fault")
 
 
 class App:
@@ -377,8 +378,10 @@ class App:
         checks += self.heartbeats.results(now_s)
         stats = self.link.stats() if self.link is not None else {}
         alive = bool(stats.get("controller_alive", False))
+        trust = stats.get("controller_trust", "NO_DATA")
         checks.append(CheckResult("boom controller", Level.OK if alive else Level.ERROR,
-                                  "heard" if alive else "silent"))
+                                  "heard" if alive else "silent" if trust == "NO_DATA"
+                                  else f"not trusted ({str(trust).lower()})"))
         supervisor = self.supervisor
         up = self.sensors_up()
         sensors = {}
