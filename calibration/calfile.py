@@ -10,14 +10,16 @@ exactly the one that may be wrong. The service runs as the `rockbreaker` user
 is written 0640 with group `SERVICE_GROUP` when that group exists, and a
 replaced file's owner, group and mode are kept.
 Besides `[sensors.NAME]` it holds provenance at the top level (software
-version, date), the zero adjustment's figures in `[zero_adjust]` and a stereo
-pair's intrinsics and extrinsics in `[stereo]`.
+version, date), the zero adjustment's figures in `[zero_adjust]`, a stereo
+pair's intrinsics and extrinsics in `[stereo]` and the measured world -> boom
+base transform in `[boom]`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import grp
+import math
 import os
 import re
 import shutil
@@ -65,10 +67,23 @@ class StereoCalibration:
 
 
 @dataclass(frozen=True)
+class BoomCalibration:
+    """The measured world -> boom base transform (`edge calibrate boom`) and its quality."""
+
+    transform: np.ndarray  # 4 x 4, world -> boom base, metres, rigid
+    rmse_m: float
+    pairs: int
+    residuals_m: tuple[float, ...] = ()
+    source: str = ""  # "live" or the pairs file
+    date: str = ""
+
+
+@dataclass(frozen=True)
 class Calibration:
     sensors: dict[str, SensorCalibration]
     meta: dict[str, object] = field(default_factory=dict)
     stereo: StereoCalibration | None = None
+    boom: BoomCalibration | None = None
 
 
 def _check_transform(value: object, where: str) -> np.ndarray:
@@ -123,6 +138,29 @@ def _read_stereo(table: object, path: Path) -> StereoCalibration:
     return stereo
 
 
+def _read_boom(table: object, path: Path) -> BoomCalibration:
+    where = f"{path}: boom"
+    if not isinstance(table, dict):
+        raise CalibrationError(f"{where}: must be a table")
+    if "transform" not in table:
+        raise CalibrationError(f"{where}: missing transform")
+    try:
+        boom = BoomCalibration(
+            transform=_check_transform(table["transform"], where),
+            rmse_m=float(table.get("rmse_m", math.nan)),
+            pairs=int(table.get("pairs", 0)),
+            residuals_m=tuple(float(v) for v in table.get("residuals_m", ())),
+            source=str(table.get("source", "")),
+            date=str(table.get("date", "")),
+        )
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{where}: malformed values") from None
+    if not math.isfinite(boom.rmse_m) or boom.pairs < 4:
+        raise CalibrationError(f"{where}: needs rmse_m and pairs >= 4 (from `edge calibrate "
+                               f"boom`)")
+    return boom
+
+
 def read_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     try:
@@ -147,8 +185,10 @@ def read_calibration(path: str | Path) -> Calibration:
             rmse_m=float(table.get("rmse_m", 0.0)),
             registered_to=str(table.get("registered_to", "")),
         )
-    meta = {key: value for key, value in data.items() if key not in ("sensors", "stereo")}
-    return Calibration(sensors, meta, stereo)
+    boom = _read_boom(data["boom"], path) if "boom" in data else None
+    meta = {key: value for key, value in data.items()
+            if key not in ("sensors", "stereo", "boom")}
+    return Calibration(sensors, meta, stereo, boom)
 
 
 def _toml_value(value: object) -> str:
@@ -177,6 +217,19 @@ def _stereo_lines(stereo: StereoCalibration) -> list[str]:
         f"right_distortion = {_toml_value([float(v) for v in stereo.right_distortion])}",
         "# right camera -> left camera, metres (the right camera's pose in the left's frame)",
         f"right_to_left = {rows(stereo.right_to_left)}",
+    ]
+
+
+def _boom_lines(boom: BoomCalibration) -> list[str]:
+    rows = ",\n    ".join(_toml_value([float(v) for v in row]) for row in boom.transform)
+    return [
+        "# world -> boom base, metres (`edge calibrate boom`)",
+        f"transform = [\n    {rows},\n]",
+        f"rmse_m = {_toml_value(float(boom.rmse_m))}",
+        f"pairs = {int(boom.pairs)}",
+        f"residuals_m = {_toml_value([float(v) for v in boom.residuals_m])}",
+        f"source = {_toml_value(boom.source)}",
+        f"date = {_toml_value(boom.date)}",
     ]
 
 
@@ -212,6 +265,8 @@ def format_calibration(calibration: Calibration) -> str:
             lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
     if calibration.stereo is not None:
         lines += ["", "[stereo]", *_stereo_lines(calibration.stereo)]
+    if calibration.boom is not None:
+        lines += ["", "[boom]", *_boom_lines(calibration.boom)]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

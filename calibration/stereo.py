@@ -171,7 +171,7 @@ def run_stereo(args: argparse.Namespace, config: Config) -> int:
     out = Path(args.stereo_out or config.calibration.file or "calibration.toml")
     previous = read_calibration(out) if out.exists() else Calibration({})
     meta = {**previous.meta, **provenance()}
-    write_calibration(out, Calibration(previous.sensors, meta, stereo))
+    write_calibration(out, replace(previous, meta=meta, stereo=stereo))  # [boom] kept
     print(f"stereo: {stereo.pairs} pairs, RMS {stereo.rms_px:.3f} px, baseline "
           f"{stereo.baseline_m * 1000:.1f} mm; wrote [stereo] to {out}")
     return 0

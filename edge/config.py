@@ -13,7 +13,14 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
 
@@ -42,6 +49,27 @@ class Section(BaseModel):
     (NonNegativeOrInf)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def check_rigid(matrix: Matrix4 | None) -> Matrix4 | None:
+    """A 4 x 4 rigid transform: finite, orthonormal rotation with det +1, last row 0 0 0 1.
+    Anything else (a scale, a shear, a mirror) would put the boom somewhere else than the
+    transform claims."""
+    if matrix is None:
+        return None
+    import numpy as np
+
+    values = np.asarray(matrix, dtype=float)
+    if not np.all(np.isfinite(values)):
+        raise ValueError("must be finite")
+    rotation = values[:3, :3]
+    if not np.allclose(values[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError("the last row must be [0, 0, 0, 1]")
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or \
+            np.linalg.det(rotation) <= 0:
+        raise ValueError("not rigid: the rotation must be orthonormal with determinant +1 "
+                         "(no scale, shear or mirror)")
+    return matrix
 
 
 def _ordered_range(value: tuple[float, float], what: str) -> tuple[float, float]:
@@ -234,6 +262,8 @@ class CalibrationConfig(Section):
     min_grate_size_m: PositiveFloat = 1.0
     check_max_rmse_m: PositiveFloat = 0.015
     stereo_max_rms_px: PositiveFloat = 0.5
+    boom_max_residual_m: PositiveFloat = 0.010
+    boom_touch_timeout_s: PositiveFloat = 300.0
 
     @model_validator(mode="after")
     def _check(self) -> CalibrationConfig:
@@ -325,12 +355,10 @@ class CanConfig(Section):
     source_address: Annotated[int, Field(ge=0, le=253)] = 0x80
     controller_address: Annotated[int, Field(ge=0, le=253)] = 0x81
     target_frame: Literal["world", "boom"] = "world"
-    boom_transform: Matrix4 = (
-        (1.0, 0.0, 0.0, 0.0),
-        (0.0, 1.0, 0.0, 0.0),
-        (0.0, 0.0, 1.0, 0.0),
-        (0.0, 0.0, 0.0, 1.0),
-    )
+    # world -> boom base; normally measured into the calibration file's [boom] table by
+    # `edge calibrate boom` (edge.poses.with_boom_frame), this key only for one measured
+    # otherwise (a survey)
+    boom_transform: Matrix4 | None = None
     log: str = ""
     controller_timeout_s: PositiveFloat = 0.5
     trust_after_frames: Annotated[int, Field(ge=2, le=16)] = 3
@@ -351,6 +379,11 @@ class CanConfig(Section):
             raise ValueError("retry_initial_s must not exceed retry_max_s")
         return self
 
+    @field_validator("boom_transform")
+    @classmethod
+    def _rigid(cls, value: Matrix4 | None) -> Matrix4 | None:
+        return check_rigid(value)
+
 
 class BoomSimConfig(Section):
     """The simulated boom controller (mock hardware on the same bus)."""
@@ -360,12 +393,21 @@ class BoomSimConfig(Section):
     strike_s: PositiveFloat = 0.5
     fault: Literal["none", "frozen", "stepping", "future", "silent"] = "none"
     fault_at_s: NonNegativeFloat = 0.0
+    # the simulated boom's true world -> boom base pose (BOOM_TOOL reports, strikes);
+    # None: the service's transform, i.e. a perfectly calibrated boom
+    boom_transform: Matrix4 | None = None
+    tool_noise_m: NonNegativeFloat = 0.002  # std per axis of a touched point's BOOM_TOOL
 
     @model_validator(mode="after")
     def _check(self) -> BoomSimConfig:
         if self.strike_s > self.strike_delay_s:
             raise ValueError("strike_s (the STRIKING part) must not exceed strike_delay_s")
         return self
+
+    @field_validator("boom_transform")
+    @classmethod
+    def _rigid(cls, value: Matrix4 | None) -> Matrix4 | None:
+        return check_rigid(value)
 
 
 # --- service --------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Where each sensor sits in the world frame: from the calibration file, or for
-simulated sensors from their configured mounting pose."""
+simulated sensors from their configured mounting pose; and where the boom base
+sits: the calibration file's measured `[boom]` transform."""
 
 from __future__ import annotations
 
@@ -78,3 +79,44 @@ def sensor_transforms(config: Config, connected_serials: dict[str, str] | None =
         transforms[name] = look_at_transform(np.array(sensor.position_m),
                                              np.array(sensor.look_at_m), sensor.roll_deg)
     return transforms
+
+
+#: a configured and a measured boom transform closer than this (entries, metres for the
+#: translation) are the same transform
+_SAME_TRANSFORM = 1e-3
+
+
+def with_boom_frame(config: Config) -> Config:
+    """`config` with `[can] boom_transform` set to the measured world -> boom transform
+    when targets leave in the boom frame; ConfigError when there is none.
+
+    The calibration file's `[boom]` table (`edge calibrate boom`) is the measured
+    transform; `[can] boom_transform` is accepted instead (a transform surveyed
+    otherwise) or beside it when both agree. Targets labelled boom-frame must
+    never be world coordinates under an unmeasured identity.
+    """
+    can = config.can
+    if can.target_frame != "boom":
+        return config
+    measured, path = None, None
+    if config.calibration.file:
+        path = Path(config.calibration.file)
+        try:
+            stored = read_calibration(path).boom
+        except CalibrationError as exc:
+            raise ConfigError(str(exc)) from None
+        measured = None if stored is None else stored.transform
+    configured = None if can.boom_transform is None else np.array(can.boom_transform)
+    if measured is None and configured is None:
+        where = f"no [boom] table in {path}" if path else "no [calibration] file"
+        raise ConfigError(
+            f'config key can.target_frame: "boom" but the boom transform was never measured '
+            f'({where}): run `edge calibrate boom`, or set target_frame = "world"')
+    if measured is not None and configured is not None and \
+            not np.allclose(measured, configured, atol=_SAME_TRANSFORM):
+        raise ConfigError(
+            f"config key can.boom_transform: differs from the measured [boom] transform in "
+            f"{path}; remove the key to use the measured one")
+    transform = measured if measured is not None else configured
+    rows = tuple(tuple(float(v) for v in row) for row in transform)
+    return config.model_copy(update={"can": can.model_copy(update={"boom_transform": rows})})

@@ -6,8 +6,12 @@ complete plan only while parked and while EDGE_STATUS (not silent, OK or
 DEGRADED) names that plan id, acknowledges it in BOOM_STATUS, then moves into
 the sensors' view, strikes the first target after strike_delay_s (the last
 strike_s of it STRIKING), calls `on_strike` with the world point (converting
-back from the boom frame when TargetFrame says BOOM), and parks. BOOM_STATUS
-goes out at 10 Hz with its own alive counter and CRC.
+back from the boom frame when TargetFrame says BOOM, with its own true boom
+pose), and parks. BOOM_STATUS goes out at 10 Hz with its own alive counter
+and CRC. In tool calibration mode (`tool_calibration=True`, the mode an
+operator switches on for `edge calibrate boom`) BOOM_TOOL goes out at 10 Hz
+too: `touch(world_point)` is the operator touching a point and recording it,
+reported from the true pose with `[boom_sim] tool_noise_m` of noise per axis.
 
 `[boom_sim] fault` makes it a hostile controller from `fault_at_s` after
 start on, for the link's fault tests: `frozen` repeats its last BOOM_STATUS
@@ -35,15 +39,18 @@ from edge.boomlink.codec import (
     STATUS,
     TARGET,
     TARGET_PAGES,
+    TOOL,
     AliveCounterCheck,
     BoomState,
     BoomStatus,
     EdgeStatus,
     RejectedFrame,
+    ToolSample,
     cycle_time_s,
     decode_status,
     decode_target_page,
     encode_boom_status,
+    encode_boom_tool,
     frame_id,
 )
 from edge.config import Config, ConfigError
@@ -52,10 +59,19 @@ from edge.model import ServiceState
 log = logging.getLogger(__name__)
 
 SEEING_STATES = (ServiceState.OK, ServiceState.DEGRADED)
+#: where the simulated tool tip is before the first touch (boom base frame, metres)
+PARKED_TIP_M = (1.0, 0.0, 1.0)
 #: strikes kept in `SimBoomController.strikes`
 STRIKES_KEPT = 100
 #: how far ahead of the wall clock `fault = "future"` stamps its frames
 FUTURE_S = 3600.0
+
+
+def true_boom_pose(config: Config) -> np.ndarray:
+    """The simulated boom's true world -> boom base pose: `[boom_sim] boom_transform`, else
+    the service's (a perfectly calibrated boom), else the world frame itself."""
+    pose = config.boom_sim.boom_transform or config.can.boom_transform
+    return np.eye(4) if pose is None else np.asarray(pose, dtype=float)
 
 
 class SimBoomController:
@@ -67,6 +83,7 @@ class SimBoomController:
         on_strike: Callable[[np.ndarray], None],
         *,
         bus_factory: Callable[[], can.BusABC] | None = None,
+        tool_calibration: bool = False,
     ) -> None:
         self._can = config.can
         self._sim = config.boom_sim
@@ -84,7 +101,12 @@ class SimBoomController:
         self._status_id = frame_id(STATUS, self._can.source_address)
         self._target_id = frame_id(TARGET, self._can.source_address)
         self._period_s = cycle_time_s(BOOM)
-        self._boom_to_world = np.linalg.inv(np.asarray(self._can.boom_transform, dtype=float))
+        self._world_to_boom = true_boom_pose(config)
+        self._boom_to_world = np.linalg.inv(self._world_to_boom)
+        self._tool_id = frame_id(TOOL, self._can.controller_address) if tool_calibration else None
+        self._tool = ToolSample(0, PARKED_TIP_M)
+        self._tool_counter = 0
+        self._rng = np.random.default_rng(config.sim.seed)
         self._lock = threading.Lock()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -151,6 +173,8 @@ class SimBoomController:
                     self._guarded(self.handle_frame, msg)
             self._guarded(self._advance, time.monotonic())
             self._guarded(self._send_status)
+            if self._tool_id is not None:
+                self._guarded(self._send_tool)
             tick += 1
             behind = time.monotonic() - (start + tick * self._period_s)
             if behind > self._period_s:
@@ -186,6 +210,27 @@ class SimBoomController:
                 self._bus.send(msg, timeout=self._can.send_timeout_s)
                 self._counter += 2 if fault == "stepping" else 1
                 self._last_payload = payload
+        except can.CanError as exc:
+            log.warning("sim boom controller: send failed: %s", exc)
+
+    def touch(self, world_point_m: np.ndarray) -> ToolSample:
+        """The operator touches `world_point_m` with the tool tip and records the sample."""
+        point = np.asarray(world_point_m, dtype=float).reshape(3)
+        tip = self._world_to_boom[:3, :3] @ point + self._world_to_boom[:3, 3]
+        tip = tip + self._rng.normal(0.0, self._sim.tool_noise_m, 3)
+        with self._lock:
+            self._tool = ToolSample((self._tool.sample_id + 1) % 16,
+                                    tuple(float(v) for v in tip))  # type: ignore[arg-type]
+            return self._tool
+
+    def _send_tool(self) -> None:
+        with self._lock:
+            payload = encode_boom_tool(self._tool, self._tool_counter)
+        msg = can.Message(arbitration_id=self._tool_id, data=payload, is_extended_id=True)
+        try:
+            if self._bus is not None:
+                self._bus.send(msg, timeout=self._can.send_timeout_s)
+                self._tool_counter += 1
         except can.CanError as exc:
             log.warning("sim boom controller: send failed: %s", exc)
 

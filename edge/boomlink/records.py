@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from edge.boomlink.codec import TARGET, TargetRecord, encode_target_pages, message
-from edge.config import CanConfig
+from edge.config import CanConfig, ConfigError
 from edge.model import Plan
 
 
@@ -24,7 +24,11 @@ class PlanEncoder:
     def __init__(self, cfg: CanConfig) -> None:
         self._max_targets = cfg.max_targets
         self._boom_frame = cfg.target_frame == "boom"
-        self._world_to_boom = np.asarray(cfg.boom_transform, dtype=float)
+        if self._boom_frame and cfg.boom_transform is None:  # edge.poses.with_boom_frame sets it
+            raise ConfigError('config key can.target_frame: "boom" without a boom transform: '
+                              'run `edge calibrate boom`')
+        self._world_to_boom = np.eye(4) if cfg.boom_transform is None else np.asarray(
+            cfg.boom_transform, dtype=float)
         self._max_difficulty = float(message(TARGET).get_signal_by_name("Difficulty").maximum)
 
     def records(self, plan: Plan, plan_id: int) -> tuple[TargetRecord, ...]:

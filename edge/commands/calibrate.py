@@ -4,6 +4,7 @@
                    [--coarse auto|features] [--origin X,Y,Z] [--out FILE] [--check]
     edge calibrate stereo (--pairs DIR | --left IMG... --right IMG...) --board COLSxROWS
                    --square-m S [--sensor NAME] --out FILE
+    edge calibrate boom [--config FILE] [--pairs FILE] [--out FILE]
 
 Without --ply the configured sensors are opened and a few frames of each are
 averaged. --check compares the stored file against the clouds instead of
@@ -75,11 +76,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"[calibration] file, else {DEFAULT_OUT}")
     parser.add_argument("--check", action="store_true",
                         help="measure the stored calibration's residual; write nothing")
-    sub = parser.add_subparsers(dest="mode", metavar="stereo")
+    sub = parser.add_subparsers(dest="mode", metavar="stereo|boom")
+    from calibration.boom_command import __doc__ as boom_doc
+    from calibration.boom_command import add_boom_arguments
     from calibration.stereo import add_stereo_arguments
 
     add_stereo_arguments(sub.add_parser(
         "stereo", help="calibrate a stereo pair from chessboard image pairs"))
+    add_boom_arguments(sub.add_parser(
+        "boom", help="measure the world -> boom base transform from touched points",
+        description=boom_doc, formatter_class=argparse.RawDescriptionHelpFormatter))
 
 
 def _clouds(args: argparse.Namespace, config: Config, bar: tqdm) -> dict[str, SensorCloud]:
@@ -174,7 +180,7 @@ def _out_path(args: argparse.Namespace, config: Config) -> Path:
 
 def _calibrate(args: argparse.Namespace, config: Config) -> int:
     out = _out_path(args, config)
-    try:  # only to keep its [stereo] table; an unreadable old file stays in the history
+    try:  # only to keep its [stereo] and [boom]; an unreadable old file stays in the history
         previous = read_calibration(out) if out.exists() else None
     except CalibrationError:
         previous = None
@@ -185,8 +191,8 @@ def _calibrate(args: argparse.Namespace, config: Config) -> int:
             raise CalibrationError(f"need at least two sensors, got {sorted(clouds)}")
         rough = _rough_poses(args, config, list(clouds))
         calibration, adjustment = solve(clouds, config, rough, args.origin, bar)
-    if previous is not None and previous.stereo is not None:
-        calibration = replace(calibration, stereo=previous.stereo)
+    if previous is not None:
+        calibration = replace(calibration, stereo=previous.stereo, boom=previous.boom)
     write_calibration(out, calibration)
     for name, sensor in calibration.sensors.items():
         to = f" onto {sensor.registered_to}" if sensor.registered_to else " (reference)"
@@ -245,6 +251,10 @@ def run(args: argparse.Namespace) -> int:
             from calibration.stereo import run_stereo
 
             return run_stereo(args, config)
+        if args.mode == "boom":
+            from calibration.boom_command import run_boom
+
+            return run_boom(args, config)
         return _check(args, config) if args.check else _calibrate(args, config)
     except CalibrationError as exc:
         action = "" if args.check or args.mode == "stereo" else "; nothing written"

@@ -159,6 +159,9 @@ class App:
 
         if not config.sensors:
             raise ConfigError("config key sensors: no sensor configured")
+        from edge.poses import with_boom_frame
+
+        config = with_boom_frame(config)  # refuses boom-frame targets without a measured frame
         self.config = config
         self.names = list(config.sensors)
         self.context: dict[str, Any] = {"start_monotonic_s": time.monotonic()}
