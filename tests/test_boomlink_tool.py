@@ -134,3 +134,15 @@ def test_the_simulated_controller_sends_boom_tool_only_in_tool_calibration_mode(
         quiet.stop()
         touched.stop()
         bus.shutdown()
+
+
+@pytest.mark.parametrize("fault", ["frozen", "stepping", "future"])
+def test_a_frozen_stepping_or_future_stamped_tool_stream_never_yields_a_sample(fault):
+    receiver = _receiver()
+    for step in range(30):
+        counter = {"frozen": 0, "stepping": 2 * step, "future": step}[fault]
+        frame = _tool_frame(1, (1.0, 2.0, 3.0), counter)
+        frame.timestamp = 1000.0 + (3600.0 if fault == "future" else 0.0)
+        assert receiver.handle(frame, 0.1 * step, 1000.0) is None
+    reason = {"frozen": "repeat", "stepping": "jump", "future": "future"}[fault]
+    assert receiver.rejects[reason] >= 29
