@@ -7,6 +7,7 @@ import re
 import subprocess
 from pathlib import Path
 
+from edge.cli import main
 from edge.config import load_config
 from edge.metrics import Metrics
 
@@ -47,6 +48,13 @@ def test_unit_is_a_notify_service_with_watchdog_and_sandbox() -> None:
     assert any(line.startswith("WatchdogSec=") for line in lines)
     families = next(line for line in lines if line.startswith("RestrictAddressFamilies="))
     assert "AF_CAN" in families.split("=", 1)[1].split()
+
+
+def test_a_bad_config_exits_2_and_the_unit_does_not_restart_on_it(tmp_path: Path) -> None:
+    assert "RestartPreventExitStatus=2" in UNIT.read_text().splitlines()
+    bad = tmp_path / "service.toml"
+    bad.write_text("[can]\ncontroller_timeout_s = inf\n")
+    assert main(["run", "--config", str(bad), "--duration", "1"]) == 2
 
 
 def test_alert_rules_pass_promtool() -> None:

@@ -111,3 +111,40 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
     assert systemd.times("STOPPING=1")
     assert pings_while_failing
     assert state_while_failing == ServiceState.OK
+
+
+ABSENT_FOR_S = 6.0
+
+
+def test_a_boot_without_cameras_is_ready_says_fault_in_every_status_and_recovers(
+        tmp_path: Path) -> None:
+    systemd = FakeSystemd(tmp_path / "notify.sock")
+    environ = {"NOTIFY_SOCKET": systemd.path, "WATCHDOG_USEC": "1000000"}
+    unplugged = "".join(f"""
+[[sensors.{name}.faults]]
+kind = "disconnect"
+at_s = 0.0
+for_s = {ABSENT_FOR_S}
+""" for name in ("left", "right"))
+    config = service_config(tmp_path, unplugged)
+    try:
+        with running(config, environ) as (app, bus):
+            wait_for(lambda: systemd.times("READY=1"), 15.0, "READY=1 without cameras")
+            ready_s = systemd.times("READY=1")[0]
+            ready_text = next(text for _, text in systemd.messages if "READY=1" in text)
+            wait_for(lambda: len([t for t in systemd.times("WATCHDOG=1") if t > ready_s]) >= 2,
+                     5.0, "watchdog pings while FAULT")
+            statuses_before = [event for event in bus.snapshot()
+                               if event.name == "EDGE_STATUS" and event.t_s > ready_s]
+            targets_before = bus.targets_by_state()
+            wait_for(lambda: bus.last_state() == ServiceState.OK, 40.0,
+                     "OK once the cameras come")
+            wait_for(lambda: app.link.stats()["targets_sent"] > 0, 30.0, "targets after it")
+    finally:
+        systemd.close()
+    assert ready_text.startswith("READY=1\nSTATUS=FAULT: no sensor delivers frames: ")
+    assert "left absent" in ready_text and "right absent" in ready_text
+    assert statuses_before
+    assert {ServiceState(e.signals["State"]) for e in statuses_before} == {ServiceState.FAULT}
+    assert sum(targets_before.values()) == 0
+    assert len(systemd.times("READY=1")) == 1

@@ -179,6 +179,7 @@ class App:
         self._health: dict[str, SensorHealth] = {}
         self._threads: list[threading.Thread] = []
         self._last_set: FrameSet | None = None
+        self._opened_at_start: frozenset[str] = frozenset()
         self._residual = ResidualWorker()
         self.transforms: dict[str, np.ndarray] = {}
         self.link: Any = None
@@ -217,6 +218,7 @@ class App:
         # faults count from the sensors' start, not from the process's.
         self.context["start_monotonic_s"] = time.monotonic()
         opened = self._create_sensors()
+        self._opened_at_start = frozenset(opened)
         serials = {name: sensor.serial for name, sensor in self._sensors.items()
                    if name in opened and sensor.serial}
         from edge.poses import sensor_transforms
@@ -466,10 +468,15 @@ class App:
         stats = self.link.stats() if self.link is not None else {}
         if isinstance(stats, dict):
             link_fault = bool(stats.get("link_fault", False))
+        sent = stats.get("frames_sent", {}) if isinstance(stats, dict) else {}
         return Facts(
             sensors_up=self.sensors_up(),
             dust={name: health.level.level for name, health in self._health.items()},
             link_fault=link_fault,
+            absent=tuple(name for name in self.names if name not in self._opened_at_start
+                         and (name not in self._health
+                              or self._health[name].first_frame_s is None)),
+            link_sending=bool(isinstance(sent, dict) and sent.get("EDGE_STATUS", 0)),
             first_set_done=self.first_set_done.is_set(),
             uptime_s=time.monotonic() - self.context["start_monotonic_s"],
         )
@@ -551,7 +558,7 @@ class App:
             self._on_plan(frame_set, plan, latency_s)
         if not self.first_set_done.is_set():
             self.first_set_done.set()
-            self.notifier.ready(f"first frame set processed ({len(plan.rocks)} rocks)")
+            log.info("first frame set processed (%d rocks)", len(plan.rocks))
 
     def _registration_loop(self) -> None:
         """The registration residual every interval, off the supervisor's thread and out

@@ -4,7 +4,14 @@ The state is decided from facts, not kept as a history: sensor liveness, the
 dust level of each live sensor, stage heartbeats and the boom link's fault
 flag. Only one rule has memory: BOOT lasts until the first frame set has been
 processed (or the boot grace is over), because before that "no sensor up"
-means "not yet", not "lost".
+means "not yet", not "lost" -- unless every sensor is absent (could not be
+opened and never delivered), which is FAULT at once.
+
+READY=1 goes to systemd once, on the first round in which the boom link is
+sending EDGE_STATUS and no stage is hung, whatever the sensors' state: a
+breaker PC that boots with its cameras unplugged must come up, say FAULT (and
+STATUS= what is missing), and recover when they come, not be killed by
+TimeoutStartSec and restarted in a loop.
 
 The systemd watchdog is fed from here and only while every stage beats: a hung
 stage stops the pings and systemd restarts the process, while a service that
@@ -43,6 +50,10 @@ class Facts:
     dust: dict[str, DustLevel]
     hung_stages: tuple[str, ...] = ()
     link_fault: bool = False
+    #: sensors that could not be opened at start and have not delivered a frame since
+    absent: tuple[str, ...] = ()
+    #: the boom link has sent EDGE_STATUS (the service is up on the bus)
+    link_sending: bool = True
     first_set_done: bool = True
     uptime_s: float = 0.0
     stopping: bool = False
@@ -60,16 +71,18 @@ def decide_state(facts: Facts) -> tuple[ServiceState, str]:
         return ServiceState.FAULT, f"stage hung: {', '.join(facts.hung_stages)}"
     if facts.link_fault:
         return ServiceState.FAULT, "boom link fault"
-    if not facts.first_set_done and facts.uptime_s < BOOT_GRACE_S:
+    all_absent = bool(down) and not up and set(down) <= set(facts.absent)
+    if not facts.first_set_done and facts.uptime_s < BOOT_GRACE_S and not all_absent:
         return ServiceState.BOOT, "waiting for the first frame set"
     if not up:
-        return ServiceState.FAULT, "no sensor delivers frames"
+        missing = [f"{name} {'absent' if name in facts.absent else 'down'}" for name in down]
+        return ServiceState.FAULT, f"no sensor delivers frames: {', '.join(missing)}"
     if not seeing:
         return ServiceState.BLIND, f"dust: {', '.join(up)} blind"
     if not facts.first_set_done:
         return ServiceState.BOOT, "waiting for the first frame set"
     if down or dusty:
-        parts = [f"{name} down" for name in down]
+        parts = [f"{name} {'absent' if name in facts.absent else 'down'}" for name in down]
         parts += [f"{name} dust {facts.dust[name].name.lower()}" for name in dusty]
         return ServiceState.DEGRADED, ", ".join(parts)
     return ServiceState.OK, f"{len(up)} sensors up"
@@ -90,6 +103,7 @@ class Supervisor(threading.Thread):
         self._publish = publish
         self._halt = threading.Event()
         self._last_ping_s = 0.0
+        self._ready_sent = False
         self._stalled: set[str] = set()
         self.state = ServiceState.BOOT
         self.reason = "starting"
@@ -122,6 +136,10 @@ class Supervisor(threading.Thread):
         state, reason = decide_state(facts)
         self._set(state, reason)
         self._publish(state, facts)
+        if not self._ready_sent and facts.link_sending and not hung_names:
+            self._notifier.ready(f"{state.name}: {reason}")
+            self._ready_sent = True
+            log.info("ready (%s: %s)", state.name, reason)
         interval = self._notifier.watchdog_interval_s
         if interval is not None and not hung_names and now_s - self._last_ping_s >= interval:
             self._notifier.watchdog()
