@@ -277,3 +277,20 @@ def test_the_service_refuses_to_start_with_boom_frame_targets_and_no_measured_fr
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "never measured" in lines[0] and "edge calibrate boom" in lines[0]
+
+
+def test_recalibrating_the_sensors_keeps_the_boom_table(tmp_path, monkeypatch, capsys):
+    from calibration.sources import SensorCloud
+    from calibration.zero_adjust import ZeroAdjustment
+    from edge.commands import calibrate
+
+    out = _with_boom(_sensor_file(tmp_path / "cal.toml"), TRUE_POSE)
+    clouds = {name: SensorCloud(name, "", np.zeros((1, 3)), "x.ply") for name in ("a", "b")}
+    adjustment = ZeroAdjustment(np.eye(4), (-1.5, 1.5), (-1.5, 1.5), 0.0, 0.002, 1000, True)
+    fresh = Calibration({"left": SensorCalibration("SIM-LEFT", np.eye(4))}, {"date": "now"})
+    monkeypatch.setattr(calibrate, "_clouds", lambda *_: clouds)
+    monkeypatch.setattr(calibrate, "solve", lambda *_args, **_kw: (fresh, adjustment))
+    assert main(["calibrate", "--ply", "a=x.ply", "--ply", "b=x.ply", "--out", str(out)]) == 0
+    stored = read_calibration(out)
+    assert np.allclose(stored.sensors["left"].transform, np.eye(4))  # the new calibration
+    assert stored.boom is not None and np.allclose(stored.boom.transform, TRUE_POSE)

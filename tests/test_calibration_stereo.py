@@ -6,7 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.calfile import Calibration, SensorCalibration, read_calibration, write_calibration
+from calibration.calfile import (
+    BoomCalibration,
+    Calibration,
+    SensorCalibration,
+    read_calibration,
+    write_calibration,
+)
 from calibration.stereo import calibrate_pair
 from edge.cli import main
 
@@ -80,19 +86,23 @@ def test_rendered_boards_calibrate_below_half_a_pixel_with_the_true_geometry(pai
     assert turn < 0.2
 
 
-def test_stereo_cli_adds_the_stereo_table_and_keeps_the_sensors(pairs, tmp_path, capsys):
+def test_stereo_cli_adds_the_stereo_table_and_keeps_the_sensors_and_boom(pairs, tmp_path,
+                                                                        capsys):
     folder = tmp_path / "pairs"
     folder.mkdir()
     for index, (left, right) in enumerate(pairs):
         cv2.imwrite(str(folder / f"left_{index:02d}.png"), left)
         cv2.imwrite(str(folder / f"right_{index:02d}.png"), right)
     out = tmp_path / "cal.toml"
-    write_calibration(out, Calibration({"left": SensorCalibration("SN1", np.eye(4))}))
+    boom = BoomCalibration(np.eye(4), 0.002, 5)
+    write_calibration(out, Calibration({"left": SensorCalibration("SN1", np.eye(4))},
+                                       boom=boom))
     code = main(["calibrate", "stereo", "--pairs", str(folder), "--board", "9x6",
                  "--square-m", str(SQUARE_M), "--sensor", "pair", "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     stored = read_calibration(out)
     assert stored.sensors["left"].serial == "SN1"
+    assert stored.boom is not None and stored.boom.pairs == 5
     assert stored.stereo is not None and stored.stereo.sensor == "pair"
     assert stored.stereo.rms_px < 0.5
     assert stored.stereo.baseline_m == pytest.approx(0.12, abs=0.002)
