@@ -151,6 +151,10 @@ class SensorConfig(Section):
     preload_budget_mib: PositiveFloat = 1024.0  # refuse a preload that would hold more
     replay_latency_s: NonNegativeFloat = 0.0  # trigger to delivery, as a camera's transfer
     replay_jitter_s: NonNegativeFloat = 0.0  # scale of a half-normal extra delivery delay
+    # sim: the simulated device, a blaze-101 ("tof") or a stereo pair of 2D cameras whose
+    # left camera sits at position_m ("stereo", drivers/sim/stereo_camera.py)
+    camera: Literal["tof", "stereo"] = "tof"
+    baseline_m: Annotated[float, Field(ge=0.1, le=0.5)] = 0.3  # sim stereo: left to right
 
     @model_validator(mode="after")
     def _check(self) -> SensorConfig:
@@ -243,6 +247,27 @@ class SimConfig(Section):
             raise ValueError("rocks must be [min, max] with min <= max")
         if self.rock_size_m[0] > self.rock_size_m[1]:
             raise ValueError("rock_size_m must be [min, max] with min <= max")
+        return self
+
+
+class StereoConfig(Section):
+    """Depth from a stereo pair (edge/stereo): rectified images -> depth -> organized cloud."""
+
+    method: Literal["plane_sweep", "sgbm"] = "plane_sweep"
+    z_min_m: PositiveFloat = 2.0         # nearest plane / largest disparity searched
+    z_max_m: PositiveFloat = 6.0         # farthest plane / smallest disparity searched
+    window_px: Annotated[int, Field(ge=3, le=31)] = 9  # cost aggregation window (odd)
+    downsample: Literal[1, 2, 4] = 2     # plane sweep on the pair this many times smaller
+    lr_max_diff_px: NonNegativeFloat = 1.0  # left-right consistency: larger disagreement is NaN
+    min_texture: NonNegativeFloat = 2.0  # window intensity std (0-255) below this is NaN
+    uniqueness: Fraction = 0.03          # best cost must beat the second best by this fraction
+
+    @model_validator(mode="after")
+    def _check(self) -> StereoConfig:
+        if self.z_min_m >= self.z_max_m:
+            raise ValueError("z_min_m must be below z_max_m")
+        if self.window_px % 2 == 0:
+            raise ValueError("window_px must be odd")
         return self
 
 
@@ -495,6 +520,7 @@ class Config(Section):
     sim: SimConfig = SimConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     fusion: FusionConfig = FusionConfig()
+    stereo: StereoConfig = StereoConfig()
     pipeline: PipelineConfig = PipelineConfig()
     planning: PlanningConfig = PlanningConfig()
     can: CanConfig = CanConfig()

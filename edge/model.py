@@ -30,7 +30,9 @@ class Frame:
     `xyz_m` is organized (H x W x 3, float32, sensor frame, NaN invalid) for
     ToF sensors and None for 2D cameras, whose pictures are in `images`
     (e.g. {"left": ..., "right": ...} for a stereo pair). `truth_ids` is the
-    simulator's per-pixel rock id (-1 none), None for real sensors.
+    simulator's per-pixel rock id (-1 none), None for real sensors; for a
+    simulated stereo pair it is the left camera's, with `truth_depth_m` (H x W
+    float32, metres along the left camera's optical axis, NaN: nothing in range).
     """
 
     sensor: str
@@ -43,6 +45,7 @@ class Frame:
     images: dict[str, np.ndarray] = field(default_factory=dict)
     truth_ids: np.ndarray | None = None
     temperature_state: str | None = None
+    truth_depth_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -44,7 +44,7 @@ import numpy as np
 
 from drivers.base import SensorDisconnected
 from drivers.sim.optics import Optics, ViewUpdate
-from drivers.sim.world import SimWorld, TruthRock, sim_pose, sim_serial
+from drivers.sim.world import SimWorld, TruthRock, is_sim_tof, sim_pose, sim_serial, stereo_rig
 from edge.config import Config, ConfigError
 from edge.model import Frame
 
@@ -53,6 +53,9 @@ log = logging.getLogger(__name__)
 #: the per-pixel arrays of a simulated frame: (name, channels, dtype)
 _FIELDS = (("xyz_m", 3, np.float32), ("intensity", 1, np.uint16),
            ("confidence", 1, np.uint16), ("truth_ids", 1, np.int32))
+#: ... of a simulated stereo pair (`images` left and right, the left camera's truth)
+_STEREO_FIELDS = (("left", 1, np.uint8), ("right", 1, np.uint8), ("truth_ids", 1, np.int32),
+                  ("truth_depth_m", 1, np.float32))
 #: how long close() waits for the child before terminating it
 CLOSE_TIMEOUT_S = 5.0
 #: the render child's niceness: simulated cameras yield the processors to the service, as
@@ -64,13 +67,31 @@ PHYSICS_NICENESS = 19
 ADVANCE_PERIOD_S = 0.05
 
 
-def _frame_views(buffer: memoryview, optics: Optics) -> dict[str, np.ndarray]:
+class _Layout:
+    """What one simulated sensor's frames hold and their image size."""
+
+    def __init__(self, config: Config, name: str) -> None:
+        if is_sim_tof(config, name):
+            optics = Optics()
+            self.fields, self.width, self.height = _FIELDS, optics.width, optics.height
+        else:
+            rig = stereo_rig(config, name)
+            self.fields, self.width, self.height = _STEREO_FIELDS, rig.width, rig.height
+
+    def frame(self, arrays: dict[str, np.ndarray], **keys: object) -> Frame:
+        if "left" in arrays:
+            images = {side: arrays.pop(side) for side in ("left", "right")}
+            return Frame(**keys, xyz_m=None, images=images, **arrays)  # type: ignore[arg-type]
+        return Frame(**keys, **arrays)  # type: ignore[arg-type]
+
+
+def _frame_views(buffer: memoryview, layout: _Layout) -> dict[str, np.ndarray]:
     """The arrays of one frame laid out one after another in `buffer`. Made per frame
     and dropped after use: a view kept alive would stop the buffer from closing."""
     views, offset = {}, 0
-    for name, channels, dtype in _FIELDS:
-        shape = (optics.height, optics.width, channels) if channels > 1 else (
-            optics.height, optics.width)
+    for name, channels, dtype in layout.fields:
+        shape = (layout.height, layout.width, channels) if channels > 1 else (
+            layout.height, layout.width)
         count = int(np.prod(shape))
         views[name] = np.frombuffer(buffer, dtype=dtype, count=count, offset=offset
                                     ).reshape(shape)
@@ -78,9 +99,9 @@ def _frame_views(buffer: memoryview, optics: Optics) -> dict[str, np.ndarray]:
     return views
 
 
-def _frame_bytes(optics: Optics) -> int:
-    return sum(optics.width * optics.height * channels * np.dtype(dtype).itemsize
-               for _, channels, dtype in _FIELDS)
+def _frame_bytes(layout: _Layout) -> int:
+    return sum(layout.width * layout.height * channels * np.dtype(dtype).itemsize
+               for _, channels, dtype in layout.fields)
 
 
 class SimStation:
@@ -94,7 +115,8 @@ class SimStation:
         self._version = 0
         names = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
         context = multiprocessing.get_context("spawn")
-        self._buffers = {name: SharedMemory(create=True, size=_frame_bytes(self.optics))
+        self._layouts = {name: _Layout(config, name) for name in names}
+        self._buffers = {name: SharedMemory(create=True, size=_frame_bytes(self._layouts[name]))
                          for name in names}
         self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()))
         pipes = {name: context.Pipe() for name in names}
@@ -133,11 +155,12 @@ class SimStation:
         with self._locks[sensor_name]:
             reply = self._ask(pipe, (np.asarray(sensor_to_world, dtype=float), seq,
                                      timestamp_s, dust))
-            views = _frame_views(self._buffers[sensor_name].buf, self.optics)
+            layout = self._layouts[sensor_name]
+            views = _frame_views(self._buffers[sensor_name].buf, layout)
             arrays = {name: view.copy() for name, view in views.items()}
         self._version = reply
-        return Frame(sensor=sensor_name, serial=self._serials[sensor_name], seq=seq,
-                     timestamp_s=timestamp_s, **arrays)
+        return layout.frame(arrays, sensor=sensor_name, serial=self._serials[sensor_name],
+                            seq=seq, timestamp_s=timestamp_s)
 
     def break_rock_near(self, point_m: np.ndarray) -> bool:
         """As `SimWorld.break_rock_near`."""
@@ -219,7 +242,8 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
     physics = _PhysicsLink(world, to_physics)
     buffers = {name: SharedMemory(name=buffer_name) for name, buffer_name in buffer_names.items()}
     threads = [threading.Thread(target=_serve_sensor, name=f"station-{name}", daemon=True,
-                                args=(world, name, pipes[name], buffers[name]))
+                                args=(world, name, pipes[name], buffers[name],
+                                      _Layout(config, name)))
                for name in pipes]
     for thread in threads:
         thread.start()
@@ -241,7 +265,8 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
         buffer.close()
 
 
-def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMemory) -> None:
+def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMemory,
+                  layout: _Layout) -> None:
     while True:
         try:
             pose, seq, timestamp_s, dust = pipe.recv()
@@ -249,8 +274,9 @@ def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMe
             return
         try:
             frame = world.render(name, pose, seq=seq, timestamp_s=timestamp_s, dust=dust)
-            for field, view in _frame_views(buffer.buf, world.optics).items():
-                view[...] = getattr(frame, field)
+            for field, view in _frame_views(buffer.buf, layout).items():
+                view[...] = frame.images[field] if field in frame.images else getattr(frame,
+                                                                                      field)
         except Exception as exc:
             pipe.send(("error", f"{type(exc).__name__}: {exc}"))
             continue
@@ -310,7 +336,7 @@ def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
     _ignore_interrupts()
     world = SimWorld(config)
     world.start_s = start_s
-    simulated = [name for name, sensor in config.sensors.items() if sensor.driver == "sim"]
+    simulated = [name for name in config.sensors if is_sim_tof(config, name)]
     for name, pose in _poses(config, simulated).items():
         world.view(name, pose)  # from now on every change keeps it current
     sent = world.rocks

@@ -33,6 +33,7 @@ from drivers.sim.optics import (
 )
 from drivers.sim.pile import Pile
 from drivers.sim.rocks import RockMesh, make_rock, split
+from drivers.sim.stereo_camera import ImageModel, StereoCamera, StereoRig
 from drivers.sim.tof import measure
 from edge.config import Config, ConfigError
 from edge.model import Frame
@@ -109,6 +110,7 @@ class SimWorld:
         self._views: dict[str, tuple[tuple[int, bytes], CleanView, np.ndarray]] = {}
         self._loading = False
         self._pools: dict[str, NoisePool] = {}
+        self._stereo: dict[str, StereoCamera] = {}
         self._next_id = 0
         self._last_load_s: float | None = None
         self._cleared_since_s: float | None = None
@@ -151,6 +153,10 @@ class SimWorld:
                timestamp_s: float, dust: float | None = None) -> Frame:
         """One frame of `sensor_name` at a pose: ray cast once per geometry version and
         pose, then this frame's noise, dropout, flying pixels and dust."""
+        sensor = self._config.sensors.get(sensor_name)
+        if sensor is not None and sensor.camera == "stereo":
+            return self._render_stereo(sensor_name, sensor_to_world, seq=seq,
+                                       timestamp_s=timestamp_s, dust=dust)
         view = self.view(sensor_name, sensor_to_world)
         with self._lock:
             pool = self._pools.get(sensor_name)
@@ -158,7 +164,6 @@ class SimWorld:
             pool = NoisePool(self._seed, sensor_name, self.optics.width * self.optics.height)
             with self._lock:
                 pool = self._pools.setdefault(sensor_name, pool)
-        sensor = self._config.sensors.get(sensor_name)
         level = self._config.sim.dust if dust is None else float(dust)
         measured = measure(view, self.optics, self.model, pool, pool.frame_rng(seq),
                            float(np.clip(level, 0.0, 1.0)),
@@ -174,6 +179,25 @@ class SimWorld:
             confidence=measured.confidence,
             truth_ids=measured.truth_ids,
         )
+
+    def _render_stereo(self, sensor_name: str, sensor_to_world: np.ndarray, *, seq: int,
+                       timestamp_s: float, dust: float | None) -> Frame:
+        """A simulated stereo sensor's pair (drivers/sim/stereo_camera.py)."""
+        sensor = self._config.sensors[sensor_name]
+        with self._lock:
+            geometry = self._geometry
+            camera = self._stereo.get(sensor_name)
+        if camera is None:
+            camera = StereoCamera(sensor_name, stereo_rig(self._config, sensor_name),
+                                  ImageModel(), self._seed)
+            with self._lock:
+                camera = self._stereo.setdefault(sensor_name, camera)
+        level = self._config.sim.dust if dust is None else float(dust)
+        return camera.render(geometry.version, geometry.scene, geometry.rock_ids,
+                             geometry.reflectivity, sensor_to_world,
+                             serial=sim_serial(self._config, sensor_name), seq=seq,
+                             timestamp_s=timestamp_s, dust=float(np.clip(level, 0.0, 1.0)),
+                             exposure_s=sensor.exposure_time_s)
 
     def view(self, sensor_name: str, sensor_to_world: np.ndarray) -> CleanView:
         """`sensor_name`'s noise-free view of the current geometry from a pose: cast once
@@ -553,6 +577,17 @@ def sim_pose(config: Config, sensor_name: str) -> np.ndarray:
                                  sensor.roll_deg)
     except ValueError as exc:
         raise ConfigError(f"config key sensors.{sensor_name}.look_at_m: {exc}") from None
+
+
+def stereo_rig(config: Config, sensor_name: str) -> StereoRig:
+    """The optics of a simulated stereo sensor (its configured baseline)."""
+    return StereoRig(baseline_m=config.sensors[sensor_name].baseline_m)
+
+
+def is_sim_tof(config: Config, sensor_name: str) -> bool:
+    """Whether the sensor is a simulated blaze (not a simulated stereo pair)."""
+    sensor = config.sensors[sensor_name]
+    return sensor.driver == "sim" and sensor.camera == "tof"
 
 
 _SHARED_LOCK = threading.Lock()

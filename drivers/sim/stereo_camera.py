@@ -1,0 +1,293 @@
+"""Simulated stereo cameras: the simulated world seen by two 2D pinhole cameras.
+
+A sensor with `driver = "sim"` and `camera = "stereo"` is a pair of grey 2D
+cameras, the left one at `position_m` looking at `look_at_m` (axes as the
+blaze: x right, y down, z along the optical axis), the right one `baseline_m`
+further along the left camera's x axis, parallel to it. They image the same
+`SimWorld` as the simulated ToF sensors:
+
+- optics (`StereoRig`): 640 x 480 pixels, 60 degree horizontal field of view,
+  the principal point at the image centre, and lens distortion (OpenCV's
+  k1, k2, p1, p2, k3; a little different per camera). Each pixel's ray is cast
+  through its distorted position, so an image is what a real lens delivers and
+  rectification has real work to do;
+- surfaces: a procedural albedo per surface (three octaves of 3D value noise
+  in world coordinates, 2 to 12 cm cells, seeded per rock or grate part, so
+  texture moves with the rock and both cameras see the same texture) under
+  Lambertian shading from a floodlight above the station plus ambient light;
+- exposure (`exposure_time_s`, default 4 ms) scales the image; read and shot
+  noise, 8-bit quantisation and saturation follow;
+- dust of level L (0..1): haze, the surface seen through a transmission
+  exp(-0.5 L r) over the range r blended with a bright airlight (contrast
+  loss growing with distance), and speckle, bright motes of dust close to the
+  lens on 1.5 % x L of the pixels, different in each camera;
+- truth: the left camera's per-pixel rock id and depth (metres along its
+  optical axis), in `Frame.truth_ids` and `Frame.truth_depth_m`.
+
+The rig is parallel (no rotation between the cameras), so the rectified left
+camera's frame is the left camera's own: only the intrinsics change.
+
+Ray casting costs about 30-60 ms per camera, so it is done once per geometry
+version and pose (`CleanImage`); a frame only draws noise, haze and speckle.
+Shadows are not cast.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+
+from calibration.calfile import StereoCalibration
+from drivers.sim.optics import NoisePool, _cast_in_chunks
+from edge.model import Frame
+
+_jit = numba.njit(cache=True, nogil=True)
+SIDES = ("left", "right")
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """The pair's optics: one pinhole model for both, distortion per camera."""
+
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 60.0
+    baseline_m: float = 0.3
+    left_distortion: tuple[float, ...] = (-0.08, 0.03, 0.0004, -0.0003, 0.0)
+    right_distortion: tuple[float, ...] = (-0.075, 0.028, -0.0003, 0.0002, 0.0)
+    min_range_m: float = 0.3
+    max_range_m: float = 15.0
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """OpenCV camera matrix (pixel centres at integer coordinates)."""
+        return np.array([[self.focal_px, 0.0, (self.width - 1) / 2],
+                         [0.0, self.focal_px, (self.height - 1) / 2],
+                         [0.0, 0.0, 1.0]])
+
+    def distortion(self, side: str) -> np.ndarray:
+        return np.array(self.left_distortion if side == "left" else self.right_distortion)
+
+    @property
+    def right_to_left(self) -> np.ndarray:
+        """The right camera's pose in the left camera's frame: baseline_m along x."""
+        transform = np.eye(4)
+        transform[0, 3] = self.baseline_m
+        return transform
+
+    def calibration(self, sensor: str = "") -> StereoCalibration:
+        """The rig's exact calibration, as `edge calibrate stereo` would estimate it."""
+        return StereoCalibration(
+            image_size=(self.width, self.height),
+            left_matrix=self.matrix, left_distortion=self.distortion("left"),
+            right_matrix=self.matrix, right_distortion=self.distortion("right"),
+            right_to_left=self.right_to_left, rms_px=0.0, pairs=0, sensor=sensor)
+
+    def directions(self, side: str) -> np.ndarray:
+        """Unit ray of every pixel (through its distorted position) in its camera's
+        frame, (H*W) x 3 float32, row by row."""
+        return self._directions[side]
+
+    @cached_property
+    def _directions(self) -> dict[str, np.ndarray]:
+        cols, rows = np.meshgrid(np.arange(self.width, dtype=np.float64),
+                                 np.arange(self.height, dtype=np.float64))
+        pixels = np.stack([cols.ravel(), rows.ravel()], axis=1).reshape(-1, 1, 2)
+        out = {}
+        for side in SIDES:
+            normalized = cv2.undistortPoints(
+                pixels, self.matrix, self.distortion(side), None, None, None,
+                (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)).reshape(-1, 2)
+            rays = np.column_stack([normalized, np.ones(len(normalized))])
+            out[side] = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
+        return out
+
+
+@dataclass(frozen=True)
+class ImageModel:
+    """Light, exposure, sensor noise and dust of the simulated 2D cameras."""
+
+    exposure_s: float = 0.004
+    full_scale_exposure_s: float = 0.0055  # radiance 1 saturates at this exposure
+    light_m: tuple[float, float, float] = (2.0, -3.0, 9.0)  # floodlight, world frame
+    ambient: float = 0.25
+    albedo_per_reflectivity: float = 1.3
+    texture_contrast_rock: float = 0.55
+    texture_contrast_other: float = 0.35
+    texture_cells_m: tuple[float, ...] = (0.02, 0.045, 0.12)
+    texture_weights: tuple[float, ...] = (0.45, 0.35, 0.2)
+    read_noise_dn: float = 1.5
+    shot_noise_dn: float = 0.08  # variance per DN of signal
+    haze_per_m: float = 0.5  # at dust level 1
+    airlight: float = 0.8  # fraction of full scale
+    speckle_fraction: float = 0.015  # at dust level 1
+
+
+@dataclass(frozen=True)
+class CleanImage:
+    """One camera's noise-free view of one geometry version (flat pixel arrays)."""
+
+    radiance: np.ndarray  # float32, 0..~1 (albedo x shading)
+    range_m: np.ndarray  # float32 along the ray, NaN: nothing in range
+    depth_m: np.ndarray  # float32 along the optical axis, NaN: nothing in range
+    truth_ids: np.ndarray  # int32, -1 not a rock
+    prepared: dict = field(default_factory=dict, compare=False, repr=False)
+
+
+@_jit
+def _lattice(ix: np.int64, iy: np.int64, iz: np.int64, seed: np.int64) -> float:
+    h = (ix * np.int64(73856093)) ^ (iy * np.int64(19349663)) ^ (iz * np.int64(83492791))
+    h = h ^ (seed * np.int64(2654435761))
+    h = (h ^ (h >> np.int64(13))) * np.int64(1274126177)
+    h = h ^ (h >> np.int64(16))
+    return float(h & np.int64(0xFFFFFF)) / 16777216.0
+
+
+@_jit
+def _value_noise(points: np.ndarray, seeds: np.ndarray, cells_m: np.ndarray,
+                 weights: np.ndarray) -> np.ndarray:
+    """Octaves of trilinear value noise at world points, 0..1 (seeded per surface)."""
+    out = np.zeros(len(points), dtype=np.float32)
+    for at in range(len(points)):
+        total = 0.0
+        for octave in range(len(cells_m)):
+            px = points[at, 0] / cells_m[octave]
+            py = points[at, 1] / cells_m[octave]
+            pz = points[at, 2] / cells_m[octave]
+            fx, fy, fz = np.floor(px), np.floor(py), np.floor(pz)
+            tx, ty, tz = px - fx, py - fy, pz - fz
+            tx = tx * tx * (3 - 2 * tx)
+            ty = ty * ty * (3 - 2 * ty)
+            tz = tz * tz * (3 - 2 * tz)
+            ix, iy, iz = np.int64(fx), np.int64(fy), np.int64(fz)
+            seed = np.int64(seeds[at]) * np.int64(7) + np.int64(octave)
+            value = 0.0
+            for dx in range(2):
+                wx = tx if dx else 1 - tx
+                for dy in range(2):
+                    wy = ty if dy else 1 - ty
+                    for dz in range(2):
+                        wz = tz if dz else 1 - tz
+                        value += wx * wy * wz * _lattice(ix + dx, iy + dy, iz + dz, seed)
+            total += weights[octave] * value
+        out[at] = total
+    return out
+
+
+def cast_image(scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
+               camera_to_world: np.ndarray, directions: np.ndarray, rig: StereoRig,
+               model: ImageModel) -> CleanImage:
+    """Ray-cast one camera and shade every hit: albedo texture x Lambert + ambient."""
+    pose = np.asarray(camera_to_world, dtype=np.float64)
+    directions_world = (directions.astype(np.float64) @ pose[:3, :3].T).astype(np.float32)
+    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rays[:, :3] = pose[:3, 3]
+    rays[:, 3:] = directions_world
+    t_hit, geometry, normals = _cast_in_chunks(scene, rays)
+    hit = (np.isfinite(t_hit) & (t_hit >= rig.min_range_m) & (t_hit <= rig.max_range_m)
+           & (geometry < len(rock_ids)))
+    safe = np.where(hit, geometry, 0).astype(np.int64)
+    t = np.where(hit, t_hit, 0.0).astype(np.float64)
+    points = pose[:3, 3] + directions_world.astype(np.float64) * t[:, None]
+    ids = np.where(hit, rock_ids[safe], -1).astype(np.int32)
+    # surface seeds: rocks by id, grate parts by (negative) geometry index
+    seeds = np.where(ids >= 0, ids.astype(np.int64) + 1000, -safe - 1)
+    texture = _value_noise(points, seeds, np.asarray(model.texture_cells_m, dtype=np.float64),
+                           np.asarray(model.texture_weights, dtype=np.float64))
+    contrast = np.where(ids >= 0, model.texture_contrast_rock, model.texture_contrast_other)
+    albedo = (model.albedo_per_reflectivity * reflectivity[safe]
+              * (1.0 - contrast + 2.0 * contrast * texture))
+    facing = np.where((np.einsum("ij,ij->i", normals, directions_world) > 0)[:, None],
+                      -normals, normals).astype(np.float64)
+    to_light = np.asarray(model.light_m, dtype=np.float64) - points
+    to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
+    lambert = np.clip(np.einsum("ij,ij->i", facing, to_light), 0.0, 1.0)
+    radiance = np.where(hit, albedo * (model.ambient + (1 - model.ambient) * lambert), 0.0)
+    range_m = np.where(hit, t_hit, np.nan).astype(np.float32)
+    return CleanImage(radiance=radiance.astype(np.float32), range_m=range_m,
+                      depth_m=(range_m * directions[:, 2]).astype(np.float32), truth_ids=ids)
+
+
+def expose(image: CleanImage, model: ImageModel, exposure_s: float, dust: float,
+           pool: NoisePool, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """One 8-bit picture of a clean image: exposure, haze, speckle, noise, quantisation."""
+    key = (round(dust, 6), exposure_s)
+    if key not in image.prepared:
+        signal = image.radiance * np.float32(255.0 * exposure_s / model.full_scale_exposure_s)
+        if dust > 0:
+            path = np.nan_to_num(image.range_m, nan=image.range_m[np.isfinite(image.range_m)]
+                                 .max(initial=10.0))
+            transmission = np.exp(-model.haze_per_m * dust * path).astype(np.float32)
+            signal = signal * transmission + np.float32(255 * model.airlight) * (1 - transmission)
+        sigma = np.sqrt(model.read_noise_dn ** 2 + model.shot_noise_dn * signal)
+        image.prepared.clear()  # one (dust, exposure) at a time: the latest
+        image.prepared[key] = (signal.astype(np.float32), sigma.astype(np.float32))
+    signal, sigma = image.prepared[key]
+    values = signal + sigma * pool.normals(rng)
+    picture = np.clip(values + 0.5, 0, 255).astype(np.uint8).reshape(shape)
+    count = int(rng.binomial(picture.size, model.speckle_fraction * dust)) if dust > 0 else 0
+    if count:
+        height, width = shape
+        rows = rng.integers(0, height - 1, size=count)
+        cols = rng.integers(0, width - 1, size=count)
+        brightness = rng.uniform(180, 255, size=count).astype(np.uint8)
+        for drow in (0, 1):  # motes of 2 x 2 pixels
+            for dcol in (0, 1):
+                picture[rows + drow, cols + dcol] = np.maximum(
+                    picture[rows + drow, cols + dcol], brightness)
+    return picture
+
+
+class StereoCamera:
+    """One simulated stereo sensor: its rig, cached clean images and noise pools."""
+
+    def __init__(self, name: str, rig: StereoRig, model: ImageModel, seed: list[int]) -> None:
+        self.name = name
+        self.rig = rig
+        self.model = model
+        size = rig.width * rig.height
+        self._pools = {side: NoisePool(seed, f"{name}.{side}", size) for side in SIDES}
+        self._views: dict[str, tuple[tuple[int, bytes], CleanImage]] = {}
+        self._lock = threading.Lock()
+
+    def clean(self, side: str, version: int, scene: Any, rock_ids: np.ndarray,
+              reflectivity: np.ndarray, pose: np.ndarray) -> CleanImage:
+        """`side`'s clean image of geometry `version` from the left camera's `pose`."""
+        key = (version, np.asarray(pose, dtype=float).tobytes())
+        with self._lock:
+            cached = self._views.get(side)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        camera_to_world = np.asarray(pose, dtype=float)
+        if side == "right":
+            camera_to_world = camera_to_world @ self.rig.right_to_left
+        image = cast_image(scene, rock_ids, reflectivity, camera_to_world,
+                           self.rig.directions(side), self.rig, self.model)
+        with self._lock:
+            self._views[side] = (key, image)
+        return image
+
+    def render(self, version: int, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
+               pose: np.ndarray, *, serial: str, seq: int, timestamp_s: float, dust: float,
+               exposure_s: float | None) -> Frame:
+        shape = (self.rig.height, self.rig.width)
+        exposure = self.model.exposure_s if exposure_s is None else exposure_s
+        images, clean = {}, {}
+        for side in SIDES:
+            clean[side] = self.clean(side, version, scene, rock_ids, reflectivity, pose)
+            images[side] = expose(clean[side], self.model, exposure, dust, self._pools[side],
+                                  self._pools[side].frame_rng(seq), shape)
+        return Frame(sensor=self.name, serial=serial, seq=seq, timestamp_s=timestamp_s,
+                     xyz_m=None, images=images,
+                     truth_ids=clean["left"].truth_ids.reshape(shape),
+                     truth_depth_m=clean["left"].depth_m.reshape(shape))

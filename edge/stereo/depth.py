@@ -1,0 +1,94 @@
+"""`StereoDepth`: a raw stereo pair in, depth and the organized cloud out.
+
+Depth is metres along the rectified left camera's optical axis (NaN invalid),
+z = f b / d for disparity d; the cloud is that camera's frame (x right, y
+down, z forward), H x W x 3 float32, so fusion, health and every segmenter
+take a stereo frame like a ToF frame. `with_depth` makes that Frame: `xyz_m`
+filled, the raw pictures kept in `images`, and simulator truth (per raw left
+pixel) moved to the rectified pixel grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from calibration.calfile import StereoCalibration
+from edge.config import StereoConfig
+from edge.model import Frame
+from edge.stereo.plane_sweep import plane_sweep_disparity
+from edge.stereo.rectify import Rectifier
+from edge.stereo.sgbm import SgbmMatcher
+
+
+@dataclass(frozen=True)
+class DepthResult:
+    depth_m: np.ndarray  # H x W float32, NaN invalid
+    xyz_m: np.ndarray  # H x W x 3 float32, rectified left camera frame
+    left: np.ndarray  # the rectified left image
+    right: np.ndarray
+
+
+class StereoDepth:
+    """Rectification maps and the matcher of one calibration, made once."""
+
+    def __init__(self, calibration: StereoCalibration, settings: StereoConfig) -> None:
+        self.calibration = calibration
+        self.settings = settings
+        self.rectifier = Rectifier(calibration)
+        self.geometry = self.rectifier.geometry
+        self._sgbm = (SgbmMatcher(self.geometry, settings) if settings.method == "sgbm"
+                      else None)
+        height, width = self.geometry.height, self.geometry.width
+        cols, rows = np.meshgrid(np.arange(width, dtype=np.float32),
+                                 np.arange(height, dtype=np.float32))
+        self._rays = np.stack([(cols - self.geometry.cx) / self.geometry.focal_px,
+                               (rows - self.geometry.cy) / self.geometry.focal_px,
+                               np.ones_like(cols)], axis=-1)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Disparity of a rectified pair by the configured method."""
+        if self._sgbm is not None:
+            return self._sgbm.disparity(left, right)
+        return plane_sweep_disparity(left, right, self.geometry, self.settings)
+
+    def compute(self, left: np.ndarray, right: np.ndarray) -> DepthResult:
+        """Depth and cloud of a raw pair."""
+        if left.shape[:2] != right.shape[:2]:
+            raise ValueError(f"stereo pair of different sizes: left {left.shape[:2]}, right "
+                             f"{right.shape[:2]}")
+        rect_left, rect_right = self.rectifier.rectify_pair(left, right)
+        disparity = self.disparity(rect_left, rect_right)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = (self.geometry.focal_px * self.geometry.baseline_m / disparity
+                     ).astype(np.float32)
+        depth[~(depth > 0)] = np.nan
+        return DepthResult(depth, self._rays * depth[..., None], rect_left, rect_right)
+
+    def with_depth(self, frame: Frame) -> tuple[Frame, DepthResult]:
+        """`frame` (a stereo pair) with `xyz_m` from its pictures."""
+        if "left" not in frame.images or "right" not in frame.images:
+            raise ValueError(f"{frame.sensor}: frame {frame.seq} has no left/right pictures")
+        result = self.compute(frame.images["left"], frame.images["right"])
+        truth_ids = truth_depth = None
+        if frame.truth_ids is not None:
+            truth_ids = self.rectifier.rectify(
+                "left", np.asarray(frame.truth_ids, dtype=np.float32) + 1.0, nearest=True)
+            truth_ids = np.nan_to_num(truth_ids, nan=0.0).astype(np.int32) - 1
+        if frame.truth_depth_m is not None:
+            truth_depth = self._truth_depth(np.asarray(frame.truth_depth_m, np.float32))
+        return replace(frame, xyz_m=result.xyz_m, truth_ids=truth_ids,
+                       truth_depth_m=truth_depth), result
+
+    def _truth_depth(self, raw_depth_m: np.ndarray) -> np.ndarray:
+        """The raw left camera's depth on the rectified grid, along the rectified axis.
+
+        Nearest raw pixel; the depth turned by R1 (exact for the simulator's parallel
+        rigs, where R1 is the identity, close for small R1)."""
+        rotation = self.geometry.left_rotation
+        depth = self.rectifier.rectify("left", raw_depth_m, nearest=True)
+        if np.allclose(rotation, np.eye(3), atol=1e-9):
+            return depth
+        raw_rays = self._rays @ rotation  # R1^T: each rectified ray in the raw frame
+        return (depth / raw_rays[..., 2]).astype(np.float32)

@@ -1,0 +1,177 @@
+"""Plane-sweep depth (Niu et al. 2019, equations 1-5) on a rectified pair.
+
+The scene is swept by fronto-parallel planes z_j between `z_min_m` and
+`z_max_m`. A left pixel (u, v) put on plane j (equation 1) and projected into
+the right camera (equations 2-3) lands, for a rectified pair, at
+(u - f b / z_j, v): each plane's homography is a shift along the row by its
+disparity f b / z_j. The planes are therefore spaced one pixel of disparity
+apart (uniform in 1/z, about 1 cm apart at 4 m for a 0.3 m baseline), the
+spacing at which no depth hypothesis falls between two pixels.
+
+Cost (equation 4): the absolute difference of the two images after a local
+mean is subtracted from each (a window of `window_px`: a hazed or differently
+exposed image keeps its texture, not its brightness), aggregated over a
+`window_px` box (the aggregation of equation 5). The arg-min over the planes
+is refined to sub-pixel disparity by the equiangular fit through the best
+cost and its two neighbours (suited to absolute-difference costs, where a
+parabola pulls towards whole pixels).
+
+The sweep is streamed: each plane's aggregated cost updates the running best,
+its neighbours, the best non-adjacent cost (uniqueness) and the right view's
+best (the left-right check) in one compiled pass, so no H x W x M cost volume
+is stored. A pixel is invalid (NaN) when its best plane is the first or last
+(outside the range), its window has too little texture (`min_texture`, the
+intensity standard deviation), the best cost does not beat the next distinct
+minimum by `uniqueness`, or the right view's best plane for its match differs
+by more than `lr_max_diff_px`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numba
+import numpy as np
+
+from edge.config import StereoConfig
+from edge.stereo.rectify import RectifiedGeometry
+
+
+def disparity_range(geometry: RectifiedGeometry, settings: StereoConfig) -> tuple[int, int]:
+    """Whole-pixel disparities of the first (farthest) and last (nearest) planes."""
+    low = math.floor(geometry.disparity_px(settings.z_max_m))
+    high = math.ceil(geometry.disparity_px(settings.z_min_m))
+    return max(low, 1), max(high, low + 2)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: int,
+           texture: np.ndarray, min_texture: float, uniqueness: float, lr_max: float
+           ) -> np.ndarray:
+    """The whole sweep, row by row: per plane, the column sums of the absolute
+    differences over the window's rows (kept from row to row: two differences per
+    plane and column), their running sum along the row (the aggregated cost of
+    every left pixel), folded into the row's running minima; then the row's
+    disparities. Only W-long state per row and one planes x W table of column sums
+    are touched, which stay in the processor's cache: streaming full-image minima
+    plane by plane cost three times as much in memory traffic."""
+    height, width = left.shape
+    out = np.full((height, width), np.nan, dtype=np.float32)
+    columns = np.zeros((planes, width), dtype=np.float32)
+    best = np.empty(width, np.float32)
+    second = np.empty(width, np.float32)
+    before = np.empty(width, np.float32)
+    after = np.empty(width, np.float32)
+    previous = np.empty(width, np.float32)
+    right_best = np.empty(width, np.float32)
+    best_plane = np.empty(width, np.int32)
+    right_plane = np.empty(width, np.int32)
+    for plane in range(planes):  # the first row's window, rows clamped at the border
+        shift = low + plane
+        for dv in range(-radius, radius + 1):
+            row = min(max(dv, 0), height - 1)
+            for u in range(shift, width):
+                columns[plane, u] += abs(left[row, u] - right[row, u - shift])
+    for v in range(height):
+        if v > 0:
+            enter, leave = min(v + radius, height - 1), max(v - radius - 1, 0)
+            for plane in range(planes):
+                shift = low + plane
+                for u in range(shift, width):
+                    columns[plane, u] += (abs(left[enter, u] - right[enter, u - shift])
+                                          - abs(left[leave, u] - right[leave, u - shift]))
+        best[:] = np.inf
+        second[:] = np.inf
+        before[:] = np.inf
+        after[:] = np.inf
+        previous[:] = np.inf
+        right_best[:] = np.inf
+        best_plane[:] = -1
+        right_plane[:] = -1000
+        for plane in range(planes):
+            shift = low + plane
+            # running box sum along the row over the valid columns [shift, width)
+            total = np.float32(radius) * columns[plane, shift]
+            for k in range(radius + 1):
+                total += columns[plane, min(shift + k, width - 1)]
+            for u in range(shift):
+                previous[u] = np.inf
+            for u in range(shift, width):
+                cost = total
+                total += (columns[plane, min(u + radius + 1, width - 1)]
+                          - columns[plane, max(u - radius, shift)])
+                adjacent = best_plane[u] == plane - 1
+                if cost < best[u]:
+                    if not adjacent and best[u] < second[u]:
+                        second[u] = best[u]
+                    before[u] = previous[u]
+                    after[u] = np.inf
+                    best[u] = cost
+                    best_plane[u] = plane
+                elif adjacent:
+                    after[u] = cost
+                elif cost < second[u]:
+                    second[u] = cost
+                previous[u] = cost
+                if cost < right_best[u - shift]:
+                    right_best[u - shift] = cost
+                    right_plane[u - shift] = plane
+        for u in range(width):
+            plane = best_plane[u]
+            if plane <= 0 or plane >= planes - 1 or texture[v, u] < min_texture:
+                continue
+            cost, cost_before, cost_after = best[u], before[u], after[u]
+            if not (np.isfinite(cost_before) and np.isfinite(cost_after)):
+                continue
+            if second[u] < cost * (1.0 + uniqueness):
+                continue
+            match = u - (low + plane)
+            if match < 0 or abs(right_plane[match] - plane) > lr_max:
+                continue
+            spread = max(cost_before, cost_after) - cost
+            offset = 0.0 if spread <= 0 else 0.5 * (cost_before - cost_after) / spread
+            out[v, u] = low + plane + offset
+    return out
+
+
+def _zero_mean(image: np.ndarray, window: int) -> np.ndarray:
+    image = image.astype(np.float32)
+    return image - cv2.blur(image, (window, window), borderType=cv2.BORDER_REFLECT)
+
+
+def texture_std(image: np.ndarray, window: int) -> np.ndarray:
+    """Intensity standard deviation over each pixel's `window` box (0-255 units)."""
+    image = image.astype(np.float32)
+    mean = cv2.blur(image, (window, window), borderType=cv2.BORDER_REFLECT)
+    mean_sq = cv2.blur(image * image, (window, window), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+
+
+def plane_sweep_disparity(left: np.ndarray, right: np.ndarray, geometry: RectifiedGeometry,
+                          settings: StereoConfig) -> np.ndarray:
+    """Disparity (full-resolution pixels, float32, NaN invalid) of a rectified grey pair.
+
+    With `downsample` n > 1 the sweep runs on the pair halved (cv2.pyrDown) until it
+    is n times smaller, over n times fewer planes, and the disparity comes back to
+    full resolution (each coarse pixel's value, times n, on its n x n pixels): 8 times
+    less work at 2, for about 1.4 times the depth error (docs/perception.md)."""
+    scale = 1
+    while scale < settings.downsample:
+        left, right = cv2.pyrDown(left), cv2.pyrDown(right)
+        scale *= 2
+    window = settings.window_px
+    low, high = disparity_range(geometry, settings)
+    low, high = low // scale, -(-high // scale)
+    height, width = left.shape[:2]
+    high = min(high, width - window)
+    if high - low < 2:
+        return np.full((geometry.height, geometry.width), np.nan, np.float32)
+    disparity = _sweep(_zero_mean(left, window), _zero_mean(right, window), low,
+                       high - low + 1, window // 2, texture_std(left, window),
+                       float(settings.min_texture), float(settings.uniqueness),
+                       float(math.ceil(settings.lr_max_diff_px / scale)))
+    if scale == 1:
+        return disparity
+    return scale * cv2.resize(disparity, (geometry.width, geometry.height),
+                              interpolation=cv2.INTER_NEAREST)

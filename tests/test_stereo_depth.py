@@ -1,0 +1,112 @@
+"""Simulated stereo pairs, their rectification, and plane-sweep / SGBM depth against truth."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.sim.world import SimWorld, sim_pose, stereo_rig
+from edge.config import Config, SensorConfig, SimConfig, StereoConfig
+from edge.model import Frame
+from edge.stereo.depth import StereoDepth
+from edge.stereo.rectify import Rectifier
+
+
+def _config(**stereo: object) -> Config:
+    sensor = SensorConfig(driver="sim", camera="stereo", position_m=(-0.2, -1.6, 3.4),
+                          look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
+    return Config(sensors={"cam": sensor}, sim=SimConfig(seed=11, process=False),
+                  stereo=StereoConfig(**stereo))
+
+
+@pytest.fixture(scope="module")
+def rendered() -> tuple[Config, Frame]:
+    config = _config()
+    world = SimWorld(config)
+    return config, world.render("cam", sim_pose(config, "cam"), seq=0, timestamp_s=0.0)
+
+
+def test_a_simulated_stereo_sensor_renders_two_textured_pictures_with_truth(rendered):
+    config, frame = rendered
+    left, right = frame.images["left"], frame.images["right"]
+    assert frame.xyz_m is None
+    assert left.shape == right.shape == (480, 640) and left.dtype == np.uint8
+    assert not np.array_equal(left, right)  # two viewpoints, independent noise
+    assert frame.truth_ids.shape == frame.truth_depth_m.shape == (480, 640)
+    rock = frame.truth_ids >= 0
+    assert 0.02 < rock.mean() < 0.9
+    # rocks at 3-4.5 m from the 3.4 m high camera; texture everywhere
+    assert 2.5 < np.nanmedian(frame.truth_depth_m[rock]) < 5.0
+    assert cv2.Laplacian(left, cv2.CV_32F)[rock].std() > 3.0
+
+
+def test_dust_hazes_the_pictures_and_adds_speckle(rendered):
+    config, clear = rendered
+    world = SimWorld(config)
+    dusty = world.render("cam", sim_pose(config, "cam"), seq=0, timestamp_s=0.0, dust=0.8)
+    for side in ("left", "right"):
+        assert dusty.images[side].std() < 0.7 * clear.images[side].std()  # contrast lost
+        assert dusty.images[side].mean() > clear.images[side].mean()  # bright airlight
+
+
+def test_rectified_rendered_pair_puts_matching_points_on_one_row(rendered):
+    config, frame = rendered
+    rectifier = Rectifier(stereo_rig(config, "cam").calibration())
+    geometry = rectifier.geometry
+    truth_depth = rectifier.rectify("left", frame.truth_depth_m, nearest=True)
+
+    def track(source: np.ndarray, target: np.ndarray, points: np.ndarray,
+              start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        found, status, _ = cv2.calcOpticalFlowPyrLK(
+            source, target, points, start.copy(), winSize=(15, 15), maxLevel=1,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        return found, status.ravel() == 1
+
+    left, right = rectifier.rectify_pair(frame.images["left"], frame.images["right"])
+    # corners tracked left -> right, each started at the column its true depth predicts
+    # (the search only has to find the row), kept where tracking back returns to them
+    corners = cv2.goodFeaturesToTrack(left, 400, 0.01, 8)
+    cols, rows = corners[:, 0, 0].astype(int), corners[:, 0, 1].astype(int)
+    disparity = geometry.focal_px * geometry.baseline_m / truth_depth[rows, cols]
+    corners = corners[np.isfinite(disparity)]
+    start = corners.copy()
+    start[:, 0, 0] -= disparity[np.isfinite(disparity)]
+    matched, ok = track(left, right, corners, start)
+    back, back_ok = track(right, left, matched, corners)
+    ok &= back_ok & (np.linalg.norm(back - corners, axis=2).ravel() < 0.2)
+    row_error = np.abs(matched[ok, 0, 1] - corners[ok, 0, 1])
+    assert ok.sum() > 100
+    assert np.median(row_error) < 0.5 and np.percentile(row_error, 90) < 1.0
+
+
+@pytest.mark.parametrize("method", ["plane_sweep", "sgbm"])
+def test_depth_matches_the_rendered_truth_on_rock_surfaces(rendered, method):
+    config, frame = rendered
+    depth = StereoDepth(stereo_rig(config, "cam").calibration(), _config(method=method).stereo)
+    with_depth, result = depth.with_depth(frame)
+    truth, ids = with_depth.truth_depth_m, with_depth.truth_ids
+    rock = (ids >= 0) & np.isfinite(truth)
+    valid = np.isfinite(result.depth_m)
+    error = np.abs(result.depth_m - truth)[rock & valid] / truth[rock & valid]
+    assert valid[rock].mean() > 0.85
+    assert np.median(error) < 0.01
+    # the cloud is the depth along the rectified left optical axis, metres
+    assert with_depth.xyz_m.shape == (480, 640, 3) and with_depth.xyz_m.dtype == np.float32
+    np.testing.assert_array_equal(with_depth.xyz_m[..., 2], result.depth_m)
+    assert np.isnan(with_depth.xyz_m[~valid]).all()
+
+
+def test_depth_of_a_pair_with_nothing_to_match_is_invalid_not_invented():
+    config = _config()
+    depth = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo)
+    flat = np.full((480, 640), 128, np.uint8)
+    assert np.isnan(depth.compute(flat, flat).depth_m).all()
+
+
+def test_a_pair_of_the_wrong_size_is_refused_naming_the_sizes():
+    config = _config()
+    depth = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo)
+    small = np.zeros((240, 320), np.uint8)
+    with pytest.raises(ValueError, match="320 x 240"):
+        depth.compute(small, small)
