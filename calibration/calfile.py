@@ -111,7 +111,25 @@ def _matrix(value: object, shape: tuple[int, ...], where: str) -> np.ndarray:
     return matrix
 
 
-def _read_stereo(table: object, path: Path) -> StereoCalibration:
+def stereo_table(stereo: StereoCalibration) -> dict[str, object]:
+    """The [stereo] table as plain values (also how a recording's meta.json holds it)."""
+    return {
+        "sensor": stereo.sensor, "image_size": list(stereo.image_size),
+        "rms_px": float(stereo.rms_px), "pairs": int(stereo.pairs),
+        "left_matrix": np.asarray(stereo.left_matrix, float).tolist(),
+        "left_distortion": np.asarray(stereo.left_distortion, float).tolist(),
+        "right_matrix": np.asarray(stereo.right_matrix, float).tolist(),
+        "right_distortion": np.asarray(stereo.right_distortion, float).tolist(),
+        "right_to_left": np.asarray(stereo.right_to_left, float).tolist(),
+    }
+
+
+def stereo_from_table(table: object, where: str) -> StereoCalibration:
+    """A [stereo] table read back; CalibrationError naming `where` when malformed."""
+    return _read_stereo(table, where)
+
+
+def _read_stereo(table: object, path: Path | str) -> StereoCalibration:
     where = f"{path}: stereo"
     if not isinstance(table, dict):
         raise CalibrationError(f"{where}: must be a table")

@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 
 from calibration.calfile import CalibrationError
-from drivers import create_sensor, release_context
+from drivers import release_context
 from drivers.base import SensorError
 from edge.cloud_file import CloudFileError, read_cloud
 from edge.config import Config
@@ -91,6 +91,8 @@ def average_frames(xyz_frames: list[np.ndarray]) -> np.ndarray:
 def capture_live(config: Config, names: list[str], frames: int,
                  tick: Callable[[str], None] = lambda _: None) -> dict[str, SensorCloud]:
     """`frames` averaged frames of every named sensor, opened through the driver registry."""
+    from edge.stereo.sensor import create_sensor  # stereo sensors deliver their depth cloud
+
     context = {"start_monotonic_s": time.monotonic()}
     clouds = {}
     try:

@@ -10,11 +10,17 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from calibration.calfile import (
+    CalibrationError,
+    StereoCalibration,
+    stereo_from_table,
+    stereo_table,
+)
 from edge import __version__
 from edge.model import Frame
 
@@ -31,6 +37,9 @@ class RecordingMeta:
     sensors: dict[str, str]  # name -> serial
     units: str = "m"
     software_version: str = __version__
+    #: stereo sensors: the calibration their pictures need (rectification, depth), None
+    #: where it was not known when recording (the calibration file's [stereo] then)
+    stereo: dict[str, StereoCalibration | None] = field(default_factory=dict)
 
 
 def frame_file_name(seq: int, sensor: str) -> str:
@@ -40,20 +49,37 @@ def frame_file_name(seq: int, sensor: str) -> str:
 class RecordingWriter:
     """Writes frames into a recording directory; `meta.json` is written first."""
 
-    def __init__(self, directory: Path, sensors: dict[str, str]) -> None:
+    def __init__(self, directory: Path, sensors: dict[str, str],
+                 stereo: dict[str, StereoCalibration | None] | None = None) -> None:
+        """`stereo`: every stereo sensor with its calibration (None: not known), kept in
+        `meta.json` (an empty table for None)."""
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        meta = {"sensors": sensors, "units": "m", "software_version": __version__}
+        meta: dict[str, object] = {"sensors": sensors, "units": "m",
+                                   "software_version": __version__}
+        if stereo:
+            meta["stereo"] = {name: stereo_table(calibration) if calibration else {}
+                              for name, calibration in stereo.items()}
         (self.directory / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 
     def write(self, frame: Frame) -> Path:
-        if frame.xyz_m is None:
-            raise RecordingError(f"{frame.sensor}: only 3D frames can be recorded")
+        """A ToF frame (`xyz`) or a stereo pair (`left`, `right`, and the `xyz` it
+        produced when it carries one)."""
+        stereo = "left" in frame.images and "right" in frame.images
+        if frame.xyz_m is None and not stereo:
+            raise RecordingError(f"{frame.sensor}: a frame without xyz or a left/right pair "
+                                 f"cannot be recorded")
         arrays: dict[str, np.ndarray] = {
-            "xyz": np.asarray(frame.xyz_m, dtype=np.float32),
             "timestamp_ns": np.int64(round(frame.timestamp_s * 1e9)),
             "seq": np.int64(frame.seq),
         }
+        if frame.xyz_m is not None:
+            arrays["xyz"] = np.asarray(frame.xyz_m, dtype=np.float32)
+        if stereo:
+            arrays["left"] = np.asarray(frame.images["left"])
+            arrays["right"] = np.asarray(frame.images["right"])
+        if frame.truth_depth_m is not None:
+            arrays["truth_depth"] = np.asarray(frame.truth_depth_m, dtype=np.float32)
         if frame.intensity is not None:
             arrays["intensity"] = np.asarray(frame.intensity, dtype=np.uint16)
         if frame.confidence is not None:
@@ -76,7 +102,15 @@ def read_meta(directory: Path) -> RecordingMeta:
         raise RecordingError(f"{path}: malformed recording metadata ({exc})") from None
     if data.get("units", "m") != "m":
         raise RecordingError(f"{path}: units {data.get('units')!r}, expected 'm'")
-    return RecordingMeta(sensors, "m", str(data.get("software_version", "")))
+    tables = data.get("stereo", {})
+    if not isinstance(tables, dict):
+        raise RecordingError(f"{path}: malformed recording metadata (stereo is not a table)")
+    try:
+        stereo = {str(name): stereo_from_table(table, f"{path}: stereo.{name}") if table
+                  else None for name, table in tables.items()}
+    except CalibrationError as exc:
+        raise RecordingError(str(exc)) from None
+    return RecordingMeta(sensors, "m", str(data.get("software_version", "")), stereo)
 
 
 def read_frame(path: Path, sensor: str | None = None, serial: str = "") -> Frame:
@@ -86,7 +120,10 @@ def read_frame(path: Path, sensor: str | None = None, serial: str = "") -> Frame
     name = sensor or (match.group(2) if match else path.stem)
     try:
         with np.load(path, allow_pickle=False) as data:
-            xyz = np.asarray(data["xyz"], dtype=np.float32)
+            images = ({side: np.asarray(data[side]) for side in ("left", "right")}
+                      if "left" in data else {})
+            xyz = (np.asarray(data["xyz"], dtype=np.float32) if "xyz" in data or not images
+                   else None)
             frame = Frame(
                 sensor=name,
                 serial=serial,
@@ -95,14 +132,23 @@ def read_frame(path: Path, sensor: str | None = None, serial: str = "") -> Frame
                 xyz_m=xyz,
                 intensity=data.get("intensity"),
                 confidence=data.get("confidence"),
+                images=images,
                 truth_ids=data.get("truth_ids"),
+                truth_depth_m=data.get("truth_depth"),
             )
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such recording frame") from None
     except (OSError, ValueError, KeyError) as exc:
         raise RecordingError(f"{path}: not a recording frame ({exc})") from None
-    if xyz.ndim != 3 or xyz.shape[2] != 3:
+    if xyz is not None and (xyz.ndim != 3 or xyz.shape[2] != 3):
         raise RecordingError(f"{path}: xyz has shape {xyz.shape}, expected H x W x 3")
+    if images:
+        left, right = images["left"], images["right"]
+        if (left.shape != right.shape or left.ndim not in (2, 3) or left.dtype != np.uint8
+                or right.dtype != np.uint8):
+            raise RecordingError(f"{path}: left {left.shape} {left.dtype} and right "
+                                 f"{right.shape} {right.dtype} are not one pair of H x W "
+                                 f"(x 3) uint8 pictures")
     return frame
 
 

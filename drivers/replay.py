@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,14 +54,16 @@ MIB = 1024 * 1024
 
 def frame_nbytes(frame: Frame) -> int:
     """Bytes of a decoded frame's arrays (what preloading holds per frame)."""
-    arrays = (frame.xyz_m, frame.intensity, frame.confidence, frame.truth_ids)
+    arrays = (frame.xyz_m, frame.intensity, frame.confidence, frame.truth_ids,
+              frame.truth_depth_m, *frame.images.values())
     return sum(int(array.nbytes) for array in arrays if array is not None)
 
 
 def _read_only(frame: Frame) -> Frame:
     """The frame with its arrays made read-only: one decoded copy is handed out every
     loop, so no consumer may write into it."""
-    for array in (frame.xyz_m, frame.intensity, frame.confidence, frame.truth_ids):
+    for array in (frame.xyz_m, frame.intensity, frame.confidence, frame.truth_ids,
+                  frame.truth_depth_m, *frame.images.values()):
         if array is not None:
             array.setflags(write=False)
     return frame
@@ -227,16 +230,8 @@ class ReplaySensor(Sensor):
                 recorded = read_frame(self._files[index], self.name, self._serial)
             except RecordingError as exc:
                 raise FrameIncomplete(str(exc)) from None
-        return Frame(
-            sensor=self.name,
-            serial=self._serial,
-            seq=recorded.seq + self._loops * self._seq_span,
-            timestamp_s=trigger_s,
-            xyz_m=recorded.xyz_m,
-            intensity=recorded.intensity,
-            confidence=recorded.confidence,
-            truth_ids=recorded.truth_ids,
-        )
+        return replace(recorded, sensor=self.name, serial=self._serial,
+                       seq=recorded.seq + self._loops * self._seq_span, timestamp_s=trigger_s)
 
     def stats(self) -> dict[str, Any]:
         return {"frames": self._delivered, "loops": self._loops, "position": self._index}

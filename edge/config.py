@@ -281,6 +281,7 @@ class CalibrationConfig(Section):
     icp_voxels_m: tuple[PositiveFloat, ...] = (0.08, 0.04, 0.02, 0.015)
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.015
+    stereo_max_rmse_m: PositiveFloat = 0.03  # ... where a stereo sensor's depth takes part
     max_see_through: Fraction = 0.08
     plane_distance_m: PositiveFloat = 0.02
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
@@ -451,6 +452,8 @@ class HealthConfig(Section):
     valid_ratio_clear: Fraction = 0.9
     bar_noise_clear_m: PositiveFloat = 0.01
     bar_noise_full_m: PositiveFloat = 0.08
+    image_contrast_clear: Annotated[float, Field(gt=0, le=1)] = 0.35  # stereo: clear view's
+    image_texture_clear: Annotated[float, Field(gt=0, le=1)] = 0.0065  # ... grey-level figures
     sensor_lost_s: PositiveFloat = 1.0
     stage_hang_s: PositiveFloat = 8.0
 

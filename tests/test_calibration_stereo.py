@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -120,3 +122,18 @@ def test_wrong_board_size_is_refused_with_what_to_check(pairs, tmp_path, capsys)
     assert code == 1
     assert "check --board" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_stereo_cli_calibrates_opencvs_real_sample_pairs(tmp_path, capsys):
+    """OpenCV's own chessboard photographs (tests/data/opencv-stereo, its licence note
+    beside them): 13 pairs, 9 x 6 inner corners, 25 mm squares."""
+    data = Path(__file__).parent / "data" / "opencv-stereo"
+    out = tmp_path / "calibration.toml"
+    assert main(["calibrate", "stereo", "--pairs", str(data), "--board", "9x6",
+                 "--square-m", "0.025", "--sensor", "right", "--out", str(out)]) == 0
+    stereo = read_calibration(out).stereo
+    assert stereo is not None and stereo.pairs == 13 and stereo.sensor == "right"
+    assert stereo.rms_px < 0.5
+    assert stereo.baseline_m == pytest.approx(0.0836, abs=0.002)  # OpenCV's sample: 83.6 mm
+    assert stereo.left_matrix[0, 0] == pytest.approx(535.9, rel=0.02)  # its left_intrinsics
+    assert "13 pairs" in capsys.readouterr().out

@@ -11,7 +11,7 @@ import pytest
 
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
-from drivers.recording import RecordingWriter, frame_files
+from drivers.recording import RecordingWriter, frame_files, read_frame, read_meta
 from edge.cli import main
 from edge.config import Config, ConfigError
 from edge.model import Frame
@@ -156,7 +156,7 @@ rate_hz = 100.0
         assert data["xyz"].shape == (400, 400, 3) and data["xyz"].dtype == np.float32
 
 
-def test_edge_record_refuses_a_stereo_pair_the_format_cannot_hold(viky, tmp_path, capsys):
+def test_edge_record_records_a_genicam_stereo_pair_raw_before_it_is_calibrated(viky, tmp_path):
     site = site_file(
         tmp_path,
         f"""
@@ -165,12 +165,22 @@ driver = "stereo"
 left_serial = "0"
 right_serial = "1"
 cti = "{viky}"
+rate_hz = 100.0
+
+[sensors.right]
+driver = "blaze"
+serial = "2"
+cti = "{viky}"
+rate_hz = 100.0
 """,
     )
-    assert (
-        main(["record", "--config", str(site), "--frames", "1", "--out", str(tmp_path / "r")]) == 2
-    )
-    assert "left are 2D stereo cameras" in capsys.readouterr().err
+    out = tmp_path / "r"
+    assert main(["record", "--config", str(site), "--frames", "1", "--out", str(out)]) == 0
+    assert read_meta(out).stereo == {"left": None}  # no [stereo] table yet: pictures only
+    frame = read_frame(out / "000000_left.npz")
+    assert frame.xyz_m is None
+    assert frame.images["left"].shape == frame.images["right"].shape
+    assert frame.images["left"].dtype == np.uint8
 
 
 def test_edge_record_of_an_absent_device_exits_1_naming_it(viky, tmp_path, capsys):

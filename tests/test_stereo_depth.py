@@ -110,3 +110,17 @@ def test_a_pair_of_the_wrong_size_is_refused_naming_the_sizes():
     small = np.zeros((240, 320), np.uint8)
     with pytest.raises(ValueError, match="320 x 240"):
         depth.compute(small, small)
+
+
+def test_the_image_dust_score_is_low_in_clear_air_and_blind_in_thick_dust(rendered):
+    from edge.health.dust import image_dust_score
+
+    config, clear = rendered
+    health = config.health
+    world = SimWorld(config)
+    thick = world.render("cam", sim_pose(config, "cam"), seq=0, timestamp_s=0.0, dust=0.6)
+    score = lambda frame: image_dust_score(frame.images["left"],  # noqa: E731
+                                           health.image_contrast_clear,
+                                           health.image_texture_clear)
+    assert score(clear) < health.dust_degraded
+    assert score(thick) >= health.dust_blind

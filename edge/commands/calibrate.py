@@ -1,4 +1,4 @@
-"""Register the ToF sensors, put the world frame on the grate, write the calibration file.
+"""Register the sensors (ToF, stereo), put the world frame on the grate, write the file.
 
     edge calibrate [--config FILE] [--ply NAME=FILE ...] [--units mm|m] [--init FILE]
                    [--coarse auto|features] [--origin X,Y,Z] [--out FILE] [--check]
@@ -34,7 +34,7 @@ from calibration.check import combined_rmse_m, pair_residuals, world_points
 from calibration.registration import register_sensors
 from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
-from edge.config import Config, ConfigError, load_config
+from edge.config import CalibrationConfig, Config, ConfigError, load_config
 from edge.poses import look_at_transform
 
 DEFAULT_OUT = "calibration.toml"
@@ -98,11 +98,16 @@ def _clouds(args: argparse.Namespace, config: Config, bar: tqdm) -> dict[str, Se
             serial = config.sensors[name].serial if name in config.sensors else ""
             clouds[name] = read_cloud_file(name, path, args.units, serial)
         return clouds
-    # stereo pairs deliver images, not points: `edge calibrate stereo` is theirs
-    names = [name for name, sensor in config.sensors.items() if sensor.driver != "stereo"]
+    # every sensor, stereo pairs included: theirs deliver the depth cloud of their
+    # rectified pair (edge/stereo/sensor.py; the pair's own calibration must exist)
+    names = list(config.sensors)
     if not names:
-        raise ConfigError("no ToF [sensors.NAME] configured and no --ply given")
+        raise ConfigError("no [sensors.NAME] configured and no --ply given")
     frames = config.calibration.frames
+    # registration wants the most accurate depth, not the fastest: a stereo pair is swept
+    # at full resolution here (about 1.4 times less depth error than the service's default)
+    config = config.model_copy(update={"stereo": config.stereo.model_copy(
+        update={"downsample": 1})})
 
     def tick(what: str) -> None:
         bar.set_description(what)
@@ -127,6 +132,19 @@ def _rough_poses(args: argparse.Namespace, config: Config,
     return poses or None
 
 
+def _registration_limits(config: Config, names: list[str]) -> CalibrationConfig:
+    """[calibration] as registration applies it: with a stereo sensor among `names`, its
+    depth (about 1 cm of noise at 4 m, three times a blaze's) is accepted up to
+    `stereo_max_rmse_m` of ICP residual instead of `max_rmse_m`."""
+    from edge.stereo.sensor import is_stereo
+
+    limits = config.calibration
+    if any(name in config.sensors and is_stereo(config, name) for name in names):
+        limits = limits.model_copy(update={"max_rmse_m": max(limits.max_rmse_m,
+                                                             limits.stereo_max_rmse_m)})
+    return limits
+
+
 def solve(clouds: dict[str, SensorCloud], config: Config,
           rough: dict[str, np.ndarray] | None = None, origin_m: np.ndarray | None = None,
           bar: tqdm | None = None) -> tuple[Calibration, ZeroAdjustment]:
@@ -142,7 +160,8 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
             bar.refresh()
 
     registered = register_sensors({name: cloud.points_m for name, cloud in clouds.items()},
-                                  config.calibration, reference, rough, progress)
+                                  _registration_limits(config, names), reference, rough,
+                                  progress)
     if bar is not None:
         bar.update(1)
         bar.set_description("zero adjustment")

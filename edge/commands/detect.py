@@ -48,6 +48,7 @@ class Job:
     input_points: int  # labels.npy length
     label_offsets: dict[int, int]  # cloud sensor index -> first label of that sensor
     fusion_ms: float
+    depth_m: np.ndarray | None = None  # a stereo sensor's depth (STEM.depth.npy)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -105,6 +106,8 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
     }
     (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
     np.save(out / f"{job.stem}.labels.npy", labels)
+    if job.depth_m is not None:
+        np.save(out / f"{job.stem}.depth.npy", job.depth_m.astype(np.float32))
     if render:
         from edge.ui.render import png_bytes, render_view
         from edge.ui.scene import build_scene
@@ -147,7 +150,7 @@ def _jobs(path: Path, config: Config) -> Iterator[Job]:
     elif path.suffix.lower() == ".npz":
         frame = _read_frame(path)
         yield _frame_set_job(path.stem, str(path), FrameSet(frame.seq, {frame.sensor: frame}),
-                             config, path)
+                             config, path, _recorded_stereo(path.parent))
     else:
         raise InputError(f"{path}: not a point cloud (.ply, .pcd), recording frame (.npz) "
                          f"or recording directory")
@@ -176,9 +179,17 @@ def _read_frame(path: Path) -> Frame:
         raise InputError(str(exc)) from None
 
 
+def _recorded_stereo(directory: Path) -> dict[str, Any]:
+    """The stereo calibrations a recording's meta.json holds (none without one)."""
+    try:
+        return dict(read_meta(directory).stereo)
+    except RecordingError:
+        return {}
+
+
 def _recording_jobs(directory: Path, config: Config) -> Iterator[Job]:
     try:
-        read_meta(directory)
+        stereo = read_meta(directory).stereo
     except RecordingError as exc:
         raise InputError(str(exc)) from None
     by_seq: dict[int, dict[str, Frame]] = {}
@@ -188,11 +199,35 @@ def _recording_jobs(directory: Path, config: Config) -> Iterator[Job]:
         raise InputError(f"{directory}: recording has no frames")
     for seq, frames in by_seq.items():
         yield _frame_set_job(f"{directory.name}_{seq:06d}", str(directory),
-                             FrameSet(seq, frames), config, directory)
+                             FrameSet(seq, frames), config, directory, dict(stereo))
+
+
+def _with_depth(frame_set: FrameSet, config: Config, path: Path,
+                recorded: dict[str, Any]) -> tuple[FrameSet, np.ndarray | None]:
+    """The frame set with every stereo pair's depth cloud, and the first pair's depth
+    (sensors in name order). A pair's calibration: the calibration file's [stereo], the
+    recording's meta.json, a simulated sensor's rig."""
+    from edge.config import ConfigError
+    from edge.stereo.depth import StereoDepth
+    from edge.stereo.sensor import stereo_calibration
+
+    frames, depth = dict(frame_set.frames), None
+    for name in sorted(frames):
+        if "left" not in frames[name].images:
+            continue
+        try:
+            calibration = stereo_calibration(config, name, recorded)
+            frames[name], result = StereoDepth(calibration, config.stereo).with_depth(
+                frames[name])
+        except (ConfigError, ValueError) as exc:
+            raise InputError(f"{path}: stereo sensor {name!r}: {exc}") from None
+        depth = result.depth_m if depth is None else depth
+    return FrameSet(frame_set.id, frames), depth
 
 
 def _frame_set_job(stem: str, source: str, frame_set: FrameSet, config: Config,
-                   path: Path) -> Job:
+                   path: Path, recorded_stereo: dict[str, Any]) -> Job:
+    frame_set, depth = _with_depth(frame_set, config, path, recorded_stereo)
     transforms = sensor_transforms(config)
     for name in frame_set.frames:
         if name not in transforms:
@@ -205,4 +240,4 @@ def _frame_set_job(stem: str, source: str, frame_set: FrameSet, config: Config,
     for index, name in enumerate(cloud.sensors):
         offsets[index] = total
         total += int(np.prod(frame_set.frames[name].xyz_m.shape[:2]))
-    return Job(stem, source, cloud, total, offsets, fusion_ms)
+    return Job(stem, source, cloud, total, offsets, fusion_ms, depth)

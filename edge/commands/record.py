@@ -13,6 +13,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.base import FrameIncomplete, FrameTimeout, SensorError
     from drivers.recording import RecordingError, RecordingWriter
     from edge.config import load_config
+    from edge.stereo.sensor import is_stereo
 
     if args.frames < 1:
         print("edge record: --frames must be at least 1", file=sys.stderr)
@@ -46,14 +48,8 @@ def run(args: argparse.Namespace) -> int:
     if not config.sensors:
         print("edge record: the config names no sensors", file=sys.stderr)
         return 2
-    flat = [name for name, s in config.sensors.items() if s.driver == "stereo"]
-    if flat:
-        print(
-            f"edge record: sensor(s) {', '.join(flat)} are 2D stereo cameras; "
-            "the recording format holds 3D frames only",
-            file=sys.stderr,
-        )
-        return 2
+    stereo = {name: _known_stereo_calibration(config, name) for name in config.sensors
+              if is_stereo(config, name)}
     context: dict = {"start_monotonic_s": time.monotonic()}
     sensors = {name: create_sensor(name, config, context) for name in config.sensors}
     opened = []
@@ -62,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
         for sensor in sensors.values():
             sensor.open()
             opened.append(sensor)
-        writer = RecordingWriter(args.out, {name: s.serial for name, s in sensors.items()})
+        writer = RecordingWriter(args.out, {name: s.serial for name, s in sensors.items()},
+                                 stereo)
         with tqdm(total=args.frames * len(sensors), unit="frame", desc="record") as progress:
             for _ in range(args.frames):
                 for name, sensor in sensors.items():
@@ -91,3 +88,15 @@ def run(args: argparse.Namespace) -> int:
         f"(dropped: {dropped['timeout']} timeout, {dropped['incomplete']} incomplete)"
     )
     return 0
+
+
+def _known_stereo_calibration(config: Any, name: str) -> Any:
+    """A stereo sensor's calibration for the recording's meta.json, None when there is
+    none yet (a pair recorded to be calibrated from): its pictures are recorded raw."""
+    from edge.config import ConfigError
+    from edge.stereo.sensor import stereo_calibration
+
+    try:
+        return stereo_calibration(config, name)
+    except ConfigError:
+        return None

@@ -14,6 +14,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from edge.config import Config
@@ -47,6 +48,7 @@ class DustReading:
     low_confidence: float
     air: float
     bar_noise: float
+    image: float = 0.0  # stereo sensors: contrast and texture lost in the left picture
 
 
 class DustMonitor:
@@ -67,7 +69,8 @@ class DustMonitor:
         return self._index
 
     def update(self, frame: Frame) -> DustReading | None:
-        """Score `frame`; None for sensors without a range image (2D stereo cameras)."""
+        """Score `frame`; None for a frame without a range image (a stereo pair whose
+        depth was not computed)."""
         if frame.xyz_m is None:
             return None
         xyz = np.asarray(frame.xyz_m[::STRIDE, ::STRIDE], dtype=np.float64).reshape(-1, 3)
@@ -88,10 +91,13 @@ class DustMonitor:
             air_ratio = float((world_z[valid] > self._top_z + self._health.air_margin_m).mean())
             air = _clip01(air_ratio / self._health.air_ratio_full)
         bar_noise = self._bar_noise_score(xyz, valid, world_z)
-        raw = max(missing, low_confidence, air, bar_noise)
+        image = (image_dust_score(frame.images["left"], self._health.image_contrast_clear,
+                                  self._health.image_texture_clear)
+                 if "left" in frame.images else 0.0)
+        raw = max(missing, low_confidence, air, bar_noise, image)
         weight = self._health.dust_smoothing
         self._index = raw if self._index is None else (1 - weight) * self._index + weight * raw
-        return DustReading(self._index, raw, missing, low_confidence, air, bar_noise)
+        return DustReading(self._index, raw, missing, low_confidence, air, bar_noise, image)
 
     def _bar_noise_score(self, xyz: np.ndarray, valid: np.ndarray, world_z: np.ndarray) -> float:
         """Temporal range jitter on the bar tops, from a per-pixel running variance.
@@ -123,6 +129,32 @@ class DustMonitor:
         noise_m = float(np.sqrt(np.median(self._var_range[on_bars])))
         clear, full = self._health.bar_noise_clear_m, self._health.bar_noise_full_m
         return _clip01((noise_m - clear) / (full - clear))
+
+
+def image_contrast_texture(image: np.ndarray) -> tuple[float, float]:
+    """(contrast, texture) of a picture, both relative to full scale: the spread of its
+    grey levels (5th to 95th percentile) and the median gradient magnitude after a
+    Gaussian blur (sigma 1.5 px: sensor noise and dust motes do not count as texture),
+    on a grid subsampled by STRIDE / 2."""
+    grey = np.asarray(image)
+    if grey.ndim == 3:
+        grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
+    scale = 255.0 if grey.dtype == np.uint8 else max(float(grey.max()), 1.0)
+    grey = cv2.GaussianBlur(grey.astype(np.float32), (7, 7), 1.5)
+    step = STRIDE // 2
+    low, high = np.percentile(grey[::step, ::step], (5, 95))
+    gradient = cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3),
+                             cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3))
+    return float((high - low) / scale), float(np.median(gradient[::step, ::step]) / 8 / scale)
+
+
+def image_dust_score(image: np.ndarray, contrast_clear: float, texture_clear: float) -> float:
+    """Dust in a 2D picture, 0..1: haze between camera and pile blends the scene with
+    bright scattered light, so contrast and texture fall together; the score is the
+    larger relative loss of the two against a clear view's (`[health]`
+    image_contrast_clear, image_texture_clear). Speckle adds steps but takes contrast."""
+    contrast, texture = image_contrast_texture(image)
+    return max(_clip01(1.0 - contrast / contrast_clear), _clip01(1.0 - texture / texture_clear))
 
 
 class DustHysteresis:

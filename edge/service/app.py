@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers import create_sensor, release_context
+from drivers import release_context
 from drivers.base import Sensor, SensorDisconnected
 from edge.config import Config, ConfigError
 from edge.health.checks import (
@@ -44,6 +44,7 @@ from edge.service.residual import ResidualWorker
 from edge.service.summary import RunRecord, summary_lines
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
+from edge.stereo.sensor import create_sensor
 from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer, SnapshotUnavailable
 
@@ -503,7 +504,7 @@ class App:
         opened = set()
         for name in self.names:
             try:
-                sensor = create_sensor(name, self.config, self.context)
+                sensor = create_sensor(name, self.config, self.context)  # stereo: with depth
             except ImportError as exc:
                 raise ConfigError(f"config key sensors.{name}.driver: backend "
                                   f"{self.config.sensors[name].driver!r} unavailable: "

@@ -1,0 +1,117 @@
+"""Stereo frames through the product: recorded and replayed, `edge detect` writing the
+depth, `edge run` with a simulated stereo pair sending targets over the virtual bus."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_service_faults import running, service_config, wait_for
+
+from drivers.recording import RecordingWriter, read_frame, read_meta
+from drivers.replay import ReplaySensor
+from drivers.sim.world import SimWorld, sim_pose, stereo_rig
+from edge.config import Config, SensorConfig, SimConfig, load_config
+from edge.model import ServiceState
+from edge.stereo.sensor import is_stereo, stereo_calibration
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "stereo.toml"
+
+
+@pytest.fixture(scope="module")
+def pair():
+    sensor = SensorConfig(driver="sim", camera="stereo", position_m=(-0.2, -1.6, 3.4),
+                          look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
+    config = Config(sensors={"cam": sensor}, sim=SimConfig(seed=5, process=False))
+    world = SimWorld(config)
+    return config, [world.render("cam", sim_pose(config, "cam"), seq=seq,
+                                 timestamp_s=seq / 15.0) for seq in range(2)]
+
+
+def test_a_stereo_recording_round_trips_pictures_truth_and_calibration(tmp_path, pair):
+    config, frames = pair
+    calibration = stereo_rig(config, "cam").calibration("cam")
+    writer = RecordingWriter(tmp_path, {"cam": "SIM-CAM"}, {"cam": calibration})
+    for frame in frames:
+        writer.write(frame)
+    meta = read_meta(tmp_path)
+    np.testing.assert_array_equal(meta.stereo["cam"].left_matrix, calibration.left_matrix)
+    np.testing.assert_array_equal(meta.stereo["cam"].right_to_left, calibration.right_to_left)
+    back = read_frame(tmp_path / "000001_cam.npz")
+    assert back.xyz_m is None and back.seq == 1
+    for side in ("left", "right"):
+        np.testing.assert_array_equal(back.images[side], frames[1].images[side])
+    np.testing.assert_array_equal(back.truth_ids, frames[1].truth_ids)
+    np.testing.assert_array_equal(back.truth_depth_m, frames[1].truth_depth_m)
+    # the replay of it is a stereo sensor calibrated by its recording
+    replay = load_config_text(tmp_path, f'[sensors.cam]\ndriver = "replay"\n'
+                                        f'path = "{tmp_path}"\nreplay_pace = "rate_hz"\n')
+    assert is_stereo(replay, "cam")
+    np.testing.assert_array_equal(stereo_calibration(replay, "cam").right_matrix,
+                                  calibration.right_matrix)
+    sensor = ReplaySensor("cam", replay.sensors["cam"])
+    sensor.open()
+    played = sensor.read(2.0)
+    np.testing.assert_array_equal(played.images["left"], frames[0].images["left"])
+
+
+def test_a_recording_frame_with_half_a_pair_is_refused_naming_the_file(tmp_path, pair):
+    _, frames = pair
+    path = tmp_path / "000000_cam.npz"
+    np.savez(path, left=frames[0].images["left"], right=frames[0].images["right"][:100],
+             timestamp_ns=np.int64(0), seq=np.int64(0))
+    from drivers.recording import RecordingError
+
+    with pytest.raises(RecordingError, match="000000_cam.npz"):
+        read_frame(path)
+
+
+def load_config_text(tmp_path: Path, text: str) -> Config:
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    return load_config(path)
+
+
+def test_edge_record_then_detect_writes_the_plan_and_the_depth_map(tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text(EXAMPLE.read_text() + "\n[sim]\nseed = 3\n")
+    recording = tmp_path / "rec"
+    record = subprocess.run(
+        [sys.executable, "-m", "edge", "record", "--config", str(site), "--frames", "1",
+         "--out", str(recording)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert record.returncode == 0, record.stderr
+    assert "right" in read_meta(recording).stereo
+    out = tmp_path / "out"
+    detect = subprocess.run(
+        [sys.executable, "-m", "edge", "detect", str(recording), "--config", str(site),
+         "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert detect.returncode == 0, detect.stderr
+    stem = f"rec_{0:06d}"
+    plan = json.loads((out / f"{stem}.json").read_text())
+    depth = np.load(out / f"{stem}.depth.npy")
+    labels = np.load(out / f"{stem}.labels.npy")
+    assert depth.shape == (480, 640) and depth.dtype == np.float32
+    truth = read_frame(recording / "000000_right.npz").truth_depth_m
+    both = np.isfinite(depth) & np.isfinite(truth)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(depth[both] - truth[both]) / truth[both]) < 0.01
+    assert plan["rocks"] and labels.shape == (2 * 480 * 640,)  # ToF pixels, then the pair's
+    assert (labels[480 * 640:] >= 0).sum() > 1000  # the stereo sensor's pixels found rocks
+
+
+def test_edge_run_with_a_simulated_stereo_pair_sends_targets_over_the_bus(tmp_path):
+    config = service_config(tmp_path, rate_hz=15.0)
+    example = load_config(EXAMPLE)
+    # the stereo pair alone: every target comes from its depth
+    config = config.model_copy(update={"sensors": {"right": example.sensors["right"]},
+                                       "stereo": example.stereo})
+    with running(config) as (app, bus):
+        wait_for(lambda: any(e.name == "EDGE_TARGET" for e in bus.snapshot()), 120.0,
+                 "a target on the bus")
+        assert bus.last_state() in (ServiceState.OK, ServiceState.DEGRADED)
+        assert app.last_plan is not None
