@@ -1,8 +1,10 @@
 """`SimSensor`: a simulated blaze-101 behind the common Sensor interface, with
 pacing and the scripted faults of `[[sensors.NAME.faults]]`.
 
-Faults are timed from the service's start (`context["start_monotonic_s"]`,
-else the world's creation) and act where a real device would:
+Faults are timed from the sensor's first `read()`, or from its first `open()`
+when a disconnect at 0 s refuses it (a camera unplugged at boot), so a schedule
+means the same however long the service took to start (a first run compiles
+for a minute), and act where a real device would:
 - disconnect: `open()` and `read()` raise SensorDisconnected while active; the
   device stays closed afterwards until it is opened again (as after an unplug);
 - stall: `read()` waits its whole timeout and raises FrameTimeout;
@@ -48,7 +50,9 @@ class SimSensor(Sensor):
 
     def __init__(self, name: str, world: SimWorld | SimStation, sensor_to_world: np.ndarray, *,
                  serial: str, rate_hz: float, faults: list[FaultConfig],
-                 start_monotonic_s: float, sync_offset_s: float | None = None) -> None:
+                 start_monotonic_s: float | None = None,
+                 sync_offset_s: float | None = None) -> None:
+        """`start_monotonic_s`: when the fault schedule starts (None: at the first read)."""
         super().__init__(name)
         check_faults(name, faults)
         self.world = world
@@ -77,7 +81,6 @@ class SimSensor(Sensor):
             serial=sim_serial(config, name),
             rate_hz=sensor.rate_hz,
             faults=sensor.faults,
-            start_monotonic_s=float(context.get("start_monotonic_s", world.start_s)),
             sync_offset_s=sensor.sync_offset_s,
         )
 
@@ -86,8 +89,9 @@ class SimSensor(Sensor):
         return self._serial
 
     def active_faults(self, now_s: float) -> dict[str, FaultConfig]:
-        """The faults in effect at monotonic time `now_s` (the last listed wins per kind)."""
-        elapsed = now_s - self._start_s
+        """The faults in effect at monotonic time `now_s` (the last listed wins per kind);
+        before the schedule starts, those at 0 s."""
+        elapsed = 0.0 if self._start_s is None else now_s - self._start_s
         return {
             fault.kind: fault
             for fault in self._faults
@@ -95,10 +99,15 @@ class SimSensor(Sensor):
         }
 
     def _fault_end_s(self, fault: FaultConfig) -> float:
-        return np.inf if fault.for_s is None else self._start_s + fault.at_s + fault.for_s
+        if fault.for_s is None:
+            return np.inf
+        start_s = time.monotonic() if self._start_s is None else self._start_s
+        return start_s + fault.at_s + fault.for_s
 
     def open(self) -> None:
         if "disconnect" in self.active_faults(time.monotonic()):
+            if self._start_s is None:  # unplugged at boot: the schedule starts now
+                self._start_s = time.monotonic()
             raise SensorDisconnected(f"{self.name}: simulated sensor is unplugged")
         self._open = True
         self._next_due_s = self._next_trigger_s(time.monotonic())
@@ -128,6 +137,8 @@ class SimSensor(Sensor):
         if not self._open:
             raise SensorDisconnected(f"{self.name}: simulated sensor is not open")
         deadline = time.monotonic() + timeout_s
+        if self._start_s is None:
+            self._start_s = time.monotonic()
         while True:
             now = time.monotonic()
             faults = self.active_faults(now)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import multiprocessing.synchronize
 import os
 import queue
 import signal
@@ -58,6 +59,10 @@ _STEREO_FIELDS = (("left", 1, np.uint8), ("right", 1, np.uint8), ("truth_ids", 1
                   ("truth_depth_m", 1, np.float32))
 #: how long close() waits for the child before terminating it
 CLOSE_TIMEOUT_S = 5.0
+#: how long the station waits for its render child to come up (imports, scene, first casts)
+START_TIMEOUT_S = 60.0
+#: how often it looks whether the child is still alive meanwhile
+START_POLL_S = 0.1
 #: the render child's niceness: simulated cameras yield the processors to the service, as
 #: real cameras, imaging on their own hardware, take nothing from it
 NICENESS = 10
@@ -121,6 +126,7 @@ class SimStation:
         self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()))
         pipes = {name: context.Pipe() for name in names}
         control, child_control = context.Pipe()
+        serving = context.Event()
         to_physics, physics_end = context.Pipe()
         self._pipes = {name: parent for name, (parent, _) in pipes.items()}
         self._locks = {name: threading.Lock() for name in names}
@@ -134,13 +140,27 @@ class SimStation:
             target=_serve, name="sim-station", daemon=True,
             args=(config, self.start_s, buffer_names,
                   {name: child for name, (_, child) in pipes.items()}, child_control,
-                  to_physics))
+                  to_physics, serving))
         self._physics.start()
         self._process.start()
         for _, child in pipes.values():
             child.close()
         for end in (child_control, to_physics, physics_end):
             end.close()
+        self._wait_until_serving(serving)
+
+    def _wait_until_serving(self, serving: multiprocessing.synchronize.Event) -> None:
+        """Return once the render child serves frames: a sensor opened before would stamp
+        its first frame, then wait seconds for the child's start-up, and the service would
+        get that frame seconds old, which no camera delivers. A child that ends or never
+        serves fails the first frame instead (SensorDisconnected), as before."""
+        deadline_s = time.monotonic() + START_TIMEOUT_S
+        while not serving.wait(START_POLL_S):
+            if not self._process.is_alive():
+                return
+            if time.monotonic() > deadline_s:
+                log.warning("simulated station not serving after %.0f s", START_TIMEOUT_S)
+                return
 
     @property
     def version(self) -> int:
@@ -231,7 +251,8 @@ def _poses(config: Config, names: Iterable[str]) -> dict[str, np.ndarray]:
 
 
 def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
-           pipes: dict[str, Connection], control: Connection, to_physics: Connection) -> None:
+           pipes: dict[str, Connection], control: Connection, to_physics: Connection,
+           serving: multiprocessing.synchronize.Event) -> None:
     os.nice(NICENESS)
     _ignore_interrupts()
     world = SimWorld(config)  # its first load is the physics process's: same seed, same rocks
@@ -247,6 +268,7 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
                for name in pipes]
     for thread in threads:
         thread.start()
+    serving.set()
     while True:
         try:
             op, argument = control.recv()

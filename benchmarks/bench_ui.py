@@ -1,0 +1,150 @@
+"""What the operator's page costs the loop: frame-to-plan latency with and without open
+pages, in one service run.
+
+One service (replay-driven by default, the production-like case of
+bench_service: a recording of simulated piles, both sensors preloaded at 30 Hz)
+runs through alternating passes of `--duration` seconds: no page open, then
+`--pages` pages in headless Chromium (Debian's chromium and chromium-driver,
+through selenium), `--pairs` times. Per pass: plans, p50 / p99 frame-to-plan
+latency, the page's updates seen (its frame id changing); then the medians over
+the pairs and the with / without ratios.
+
+    .venv/bin/python benchmarks/bench_ui.py [--duration 60] [--pairs 3] [--pages 2]
+        [--mode replay|sim] [--results DIR | --no-results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from bench_service import commit, ensure_recording, replay_config
+from bench_service import parse_args as service_args
+from machine import describe_machine
+
+from edge.config import load_config
+from edge.service.app import App
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+CHROMIUM = "/usr/bin/chromium"
+CHROMEDRIVER = "/usr/bin/chromedriver"
+
+
+def open_page(url: str, profile_dir: Path):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--window-size=1200,800",
+                 f"--user-data-dir={profile_dir}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver.get(url)
+    return driver
+
+
+def frame_shown(driver) -> str | None:
+    return driver.execute_script("return document.body.dataset.frameId || null")
+
+
+def run(args: argparse.Namespace) -> dict:
+    config = load_config(args.config)
+    recording = None
+    if args.mode == "replay":
+        recording_args = service_args(["--scenes", "4", "--frames-per-scene", "15"])
+        recording = ensure_recording(recording_args)
+        config = replay_config(config, recording, recording_args)
+    config = config.model_copy(update={
+        "metrics": config.metrics.model_copy(update={"port": 0}),
+        "ui": config.ui.model_copy(update={"port": 0})})
+    latencies: list[list[float]] = []
+
+    def on_plan(_frame_set, _plan, latency_s: float) -> None:
+        if latencies:
+            latencies[-1].append(latency_s)
+
+    app = App(config, environ={}, on_plan=on_plan)
+    app.start()
+    passes = []
+    try:
+        if not app.first_set_done.wait(120.0):
+            raise SystemExit("bench_ui: no frame set within 120 s")
+        time.sleep(args.settle)
+        url = f"http://127.0.0.1:{app.ui.port}/"
+        for pair in range(args.pairs):
+            for pages in (0, args.pages):
+                drivers = [open_page(url, Path(tempfile.mkdtemp(prefix="bench-ui-")))
+                           for _ in range(pages)]
+                try:
+                    time.sleep(2.0 if pages else 0.0)  # pages loaded and polling
+                    latencies.append([])
+                    seen = [set() for _ in drivers]
+                    end_s = time.monotonic() + args.duration
+                    while time.monotonic() < end_s:
+                        for shown, driver in zip(seen, drivers, strict=True):
+                            shown.add(frame_shown(driver))
+                        time.sleep(0.5)
+                    held = np.array(latencies[-1])
+                    latencies.append([])  # plans between passes count for none
+                finally:
+                    for driver in drivers:
+                        driver.quit()
+                p50, p99 = (np.percentile(held, [50, 99]) * 1e3) if len(held) else (None, None)
+                passes.append({"pair": pair, "pages": pages, "plans": int(len(held)),
+                               "p50_ms": None if p50 is None else round(float(p50), 1),
+                               "p99_ms": None if p99 is None else round(float(p99), 1),
+                               "page_updates_seen": [len(s - {None}) for s in seen]})
+                print(json.dumps(passes[-1]), flush=True)
+    finally:
+        app.stop()
+        if recording is not None:
+            shutil.rmtree(recording, ignore_errors=True)
+    ratios = {}
+    for key in ("p50_ms", "p99_ms"):
+        without = [p[key] for p in passes if p["pages"] == 0 and p[key] is not None]
+        with_pages = [p[key] for p in passes if p["pages"] and p[key] is not None]
+        if without and with_pages:
+            ratios[key] = {"without": float(np.median(without)),
+                           "with": float(np.median(with_pages)),
+                           "ratio": round(float(np.median(with_pages) / np.median(without)), 3)}
+    return {"mode": args.mode, "duration_s": args.duration, "pages": args.pages,
+            "passes": passes, "medians": ratios}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", choices=("replay", "sim"), default="replay")
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds per pass")
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--pages", type=int, default=2)
+    parser.add_argument("--settle", type=float, default=10.0, help="seconds before the first")
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR)
+    parser.add_argument("--no-results", action="store_true")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    started = datetime.now(UTC)
+    result = {"benchmark": "bench_ui", "commit": commit(), "machine": describe_machine(),
+              "started": started.isoformat(timespec="seconds"), **run(args)}
+    print(json.dumps(result["medians"], indent=2))
+    if not args.no_results:
+        args.results.mkdir(parents=True, exist_ok=True)
+        path = args.results / f"ui-{started.strftime('%Y%m%dT%H%M%SZ')}.json"
+        path.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"written {path}")
+
+
+if __name__ == "__main__":
+    main()
