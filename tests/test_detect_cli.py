@@ -67,6 +67,19 @@ def test_a_recording_frame_is_placed_with_its_sensor_pose(scene, tmp_path):
     _check_plan(tmp_path / "000000_left.json", tmp_path / "000000_left.labels.npy", 480 * 640)
 
 
+def test_render_writes_the_view_of_each_plan_beside_it(scene, tmp_path):
+    import cv2
+
+    assert main(["detect", str(scene / "scene_0000.ply"), "--out", str(tmp_path),
+                 "--render"]) == 0
+    plan = json.loads((tmp_path / "scene_0000.json").read_text())
+    image = cv2.imread(str(tmp_path / "scene_0000.png"), cv2.IMREAD_COLOR)
+    assert image is not None and image.shape == (600, 600, 3)  # 3 m grate, 10 mm cells, 2 px
+    oversize = sum(rock["oversize"] for rock in plan["rocks"])
+    red = (image[:, :, 2] > 200) & (image[:, :, 1] < 60) & (image[:, :, 0] < 60)
+    assert (red.sum() > 200) == (oversize > 0)  # oversize outlines drawn in red
+
+
 def test_pcd_input_labels_every_point_in_file_order(tmp_path):
     points, ids = cloud_points()
     path = tmp_path / "domes.pcd"

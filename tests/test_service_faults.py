@@ -16,6 +16,7 @@ import can
 import cantools
 
 from edge.boomlink import dbc_path
+from edge.cli import main
 from edge.config import Config, load_config
 from edge.model import ServiceState
 from edge.service.app import App
@@ -214,6 +215,11 @@ for_s = 4.0
     assert bus.targets_by_state().get(ServiceState.FAULT, 0) == 0
     for sensor in ("left", "right"):
         assert counter(app, "rockbreaker_sensor_reconnects_total", sensor=sensor) == 1
+    # the black box wrote the seconds before the FAULT, and edge detect reads them
+    assert counter(app, "rockbreaker_blackbox_snapshots_total", reason="fault") >= 1
+    snapshot = sorted((tmp_path / "blackbox").glob("*_fault"))[-1]
+    assert main(["detect", str(snapshot), "--out", str(tmp_path / "detected")]) == 0
+    assert list((tmp_path / "detected").glob("*.json"))
 
 
 def test_dust_ramp_goes_blind_without_targets_and_recovers_through_degraded(
