@@ -2,9 +2,9 @@
 
 Scenes come from the simulator (two blaze-101 sensors of service.toml, piles
 with overlap), clean and with dust; both segmenters run in this process on the
-same fused clouds. Printed per condition: boulders clustered one-to-one (seed
-002 criterion, see edge.perception.scoring), XY centroid error mean/median and
-MAE per axis (seed 001), milliseconds per fused frame set (median over the
+same fused clouds. Printed per condition: boulders clustered one-to-one (the
+Lampinen & Mattila 2021 criterion, see edge.perception.scoring), XY centroid error mean/median and
+MAE per axis (Kern et al. 2024), milliseconds per fused frame set (median over the
 scenes of the fastest of --repeat runs, since the machine may be shared), and
 the ratio of our segmentation time to the baseline's.
 

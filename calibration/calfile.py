@@ -1,4 +1,4 @@
-"""The calibration file (TOML, schema in DESIGN.md): sensor -> world transforms and quality.
+"""The calibration file (TOML, docs/formats.md): sensor -> world transforms and quality.
 
 Written atomically (temp file, fsync, rename, directory fsync), so an
 interrupted `edge calibrate` never leaves a half file. The file it replaces is

@@ -1,6 +1,6 @@
 """Registration of ToF sensors to one reference sensor: coarse pose, then robust ICP.
 
-Seed 001 (3.7.1) aligned its two blazes by hand (CloudCompare point picking)
+Kern et al. 2024 (3.7.1) aligned their two blazes by hand (CloudCompare point picking)
 and refined with ICP. Here the coarse step needs no hand: FPFH features and
 RANSAC global registration, or a rough mounting pose (config or `--init`).
 The fine step is a multi-scale point-to-plane ICP with a Tukey kernel, so
@@ -62,7 +62,7 @@ class Alignment:
 class Prepared:
     """One sensor's cloud (sensor frame), thinned to each voxel size from one cleaned base.
 
-    The base is thinned to the finest ICP voxel, cleaned once (seed 001's
+    The base is thinned to the finest ICP voxel, cleaned once (Kern et al. 2024's
     statistical outlier removal drops the flying pixels at depth edges) and
     given normals once; coarser scales are voxel averages of the base, normals
     included, so no scale repeats the outlier removal or a KD-tree normal fit.

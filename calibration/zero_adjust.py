@@ -1,4 +1,4 @@
-"""Zero adjustment: put the world frame on the grate (seed 001, 3.7.1, done without a hand).
+"""Zero adjustment: put the world frame on the grate (Kern et al. 2024, 3.7.1, done without a hand).
 
 The world frame is z up with z = 0 on the bar tops, y along the bars where
 they can be found, x across them, origin at the grate centre. The bar-top

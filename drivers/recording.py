@@ -1,4 +1,4 @@
-"""The recording format of DESIGN.md: `meta.json` plus one `SEQ_NAME.npz` per frame and sensor.
+"""The recording format (docs/formats.md): `meta.json` plus one `SEQ_NAME.npz` per frame and sensor.
 
 Written by `edge record` and `edge simulate`, read by the replay driver and
 `edge detect`. Arrays are stored as delivered past the driver (metres, NaN

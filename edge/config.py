@@ -318,7 +318,7 @@ class FusionConfig(Section):
 
 
 class GeometricConfig(Section):
-    """Seed 002 boulder clustering; the defaults are the paper's values."""
+    """Lampinen & Mattila 2021 boulder clustering; the defaults are the paper's values."""
 
     outlier_radius_m: PositiveFloat = 0.05
     outlier_min_neighbors: Annotated[int, Field(ge=0)] = 4
@@ -348,7 +348,8 @@ class PipelineConfig(Section):
 
 
 class PlanningConfig(Section):
-    """Oversize rule, break point, difficulty and order (seeds 000/002), target gating."""
+    """Oversize rule, break point, difficulty and order (Lampinen & Mattila 2021,
+    Niu et al. 2019), target gating."""
 
     max_rock_points: Annotated[int, Field(ge=100)] = 10000
     hidden_base_m: NonNegativeFloat = 0.1

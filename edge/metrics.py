@@ -4,7 +4,7 @@ A dedicated CollectorRegistry (not the process-global default) keeps two
 service instances in one test process apart and keeps library metrics out.
 Every known label combination (each sensor, each drop reason, each stage,
 each state) is created at start, so every series exists at zero before its
-first event and `rate()` works from the first scrape (DESIGN.md, Health).
+first event and `rate()` works from the first scrape (docs/formats.md, Metrics).
 """
 
 from __future__ import annotations

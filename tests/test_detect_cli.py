@@ -1,4 +1,4 @@
-"""`edge detect`: the DESIGN.md contract on simulated scenes, PCD files and bad input."""
+"""`edge detect`: the docs/formats.md contract on simulated scenes, PCD files and bad input."""
 
 from __future__ import annotations
 

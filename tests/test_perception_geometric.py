@@ -1,4 +1,4 @@
-"""The seed 002 geometric segmenter and the segmenter registry."""
+"""The Lampinen & Mattila 2021 geometric segmenter and the segmenter registry."""
 
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def test_rim_fragments_join_their_rock_instead_of_being_dropped():
 
 def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
     # A 31 deg slope running down onto a gentle one: every step is "lower" and within
-    # the angle threshold, so the seed's fill crosses the concave crease at x = 0.
+    # the angle threshold, so the paper's fill crosses the concave crease at x = 0.
     axis = np.arange(-0.6, 0.6, 0.008)
     x, y = np.meshgrid(axis, axis)
     z = np.where(x < 0, 0.4 - 0.6 * x, 0.4 - 0.05 * x)
@@ -98,7 +98,7 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     from edge.perception import geometric
 
     # The seeds of the frame's every pixel (8 mm): thinned to the service's checkerboard,
-    # the voxel of a rock's highest point need not be its seed, and the seed's plain rule
+    # the voxel of a rock's highest point need not be its seed, and the paper's plain rule
     # happens to keep both seeds on this scene; the segmentation is checked at both below.
     config = _config()
     config = config.model_copy(update={"fusion": config.fusion.model_copy(
@@ -113,7 +113,7 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     for rock in (0, 1):
         mine = np.flatnonzero(cloud.truth_ids == rock)
         tops.append(voxels.node_of_point[mine[np.argmax(cloud.points_m[mine, 2])]])
-    # Seed 002's local maximum: the higher rock within seed_radius_m takes the low
+    # Lampinen & Mattila 2021's local maximum: the higher rock within seed_radius_m takes the low
     # boulder's seed, and the higher rock's fill runs down over the whole boulder.
     ranks = np.argsort(voxels.priority(p.seed_radius_m, p.seed_normal_z_min))
     assert ranks[tops[0]] > ranks[tops[1]]
@@ -288,9 +288,9 @@ def _bounds(points):
 
 
 def _sequential_algorithm_1(position, normal, cell, order, p):
-    """Seed 002 Algorithm 1 + 2 as printed (intent of the dot product), point by point,
-    plus the fill's concave-bend stop. Neighbours: within the search radius, among the
-    voxels whose grid offset is."""
+    """Lampinen & Mattila 2021, Algorithm 1 + 2 as printed (intent of the dot product),
+    point by point, plus the fill's concave-bend stop. Neighbours: within the search
+    radius, among the voxels whose grid offset is."""
     claimed = np.full(len(position), -1)
     cosine = math.cos(math.radians(p.angle_threshold_deg))
     bend = 2 * math.sin(math.radians(p.fill_concavity_deg) / 2)

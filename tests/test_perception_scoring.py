@@ -1,4 +1,4 @@
-"""The benchmark's scoring: seed 002 one-to-one criterion, seed 001 centroid errors."""
+"""Benchmark scoring: one-to-one (Lampinen & Mattila 2021), centroid errors (Kern et al. 2024)."""
 
 from __future__ import annotations
 

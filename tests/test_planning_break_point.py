@@ -1,4 +1,4 @@
-"""Break point on the largest upward-facing flat patch (seed 002), normal by RANSAC (seed 000)."""
+"""Break point on the largest upward flat patch (Lampinen & Mattila 2021), RANSAC normal."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Seed 002's break difficulty (typical < 10 < challenging) and the highest-first order."""
+"""The break difficulty (typical < 10 < challenging) and the highest-first order."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Dust index of one sensor, frame by frame, and the hysteresis that turns it into a level.
 
-Suspended dust degrades ToF data in four visible ways (DESIGN.md, Health):
+Suspended dust degrades ToF data in four visible ways:
 fewer valid returns, lower confidence, spurious returns in the air between the
 sensor and the pile, and more temporal range noise on structure that does not
 move. Each gives a score 0..1 relative to clear air; the index is the worst

@@ -1,7 +1,7 @@
 """The Open3D-only reference the benchmark compares against: 20 mm voxels,
 statistical outlier removal, DBSCAN (the Euclidean clustering family that
-seed 002 benchmarks as the weakest). Not a production pipeline; its fixed
-parameters follow the seed's leaf size.
+Lampinen & Mattila 2021 benchmark as the weakest). Not a production pipeline; its fixed
+parameters follow the paper's leaf size.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ transform, cropped to the grate area ([site.grate] x/y range, up to
 `fusion.max_height_m` above the bars), and freed of the grate and the floor:
 with `floor_removal = "grate"` (the known grizzly) everything at or below
 `top_z + above_top_m` goes, which takes the bars (their tops are at `top_z`),
-the openings and the floor below; with `"ransac"` (seed 001, sites without a
+the openings and the floor below; with `"ransac"` (Kern et al. 2024, sites without a
 known grate) the major plane found by RANSAC and everything under it go.
 
 Normals are estimated here while the image structure still exists (see
@@ -174,7 +174,7 @@ def _in_roi(points: np.ndarray, config: Config) -> np.ndarray:
 
 
 def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:
-    """Seed 001: drop the largest plane (RANSAC) and everything below it."""
+    """Kern et al. 2024: drop the largest plane (RANSAC) and everything below it."""
     points = cloud.points_m
     if len(points) < 3:
         return cloud

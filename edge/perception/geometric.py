@@ -1,6 +1,6 @@
-"""The seed 002 geometric boulder segmenter on the 20 mm voxel grid.
+"""The Lampinen & Mattila 2021 geometric boulder segmenter on the 20 mm voxel grid.
 
-Stages (all parameters from `[pipeline.geometric]`, the seed's values by default):
+Stages (all parameters from `[pipeline.geometric]`, the paper's values by default):
 
 1. Radius outlier removal: a point stays when at least `outlier_min_neighbors`
    other points lie within `outlier_radius_m`, counted on the voxel grid (the
@@ -13,7 +13,7 @@ Stages (all parameters from `[pipeline.geometric]`, the seed's values by default
 3. Seeds: voxels whose normal z >= `seed_normal_z_min` (inclined surfaces
    dropped), local maxima within `seed_radius_m` in the plane (PCL
    LocalMaximum), ordered from the lowest to the highest; then all other voxels
-   from the highest to the lowest (seed 002, Algorithm 1's index list). Beyond the
+   from the highest to the lowest (Lampinen & Mattila 2021, Algorithm 1's index list). Beyond the
    seed (`seed_plane_margin_m`, inf = the seed): outside the 3 x 3 columns around a
    voxel, a higher voxel suppresses it only when it lies at most that margin above
    the voxel's tangent plane, so a rock stacked on or against a boulder does not take
@@ -64,7 +64,7 @@ MAX_GRID_CELLS = 40_000_000
 
 
 class GeometricSegmenter:
-    """Seed 002 clustering of a fused world-frame cloud into boulders."""
+    """Lampinen & Mattila 2021 clustering of a fused world-frame cloud into boulders."""
 
     name = "geometric"
 
@@ -254,11 +254,12 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
 
     A convex boulder lies below the tangent plane at every point of its surface, so a
     higher voxel well above that plane belongs to something else: a rock stacked on or
-    leaning against this one. Seed 002's local-maximum test lets such a neighbour take
-    the lower boulder's seed away, and the neighbour's fill then runs down onto the
-    seedless boulder. Next to the candidate (3 x 3 columns) the plain test stays: a
-    voxel in the valley between two rocks, whose normal is mixed, is no seed. Compared,
-    as the local-maximum test does, with the highest upright voxel of each column.
+    leaning against this one. The local-maximum test of Lampinen & Mattila 2021 lets
+    such a neighbour take the lower boulder's seed away, and the neighbour's fill then
+    runs down onto the seedless boulder. Next to the candidate (3 x 3 columns) the
+    plain test stays: a voxel in the valley between two rocks, whose normal is mixed,
+    is no seed. Compared, as the local-maximum test does, with the highest upright
+    voxel of each column.
     """
     nx, ny, _ = voxels.grid_shape
     reach = disc.shape[0] // 2
@@ -317,10 +318,11 @@ def _dense(ids: np.ndarray) -> np.ndarray:
 
 def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
            second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
-    """Merged cluster per voxel: seed 002's box rules, and with `merge_max_concave` below
-    1 only clusters whose common boundary (the `first`/`second` voxel pairs within the
-    search radius) is not mostly a concave valley. With `merge_min_contacts`, clusters
-    sharing at least that many boundary pairs also merge when the box rules would not
+    """Merged cluster per voxel: the box rules of Lampinen & Mattila 2021, and with
+    `merge_max_concave` below 1 only clusters whose common boundary (the
+    `first`/`second` voxel pairs within the search radius) is not mostly a concave
+    valley. With `merge_min_contacts`, clusters sharing at least that many boundary
+    pairs also merge when the box rules would not
     (a large boulder split on its flanks, the pieces' centroids too far apart for
     `merge_distance_m`), under the same boundary test.
 

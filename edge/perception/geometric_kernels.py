@@ -230,7 +230,7 @@ def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray
                       concave_limit: np.float32, normal_z_threshold: np.float32,
                       depth_threshold_m: np.float32, height_tolerance_m: np.float32
                       ) -> np.ndarray:
-    """Seed 002 Algorithm 1: the root voxel of the cluster that claims each voxel.
+    """Lampinen & Mattila 2021, Algorithm 1: the root voxel of the cluster that claims each voxel.
 
     Voxels are taken in `order`; an unclaimed one starts a cluster that grows
     breadth-first through its neighbours (the adjacency lists of `neighbours`: within

@@ -1,13 +1,13 @@
-"""Scoring a segmentation against ground truth, as the seeds count.
+"""Scoring a segmentation against ground truth, as the papers count.
 
-Seed 002: a boulder is clustered correctly only when exactly one cluster
+Lampinen & Mattila 2021: a boulder is clustered correctly only when exactly one cluster
 matches it one-to-one; merges (two boulders in one cluster) and splits (one
 boulder in two clusters) fail. Here the match is point IoU >= 0.5 between the
 boulder's points and the cluster's (which makes it unique both ways), and a
 cluster that also holds more than half of another boulder's points is a
 merge and fails both; a boulder whose matched cluster does not hold more than
 half of its points is split (IoU exactly 0.5 at an even split) and fails.
-Seed 001: XY Euclidean error and MAE per axis between the matched cluster's
+Kern et al. 2024: XY Euclidean error and MAE per axis between the matched cluster's
 centroid and the boulder's visible centroid (the mean of its points in the
 same cloud).
 """

@@ -1,16 +1,16 @@
-"""Where to strike: the centroid of the rock's largest upward-facing flat patch (seed 002).
+"""Where to strike: the centroid of the rock's largest upward flat patch (Lampinen & Mattila 2021).
 
 Striking an inclined face makes the rock or the hammer slip, and the grizzly
-only resists vertical blows, so seed 002 keeps the points whose normal points
+only resists vertical blows, so Lampinen & Mattila 2021 keep the points whose normal points
 up, clusters them, and aims at the centroid of the largest cluster. Here the
-rock is first reduced to voxels of half the patch radius (seed 002 works on
+rock is first reduced to voxels of half the patch radius (Lampinen & Mattila 2021 work on
 20 mm voxels): patch sizes then measure area rather than point density (which
 varies with range and with how many sensors see a face), and the search stays
 cheap for rocks of tens of thousands of points. A voxel is upward-facing by
 its mean normal, which averages out the noise of single-point normals (on a
 rough face enough single normals pass the test to chain a sloped region into
 a "flat" patch). The normal at the break point
-is the RANSAC plane of its nearest voxels (seed 000), which also sets the
+is the RANSAC plane of its nearest voxels (Niu et al. 2019), which also sets the
 break point's height, so the point lies on the rock's surface.
 
 A rock without a flat patch (a pyramid, a ridge) is aimed at its highest

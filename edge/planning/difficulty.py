@@ -1,6 +1,6 @@
-"""Seed 002's dimensionless break difficulty; below 10 typical, above 10 challenging.
+"""A dimensionless break difficulty; below 10 typical, above 10 challenging.
 
-Seed 002 names three cues and leaves the formula open:
+Lampinen & Mattila 2021 name three cues and leave the formula open:
 - the size of the flat patch at the break point: a small patch means a sharp
   rock and an exact aim;
 - the height over the horizontal cross-section: a tall, narrow rock topples

@@ -1,4 +1,4 @@
-"""Breaking order: the highest rock first (seed 000 orders by depth from the camera).
+"""Breaking order: the highest rock first (Niu et al. 2019 order by depth from the camera).
 
 The rock on top of a pile must go first: it covers the others and would fall
 into the hole left by breaking one beneath it. Rocks whose tops are within

@@ -1,6 +1,6 @@
-"""Plane fit by RANSAC (seed 000's surface normal), vectorized over all hypotheses.
+"""Plane fit by RANSAC (Niu et al. 2019: the surface normal), vectorized over all hypotheses.
 
-Seed 000 fits the best plane to the points nearest the break point with
+Niu et al. 2019 fit the best plane to the points nearest the break point with
 RANSAC, so that a chip, an edge or a neighbour's face among them does not
 tilt the normal. Hypotheses are drawn from a fixed-seed generator so the same
 input gives the same normal (plans must be reproducible offline).
