@@ -6,7 +6,9 @@
 # Idempotent: running it again updates the software and the unit, keeps the
 # site's /etc/rockbreaker/service.toml and calibration, and rewrites the host
 # set-up files with the same content.
-#   - venv under /opt/rockbreaker/venv with this source tree installed
+#   - venv under /opt/rockbreaker/venv: the dependencies exactly as pinned, with
+#     their sha256, in deploy/requirements.lock (pip --require-hashes), then this
+#     source tree built with the locked setuptools, nothing else fetched
 #   - config under /etc/rockbreaker (production service.toml copied only once)
 #   - system user "rockbreaker"; unit /etc/systemd/system/rockbreaker-edge.service
 #   - GigE: MTU 9000 on each camera interface, large socket receive buffers
@@ -56,7 +58,11 @@ install -d -m 0750 "$ETC"
 
 if [ "$MAKE_VENV" -eq 1 ]; then
     [ -x "$OPT/venv/bin/python" ] || python3 -m venv "$OPT/venv"
-    "$OPT/venv/bin/pip" install --quiet --upgrade "$SOURCE_DIR"
+    "$OPT/venv/bin/pip" install --quiet --require-hashes --no-deps --only-binary=:all: \
+        -r "$SOURCE_DIR/deploy/requirements.lock"
+    "$OPT/venv/bin/pip" install --quiet --no-deps --no-build-isolation --no-index --upgrade \
+        "$SOURCE_DIR"
+    "$OPT/venv/bin/pip" check
 fi
 
 # The site config is the operator's: install the production template only once.
@@ -108,10 +114,12 @@ if [ "$LIVE_HOST" -eq 1 ]; then
     chgrp rockbreaker "$ETC" "$ETC/service.toml"
     if [ "$MAKE_VENV" -eq 1 ]; then
         # Compile the pipeline's numba loops into the unit's cache directory now, as the
-        # service user: otherwise the first start spends tens of seconds compiling.
+        # service user: otherwise the first start spends tens of seconds compiling. From
+        # a neutral directory and with -P (no script or working directory on sys.path):
+        # run from a checkout, `-m edge.warm_up` would compile the checkout, not the venv.
         install -d -m 0750 -o rockbreaker -g rockbreaker /var/cache/rockbreaker
-        runuser -u rockbreaker -- env NUMBA_CACHE_DIR=/var/cache/rockbreaker \
-            "$OPT/venv/bin/python" -m edge.warm_up
+        (cd /var/cache/rockbreaker && runuser -u rockbreaker -- \
+            env NUMBA_CACHE_DIR=/var/cache/rockbreaker "$OPT/venv/bin/python" -P -m edge.warm_up)
     fi
     sysctl --quiet --load "$SYSCTL_DIR/60-rockbreaker-gige.conf"
     udevadm control --reload

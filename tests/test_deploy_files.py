@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import re
 import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 from edge.cli import main
@@ -136,3 +138,32 @@ def test_install_script_rejects_an_unknown_option() -> None:
     result = _run("bash", str(DEPLOY / "install.sh"), "--frobnicate")
     assert result.returncode == 2
     assert "unknown option --frobnicate" in result.stderr
+
+
+def test_the_lock_pins_every_run_time_dependency_as_installed_with_its_hash() -> None:
+    check = _run(sys.executable, str(DEPLOY / "lock.py"), "--check")
+    assert check.returncode == 0, check.stderr
+    text = (DEPLOY / "requirements.lock").read_text()
+    entries = re.findall(r"^(\S+)==(\S+) \\\n    --hash=sha256:([0-9a-f]{64})$", text, re.M)
+    assert len(entries) == text.count("==") > 20
+    names = {name for name, _, _ in entries}
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    for requirement in project["dependencies"]:
+        assert re.split(r"[<>=!~\[ ;]", requirement)[0].lower() in names, requirement
+    assert "setuptools" in names  # the build backend: the service is built offline
+
+
+def test_install_fetches_only_hashed_pins_and_warms_up_the_installed_package() -> None:
+    script = (DEPLOY / "install.sh").read_text().replace("\\\n", " ")
+    installs = [line.split("pip\"", 1)[1] for line in script.splitlines()
+                if "/bin/pip\" install" in line]
+    assert len(installs) == 2
+    assert all(flag in installs[0] for flag in
+               ("--require-hashes", "--no-deps", "--only-binary=:all:", "requirements.lock"))
+    assert all(flag in installs[1] for flag in ("--no-deps", "--no-index",
+                                                "--no-build-isolation"))
+    warm_up = next(line for line in script.splitlines()
+                   if "edge.warm_up" in line and not line.lstrip().startswith("#"))
+    # from a neutral directory and with -P: never the checkout install.sh was run from
+    assert warm_up.lstrip().startswith("(cd /var/cache/rockbreaker && ")
+    assert '/bin/python" -P -m edge.warm_up' in warm_up
