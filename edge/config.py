@@ -227,14 +227,30 @@ class SimLayoutsConfig(Section):
         return self
 
 
+#: rock shape families of the simulator (drivers/sim/shapes.py)
+RockShape = Literal["faceted", "slab", "elongated", "cobble", "tipped", "irregular"]
+
+
 class SimConfig(Section):
     """The simulated station (driver "sim", `edge simulate`); see docs/simulator.md."""
 
     seed: Annotated[int, Field(ge=0)] = 7
     rocks: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (1, 12)
     rock_size_m: tuple[PositiveFloat, PositiveFloat] = (0.3, 1.0)
+    #: relative weight of each shape family among the boulders (absent: 0)
+    rock_shapes: dict[RockShape, NonNegativeFloat] = {"faceted": 1.0}
+    #: reflectivity at 940 nm per rock (the intensity image's brightness), [min, max]
+    rock_reflectivity: tuple[Fraction, Fraction] = (0.25, 0.5)
+    #: a load's spread (standard deviation of the boulders' positions) as a fraction
+    #: of the grate's smaller side, [min, max] per load: small = tight piles
+    pile_spread: tuple[Fraction, Fraction] = (0.25, 0.25)
+    #: a dumped boulder resting higher than this above the bars after its rolls walks on
+    #: downhill (0: off), so tight loads of many rocks heap up instead of towering
+    slump_above_m: NonNegativeFloat = 0.0
     gravel: Annotated[int, Field(ge=0)] = 20
     dust: Fraction = 0.0
+    #: `edge simulate`: each scene's dust level drawn from [min, max] (empty: `dust`)
+    scene_dust: tuple[()] | tuple[Fraction, Fraction] = ()
     load_interval_s: PositiveFloat = 30.0
     clear_delay_s: NonNegativeFloat = 3.0
     process: bool = True
@@ -245,8 +261,12 @@ class SimConfig(Section):
     def _check(self) -> SimConfig:
         if self.rocks[0] > self.rocks[1]:
             raise ValueError("rocks must be [min, max] with min <= max")
-        if self.rock_size_m[0] > self.rock_size_m[1]:
-            raise ValueError("rock_size_m must be [min, max] with min <= max")
+        for key in ("rock_size_m", "rock_reflectivity", "pile_spread", "scene_dust"):
+            value = getattr(self, key)
+            if value and value[0] > value[1]:
+                raise ValueError(f"{key} must be [min, max] with min <= max")
+        if not any(weight > 0 for weight in self.rock_shapes.values()):
+            raise ValueError("rock_shapes needs at least one family with a weight above 0")
         return self
 
 

@@ -33,6 +33,7 @@ from drivers.sim.optics import (
 )
 from drivers.sim.pile import Pile
 from drivers.sim.rocks import RockMesh, make_rock, split
+from drivers.sim.shapes import choose_family, make_shape
 from drivers.sim.stereo_camera import ImageModel, StereoCamera, StereoRig
 from drivers.sim.tof import measure
 from edge.config import Config, ConfigError
@@ -47,13 +48,14 @@ BREAK_REACH_M = 0.35
 #: struck pieces shrink by this factor about their centroids: the crack between them
 CRACK_FACTOR = 0.97
 GRAVEL_SIZE_M = (0.05, 0.25)
-ROCK_REFLECTIVITY = (0.25, 0.5)
 SURFACE_SAMPLES = 300
 #: a dumped boulder resting this high above the bars tries to roll off ...
 ROLL_ABOVE_M = 0.25
 #: ... to this many positions this far away, and keeps the lowest
 ROLL_TRIES = 3
 ROLL_DISTANCE_M = 0.35
+#: steps a boulder above `[sim] slump_above_m` walks on downhill, at most
+SLUMP_STEPS = 12
 #: a rock that falls again by no more than this stays where it was (rounding, not falling)
 UNMOVED_M = 1e-6
 
@@ -65,6 +67,7 @@ class SimRock:
     samples: np.ndarray  # surface points, for contact and proximity
     gravel: bool
     reflectivity: float
+    shape: str = "faceted"  # its family (drivers/sim/shapes.py); pieces keep it
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,7 @@ class TruthRock:
     extent_m: np.ndarray  # axis-aligned dx, dy, dz
     bounds_m: np.ndarray  # axis-aligned box: [[x, y, z] min, [x, y, z] max]
     dims_m: np.ndarray  # principal long, intermediate, short
+    shape: str = "faceted"  # shape family (drivers/sim/shapes.py)
 
 
 @dataclass(frozen=True)
@@ -145,6 +149,7 @@ class SimWorld:
                 extent_m=np.ptp(rock.mesh.vertices, axis=0),
                 bounds_m=np.array([rock.mesh.vertices.min(axis=0), rock.mesh.vertices.max(axis=0)]),
                 dims_m=rock.mesh.dims_m.copy(),
+                shape=rock.shape,
             )
             for rock in rocks
         ]
@@ -401,12 +406,16 @@ class SimWorld:
         (x0, x1), (y0, y1) = grate.x_range, grate.y_range
         centre = np.array([rng.uniform(x0 + 0.3 * (x1 - x0), x1 - 0.3 * (x1 - x0)),
                            rng.uniform(y0 + 0.3 * (y1 - y0), y1 - 0.3 * (y1 - y0))])
-        spread = 0.25 * min(x1 - x0, y1 - y0)
+        spread_lo, spread_hi = sim.pile_spread
+        spread = (spread_lo if spread_lo == spread_hi else rng.uniform(spread_lo, spread_hi)
+                  ) * min(x1 - x0, y1 - y0)
         size_lo, size_hi = sorted(sim.rock_size_m)
         new: list[SimRock] = []
         for _ in range(count):
-            mesh = make_rock(rng, rng.uniform(size_lo, size_hi))
-            new.append(self._new_rock(mesh, centre + rng.normal(0, spread, 2), gravel=False))
+            family = choose_family(rng, sim.rock_shapes)
+            mesh = make_shape(family, rng, rng.uniform(size_lo, size_hi))
+            new.append(self._new_rock(mesh, centre + rng.normal(0, spread, 2), gravel=False,
+                                      shape=family))
         anchors = [rock.mesh.centroid_m[:2] for rock in new] or [centre]
         for _ in range(sim.gravel):
             mesh = make_rock(rng, rng.uniform(*GRAVEL_SIZE_M), max_tilt_deg=30.0)
@@ -422,7 +431,8 @@ class SimWorld:
         hi = np.array([grate.x_range[1], grate.y_range[1]]) - half
         return np.clip(xy_m, lo, np.maximum(lo, hi))
 
-    def _new_rock(self, mesh: RockMesh, xy_m: np.ndarray, *, gravel: bool) -> SimRock:
+    def _new_rock(self, mesh: RockMesh, xy_m: np.ndarray, *, gravel: bool,
+                  shape: str = "faceted") -> SimRock:
         """A rock above the grate at `xy_m` (kept inside the grate area), not yet dropped."""
         xy = self._clipped_xy(mesh, xy_m)
         z = self._grate.top_z + 4.0 - mesh.vertices[:, 2].min()
@@ -432,7 +442,8 @@ class SimWorld:
             mesh=placed,
             samples=placed.surface_samples(self._rng, SURFACE_SAMPLES),
             gravel=gravel,
-            reflectivity=float(self._rng.uniform(*ROCK_REFLECTIVITY)),
+            reflectivity=float(self._rng.uniform(*self._config.sim.rock_reflectivity)),
+            shape=shape,
         )
 
     def _landing(self, pile: Pile, rock: SimRock, *, roll: bool
@@ -451,6 +462,29 @@ class SimWorld:
             xy = self._clipped_xy(rock.mesh, start + ROLL_DISTANCE_M * np.array(
                 [np.cos(angle), np.sin(angle)]))
             offset = np.r_[xy - start, 0.0]
+            rolled = pile.land(rock.mesh.translated(offset), rock.samples + offset)
+            if rolled is not None and (rolled[0].vertices[:, 2].min()
+                                       < landed[0].vertices[:, 2].min()):
+                landed = rolled
+        return self._slumped(pile, rock, landed)
+
+    def _slumped(self, pile: Pile, rock: SimRock, landed: tuple[RockMesh, np.ndarray] | None
+                 ) -> tuple[RockMesh, np.ndarray] | None:
+        """With `[sim] slump_above_m` > 0, a dumped boulder still resting that high above
+        the bars after its rolls walks on downhill: up to SLUMP_STEPS steps of
+        ROLL_DISTANCE_M from its lowest landing so far, each kept when lower, so tight
+        loads of many rocks slump into a heap instead of a tower."""
+        limit = self._config.sim.slump_above_m
+        if limit <= 0 or landed is None:
+            return landed
+        for _ in range(SLUMP_STEPS):
+            if landed[0].vertices[:, 2].min() < self._grate.top_z + limit:
+                break
+            angle = self._rng.uniform(0, 2 * np.pi)
+            start = landed[0].centroid_m[:2]
+            xy = self._clipped_xy(landed[0], start + ROLL_DISTANCE_M * np.array(
+                [np.cos(angle), np.sin(angle)]))
+            offset = np.r_[xy - rock.mesh.centroid_m[:2], 0.0]
             rolled = pile.land(rock.mesh.translated(offset), rock.samples + offset)
             if rolled is not None and (rolled[0].vertices[:, 2].min()
                                        < landed[0].vertices[:, 2].min()):
@@ -523,6 +557,7 @@ class SimWorld:
                 samples=mesh.scaled(CRACK_FACTOR).surface_samples(rng, SURFACE_SAMPLES),
                 gravel=False,
                 reflectivity=rock.reflectivity,
+                shape=rock.shape,
             )
             for mesh in meshes
         ]

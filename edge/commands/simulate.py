@@ -31,6 +31,9 @@ from edge.config import Config, ConfigError, load_config
 from edge.model import Frame
 from edge.poses import look_at_transform
 
+#: the third seed word of the generator that draws a scene's dust level
+DUST_STREAM = 0xD057
+
 
 def _one_line_error(parser: argparse.ArgumentParser) -> None:
     """Bad arguments: one line on stderr and exit 2 (argparse would print its usage too)."""
@@ -121,6 +124,7 @@ def ground_truth(world: SimWorld, points: np.ndarray, labels: np.ndarray) -> lis
             "dims": rock.dims_m.round(6).tolist(),
             "full_centroid": rock.centroid_m.round(6).tolist(),
             "full_extent": rock.extent_m.round(6).tolist(),
+            "shape": rock.shape,
         })
     return rocks
 
@@ -135,6 +139,15 @@ def scene_config(config: Config, seed: int, index: int) -> Config:
     if not config.sim.layouts.vary:
         return config
     return sample_layout(config, np.random.default_rng([seed, index, LAYOUT_STREAM]))
+
+
+def scene_dust(config: Config, seed: int, index: int) -> float:
+    """Scene `index`'s dust level: drawn from `[sim] scene_dust` (its own generator of
+    (seed, index), so the scene's rocks are the same at any level), else `[sim] dust`."""
+    if not config.sim.scene_dust:
+        return config.sim.dust
+    low, high = config.sim.scene_dust
+    return float(np.random.default_rng([seed, index, DUST_STREAM]).uniform(low, high))
 
 
 def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
@@ -184,13 +197,13 @@ def run(args: argparse.Namespace) -> int:
     if seed < 0:
         print(f"edge simulate: --seed must not be negative, got {seed}", file=sys.stderr)
         return 2
-    dust = config.sim.dust if args.dust is None else args.dust
     poses = sim_poses(config)
     out: Path = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
         for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
                           file=sys.stderr):
+            dust = scene_dust(config, seed, index) if args.dust is None else args.dust
             write_scene(out, index, config, seed, dust, poses)
     except OSError as exc:
         where = exc.filename or out
