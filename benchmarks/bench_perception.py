@@ -1,12 +1,22 @@
-"""Perception benchmark: the geometric pipeline against the Open3D-only baseline.
+"""Perception benchmark: the geometric pipeline against the Open3D-only baseline, on the
+service's frame path and on file clouds, over the varied simulator.
 
-Scenes come from the simulator (two blaze-101 sensors of service.toml, piles
-with overlap), clean and with dust; both segmenters run in this process on the
-same fused clouds. Printed per condition: boulders clustered one-to-one (the
-Lampinen & Mattila 2021 criterion, see edge.perception.scoring), XY centroid error mean/median and
-MAE per axis (Kern et al. 2024), milliseconds per fused frame set (median over the
-scenes of the fastest of --repeat runs, since the machine may be shared), and
-the ratio of our segmentation time to the baseline's.
+Scenes come from the simulator with `benchmarks/varied-sim.toml` by default (every
+rock shape family, sizes, brightness, piles of 1-20 boulders; see docs/simulator.md),
+clean and with dust. Per scene both paths see the same frames:
+
+- frame path (the service's): `fuse` of the two organized frames (calibration
+  transforms, per-sensor crop, image normals, `pixel_stride`), then the segmenter;
+- file path (`edge detect` on a PLY): every valid return of both frames in the world
+  frame, as `edge simulate` writes it (about 600 000 points), through `prepare_points`
+  (crop) and the segmenter; the Open3D-only baseline (voxel, statistical outlier
+  removal, DBSCAN) gets the same cropped cloud.
+
+Printed per condition: boulders clustered one-to-one (edge.perception.scoring), XY
+centroid error mean / median, milliseconds (median over the scenes of the fastest of
+--repeat runs: the machine is shared) and, for the file path, the ratio of our time
+(crop + segmentation) to the baseline's (crop + baseline); then one-to-one per rock
+shape family.
 
     .venv/bin/python benchmarks/bench_perception.py --scenes 20 --seed 1
 """
@@ -17,6 +27,7 @@ import argparse
 import statistics
 import sys
 import time
+from collections import defaultdict
 from functools import partial
 from pathlib import Path
 
@@ -27,15 +38,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
+from edge.commands.simulate import fuse_truth  # noqa: E402
 from edge.config import load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
-from edge.perception.fusion import fuse  # noqa: E402
+from edge.perception.fusion import fuse, prepare_points  # noqa: E402
 from edge.perception.scoring import Score, score  # noqa: E402
 from edge.poses import sensor_transforms  # noqa: E402
 
-MIN_VISIBLE_POINTS = 300  # a boulder with fewer fused points is not counted
+MIN_VISIBLE_POINTS = 300  # a boulder with fewer points in the scored cloud is not counted
+DEFAULT_CONFIG = Path(__file__).with_name("varied-sim.toml")
+PATHS = ("frame", "file")
+PIPELINES = ("geometric", "baseline")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,37 +60,67 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dust", type=float, nargs="+", default=[0.0, 0.03])
     parser.add_argument("--repeat", type=int, default=3,
                         help="runs per scene and stage; the fastest counts (the machine is shared)")
-    parser.add_argument("--config", help="site config merged over service.toml")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG),
+                        help="site config merged over service.toml (default: %(default)s)")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the Open3D baseline (accuracy runs)")
     args = parser.parse_args(argv)
     config = load_config(args.config)
-    transforms = sensor_transforms(config)
     ours = create_segmenter(config)
     baseline = Open3DBaseline(config)
     rows = []
     for dust in args.dust:
-        scores = {"ours": Score(0, 0, (), ()), "baseline": Score(0, 0, (), ())}
-        times: dict[str, list[float]] = {"fusion": [], "ours": [], "baseline": []}
-        points = []
+        scores: dict[tuple[str, str], Score] = defaultdict(lambda: Score(0, 0, (), ()))
+        families: dict[tuple[str, str], Score] = defaultdict(lambda: Score(0, 0, (), ()))
+        times: dict[str, list[float]] = defaultdict(list)
+        points: dict[str, list[int]] = defaultdict(list)
         for index in range(args.scenes):
             world = SimWorld(config, seed=(args.seed, index))
-            boulders = {rock.id for rock in world.truth_rocks() if not rock.gravel}
+            transforms = sensor_transforms(config)
+            truth = world.truth_rocks()
+            boulders = {rock.id for rock in truth if not rock.gravel}
+            family_of = {rock.id: rock.shape for rock in truth if not rock.gravel}
             frames = {name: world.render(name, transform, seq=index, timestamp_s=0.0,
                                          dust=dust)
                       for name, transform in transforms.items()}
-            raw = sum(int(np.isfinite(f.xyz_m[..., 2]).sum()) for f in frames.values())
-            frame_set = FrameSet(index, frames)
-            cloud, elapsed = _fastest(partial(fuse, frame_set, transforms, config), args.repeat)
-            times["fusion"].append(elapsed)
-            points.append((raw, len(cloud.points_m)))
-            for name, segmenter in (("ours", ours), ("baseline", baseline)):
-                segmentation, elapsed = _fastest(partial(segmenter.segment, cloud), args.repeat)
-                times[name].append(elapsed)
-                scores[name] = scores[name] + score(cloud.points_m, segmentation.labels,
-                                                    cloud.truth_ids, boulders,
-                                                    MIN_VISIBLE_POINTS)
-        rows.append((dust, scores, times, points))
+            # the service's path
+            cloud, elapsed = _fastest(partial(fuse, FrameSet(index, frames), transforms, config),
+                                      args.repeat)
+            times["frame fusion"].append(elapsed)
+            segmentation, elapsed = _fastest(partial(ours.segment, cloud), args.repeat)
+            times["frame geometric"].append(elapsed)
+            points["frame"].append(len(cloud.points_m))
+            _add(scores, families, ("frame", "geometric"), cloud.points_m, segmentation.labels,
+                 cloud.truth_ids, boulders, family_of)
+            # a file cloud
+            file_points, file_truth = fuse_truth(frames, transforms)
+            points["file input"].append(len(file_points))
+            runs = [("geometric", ours)] + ([] if args.no_baseline else [("baseline", baseline)])
+            for name, segmenter in runs:
+                (prepared, segmentation), elapsed = _fastest(
+                    partial(_file_path, segmenter, file_points, config), args.repeat)
+                times[f"file {name}"].append(elapsed)
+                _add(scores, families, ("file", name), prepared.points_m, segmentation.labels,
+                     file_truth[prepared.source[:, 1]], boulders, family_of)
+            points["file"].append(len(prepared.points_m))
+        rows.append((dust, dict(scores), dict(families), dict(times), dict(points)))
     _print(rows, args)
     return 0
+
+
+def _file_path(segmenter, points: np.ndarray, config):
+    prepared = prepare_points(points, config)
+    return prepared, segmenter.segment(prepared)
+
+
+def _add(scores: dict, families: dict, key: tuple[str, str], points: np.ndarray,
+         labels: np.ndarray, truth_ids: np.ndarray, boulders: set[int],
+         family_of: dict[int, str]) -> None:
+    scores[key] = scores[key] + score(points, labels, truth_ids, boulders, MIN_VISIBLE_POINTS)
+    for family in sorted(set(family_of.values())):
+        ids = {rock for rock, name in family_of.items() if name == family}
+        families[(*key, family)] = families[(*key, family)] + score(
+            points, labels, truth_ids, ids, MIN_VISIBLE_POINTS)
 
 
 def _fastest(run, repeat: int):
@@ -89,31 +134,45 @@ def _fastest(run, repeat: int):
 
 
 def _print(rows: list, args: argparse.Namespace) -> None:
-    print(f"machine: {describe_machine()}, scenes per condition: "
-          f"{args.scenes}, seed {args.seed}, times: median over scenes of the fastest of "
-          f"{args.repeat} runs")
-    header = ("| dust | pipeline | one-to-one | XY err mean / median (mm) | MAE x / y / z (mm) "
-              "| median ms per frame set | ratio to baseline |")
-    print(header)
+    print(f"machine: {describe_machine()}; config {args.config}, seed {args.seed}, "
+          f"{args.scenes} scenes per condition; times: median over scenes of the fastest "
+          f"of {args.repeat} runs")
+    print("| dust | path | pipeline | one-to-one | XY err mean / median (mm) "
+          "| median ms | ratio to baseline |")
     print("|" + "---|" * 7)
-    for dust, scores, times, points in rows:
-        fusion = statistics.median(times["fusion"])
-        base = statistics.median(times["baseline"])
-        for name in ("ours", "baseline"):
-            s = scores[name]
+    for dust, scores, _, times, points in rows:
+        base = (statistics.median(times["file baseline"]) if "file baseline" in times
+                else float("nan"))
+        for path, name in ((p, n) for p in PATHS for n in PIPELINES):
+            if (path, name) not in scores:
+                continue
+            s = scores[(path, name)]
             xy = np.array(s.xy_errors_m) * 1e3
-            mae = (np.mean(np.array(s.axis_errors_m), axis=0) * 1e3 if s.axis_errors_m
-                   else [np.nan] * 3)
-            seg = statistics.median(times[name])
-            ratio = f"{seg / base:.2f}" if name == "ours" else "1.00"
-            label = "geometric" if name == "ours" else "open3d baseline"
-            print(f"| {dust:.2f} | {label} | {s.rate * 100:.1f}% ({s.correct}/{s.boulders}) "
-                  f"| {_mean(xy):.1f} / {_median(xy):.1f} "
-                  f"| {mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} "
-                  f"| {seg:.1f} seg + {fusion:.1f} fusion = {seg + fusion:.1f} | {ratio} |")
-        raw = statistics.median(r for r, _ in points)
-        fused = statistics.median(f for _, f in points)
-        print(f"|  | points | raw valid {raw:.0f}, fused {fused:.0f} (medians) | | | | |")
+            if path == "frame":
+                fusion = statistics.median(times["frame fusion"])
+                seg = statistics.median(times["frame geometric"])
+                ms, ratio = f"{seg:.1f} seg + {fusion:.1f} fusion = {seg + fusion:.1f}", ""
+            else:
+                ms_value = statistics.median(times[f"file {name}"])
+                ms, ratio = f"{ms_value:.1f} crop + seg", f"{ms_value / base:.2f}"
+            print(f"| {dust:.2f} | {path} | {name} | {s.rate * 100:.1f}% ({s.correct}/"
+                  f"{s.boulders}) | {_mean(xy):.1f} / {_median(xy):.1f} | {ms} | {ratio} |")
+        print(f"|  | points | median: frame path {statistics.median(points['frame']):.0f} "
+              f"fused; file {statistics.median(points['file input']):.0f} in, "
+              f"{statistics.median(points['file']):.0f} cropped | | | | |")
+    print()
+    print("one-to-one per rock shape family (geometric):")
+    print("| family | " + " | ".join(f"{path} dust {dust:.2f}" for dust, *_ in rows
+                                     for path in PATHS) + " |")
+    print("|" + "---|" * (1 + 2 * len(rows)))
+    names = sorted({key[2] for _, _, families, _, _ in rows for key in families})
+    for family in names:
+        cells = []
+        for _, _, families, _, _ in rows:
+            for path in PATHS:
+                s = families.get((path, "geometric", family))
+                cells.append(f"{s.rate * 100:.1f}% ({s.correct}/{s.boulders})" if s else "-")
+        print(f"| {family} | " + " | ".join(cells) + " |")
 
 
 def _mean(values: np.ndarray) -> float:
@@ -122,7 +181,6 @@ def _mean(values: np.ndarray) -> float:
 
 def _median(values: np.ndarray) -> float:
     return float(np.median(values)) if len(values) else float("nan")
-
 
 
 if __name__ == "__main__":

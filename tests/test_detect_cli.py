@@ -80,6 +80,25 @@ def test_render_writes_the_view_of_each_plan_beside_it(scene, tmp_path):
     assert (red.sum() > 200) == (oversize > 0)  # oversize outlines drawn in red
 
 
+def test_a_recordings_labels_cover_the_pixels_the_checkerboard_left_out(scene, tmp_path):
+    out = tmp_path / "out"
+    assert main(["detect", str(scene / "scene_0000"), "--out", str(out)]) == 0
+    labels = np.load(out / "scene_0000_000000.labels.npy").reshape(2, 480, 640)
+    rows, cols = np.indices((480, 640))
+    sampled = (rows + cols) % 2 == 0  # the default pixel_stride = 2
+    for index, name in enumerate(["left", "right"]):
+        truth = np.load(scene / "scene_0000" / f"000000_{name}.npz")["truth_ids"]
+        found = labels[index] >= 0
+        on_rock = truth >= 0
+        assert found[on_rock & sampled].mean() > 0.8
+        # a rock's unsampled pixels are labelled as often as its sampled ones
+        assert found[on_rock & ~sampled].mean() > 0.97 * found[on_rock & sampled].mean()
+        # and with the rock their sampled neighbours have
+        left_neighbour = np.roll(labels[index], 1, axis=1)
+        both = found & ~sampled & (np.roll(found, 1, axis=1)) & on_rock
+        assert (labels[index][both] == left_neighbour[both]).mean() > 0.97
+
+
 def test_pcd_input_labels_every_point_in_file_order(tmp_path):
     points, ids = cloud_points()
     path = tmp_path / "domes.pcd"

@@ -9,7 +9,7 @@ from perception_support import cloud_points, overhead_frame
 from edge.config import load_config
 from edge.model import Frame, FrameSet
 from edge.perception.fusion import fuse, prepare_points
-from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+from edge.perception.normals import organized_normals, orient_up
 from edge.poses import look_at_transform
 
 
@@ -103,7 +103,7 @@ def test_prepare_points_names_each_point_by_its_index_in_the_file():
     cloud = prepare_points(points, _config())
     np.testing.assert_array_equal(cloud.points_m, points[cloud.source[:, 1]])
     assert (cloud.source[:, 0] == 0).all()
-    assert cloud.normals.shape == cloud.points_m.shape
+    assert cloud.normals is None  # the segmenter estimates them on its voxel grid
 
 
 def test_organized_normals_of_a_tilted_plane_are_its_normal_pointing_up():
@@ -124,14 +124,6 @@ def test_organized_normals_are_nan_where_a_window_side_has_no_valid_pixel():
     image[5:15, 5:15] = np.random.default_rng(1).normal(size=(10, 10, 3))
     normals = organized_normals(image, np.array([0, 10 * 20 + 10]), 3)
     assert np.isnan(normals[0]).all() and np.isfinite(normals[1]).all()
-
-
-def test_kdtree_normals_point_up():
-    points, _ = cloud_points()
-    normals = kdtree_normals(points, 0.05, 30)
-    assert normals.shape == points.shape and (normals[:, 2] >= 0).all()
-    flat = points[:, 2] == 0
-    assert np.median(normals[flat, 2]) > 0.999
 
 
 def test_organized_normals_are_nan_across_a_depth_edge_when_asked():

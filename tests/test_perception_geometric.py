@@ -14,6 +14,7 @@ from perception_support import cloud_points, overhead_frame
 from edge.config import load_config
 from edge.model import FrameSet, FusedCloud
 from edge.perception import SEGMENTERS, create_segmenter
+from edge.perception import geometric_kernels as kernels
 from edge.perception.baseline import Open3DBaseline
 from edge.perception.fusion import fuse, prepare_points
 from edge.perception.geometric import GeometricSegmenter
@@ -217,16 +218,47 @@ def test_nan_points_are_unlabelled_and_the_rest_segmented():
     config = load_config()
     cloud = prepare_points(points, config)
     with_nan = np.vstack([cloud.points_m, np.full((5, 3), np.nan)])
-    normals = np.vstack([cloud.normals, np.full((5, 3), np.nan, np.float32)])
-    result = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, with_nan, normals=normals))
+    result = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, with_nan))
     assert (result.labels[-5:] == -1).all() and len(result.rocks) == 3
+    assert np.isnan(result.normals[-5:]).all()
 
 
-def test_a_cloud_without_normals_gets_kdtree_normals():
+def test_a_cloud_without_normals_gets_voxel_normals_pointing_up():
     config = load_config()
     points = prepare_points(cloud_points()[0], config).points_m
     result = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, points))
     assert result.normals.shape == points.shape and len(result.rocks) == 3
+    known = np.isfinite(result.normals[:, 2])
+    assert known.mean() > 0.9 and (result.normals[known, 2] >= 0).all()
+    low = points[:, 2] < 0.05  # the domes' feet meet the crop at a shallow slope
+    assert np.median(result.normals[low & known, 2]) < np.median(result.normals[~low & known, 2])
+
+
+def test_voxel_normals_are_left_unknown_where_a_cloud_steps_down():
+    xy = np.mgrid[-0.5:0.5:0.006, -0.5:0.5:0.006].reshape(2, -1).T
+    tops = np.column_stack([xy, np.where(xy[:, 0] < 0, 0.3, 0.1)])  # a 20 cm step at x = 0
+    yz = np.mgrid[-0.5:0.5:0.006, 0.1:0.3:0.006].reshape(2, -1).T
+    wall = np.column_stack([np.zeros(len(yz)), yz])  # the step's face, seen from the side
+    points = np.vstack([tops, wall])
+    result = GeometricSegmenter(load_config()).segment(FusedCloud(0, 0.0, points))
+    normals = result.normals[:len(tops)]
+    # a band of unknown normals along the whole step, which the fill cannot cross
+    bands = [np.isnan(normals[np.abs(xy[:, 0] - x) < 0.003, 2]).mean()
+             for x in np.arange(-0.04, 0.04, 0.006)]
+    assert max(bands) == 1.0
+    flat = np.abs(xy[:, 0]) > 0.1
+    assert (normals[flat, 2] > 0.999).all()
+
+
+def test_the_least_principal_axis_is_numpys_smallest_eigenvector():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        spread = rng.normal(size=(3, 3)) * rng.uniform(0.001, 0.1, size=3)
+        matrix = spread @ spread.T
+        *axis, value = kernels._least_axis(matrix)
+        values, vectors = np.linalg.eigh(matrix)
+        assert abs(abs(np.dot(axis, vectors[:, 0])) - 1) < 1e-9
+        assert value == pytest.approx(values[0], abs=1e-12)
 
 
 _POINTS, _ = cloud_points(spacing_m=0.012)
@@ -243,8 +275,7 @@ def test_a_rigid_motion_of_the_input_moves_every_output_with_it(dx, dy, yaw):
     rotation = np.array([[math.cos(yaw), -math.sin(yaw), 0.0],
                          [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
     moved_points = _BASE.points_m @ rotation.T + [dx, dy, 0.0]
-    moved = FusedCloud(0, 0.0, moved_points,
-                       normals=(_BASE.normals @ rotation.T).astype(np.float32))
+    moved = FusedCloud(0, 0.0, moved_points)
     result = GeometricSegmenter(_CONFIG).segment(moved)
     major = [rock for rock in result.rocks if rock.n_points > 0.02 * len(moved_points)]
     assert len(major) == len(_BASE_RESULT.rocks) == 3

@@ -29,7 +29,7 @@ from edge.cloud_file import SUFFIXES, CloudFileError, read_cloud
 from edge.config import Config, load_config
 from edge.model import Frame, FrameSet, FusedCloud, Plan
 from edge.perception import SEGMENTERS, create_segmenter
-from edge.perception.fusion import fuse, prepare_points
+from edge.perception.fusion import fuse, label_pixels, prepare_points
 from edge.planning import make_plan
 from edge.poses import sensor_transforms
 
@@ -49,6 +49,8 @@ class Job:
     label_offsets: dict[int, int]  # cloud sensor index -> first label of that sensor
     fusion_ms: float
     depth_m: np.ndarray | None = None  # a stereo sensor's depth (STEM.depth.npy)
+    #: organized input: per cloud sensor index, its frame and sensor -> world transform
+    frames: tuple[tuple[Frame, np.ndarray], ...] = ()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,7 +95,14 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
     timing.update({k: v for k, v in plan.timing_ms.items() if k != "total"})
     timing["total"] = job.fusion_ms + (time.perf_counter() - started) * 1e3
     labels = np.full(job.input_points, -1, dtype=np.int32)
-    if job.cloud.source is not None and len(job.cloud.source):
+    if job.frames:  # every pixel labelled, the unsampled ones too (`label_pixels`)
+        source = job.cloud.source if job.cloud.source is not None else np.empty((0, 2), int)
+        for index, (frame, transform) in enumerate(job.frames):
+            mine = source[:, 0] == index
+            image = label_pixels(frame, transform, config, source[mine, 1],
+                                 segmentation.labels[mine])
+            labels[job.label_offsets[index]:job.label_offsets[index] + len(image)] = image
+    elif job.cloud.source is not None and len(job.cloud.source):
         offsets = np.array([job.label_offsets[i] for i in range(len(job.cloud.sensors))])
         where = offsets[job.cloud.source[:, 0]] + job.cloud.source[:, 1]
         labels[where] = segmentation.labels
@@ -102,7 +111,8 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
         "pipeline": pipeline,
         "frame_id": job.cloud.frame_set_id,
         "timing_ms": {k: round(float(v), 3) for k, v in timing.items()},
-        "rocks": _rocks_json(plan),
+        "rocks": _rocks_json(plan, np.bincount(labels[labels >= 0],
+                                               minlength=len(plan.rocks))),
     }
     (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
     np.save(out / f"{job.stem}.labels.npy", labels)
@@ -117,7 +127,10 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
         (out / f"{job.stem}.png").write_bytes(png_bytes(image))
 
 
-def _rocks_json(plan: Plan) -> list[dict[str, Any]]:
+def _rocks_json(plan: Plan, labelled: np.ndarray) -> list[dict[str, Any]]:
+    """The plan's rocks as the JSON lists them; `n_points` is the number of input points
+    labelled with the rock (`labelled`, by rock index): on a recording with
+    `pixel_stride` > 1 that counts the unsampled pixels too."""
     targets = {target.rock_id: target for target in plan.targets}
     rocks = []
     for rock, oversize in zip(plan.rocks, plan.oversize, strict=True):
@@ -126,7 +139,7 @@ def _rocks_json(plan: Plan) -> list[dict[str, Any]]:
             "id": rock.id,
             "centroid": _vector(rock.centroid_m),
             "extent": _vector(rock.extent_m),
-            "n_points": int(rock.n_points),
+            "n_points": int(labelled[rock.id]),
             "oversize": bool(oversize),
             "break_point": _vector(target.break_point_m) if target else None,
             "normal": _vector(target.normal) if target else None,
@@ -240,4 +253,5 @@ def _frame_set_job(stem: str, source: str, frame_set: FrameSet, config: Config,
     for index, name in enumerate(cloud.sensors):
         offsets[index] = total
         total += int(np.prod(frame_set.frames[name].xyz_m.shape[:2]))
-    return Job(stem, source, cloud, total, offsets, fusion_ms, depth)
+    frames = tuple((frame_set.frames[name], transforms[name]) for name in cloud.sensors)
+    return Job(stem, source, cloud, total, offsets, fusion_ms, depth, frames)

@@ -24,7 +24,7 @@ import open3d as o3d
 
 from edge.config import Config
 from edge.model import Frame, FrameSet, FusedCloud
-from edge.perception.normals import kdtree_normals, organized_normals, orient_up
+from edge.perception.normals import organized_normals, orient_up
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
 RANSAC_VOXEL_M = 0.05
@@ -134,25 +134,96 @@ def _pixels_in_box(world: np.ndarray, low: np.ndarray, high: np.ndarray, stride:
     return pixels[:count].copy(), points, (top, bottom, left, right)
 
 
+def label_pixels(frame: Frame, transform: np.ndarray, config: Config, pixels: np.ndarray,
+                 labels: np.ndarray) -> np.ndarray:
+    """Labels for every pixel of `frame` (flat, int32, -1 none) from those of its fused
+    pixels (`pixels`, flat indices, with their `labels`).
+
+    With `fusion.pixel_stride` > 1 only some pixels became points; every other pixel of
+    the crop takes the label of the sampled pixel nearest to it in space among those
+    within `pixel_stride` rows and columns, when that one is at most LABEL_REACH_M away
+    (else -1: a pixel across a depth edge from every sampled neighbour). So a rock's
+    labels cover its pixels, not a checkerboard of them."""
+    height, width = frame.xyz_m.shape[:2]
+    image = np.full(height * width, -1, dtype=np.int32)
+    image[np.asarray(pixels, dtype=np.int64)] = labels
+    stride = config.fusion.pixel_stride
+    if stride == 1:
+        return image
+    low, high = _roi_bounds(config)
+    world = cv2.transform(np.ascontiguousarray(frame.xyz_m, dtype=np.float32),
+                          np.asarray(transform, dtype=np.float32)[:3])
+    _fill_unsampled(world, image.reshape(height, width), low, high, stride,
+                    np.float32(LABEL_REACH_M ** 2))
+    return image
+
+
+#: an unsampled pixel takes a sampled neighbour's label only this close in space
+LABEL_REACH_M = 0.05
+
+
+@_jit
+def _fill_unsampled(world: np.ndarray, image: np.ndarray, low: np.ndarray, high: np.ndarray,
+                    stride: int, reach2: np.float32) -> None:
+    """`image` (labels of the sampled pixels, -1 elsewhere) given, at every unsampled
+    pixel inside [low, high], the label of its nearest sampled neighbour within `stride`
+    rows and columns and `reach2` squared metres."""
+    height, width = image.shape
+    for row in range(height):
+        for col in range(width):
+            if (row + col) % stride == 0:
+                continue
+            x, y, z = world[row, col, 0], world[row, col, 1], world[row, col, 2]
+            if not (low[0] <= x <= high[0] and low[1] <= y <= high[1]
+                    and low[2] <= z <= high[2]):
+                continue
+            best, label = reach2, -1
+            for r in range(max(row - stride + 1, 0), min(row + stride, height)):
+                for c in range(max(col - stride + 1, 0), min(col + stride, width)):
+                    if (r + c) % stride != 0 or image[r, c] < 0:
+                        continue
+                    dx = world[r, c, 0] - x
+                    dy = world[r, c, 1] - y
+                    dz = world[r, c, 2] - z
+                    distance = dx * dx + dy * dy + dz * dz
+                    if distance <= best:
+                        best, label = distance, image[r, c]
+            image[row, col] = label
+
+
 def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,
                    timestamp_s: float = 0.0) -> FusedCloud:
-    """`fuse` for a world-frame cloud read from a file: crop, grate/floor removal and
-    KD-tree normals; `source` rows are (0, index of the point in the file)."""
-    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    index = np.flatnonzero(_in_roi(points, config))
-    kept = points[index]
-    fusion = config.fusion
+    """`fuse` for a world-frame cloud read from a file: crop and grate/floor removal;
+    `source` rows are (0, index of the point in the file). Normals are left to the
+    segmenter, which estimates them on its voxel grid (a file has no image structure,
+    and a KD-tree search per point cost more than the whole segmentation)."""
+    points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
+    low, high = _roi_bounds(config)
+    index = _points_in_box(points, low.astype(np.float64), high.astype(np.float64))
     cloud = FusedCloud(
         frame_set_id=frame_id,
         timestamp_s=timestamp_s,
-        points_m=kept,
+        points_m=points[index],
         sensors=("file",),
         source=np.column_stack([np.zeros(len(index), np.int64), index]),
-        normals=kdtree_normals(kept, fusion.normal_radius_m, fusion.normal_max_neighbors),
     )
-    if fusion.floor_removal == "ransac":
+    if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
     return cloud
+
+
+@_jit
+def _points_in_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Indices of the rows within [low, high] on every axis (NaN never is): one pass,
+    where numpy's comparisons, `all` and `flatnonzero` took 50 ms on 600 000 points."""
+    index = np.empty(points.shape[0], dtype=np.int64)
+    count = 0
+    for row in range(points.shape[0]):
+        x, y, z = points[row, 0], points[row, 1], points[row, 2]
+        if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
+            index[count] = row
+            count += 1
+    return index[:count].copy()
 
 
 def _roi_bounds(config: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -164,13 +235,6 @@ def _roi_bounds(config: Config) -> tuple[np.ndarray, np.ndarray]:
     low = np.array([grate.x_range[0], grate.y_range[0], np.nextafter(low_z, np.inf)])
     high = np.array([grate.x_range[1], grate.y_range[1], grate.top_z + config.fusion.max_height_m])
     return low.astype(np.float32), high.astype(np.float32)
-
-
-def _in_roi(points: np.ndarray, config: Config) -> np.ndarray:
-    """Mask of the points inside the crop (NaN never is)."""
-    low, high = _roi_bounds(config)
-    with np.errstate(invalid="ignore"):
-        return ((points >= low) & (points <= high)).all(axis=1)
 
 
 def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:

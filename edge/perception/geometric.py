@@ -55,10 +55,12 @@ import numpy as np
 from edge.config import Config, GeometricConfig
 from edge.model import FusedCloud, Rock, Segmentation
 from edge.perception import geometric_kernels as kernels
-from edge.perception.normals import kdtree_normals
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
 SMALL_BOX_VOXELS = 4
+#: a voxel normal needs this many occupied voxels within the normal radius (a plane's
+#: worth: fewer are a speck of dust or a flying pixel)
+NORMAL_MIN_VOXELS = 4
 #: the dense per-voxel arrays cost 8 bytes per cell: refuse grids beyond ~0.3 GB
 MAX_GRID_CELLS = 40_000_000
 
@@ -77,21 +79,31 @@ class GeometricSegmenter:
         clock = _Clock()
         points = np.asarray(cloud.points_m, dtype=np.float64).reshape(-1, 3)
         normals = cloud.normals
-        if normals is None or len(normals) != len(points):
-            normals = kdtree_normals(points, self._fusion.normal_radius_m,
-                                     self._fusion.normal_max_neighbors)
-            clock.lap("normals")
+        if normals is not None and len(normals) != len(points):
+            normals = None
         labels = np.full(len(points), -1, dtype=np.int32)
         low, high, finite = kernels.finite_bounds(points)
         if finite == 0:  # NaN/inf anywhere in every row
+            if normals is None:
+                normals = np.full((len(points), 3), np.nan, dtype=np.float32)
             return Segmentation(labels, [], normals, clock.done())
         p = self._params
-        margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m) / p.voxel_m))
+        margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m,
+                                   self._fusion.normal_radius_m) / p.voxel_m))
         grid = _VoxelGrid(points, (low, high), p.voxel_m, margin)
         grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
+        fusion = self._fusion
+        if normals is None:  # a cloud from a file: normals on the voxel grid
+            normals = voxels.surface_normals(fusion.normal_radius_m,
+                                             fusion.normal_max_variation, replace=True)
+            clock.lap("normals")
+        elif fusion.frame_normal_max_variation < 1.0:
+            voxels.surface_normals(fusion.normal_radius_m, fusion.frame_normal_max_variation,
+                                   replace=False)
+            clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
                                 p.seed_plane_margin_m)
         clock.lap("seeds")
@@ -186,8 +198,10 @@ class _Voxels:
         self.grid_shape = grid.shape
         self.compact = np.full(len(grid.counts), -1, dtype=np.int32)
         self.linear, node = kernels.voxel_nodes(grid.linear, grid.counts, self.compact)
-        self.position_m, self.normal = kernels.voxel_means(
-            points, np.asarray(normals, dtype=np.float32), grid.index, node, len(self.linear))
+        given = (np.zeros((len(points), 3), dtype=np.float32) if normals is None
+                 else np.asarray(normals, dtype=np.float32))
+        self.position_m, self.normal = kernels.voxel_means(points, given, grid.index, node,
+                                                           len(self.linear))
         # One contiguous float32 row per axis for the neighbour tests.
         self.position32 = np.ascontiguousarray(self.position_m.T, dtype=np.float32)
         self.normal32 = np.ascontiguousarray(self.normal.T, dtype=np.float32)
@@ -197,6 +211,37 @@ class _Voxels:
 
     def __len__(self) -> int:
         return len(self.linear)
+
+    def surface_normals(self, radius_m: float, max_variation: float, *, replace: bool
+                        ) -> np.ndarray | None:
+        """Voxel normals from the voxel grid itself: the least principal axis of the
+        voxel centroids within `radius_m`, weighted by their inlier counts
+        (`kernels.voxel_normals`). Where the voxels around a voxel leave their plane by
+        more than `max_variation` (surface variation: a bend over a rock's edge, a step
+        down a depth edge between two rocks) the voxel gets no normal, as the image
+        normals get none across a depth edge, so the fill does not run from one rock
+        onto the next. With `replace` (a cloud without normals: a file) the voxel
+        normals replace the points' mean normals and are returned per point (NaN for
+        outliers), which is what the planner's flat patches read; otherwise only the
+        mask applies, to the given normals, and None is returned.
+
+        On a 600 000-point fused cloud this replaced a KD-tree search per cropped point
+        (Open3D's estimate_normals, 0.1-0.45 s) with one 3 x 3 covariance per voxel."""
+        weight = self.grid.counts[self.linear].astype(np.float64)
+        estimated, variation = kernels.voxel_normals(
+            self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
+            NORMAL_MIN_VOXELS)
+        normal = estimated.astype(np.float64) if replace else self.normal.copy()
+        if max_variation < 1.0:
+            normal[variation > max_variation] = np.nan
+        self.normal = normal
+        self.normal32 = np.ascontiguousarray(normal.T, dtype=np.float32)
+        if not replace:
+            return None
+        per_point = np.full((len(self.node_of_point), 3), np.nan, dtype=np.float32)
+        kept = self.node_of_point >= 0
+        per_point[kept] = normal[self.node_of_point[kept]]
+        return per_point
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float,
                  plane_margin_m: float = math.inf) -> np.ndarray:

@@ -142,6 +142,90 @@ def voxel_means(points: np.ndarray, normals: np.ndarray, index: np.ndarray,
 
 
 @_jit
+def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
+                  position: np.ndarray, weight: np.ndarray, min_voxels: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(unit normal per node, oriented up (z >= 0); its surface variation): the least
+    principal axis of the `weight`-weighted centroids of the occupied voxels at `steps`
+    around it (own voxel included), NaN with fewer than `min_voxels` of them, and the
+    least eigenvalue over their sum (0 on a plane, 1/3 at most; 1 where unknown): high
+    where the voxels around bend over an edge or step down a depth edge. Principal
+    component analysis of a point's neighbours, as Open3D's estimate_normals does, but
+    on the voxel grid: one small covariance per voxel instead of a KD-tree search per
+    point."""
+    nodes = occupied.shape[0]
+    normals = np.empty((nodes, 3), dtype=np.float32)
+    variation = np.ones(nodes, dtype=np.float32)
+    moments = np.empty((3, 3))
+    for node in range(nodes):
+        cell = occupied[node]
+        total = 0.0
+        found = 0
+        mean = np.zeros(3)
+        moments[:, :] = 0.0
+        for step in steps:
+            other = compact[cell + step]
+            if other < 0:
+                continue
+            w = weight[other]
+            found += 1
+            total += w
+            for a in range(3):
+                mean[a] += w * position[other, a]
+                for b in range(a, 3):
+                    moments[a, b] += w * position[other, a] * position[other, b]
+        if found < min_voxels:
+            normals[node, :] = np.nan
+            continue
+        for a in range(3):
+            mean[a] /= total
+        for a in range(3):
+            for b in range(a, 3):
+                moments[a, b] = moments[a, b] / total - mean[a] * mean[b]
+                moments[b, a] = moments[a, b]
+        trace = moments[0, 0] + moments[1, 1] + moments[2, 2]
+        x, y, z, least = _least_axis(moments)
+        variation[node] = least / trace if trace > 0 else 1.0
+        sign = 1.0 if z >= 0 else -1.0
+        normals[node, 0], normals[node, 1], normals[node, 2] = sign * x, sign * y, sign * z
+    return normals, variation
+
+
+@_jit
+def _least_axis(m: np.ndarray) -> tuple[float, float, float, float]:
+    """(unit eigenvector, value) of the smallest eigenvalue of a symmetric 3 x 3 matrix: the
+    eigenvalue in closed form (the trigonometric solution of the characteristic cubic),
+    the vector as the longest cross product of two rows of m - lambda I (numba's
+    LAPACK needs SciPy, which the service does not otherwise need)."""
+    q = (m[0, 0] + m[1, 1] + m[2, 2]) / 3.0
+    off = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2
+    p = np.sqrt(((m[0, 0] - q) ** 2 + (m[1, 1] - q) ** 2 + (m[2, 2] - q) ** 2 + 2 * off) / 6)
+    if p < 1e-15:
+        return np.nan, np.nan, np.nan, 0.0
+    b00, b11, b22 = (m[0, 0] - q) / p, (m[1, 1] - q) / p, (m[2, 2] - q) / p
+    b01, b02, b12 = m[0, 1] / p, m[0, 2] / p, m[1, 2] / p
+    half_det = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+                      + b02 * (b01 * b12 - b11 * b02))
+    phi = np.arccos(min(max(half_det, -1.0), 1.0)) / 3.0
+    smallest = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    r0 = (m[0, 0] - smallest, m[0, 1], m[0, 2])
+    r1 = (m[0, 1], m[1, 1] - smallest, m[1, 2])
+    r2 = (m[0, 2], m[1, 2], m[2, 2] - smallest)
+    best, bx, by, bz = -1.0, np.nan, np.nan, np.nan
+    for u, v in ((r0, r1), (r0, r2), (r1, r2)):
+        x = u[1] * v[2] - u[2] * v[1]
+        y = u[2] * v[0] - u[0] * v[2]
+        z = u[0] * v[1] - u[1] * v[0]
+        length = x * x + y * y + z * z
+        if length > best:
+            best, bx, by, bz = length, x, y, z
+    if best <= 0:
+        return np.nan, np.nan, np.nan, smallest
+    length = np.sqrt(best)
+    return bx / length, by / length, bz / length, smallest
+
+
+@_jit
 def neighbours(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray,
                position: np.ndarray, radius2: np.float32
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

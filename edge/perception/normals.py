@@ -1,5 +1,5 @@
-"""Surface normals: from the image structure of organized sensor frames, or by
-KD-tree search for unorganized clouds read from files.
+"""Surface normals from the image structure of organized sensor frames (clouds read
+from files get theirs on the segmenter's voxel grid, `geometric.py`).
 
 The seed (002) estimates normals on the organized ToF image with integral
 images, which costs a few box filters instead of one neighbour search per
@@ -15,7 +15,6 @@ from __future__ import annotations
 import cv2
 import numba
 import numpy as np
-import open3d as o3d
 
 #: compiled per-pixel loops: one pass instead of a temporary image per numpy step;
 #: error_model "numpy": 0 / 0 is NaN (a window without valid pixels), not an exception
@@ -136,19 +135,6 @@ def _window_normals(sums: np.ndarray, counts: np.ndarray, speckle: np.ndarray,
         length = np.sqrt(x * x + y * y + z * z)
         normals[at, 0], normals[at, 1], normals[at, 2] = x / length, y / length, z / length
     return normals
-
-
-def kdtree_normals(points_m: np.ndarray, radius_m: float, max_neighbors: int) -> np.ndarray:
-    """Normals of an unorganized cloud by Open3D's hybrid KD-tree search, oriented up."""
-    if len(points_m) == 0:
-        return np.empty((0, 3), dtype=np.float32)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_m, float)))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m,
-                                                                max_nn=max_neighbors))
-    normals = np.asarray(cloud.normals, dtype=np.float32)
-    if len(normals) != len(points_m):  # Open3D leaves them out when it finds no neighbours
-        return np.full((len(points_m), 3), np.nan, dtype=np.float32)
-    return orient_up(normals)
 
 
 def orient_up(normals: np.ndarray) -> np.ndarray:
