@@ -31,7 +31,8 @@ from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
 from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
-from edge.config import Config, SensorConfig, load_config  # noqa: E402
+from drivers.sim_config import SimSensorConfig  # noqa: E402
+from edge.config import Config, load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
@@ -47,8 +48,8 @@ POSE = {"position_m": (0.2, -1.6, 3.4), "look_at_m": (0.0, 0.0, 0.0)}
 
 def stations(config: Config) -> Config:
     """`config` with two sensors at one pose: the stereo pair and a blaze."""
-    sensors = {"pair": SensorConfig(driver="sim", camera="stereo", rate_hz=15.0, **POSE),
-               "tof": SensorConfig(driver="sim", rate_hz=15.0, **POSE)}
+    sensors = {"pair": SimSensorConfig(camera="stereo", rate_hz=15.0, **POSE),
+               "tof": SimSensorConfig(rate_hz=15.0, **POSE)}
     return config.model_copy(update={"sensors": sensors})
 
 

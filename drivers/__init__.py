@@ -1,35 +1,59 @@
 """Sensor backends, registered by name and imported only when chosen.
 
 As in python-can, a missing vendor SDK fails only when its backend is used:
-`create_sensor("left", config, context)` imports `drivers.<module>` lazily.
+`create_sensor("left", config, context)` imports `drivers.<module>` lazily. Each
+backend also names its config model, in an SDK-free module, from which
+`edge.config` builds the `[sensors]` union: one registry for both.
 """
 
 from __future__ import annotations
 
 import importlib
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from drivers.base import Sensor
+    from drivers.sensor_config import SensorSettings
     from edge.config import Config
 
-#: driver name -> "module:class"
-BACKENDS: dict[str, str] = {
-    "sim": "drivers.sim:SimSensor",
-    "blaze": "drivers.blaze:BlazeSensor",
-    "stereo": "drivers.stereo:StereoSensor",
-    "replay": "drivers.replay:ReplaySensor",
+
+@dataclass(frozen=True)
+class Backend:
+    """A driver: its Sensor class and its config model, each as "module:class"."""
+
+    sensor: str
+    config: str
+
+
+#: driver name -> its backend
+BACKENDS: dict[str, Backend] = {
+    "sim": Backend("drivers.sim:SimSensor", "drivers.sim_config:SimSensorConfig"),
+    "blaze": Backend("drivers.blaze:BlazeSensor", "drivers.blaze_config:BlazeSensorConfig"),
+    "stereo": Backend("drivers.stereo:StereoSensor",
+                      "drivers.stereo_config:StereoSensorConfig"),
+    "replay": Backend("drivers.replay:ReplaySensor",
+                      "drivers.replay_config:ReplaySensorConfig"),
 }
+
+
+def _load(target: str) -> Any:
+    module_name, class_name = target.split(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def sensor_config_models() -> dict[str, type[SensorSettings]]:
+    """Driver name -> its config model (imports no SDK)."""
+    return {name: _load(backend.config) for name, backend in BACKENDS.items()}
 
 
 def backend_class(driver: str) -> type[Sensor]:
     """The Sensor class registered for `driver`."""
     try:
-        target = BACKENDS[driver]
+        backend = BACKENDS[driver]
     except KeyError:
         raise ValueError(f"unknown sensor driver {driver!r}; known: {sorted(BACKENDS)}") from None
-    module_name, class_name = target.split(":")
-    return getattr(importlib.import_module(module_name), class_name)
+    return _load(backend.sensor)
 
 
 def release_context(context: dict[str, Any]) -> None:

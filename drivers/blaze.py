@@ -22,7 +22,8 @@ from edge.model import Frame
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from edge.config import Config, SensorConfig
+    from drivers.blaze_config import BlazeSensorConfig
+    from edge.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +100,7 @@ def read_scan3d(node_map: Any, sensor: str) -> Scan3d:
 class BlazeSensor(Sensor):
     """One blaze-101 by serial number; frames in metres, NaN invalid, sensor frame."""
 
-    def __init__(self, name: str, settings: SensorConfig, producers: list[Path]) -> None:
+    def __init__(self, name: str, settings: BlazeSensorConfig, producers: list[Path]) -> None:
         super().__init__(name)
         self._settings = settings
         self._scan3d = Scan3d()

@@ -47,7 +47,8 @@ from edge.config import ConfigError
 from edge.model import Frame
 
 if TYPE_CHECKING:
-    from edge.config import Config, SensorConfig
+    from drivers.replay_config import ReplaySensorConfig
+    from edge.config import Config
 
 MIB = 1024 * 1024
 
@@ -80,7 +81,7 @@ def preloaded(config: Config) -> Config:
 class ReplaySensor(Sensor):
     """Plays one sensor of a recording; loops or ends with SensorDisconnected."""
 
-    def __init__(self, name: str, settings: SensorConfig, *, epoch_s: float | None = None
+    def __init__(self, name: str, settings: ReplaySensorConfig, *, epoch_s: float | None = None
                  ) -> None:
         """`epoch_s`: the monotonic time the `sync_offset_s` grid counts from (the
         service's start, shared by its sensors); None: this sensor's creation."""

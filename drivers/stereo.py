@@ -22,7 +22,8 @@ from edge.model import Frame
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from edge.config import Config, SensorConfig
+    from drivers.stereo_config import StereoSensorConfig
+    from edge.config import Config
 
 #: pixel formats a stereo camera may deliver, preferred first
 IMAGE_FORMATS = ("Mono8", "BayerRG8", "RGB8")
@@ -53,7 +54,7 @@ def configure_2d(node_map: Any, sensor: str) -> None:
 class StereoSensor(Sensor):
     """Two cameras, one Frame per matched pair: xyz_m None, images {"left", "right"}."""
 
-    def __init__(self, name: str, settings: SensorConfig, producers: list[Path]) -> None:
+    def __init__(self, name: str, settings: StereoSensorConfig, producers: list[Path]) -> None:
         super().__init__(name)
         self._settings = settings
         serials = {"left": settings.left_serial, "right": settings.right_serial}

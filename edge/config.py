@@ -2,7 +2,9 @@
 
 Every table is a pydantic model that forbids unknown keys, so a typo in the
 field is an error that names the key path (and the line in the file) instead
-of a silently ignored setting. Each subsystem owns one section model here.
+of a silently ignored setting. Each subsystem owns one section model here; a
+sensor table is the model of its driver (drivers/<driver>_config.py), chosen by
+its `driver` key from the driver registry.
 """
 
 from __future__ import annotations
@@ -11,44 +13,32 @@ import copy
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
-    BaseModel,
-    ConfigDict,
+    Discriminator,
     Field,
+    Tag,
     ValidationError,
     field_validator,
     model_validator,
 )
 
-DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
+from drivers import BACKENDS, sensor_config_models
+from edge.config_types import (
+    Fraction,
+    Matrix4,
+    NonNegativeFloat,
+    NonNegativeOrInf,
+    PositiveFloat,
+    Section,
+)
 
-PositiveFloat = Annotated[float, Field(gt=0)]
-NonNegativeFloat = Annotated[float, Field(ge=0)]
-#: the one kind of float that may be infinite: a margin whose `inf` means "no margin rule"
-NonNegativeOrInf = Annotated[float, Field(ge=0, allow_inf_nan=True)]
-Fraction = Annotated[float, Field(ge=0, le=1)]
-Vector3 = tuple[float, float, float]
-Matrix4 = tuple[
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-]
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
 
 
 class ConfigError(Exception):
     """A configuration that cannot be used; the message is one line naming the key."""
-
-
-class Section(BaseModel):
-    """A config table: unknown keys are errors, and every float (alone, in a range, vector
-    or matrix) must be finite, because an infinite timeout or a NaN bound silently turns
-    off the check that uses it; a field whose `inf` means something says so by its type
-    (NonNegativeOrInf)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def check_rigid(matrix: Matrix4 | None) -> Matrix4 | None:
@@ -107,70 +97,19 @@ class SiteConfig(Section):
 # --- sensors --------------------------------------------------------------------------
 
 
-class FaultConfig(Section):
-    """A scripted fault of a simulated sensor (mock-hardware tests, drills)."""
-
-    kind: Literal["disconnect", "stall", "drop", "dust", "slow"]
-    at_s: NonNegativeFloat
-    for_s: PositiveFloat | None = None
-    level: NonNegativeFloat = 1.0
+def _driver_of(value: Any) -> str | None:
+    if isinstance(value, dict):
+        return value.get("driver")
+    return getattr(value, "driver", None)
 
 
-class SensorConfig(Section):
-    """One sensor. `driver` picks the backend; the other keys are that backend's."""
-
-    driver: Literal["sim", "blaze", "stereo", "replay"]
-    serial: str = ""
-    rate_hz: PositiveFloat = 30.0
-    # sim: mounting pose in the world frame
-    position_m: Vector3 | None = None
-    look_at_m: Vector3 | None = None
-    #: turn of the image about the optical axis from the look-at pose (image up ~ world +y)
-    roll_deg: float = 0.0
-    faults: list[FaultConfig] = []
-    # blaze / stereo (GenICam)
-    cti: str = ""
-    left_serial: str = ""
-    right_serial: str = ""
-    operating_mode: Literal["ShortRange", "LongRange"] | None = None
-    exposure_time_s: PositiveFloat | None = None
-    multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
-    # blaze, sim: PTP-synchronised free run (every camera triggers at rate_hz on the
-    # shared PTP clock, this far into each period); None: free run on its own clock
-    sync_offset_s: NonNegativeFloat | None = None
-    confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
-    fetch_timeout_s: PositiveFloat = 1.0
-    # blaze Range pixel format: ABC32f (x, y, z) or C16 (depth, a third of the GigE bandwidth)
-    range_format: Literal["Coord3D_ABC32f", "Coord3D_C16"] = "Coord3D_ABC32f"
-    pair_tolerance_s: PositiveFloat = 0.01
-    # replay
-    path: str = ""
-    loop: bool = False
-    replay_pace: Literal["recorded", "rate_hz"] = "recorded"  # recorded timestamps or rate_hz
-    preload: bool = False  # decode every frame once at start and hold it in memory
-    preload_budget_mib: PositiveFloat = 1024.0  # refuse a preload that would hold more
-    replay_latency_s: NonNegativeFloat = 0.0  # trigger to delivery, as a camera's transfer
-    replay_jitter_s: NonNegativeFloat = 0.0  # scale of a half-normal extra delivery delay
-    # sim: the simulated device, a blaze-101 ("tof") or a stereo pair of 2D cameras whose
-    # left camera sits at position_m ("stereo", drivers/sim/stereo_camera.py)
-    camera: Literal["tof", "stereo"] = "tof"
-    baseline_m: Annotated[float, Field(ge=0.1, le=0.5)] = 0.3  # sim stereo: left to right
-
-    @model_validator(mode="after")
-    def _check(self) -> SensorConfig:
-        required = {
-            "sim": ("position_m", "look_at_m"),
-            "blaze": ("serial",),
-            "stereo": ("left_serial", "right_serial"),
-            "replay": ("path",),
-        }[self.driver]
-        for key in required:
-            if not getattr(self, key):
-                raise ValueError(f"driver {self.driver!r} needs {key!r}")
-        if self.sync_offset_s is not None and self.sync_offset_s >= 1.0 / self.rate_hz:
-            raise ValueError(f"sync_offset_s {self.sync_offset_s} is not within one period "
-                             f"of rate_hz {self.rate_hz} (< {1.0 / self.rate_hz:.6g} s)")
-        return self
+#: One sensor table: the model of the driver its `driver` key names, each driver's own
+#: (drivers.BACKENDS), so a key only another driver reads is an unknown key.
+SensorConfig = Annotated[
+    Union[tuple(Annotated[model, Tag(name)]  # noqa: UP007 (a Union built at run time)
+                for name, model in sensor_config_models().items())],
+    Discriminator(_driver_of),
+]
 
 
 class SimSiteConfig(Section):
@@ -610,8 +549,18 @@ def _find_line(path: Path, loc: tuple[str | int, ...]) -> int | None:
 def _describe(exc: ValidationError, sources: list[Path]) -> str:
     error = exc.errors()[0]
     loc = tuple(part for part in error["loc"] if part not in ("function-after",))
-    key = ".".join(str(part) for part in loc) or "(top level)"
+    driver = None
+    if len(loc) >= 3 and loc[0] == "sensors" and loc[2] in BACKENDS:
+        driver, loc = str(loc[2]), loc[:2] + loc[3:]  # the union's tag is no key
     message = error["msg"]
+    if error["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        loc = (*loc, "driver")
+        got = f"unknown driver {error['input'].get('driver')!r}" \
+            if error["type"] == "union_tag_invalid" else "missing"
+        message = f"{got}; known: {', '.join(sorted(BACKENDS))}"
+    elif error["type"] == "missing" and driver is not None:
+        message = f"driver {driver!r} needs it"
+    key = ".".join(str(part) for part in loc) or "(top level)"
     if error["type"] == "extra_forbidden":
         message = "unknown key"
     elif error["type"] == "finite_number":
@@ -635,6 +584,21 @@ def positive_seconds(value: float | None, option: str) -> float | None:
     return value
 
 
+def merge_site(base: dict[str, Any], site: dict[str, Any]) -> dict[str, Any]:
+    """A site file over the defaults: `merge_tables`, except that a sensor table naming
+    another driver than the default's replaces it (the keys of one driver are unknown
+    keys to another)."""
+    base = copy.deepcopy(base)
+    sensors = site.get("sensors")
+    if isinstance(sensors, dict) and isinstance(base.get("sensors"), dict):
+        for name, table in sensors.items():
+            default = base["sensors"].get(name)
+            if isinstance(table, dict) and isinstance(default, dict) and \
+                    table.get("driver", default.get("driver")) != default.get("driver"):
+                del base["sensors"][name]
+    return merge_tables(base, site)
+
+
 def load_config(path: str | Path | None = None) -> Config:
     """The built-in defaults, merged with the file at `path` when one is given."""
     sources = [DEFAULT_CONFIG_PATH]
@@ -642,7 +606,7 @@ def load_config(path: str | Path | None = None) -> Config:
     if path is not None:
         site_path = Path(path)
         sources.append(site_path)
-        data = merge_tables(data, _read_toml(site_path))
+        data = merge_site(data, _read_toml(site_path))
     try:
         return Config.model_validate(data)
     except ValidationError as exc:

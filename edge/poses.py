@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.calfile import CalibrationError, read_calibration
+from drivers.sim_config import SimSensorConfig
 from edge.config import Config, ConfigError
 
 
@@ -71,10 +72,10 @@ def sensor_transforms(config: Config, connected_serials: dict[str, str] | None =
         return transforms
     transforms = {}
     for name, sensor in config.sensors.items():
-        if sensor.position_m is None or sensor.look_at_m is None:
+        if not isinstance(sensor, SimSensorConfig):
             raise ConfigError(
                 f"config key sensors.{name}: no pose; set [calibration] file "
-                f"(run `edge calibrate`) or position_m and look_at_m"
+                f"(run `edge calibrate`)"
             )
         transforms[name] = look_at_transform(np.array(sensor.position_m),
                                              np.array(sensor.look_at_m), sensor.roll_deg)

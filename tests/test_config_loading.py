@@ -4,6 +4,9 @@ every float finite."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+import typing
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -11,8 +14,13 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
+from drivers import BACKENDS, sensor_config_models
+from drivers.replay_config import ReplaySensorConfig
+from drivers.sensor_config import SensorSettings
 from edge.cli import main
-from edge.config import Config, ConfigError, load_config, merge_tables
+from edge.config import Config, ConfigError, SensorConfig, load_config, merge_tables
+
+DEPLOY_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "service.toml"
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -85,8 +93,60 @@ def test_missing_file_is_reported(tmp_path: Path) -> None:
 
 
 def test_sensor_driver_requirements_are_checked(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"sensors\.cam: .*driver 'blaze' needs 'serial'"):
+    with pytest.raises(ConfigError, match=r"sensors\.cam\.serial: driver 'blaze' needs it"):
         load_config(write(tmp_path, '[sensors.cam]\ndriver = "blaze"\n'))
+    with pytest.raises(ConfigError, match=r"sensors\.cam\.serial: .*at least 1 character"):
+        load_config(write(tmp_path, '[sensors.cam]\ndriver = "blaze"\nserial = ""\n'))
+
+
+@pytest.mark.parametrize("key", ["path = \"rec\"", "loop = true", "position_m = [0, 0, 3]",
+                                 "left_serial = \"1\""])
+def test_a_key_of_another_driver_is_refused_with_its_path_and_line(tmp_path: Path,
+                                                                  key: str) -> None:
+    path = write(tmp_path, f'[sensors.left]\ndriver = "blaze"\nserial = "24000001"\n{key}\n')
+    name = key.split(" ")[0]
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert str(caught.value) == f"{path}:4: config key sensors.left.{name}: unknown key"
+
+
+def test_an_unknown_driver_is_refused_naming_the_known_ones(tmp_path: Path) -> None:
+    path = write(tmp_path, '[sensors.left]\ndriver = "gige"\n')
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert str(caught.value) == (f"{path}:2: config key sensors.left.driver: unknown driver "
+                                 f"'gige'; known: blaze, replay, sim, stereo")
+
+
+def test_a_site_sensor_of_another_driver_replaces_the_default_table(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, '[sensors.left]\ndriver = "replay"\npath = "rec"\n'))
+    assert config.sensors["left"].model_dump() == ReplaySensorConfig(path="rec").model_dump()
+    # the same driver merges key by key over the default's table
+    config = load_config(write(tmp_path, "[sensors.right]\nrate_hz = 15.0\n"))
+    assert config.sensors["right"].rate_hz == 15.0
+    assert config.sensors["right"].position_m == (1.2, 0.4, 3.0)
+
+
+def test_the_sensor_union_is_the_driver_registry() -> None:
+    models = sensor_config_models()
+    assert set(models) == set(BACKENDS)
+    for name, model in models.items():
+        assert issubclass(model, SensorSettings)
+        assert typing.get_args(model.model_fields["driver"].annotation) == (name,)
+        assert model.model_fields["driver"].default == name
+    union, _ = typing.get_args(SensorConfig)
+    assert [typing.get_args(member)[0] for member in typing.get_args(union)] == \
+        list(models.values())
+
+
+def test_validating_a_config_imports_no_driver_or_sdk() -> None:
+    code = ("import sys, edge.config; edge.config.load_config(sys.argv[1]); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('harvesters', 'genicam', 'open3d') or m in "
+            "('drivers.blaze', 'drivers.stereo', 'drivers.replay', 'drivers.sim')))")
+    result = subprocess.run([sys.executable, "-c", code, str(DEPLOY_CONFIG)],
+                            capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip() == "[]"
 
 
 def test_cli_exits_2_with_one_line_on_bad_config(tmp_path: Path,
@@ -131,7 +191,10 @@ def test_every_float_of_every_table_must_be_finite() -> None:
                 continue
             with pytest.raises(ValidationError) as error:
                 Config.model_validate(_replaced(data, path, bad))
-            assert error.value.errors()[0]["loc"][: len(path)] == path, path
+            loc = error.value.errors()[0]["loc"]
+            if loc[0] == "sensors":
+                loc = loc[:2] + loc[3:]  # less the driver union's tag
+            assert loc[: len(path)] == path, path
 
 
 @pytest.mark.parametrize("table,key,text", [

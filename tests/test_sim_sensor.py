@@ -10,7 +10,8 @@ import pytest
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
 from drivers.sim import Optics, SimSensor, SimWorld
-from edge.config import ConfigError, FaultConfig, load_config
+from drivers.sim_config import FaultConfig
+from edge.config import ConfigError, load_config
 from edge.poses import look_at_transform
 
 SMALL = Optics(width=80, height=60)

@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
-from edge.config import Config, SensorConfig, SimConfig, StereoConfig
+from drivers.sim_config import SimSensorConfig
+from edge.config import Config, SimConfig, StereoConfig
 from edge.model import Frame
 from edge.stereo.depth import StereoDepth
 from edge.stereo.rectify import Rectifier
 
 
 def _config(**stereo: object) -> Config:
-    sensor = SensorConfig(driver="sim", camera="stereo", position_m=(-0.2, -1.6, 3.4),
+    sensor = SimSensorConfig(camera="stereo", position_m=(-0.2, -1.6, 3.4),
                           look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
     return Config(sensors={"cam": sensor}, sim=SimConfig(seed=11, process=False),
                   stereo=StereoConfig(**stereo))

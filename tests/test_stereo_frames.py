@@ -15,7 +15,8 @@ from test_service_faults import running, service_config, wait_for
 from drivers.recording import RecordingWriter, read_frame, read_meta
 from drivers.replay import ReplaySensor
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
-from edge.config import Config, SensorConfig, SimConfig, load_config
+from drivers.sim_config import SimSensorConfig
+from edge.config import Config, SimConfig, load_config
 from edge.model import ServiceState
 from edge.stereo.sensor import is_stereo, stereo_calibration
 
@@ -25,7 +26,7 @@ EXAMPLE = ROOT / "examples" / "stereo.toml"
 
 @pytest.fixture(scope="module")
 def pair():
-    sensor = SensorConfig(driver="sim", camera="stereo", position_m=(-0.2, -1.6, 3.4),
+    sensor = SimSensorConfig(camera="stereo", position_m=(-0.2, -1.6, 3.4),
                           look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
     config = Config(sensors={"cam": sensor}, sim=SimConfig(seed=5, process=False))
     world = SimWorld(config)

@@ -26,7 +26,8 @@ import numpy as np
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
 from drivers.sim.world import SimWorld, shared_world, sim_pose, sim_serial
-from edge.config import Config, ConfigError, FaultConfig
+from drivers.sim_config import FaultConfig
+from edge.config import Config, ConfigError
 from edge.model import Frame
 
 if TYPE_CHECKING:

@@ -604,9 +604,6 @@ def sim_pose(config: Config, sensor_name: str) -> np.ndarray:
     """The sensor -> world pose of a simulated sensor from its position_m and look_at_m
     (its true pose; calibration estimates it); ConfigError naming the key when unusable."""
     sensor = config.sensors[sensor_name]
-    if sensor.position_m is None or sensor.look_at_m is None:
-        raise ConfigError(f"config key sensors.{sensor_name}: driver 'sim' needs position_m "
-                          f"and look_at_m")
     try:
         return look_at_transform(np.array(sensor.position_m), np.array(sensor.look_at_m),
                                  sensor.roll_deg)

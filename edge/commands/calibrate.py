@@ -34,6 +34,7 @@ from calibration.check import combined_rmse_m, pair_residuals, world_points
 from calibration.registration import register_sensors
 from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
+from drivers.sim_config import SimSensorConfig
 from edge.config import CalibrationConfig, Config, ConfigError, load_config
 from edge.poses import look_at_transform
 
@@ -95,7 +96,7 @@ def _clouds(args: argparse.Namespace, config: Config, bar: tqdm) -> dict[str, Se
             if name in clouds:
                 raise CalibrationError(f"--ply {name}= given twice")
             bar.set_description(f"reading {name}")
-            serial = config.sensors[name].serial if name in config.sensors else ""
+            serial = config.sensors[name].named_serial if name in config.sensors else ""
             clouds[name] = read_cloud_file(name, path, args.units, serial)
         return clouds
     # every sensor, stereo pairs included: theirs deliver the depth cloud of their
@@ -126,7 +127,7 @@ def _rough_poses(args: argparse.Namespace, config: Config,
     poses = {}
     for name in names:
         sensor = config.sensors.get(name)
-        if sensor and sensor.position_m is not None and sensor.look_at_m is not None:
+        if isinstance(sensor, SimSensorConfig):
             poses[name] = look_at_transform(np.array(sensor.position_m),
                                             np.array(sensor.look_at_m), sensor.roll_deg)
     return poses or None

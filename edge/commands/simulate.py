@@ -81,9 +81,6 @@ def sim_poses(config: Config) -> dict[str, np.ndarray]:
     for name, sensor in config.sensors.items():
         if sensor.driver != "sim":
             continue
-        if sensor.position_m is None or sensor.look_at_m is None:
-            raise ConfigError(f"config key sensors.{name}: driver 'sim' needs position_m "
-                              f"and look_at_m")
         try:
             poses[name] = look_at_transform(np.array(sensor.position_m),
                                             np.array(sensor.look_at_m), sensor.roll_deg)

@@ -1,0 +1,47 @@
+"""The config of a simulated sensor (driver "sim"): its mounting pose, device and faults.
+
+SDK-free (pydantic only), so validating a config never imports the simulator.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from drivers.sensor_config import SyncedSettings
+from edge.config_types import NonNegativeFloat, PositiveFloat, Section, Vector3
+
+
+class FaultConfig(Section):
+    """A scripted fault of a simulated sensor (mock-hardware tests, drills)."""
+
+    kind: Literal["disconnect", "stall", "drop", "dust", "slow"]
+    at_s: NonNegativeFloat
+    for_s: PositiveFloat | None = None
+    level: NonNegativeFloat = 1.0
+
+
+class SimSensorConfig(SyncedSettings):
+    """A simulated blaze-101 ("tof") or stereo pair of 2D cameras ("stereo", whose left
+    camera sits at position_m; drivers/sim/stereo_camera.py) in the shared simulated
+    world; see docs/simulator.md."""
+
+    driver: Literal["sim"] = "sim"
+    serial: str = ""  # "": SIM-<NAME>
+    #: mounting pose in the world frame
+    position_m: Vector3
+    look_at_m: Vector3
+    #: turn of the image about the optical axis from the look-at pose (image up ~ world +y)
+    roll_deg: float = 0.0
+    faults: list[FaultConfig] = []
+    camera: Literal["tof", "stereo"] = "tof"
+    baseline_m: Annotated[float, Field(ge=0.1, le=0.5)] = 0.3  # stereo: left to right
+    # the blaze settings the simulator models
+    exposure_time_s: PositiveFloat | None = None
+    multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
+    confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
+
+    @property
+    def named_serial(self) -> str:
+        return self.serial
