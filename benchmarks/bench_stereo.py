@@ -10,7 +10,9 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
 - boulders clustered one-to-one by the geometric pipeline on the pair's cloud
   alone (edge.perception.scoring, as bench_perception), and on the blaze's;
 - milliseconds per pair for rectification and for depth (median over the
-  scenes of the median of --repeat runs: the machine is shared).
+  scenes of the median of --repeat runs: the machine is shared), and the
+  processor time of both (this process's CPU seconds, all its threads: what
+  a pair costs regardless of how many other jobs share the cores).
 
     .venv/bin/python benchmarks/bench_stereo.py --scenes 10 --seed 1
 """
@@ -70,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for dust in args.dust:
         stats = {name: {"error_m": [], "relative": [], "bad": 0, "valid": 0, "rock": 0,
-                        "rectify_ms": [], "depth_ms": [], "score": Score(0, 0, (), ())}
+                        "rectify_ms": [], "depth_ms": [], "cpu_ms": [],
+                        "score": Score(0, 0, (), ())}
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
             world = SimWorld(config, seed=(args.seed, index))
@@ -86,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
                     lambda e=engine, i=images: e.rectifier.rectify_pair(*i), args.repeat))
                 entry["depth_ms"].append(_median_ms(
                     lambda e=engine, r=result: e.disparity(r.left, r.right), args.repeat))
+                entry["cpu_ms"].append(_median_ms(lambda e=engine, i=images: e.compute(*i),
+                                                  args.repeat, clock=time.process_time))
                 truth = frame.truth_depth_m
                 with np.errstate(invalid="ignore"):
                     rock = ((frame.truth_ids >= 0) & (truth >= DEPTH_BAND_M[0])
@@ -112,12 +117,12 @@ def _one_to_one(frame, config: Config, segmenter, boulders: set[int]) -> Score:
                  MIN_VISIBLE_POINTS)
 
 
-def _median_ms(run, repeat: int) -> float:
+def _median_ms(run, repeat: int, clock=time.perf_counter) -> float:
     times = []
     for _ in range(max(repeat, 1)):
-        started = time.perf_counter()
+        started = clock()
         run()
-        times.append((time.perf_counter() - started) * 1e3)
+        times.append((clock() - started) * 1e3)
     return statistics.median(times)
 
 
@@ -126,23 +131,25 @@ def _print(rows: list, args: argparse.Namespace) -> None:
           f"{args.seed}; rock pixels with true depth {DEPTH_BAND_M[0]}-{DEPTH_BAND_M[1]} m; "
           f"times: median over scenes of the median of {args.repeat} runs, 640 x 480")
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
-          "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms |")
-    print("|" + "---|" * 10)
+          "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms "
+          "| CPU ms |")
+    print("|" + "---|" * 11)
     for dust, stats in rows:
         for name in METHODS:
             entry = stats[name]
             s = entry["score"]
             rectify = statistics.median(entry["rectify_ms"])
             depth = statistics.median(entry["depth_ms"])
+            cpu = statistics.median(entry["cpu_ms"])
             print(f"| {dust:.2f} | {name} | {np.median(entry['error_m']) * 1e3:.1f} "
                   f"| {np.median(entry['relative']) * 100:.2f} % "
                   f"| {entry['bad'] / max(entry['valid'], 1) * 100:.1f} % "
                   f"| {entry['valid'] / max(entry['rock'], 1) * 100:.1f} % "
                   f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) "
-                  f"| {rectify:.1f} | {depth:.1f} | {rectify + depth:.1f} |")
+                  f"| {rectify:.1f} | {depth:.1f} | {rectify + depth:.1f} | {cpu:.1f} |")
         s = stats["tof"]["score"]
         print(f"| {dust:.2f} | blaze-101 (reference) | | | | "
-              f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) | | | |")
+              f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) | | | | |")
 
 
 if __name__ == "__main__":

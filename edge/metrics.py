@@ -48,6 +48,9 @@ DRIVER_COUNTERS = (
      ("lost", "disconnects")),
     ("rockbreaker_sensor_incomplete_buffers",
      "Incomplete buffers reported by the transport layer (GenTL)", ("incomplete",)),
+    ("rockbreaker_sensor_unpaired_pictures",
+     "Pictures of a stereo pair dropped for want of a partner within pair_tolerance_s",
+     ("sync_miss",)),
 )
 #: driver gauges: NaN where the driver does not report them
 DRIVER_GAUGES = (

@@ -125,3 +125,17 @@ def test_the_image_dust_score_is_low_in_clear_air_and_blind_in_thick_dust(render
                                            health.image_texture_clear)
     assert score(clear) < health.dust_degraded
     assert score(thick) >= health.dust_blind
+
+
+def test_despeckle_removes_dust_motes_and_leaves_texture_alone(rendered):
+    from edge.stereo.depth import despeckle
+
+    _, frame = rendered
+    picture = frame.images["left"].copy()
+    picture[100:102, 200:202] = 255  # a 2 x 2 mote
+    cleaned = despeckle(picture)
+    assert cleaned[100:102, 200:202].max() < 200
+    untouched = np.ones(picture.shape, bool)
+    untouched[99:103, 199:203] = False
+    changed = (cleaned != frame.images["left"]) & untouched
+    assert changed.mean() < 0.01  # texture and noise stay (a few bright pixels of it go)

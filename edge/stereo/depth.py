@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from calibration.calfile import StereoCalibration
@@ -26,8 +27,21 @@ from edge.stereo.sgbm import SgbmMatcher
 class DepthResult:
     depth_m: np.ndarray  # H x W float32, NaN invalid
     xyz_m: np.ndarray  # H x W x 3 float32, rectified left camera frame
-    left: np.ndarray  # the rectified left image
+    left: np.ndarray  # the rectified left picture, dust motes removed (`despeckle`)
     right: np.ndarray
+
+
+#: a pixel this much brighter than its 3 x 3 median is a dust mote (grey levels)
+MOTE_CONTRAST = 25
+
+
+def despeckle(image: np.ndarray) -> np.ndarray:
+    """The picture with dust motes (small bright spots, different in each camera, that
+    spoil the match of every window they fall in) replaced by their 3 x 3 median; the
+    rest, texture included, untouched."""
+    median = cv2.medianBlur(image, 3)
+    motes = image.astype(np.int16) > median.astype(np.int16) + MOTE_CONTRAST
+    return np.where(motes, median, image)
 
 
 class StereoDepth:
@@ -58,7 +72,8 @@ class StereoDepth:
         if left.shape[:2] != right.shape[:2]:
             raise ValueError(f"stereo pair of different sizes: left {left.shape[:2]}, right "
                              f"{right.shape[:2]}")
-        rect_left, rect_right = self.rectifier.rectify_pair(left, right)
+        rect_left, rect_right = (despeckle(image) for image in
+                                 self.rectifier.rectify_pair(left, right))
         disparity = self.disparity(rect_left, rect_right)
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = (self.geometry.focal_px * self.geometry.baseline_m / disparity
