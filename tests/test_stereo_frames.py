@@ -116,3 +116,16 @@ def test_edge_run_with_a_simulated_stereo_pair_sends_targets_over_the_bus(tmp_pa
                  "a target on the bus")
         assert bus.last_state() in (ServiceState.OK, ServiceState.DEGRADED)
         assert app.last_plan is not None
+
+
+def test_edge_simulate_writes_a_stereo_pairs_scene_that_replays_as_stereo(tmp_path):
+    out = tmp_path / "scenes"
+    result = subprocess.run(
+        [sys.executable, "-m", "edge", "simulate", "--out", str(out), "--scenes", "1",
+         "--config", str(EXAMPLE)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    truth = json.loads((out / "scene_0000.json").read_text())
+    assert truth["sensors"]["right"]["valid_pixels"] > 0.5 * 640 * 480  # the pair's depth
+    meta = read_meta(out / "scene_0000")
+    assert meta.stereo["right"] is not None and "left" not in meta.stereo
+    assert "left" in read_frame(out / "scene_0000" / "000000_right.npz").images

@@ -159,7 +159,7 @@ class SimWorld:
         """One frame of `sensor_name` at a pose: ray cast once per geometry version and
         pose, then this frame's noise, dropout, flying pixels and dust."""
         sensor = self._config.sensors.get(sensor_name)
-        if sensor is not None and sensor.camera == "stereo":
+        if sensor is not None and sensor.driver == "sim" and sensor.camera == "stereo":
             return self._render_stereo(sensor_name, sensor_to_world, seq=seq,
                                        timestamp_s=timestamp_s, dust=dust)
         view = self.view(sensor_name, sensor_to_world)

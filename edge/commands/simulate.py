@@ -25,11 +25,12 @@ from tqdm import tqdm
 from drivers.recording import RecordingWriter
 from drivers.sim import SimWorld
 from drivers.sim.layout import sample_layout
-from drivers.sim.world import sim_serial
+from drivers.sim.world import sim_serial, stereo_rig
 from edge import __version__
 from edge.config import Config, ConfigError, load_config
 from edge.model import Frame
 from edge.poses import look_at_transform
+from edge.stereo.depth import StereoDepth
 
 #: the third seed word of the generator that draws a scene's dust level
 DUST_STREAM = 0xD057
@@ -154,12 +155,18 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
     config = scene_config(config, seed, index)
     poses = sim_poses(config) if poses is None or config.sim.layouts.vary else poses
     world = SimWorld(config, seed=[seed, index])
-    frames = {name: world.render(name, pose, seq=0, timestamp_s=0.0, dust=dust)
-              for name, pose in poses.items()}
+    raw = {name: world.render(name, pose, seq=0, timestamp_s=0.0, dust=dust)
+           for name, pose in poses.items()}
     stem = f"scene_{index:04d}"
-    recording = RecordingWriter(out / stem, {name: sim_serial(config, name) for name in poses})
-    for frame in frames.values():
+    stereo = {name: stereo_rig(config, name).calibration(name) for name in poses
+              if config.sensors[name].camera == "stereo"}
+    recording = RecordingWriter(out / stem, {name: sim_serial(config, name) for name in poses},
+                                stereo)
+    for frame in raw.values():
         recording.write(frame)
+    # a stereo pair's points are its measured depth, as a blaze's are its measured ranges
+    frames = {name: StereoDepth(stereo[name], config.stereo).with_depth(frame)[0]
+              if name in stereo else frame for name, frame in raw.items()}
     points, labels = fuse_truth(frames, poses)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if not o3d.io.write_point_cloud(str(out / f"{stem}.ply"), cloud):
