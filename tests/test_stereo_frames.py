@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -129,3 +130,25 @@ def test_edge_simulate_writes_a_stereo_pairs_scene_that_replays_as_stereo(tmp_pa
     meta = read_meta(out / "scene_0000")
     assert meta.stereo["right"] is not None and "left" not in meta.stereo
     assert "left" in read_frame(out / "scene_0000" / "000000_right.npz").images
+
+
+def test_detect_reports_a_pair_it_cannot_match_on_one_line_and_goes_on(tmp_path, pair, capsys):
+    from edge.cli import main
+
+    config, frames = pair
+    calibration = stereo_rig(config, "cam").calibration("cam")
+    small = tmp_path / "small"
+    writer = RecordingWriter(small, {"cam": "SIM-CAM"}, {"cam": calibration})
+    half = {side: image[::2, ::2].copy() for side, image in frames[0].images.items()}
+    writer.write(replace(frames[0], images=half, truth_ids=None, truth_depth_m=None))
+    uncalibrated = tmp_path / "uncalibrated"
+    RecordingWriter(uncalibrated, {"cam": "SIM-CAM"}, {"cam": None}).write(frames[0])
+    site = tmp_path / "site.toml"
+    site.write_text('[sensors.cam]\ndriver = "sim"\nposition_m = [-0.2, -1.6, 3.4]\n'
+                    'look_at_m = [0.0, 0.0, 0.0]\n')
+    status = main(["detect", str(small), str(uncalibrated), "--config", str(site),
+                   "--out", str(tmp_path / "out")])
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert status == 1 and len(errors) == 2
+    assert "small" in errors[0] and "320 x 240" in errors[0]
+    assert "uncalibrated" in errors[1] and "edge calibrate stereo" in errors[1]
