@@ -1,6 +1,7 @@
 """Hostile boom controllers over the virtual bus (SimBoomController's `[boom_sim] fault`
 modes): a controller that is frozen, steps its counter by 2, stamps its frames an hour
-ahead, or falls silent gets zero targets, from the start or from the moment it turns."""
+ahead, or falls silent gets zero targets, from the start or from the moment it turns;
+the link alone, and the whole service."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import time
 
 import pytest
 from boomlink_support import make_config, make_plan, wait_for
+from test_service_faults import running, service_config
+from test_service_faults import wait_for as wait_until
 
 from edge.boomlink import BoomLink, SimBoomController
 from edge.model import ServiceState
@@ -85,3 +88,21 @@ def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(fa
     finally:
         link.stop()
         controller.stop()
+
+
+def test_the_whole_service_sends_no_target_to_a_frozen_controller(tmp_path):
+    """The issue's scenario end to end (stepping, future and silent are the same path
+    through the link, pinned above without the service's cost)."""
+    config = service_config(tmp_path, '[boom_sim]\nfault = "frozen"\n')
+    with running(config) as (app, bus):
+        wait_until(lambda: bus.last_state() == ServiceState.OK, 30.0, "the service seeing")
+        seeing_s = time.monotonic()
+        time.sleep(6.0)  # the issue's observation window: 228 target frames left in it
+        stats = app.link.stats()
+        statuses = [event for event in bus.snapshot()
+                    if event.name == "EDGE_STATUS" and event.t_s > seeing_s]
+    assert sum(bus.targets_by_state().values()) == 0
+    assert stats["targets_sent"] == 0 and stats["controller_trust"] != "TRUSTED"
+    assert len(statuses) >= 30
+    assert all(event.signals["ControllerSilent"] == 1 for event in statuses)
+    assert stats["rx_rejects"]["repeat"] >= 30
