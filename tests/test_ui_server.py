@@ -15,8 +15,9 @@ from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer, SnapshotUnavailable
 
 HEALTH = {"state": "OK", "reason": "2 sensors up", "checks": [], "sensors": {}, "plan_age_s": 0.1,
-          "link": {key: None for key in ("controller_alive", "boom_state", "boom_in_view",
-                                         "accepted_plan_id", "plan_id", "plan_acked",
+          "link": {key: None for key in ("controller_alive", "controller_trust", "boom_state",
+                                         "boom_in_view", "accepted_plan_id", "plan_id",
+                                         "plan_acked",
                                          "plans_sent", "targets_sent", "link_fault")},
           "blackbox": None}
 
