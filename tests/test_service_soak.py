@@ -63,7 +63,7 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     site = tmp_path / "site.toml"
     # the registration residual every 10 s: its first full-resolution computation sets
     # the allocator's high-water mark inside the warm-up, the later ones must not grow it
-    site.write_text('[metrics]\nport = 0\n[ui]\nport = 0\nregistration_interval_s = 10.0\n'
+    site.write_text('[metrics]\nport = 0\nregistration_interval_s = 10.0\n[ui]\nport = 0\n'
                     '[can]\nchannel = "soak"\n'
                     '[boom_sim]\nenabled = false\n[sim]\nload_interval_s = 1000000.0\n')
     env = {**os.environ, "MALLOC_ARENA_MAX": "2"}
