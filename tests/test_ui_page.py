@@ -77,11 +77,13 @@ def test_the_running_service_serves_the_page_and_api_bodies_of_the_documented_sc
     url = f"http://127.0.0.1:{service.ui.port}"
     status, page = get(url + "/")
     assert status == 200 and b'id="overlay"' in page
+    wait_for(lambda: json.loads(get(url + "/api/health")[1])["state"] in ("OK", "DEGRADED"),
+             30.0, "the service seeing")
     plan = json.loads(get(url + "/api/plan")[1])
     health = json.loads(get(url + "/api/health")[1])
     check_schema("plan", plan)
     check_schema("health", health)
-    assert plan["rocks"] and health["state"] in ("OK", "DEGRADED")
+    assert plan["rocks"]
     assert {check["name"] for check in health["checks"]} >= {
         "sensor left", "sensor right rate", "stage perception", "boom controller"}
 

@@ -36,7 +36,8 @@ class RunRecord:
         self._latency_s = np.zeros(LATENCY_CAPACITY, dtype=np.float32)
         self._plans = 0
         self.most_rocks = 0
-        self.timeline: list[StateChange] = []
+        # the service starts in BOOT; the supervisor's first round may already leave it
+        self.timeline: list[StateChange] = [StateChange(0.0, ServiceState.BOOT, "starting")]
 
     def plan(self, latency_s: float, rocks: int) -> None:
         with self._lock:
