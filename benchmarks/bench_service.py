@@ -1,7 +1,8 @@
 """Service benchmark: the whole loop, driven by a preloaded replay and by the simulator.
 
 Two modes, in one command (`--mode both`, the default: each in a process of its own,
-one after the other, their figures side by side in one results file):
+one after the other, with MALLOC_ARENA_MAX=2 as the unit sets it unless set already,
+their figures side by side in one results file):
 
 - `replay`, the production-like case: a recording is made from the simulator first
   (`--scenes` piles of `--frames-per-scene` frames, both sensors; `--recording DIR`
@@ -154,6 +155,10 @@ def write_recording(directory: str, config_path: str | None, scenes: int, frames
                 writer.write(world.render(name, poses[name], seq=seq, timestamp_s=seq / rate_hz))
 
 
+#: what a recording made here was made from, beside its meta.json
+RECORDING_NOTE = "bench-recording.json"
+
+
 def ensure_recording(args: argparse.Namespace) -> Path:
     """The recording the replay mode plays: `--recording` if it holds one, else made there
     (or in a temporary directory) by a child process."""
@@ -169,10 +174,20 @@ def ensure_recording(args: argparse.Namespace) -> Path:
     child.join()
     if child.exitcode != 0:
         raise SystemExit(f"bench_service: making the recording failed (exit {child.exitcode})")
+    (building / RECORDING_NOTE).write_text(json.dumps(
+        {"scenes": args.scenes, "frames_per_scene": args.frames_per_scene, "seed": args.seed,
+         "config": args.config}) + "\n")
     if target.exists():
         target.rmdir()
     building.rename(target)
     return target
+
+
+def recording_note(recording: Path) -> dict | None:
+    try:
+        return json.loads((recording / RECORDING_NOTE).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def replay_config(config: Config, recording: Path, args: argparse.Namespace) -> Config:
@@ -282,7 +297,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     result.update({
         "mode": mode,
         "recording": None if recording is None else {
-            "path": str(recording),
+            "path": str(recording), "made_from": recording_note(recording),
             "frames_per_sensor": len(list(recording.glob("*.npz"))) // max(len(app.names), 1),
             "replay_latency_s": args.replay_latency, "replay_jitter_s": args.replay_jitter},
         "cpu_percent_of_one_core": {
@@ -451,11 +466,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.mode == "both":
         modes = {}
         forwarded = [arg for arg in (argv if argv is not None else sys.argv[1:])]
+        # as the unit runs the service (deploy/rockbreaker-edge.service): two malloc arenas
+        environment = {"MALLOC_ARENA_MAX": "2", **os.environ}
         for mode in MODES:
             with tempfile.NamedTemporaryFile(suffix=".json") as out:
                 subprocess.run([sys.executable, __file__, *forwarded, "--mode", mode,
                                 "--json", out.name, "--no-results"], check=True,
-                               stdout=subprocess.DEVNULL)
+                               stdout=subprocess.DEVNULL, env=environment)
                 modes[mode] = json.loads(Path(out.name).read_text())
     else:
         modes = {args.mode: run_mode(args.mode, args)}
