@@ -463,6 +463,7 @@ def commit() -> str:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     begun = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    checked_out = commit()  # before the run: the tree may move while it runs
     if args.mode == "both":
         modes = {}
         forwarded = [arg for arg in (argv if argv is not None else sys.argv[1:])]
@@ -478,7 +479,7 @@ def main(argv: list[str] | None = None) -> None:
         modes = {args.mode: run_mode(args.mode, args)}
     document = {"command": " ".join(["benchmarks/bench_service.py",
                                      *(argv if argv is not None else sys.argv[1:])]),
-                "commit": commit(), "started": begun,
+                "commit": checked_out, "started": begun,
                 "machine": describe_machine(), "modes": modes,
                 "summary": {mode: summary(result) for mode, result in modes.items()}}
     text = json.dumps(document if args.mode == "both" else modes[args.mode], indent=2)
