@@ -157,6 +157,8 @@ def write_recording(directory: str, config_path: str | None, scenes: int, frames
 
 #: what a recording made here was made from, beside its meta.json
 RECORDING_NOTE = "bench-recording.json"
+#: the simulator's sensor poses as a calibration file, beside the recording
+POSES_FILE = "sim-poses.toml"
 
 
 def ensure_recording(args: argparse.Namespace) -> Path:
@@ -191,17 +193,29 @@ def recording_note(recording: Path) -> dict | None:
 
 
 def replay_config(config: Config, recording: Path, args: argparse.Namespace) -> Config:
-    """`config` with its sensors replaying `recording`, preloaded, at rate_hz."""
+    """`config` with its simulated sensors replaying `recording`, preloaded, at their
+    rate_hz and sync_offset_s, placed by a calibration file of the simulator's poses
+    (written beside the recording: a replay sensor has no pose of its own)."""
+    from calibration.calfile import Calibration, SensorCalibration, format_calibration
     from drivers.recording import read_meta
+    from drivers.sim.world import sim_pose, sim_serial
 
+    recorded = read_meta(recording).sensors
+    names = [name for name, sensor in config.sensors.items()
+             if sensor.driver == "sim" and name in recorded]
+    poses = recording / POSES_FILE
+    poses.write_text(format_calibration(Calibration({
+        name: SensorCalibration(sim_serial(config, name), sim_pose(config, name))
+        for name in names})))
     data = config.model_dump()
-    for name in read_meta(recording).sensors:
-        if name not in data["sensors"]:
-            continue
-        data["sensors"][name].update(
-            driver="replay", path=str(recording), preload=True, loop=True,
-            replay_pace="rate_hz", replay_latency_s=args.replay_latency,
-            replay_jitter_s=args.replay_jitter)
+    for name in names:
+        sensor = config.sensors[name]
+        data["sensors"][name] = {
+            "driver": "replay", "path": str(recording), "rate_hz": sensor.rate_hz,
+            "sync_offset_s": sensor.sync_offset_s, "preload": True, "loop": True,
+            "replay_pace": "rate_hz", "replay_latency_s": args.replay_latency,
+            "replay_jitter_s": args.replay_jitter}
+    data["calibration"]["file"] = str(poses)
     return Config.model_validate(data)
 
 
