@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "devices": ("devices", "list the GenICam devices of every GenTL producer"),
     "record": ("record", "record raw frames of the configured sensors"),
     "simulate": ("simulate", "write simulated scenes with ground truth"),
+    "train": ("train", "train a model on simulated scenes (the 'train' extra)"),
     "dbc": ("dbc", "print the path of the boom link's DBC file"),
 }
 

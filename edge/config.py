@@ -302,9 +302,38 @@ class GeometricConfig(Section):
     seed_plane_margin_m: NonNegativeOrInf = 0.01
 
 
+class BevConfig(Section):
+    """Kern et al. 2024: the fused cloud as a bird's-eye-view image, instance masks from an
+    ONNX model (onnxruntime), masks back to the points; see docs/learned.md."""
+
+    side_range_m: tuple[float, float] | None = None  # world y covered; None: [site.grate]
+    fwd_range_m: tuple[float, float] | None = None  # world x covered; None: [site.grate]
+    resolution_m: PositiveFloat | None = None  # metres per pixel; None: the model card's
+    height_range_m: tuple[float, float] = (0.0, 1.5)  # world z clip of the height channel
+    model: str = ""  # ONNX file (its NAME.card.json beside it); "": the shipped model
+    threads: Annotated[int, Field(ge=1, le=64)] = 2  # onnxruntime intra-op threads
+    centroids: Literal["v1", "v2"] = "v2"  # v1: K-means, K = masks; v2: per mask + SOR
+    sor_neighbors: Annotated[int, Field(ge=1)] = 16
+    sor_std_ratio: PositiveFloat = 1.0
+    sor_max_points: Annotated[int, Field(ge=16)] = 1500
+    foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.3
+    score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
+    min_mask_pixels: Annotated[int, Field(ge=1)] = 6
+
+    @model_validator(mode="after")
+    def _check(self) -> BevConfig:
+        for key in ("side_range_m", "fwd_range_m", "height_range_m"):
+            value = getattr(self, key)
+            if value is not None:
+                _ordered_range(value, key)
+        return self
+
+
 class PipelineConfig(Section):
-    name: Literal["geometric"] = "geometric"
+    name: Literal["geometric", "bev"] = "geometric"
     geometric: GeometricConfig = GeometricConfig()
+    bev: BevConfig = BevConfig()
 
 
 class PlanningConfig(Section):

@@ -132,6 +132,10 @@ class Metrics:
                                    "Frame sets the black box holds in memory", registry=r)
         for reason in BLACKBOX_REASONS:
             self.blackbox_snapshots.labels(reason)
+        self.model_info = Gauge("rockbreaker_model_info",
+                                "1 for the segmentation in use: pipeline, model name and the "
+                                "SHA-256 of its file (empty for a pipeline without a model)",
+                                ["pipeline", "name", "sha256"], registry=r)
         for sensor in self.sensors:
             self.frames.labels(sensor)
             self.dust.labels(sensor).set(float("nan"))
@@ -157,6 +161,11 @@ class Metrics:
             raise ValueError(f"unknown drop reason {reason!r}")
         if count > 0:
             self.dropped.labels(sensor, reason).inc(count)
+
+    def set_model(self, pipeline: str, name: str = "", sha256: str = "") -> None:
+        """The one `rockbreaker_model_info` series: the pipeline and its model."""
+        self.model_info.clear()
+        self.model_info.labels(pipeline, name, sha256).set(1)
 
     def set_state(self, state: ServiceState) -> None:
         for member in ServiceState:

@@ -70,7 +70,8 @@ class FusedCloud:
     H x W image); for a cloud read from a file it is (0, index of the point in
     the file), so labels can always be carried back to every input point.
     `normals` may be filled by fusion where the input was organized.
-    `truth_ids` carries the simulator's rock id per point when known.
+    `truth_ids` carries the simulator's rock id per point when known; `intensity`
+    (N float32) the sensor's intensity per point where the input had one.
     """
 
     frame_set_id: int
@@ -80,6 +81,7 @@ class FusedCloud:
     source: np.ndarray | None = None
     normals: np.ndarray | None = None
     truth_ids: np.ndarray | None = None
+    intensity: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,6 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -37,9 +38,12 @@ COMPILING_AFTER_S = 2.0
 PROGRESS_EVERY_S = 10.0
 
 
-def warm_up(config: Config, on_stage: Callable[[str], None] | None = None) -> float:
+def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
+            segmenter: Any = None) -> float:
     """Run the whole pipeline once on a dome in the middle of the grate; seconds taken.
-    `on_stage(name)` is called as each stage (fusion, segmentation, planning) begins."""
+    `on_stage(name)` is called as each stage (fusion, segmentation, planning) begins;
+    `segmenter`: the one the service will use (default: made from the config), so a
+    model's session is made once."""
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
     from edge.planning import make_plan
@@ -50,7 +54,8 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None) -> fl
     announce("fusion")
     cloud = fuse(frame_set, {"warm-up": np.eye(4)}, config)
     announce(f"segmentation ({config.pipeline.name})")
-    segmentation = create_segmenter(config).segment(cloud)
+    segmenter = create_segmenter(config) if segmenter is None else segmenter
+    segmentation = segmenter.segment(cloud)
     announce("planning")
     make_plan(cloud, segmentation, config)
     return time.monotonic() - start_s

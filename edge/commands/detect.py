@@ -62,6 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="directory for STEM.json and labels")
     parser.add_argument("--render", action="store_true",
                         help="also write STEM.png: the grate from above with rocks and targets")
+    parser.add_argument("--dataset", choices=["bev"], default=None,
+                        help="also write the inputs as a training data set in --out, "
+                             "labelled by the pipeline (auto-labels to review): bev = BEV "
+                             "images with COCO JSON and YOLO polygons")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,23 +74,54 @@ def run(args: argparse.Namespace) -> int:
     segmenter = create_segmenter(config, pipeline)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    dataset = _BevAutoLabels(out, config, pipeline) if args.dataset == "bev" else None
     failed = 0
     for raw in args.inputs:
         path = Path(raw)
         try:
             for job in _jobs(path, config):
-                _detect(job, segmenter, pipeline, config, out, render=args.render)
+                labels = _detect(job, segmenter, pipeline, config, out, render=args.render)
+                if dataset is not None:
+                    dataset.add(job, labels)
         except InputError as exc:
             print(f"edge detect: {exc}", file=sys.stderr)
             failed += 1
         except ValueError as exc:  # data the pipeline cannot take (e.g. a cloud far too big)
             print(f"edge detect: {path}: {exc}", file=sys.stderr)
             failed += 1
+    if dataset is not None:
+        dataset.close()
     return 1 if failed else 0
 
 
+class _BevAutoLabels:
+    """`--dataset bev`: each job's cloud as a BEV image, its instances the pipeline's
+    rocks (the label of each pixel's highest point)."""
+
+    def __init__(self, out: Path, config: Config, pipeline: str) -> None:
+        from edge.learning.datasets import BevDatasetWriter
+        from edge.perception.bev import CHANNELS, DEFAULT_RESOLUTION_M, grid_from_config
+
+        self._grid = grid_from_config(
+            config, config.pipeline.bev.resolution_m or DEFAULT_RESOLUTION_M)
+        self._writer = BevDatasetWriter(out, channels=CHANNELS,
+                                        metres_per_pixel=self._grid.resolution_m,
+                                        source=f"edge detect, auto-labels of {pipeline}")
+
+    def add(self, job: Job, labels: np.ndarray) -> None:
+        from edge.learning.bev_data import instance_map
+        from edge.perception.bev import project
+
+        bev = project(job.cloud.points_m, self._grid, intensity=job.cloud.intensity)
+        self._writer.add(job.stem, bev.image, instance_map(bev.top_point, labels))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, *,
-            render: bool = False) -> None:
+            render: bool = False) -> np.ndarray:
+    """Segment and plan one job, write its JSON and labels; the cloud's labels."""
     started = time.perf_counter()
     segmentation = segmenter.segment(job.cloud)
     plan = make_plan(job.cloud, segmentation, config)
@@ -114,6 +149,10 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
         "rocks": _rocks_json(plan, np.bincount(labels[labels >= 0],
                                                minlength=len(plan.rocks))),
     }
+    model = getattr(segmenter, "model_info", None)
+    if model is not None:
+        document["model"] = {"name": model["name"], "sha256": model["sha256"],
+                             "format": model["format"]}
     (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
     np.save(out / f"{job.stem}.labels.npy", labels)
     if job.depth_m is not None:
@@ -125,6 +164,7 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
         scene = build_scene(job.cloud.points_m, plan, config.site.grate, config.ui.resolution_m)
         image = render_view(scene, config.site.grate.top_z)
         (out / f"{job.stem}.png").write_bytes(png_bytes(image))
+    return segmentation.labels
 
 
 def _rocks_json(plan: Plan, labelled: np.ndarray) -> list[dict[str, Any]]:

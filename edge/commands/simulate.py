@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dust", type=_dust_level, default=None,
                         help="dust level 0..1 (default: [sim] dust)")
     parser.add_argument("--config", default=None, help="site config merged over service.toml")
+    parser.add_argument("--dataset", choices=["bev"], default=None,
+                        help="write a training data set instead: bev = BEV images with "
+                             "instance masks as COCO JSON and YOLO polygons")
 
 
 def sim_poses(config: Config) -> dict[str, np.ndarray]:
@@ -203,12 +206,41 @@ def run(args: argparse.Namespace) -> int:
         return 2
     poses = sim_poses(config)
     out: Path = args.out
+    if args.dataset == "bev":
+        return _bev_dataset(out, config, seed, dust, args.scenes)
     try:
         out.mkdir(parents=True, exist_ok=True)
         for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
                           file=sys.stderr):
             dust = scene_dust(config, seed, index) if args.dust is None else args.dust
             write_scene(out, index, config, seed, dust, poses)
+    except OSError as exc:
+        where = exc.filename or out
+        print(f"edge simulate: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _bev_dataset(out: Path, config: Config, seed: int, dust: float, scenes: int) -> int:
+    """`--dataset bev`: scene i (seed pair (SEED, i)) fused as the service fuses it and
+    projected at `[pipeline.bev] resolution_m` (default 0.02 m), its truth as instances."""
+    from edge.learning.bev_data import instance_map
+    from edge.learning.datasets import BevDatasetWriter
+    from edge.learning.scenes import configured_spec, make_scene
+    from edge.perception.bev import CHANNELS, DEFAULT_RESOLUTION_M, grid_from_config, project
+
+    grid = grid_from_config(config, config.pipeline.bev.resolution_m or DEFAULT_RESOLUTION_M)
+    spec = configured_spec(config)
+    try:
+        writer = BevDatasetWriter(out, channels=CHANNELS, metres_per_pixel=grid.resolution_m,
+                                  source=f"edge simulate, seed {seed}, dust {dust}")
+        for index in tqdm(range(scenes), desc="simulate", unit="scene", delay=1.0,
+                          file=sys.stderr):
+            cloud = make_scene(config, spec, seed, index, dust=dust).cloud
+            bev = project(cloud.points_m, grid, intensity=cloud.intensity)
+            writer.add(f"scene_{index:04d}", bev.image,
+                       instance_map(bev.top_point, cloud.truth_ids))
+        writer.close()
     except OSError as exc:
         where = exc.filename or out
         print(f"edge simulate: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
 #: pipeline name -> "module:class"
 SEGMENTERS: dict[str, str] = {
     "geometric": "edge.perception.geometric:GeometricSegmenter",
+    "bev": "edge.perception.bev_segmenter:BevSegmenter",
 }
 
 

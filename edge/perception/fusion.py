@@ -42,6 +42,7 @@ class FrameCrop:
     normals: np.ndarray  # N x 3 float32, oriented up
     pixels: np.ndarray  # N int64, flat index into the frame's image
     truth_ids: np.ndarray | None  # N int32
+    intensity: np.ndarray | None = None  # N float32, where the frame has an intensity image
 
 
 #: how `fuse` gets a frame's crop: `crop_frame`, or a cache of crops made earlier
@@ -53,12 +54,13 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
     """The frame set's world-frame cloud; `source` rows are (sensor index, flat pixel)."""
     names = tuple(name for name in sorted(frame_set.frames)
                   if frame_set.frames[name].xyz_m is not None)
-    with_truth = bool(names) and all(frame_set.frames[n].truth_ids is not None for n in names)
     for name in names:
         if name not in transforms:
             raise ValueError(f"fusion: no sensor -> world transform for sensor {name!r}")
     cropper = crop_frame if crop is None else crop
     parts = [cropper(frame_set.frames[name], transforms[name], config) for name in names]
+    with_truth = bool(parts) and all(part.truth_ids is not None for part in parts)
+    with_intensity = bool(parts) and all(part.intensity is not None for part in parts)
     cloud = FusedCloud(
         frame_set_id=frame_set.id,
         timestamp_s=frame_set.timestamp_s if frame_set.frames else 0.0,
@@ -70,6 +72,8 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
         normals=_stack([part.normals for part in parts], (0, 3), np.float32),
         truth_ids=_stack([part.truth_ids for part in parts if part.truth_ids is not None],
                          (0,), np.int32) if with_truth else None,
+        intensity=_stack([part.intensity for part in parts if part.intensity is not None],
+                         (0,), np.float32) if with_intensity else None,
     )
     if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
@@ -102,7 +106,9 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
                                           pixel_bounds=bounds))
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
-    return FrameCrop(points, normals, pixels, truth)
+    intensity = (None if frame.intensity is None
+                 else np.asarray(frame.intensity).reshape(-1)[pixels].astype(np.float32))
+    return FrameCrop(points, normals, pixels, truth, intensity)
 
 
 @_jit
@@ -265,6 +271,7 @@ def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:
         source=None if cloud.source is None else cloud.source[keep],
         normals=None if cloud.normals is None else cloud.normals[keep],
         truth_ids=None if cloud.truth_ids is None else cloud.truth_ids[keep],
+        intensity=None if cloud.intensity is None else cloud.intensity[keep],
     )
 
 

@@ -213,7 +213,10 @@ class App:
             self.heartbeats.register(stage)
         self.link.start()
         self.metrics.add_boomlink(self.link.stats)
-        self._warm_up()
+        segmenter = create_segmenter(config)  # a model that does not fit refuses here
+        model = getattr(segmenter, "model_info", {})
+        self.metrics.set_model(segmenter.name, model.get("name", ""), model.get("sha256", ""))
+        self._warm_up(segmenter)
         # Start-up is timed from here, after the compiled loops are loaded (a first run
         # compiles for a minute or more): the boot grace and the simulator's scripted
         # faults count from the sensors' start, not from the process's.
@@ -235,7 +238,7 @@ class App:
         frames = LatestFrames(self.names, config.service.queue_size,
                               lambda sensor: self.metrics.drop(sensor, "queue_overflow"))
         self.worker = PerceptionWorker(
-            config=config, transforms=self.transforms, segmenter=create_segmenter(config),
+            config=config, transforms=self.transforms, segmenter=segmenter,
             gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
             heartbeats=self.heartbeats, targets_allowed=self.targets_allowed,
             on_processed=self._processed)
@@ -283,13 +286,14 @@ class App:
         self.ui.start()
         log.info("operator page on http://%s:%d/", ui.bind, self.ui.port)
 
-    def _warm_up(self) -> None:
+    def _warm_up(self, segmenter: Any) -> None:
         """Load the compiled pipeline loops before the sensors start (edge.warm_up); a
         failure here is logged and left to the frame sets, where it is counted."""
         from edge.warm_up import WarmUpProgress, warm_up
 
         try:
-            seconds = WarmUpProgress().run_with(lambda on_stage: warm_up(self.config, on_stage))
+            seconds = WarmUpProgress().run_with(
+                lambda on_stage: warm_up(self.config, on_stage, segmenter))
             log.info("compiled pipeline loops loaded in %.1f s", seconds)
         except Exception:
             log.exception("pipeline warm-up failed")

@@ -1,0 +1,92 @@
+"""Train a model from scratch on simulated scenes (needs the `train` extra: PyTorch).
+
+`edge train bev --out FILE.onnx [--scenes N] [--epochs E] [--seed S]` writes the ONNX
+model and FILE.card.json beside it (input spec, classes, training data and seed,
+metrics on held-back scenes, SHA-256). Deterministic for a seed on one machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+from edge.config import load_config
+
+
+def _one_line_error(parser: argparse.ArgumentParser) -> None:
+    def error(message: str) -> NoReturn:
+        print(f"edge train: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+    parser.error = error  # type: ignore[method-assign]
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be above 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _one_line_error(parser)
+    parser.add_argument("task", choices=["bev"], help="which model: bev (BEV instances)")
+    parser.add_argument("--out", required=True, type=Path, help="ONNX file to write")
+    parser.add_argument("--scenes", type=_count, default=600, help="training scenes")
+    parser.add_argument("--val-scenes", type=_count, default=60,
+                        help="validation scenes (early stopping)")
+    parser.add_argument("--test-scenes", type=_count, default=30,
+                        help="held-back scenes for the card's metrics")
+    parser.add_argument("--epochs", type=_count, default=40, help="most epochs")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resolution", type=_positive, default=0.02, help="metres per pixel")
+    parser.add_argument("--threads", type=_count, default=1, help="PyTorch threads")
+    parser.add_argument("--time-limit", type=_positive, default=None,
+                        help="start no epoch after this many minutes")
+    parser.add_argument("--config", help="site config merged over service.toml")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seed < 0:
+        print(f"edge train: --seed must not be negative, got {args.seed}", file=sys.stderr)
+        return 2
+    if args.out.suffix != ".onnx":
+        print(f"edge train: --out must name an .onnx file, got {args.out}", file=sys.stderr)
+        return 2
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("edge train: needs PyTorch, the 'train' extra: pip install '.[train]'",
+              file=sys.stderr)
+        return 2
+    from edge.learning.bev_train import TrainBevSettings, main_json, train_bev
+
+    config = load_config(args.config)
+    settings = TrainBevSettings(
+        out=args.out, scenes=args.scenes, val_scenes=args.val_scenes,
+        test_scenes=args.test_scenes, epochs=args.epochs, seed=args.seed,
+        resolution_m=args.resolution, threads=args.threads,
+        time_limit_s=None if args.time_limit is None else args.time_limit * 60)
+    try:
+        card = train_bev(config, settings)
+    except OSError as exc:
+        print(f"edge train: cannot write {exc.filename or args.out}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
+    print(main_json(card))
+    return 0

@@ -1,0 +1,78 @@
+"""The project's BEV instance-segmentation network (PyTorch, training only).
+
+A compact U-Net: `widths` channels per level (each level halves the image), two 3 x 3
+convolutions with batch norm and ReLU per block, transposed-convolution upsampling with
+skip connections, and a 1 x 1 head with one plane per `EDGE_OUTPUTS` entry (foreground
+and centre as logits, offsets raw). Fully convolutional: any image whose sides are a
+multiple of 2**(levels - 1) runs; the BEV segmenter pads to that.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from edge.learning.bev_data import EDGE_OUTPUTS
+
+
+def _block(inputs: int, outputs: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(inputs, outputs, 3, padding=1, bias=False), nn.BatchNorm2d(outputs),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(outputs, outputs, 3, padding=1, bias=False), nn.BatchNorm2d(outputs),
+        nn.ReLU(inplace=True))
+
+
+class BevUNet(nn.Module):
+    def __init__(self, in_channels: int, widths: tuple[int, ...] = (16, 32, 48, 64)) -> None:
+        super().__init__()
+        self.widths = widths
+        self.down = nn.ModuleList()
+        previous = in_channels
+        for width in widths:
+            self.down.append(_block(previous, width))
+            previous = width
+        self.pool = nn.MaxPool2d(2)
+        self.up = nn.ModuleList()
+        self.merge = nn.ModuleList()
+        for width in reversed(widths[:-1]):
+            self.up.append(nn.ConvTranspose2d(previous, width, 2, stride=2))
+            self.merge.append(_block(2 * width, width))
+            previous = width
+        self.head = nn.Conv2d(previous, len(EDGE_OUTPUTS), 1)
+        # centre logits start low: a sparse heatmap (the focal loss's prior)
+        with torch.no_grad():
+            self.head.bias[1] = -2.0
+
+    @property
+    def multiple(self) -> int:
+        return 2 ** (len(self.widths) - 1)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        skips = []
+        x = image
+        for level, block in enumerate(self.down):
+            x = block(x)
+            if level < len(self.down) - 1:
+                skips.append(x)
+                x = self.pool(x)
+        for up, merge in zip(self.up, self.merge, strict=True):
+            x = up(x)
+            x = merge(torch.cat([x, skips.pop()], dim=1))
+        return self.head(x)
+
+
+def bev_loss(output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Foreground BCE + CenterNet's penalty-reduced focal loss on the heatmap + L1 on the
+    offsets of foreground pixels."""
+    fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
+    fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
+    fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
+    p = torch.sigmoid(centre_logit).clamp(1e-4, 1 - 1e-4)
+    peak = (heat > 0.999).float()
+    positive = -(torch.log(p) * (1 - p) ** 2 * peak).sum()
+    negative = -(torch.log(1 - p) * p ** 2 * (1 - heat) ** 4 * (1 - peak)).sum()
+    centre_loss = (positive + negative) / peak.sum().clamp(min=1.0)
+    mask = fg.unsqueeze(1)
+    offset_loss = ((offsets - offset_target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
+    return fg_loss + centre_loss + 10.0 * offset_loss

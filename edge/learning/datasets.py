@@ -1,0 +1,104 @@
+"""BEV data sets on disk in two standard formats, so a site can train on its own data.
+
+    DIR/images/STEM.png       the BEV image, 8 bits per channel; the first three channels
+                              as R, G, B (height, intensity, density by default)
+    DIR/labels/STEM.txt       YOLO segmentation labels: one instance a line,
+                              `class x1 y1 x2 y2 ...`, vertices over width and height (0..1)
+    DIR/annotations.json      COCO instances: images, annotations (polygon `segmentation`,
+                              `area` in pixels, `bbox` [x, y, w, h], `iscrowd` 0), categories
+    DIR/data.yaml             the Ultralytics data file (path, train, val, names)
+
+Polygons are the outer contours of the instance masks (OpenCV), vertices at pixel
+centres; an instance in several pieces keeps its largest; one under 3 vertices is
+left out of the labels (it cannot be a polygon). Instance ids of a mask are any
+integers (-1 none). Needs no PyTorch.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+CATEGORY = {"id": 1, "name": "rock"}
+
+
+def mask_polygon(mask: np.ndarray) -> np.ndarray | None:
+    """The outer contour (K x 2 float, x then y, pixel centres) of the mask's largest
+    piece, or None when it has fewer than 3 vertices."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    largest = max(contours, key=lambda c: (cv2.contourArea(c), len(c)))
+    if len(largest) < 3:
+        return None
+    return largest.reshape(-1, 2).astype(np.float64) + 0.5
+
+
+class BevDatasetWriter:
+    """Writes samples as they come; `close` writes the COCO and data files."""
+
+    def __init__(self, out: Path, *, channels: tuple[str, ...], metres_per_pixel: float,
+                 source: str) -> None:
+        self.out = out
+        (out / "images").mkdir(parents=True, exist_ok=True)
+        (out / "labels").mkdir(parents=True, exist_ok=True)
+        self._coco: dict[str, Any] = {
+            "info": {"description": f"rockbreaker BEV instances ({source})",
+                     "channels": list(channels), "metres_per_pixel": metres_per_pixel},
+            "images": [], "annotations": [], "categories": [CATEGORY]}
+
+    def add(self, stem: str, image: np.ndarray, instances: np.ndarray) -> int:
+        """One sample (C x H x W float 0..1, H x W instance ids); returns instances written."""
+        height, width = instances.shape
+        planes = np.clip(np.asarray(image[:3], dtype=np.float32), 0.0, 1.0)
+        if len(planes) < 3:
+            planes = np.concatenate([planes, np.zeros((3 - len(planes), height, width),
+                                                      np.float32)])
+        pixels = np.round(planes * 255).astype(np.uint8).transpose(1, 2, 0)[:, :, ::-1]
+        name = f"images/{stem}.png"
+        if not cv2.imwrite(str(self.out / name), np.ascontiguousarray(pixels)):
+            raise OSError(f"{self.out / name}: OpenCV could not write the image")
+        image_id = len(self._coco["images"]) + 1
+        self._coco["images"].append({"id": image_id, "file_name": name, "width": width,
+                                     "height": height})
+        lines, written = [], 0
+        for instance in np.unique(instances[instances >= 0]):
+            mask = instances == instance
+            polygon = mask_polygon(mask)
+            if polygon is None:
+                continue
+            ys, xs = np.nonzero(mask)
+            self._coco["annotations"].append({
+                "id": len(self._coco["annotations"]) + 1, "image_id": image_id,
+                "category_id": CATEGORY["id"], "iscrowd": 0,
+                "segmentation": [polygon.round(2).reshape(-1).tolist()],
+                "area": float(mask.sum()),
+                "bbox": [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1),
+                         float(ys.max() - ys.min() + 1)]})
+            normalised = polygon / np.array([width, height])
+            lines.append("0 " + " ".join(f"{v:.6f}" for v in normalised.reshape(-1)))
+            written += 1
+        (self.out / "labels" / f"{stem}.txt").write_text("\n".join(lines)
+                                                         + ("\n" if lines else ""))
+        return written
+
+    def close(self) -> None:
+        (self.out / "annotations.json").write_text(json.dumps(self._coco) + "\n")
+        (self.out / "data.yaml").write_text(
+            f"path: {self.out.resolve()}\ntrain: images\nval: images\nnames:\n  0: rock\n")
+
+
+def write_bev_dataset(out: Path, samples: Iterable[tuple[str, np.ndarray, np.ndarray]], *,
+                      channels: tuple[str, ...], metres_per_pixel: float, source: str) -> int:
+    """All `samples` (stem, image, instances); returns the number of instances written."""
+    writer = BevDatasetWriter(out, channels=channels, metres_per_pixel=metres_per_pixel,
+                              source=source)
+    total = sum(writer.add(stem, image, instances) for stem, image, instances in samples)
+    writer.close()
+    return total

@@ -1,0 +1,132 @@
+"""The `bev` pipeline (Kern et al. 2024): BEV image -> instance masks -> rocks.
+
+    fused cloud -> `bev.project` (height, intensity, density; the inverse point map)
+                -> ONNX model (onnxruntime, one session for the process's life)
+                -> instance map (`instance_decode`, by the card's `format`)
+                -> each point takes its pixel's instance -> rocks (`centroids` V2 or V1)
+
+The model is the shipped one (`edge/models/bev.onnx`) unless `[pipeline.bev] model`
+names another; its card (`NAME.card.json`) must match the file's SHA-256 and fit what
+the projection makes (channels, pixel size, image size, classes), else the pipeline
+refuses to start with one line naming the file. The image covers
+`[pipeline.bev] fwd_range_m` x `side_range_m` (default the grate) at the card's pixel
+size; a fully convolutional model gets it zero-padded to its size multiple.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge.config import Config, ConfigError
+from edge.learning.card import CardError, ModelCard, check_input, read_card
+from edge.model import FusedCloud, Segmentation
+from edge.perception.bev import CHANNELS, grid_from_config, project
+from edge.perception.centroids import rocks_v1, rocks_v2
+from edge.perception.instance_decode import decode_edge, decode_ultralytics_seg
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "bev.onnx"
+CLASSES = ("rock",)
+
+
+def model_path(config: Config) -> Path:
+    return Path(config.pipeline.bev.model) if config.pipeline.bev.model else SHIPPED_MODEL
+
+
+class BevSegmenter:
+    """Kern et al.'s BEV instance segmentation with a model run by onnxruntime."""
+
+    name = "bev"
+
+    def __init__(self, config: Config) -> None:
+        import onnxruntime
+
+        self._params = params = config.pipeline.bev
+        path = model_path(config)
+        try:
+            card = read_card(path)
+            resolution = params.resolution_m or card.input.metres_per_pixel
+            if resolution is None:
+                raise CardError(f"{path}: card gives no metres_per_pixel; set "
+                                f"pipeline.bev.resolution_m")
+            self.grid = grid_from_config(config, resolution)
+            rows, cols = self.grid.shape
+            multiple = card.input.multiple if card.input.dynamic_size else 1
+            self._padded = ((rows + multiple - 1) // multiple * multiple,
+                            (cols + multiple - 1) // multiple * multiple)
+            check_input(card, path, task="bev-instance", channels=CHANNELS,
+                        size=self._padded, metres_per_pixel=params.resolution_m,
+                        classes=CLASSES)
+            if card.format not in ("edge", "ultralytics-seg"):
+                raise CardError(f"{path}: format {card.format!r} is not an instance "
+                                f"segmentation (edge, ultralytics-seg)")
+            if card.format == "edge" and card.offset_scale_px is None:
+                raise CardError(f"{path}: an edge-format card needs offset_scale_px")
+        except CardError as exc:
+            raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
+        self.card: ModelCard = card
+        self.model_path = path
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = params.threads
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self._session = onnxruntime.InferenceSession(
+                str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise ConfigError(f"config key pipeline.bev.model: {path}: onnxruntime cannot "
+                              f"load it: {str(exc).splitlines()[0]}") from None
+        self._input = self._session.get_inputs()[0].name
+
+    @property
+    def model_info(self) -> dict[str, str]:
+        """What the metrics and the detect JSON say about the model."""
+        return {"name": self.card.name, "sha256": self.card.sha256,
+                "format": self.card.format, "path": str(self.model_path)}
+
+    def segment(self, cloud: FusedCloud) -> Segmentation:
+        """Labels per cloud point, rocks (largest first), the cloud's normals, timings."""
+        timing: dict[str, float] = {}
+        started = last = time.perf_counter()
+        points = np.asarray(cloud.points_m, dtype=np.float64).reshape(-1, 3)
+        bev = project(points, self.grid, intensity=cloud.intensity,
+                      channels=self.card.input.channels)
+        now = time.perf_counter()
+        timing["bev_projection"], last = (now - last) * 1e3, now
+        rows, cols = self.grid.shape
+        batch = np.zeros((1, len(bev.channels), *self._padded), dtype=np.float32)
+        batch[0, :, :rows, :cols] = bev.image
+        outputs = self._session.run(None, {self._input: batch})
+        now = time.perf_counter()
+        timing["inference"], last = (now - last) * 1e3, now
+        occupied = bev.counts > 0
+        params = self._params
+        if self.card.format == "edge":
+            instances = decode_edge(outputs[0][0], occupied,
+                                    foreground_min=params.foreground_min,
+                                    centre_min=params.centre_min,
+                                    offset_scale_px=float(self.card.offset_scale_px or 1.0),
+                                    min_pixels=params.min_mask_pixels)
+        else:
+            instances = decode_ultralytics_seg(
+                outputs[0], outputs[1], self._padded, score_min=params.score_min,
+                classes=len(self.card.classes), min_pixels=params.min_mask_pixels)
+            instances = instances[:rows, :cols].copy()
+            instances[~occupied] = -1
+        labels = np.full(len(points), -1, dtype=np.int32)
+        inside = bev.pixel_of_point >= 0
+        labels[inside] = instances.reshape(-1)[bev.pixel_of_point[inside]]
+        if params.centroids == "v1":
+            labelled = labels >= 0
+            labels[labelled] = np.unique(labels[labelled], return_inverse=True)[1]
+            rocks = rocks_v1(points, labels)
+        else:
+            rocks = rocks_v2(points, labels, neighbors=params.sor_neighbors,
+                             std_ratio=params.sor_std_ratio,
+                             max_points=params.sor_max_points)
+        now = time.perf_counter()
+        timing["mapping"] = (now - last) * 1e3
+        timing["total"] = (now - started) * 1e3
+        return Segmentation(labels, rocks, cloud.normals, timing)

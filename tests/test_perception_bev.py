@@ -1,0 +1,194 @@
+"""The `bev` pipeline: BEV projection and its inverse, the decode of both model formats
+on small models built here, model card checks, centroids V1/V2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.config import Config, ConfigError, load_config
+from edge.model import FusedCloud
+from edge.perception.bev import BevGrid, project
+from edge.perception.centroids import rocks_v1, rocks_v2
+
+ROOT = Path(__file__).resolve().parents[1]
+RES = 0.02
+
+
+def _grid() -> BevGrid:
+    return BevGrid(fwd_range_m=(0.0, 1.0), side_range_m=(0.0, 0.5), resolution_m=0.1,
+                   height_range_m=(0.0, 0.4))
+
+
+def test_projection_puts_known_points_in_known_pixels_and_maps_them_back() -> None:
+    points = np.array([
+        [0.05, 0.05, 0.3],   # row 0, col 0
+        [0.95, 0.45, 0.2],   # row 4, col 9
+        [0.35, 0.25, 0.1],   # row 2, col 3 ...
+        [0.33, 0.21, 0.5],   # ... the higher of the two, clipped to 0.4
+        [1.20, 0.10, 0.0],   # outside the forward range
+        [np.nan, 0.1, 0.1],  # invalid
+    ])
+    bev = project(points, _grid(), intensity=np.array([100, 200, 300, 500, 1, 1.0]))
+    assert bev.image.shape == (3, 5, 10) and bev.channels == ("height", "intensity", "density")
+    assert bev.pixel_of_point.tolist() == [0, 4 * 10 + 9, 2 * 10 + 3, 2 * 10 + 3, -1, -1]
+    assert bev.counts[2, 3] == 2 and bev.counts.sum() == 4
+    height = bev.image[0]
+    assert height[0, 0] == pytest.approx(0.75) and height[4, 9] == pytest.approx(0.5)
+    assert height[2, 3] == pytest.approx(1.0) and height[1, 1] == 0.0
+    assert bev.top_point[2, 3] == 3 and bev.top_point[1, 1] == -1
+    x_map, y_map, z_map = bev.xyz_maps(points)
+    assert (x_map[2, 3], y_map[2, 3], z_map[2, 3]) == pytest.approx((0.33, 0.21, 0.5))
+    assert bev.points_of_pixels([2 * 10 + 3]).tolist() == [2, 3]
+    # density over the 95th percentile of the occupied pixels' counts, clipped at 1
+    assert bev.image[2, 2, 3] == pytest.approx(1.0) and bev.image[2, 0, 0] < 1.0
+    intensity = bev.image[1]
+    assert intensity[2, 3] > intensity[4, 9] > intensity[0, 0] > 0
+
+
+def test_projection_without_intensity_leaves_that_channel_empty() -> None:
+    bev = project(np.array([[0.5, 0.2, 0.2]]), _grid())
+    assert bev.image[1].max() == 0.0 and bev.image[0].max() > 0
+    with pytest.raises(ValueError, match="unknown channel 'colour'"):
+        project(np.zeros((1, 3)), _grid(), channels=("height", "colour"))
+
+
+def _blocks(split_m: float = 0.30) -> tuple[np.ndarray, np.ndarray]:
+    """Two touching blocks of points 1 cm apart: A from x 0.10 to `split_m`, B from there
+    to 0.52, both y 0.20-0.40, tops at 0.3 and 0.25 m; truth per point 0 (A) or 1 (B)."""
+    xs = np.arange(0.105, 0.52, 0.01)
+    ys = np.arange(0.205, 0.40, 0.01)
+    xx, yy = np.meshgrid(xs, ys)
+    zz = np.where(xx < split_m, 0.3, 0.25)
+    points = np.column_stack([xx.ravel(), yy.ravel(), zz.ravel()])
+    return points, (points[:, 0] >= split_m).astype(np.int32)
+
+
+def _config(tmp_path: Path, model: Path, extra: str = "", span_m: float = 0.64) -> Config:
+    site = tmp_path / "site.toml"
+    site.write_text(f'[pipeline]\nname = "bev"\n[pipeline.bev]\nmodel = "{model}"\n'
+                    f'fwd_range_m = [0.0, {span_m}]\nside_range_m = [0.0, {span_m}]\n{extra}')
+    return load_config(site)
+
+
+def _cloud(points: np.ndarray) -> FusedCloud:
+    return FusedCloud(0, 0.0, points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+
+
+def _agreement(labels: np.ndarray, truth: np.ndarray) -> float:
+    """Fraction of points whose label is their block's (either numbering)."""
+    return max(np.mean(labels == truth), np.mean(labels == 1 - truth))
+
+
+def test_edge_format_model_separates_two_touching_blocks(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes
+
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    points, truth = _blocks()
+    instances = np.full((32, 32), -1, dtype=np.int32)
+    instances[10:20, 5:15] = 0   # A: rows y 0.20-0.40, cols x 0.10-0.30
+    instances[10:20, 15:26] = 1  # B: cols x 0.30-0.52
+    planes = edge_planes(instances, [(15, 10), (15, 20)], 32.0)
+    model = edge_model(tmp_path / "fixed.onnx", planes, metres_per_pixel=RES)
+    segmenter = BevSegmenter(_config(tmp_path, model))
+    result = segmenter.segment(_cloud(points))
+    assert len(result.rocks) == 2
+    assert _agreement(result.labels, truth) == 1.0
+    assert {"bev_projection", "inference", "mapping", "total"} <= set(result.timing_ms)
+    assert segmenter.model_info["sha256"] == json.loads(
+        model.with_name("fixed.card.json").read_text())["sha256"]
+
+
+def test_ultralytics_seg_export_is_decoded_without_ultralytics(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import ultralytics_seg_model
+
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    points, truth = _blocks(split_m=0.32)
+    # boxes in input pixels (x0, y0, x1, y1); a third, weaker copy of A is suppressed by NMS
+    model = ultralytics_seg_model(tmp_path / "yolo.onnx", (32, 32),
+                                  [(4, 4, 16, 24), (16, 4, 28, 24), (4, 4, 16, 24)],
+                                  metres_per_pixel=RES, scores=[0.9, 0.8, 0.5])
+    result = BevSegmenter(_config(tmp_path, model)).segment(_cloud(points))
+    assert len(result.rocks) == 2
+    assert _agreement(result.labels, truth) == 1.0
+
+
+def test_ultralytics_decode_checks_the_output_layout() -> None:
+    from edge.perception.instance_decode import decode_ultralytics_seg
+
+    with pytest.raises(ValueError, match="expected 4 \\+ 1 classes \\+ 2 mask coefficients"):
+        decode_ultralytics_seg(np.zeros((1, 6, 4)), np.zeros((1, 2, 8, 8)), (32, 32),
+                               score_min=0.25, classes=1, min_pixels=1)
+
+
+def _refusal(tmp_path: Path, model: Path, extra: str = "", span_m: float = 0.64) -> str:
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    with pytest.raises(ConfigError) as caught:
+        BevSegmenter(_config(tmp_path, model, extra, span_m))
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith("config key pipeline.bev.model: ")
+    return message
+
+
+def test_model_cards_that_do_not_fit_are_refused_with_one_line(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes, ultralytics_seg_model
+
+    fixed = ultralytics_seg_model(tmp_path / "yolo.onnx", (32, 32), [(4, 8, 16, 20)],
+                                  metres_per_pixel=RES)
+    assert "takes 32 x 32 images, the pipeline makes 40 x 40" in _refusal(
+        tmp_path, fixed, span_m=0.8)
+    assert "trained at 0.02 m per pixel, the config asks for 0.01" in _refusal(
+        tmp_path, fixed, "resolution_m = 0.01\n")
+    planes = edge_planes(np.full((32, 32), -1, dtype=np.int32), [(1, 1)], 32.0)
+    odd = edge_model(tmp_path / "odd.onnx", planes, metres_per_pixel=RES,
+                     channels=("height", "colour"))
+    assert "model takes channels ['height', 'colour'], the pipeline makes only" in _refusal(
+        tmp_path, odd)
+    card = json.loads(fixed.with_name("yolo.card.json").read_text())
+    card["classes"] = ["ore"]
+    fixed.with_name("yolo.card.json").write_text(json.dumps(card))
+    assert "model classes ['ore'] lack ['rock']" in _refusal(tmp_path, fixed)
+    fixed.write_bytes(fixed.read_bytes() + b"\0")
+    assert "does not match its card's" in _refusal(tmp_path, fixed)
+    fixed.with_name("yolo.card.json").unlink()
+    assert "no model card yolo.card.json beside it" in _refusal(tmp_path, fixed)
+    assert "model file not found" in _refusal(tmp_path, tmp_path / "missing.onnx")
+
+
+def test_centroid_v2_drops_outliers_and_v1_clusters_the_masks() -> None:
+    points, truth = _blocks()
+    stray = np.array([[0.2, 0.3, 1.4]])  # a flying pixel above block A, in its mask
+    cloud = np.vstack([points, stray])
+    labels = np.concatenate([truth, [0]]).astype(np.int32)
+    v2 = rocks_v2(cloud, labels.copy(), neighbors=16, std_ratio=1.0, max_points=1500)
+    plain = cloud[labels == 0].mean(axis=0)
+    block_a = points[truth == 0].mean(axis=0)
+    rock_a = next(rock for rock in v2 if np.isclose(rock.centroid_m[2], 0.3, atol=0.01))
+    assert abs(rock_a.centroid_m[2] - block_a[2]) < 0.1 * abs(plain[2] - block_a[2])
+    v1_labels = labels.copy()
+    v1 = rocks_v1(cloud, v1_labels)
+    assert len(v1) == 2
+    assert _agreement(v1_labels[:-1], truth) > 0.95
+
+
+def test_the_runtime_loads_the_shipped_model_without_torch() -> None:
+    code = ("import sys; from edge.config import load_config; "
+            "from edge.perception import create_segmenter; "
+            "s = create_segmenter(load_config(), 'bev'); "
+            "print(s.model_info['sha256']); assert 'torch' not in sys.modules")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    card = json.loads((ROOT / "edge" / "models" / "bev.card.json").read_text())
+    assert done.stdout.strip() == card["sha256"]
