@@ -111,8 +111,9 @@ def _row(label: str, name: str, s: dict[str, float], times: list[dict[str, float
 
 
 def _resolution_table(config, bev, args: argparse.Namespace) -> None:
-    print(f"Resolution (ceiling: the truth's own top-view masks at that pixel size mapped "
-          f"back to the points, V2 centroids; {args.resolution_scenes} clean scenes; "
+    print(f"Resolution (ceiling: the truth's own masks at that pixel size, each pixel the "
+          f"id most of its points carry, mapped back to the points, V2 centroids; "
+          f"{args.resolution_scenes} clean scenes; "
           f"timing: projection and the shipped network's inference at that image size)")
     print()
     print("| m per pixel | image px | ceiling one-to-one | ceiling mean IoU | ceiling ED_XY mm "
@@ -131,7 +132,7 @@ def _resolution_table(config, bev, args: argparse.Namespace) -> None:
             started = time.perf_counter()
             image = project(cloud.points_m, grid, intensity=cloud.intensity)
             projection_ms.append((time.perf_counter() - started) * 1e3)
-            instances = instance_map(image.top_point, cloud.truth_ids)
+            instances = instance_map(image.pixel_of_point, cloud.truth_ids, (rows, cols))
             labels = np.full(len(cloud.points_m), -1, dtype=np.int32)
             inside = image.pixel_of_point >= 0
             labels[inside] = instances.reshape(-1)[image.pixel_of_point[inside]]

@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
 class _BevAutoLabels:
     """`--dataset bev`: each job's cloud as a BEV image, its instances the pipeline's
-    rocks (the label of each pixel's highest point)."""
+    rocks (the label most of a pixel's points carry)."""
 
     def __init__(self, out: Path, config: Config, pipeline: str) -> None:
         from edge.learning.datasets import BevDatasetWriter
@@ -113,7 +113,8 @@ class _BevAutoLabels:
         from edge.perception.bev import project
 
         bev = project(job.cloud.points_m, self._grid, intensity=job.cloud.intensity)
-        self._writer.add(job.stem, bev.image, instance_map(bev.top_point, labels))
+        self._writer.add(job.stem, bev.image,
+                         instance_map(bev.pixel_of_point, labels, bev.counts.shape))
 
     def close(self) -> None:
         self._writer.close()

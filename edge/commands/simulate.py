@@ -239,7 +239,7 @@ def _bev_dataset(out: Path, config: Config, seed: int, dust: float, scenes: int)
             cloud = make_scene(config, spec, seed, index, dust=dust).cloud
             bev = project(cloud.points_m, grid, intensity=cloud.intensity)
             writer.add(f"scene_{index:04d}", bev.image,
-                       instance_map(bev.top_point, cloud.truth_ids))
+                       instance_map(bev.pixel_of_point, cloud.truth_ids, bev.counts.shape))
         writer.close()
     except OSError as exc:
         where = exc.filename or out

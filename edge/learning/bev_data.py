@@ -1,8 +1,8 @@
 """BEV training samples: the projected image and its instance map, and the targets the
 `edge` model format learns (foreground, instance-centre heatmap, offsets to the centre).
 
-The instance of a pixel is the simulator's truth id of its highest point (what a view
-from above sees); pixels whose top is dust, a flying pixel or nothing are background.
+The instance of a pixel is the simulator's truth id most of its points carry
+(`instance_map`); pixels of mostly dust, flying pixels or nothing are background.
 An instance's centre is the mean of its pixels' centres. The heatmap is a Gaussian of
 `CENTRE_SIGMA_M` around each centre (the peak 1 exactly at the centre pixel); offsets
 are (row, col) from a pixel to its instance's centre, in pixels over `OFFSET_SCALE_PX`.
@@ -30,16 +30,29 @@ class BevSample:
     instances: np.ndarray  # H x W int32, -1 background, 0.. instance
 
 
-def instance_map(top_point: np.ndarray, truth_ids: np.ndarray) -> np.ndarray:
-    """H x W instance indices 0..K-1 (by first appearance of their truth id), -1 none."""
-    occupied = top_point >= 0
-    ids = np.full(top_point.shape, -1, dtype=np.int64)
-    ids[occupied] = truth_ids[top_point[occupied]]
-    out = np.full(top_point.shape, -1, dtype=np.int32)
-    valid = ids >= 0
-    _, inverse = np.unique(ids[valid], return_inverse=True)
-    out[valid] = inverse.astype(np.int32)
-    return out
+def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, int]
+                 ) -> np.ndarray:
+    """H x W instance indices 0..K-1 (in order of id), -1 none: each pixel takes the id
+    most of its points carry (-1, dust or nothing, may win). Every point of a pixel gets
+    the pixel's label when masks come back to the points, so the majority is the label
+    that loses the fewest points; it also keeps a pixel whose top is a dust return."""
+    inside = pixel_of_point >= 0
+    pixels = pixel_of_point[inside]
+    values = np.asarray(ids, dtype=np.int64)[inside]
+    out = np.full(shape[0] * shape[1], -1, dtype=np.int32)
+    if len(pixels) == 0:
+        return out.reshape(shape)
+    span = int(values.max()) + 2
+    pairs, counts = np.unique(pixels * span + (values + 1), return_counts=True)
+    pixel, value = pairs // span, pairs % span - 1
+    order = np.lexsort((-counts, pixel))  # per pixel, the most frequent id first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pixel[order][1:] != pixel[order][:-1]
+    winner_pixel, winner = pixel[order][first], value[order][first]
+    known = winner >= 0
+    _, compact = np.unique(winner[known], return_inverse=True)
+    out[winner_pixel[known]] = compact.astype(np.int32)
+    return out.reshape(shape)
 
 
 def targets(instances: np.ndarray, resolution_m: float) -> np.ndarray:
@@ -87,5 +100,6 @@ def simulated_samples(config: Config, grid: BevGrid, channels: tuple[str, ...],
         bev = project(cloud.points_m, grid, intensity=cloud.intensity, channels=channels)
         truth = (cloud.truth_ids if cloud.truth_ids is not None
                  else np.full(len(cloud.points_m), -1, dtype=np.int32))
-        samples.append(BevSample(bev.image, instance_map(bev.top_point, truth)))
+        samples.append(BevSample(bev.image, instance_map(bev.pixel_of_point, truth,
+                                                         bev.counts.shape)))
     return samples
