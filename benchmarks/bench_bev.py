@@ -5,7 +5,9 @@ pairs (--seed, i); `edge train bev` trains on (its seed, 0..) and holds back
 (its seed, 1000000..)), drawn like the service's default scenes. Conditions: clean,
 3 % dust, and one sensor ("left") turned by +-5 deg about the vertical through the
 grate centre (Kern et al.'s rotation test as a mounting change the calibration knows);
-`--misregistered` adds the same turn unknown to fusion (a 5 deg calibration fault).
+`--misregistered` adds the same turn unknown to fusion (a 5 deg calibration fault);
+"random stations": each scene on a station drawn from `[sim.layouts]` (grate kind,
+bars, surround, camera heights, baseline, yaw, roll).
 Printed per condition and pipeline: one-to-one rate, mean IoU of matched boulders, ED_XY,
 MAE, e_norm and R^2 per axis (edge.learning.bev_eval), and the median milliseconds per
 frame set (bev: projection, inference and mapping); then the resolution table: what the
@@ -19,6 +21,7 @@ the shipped network at that size.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -54,9 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     segmenters = {"geometric": create_segmenter(config, "geometric"),
                   "bev": create_segmenter(config, "bev")}
+    stations = dataclasses.replace(EVALUATION, layout_share=1.0)
     conditions = [("clean", {}), ("dust 3 %", {"dust": 0.03}),
                   ("left +5 deg", {"rotate_sensor": ("left", 5.0)}),
-                  ("left -5 deg", {"rotate_sensor": ("left", -5.0)})]
+                  ("left -5 deg", {"rotate_sensor": ("left", -5.0)}),
+                  ("random stations", {"spec": stations})]
     if args.misregistered:
         conditions += [("left +5 deg, not calibrated",
                         {"rotate_sensor": ("left", 5.0), "misregister": True}),
@@ -76,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         metrics = {name: PaperMetrics() for name in segmenters}
         times: dict[str, list[dict[str, float]]] = {name: [] for name in segmenters}
         for index in range(args.scenes):
-            scene = make_scene(config, EVALUATION, args.seed, index, **options)
+            settings = dict(options)
+            spec = settings.pop("spec", EVALUATION)
+            scene = make_scene(config, spec, args.seed, index, **settings)
             cloud = scene.cloud
             for name, segmenter in segmenters.items():
                 segmentation = segmenter.segment(cloud)

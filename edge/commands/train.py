@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resolution", type=_positive, default=0.02, help="metres per pixel")
     parser.add_argument("--threads", type=_count, default=1, help="PyTorch threads")
+    parser.add_argument("--workers", type=_count, default=1,
+                        help="processes simulating the scenes (the same scenes either way)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="directory keeping the simulated samples for later runs")
     parser.add_argument("--time-limit", type=_positive, default=None,
                         help="start no epoch after this many minutes")
     parser.add_argument("--config", help="site config merged over service.toml")
@@ -80,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     settings = TrainBevSettings(
         out=args.out, scenes=args.scenes, val_scenes=args.val_scenes,
         test_scenes=args.test_scenes, epochs=args.epochs, seed=args.seed,
-        resolution_m=args.resolution, threads=args.threads,
+        resolution_m=args.resolution, threads=args.threads, workers=args.workers, cache=args.cache,
         time_limit_s=None if args.time_limit is None else args.time_limit * 60)
     try:
         card = train_bev(config, settings)

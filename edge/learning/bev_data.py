@@ -10,7 +10,9 @@ are (row, col) from a pixel to its instance's centre, in pixels over `OFFSET_SCA
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -86,20 +88,54 @@ def targets(instances: np.ndarray, resolution_m: float) -> np.ndarray:
     return out
 
 
+def simulated_sample(config: Config, grid: BevGrid, channels: tuple[str, ...],
+                     spec: SceneSpec, seed: int, index: int) -> BevSample:
+    """Scene `index` of `seed` rendered, fused and projected, with its instances."""
+    cloud = make_scene(config, spec, seed, index).cloud
+    bev = project(cloud.points_m, grid, intensity=cloud.intensity, channels=channels)
+    truth = (cloud.truth_ids if cloud.truth_ids is not None
+             else np.full(len(cloud.points_m), -1, dtype=np.int32))
+    return BevSample(bev.image, instance_map(bev.pixel_of_point, truth, bev.counts.shape))
+
+
+def cached_sample(cache: Path | None, config: Config, grid: BevGrid,
+                  channels: tuple[str, ...], spec: SceneSpec, seed: int, index: int
+                  ) -> BevSample:
+    """`simulated_sample`, kept in `cache` (a directory) under a name made of everything
+    the sample depends on, so a second training run on the same scenes skips the
+    simulator (the simulator's own version is not in the name: clear the cache after
+    changing it)."""
+    if cache is None:
+        return simulated_sample(config, grid, channels, spec, seed, index)
+    key = hashlib.sha256(repr((config.model_dump(mode="json"), grid, channels, spec, seed,
+                               index)).encode()).hexdigest()[:20]
+    path = cache / f"bev_{seed}_{index}_{key}.npz"
+    if path.is_file():
+        with np.load(path) as stored:
+            return BevSample(stored["image"], stored["instances"])
+    sample = simulated_sample(config, grid, channels, spec, seed, index)
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".part.npz")
+    np.savez_compressed(partial, image=sample.image, instances=sample.instances)
+    partial.replace(path)
+    return sample
+
+
 def simulated_samples(config: Config, grid: BevGrid, channels: tuple[str, ...],
-                      spec: SceneSpec, seed: int, indices: range,
-                      progress: bool = False) -> list[BevSample]:
-    """One sample per scene index, rendered, fused and projected."""
+                      spec: SceneSpec, seed: int, indices: range, progress: bool = False,
+                      workers: int = 1, cache: Path | None = None) -> list[BevSample]:
+    """One sample per scene index, in index order; `workers` > 1 simulates in that many
+    processes (each scene depends on its seed pair only, so the samples are the same)."""
+    import functools
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
     from tqdm import tqdm
 
-    samples = []
-    for index in tqdm(indices, desc="scenes", unit="scene", disable=not progress,
-                      mininterval=2.0):
-        scene = make_scene(config, spec, seed, index)
-        cloud = scene.cloud
-        bev = project(cloud.points_m, grid, intensity=cloud.intensity, channels=channels)
-        truth = (cloud.truth_ids if cloud.truth_ids is not None
-                 else np.full(len(cloud.points_m), -1, dtype=np.int32))
-        samples.append(BevSample(bev.image, instance_map(bev.pixel_of_point, truth,
-                                                         bev.counts.shape)))
-    return samples
+    make = functools.partial(cached_sample, cache, config, grid, channels, spec, seed)
+    bar = functools.partial(tqdm, total=len(indices), desc="scenes", unit="scene",
+                            disable=not progress, mininterval=5.0)
+    if workers <= 1:
+        return [make(index) for index in bar(indices)]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        return list(bar(pool.map(make, indices, chunksize=4)))

@@ -14,6 +14,9 @@ from torch import nn
 
 from edge.learning.bev_data import EDGE_OUTPUTS
 
+HEAT_WEIGHT = 200.0
+OFFSET_WEIGHT = 10.0
+
 
 def _block(inputs: int, outputs: int) -> nn.Sequential:
     return nn.Sequential(
@@ -40,9 +43,9 @@ class BevUNet(nn.Module):
             self.merge.append(_block(2 * width, width))
             previous = width
         self.head = nn.Conv2d(previous, len(EDGE_OUTPUTS), 1)
-        # centre logits start low: a sparse heatmap (the focal loss's prior)
+        # centre logits start low: the heatmap is nearly all zero
         with torch.no_grad():
-            self.head.bias[1] = -2.0
+            self.head.bias[1] = -4.0
 
     @property
     def multiple(self) -> int:
@@ -63,16 +66,13 @@ class BevUNet(nn.Module):
 
 
 def bev_loss(output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Foreground BCE + CenterNet's penalty-reduced focal loss on the heatmap + L1 on the
-    offsets of foreground pixels."""
+    """Foreground BCE + `HEAT_WEIGHT` x MSE of the sigmoid heatmap against the Gaussians
+    (Panoptic-DeepLab's weighting, which brings peaks up within a few hundred steps
+    where a focal loss took thousands) + `OFFSET_WEIGHT` x L1 on foreground offsets."""
     fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
     fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
     fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
-    p = torch.sigmoid(centre_logit).clamp(1e-4, 1 - 1e-4)
-    peak = (heat > 0.999).float()
-    positive = -(torch.log(p) * (1 - p) ** 2 * peak).sum()
-    negative = -(torch.log(1 - p) * p ** 2 * (1 - heat) ** 4 * (1 - peak)).sum()
-    centre_loss = (positive + negative) / peak.sum().clamp(min=1.0)
+    centre_loss = nn.functional.mse_loss(torch.sigmoid(centre_logit), heat)
     mask = fg.unsqueeze(1)
     offset_loss = ((offsets - offset_target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
-    return fg_loss + centre_loss + 10.0 * offset_loss
+    return fg_loss + HEAT_WEIGHT * centre_loss + OFFSET_WEIGHT * offset_loss

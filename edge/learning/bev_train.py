@@ -55,11 +55,13 @@ class TrainBevSettings:
     epochs: int = 40
     seed: int = 0
     resolution_m: float = 0.02
-    crop_px: int = 128
-    batch_size: int = 8
+    crop_px: int = 96
+    batch_size: int = 4
     widths: tuple[int, ...] = (8, 16, 32, 64)
     threads: int = 1
-    patience: int = 6
+    workers: int = 1
+    cache: Path | None = None
+    patience: int = 10
     time_limit_s: float | None = None
     progress: bool = True
 
@@ -130,10 +132,11 @@ def train_bev(config: Config, settings: TrainBevSettings) -> dict[str, Any]:
         else (lambda text: None)
     log(f"simulating {settings.scenes} training and {settings.val_scenes} validation scenes")
     train = simulated_samples(config, grid, channels, spec, settings.seed,
-                              range(settings.scenes), settings.progress)
+                              range(settings.scenes), settings.progress, settings.workers,
+                              settings.cache)
     val = simulated_samples(config, grid, channels, spec, settings.seed,
                             range(settings.scenes, settings.scenes + settings.val_scenes),
-                            settings.progress)
+                            settings.progress, settings.workers, settings.cache)
     data_s = time.monotonic() - started
     torch.manual_seed(settings.seed)
     model = BevUNet(len(channels), settings.widths)

@@ -1,11 +1,12 @@
 """Domain-randomised simulator scenes for training and held-back evaluation.
 
 Each scene is drawn from the seed pair (seed, index), so a data set is reproducible
-scene by scene. What varies (within the tolerances a site has): the load (rock count,
-size range, gravel), dust (0 .. `dust_max`), each sensor's mounting pose (position
-+-`pose_jitter_m`, aim point +-2 `pose_jitter_m`, a yaw about the aim point of
-+-`yaw_jitter_deg`), the fusion pixel stride (1 or 2: file clouds and the service's
-checkerboard), and whatever the config's `[sim]` section randomises itself. The cloud
+scene by scene. What varies (within the tolerances a site has): the station (in `layout_share` of
+the scenes one drawn from `[sim.layouts]`: grate kind, bars, opening, surround, camera
+heights, baseline, yaw and roll), the load (rock count, size range, gravel), dust
+(0 .. `dust_max`), each sensor's mounting pose (position +-`pose_jitter_m`, a yaw about
+the grate centre of +-`yaw_jitter_deg`), the fusion pixel stride (1 or 2: file clouds
+and the service's checkerboard). The cloud
 is fused with the poses the scene was rendered from: calibration is assumed right
 (`poses_for_fusion` can say otherwise for sensitivity tests).
 """
@@ -34,12 +35,15 @@ class SceneSpec:
     strides: tuple[int, ...] = (1, 2)
     #: draw the low end of each scene's size range (False: `rock_size_m` as it is)
     vary_sizes: bool = True
+    #: share of scenes on a station drawn from `[sim.layouts]` (grate kind, bars, opening,
+    #: surround, camera heights, baseline, yaw, roll); all when `[sim.layouts] vary`
+    layout_share: float = 0.5
 
 
 #: held-back evaluation: the service's own distribution, no pose jitter
 EVALUATION = SceneSpec(rocks_max=(12, 12), rock_size_m=(0.3, 1.0), gravel=(20, 20),
                        dust_max=0.0, pose_jitter_m=0.0, yaw_jitter_deg=0.0, strides=(2,),
-                       vary_sizes=False)
+                       vary_sizes=False, layout_share=0.0)
 
 
 def configured_spec(config: Config) -> SceneSpec:
@@ -48,7 +52,7 @@ def configured_spec(config: Config) -> SceneSpec:
     return SceneSpec(rocks_max=(sim.rocks[1], sim.rocks[1]), rock_size_m=sim.rock_size_m,
                      gravel=(sim.gravel, sim.gravel), dust_max=0.0, pose_jitter_m=0.0,
                      yaw_jitter_deg=0.0, strides=(config.fusion.pixel_stride,),
-                     vary_sizes=False)
+                     vary_sizes=False, layout_share=0.0)
 
 
 @dataclass(frozen=True)
@@ -93,10 +97,15 @@ def make_scene(config: Config, spec: SceneSpec, seed: int, index: int, *,
     point, which fusion knows unless `misregister` (then fusion uses the configured
     pose: a 5 deg error is the rotation test of Kern et al. as a calibration fault)."""
     from drivers.sim import SimWorld
+    from drivers.sim.layout import sample_layout
+    from edge.commands.simulate import LAYOUT_STREAM
     from edge.perception.fusion import fuse
 
     rng = np.random.default_rng([seed, index, 1])
     local = scene_config(config, spec, rng)
+    if config.sim.layouts.vary or rng.random() < spec.layout_share:
+        # the station `edge simulate` draws for scene `index` of `seed`
+        local = sample_layout(local, np.random.default_rng([seed, index, LAYOUT_STREAM]))
     world = SimWorld(local, seed=[seed, index])
     level = float(rng.uniform(0.0, spec.dust_max)) if dust is None else dust
     configured = sensor_transforms(local)
