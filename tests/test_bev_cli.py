@@ -5,17 +5,11 @@ tiny `edge train bev` end to end."""
 from __future__ import annotations
 
 import json
-import os
-import re
-import signal
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pytest
 
 from edge.cli import main
@@ -36,7 +30,7 @@ def _polygon_area(xy: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
 
 
-def _check_dataset(directory: Path, images: int) -> None:
+def check_dataset(directory: Path, images: int) -> None:
     """COCO's own reader takes the annotations; YOLO lines follow the polygon convention
     and describe the same instances."""
     from pycocotools.coco import COCO
@@ -69,84 +63,34 @@ def test_simulate_dataset_bev_is_readable_as_coco_and_yolo(tmp_path: Path) -> No
     out = tmp_path / "data"
     assert main(["simulate", "--dataset", "bev", "--out", str(out), "--scenes", "2",
                  "--seed", "3"]) == 0
-    _check_dataset(out, 2)
+    check_dataset(out, 2)
     assert "names:" in (out / "data.yaml").read_text()
 
 
-def test_detect_bev_on_a_simulated_scene_names_its_model_and_finds_the_rocks(
+def test_detect_dataset_bev_writes_the_geometric_pipelines_auto_labels(
         scene: Path, tmp_path: Path) -> None:
-    out = tmp_path / "out"
-    ply = scene / "scene_0000.ply"
-    assert main(["detect", str(ply), str(scene / "scene_0000"), "--pipeline", "bev",
-                 "--out", str(out), "--dataset", "bev"]) == 0
-    card = json.loads(SHIPPED_CARD.read_text())
-    plan = json.loads((out / "scene_0000.json").read_text())
-    assert plan["pipeline"] == "bev"
-    assert plan["model"] == {"name": card["name"], "sha256": card["sha256"], "format": "edge"}
-    assert {"bev_projection", "inference", "mapping"} <= set(plan["timing_ms"])
-    points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
-    labels = np.load(out / "scene_0000.labels.npy")
-    assert labels.shape == (len(points),) and labels.max() == len(plan["rocks"]) - 1
-    truth = np.load(scene / "scene_0000.labels.npy")
-    document = json.loads((scene / "scene_0000.json").read_text())
-    boulders = [rock["id"] for rock in document["rocks"]
-                if not rock["gravel"] and rock["n_points"] > 2000]
-    assert boulders
-    for boulder in boulders:  # each big boulder is mostly one rock of the plan
-        mine = labels[truth == boulder]
-        found = np.bincount(mine[mine >= 0]).max() if (mine >= 0).any() else 0
-        assert found > 0.8 * len(mine)
-    # the recording's frame set also went through, and both became auto-labelled samples
-    assert (out / "scene_0000_000000.json").is_file()
-    _check_dataset(out, 2)
-
-
-def test_edge_run_with_the_bev_pipeline_plans_and_exports_its_model(tmp_path: Path) -> None:
-    site = tmp_path / "site.toml"
-    site.write_text('[metrics]\nport = 0\n[pipeline]\nname = "bev"\n')
-    proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site),
-                             "--duration", "60"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "NOTIFY_SOCKET": ""})
-    lines: list[str] = []
-    try:
-        deadline = time.monotonic() + 60.0
-        port = None
-        while port is None:
-            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
-            line = proc.stderr.readline()
-            lines.append(line)
-            if m := re.search(r"metrics on http://127\.0\.0\.1:(\d+)/", line):
-                port = int(m.group(1))
-        import threading
-
-        threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
-        card = json.loads(SHIPPED_CARD.read_text())
-        text = ""
-        while not re.search(r"^rockbreaker_frame_sets_processed_total [1-9]", text, re.M):
-            assert time.monotonic() < deadline, "no frame set processed:\n" + "".join(lines)
-            time.sleep(0.5)
-            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics",
-                                          timeout=5).read().decode()
-        assert (f'rockbreaker_model_info{{name="{card["name"]}",pipeline="bev",'
-                f'sha256="{card["sha256"]}"}} 1.0') in text
-        assert re.search(r"^rockbreaker_perception_errors_total 0", text, re.M)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30.0) == 0, "".join(lines)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    out = tmp_path / "labelled"
+    assert main(["detect", str(scene / "scene_0000"), "--out", str(out), "--dataset",
+                 "bev"]) == 0
+    plan = json.loads((out / "scene_0000_000000.json").read_text())
+    assert plan["pipeline"] == "geometric" and "model" not in plan
+    check_dataset(out, 1)
+    coco = json.loads((out / "annotations.json").read_text())
+    # one annotation per rock of the plan that is visible from above
+    assert 0 < len(coco["annotations"]) <= len(plan["rocks"])
+    assert "auto-labels of geometric" in coco["info"]["description"]
 
 
 def test_edge_run_refuses_a_model_whose_card_does_not_fit_with_one_line(
         tmp_path: Path) -> None:
-    model = tmp_path / "bev.onnx"
-    model.write_bytes((ROOT / "edge" / "models" / "bev.onnx").read_bytes())
-    card = json.loads(SHIPPED_CARD.read_text())
-    card["input"]["channels"] = ["height", "colour"]
-    (tmp_path / "bev.card.json").write_text(json.dumps(card))
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes
+
+    planes = edge_planes(np.full((32, 32), -1, dtype=np.int32), [(1, 1)], 32.0)
+    model = edge_model(tmp_path / "odd.onnx", planes, metres_per_pixel=0.02,
+                       channels=("height", "colour"))
     site = tmp_path / "site.toml"
-    site.write_text(f'[metrics]\nport = 0\n[pipeline]\nname = "bev"\n'
+    site.write_text(f'[metrics]\nport = 0\n[ui]\nenabled = false\n[pipeline]\nname = "bev"\n'
                     f'[pipeline.bev]\nmodel = "{model}"\n')
     done = subprocess.run([sys.executable, "-m", "edge", "run", "--config", str(site)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)

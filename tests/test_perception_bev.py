@@ -4,8 +4,6 @@ on small models built here, model card checks, centroids V1/V2."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -180,15 +178,3 @@ def test_centroid_v2_drops_outliers_and_v1_clusters_the_masks() -> None:
     v1 = rocks_v1(cloud, v1_labels)
     assert len(v1) == 2
     assert _agreement(v1_labels[:-1], truth) > 0.95
-
-
-def test_the_runtime_loads_the_shipped_model_without_torch() -> None:
-    code = ("import sys; from edge.config import load_config; "
-            "from edge.perception import create_segmenter; "
-            "s = create_segmenter(load_config(), 'bev'); "
-            "print(s.model_info['sha256']); assert 'torch' not in sys.modules")
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120, check=False)
-    assert done.returncode == 0, done.stderr
-    card = json.loads((ROOT / "edge" / "models" / "bev.card.json").read_text())
-    assert done.stdout.strip() == card["sha256"]

@@ -9,8 +9,8 @@
     DIR/data.yaml             the Ultralytics data file (path, train, val, names)
 
 Polygons are the outer contours of the instance masks (OpenCV), vertices at pixel
-centres; an instance in several pieces keeps its largest; one under 3 vertices is
-left out of the labels (it cannot be a polygon). Instance ids of a mask are any
+centres; an instance in several pieces keeps its largest; one under 3 vertices or
+enclosing less than a pixel is left out of the labels (it cannot be a polygon). Instance ids of a mask are any
 integers (-1 none). Needs no PyTorch.
 """
 
@@ -25,17 +25,19 @@ import cv2
 import numpy as np
 
 CATEGORY = {"id": 1, "name": "rock"}
+#: a contour enclosing less (a line, a corner of three pixels) rasterises to nothing
+MIN_POLYGON_AREA_PX = 1.0
 
 
 def mask_polygon(mask: np.ndarray) -> np.ndarray | None:
     """The outer contour (K x 2 float, x then y, pixel centres) of the mask's largest
-    piece, or None when it has fewer than 3 vertices."""
+    piece, or None when it has fewer than 3 vertices or encloses under a pixel."""
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
                                    cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
         return None
     largest = max(contours, key=lambda c: (cv2.contourArea(c), len(c)))
-    if len(largest) < 3:
+    if len(largest) < 3 or cv2.contourArea(largest) < MIN_POLYGON_AREA_PX:
         return None
     return largest.reshape(-1, 2).astype(np.float64) + 0.5
 
