@@ -10,8 +10,8 @@
 
 Polygons are the outer contours of the instance masks (OpenCV), vertices at pixel
 centres; an instance in several pieces keeps its largest; one under 3 vertices or
-enclosing less than a pixel is left out of the labels (it cannot be a polygon). Instance ids of a mask are any
-integers (-1 none). Needs no PyTorch.
+enclosing less than a pixel is left out of the labels (it cannot be a polygon).
+Instance ids of a mask are any integers (-1 none). Needs no PyTorch.
 """
 
 from __future__ import annotations
