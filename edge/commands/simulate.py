@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     poses = sim_poses(config)
     out: Path = args.out
     if args.dataset == "bev":
-        return _bev_dataset(out, config, seed, dust, args.scenes)
+        return _bev_dataset(out, config, seed, args.dust, args.scenes)
     try:
         out.mkdir(parents=True, exist_ok=True)
         for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
@@ -221,9 +221,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bev_dataset(out: Path, config: Config, seed: int, dust: float, scenes: int) -> int:
+def _bev_dataset(out: Path, config: Config, seed: int, dust: float | None, scenes: int
+                 ) -> int:
     """`--dataset bev`: scene i (seed pair (SEED, i)) fused as the service fuses it and
-    projected at `[pipeline.bev] resolution_m` (default 0.02 m), its truth as instances."""
+    projected at `[pipeline.bev] resolution_m` (default 0.02 m), its truth as instances;
+    `dust` None: each scene's own level ([sim] scene_dust)."""
     from edge.learning.bev_data import instance_map
     from edge.learning.datasets import BevDatasetWriter
     from edge.learning.scenes import configured_spec, make_scene
@@ -233,10 +235,11 @@ def _bev_dataset(out: Path, config: Config, seed: int, dust: float, scenes: int)
     spec = configured_spec(config)
     try:
         writer = BevDatasetWriter(out, channels=CHANNELS, metres_per_pixel=grid.resolution_m,
-                                  source=f"edge simulate, seed {seed}, dust {dust}")
+                                  source=f"edge simulate, seed {seed}")
         for index in tqdm(range(scenes), desc="simulate", unit="scene", delay=1.0,
                           file=sys.stderr):
-            cloud = make_scene(config, spec, seed, index, dust=dust).cloud
+            level = scene_dust(config, seed, index) if dust is None else dust
+            cloud = make_scene(config, spec, seed, index, dust=level).cloud
             bev = project(cloud.points_m, grid, intensity=cloud.intensity)
             writer.add(f"scene_{index:04d}", bev.image,
                        instance_map(bev.pixel_of_point, cloud.truth_ids, bev.counts.shape))
