@@ -440,6 +440,7 @@ class HealthConfig(Section):
     air_margin_m: PositiveFloat = 1.5
     air_ratio_full: Annotated[float, Field(gt=0, le=1)] = 0.2
     valid_ratio_clear: Fraction = 0.9
+    stereo_valid_ratio_clear: Annotated[float, Field(gt=0, le=1)] = 0.75  # a stereo pair's
     bar_noise_clear_m: PositiveFloat = 0.01
     bar_noise_full_m: PositiveFloat = 0.08
     image_contrast_clear: Annotated[float, Field(gt=0, le=1)] = 0.35  # stereo: clear view's

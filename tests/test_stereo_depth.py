@@ -139,3 +139,23 @@ def test_despeckle_removes_dust_motes_and_leaves_texture_alone(rendered):
     untouched[99:103, 199:203] = False
     changed = (cleaned != frame.images["left"]) & untouched
     assert changed.mean() < 0.01  # texture and noise stay (a few bright pixels of it go)
+
+
+def test_a_clear_stereo_pair_is_clear_and_a_dusty_one_degraded_for_the_dust_monitor(rendered):
+    from edge.health.dust import DustMonitor
+
+    config, _ = rendered
+    world = SimWorld(config)
+    pose = sim_pose(config, "cam")
+    depth = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo)
+
+    def index(dust: float) -> float:
+        monitor = DustMonitor(config, pose)
+        for seq in range(3):
+            frame, _ = depth.with_depth(world.render("cam", pose, seq=seq, timestamp_s=0.0,
+                                                     dust=dust))
+            reading = monitor.update(frame)
+        return reading.index
+
+    assert index(0.0) < 0.1  # its fewer valid pixels are not counted as dust
+    assert index(0.3) >= config.health.dust_degraded

@@ -78,8 +78,10 @@ class DustMonitor:
         n_pixels = max(1, valid.size)
         n_valid = int(valid.sum())
         valid_ratio = n_valid / n_pixels
-        missing = _clip01((self._health.valid_ratio_clear - valid_ratio)
-                          / self._health.valid_ratio_clear)
+        # a stereo pair's depth is valid on fewer pixels than a blaze's in clear air
+        clear = (self._health.stereo_valid_ratio_clear if "left" in frame.images
+                 else self._health.valid_ratio_clear)
+        missing = _clip01((clear - valid_ratio) / clear)
         low_confidence = 0.0
         if frame.confidence is not None and n_valid:
             confidence = frame.confidence[::STRIDE, ::STRIDE].reshape(-1)
