@@ -7,7 +7,6 @@ wrong (empty, all NaN, millimetres read as metres) instead of a poor fit.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,8 +15,8 @@ from typing import Literal
 import numpy as np
 
 from calibration.calfile import CalibrationError
-from drivers import release_context
 from drivers.base import SensorError
+from drivers.context import SensorContext
 from edge.cloud_file import CloudFileError, read_cloud
 from edge.config import Config
 
@@ -93,7 +92,7 @@ def capture_live(config: Config, names: list[str], frames: int,
     """`frames` averaged frames of every named sensor, opened through the driver registry."""
     from edge.stereo.sensor import create_sensor  # stereo sensors deliver their depth cloud
 
-    context = {"start_monotonic_s": time.monotonic()}
+    context = SensorContext()
     clouds = {}
     try:
         for name in names:
@@ -124,5 +123,5 @@ def capture_live(config: Config, names: list[str], frames: int,
             points = average_frames(taken).reshape(-1, 3)
             clouds[name] = SensorCloud(name, serial, check_cloud(name, points, "live"), "live")
     finally:
-        release_context(context)
+        context.close()
     return clouds

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from drivers.base import Sensor
+    from drivers.context import SensorContext
     from drivers.sensor_config import SensorSettings
     from edge.config import Config
 
@@ -56,15 +57,7 @@ def backend_class(driver: str) -> type[Sensor]:
     return _load(backend.sensor)
 
 
-def release_context(context: dict[str, Any]) -> None:
-    """Release what the sensors of one context share, after they are closed: the
-    simulated world, whose station runs in a child process."""
-    world = context.pop("sim_world", None)
-    if world is not None:
-        world.close()
-
-
-def create_sensor(name: str, config: Config, context: dict[str, Any]) -> Sensor:
+def create_sensor(name: str, config: Config, context: SensorContext) -> Sensor:
     """A sensor for `config.sensors[name]`. `context` is shared by all sensors of one
     service (the simulated world lives there so both sim sensors see the same scene)."""
     sensor_config = config.sensors[name]

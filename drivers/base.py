@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 from edge.model import Frame
 
 if TYPE_CHECKING:
+    from drivers.context import SensorContext
     from edge.config import Config
 
 
@@ -39,7 +40,7 @@ class Sensor(abc.ABC):
 
     @classmethod
     @abc.abstractmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> Sensor:
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> Sensor:
         """Build the sensor `name` from the service config (`config.sensors[name]`)."""
 
     @abc.abstractmethod

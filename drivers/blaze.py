@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from drivers.blaze_config import BlazeSensorConfig
+    from drivers.context import SensorContext
     from edge.config import Config
 
 log = logging.getLogger(__name__)
@@ -109,7 +110,7 @@ class BlazeSensor(Sensor):
         self._device = GenICamDevice(name, producers, settings.serial, self._configure)
 
     @classmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> BlazeSensor:
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> BlazeSensor:
         settings = config.sensors[name]
         return cls(name, settings, producers_for(name, settings.cti))
 

@@ -47,6 +47,7 @@ from edge.config import ConfigError
 from edge.model import Frame
 
 if TYPE_CHECKING:
+    from drivers.context import SensorContext
     from drivers.replay_config import ReplaySensorConfig
     from edge.config import Config
 
@@ -120,8 +121,8 @@ class ReplaySensor(Sensor):
         self._delivered = 0
 
     @classmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> ReplaySensor:
-        return cls(name, config.sensors[name], epoch_s=context.get("start_monotonic_s"))
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> ReplaySensor:
+        return cls(name, config.sensors[name], epoch_s=context.start_monotonic_s)
 
     def _preload(self) -> list[Frame]:
         """Every frame decoded, within the budget: the first frame's size times the count

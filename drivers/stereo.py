@@ -22,6 +22,7 @@ from edge.model import Frame
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from drivers.context import SensorContext
     from drivers.stereo_config import StereoSensorConfig
     from edge.config import Config
 
@@ -72,7 +73,7 @@ class StereoSensor(Sensor):
         self._sync_miss = 0
 
     @classmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> StereoSensor:
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> StereoSensor:
         settings = config.sensors[name]
         return cls(name, settings, producers_for(name, settings.cti))
 

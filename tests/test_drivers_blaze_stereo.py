@@ -10,6 +10,7 @@ import pytest
 
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
+from drivers.context import SensorContext
 from edge.cli import main
 from edge.config import Config, ConfigError
 
@@ -26,7 +27,7 @@ def sensors():
     opened = []
 
     def make(config: Config, name: str):
-        sensor = create_sensor(name, config, {})
+        sensor = create_sensor(name, config, SensorContext())
         sensor.open()
         opened.append(sensor)
         return sensor
@@ -96,7 +97,7 @@ def test_blaze_with_a_serial_not_on_the_producer_cannot_open(viky):
     config = Config.model_validate(
         {"sensors": {"left": {"driver": "blaze", "serial": "99", "cti": str(viky)}}}
     )
-    sensor = create_sensor("left", config, {})
+    sensor = create_sensor("left", config, SensorContext())
     with pytest.raises(SensorDisconnected, match="serial '99'"):
         sensor.open()
     sensor.close()
@@ -144,7 +145,7 @@ def test_a_cti_that_does_not_exist_is_a_config_error_naming_the_key(tmp_path):
         {"sensors": {"left": {"driver": "blaze", "serial": "0", "cti": str(tmp_path / "x.cti")}}}
     )
     with pytest.raises(ConfigError, match=r"config key sensors.left.cti: .*x.cti"):
-        create_sensor("left", config, {})
+        create_sensor("left", config, SensorContext())
 
 
 def test_no_producer_on_the_gentl_path_stops_edge_record_with_exit_2(tmp_path, monkeypatch, capsys):

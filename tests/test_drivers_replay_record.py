@@ -11,6 +11,7 @@ import pytest
 
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
+from drivers.context import SensorContext
 from drivers.recording import RecordingWriter, frame_files, read_frame, read_meta
 from edge.cli import main
 from edge.config import Config, ConfigError
@@ -33,7 +34,7 @@ def test_a_live_recording_replays_bit_exact(viky, tmp_path):
     live_config = Config.model_validate(
         {"sensors": {"left": {"driver": "blaze", "serial": "0", "cti": str(viky)}}}
     )
-    live = create_sensor("left", live_config, {})
+    live = create_sensor("left", live_config, SensorContext())
     live.open()
     try:
         recorded = [live.read(2.0) for _ in range(4)]
@@ -44,7 +45,7 @@ def test_a_live_recording_replays_bit_exact(viky, tmp_path):
         writer.write(frame)
 
     replay = create_sensor(
-        "left", replay_config(tmp_path, replay_pace="rate_hz", rate_hz=1000.0), {}
+        "left", replay_config(tmp_path, replay_pace="rate_hz", rate_hz=1000.0), SensorContext()
     )
     replay.open()
     played = [replay.read(1.0) for _ in range(4)]
@@ -82,7 +83,7 @@ def synthetic_recording(directory: Path, gap_s: float) -> list[Frame]:
 
 def test_recorded_pace_holds_a_frame_back_until_its_recorded_gap(tmp_path):
     synthetic_recording(tmp_path, gap_s=30.0)
-    replay = create_sensor("left", replay_config(tmp_path), {})
+    replay = create_sensor("left", replay_config(tmp_path), SensorContext())
     replay.open()
     replay.read(0.1)
     with pytest.raises(FrameTimeout, match="away"):
@@ -92,7 +93,7 @@ def test_recorded_pace_holds_a_frame_back_until_its_recorded_gap(tmp_path):
 def test_rate_hz_pace_plays_as_fast_as_asked_whatever_was_recorded(tmp_path):
     synthetic_recording(tmp_path, gap_s=30.0)
     replay = create_sensor(
-        "left", replay_config(tmp_path, replay_pace="rate_hz", rate_hz=500.0), {}
+        "left", replay_config(tmp_path, replay_pace="rate_hz", rate_hz=500.0), SensorContext()
     )
     replay.open()
     assert [replay.read(1.0).seq for _ in range(3)] == [0, 1, 2]
@@ -100,7 +101,7 @@ def test_rate_hz_pace_plays_as_fast_as_asked_whatever_was_recorded(tmp_path):
 
 def test_a_looped_replay_starts_over_with_increasing_seq_and_the_same_data(tmp_path):
     frames = synthetic_recording(tmp_path, gap_s=0.001)
-    replay = create_sensor("left", replay_config(tmp_path, loop=True), {})
+    replay = create_sensor("left", replay_config(tmp_path, loop=True), SensorContext())
     replay.open()
     played = [replay.read(1.0) for _ in range(7)]
     assert [f.seq for f in played] == [0, 1, 2, 3, 4, 5, 6]
@@ -115,12 +116,12 @@ def test_a_replay_of_a_sensor_the_recording_lacks_is_a_config_error(tmp_path):
         {"sensors": {"right": {"driver": "replay", "path": str(tmp_path)}}}
     )
     with pytest.raises(ConfigError, match=r"sensors.right.path: .*no sensor 'right'"):
-        create_sensor("right", config, {})
+        create_sensor("right", config, SensorContext())
 
 
 def test_a_replay_of_a_missing_directory_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match="sensors.left.path: .*not a recording"):
-        create_sensor("left", replay_config(tmp_path / "nothing"), {})
+        create_sensor("left", replay_config(tmp_path / "nothing"), SensorContext())
 
 
 def site_file(tmp_path: Path, body: str) -> Path:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from drivers import create_sensor
+from drivers.context import SensorContext
 from drivers.recording import RecordingWriter
 from drivers.replay import frame_nbytes, preloaded
 from edge.cli import main
@@ -42,7 +43,7 @@ def config_of(path: Path, sensors: tuple[str, ...] = ("left",), **extra) -> Conf
 def test_a_preloaded_replay_plays_the_decoded_frames_without_reading_the_files_again(
         tmp_path):
     written = write_recording(tmp_path)["left"]
-    replay = create_sensor("left", config_of(tmp_path, preload=True), {})
+    replay = create_sensor("left", config_of(tmp_path, preload=True), SensorContext())
     for path in tmp_path.glob("*.npz"):
         path.unlink()  # every frame is in memory: the files are no longer needed
     replay.open()
@@ -57,7 +58,7 @@ def test_a_preloaded_replay_plays_the_decoded_frames_without_reading_the_files_a
 
 def test_preloaded_frames_are_read_only_so_no_consumer_can_alter_the_next_loop(tmp_path):
     write_recording(tmp_path, frames=1)
-    replay = create_sensor("left", config_of(tmp_path, preload=True), {})
+    replay = create_sensor("left", config_of(tmp_path, preload=True), SensorContext())
     replay.open()
     frame = replay.read(1.0)
     with pytest.raises(ValueError, match="read-only"):
@@ -69,21 +70,23 @@ def test_a_preload_over_its_budget_is_refused_naming_the_key_and_the_size(tmp_pa
     with pytest.raises(ConfigError, match=r"sensors\.left\.preload_budget_mib: .*needs about "
                                           r"0\.3 MiB decoded \(4 frames\), over the budget "
                                           r"of 0\.2 MiB"):
-        create_sensor("left", config_of(tmp_path, preload=True, preload_budget_mib=0.2), {})
-    create_sensor("left", config_of(tmp_path, preload=True, preload_budget_mib=0.4), {})
+        create_sensor("left", config_of(tmp_path, preload=True, preload_budget_mib=0.2),
+                      SensorContext())
+    create_sensor("left", config_of(tmp_path, preload=True, preload_budget_mib=0.4),
+                  SensorContext())
 
 
 def test_a_corrupt_frame_fails_the_preload_naming_the_file(tmp_path):
     write_recording(tmp_path)
     (tmp_path / "000001_left.npz").write_bytes(b"not a zip")
     with pytest.raises(ConfigError, match=r"sensors\.left\.path: .*000001_left\.npz"):
-        create_sensor("left", config_of(tmp_path, preload=True), {})
+        create_sensor("left", config_of(tmp_path, preload=True), SensorContext())
 
 
 def test_replayed_sensors_with_a_sync_offset_trigger_on_one_shared_grid(tmp_path):
     write_recording(tmp_path, sensors=("left", "right"))
     epoch_s = time.monotonic()
-    context = {"start_monotonic_s": epoch_s}
+    context = SensorContext(start_monotonic_s=epoch_s)
     left = create_sensor("left", config_of(tmp_path, sensors=("left", "right"),
                                            sync_offset_s=0.0), context)
     right = create_sensor("right", config_of(tmp_path, sensors=("left", "right"),
@@ -104,7 +107,7 @@ def test_a_frame_is_stamped_at_its_trigger_and_delivered_its_latency_and_jitter_
         tmp_path):
     write_recording(tmp_path)
     replay = create_sensor("left", config_of(tmp_path, rate_hz=50.0, replay_latency_s=0.004,
-                                             replay_jitter_s=0.003), {})
+                                             replay_jitter_s=0.003), SensorContext())
     replay.open()
     delays = []
     for _ in range(12):
@@ -116,7 +119,7 @@ def test_a_frame_is_stamped_at_its_trigger_and_delivered_its_latency_and_jitter_
 
 def test_a_reader_that_falls_behind_gets_the_next_frame_now_not_a_backlog(tmp_path):
     write_recording(tmp_path)
-    replay = create_sensor("left", config_of(tmp_path, rate_hz=100.0), {})
+    replay = create_sensor("left", config_of(tmp_path, rate_hz=100.0), SensorContext())
     replay.open()
     replay.read(1.0)
     time.sleep(0.1)  # ten periods late

@@ -10,6 +10,7 @@ from pathlib import Path
 from unittest import mock
 
 from drivers.base import Sensor
+from drivers.context import SensorContext
 from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame
@@ -60,11 +61,10 @@ reconnect_max_s = 0.4
     config = load_config(site)
     from drivers import create_sensor
 
-    context = {"start_monotonic_s": time.monotonic()}
+    context = SensorContext()
     sensor = create_sensor("left", config, context)
     sensor.open()
-    sensor.read(10.0)  # the world's first raycast, before the fault window opens
-    assert time.monotonic() - context["start_monotonic_s"] < 3.0
+    sensor.read(30.0)  # the first read starts the fault clock
     metrics = Metrics(["left"])
     frames = LatestFrames(["left"], 2, lambda name: metrics.drop(name, "queue_overflow"))
     stop = threading.Event()
@@ -82,6 +82,7 @@ reconnect_max_s = 0.4
     finally:
         stop.set()
         thread.join(5.0)
+        context.close()  # the simulated station's child processes
     assert not thread.is_alive()
     assert metrics.reconnects.labels("left")._value.get() == 1
     assert len(delivered) > count_after  # frames flow again after the replug

@@ -9,7 +9,9 @@ import pytest
 
 from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
+from drivers.context import SensorContext
 from drivers.sim import Optics, SimSensor, SimWorld
+from drivers.sim.world import shared_world
 from drivers.sim_config import FaultConfig
 from edge.config import ConfigError, load_config
 from edge.poses import look_at_transform
@@ -31,10 +33,11 @@ def _sensor(world, *faults, rate_hz=500.0, started_s_ago=0.0) -> SimSensor:
 
 def test_from_config_builds_both_default_sensors_on_one_world():
     config = load_config()
-    context = {"start_monotonic_s": time.monotonic()}
+    context = SensorContext()
     left = create_sensor("left", config, context)
     right = create_sensor("right", config, context)
-    assert isinstance(left, SimSensor) and left.world is right.world is context["sim_world"]
+    assert isinstance(left, SimSensor)
+    assert left.world is right.world is shared_world(config, context)
     assert (left.serial, right.serial) == ("SIM-LEFT", "SIM-RIGHT")
     np.testing.assert_allclose(left.sensor_to_world[:3, 3], config.sensors["left"].position_m)
 
@@ -147,9 +150,9 @@ def test_faults_are_read_from_the_config_file(tmp_path):
     site.write_text('[[sensors.right.faults]]\nkind = "drop"\nat_s = 0.0\nlevel = 1.5\n')
     config = load_config(site)
     with pytest.raises(ConfigError, match=r"sensors\.right\.faults\.0\.level"):
-        create_sensor("right", config, {})
+        create_sensor("right", config, SensorContext())
     site.write_text('[[sensors.right.faults]]\nkind = "disconnect"\nat_s = 0.0\n')
-    sensor = create_sensor("right", load_config(site), {"start_monotonic_s": time.monotonic()})
+    sensor = create_sensor("right", load_config(site), SensorContext())
     with pytest.raises(SensorDisconnected):
         sensor.open()
 

@@ -13,8 +13,10 @@ from process_support import niceness
 
 from drivers import create_sensor
 from drivers.base import SensorDisconnected
+from drivers.context import SensorContext
 from drivers.sim import SimWorld, shared_world
 from drivers.sim.station import SimStation
+from drivers.sim.world import WORLD_KEY
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 from edge.service.app import App
@@ -33,7 +35,7 @@ def station(config):
 
 
 def test_the_default_config_runs_the_simulated_world_in_a_child_process(config):
-    context: dict = {}
+    context = SensorContext()
     world = shared_world(config, context)
     try:
         assert isinstance(world, SimStation)
@@ -41,7 +43,7 @@ def test_the_default_config_runs_the_simulated_world_in_a_child_process(config):
     finally:
         world.close()
     in_process = config.model_copy(update={"sim": config.sim.model_copy(update={"process": False})})
-    assert isinstance(shared_world(in_process, {}), SimWorld)
+    assert isinstance(shared_world(in_process, SensorContext()), SimWorld)
 
 
 def test_station_frames_are_the_in_process_worlds_frames(config, station):
@@ -109,9 +111,9 @@ def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
 
 
 def test_a_station_that_died_is_a_disconnected_sensor(config):
-    context: dict = {}
+    context = SensorContext()
     sensor = create_sensor("left", config, context)
-    station = context["sim_world"]
+    station = shared_world(config, context)
     try:
         sensor.open()
         assert sensor.read(2.0).xyz_m is not None
@@ -145,8 +147,10 @@ def test_the_service_stops_its_simulated_station(config):
     app.start()
     try:
         assert app.first_set_done.wait(30.0)
-        station = app.context["sim_world"]
+        station = shared_world(app.config, app.context)
         assert isinstance(station, SimStation)
+        # the simulated boom strikes the simulated world, through the simulator's own hook
+        assert app.controller._on_strike == station.break_rock_near  # noqa: SLF001
         process = station._process  # noqa: SLF001
         assert process.is_alive()
     finally:
@@ -155,7 +159,7 @@ def test_the_service_stops_its_simulated_station(config):
     while process.is_alive() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not process.is_alive()
-    assert "sim_world" not in app.context
+    assert not app.context.holds(WORLD_KEY)
 
 
 def test_the_child_ignores_a_terminal_interrupt_and_ends_when_closed(config):

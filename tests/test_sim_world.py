@@ -11,10 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.context import SensorContext
 from drivers.sim import Optics, SimWorld, ToFModel, shared_world
 from drivers.sim.grate import bar_centres_x
 from drivers.sim.optics import ViewUpdate
 from drivers.sim.rocks import make_rock, split, volume_centroid
+from drivers.sim.world import WORLD_KEY
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 
@@ -326,11 +328,11 @@ def test_a_due_load_can_be_dumped_without_blocking_the_caller(config):
 
 def test_one_shared_world_per_context(config):
     config = _with_sim(config, process=False)
-    context_a: dict = {}
+    context_a = SensorContext()
     world = shared_world(config, context_a)
     assert shared_world(config, context_a) is world
-    assert context_a["sim_world"] is world
-    assert shared_world(config, {}) is not world
+    assert context_a.holds(WORLD_KEY)
+    assert shared_world(config, SensorContext()) is not world
 
 
 def test_rendering_while_rocks_break_in_another_thread(config):

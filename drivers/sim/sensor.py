@@ -31,6 +31,7 @@ from edge.config import Config, ConfigError
 from edge.model import Frame
 
 if TYPE_CHECKING:
+    from drivers.context import SensorContext
     from drivers.sim.station import SimStation
 
 _FRACTION_KINDS = ("drop", "dust")
@@ -71,7 +72,7 @@ class SimSensor(Sensor):
         self._lock = threading.Lock()
 
     @classmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> SimSensor:
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> SimSensor:
         sensor = config.sensors[name]
         pose = sim_pose(config, name)
         world = shared_world(config, context)

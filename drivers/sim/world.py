@@ -41,6 +41,7 @@ from edge.model import Frame
 from edge.poses import look_at_transform
 
 if TYPE_CHECKING:
+    from drivers.context import SensorContext
     from drivers.sim.station import SimStation
 
 #: a strike further than this from every rock misses
@@ -622,20 +623,24 @@ def is_sim_tof(config: Config, sensor_name: str) -> bool:
     return sensor.driver == "sim" and sensor.camera == "tof"
 
 
-_SHARED_LOCK = threading.Lock()
+#: the key of the simulated world in a SensorContext
+WORLD_KEY = "drivers.sim.world"
 
 
-def shared_world(config: Config, context: dict) -> SimWorld | SimStation:
-    """The one world of a service: created on first use, kept in `context["sim_world"]`;
-    in a child process (`SimStation`) with `[sim] process = true`."""
-    with _SHARED_LOCK:
-        world = context.get("sim_world")
-        if world is None:
-            if config.sim.process:
-                from drivers.sim.station import SimStation
+def shared_world(config: Config, context: SensorContext) -> SimWorld | SimStation:
+    """The one world of a run's sensors: created on first use, in a child process
+    (`SimStation`) with `[sim] process = true`; closing the context closes it. The world
+    is also the context's strike hook: a simulated strike breaks the rock it hits."""
 
-                world = SimStation(config)
-            else:
-                world = SimWorld(config)
-            context["sim_world"] = world
+    def create() -> SimWorld | SimStation:
+        if config.sim.process:
+            from drivers.sim.station import SimStation
+
+            world: SimWorld | SimStation = SimStation(config)
+        else:
+            world = SimWorld(config)
+        context.exit_stack.callback(world.close)
+        context.strike = world.break_rock_near
         return world
+
+    return context.shared(WORLD_KEY, create)

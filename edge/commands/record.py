@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from drivers import create_sensor, release_context
+    from drivers import create_sensor
     from drivers.base import FrameIncomplete, FrameTimeout, SensorError
+    from drivers.context import SensorContext
     from drivers.recording import RecordingError, RecordingWriter
     from edge.config import load_config
     from edge.stereo.sensor import is_stereo
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     stereo = {name: _known_stereo_calibration(config, name) for name in config.sensors
               if is_stereo(config, name)}
-    context: dict = {"start_monotonic_s": time.monotonic()}
+    context = SensorContext()
     sensors = {name: create_sensor(name, config, context) for name in config.sensors}
     opened = []
     dropped = {"timeout": 0, "incomplete": 0}
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sensor in opened:
             sensor.close()
-        release_context(context)
+        context.close()
     print(
         f"recorded {args.frames} frame(s) of {len(sensors)} sensor(s) to {args.out} "
         f"(dropped: {dropped['timeout']} timeout, {dropped['incomplete']} incomplete)"

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers import release_context
 from drivers.base import Sensor, SensorDisconnected
+from drivers.context import SensorContext
 from edge.config import Config, ConfigError
 from edge.health.checks import (
     CheckResult,
@@ -66,6 +66,11 @@ RESIDUAL_TIMEOUT_MIN_S = 30.0
 
 DUST_CHECK_LEVELS = {DustLevel.CLEAR: Level.OK, DustLevel.DEGRADED: Level.WARN,
                      DustLevel.BLIND: Level.ERROR}
+
+
+def _strike_nothing(point_m: np.ndarray) -> None:
+    """The simulated boom's strike where no backend provides a world to hit."""
+    log.info("simulated strike at %s (no simulated world)", np.round(point_m, 3))
 
 
 class SensorHealth:
@@ -165,7 +170,7 @@ class App:
         config = with_boom_frame(config)  # refuses boom-frame targets without a measured frame
         self.config = config
         self.names = list(config.sensors)
-        self.context: dict[str, Any] = {"start_monotonic_s": time.monotonic()}
+        self.context = SensorContext()
         self.metrics = Metrics(self.names, [f"acquire:{n}" for n in self.names]
                                + [SYNC_STAGE, *PERCEPTION_STAGES, *LINK_THREADS])
         self.notifier = Notifier(environ)
@@ -220,7 +225,7 @@ class App:
         # Start-up is timed from here, after the compiled loops are loaded (a first run
         # compiles for a minute or more): the boot grace and the simulator's scripted
         # faults count from the sensors' start, not from the process's.
-        self.context["start_monotonic_s"] = time.monotonic()
+        self.context.start_monotonic_s = time.monotonic()
         opened = self._create_sensors()
         self._opened_at_start = frozenset(opened)
         serials = {name: sensor.serial for name, sensor in self._sensors.items()
@@ -233,7 +238,7 @@ class App:
         if config.boom_sim.enabled:
             from edge.boomlink import SimBoomController
 
-            self.controller = SimBoomController(config, self._strike_handler())
+            self.controller = SimBoomController(config, self.context.strike or _strike_nothing)
             self.controller.start()
         frames = LatestFrames(self.names, config.service.queue_size,
                               lambda sensor: self.metrics.drop(sensor, "queue_overflow"))
@@ -339,7 +344,7 @@ class App:
             self.ui.close()
         if self.controller is not None:
             self.controller.stop()
-        release_context(self.context)
+        self.context.close()
         if self.link is not None:
             self.link.stop()
         self.metrics.close()
@@ -483,7 +488,7 @@ class App:
                               or self._health[name].first_frame_s is None)),
             link_sending=bool(isinstance(sent, dict) and sent.get("EDGE_STATUS", 0)),
             first_set_done=self.first_set_done.is_set(),
-            uptime_s=time.monotonic() - self.context["start_monotonic_s"],
+            uptime_s=time.monotonic() - self.context.start_monotonic_s,
         )
 
     def _publish(self, state: ServiceState, facts: Facts) -> None:
@@ -521,16 +526,6 @@ class App:
                 log.warning("%s: not available at start (will retry): %s", name, exc)
         return opened
 
-    def _strike_handler(self) -> Any:
-        if any(sensor.driver == "sim" for sensor in self.config.sensors.values()):
-            from drivers.sim import shared_world
-
-            return shared_world(self.config, self.context).break_rock_near
-
-        def strike(point_m: np.ndarray) -> None:
-            log.info("simulated strike at %s (no simulated world)", np.round(point_m, 3))
-
-        return strike
 
     def _sync_loop(self, frames: LatestFrames, mailbox: Mailbox[FrameSet]) -> None:
         sync = FrameSynchronizer(self.config.service.sync_tolerance_s,

@@ -21,6 +21,7 @@ from typing import Any
 from calibration.calfile import CalibrationError, StereoCalibration, read_calibration
 from drivers import backend_class
 from drivers.base import FrameIncomplete, Sensor
+from drivers.context import SensorContext
 from drivers.recording import RecordingError, read_meta
 from edge.config import Config, ConfigError
 from edge.model import Frame
@@ -84,7 +85,7 @@ class DepthSensor(Sensor):
         self.depth = depth
 
     @classmethod
-    def from_config(cls, name: str, config: Config, context: dict[str, Any]) -> DepthSensor:
+    def from_config(cls, name: str, config: Config, context: SensorContext) -> DepthSensor:
         inner = backend_class(config.sensors[name].driver).from_config(name, config, context)
         return cls(inner, StereoDepth(stereo_calibration(config, name), config.stereo))
 
@@ -110,7 +111,7 @@ class DepthSensor(Sensor):
         return with_depth
 
 
-def create_sensor(name: str, config: Config, context: dict[str, Any]) -> Sensor:
+def create_sensor(name: str, config: Config, context: SensorContext) -> Sensor:
     """`drivers.create_sensor`, with stereo sensors wrapped to deliver depth."""
     if is_stereo(config, name):
         return DepthSensor.from_config(name, config, context)
