@@ -315,7 +315,7 @@ class BevConfig(Section):
     centroids: Literal["v1", "v2"] = "v2"  # v1: K-means, K = masks; v2: per mask + SOR
     sor_neighbors: Annotated[int, Field(ge=1)] = 16
     sor_std_ratio: PositiveFloat = 1.0
-    sor_max_points: Annotated[int, Field(ge=16)] = 1500
+    sor_max_points: Annotated[int, Field(ge=16)] = 500
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score

@@ -5,20 +5,22 @@ of masks, started from the masks' own labels; the clusters become the rocks. V2 
 default): each mask's points are a rock, its centroid the mean of the points that pass
 statistical outlier removal (a point goes when its mean distance to its `neighbors`
 nearest neighbours exceeds the mask's mean of those distances by `std_ratio` standard
-deviations; Kern et al. chose 16 and 1). SOR runs on an even subset of at most
-`max_points` points per mask: the centroid of a thousand points moves by well under a
-millimetre for the rest, at a fraction of the neighbour searches.
+deviations; Kern et al. chose 16 and 1; `sor_inliers`, compiled). SOR runs on an even
+subset of at most `max_points` points per mask, which bounds its cost per rock.
 """
 
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
-import open3d as o3d
 
 from edge.model import Rock
 from edge.perception.geometric import rocks_from_labels
 
+#: SOR's neighbour search cell: blaze points on the grate lie 5-10 mm apart, so the 27
+#: cells around a point hold more than 16 neighbours, at about a hundred distances
+SOR_CELL_M = 0.02
 KMEANS_ITERATIONS = 20
 KMEANS_EPSILON_M = 1e-4
 
@@ -34,13 +36,73 @@ def rocks_v2(points_m: np.ndarray, labels: np.ndarray, *, neighbors: int, std_ra
             members = members[np.linspace(0, len(members) - 1, max_points).astype(np.int64)]
         centroid = rock.centroid_m
         if len(members) > neighbors + 1:
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m[members]))
-            _, inliers = cloud.remove_statistical_outlier(nb_neighbors=neighbors,
-                                                          std_ratio=std_ratio)
-            if len(inliers):
-                centroid = points_m[members[np.asarray(inliers)]].mean(axis=0)
+            subset = np.ascontiguousarray(points_m[members], dtype=np.float64)
+            keep = sor_inliers(subset, neighbors, std_ratio, SOR_CELL_M)
+            if keep.any():
+                centroid = subset[keep].mean(axis=0)
         out.append(Rock(rock.id, centroid, rock.extent_m, rock.n_points, rock.point_indices))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def sor_inliers(points: np.ndarray, neighbors: int, std_ratio: float, cell_m: float
+                ) -> np.ndarray:  # pragma: no cover - compiled
+    """Statistical outlier removal (PCL's, Open3D's): a point is an outlier when its mean
+    distance to its `neighbors` nearest points exceeds the mean of that over all points
+    by `std_ratio` standard deviations. Neighbours are searched in the 3 x 3 x 3 cells
+    of `cell_m` around a point (a denser neighbourhood than that is what SOR keeps; a
+    point with fewer candidates there averages what it has, and one with none is an
+    outlier). Open3D's version took 0.1-1 s per frame set on these machines."""
+    n = points.shape[0]
+    low = points[0].copy()
+    for i in range(n):
+        for a in range(3):
+            low[a] = min(low[a], points[i, a])
+    cells = np.empty((n, 3), dtype=np.int64)
+    dims = np.zeros(3, dtype=np.int64)
+    for i in range(n):
+        for a in range(3):
+            cells[i, a] = int((points[i, a] - low[a]) / cell_m)
+            dims[a] = max(dims[a], cells[i, a] + 1)
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    mean_distance = np.empty(n)
+    best = np.empty(neighbors)
+    for i in range(n):
+        found = 0
+        worst = 0.0  # the largest of the `neighbors` best so far, once there are that many
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    cx, cy, cz = cells[i, 0] + dx, cells[i, 1] + dy, cells[i, 2] + dz
+                    if cx < 0 or cy < 0 or cz < 0 or cx >= dims[0] or cy >= dims[1] \
+                            or cz >= dims[2]:
+                        continue
+                    key = (cx * dims[1] + cy) * dims[2] + cz
+                    at = np.searchsorted(sorted_keys, key)
+                    while at < n and sorted_keys[at] == key:
+                        j = order[at]
+                        at += 1
+                        if j == i:
+                            continue
+                        d = np.sqrt((points[i, 0] - points[j, 0]) ** 2
+                                    + (points[i, 1] - points[j, 1]) ** 2
+                                    + (points[i, 2] - points[j, 2]) ** 2)
+                        if found < neighbors:
+                            best[found] = d
+                            found += 1
+                            if found == neighbors:
+                                worst = best.max()
+                        elif d < worst:
+                            best[np.argmax(best)] = d
+                            worst = best.max()
+        mean_distance[i] = best[:found].mean() if found else np.inf
+    finite = mean_distance[np.isfinite(mean_distance)]
+    if finite.shape[0] == 0:
+        return np.zeros(n, dtype=np.bool_)
+    limit = finite.mean() + std_ratio * finite.std()
+    return mean_distance <= limit
 
 
 def rocks_v1(points_m: np.ndarray, labels: np.ndarray) -> list[Rock]:
