@@ -62,7 +62,7 @@ def test_detect_bev_on_a_simulated_scene_names_its_model_and_finds_the_rocks(
 
 def test_edge_run_with_the_bev_pipeline_plans_and_exports_its_model(tmp_path: Path) -> None:
     site = tmp_path / "site.toml"
-    site.write_text('[metrics]\nport = 0\n[pipeline]\nname = "bev"\n')
+    site.write_text('[metrics]\nport = 0\n[ui]\nenabled = false\n[pipeline]\nname = "bev"\n')
     proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site),
                              "--duration", "60"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "NOTIFY_SOCKET": ""})
