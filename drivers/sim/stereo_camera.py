@@ -28,8 +28,9 @@ The rig is parallel (no rotation between the cameras), so the rectified left
 camera's frame is the left camera's own: only the intrinsics change.
 
 Ray casting costs about 30-60 ms per camera, so it is done once per geometry
-version and pose (`CleanImage`); a frame only draws noise, haze and speckle.
-Shadows are not cast.
+version and pose (`CleanImage`), after a change in the background while the
+last scene's images are still delivered; a frame only draws noise, haze and
+speckle. Shadows are not cast.
 """
 
 from __future__ import annotations
@@ -257,34 +258,62 @@ class StereoCamera:
         self.model = model
         size = rig.width * rig.height
         self._pools = {side: NoisePool(seed, f"{name}.{side}", size) for side in SIDES}
-        self._views: dict[str, tuple[tuple[int, bytes], CleanImage]] = {}
+        #: (geometry version, pose bytes) and both cameras' clean images of it
+        self._current: tuple[tuple[int, bytes], dict[str, CleanImage]] | None = None
+        self._casting: tuple[int, bytes] | None = None
         self._lock = threading.Lock()
 
-    def clean(self, side: str, version: int, scene: Any, rock_ids: np.ndarray,
-              reflectivity: np.ndarray, pose: np.ndarray) -> CleanImage:
-        """`side`'s clean image of geometry `version` from the left camera's `pose`."""
+    def _cast(self, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
+              pose: np.ndarray) -> dict[str, CleanImage]:
+        left_to_world = np.asarray(pose, dtype=float)
+        poses = {"left": left_to_world, "right": left_to_world @ self.rig.right_to_left}
+        return {side: cast_image(scene, rock_ids, reflectivity, poses[side],
+                                 self.rig.directions(side), self.rig, self.model)
+                for side in SIDES}
+
+    def _cast_in_background(self, key: tuple[int, bytes], scene: Any, rock_ids: np.ndarray,
+                            reflectivity: np.ndarray, pose: np.ndarray) -> None:
+        try:
+            images = self._cast(scene, rock_ids, reflectivity, pose)
+        finally:
+            with self._lock:
+                self._casting = None
+        with self._lock:
+            self._current = (key, images)
+
+    def clean(self, version: int, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
+              pose: np.ndarray) -> dict[str, CleanImage]:
+        """Both cameras' clean images of geometry `version` from the left camera's `pose`.
+
+        The first are cast at once. After a change the last ones are delivered while the
+        new ones are cast in a background thread (two casts: 0.1-2 s on a loaded
+        machine, during which the sensor would otherwise deliver nothing and be
+        counted down), and both cameras switch together: as a camera keeps imaging
+        while a load settles, a pair never mixes two scenes."""
         key = (version, np.asarray(pose, dtype=float).tobytes())
         with self._lock:
-            cached = self._views.get(side)
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        camera_to_world = np.asarray(pose, dtype=float)
-        if side == "right":
-            camera_to_world = camera_to_world @ self.rig.right_to_left
-        image = cast_image(scene, rock_ids, reflectivity, camera_to_world,
-                           self.rig.directions(side), self.rig, self.model)
-        with self._lock:
-            self._views[side] = (key, image)
-        return image
+            current = self._current
+            start = current is not None and current[0] != key and self._casting is None
+            if start:
+                self._casting = key
+        if current is None:
+            images = self._cast(scene, rock_ids, reflectivity, pose)
+            with self._lock:
+                self._current = (key, images)
+            return images
+        if start:
+            threading.Thread(target=self._cast_in_background, name=f"sim-stereo-{self.name}",
+                             args=(key, scene, rock_ids, reflectivity, pose),
+                             daemon=True).start()
+        return current[1]
 
     def render(self, version: int, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
                pose: np.ndarray, *, serial: str, seq: int, timestamp_s: float, dust: float,
                exposure_s: float | None) -> Frame:
         shape = (self.rig.height, self.rig.width)
         exposure = self.model.exposure_s if exposure_s is None else exposure_s
-        images, clean = {}, {}
+        images, clean = {}, self.clean(version, scene, rock_ids, reflectivity, pose)
         for side in SIDES:
-            clean[side] = self.clean(side, version, scene, rock_ids, reflectivity, pose)
             images[side] = expose(clean[side], self.model, exposure, dust, self._pools[side],
                                   self._pools[side].frame_rng(seq), shape)
         return Frame(sensor=self.name, serial=serial, seq=seq, timestamp_s=timestamp_s,
