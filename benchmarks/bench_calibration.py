@@ -28,7 +28,7 @@ from calibration.sources import SensorCloud
 from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
 from edge.config import load_config
-from edge.poses import look_at_transform
+from edge.geometry import look_at_transform
 
 #: name -> (a position, a look-at, b position, b look-at, coarse start)
 LAYOUTS = {

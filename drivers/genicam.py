@@ -25,7 +25,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +37,9 @@ from genicam.gentl import GenTLProducer
 from harvesters.core import Harvester, ImageAcquirer
 
 from drivers.base import FrameIncomplete, FrameTimeout, SensorDisconnected
+from drivers.device_clock import DeviceClock
 from drivers.pixel_formats import Part
+from drivers.rwlock import ReadWriteLock
 from edge.config import ConfigError
 
 log = logging.getLogger(__name__)
@@ -102,50 +104,6 @@ def producers_for(name: str, cti: str) -> list[Path]:
         raise ConfigError(f"config key sensors.{name}.cti: {exc}") from None
 
 
-class _ReadWriteLock:
-    """Many fetching devices at once, or one device updating/creating alone.
-
-    Writers are preferred so a recovery is never starved by fetch loops; a
-    fetch holds the shared side for at most its timeout, which bounds the wait.
-    Not re-entrant: never take the shared side while holding the exclusive one.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._readers = 0
-        self._writer = False
-        self._writers_waiting = 0
-
-    @contextlib.contextmanager
-    def shared(self) -> Iterator[None]:
-        with self._cond:
-            while self._writer or self._writers_waiting:
-                self._cond.wait()
-            self._readers += 1
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._readers -= 1
-                if not self._readers:
-                    self._cond.notify_all()
-
-    @contextlib.contextmanager
-    def exclusive(self) -> Iterator[None]:
-        with self._cond:
-            self._writers_waiting += 1
-            while self._writer or self._readers:
-                self._cond.wait()
-            self._writers_waiting -= 1
-            self._writer = True
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._writer = False
-                self._cond.notify_all()
-
-
 class SharedHarvester:
     """One harvesters.Harvester per set of producer files, shared by every device on it."""
 
@@ -164,7 +122,7 @@ class SharedHarvester:
         except (GenTLError, OSError) as exc:
             self.harvester.reset()
             raise NoProducerError(f"GenTL producers {[str(p) for p in producers]}: {exc}") from None
-        self.lock = _ReadWriteLock()
+        self.lock = ReadWriteLock()
         self.generation = 0
         self._users = 0
 
@@ -205,41 +163,6 @@ class SharedHarvester:
         log.info("re-enumerating GenTL devices of %s", ", ".join(p.name for p in self.producers))
         self.harvester.update()
         self.generation += 1
-
-
-class DeviceClock:
-    """Maps a device's buffer timestamps (ns) onto host time.monotonic().
-
-    A buffer's arrival on the host is its device time plus transfer and queueing
-    delay, which is never negative and at its least for the buffer fetched first
-    after an idle wait. The offset is the running minimum of (arrival - device
-    time), allowed to creep up by `drift` s/s so that a device clock running
-    slow against the host is followed. A frame's time is then its device time
-    plus that offset: when the camera took it, not when we got round to fetching
-    it. Devices without timestamps (ticks 0) get their arrival time.
-    """
-
-    def __init__(self, drift: float = 1e-4) -> None:
-        self._drift = drift
-        self._offset_s: float | None = None
-        self._last_arrival_s = 0.0
-
-    def reset(self) -> None:
-        """Forget the offset (a re-created device may have restarted its clock)."""
-        self._offset_s = None
-
-    def host_time_s(self, device_ns: int, arrival_s: float) -> float:
-        if device_ns <= 0:
-            return arrival_s
-        device_s = device_ns * 1e-9
-        sample = arrival_s - device_s
-        if self._offset_s is None:
-            self._offset_s = sample
-        else:
-            aged = self._offset_s + self._drift * max(arrival_s - self._last_arrival_s, 0.0)
-            self._offset_s = min(aged, sample)
-        self._last_arrival_s = arrival_s
-        return min(device_s + self._offset_s, arrival_s)
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from edge.geometry import look_at_transform
 from edge.model import Frame
-from edge.poses import look_at_transform
 
 #: (centre x, centre y, radius x, radius y, height) of well separated domes, metres
 SEPARATE_DOMES = ((-0.8, -0.6, 0.3, 0.25, 0.35), (0.6, -0.5, 0.35, 0.3, 0.4),

@@ -9,8 +9,8 @@ import time
 
 import pytest
 from boomlink_support import make_config, make_plan, wait_for
-from test_service_faults import running, service_config
-from test_service_faults import wait_for as wait_until
+from service_support import running, service_config
+from service_support import wait_for as wait_until
 
 from edge.boomlink import BoomLink, SimBoomController
 from edge.model import ServiceState

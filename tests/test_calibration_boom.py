@@ -25,7 +25,8 @@ from calibration.calfile import (
 )
 from edge.cli import main
 from edge.config import ConfigError, load_config
-from edge.poses import look_at_transform, with_boom_frame
+from edge.geometry import look_at_transform
+from edge.poses import with_boom_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 GRATE = np.array([[-1.5, -1.5, 0.0], [1.5, -1.5, 0.0], [1.5, 1.5, 0.0], [-1.5, 1.5, 0.0],

@@ -22,7 +22,8 @@ from calibration.calfile import (
 )
 from edge import __version__
 from edge.config import ConfigError, load_config
-from edge.poses import look_at_transform, sensor_transforms
+from edge.geometry import look_at_transform
+from edge.poses import sensor_transforms
 
 
 def _calibration(x_m: float = 1.2) -> Calibration:

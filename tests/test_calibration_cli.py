@@ -14,8 +14,8 @@ from calibration.check import registration_rmse_m
 from drivers.sim import SimWorld
 from edge.cli import main
 from edge.config import GrateConfig, load_config
+from edge.geometry import look_at_transform
 from edge.model import Frame, FrameSet
-from edge.poses import look_at_transform
 
 POSES = {"left": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
          "right": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3)),

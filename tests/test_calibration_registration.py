@@ -12,7 +12,7 @@ from calibration.sources import SensorCloud
 from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
 from edge.config import Config, load_config
-from edge.poses import look_at_transform
+from edge.geometry import look_at_transform
 
 PIXEL_STEP = 2  # quarter resolution keeps the suite fast; accuracy targets still hold
 

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers.genicam import DeviceClock
+from drivers.device_clock import DeviceClock
 
 PERIOD_S = 0.05
 BOOT_S = 1000.0  # the host's monotonic time when the device clock read 0

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from edge.config import Config, HealthConfig
+from edge.geometry import look_at_transform
 from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
 from edge.model import Frame
-from edge.poses import look_at_transform
 
 HEIGHT, WIDTH = 480, 640
 POSE = look_at_transform(np.array([0.0, 0.0, 3.0]), np.array([0.0, 0.0, 0.0]))

@@ -7,10 +7,10 @@ import pytest
 from perception_support import cloud_points, overhead_frame
 
 from edge.config import load_config
+from edge.geometry import look_at_transform
 from edge.model import Frame, FrameSet
 from edge.perception.fusion import fuse, prepare_points
 from edge.perception.normals import organized_normals, orient_up
-from edge.poses import look_at_transform
 
 
 def _config(**fusion):

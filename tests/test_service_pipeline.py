@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from test_service_plans import PassGate, RecordingLink
+from service_support import PassGate, RecordingLink
 
 from edge.config import load_config
 from edge.metrics import Metrics

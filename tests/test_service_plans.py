@@ -7,32 +7,13 @@ import logging
 import time
 
 import numpy as np
+from service_support import PassGate, RecordingLink
 
 from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
 from edge.service.heartbeat import Heartbeats
 from edge.service.perception import PerceptionWorker
-
-
-class RecordingLink:
-    def __init__(self) -> None:
-        self.offered: list[Plan] = []
-
-    def ready_for_plan(self, frame_set_timestamp_s: float) -> bool:
-        return True
-
-    def offer_plan(self, plan: Plan) -> int | None:
-        self.offered.append(plan)
-        return len(self.offered)
-
-
-class PassGate:
-    """Confirms whatever it is given (the real gate's rules have their own tests)."""
-
-    def update(self, plan: Plan, now_s: float, *, allowed: bool) -> Plan:
-        return plan if allowed else Plan(plan.frame_set_id, plan.timestamp_s, plan.rocks,
-                                          plan.oversize, [])
 
 
 class HoldGate:

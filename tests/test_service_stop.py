@@ -16,7 +16,7 @@ from pathlib import Path
 
 import can
 import cantools
-from test_service_faults import BusObserver, service_config, wait_for
+from service_support import BusObserver, service_config, wait_for
 
 from edge.boomlink import dbc_path
 from edge.model import ServiceState

@@ -8,7 +8,7 @@ import threading
 import time
 from pathlib import Path
 
-from test_service_faults import counter, running, service_config, wait_for
+from service_support import counter, running, service_config, wait_for
 
 from edge.model import ServiceState
 

@@ -11,10 +11,10 @@ from drivers import create_sensor
 from drivers.base import FrameTimeout, SensorDisconnected
 from drivers.context import SensorContext
 from drivers.sim import Optics, SimSensor, SimWorld
-from drivers.sim.world import shared_world
+from drivers.sim.shared import shared_world
 from drivers.sim_config import FaultConfig
 from edge.config import ConfigError, load_config
-from edge.poses import look_at_transform
+from edge.geometry import look_at_transform
 
 SMALL = Optics(width=80, height=60)
 

@@ -141,7 +141,7 @@ def test_simulate_draws_a_station_per_scene_when_layouts_vary(tmp_path):
 
 
 def test_roll_turns_the_image_about_the_optical_axis():
-    from edge.poses import look_at_transform
+    from edge.geometry import look_at_transform
 
     plain = look_at_transform(np.array([0.5, -1.0, 3.0]), np.zeros(3))
     turned = look_at_transform(np.array([0.5, -1.0, 3.0]), np.zeros(3), roll_deg=90.0)

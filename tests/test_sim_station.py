@@ -15,8 +15,8 @@ from drivers import create_sensor
 from drivers.base import SensorDisconnected
 from drivers.context import SensorContext
 from drivers.sim import SimWorld, shared_world
+from drivers.sim.shared import WORLD_KEY
 from drivers.sim.station import SimStation
-from drivers.sim.world import WORLD_KEY
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 from edge.service.app import App

@@ -16,7 +16,7 @@ from drivers.sim import Optics, SimWorld, ToFModel, shared_world
 from drivers.sim.grate import bar_centres_x
 from drivers.sim.optics import ViewUpdate
 from drivers.sim.rocks import make_rock, split, volume_centroid
-from drivers.sim.world import WORLD_KEY
+from drivers.sim.shared import WORLD_KEY
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 

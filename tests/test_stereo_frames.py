@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_service_faults import running, service_config, wait_for
+from service_support import running, service_config, wait_for
 
 from drivers.recording import RecordingWriter, read_frame, read_meta
 from drivers.replay import ReplaySensor

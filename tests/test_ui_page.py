@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_service_faults import service_config, wait_for
+from service_support import service_config, wait_for
 from ui_support import check_schema, get
 
 from edge.service.app import App

@@ -7,6 +7,7 @@ See docs/simulator.md for what is modelled.
 
 from drivers.sim.optics import Optics, ToFModel
 from drivers.sim.sensor import SimSensor
-from drivers.sim.world import SimWorld, TruthRock, shared_world
+from drivers.sim.shared import shared_world
+from drivers.sim.world import SimWorld, TruthRock
 
 __all__ = ["Optics", "SimSensor", "SimWorld", "ToFModel", "TruthRock", "shared_world"]

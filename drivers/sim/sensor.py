@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.base import FrameTimeout, Sensor, SensorDisconnected
-from drivers.sim.world import SimWorld, shared_world, sim_pose, sim_serial
+from drivers.sim.shared import shared_world
+from drivers.sim.world import SimWorld, sim_pose, sim_serial
 from drivers.sim_config import FaultConfig
 from edge.config import Config, ConfigError
 from edge.model import Frame

@@ -16,7 +16,6 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 import open3d as o3d
@@ -37,12 +36,8 @@ from drivers.sim.shapes import choose_family, make_shape
 from drivers.sim.stereo_camera import ImageModel, StereoCamera, StereoRig
 from drivers.sim.tof import measure
 from edge.config import Config, ConfigError
+from edge.geometry import look_at_transform
 from edge.model import Frame
-from edge.poses import look_at_transform
-
-if TYPE_CHECKING:
-    from drivers.context import SensorContext
-    from drivers.sim.station import SimStation
 
 #: a strike further than this from every rock misses
 BREAK_REACH_M = 0.35
@@ -621,26 +616,3 @@ def is_sim_tof(config: Config, sensor_name: str) -> bool:
     """Whether the sensor is a simulated blaze (not a simulated stereo pair)."""
     sensor = config.sensors[sensor_name]
     return sensor.driver == "sim" and sensor.camera == "tof"
-
-
-#: the key of the simulated world in a SensorContext
-WORLD_KEY = "drivers.sim.world"
-
-
-def shared_world(config: Config, context: SensorContext) -> SimWorld | SimStation:
-    """The one world of a run's sensors: created on first use, in a child process
-    (`SimStation`) with `[sim] process = true`; closing the context closes it. The world
-    is also the context's strike hook: a simulated strike breaks the rock it hits."""
-
-    def create() -> SimWorld | SimStation:
-        if config.sim.process:
-            from drivers.sim.station import SimStation
-
-            world: SimWorld | SimStation = SimStation(config)
-        else:
-            world = SimWorld(config)
-        context.exit_stack.callback(world.close)
-        context.strike = world.break_rock_near
-        return world
-
-    return context.shared(WORLD_KEY, create)

@@ -36,7 +36,7 @@ from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
 from drivers.sim_config import SimSensorConfig
 from edge.config import CalibrationConfig, Config, ConfigError, load_config
-from edge.poses import look_at_transform
+from edge.geometry import look_at_transform
 
 DEFAULT_OUT = "calibration.toml"
 

@@ -28,8 +28,8 @@ from drivers.sim.layout import sample_layout
 from drivers.sim.world import sim_serial, stereo_rig
 from edge import __version__
 from edge.config import Config, ConfigError, load_config
+from edge.geometry import look_at_transform
 from edge.model import Frame
-from edge.poses import look_at_transform
 from edge.stereo.depth import StereoDepth
 
 #: the third seed word of the generator that draws a scene's dust level
