@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out, scenes=args.scenes, val_scenes=args.val_scenes,
         test_scenes=args.test_scenes, epochs=args.epochs, seed=args.seed,
         resolution_m=args.resolution, threads=args.threads, workers=args.workers, cache=args.cache,
+        config_file=args.config,
         time_limit_s=None if args.time_limit is None else args.time_limit * 60)
     try:
         card = train_bev(config, settings)

@@ -61,6 +61,8 @@ class TrainBevSettings:
     threads: int = 1
     workers: int = 1
     cache: Path | None = None
+    #: the site config file the scenes were drawn with (recorded in the card)
+    config_file: str | None = None
     patience: int = 10
     time_limit_s: float | None = None
     progress: bool = True
@@ -170,6 +172,7 @@ def train_bev(config: Config, settings: TrainBevSettings) -> dict[str, Any]:
                      f" train, ({settings.seed}, {settings.scenes}.."
                      f"{settings.scenes + settings.val_scenes - 1}) validation; "
                      f"domain randomised: {spec}"),
+            "config": settings.config_file or "service.toml (built-in)",
             "seed": settings.seed, "epochs": result.epochs_run, "best_epoch": result.best_epoch,
             "stopped": result.stopped, "best_val_loss": round(result.best_val_loss, 5),
             "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
