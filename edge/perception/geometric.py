@@ -13,8 +13,8 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
 3. Seeds: voxels whose normal z >= `seed_normal_z_min` (inclined surfaces
    dropped), local maxima within `seed_radius_m` in the plane (PCL
    LocalMaximum), ordered from the lowest to the highest; then all other voxels
-   from the highest to the lowest (Lampinen & Mattila 2021, Algorithm 1's index list). Beyond the
-   seed (`seed_plane_margin_m`, inf = the seed): outside the 3 x 3 columns around a
+   from the highest to the lowest (Lampinen & Mattila 2021, Algorithm 1's index list). Beyond
+   the paper (`seed_plane_margin_m`, inf = the paper's rule): outside the 3 x 3 columns around a
    voxel, a higher voxel suppresses it only when it lies at most that margin above
    the voxel's tangent plane, so a rock stacked on or against a boulder does not take
    the boulder's seed away.
@@ -23,7 +23,7 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    voxel c admits a neighbour n within `search_radius_m` when the angle between
    their normals is below `angle_threshold_deg` and n is lower than c (with
    `height_tolerance_m` of slack) if c's normal z exceeds `normal_z_threshold`,
-   else lower by `depth_threshold_m`. Not in the seed: nor across a concave bend,
+   else lower by `depth_threshold_m`. Not in the paper: nor across a concave bend,
    where the two normals turn towards each other by more than
    `fill_concavity_deg` (the valley between touching boulders, which the
    angle test alone lets the fill run down through). Run as the literal,
@@ -33,7 +33,7 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    `merge_overlap` of the smaller box, or touch with centroids closer than
    `merge_distance_m`, merge pairwise (each round a cluster joins only its best
    partner) until none do; clusters of fewer than `min_cluster_points` voxels
-   are dropped. Beyond the seed (both switchable back to it): a merge also needs
+   are dropped. Beyond the paper (both switchable back to it): a merge also needs
    a common boundary that is not mostly a concave valley (`merge_max_concave`,
    `convexity_tolerance_deg`), and clusters under `min_cluster_points` are
    fragments that skip the merges and join the nearest kept cluster voxel by
@@ -321,7 +321,7 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
                   contacts: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Cluster index per voxel after the merges, -1 where the cluster is too small.
 
-    With `fragment_rounds` 0 this is the seed: every cluster takes part in the box
+    With `fragment_rounds` 0 this is the paper's rule: every cluster takes part in the box
     merges and those still under `min_cluster_points` are dropped. Otherwise the
     clusters under `min_cluster_points` (rims whose normals were dropped at a depth
     edge, dust, slivers) are fragments: they take no part in the merges and each of

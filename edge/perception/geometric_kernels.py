@@ -588,7 +588,7 @@ def _best_partner_groups(size: np.ndarray, a: np.ndarray, b: np.ndarray,
                          fraction: np.ndarray) -> np.ndarray:
     """The group (0, 1, ... in the order of each group's lowest cluster) of every cluster
     when the smaller cluster of each pair (a, b) joins only its best partner: the largest
-    `fraction`, of equal ones the first pair. Pairwise, as the seed merges, so merged
+    `fraction`, of equal ones the first pair. Pairwise, as the paper merges, so merged
     boxes cannot chain a whole pile together in one round through the fragments between
     boulders."""
     count = size.shape[0]
