@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bev_support import check_dataset
+from bev_dataset_support import check_dataset
 
 from edge.cli import main
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
-from bev_support import check_dataset
+from bev_dataset_support import check_dataset
 
 from edge.cli import main
 
