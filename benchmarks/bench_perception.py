@@ -38,19 +38,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
-from edge.commands.simulate import fuse_truth  # noqa: E402
+from edge.commands.simulate import fuse_truth, scene_config, sim_poses  # noqa: E402
 from edge.config import load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
 from edge.perception.fusion import fuse, prepare_points  # noqa: E402
 from edge.perception.scoring import Score, score  # noqa: E402
-from edge.poses import sensor_transforms  # noqa: E402
 
 MIN_VISIBLE_POINTS = 300  # a boulder with fewer points in the scored cloud is not counted
 DEFAULT_CONFIG = Path(__file__).with_name("varied-sim.toml")
 PATHS = ("frame", "file")
 PIPELINES = ("geometric", "baseline")
+#: (upper bound above the bars in metres, label) of the camera height bands
+HEIGHT_BANDS = ((3.3, "2.5-3.3 m"), (4.2, "3.3-4.2 m"), (np.inf, "4.2-5 m"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,39 +72,40 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for dust in args.dust:
         scores: dict[tuple[str, str], Score] = defaultdict(lambda: Score(0, 0, (), ()))
-        families: dict[tuple[str, str], Score] = defaultdict(lambda: Score(0, 0, (), ()))
+        groups: dict[tuple[str, ...], Score] = defaultdict(lambda: Score(0, 0, (), ()))
         times: dict[str, list[float]] = defaultdict(list)
         points: dict[str, list[int]] = defaultdict(list)
         for index in range(args.scenes):
-            world = SimWorld(config, seed=(args.seed, index))
-            transforms = sensor_transforms(config)
+            scene = scene_config(config, args.seed, index)  # the drawn station, [sim.layouts]
+            world = SimWorld(scene, seed=(args.seed, index))
+            transforms = sim_poses(scene)
             truth = world.truth_rocks()
             boulders = {rock.id for rock in truth if not rock.gravel}
-            family_of = {rock.id: rock.shape for rock in truth if not rock.gravel}
+            variant = _variant(scene, {rock.id: rock.shape for rock in truth if not rock.gravel})
             frames = {name: world.render(name, transform, seq=index, timestamp_s=0.0,
                                          dust=dust)
                       for name, transform in transforms.items()}
             # the service's path
-            cloud, elapsed = _fastest(partial(fuse, FrameSet(index, frames), transforms, config),
+            cloud, elapsed = _fastest(partial(fuse, FrameSet(index, frames), transforms, scene),
                                       args.repeat)
             times["frame fusion"].append(elapsed)
             segmentation, elapsed = _fastest(partial(ours.segment, cloud), args.repeat)
             times["frame geometric"].append(elapsed)
             points["frame"].append(len(cloud.points_m))
-            _add(scores, families, ("frame", "geometric"), cloud.points_m, segmentation.labels,
-                 cloud.truth_ids, boulders, family_of)
+            _add(scores, groups, ("frame", "geometric"), cloud.points_m, segmentation.labels,
+                 cloud.truth_ids, boulders, variant)
             # a file cloud
             file_points, file_truth = fuse_truth(frames, transforms)
             points["file input"].append(len(file_points))
             runs = [("geometric", ours)] + ([] if args.no_baseline else [("baseline", baseline)])
             for name, segmenter in runs:
                 (prepared, segmentation), elapsed = _fastest(
-                    partial(_file_path, segmenter, file_points, config), args.repeat)
+                    partial(_file_path, segmenter, file_points, scene), args.repeat)
                 times[f"file {name}"].append(elapsed)
-                _add(scores, families, ("file", name), prepared.points_m, segmentation.labels,
-                     file_truth[prepared.source[:, 1]], boulders, family_of)
+                _add(scores, groups, ("file", name), prepared.points_m, segmentation.labels,
+                     file_truth[prepared.source[:, 1]], boulders, variant)
             points["file"].append(len(prepared.points_m))
-        rows.append((dust, dict(scores), dict(families), dict(times), dict(points)))
+        rows.append((dust, dict(scores), dict(groups), dict(times), dict(points)))
     _print(rows, args)
     return 0
 
@@ -113,13 +115,30 @@ def _file_path(segmenter, points: np.ndarray, config):
     return prepared, segmenter.segment(prepared)
 
 
-def _add(scores: dict, families: dict, key: tuple[str, str], points: np.ndarray,
+def _variant(scene, family_of: dict[int, str]) -> dict[tuple[str, str], set[int]]:
+    """The site variant groups a scene's boulders fall in: its grate kind, what lies
+    around and below the grate, its cameras' mean height above the bars, and each
+    boulder's shape family."""
+    grate = scene.site.grate
+    heights = [sensor.position_m[2] - grate.top_z for sensor in scene.sensors.values()
+               if sensor.driver == "sim"]
+    height = float(np.mean(heights))
+    band = next(label for top, label in HEIGHT_BANDS if height < top)
+    everyone = set(family_of)
+    groups = {("grate", grate.kind): everyone, ("surround", scene.sim.site.surround): everyone,
+              ("camera height", band): everyone}
+    for family in set(family_of.values()):
+        groups[("rock shape", family)] = {rock for rock, name in family_of.items()
+                                          if name == family}
+    return groups
+
+
+def _add(scores: dict, groups: dict, key: tuple[str, str], points: np.ndarray,
          labels: np.ndarray, truth_ids: np.ndarray, boulders: set[int],
-         family_of: dict[int, str]) -> None:
+         variant: dict[tuple[str, str], set[int]]) -> None:
     scores[key] = scores[key] + score(points, labels, truth_ids, boulders, MIN_VISIBLE_POINTS)
-    for family in sorted(set(family_of.values())):
-        ids = {rock for rock, name in family_of.items() if name == family}
-        families[(*key, family)] = families[(*key, family)] + score(
+    for group, ids in variant.items():
+        groups[(*key, *group)] = groups[(*key, *group)] + score(
             points, labels, truth_ids, ids, MIN_VISIBLE_POINTS)
 
 
@@ -161,18 +180,18 @@ def _print(rows: list, args: argparse.Namespace) -> None:
               f"fused; file {statistics.median(points['file input']):.0f} in, "
               f"{statistics.median(points['file']):.0f} cropped | | | | |")
     print()
-    print("one-to-one per rock shape family (geometric):")
-    print("| family | " + " | ".join(f"{path} dust {dust:.2f}" for dust, *_ in rows
-                                     for path in PATHS) + " |")
+    print("one-to-one per site variant (geometric):")
+    print("| variant | " + " | ".join(f"{path} dust {dust:.2f}" for dust, *_ in rows
+                                      for path in PATHS) + " |")
     print("|" + "---|" * (1 + 2 * len(rows)))
-    names = sorted({key[2] for _, _, families, _, _ in rows for key in families})
-    for family in names:
+    names = sorted({key[2:] for _, _, groups, _, _ in rows for key in groups})
+    for group in names:
         cells = []
-        for _, _, families, _, _ in rows:
+        for _, _, groups, _, _ in rows:
             for path in PATHS:
-                s = families.get((path, "geometric", family))
+                s = groups.get((path, "geometric", *group))
                 cells.append(f"{s.rate * 100:.1f}% ({s.correct}/{s.boulders})" if s else "-")
-        print(f"| {family} | " + " | ".join(cells) + " |")
+        print(f"| {group[0]}: {group[1]} | " + " | ".join(cells) + " |")
 
 
 def _mean(values: np.ndarray) -> float:

@@ -272,9 +272,8 @@ class FusionConfig(Section):
     normal_window_px: Annotated[int, Field(ge=3, le=31)] = 5
     normal_max_step_m: NonNegativeFloat = 0.06
     normal_speckle_m: NonNegativeFloat = 0.06
-    normal_radius_m: PositiveFloat = 0.03
+    normal_radius_m: PositiveFloat = 0.05
     normal_max_variation: Fraction = 0.045
-    frame_normal_max_variation: Fraction = 1.0
 
 
 class GeometricConfig(Section):

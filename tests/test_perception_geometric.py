@@ -80,10 +80,15 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
     x, y = np.meshgrid(axis, axis)
     z = np.where(x < 0, 0.4 - 0.6 * x, 0.4 - 0.05 * x)
     points = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    # each face's own normal (the rule under test is the fill's, not the normals')
+    slope = np.where(points[:, 0] < 0, 0.6, 0.05)
+    normals = (np.column_stack([slope, np.zeros_like(slope), np.ones_like(slope)])
+               / np.hypot(slope, 1.0)[:, None]).astype(np.float32)
     seed_rule = _config(fill_concavity_deg=180.0)
-    assert len(GeometricSegmenter(seed_rule).segment(prepare_points(points, seed_rule)).rocks) == 1
+    assert len(GeometricSegmenter(seed_rule).segment(
+        FusedCloud(0, 0.0, points, normals=normals)).rocks) == 1
     config = _config()
-    cloud = prepare_points(points, config)
+    cloud = FusedCloud(0, 0.0, points, normals=normals)
     result = GeometricSegmenter(config).segment(cloud)
     assert len(result.rocks) == 2
     for rock in result.rocks:

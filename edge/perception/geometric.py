@@ -97,12 +97,7 @@ class GeometricSegmenter:
         clock.lap("voxels")
         fusion = self._fusion
         if normals is None:  # a cloud from a file: normals on the voxel grid
-            normals = voxels.surface_normals(fusion.normal_radius_m,
-                                             fusion.normal_max_variation, replace=True)
-            clock.lap("normals")
-        elif fusion.frame_normal_max_variation < 1.0:
-            voxels.surface_normals(fusion.normal_radius_m, fusion.frame_normal_max_variation,
-                                   replace=False)
+            normals = voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation)
             clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
                                 p.seed_plane_margin_m)
@@ -212,32 +207,29 @@ class _Voxels:
     def __len__(self) -> int:
         return len(self.linear)
 
-    def surface_normals(self, radius_m: float, max_variation: float, *, replace: bool
-                        ) -> np.ndarray | None:
-        """Voxel normals from the voxel grid itself: the least principal axis of the
-        voxel centroids within `radius_m`, weighted by their inlier counts
-        (`kernels.voxel_normals`). Where the voxels around a voxel leave their plane by
-        more than `max_variation` (surface variation: a bend over a rock's edge, a step
-        down a depth edge between two rocks) the voxel gets no normal, as the image
-        normals get none across a depth edge, so the fill does not run from one rock
-        onto the next. With `replace` (a cloud without normals: a file) the voxel
-        normals replace the points' mean normals and are returned per point (NaN for
-        outliers), which is what the planner's flat patches read; otherwise only the
-        mask applies, to the given normals, and None is returned.
+    def surface_normals(self, radius_m: float, max_variation: float) -> np.ndarray:
+        """Voxel normals from the voxel grid itself, for a cloud that came without any
+        (a file): the least principal axis of the voxel centroids within `radius_m`,
+        weighted by their inlier counts (`kernels.voxel_normals`). Where the voxels
+        around a voxel leave their plane by more than `max_variation` (surface
+        variation: a bend over a rock's rim, a step down between two rocks) the voxel
+        gets no normal, as image normals get none across a depth edge, so the fill does
+        not run from one rock onto the next. Returned per point (NaN for outliers):
+        the planner's flat patches read them.
 
         On a 600 000-point fused cloud this replaced a KD-tree search per cropped point
-        (Open3D's estimate_normals, 0.1-0.45 s) with one 3 x 3 covariance per voxel."""
+        (Open3D's estimate_normals, 0.1-0.45 s) with one 3 x 3 covariance per voxel.
+        (Image normals masked the same way lost boulders on the frame path: 196 of 208
+        against 202 at 0.045, tuning seed 2 of the varied simulator.)"""
         weight = self.grid.counts[self.linear].astype(np.float64)
         estimated, variation = kernels.voxel_normals(
             self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
             NORMAL_MIN_VOXELS)
-        normal = estimated.astype(np.float64) if replace else self.normal.copy()
+        normal = estimated.astype(np.float64)
         if max_variation < 1.0:
             normal[variation > max_variation] = np.nan
         self.normal = normal
         self.normal32 = np.ascontiguousarray(normal.T, dtype=np.float32)
-        if not replace:
-            return None
         per_point = np.full((len(self.node_of_point), 3), np.nan, dtype=np.float32)
         kept = self.node_of_point >= 0
         per_point[kept] = normal[self.node_of_point[kept]]
