@@ -1,22 +1,30 @@
-"""Calibration accuracy and time on full-resolution simulated blaze pairs (drivers.sim).
+"""Calibration on random simulated stations: accepted right, refused, or accepted wrong.
 
-    .venv/bin/python benchmarks/bench_calibration.py [--layouts NAME ...] [--seed S]
-                                                     [--repeats N]
+    .venv/bin/python benchmarks/bench_calibration.py [--layouts N] [--first I] [--seed S]
+                                  [--pixel-step K] [--out FILE] [--skip-rough]
+    .venv/bin/python benchmarks/bench_calibration.py --report FILE...
 
-For each layout two sim sensors at known poses render the loaded grate
-(640 x 480, ~300k valid points each; "empty-" layouts: no rocks, no gravel);
-`edge.commands.calibrate.solve` runs
-the registration and zero adjustment as `edge calibrate` does, from a rough
-pose a few cm / degrees off ("pose") or from features alone ("features").
-Reports the relative pose error, the grate top's height error over the grate
-corners, the world z tilt, and wall / CPU seconds (medians over --repeats runs:
-the result is deterministic, the time on a shared machine is not).
+Each layout is a station drawn by `drivers.sim.layout.sample_layout` from the
+benchmark's ranges (grizzly or grid, a flush station floor, an open floor
+below or a deck beside; two sensors 3-4.5 m above the bars, 0.8-3 m apart, any
+yaw and roll), seen by two sim sensors at full resolution (640 x 480, ~300k
+valid points each) with the default load. `edge.commands.calibrate.solve`
+runs as `edge calibrate` does, twice: without a rough pose (features), and
+from a rough pose with each sensor 5-10 cm and 2.5-5 degrees off its true pose
+(uniform magnitudes, random directions). Per run: accepted or refused (and
+why), the relative pose error, the grate top's height error over the grate
+corners, the world z tilt, and wall / CPU seconds.
+
+Every scored registration hypothesis is written to --out (JSON) with its
+fitness, RMSE, see-through, score and its own pose error, and the grate-top
+agreement of both sensors under it: the distributions of right and wrong
+solutions the registration's thresholds are chosen from.
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
+import json
 import time
 from pathlib import Path
 
@@ -24,71 +32,62 @@ import cv2
 import numpy as np
 from machine import describe_machine
 
+from calibration.calfile import CalibrationError
+from calibration.check import world_points
+from calibration.registration import grate_top_agreement, pose_difference
 from calibration.sources import SensorCloud
 from drivers.sim import SimWorld
+from drivers.sim.layout import sample_layout
 from edge.commands.calibrate import solve
-from edge.config import load_config
-from edge.geometry import look_at_transform
+from edge.commands.simulate import sim_poses
+from edge.config import Config, load_config
 
-#: name -> (a position, a look-at, b position, b look-at, coarse start)
-LAYOUTS = {
-    "opposite-2.6m-pose": ((-1.2, -0.4, 3.0), (0, 0, 0), (1.2, 0.4, 3.0), (0, 0, 0), "pose"),
-    "empty-opposite-2.6m-pose": ((-1.2, -0.4, 3.0), (0, 0, 0), (1.2, 0.4, 3.0), (0, 0, 0),
-                                 "pose"),
-    "same-side-1.1m-features": ((-0.6, -1.2, 3.2), (0, 0.2, 0), (0.5, -1.3, 3.0), (0.2, 0, 0),
-                                "features"),
-    "side-by-side-1.0m-pose": ((-0.5, -1.6, 3.0), (0, 0, 0), (0.5, -1.6, 3.0), (0, 0, 0), "pose"),
-    "corners-3.0m-pose": ((-1.5, -1.5, 3.5), (0, 0, 0), (1.5, -1.5, 3.5), (0, 0, 0), "pose"),
-    "corners-3.0m-features": ((-1.5, -1.5, 3.5), (0.2, 0.1, 0), (1.5, -1.5, 3.5), (0, 0, 0),
-                              "features"),
-}
+#: the issue's ranges: sensors 0.8-3 m apart, 3-4.5 m high, any yaw; grids, grizzlies,
+#: floors and decks
+RANGES = {"sensor_height_m": (3.0, 4.5), "baseline_m": (0.8, 3.0)}
+#: a hypothesis this close to the truth converged to it (at the scoring scales)
+RIGHT_M, RIGHT_DEG = 0.02, 1.0
+#: the targets
+GOOD_MM, GOOD_DEG = 2.0, 0.1
+WRONG_MM, WRONG_DEG = 5.0, 0.3
 
 
-def _nudged(pose: np.ndarray, degrees: tuple[float, float, float],
-            metres: tuple[float, float, float]) -> np.ndarray:
+def _base_config() -> Config:
+    config = load_config()
+    sim = config.sim.model_copy(update={
+        "process": False,
+        "layouts": config.sim.layouts.model_copy(update=RANGES)})
+    return config.model_copy(update={"sim": sim})
+
+
+def _nudged(rng: np.random.Generator, pose: np.ndarray) -> np.ndarray:
+    """`pose` moved 5-10 cm and turned 2.5-5 degrees, in random directions."""
+    axis, offset = rng.normal(size=3), rng.normal(size=3)
     nudge = np.eye(4)
-    nudge[:3, :3] = cv2.Rodrigues(np.radians(np.array(degrees)))[0]
-    nudge[:3, 3] = metres
-    return pose @ nudge
+    nudge[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis)
+                                  * np.radians(rng.uniform(2.5, 5.0)))[0]
+    nudge[:3, 3] = offset / np.linalg.norm(offset) * rng.uniform(0.05, 0.10)
+    return nudge @ pose
 
 
-def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    delta = np.linalg.inv(truth) @ estimate
-    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(delta[:3, 3]) * 1000), float(angle)
-
-
-def run_layout(name: str, seed: int) -> dict[str, float]:
-    a_pos, a_at, b_pos, b_at, coarse = LAYOUTS[name]
-    with tempfile.TemporaryDirectory() as folder:
-        site = Path(folder) / "site.toml"
-        load = "rocks = [0, 0]\ngravel = 0" if name.startswith("empty") else "rocks = [4, 10]"
-        site.write_text(f"[sim]\nseed = {seed}\n{load}\n")
-        config = load_config(site)
-    truth = {"a": look_at_transform(np.array(a_pos), np.array(a_at)),
-             "b": look_at_transform(np.array(b_pos), np.array(b_at))}
-    world = SimWorld(config)
-    clouds = {}
-    for sensor, pose in truth.items():
-        points = world.render(sensor, pose, seq=0, timestamp_s=0.0).xyz_m.reshape(-1, 3)
-        points = points[np.all(np.isfinite(points), axis=1)].astype(np.float64)
-        clouds[sensor] = SensorCloud(sensor, "", points, "sim")
-    rough = None
-    if coarse == "pose":
-        rough = {"a": _nudged(truth["a"], (1.0, -1.5, 2.0), (0.03, -0.04, 0.02)),
-                 "b": _nudged(truth["b"], (-2.0, 1.0, -1.0), (-0.05, 0.02, 0.04))}
+def _outcome(config: Config, clouds: dict[str, SensorCloud], truth: dict[str, np.ndarray],
+             rough: dict[str, np.ndarray] | None, record: list | None) -> dict:
     wall, cpu = time.perf_counter(), time.process_time()
-    calibration, _ = solve(clouds, config, rough)
+    try:
+        calibration, _ = solve(clouds, config, rough, record=record)
+    except CalibrationError as exc:
+        return {"accepted": False, "reason": str(exc), "wall_s": time.perf_counter() - wall,
+                "cpu_s": time.process_time() - cpu}
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     found = {n: s.transform for n, s in calibration.sensors.items()}
-    millimetres, degrees = _pose_error(np.linalg.inv(found["a"]) @ found["b"],
-                                       np.linalg.inv(truth["a"]) @ truth["b"])
-    true_to_found = found["a"] @ np.linalg.inv(truth["a"])
-    (x0, x1), (y0, y1) = config.site.grate.x_range, config.site.grate.y_range
-    corners = np.array([[x, y, 0.0, 1.0] for x in (x0, x1) for y in (y0, y1)])
+    metres, degrees = pose_difference(np.linalg.inv(truth["left"]) @ truth["right"],
+                                      np.linalg.inv(found["left"]) @ found["right"])
+    true_to_found = found["left"] @ np.linalg.inv(truth["left"])
+    grate = config.site.grate
+    corners = np.array([[x, y, grate.top_z, 1.0] for x in grate.x_range for y in grate.y_range])
     return {
-        "points": float(min(len(c.points_m) for c in clouds.values())),
-        "pose_mm": millimetres,
+        "accepted": True,
+        "pose_mm": metres * 1000,
         "pose_deg": degrees,
         "top_mm": float(np.max(np.abs((corners @ true_to_found.T)[:, 2])) * 1000),
         "tilt_deg": float(np.degrees(np.arccos(np.clip(true_to_found[2, 2], -1, 1)))),
@@ -97,26 +96,165 @@ def run_layout(name: str, seed: int) -> dict[str, float]:
     }
 
 
+def _hypothesis_rows(record: list, clouds: dict[str, SensorCloud],
+                     truth: dict[str, np.ndarray], config: Config) -> list[dict]:
+    """Each scored hypothesis with its own error and the grate-top agreement under it
+    (the source moved by the hypothesis into the true world of its partner)."""
+    rows = []
+    grate = config.site.grate
+    for source, target, hypothesis in record:
+        true_relative = np.linalg.inv(truth[target]) @ truth[source]
+        metres, degrees = pose_difference(true_relative, hypothesis.transform)
+        world = {target: world_points(clouds[target].points_m, truth[target]),
+                 source: world_points(clouds[source].points_m,
+                                      truth[target] @ hypothesis.transform)}
+        agreement = grate_top_agreement(world, grate.x_range, grate.y_range)
+        rows.append({
+            "name": hypothesis.name, "fitness": hypothesis.fitness,
+            "rmse_m": hypothesis.rmse_m, "see_through": hypothesis.see_through,
+            "score": hypothesis.score, "error_m": metres, "error_deg": degrees,
+            "right": metres <= RIGHT_M and degrees <= RIGHT_DEG,
+            "top_step_m": agreement.step_m if agreement else None,
+            "top_tilt_deg": agreement.tilt_deg if agreement else None,
+        })
+    return rows
+
+
+def run_layout(seed: int, index: int, skip_rough: bool, pixel_step: int = 1) -> dict:
+    config = sample_layout(_base_config(), np.random.default_rng([seed, index, 1]))
+    truth = sim_poses(config)
+    world = SimWorld(config, seed=[seed, index])
+    clouds = {}
+    for name, pose in truth.items():
+        xyz = world.render(name, pose, seq=0, timestamp_s=0.0).xyz_m
+        points = xyz[::pixel_step, ::pixel_step].reshape(-1, 3)
+        points = points[np.all(np.isfinite(points), axis=1)].astype(np.float64)
+        clouds[name] = SensorCloud(name, "", points, "sim")
+    grate, site = config.site.grate, config.sim.site
+    positions = {name: pose[:3, 3] for name, pose in truth.items()}
+    row = {
+        "layout": index, "kind": grate.kind, "surround": site.surround,
+        "deck_offset_m": site.deck_offset_m if site.surround == "deck" else None,
+        "bar_width_m": grate.bar_width_m, "mesh_m": grate.mesh_m, "floor_z": grate.floor_z,
+        "heights_m": [float(p[2]) for p in positions.values()],
+        "baseline_m": float(np.linalg.norm(positions["left"][:2] - positions["right"][:2])),
+        "points": min(len(c.points_m) for c in clouds.values()),
+    }
+    record: list = []
+    row["features"] = _outcome(config, clouds, truth, None, record)
+    row["hypotheses"] = _hypothesis_rows(record, clouds, truth, config)
+    if not skip_rough:
+        rng = np.random.default_rng([seed, index, 2])
+        rough = {name: _nudged(rng, pose) for name, pose in truth.items()}
+        row["rough"] = _outcome(config, clouds, truth, rough, None)
+    return row
+
+
+def _verdict(outcome: dict) -> str:
+    if not outcome["accepted"]:
+        return "refused"
+    if outcome["pose_mm"] > WRONG_MM or outcome["pose_deg"] > WRONG_DEG:
+        return "WRONG"
+    if outcome["pose_mm"] <= GOOD_MM and outcome["pose_deg"] <= GOOD_DEG:
+        return "good"
+    return "fair"
+
+
+def _line(outcome: dict) -> str:
+    if not outcome["accepted"]:
+        return f"refused ({outcome['reason'][:60]}) {outcome['cpu_s']:.1f} cpu s"
+    return (f"{_verdict(outcome):7s} {outcome['pose_mm']:6.2f} mm {outcome['pose_deg']:6.3f} deg "
+            f"top {outcome['top_mm']:5.2f} mm tilt {outcome['tilt_deg']:5.3f} deg "
+            f"{outcome['wall_s']:5.1f} wall / {outcome['cpu_s']:5.1f} cpu s")
+
+
+def summary(rows: list[dict], mode: str) -> str:
+    outcomes = [row[mode] for row in rows if mode in row]
+    verdicts = [_verdict(o) for o in outcomes]
+    accepted = [o for o in outcomes if o["accepted"]]
+    cpu = float(np.median([o["cpu_s"] for o in outcomes])) if outcomes else float("nan")
+    wall = float(np.median([o["wall_s"] for o in outcomes])) if outcomes else float("nan")
+    top_ok = sum(o["top_mm"] <= 3.0 and o["tilt_deg"] <= 0.2 for o in accepted)
+    return (f"{mode}: {len(outcomes)} layouts, good {verdicts.count('good')} "
+            f"({verdicts.count('good') / max(1, len(outcomes)):.0%}), fair "
+            f"{verdicts.count('fair')}, WRONG {verdicts.count('WRONG')}, refused "
+            f"{verdicts.count('refused')}; zero adjustment within 3 mm / 0.2 deg in {top_ok} "
+            f"of {len(accepted)} accepted; median {wall:.1f} wall / {cpu:.1f} CPU s")
+
+
+def distributions(rows: list[dict]) -> str:
+    """Percentiles (0, 10, 50, 90, 100) of each figure over the right and the wrong
+    hypotheses: what the registration's thresholds are chosen from."""
+    lines = []
+    hypotheses = [h for row in rows for h in row["hypotheses"]]
+    for label, right in (("right", True), ("wrong", False)):
+        chosen = [h for h in hypotheses if h["right"] == right]
+        lines.append(f"{label} hypotheses: {len(chosen)}")
+        for key in ("score", "fitness", "see_through", "rmse_m", "top_step_m", "top_tilt_deg"):
+            values = [h[key] for h in chosen if h[key] is not None]
+            if values:
+                cuts = np.percentile(values, [0, 10, 50, 90, 100])
+                lines.append(f"  {key:13s} " + " ".join(f"{v:8.4f}" for v in cuts))
+    margins = []
+    for row in rows:
+        ranked = sorted(row["hypotheses"], key=lambda h: -h["score"])
+        if len(ranked) > 1:
+            margins.append((ranked[0]["score"] - ranked[1]["score"], ranked[0]["right"]))
+    for label, right in (("best right", True), ("best wrong", False)):
+        values = sorted(round(m, 3) for m, r in margins if r == right)
+        lines.append(f"margin to the second solution, {label}: {values}")
+    return "\n".join(lines)
+
+
+def report(files: list[Path]) -> None:
+    """Summary and distributions of chunk files written by --out."""
+    rows = sorted((row for f in files for row in json.loads(f.read_text())["rows"]),
+                  key=lambda row: row["layout"])
+    for row in rows:
+        print(f"{row['layout']:3d} {row['kind']:7s} {row['surround']:7s} "
+              f"features: {_line(row['features'])}")
+        if "rough" in row:
+            print(f"{'':21s} rough:    {_line(row['rough'])}")
+    print(summary(rows, "features"))
+    if any("rough" in row for row in rows):
+        print(summary(rows, "rough"))
+    print(distributions(rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--layouts", nargs="+", choices=sorted(LAYOUTS), default=list(LAYOUTS))
-    parser.add_argument("--seed", type=int, default=11)
-    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--layouts", type=int, default=40)
+    parser.add_argument("--first", type=int, default=0, help="first layout index")
+    parser.add_argument("--seed", type=int, default=2027)
+    parser.add_argument("--out", type=Path, help="JSON file for every row and hypothesis")
+    parser.add_argument("--skip-rough", action="store_true", help="features runs only")
+    parser.add_argument("--report", type=Path, nargs="+",
+                        help="only summarise these --out files (chunks run in parallel)")
+    parser.add_argument("--pixel-step", type=int, default=1,
+                        help="every Nth row and column of the frames (2: quarter resolution)")
     args = parser.parse_args()
-    print(f"machine: {describe_machine()}")
-    print(f"{'layout':26s} {'points':>7s} {'pose mm':>8s} {'pose deg':>9s} {'top mm':>7s} "
-          f"{'tilt deg':>9s} {'wall s':>7s} {'cpu s':>6s}")
-    for name in args.layouts:
-        try:
-            runs = [run_layout(name, args.seed) for _ in range(args.repeats)]
-        except Exception as exc:  # a refused layout is a result too
-            print(f"{name:26s} refused: {exc}")
-            continue
-        result = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
-        print(f"{name:26s} {result['points']:7.0f} {result['pose_mm']:8.3f} "
-              f"{result['pose_deg']:9.4f} {result['top_mm']:7.2f} {result['tilt_deg']:9.4f} "
-              f"{result['wall_s']:7.1f} {result['cpu_s']:6.1f}")
+    if args.report:
+        report(args.report)
+        return
+    print(f"machine: {describe_machine()}", flush=True)
+    rows = []
+    for index in range(args.first, args.first + args.layouts):
+        row = run_layout(args.seed, index, args.skip_rough, args.pixel_step)
+        rows.append(row)
+        where = (f"{row['kind']:7s} {row['surround']:7s} h {row['heights_m'][0]:.1f}/"
+                 f"{row['heights_m'][1]:.1f} b {row['baseline_m']:.1f}")
+        print(f"{index:3d} {where}  features: {_line(row['features'])}", flush=True)
+        if "rough" in row:
+            print(f"{'':32s}  rough:    {_line(row['rough'])}", flush=True)
+        if args.out:
+            args.out.write_text(json.dumps({"seed": args.seed, "machine": describe_machine(),
+                                            "pixel_step": args.pixel_step, "rows": rows},
+                                           indent=1) + "\n")
+    print(summary(rows, "features"))
+    if not args.skip_rough:
+        print(summary(rows, "rough"))
+    print(f"machine at the end: {describe_machine()}")
 
 
 if __name__ == "__main__":

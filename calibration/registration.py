@@ -1,24 +1,32 @@
 """Registration of ToF sensors to one reference sensor: coarse pose, then robust ICP.
 
-Kern et al. 2024 (3.7.1) aligned their two blazes by hand (CloudCompare point picking)
-and refined with ICP. Here the coarse step needs no hand: FPFH features and
-RANSAC global registration, or a rough mounting pose (config or `--init`).
-The fine step is a multi-scale point-to-plane ICP with a Tukey kernel, so
-points that only one sensor sees (occluded rock sides, dust) do not pull.
-A result below the configured fitness / above the RMSE is refused: a wrong
-calibration is worse than none, it sends the boom to the wrong place.
+Kern et al. 2024 aligned their two blazes by hand (point picking) and refined
+with ICP. Here the coarse step needs no hand: FPFH features and RANSAC global
+registration, or a rough mounting pose (config or `--init`). The fine step is
+a multi-scale point-to-plane ICP with a Tukey kernel, so points that only one
+sensor sees (occluded rock sides, dust) do not pull.
+
+A wrong calibration is worse than none: it sends the boom to the wrong place.
+Without a rough pose several feature matches (RANSAC runs of their own seeds)
+are each refined and scored; the best must beat every *different* solution by
+a clear margin (a symmetric grate has mirror solutions that fit as well as the
+true one), must not put one sensor's surfaces where the other sees through
+(visibility), and must pass the fitness / RMSE thresholds. The grate-top check
+(both sensors see the bar tops as one plane at one height) follows the zero
+adjustment (`grate_top_agreement`). The thresholds come from the distributions
+of right and wrong solutions measured by benchmarks/bench_calibration.py.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 
 from calibration.calfile import CalibrationError
-from edge.config import CalibrationConfig
+from edge.config import CalibrationConfig, GrateConfig
 
 reg = o3d.pipelines.registration
 
@@ -39,8 +47,25 @@ _MIN_NORMAL_SPREAD = 0.01
 _SOR_NEIGHBOURS = 16
 _SOR_STD_RATIO = 1.0
 _ICP_ITERATIONS = 40
-_RANSAC_SEED = 1
+#: without a rough pose: one RANSAC feature match per seed, each a coarse hypothesis
+_RANSAC_SEEDS = (1, 2)
+#: iterations per seed (one 100k-iteration run before; the symmetric variants now
+#: find most of what more RANSAC found)
+_RANSAC_ITERATIONS = 35_000
+#: the ICP scales a hypothesis is scored at (the first two of icp_voxels_m)
+_SCORE_SCALES = 2
+#: a hypothesis pairing fewer of its points (at the scoring scales) does not compete
+_MIN_HYPOTHESIS_FITNESS = 0.3
+#: two hypotheses closer than this are one solution
+_SAME_POSE_M = 0.05
+_SAME_POSE_DEG = 2.0
+_TURNED = "turned-"
+#: hypotheses refined at every scoring scale (the best after the coarsest)
+_SHORTLIST = 4
+#: the best solution's score must exceed every other solution's by this much
+_MIN_SCORE_MARGIN = 0.002
 _VIEW_CELL_RAD = np.radians(0.5)
+_CELL_ROW = 100_000  # view cell key: azimuth cell * _CELL_ROW + elevation cell
 _FREE_SPACE_MARGIN_M = 0.05
 
 
@@ -79,6 +104,7 @@ class Prepared:
             _NORMAL_RADIUS_VOXELS * finest_voxel_m))
         self._thinned: dict[float, o3d.geometry.PointCloud] = {finest_voxel_m: base}
         self._sparse: dict[float, o3d.geometry.PointCloud] = {}
+        self._features: dict[float, reg.Feature] = {}
 
     def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
         """Voxel-thinned cloud with unit normals facing the sensor (at the origin)."""
@@ -88,6 +114,14 @@ class Prepared:
             cloud.normalize_normals()
             self._thinned[voxel_m] = cloud
         return self._thinned[voxel_m]
+
+    def features(self, voxel_m: float) -> reg.Feature:
+        """FPFH features of `at(voxel_m)` (computed once: every RANSAC seed uses them)."""
+        if voxel_m not in self._features:
+            search = o3d.geometry.KDTreeSearchParamHybrid(
+                radius=_FEATURE_RADIUS_VOXELS * voxel_m, max_nn=100)
+            self._features[voxel_m] = reg.compute_fpfh_feature(self.at(voxel_m), search)
+        return self._features[voxel_m]
 
     def sparse(self, voxel_m: float) -> o3d.geometry.PointCloud:
         """`at(voxel_m)` with at most _ICP_SOURCE_POINTS points (an even stride)."""
@@ -124,21 +158,19 @@ def _cell_normals(points_m: np.ndarray, cell_m: float, radius_m: float) -> np.nd
     return normals
 
 
-def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float) -> np.ndarray:
+def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float,
+                       seed: int = _RANSAC_SEEDS[0]) -> np.ndarray:
     """Source -> target pose from FPFH feature matches and RANSAC (no prior needed)."""
     source_cloud, target_cloud = source.at(voxel_m), target.at(voxel_m)
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=_FEATURE_RADIUS_VOXELS * voxel_m,
-                                                  max_nn=100)
-    source_fpfh = reg.compute_fpfh_feature(source_cloud, search)
-    target_fpfh = reg.compute_fpfh_feature(target_cloud, search)
+    source_fpfh, target_fpfh = source.features(voxel_m), target.features(voxel_m)
     distance = 1.5 * voxel_m
-    o3d.utility.random.seed(_RANSAC_SEED)
+    o3d.utility.random.seed(seed)
     result = reg.registration_ransac_based_on_feature_matching(
         source_cloud, target_cloud, source_fpfh, target_fpfh, False, distance,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
          reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(100_000, 0.999),
+        reg.RANSACConvergenceCriteria(_RANSAC_ITERATIONS, 0.999),
     )
     return np.asarray(result.transformation)
 
@@ -171,28 +203,45 @@ def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarr
     A wrong alignment puts surfaces in the target's free space (between the
     target sensor and what it measured); a right one does not. This tells a
     symmetric grate's mirror answer from the true one, which fitness cannot.
+    A moved point counts when it lies in front of every target point of its
+    view cell *and the eight around it*: on one cell alone, a bar edge that
+    the target's points reached only in the next cell read as free space, so
+    the true pose of two sensors on opposite sides (which see opposite bar
+    sides) scored 7.5 % and its mirror image 2.5 %.
     """
     target_points = np.asarray(target.at(voxel_m).points)
     moved = np.asarray(source.at(voxel_m).points) @ transform[:3, :3].T + transform[:3, 3]
 
-    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ahead = points[:, 2] > 0
+    def cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         azimuth = np.arctan2(points[:, 0], points[:, 2])
         elevation = np.arctan2(points[:, 1], points[:, 2])
-        index = (np.floor(azimuth / _VIEW_CELL_RAD).astype(np.int64) * 100_000
+        index = (np.floor(azimuth / _VIEW_CELL_RAD).astype(np.int64) * _CELL_ROW
                  + np.floor(elevation / _VIEW_CELL_RAD).astype(np.int64))
-        return np.where(ahead, index, -1), np.linalg.norm(points, axis=1)
+        return index, np.linalg.norm(points, axis=1), points[:, 2] > 0
 
-    target_cells, target_range = cells(target_points)
+    target_cells, target_range, target_ahead = cells(target_points)
+    target_cells, target_range = target_cells[target_ahead], target_range[target_ahead]
+    if not len(target_cells):
+        return 1.0
     order = np.lexsort((target_range, target_cells))
     unique_cells, first = np.unique(target_cells[order], return_index=True)
     nearest_range = target_range[order][first]
-    moved_cells, moved_range = cells(moved)
-    slot = np.clip(np.searchsorted(unique_cells, moved_cells), 0, len(unique_cells) - 1)
-    seen = (unique_cells[slot] == moved_cells) & (moved_cells >= 0)
+    moved_cells, moved_range, ahead = cells(moved)
+
+    def look_up(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        slot = np.clip(np.searchsorted(unique_cells, keys), 0, len(unique_cells) - 1)
+        return unique_cells[slot] == keys, slot
+
+    seen, _ = look_up(moved_cells)
+    seen &= ahead
     if not np.any(seen):
         return 1.0
-    through = moved_range[seen] < nearest_range[slot[seen]] - _FREE_SPACE_MARGIN_M
+    around = np.full(len(moved_cells), np.inf)
+    for offset in (-_CELL_ROW - 1, -_CELL_ROW, -_CELL_ROW + 1, -1, 0, 1,
+                   _CELL_ROW - 1, _CELL_ROW, _CELL_ROW + 1):
+        hit, slot = look_up(moved_cells + offset)
+        around[hit] = np.minimum(around[hit], nearest_range[slot[hit]])
+    through = moved_range[seen] < around[seen] - _FREE_SPACE_MARGIN_M
     return float(np.mean(through))
 
 
@@ -213,16 +262,157 @@ def normal_spread(cloud: Prepared, voxel_m: float) -> float:
     return float(np.linalg.eigvalsh(normals.T @ normals / len(normals))[0])
 
 
-def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
-                  guesses: Sequence[tuple[str, np.ndarray]] = ()) -> Alignment:
-    """Best alignment of source onto target from the rough guesses, or without any from
-    features.
+@dataclass(frozen=True)
+class Hypothesis:
+    """One coarse start after ICP at the scoring scales, and how well it explains both views.
 
-    Every start gets the coarsest ICP scale; the one that leaves the least
-    surface in the target's free space (then the highest fitness) is refined
-    to the finest scale. Raises RegistrationError below the quality thresholds.
+    `score` = -(mutual see-through), with fitness only a gate: a mirror answer
+    can pair *more* points than the true one (two sensors on opposite sides
+    see opposite bar sides, the mirror overlays like on like: fitness 0.95
+    against 0.61), but it puts surfaces, rocks first, where the other sensor
+    sees through (3.3 % against 0.2 %). A hypothesis below the fitness gate
+    scores -1.
     """
-    coarse_voxel = config.icp_voxels_m[0]
+
+    name: str
+    transform: np.ndarray
+    fitness: float
+    rmse_m: float
+    see_through: float
+
+    @property
+    def score(self) -> float:
+        return -self.see_through if self.fitness >= _MIN_HYPOTHESIS_FITNESS else -1.0
+
+
+def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two rigid transforms."""
+    delta = np.linalg.inv(a) @ b
+    cosine = np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.arccos(cosine)))
+
+
+def _scored(source: Prepared, target: Prepared, name: str, start: np.ndarray,
+            scales: Sequence[float]) -> Hypothesis:
+    alignment = refine(source, target, start, scales, name)
+    return Hypothesis(name, alignment.transform, alignment.fitness, alignment.rmse_m,
+                      mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M))
+
+
+def _distinct(scored: Sequence[Hypothesis]) -> list[Hypothesis]:
+    """Best first, one per solution (hypotheses that converged together are one)."""
+    distinct: list[Hypothesis] = []
+    for hypothesis in sorted(scored, key=lambda h: -h.score):
+        same = [i for i, kept in enumerate(distinct)
+                if _same_pose(hypothesis.transform, kept.transform)]
+        if not same:
+            distinct.append(hypothesis)
+        elif distinct[same[0]].name.startswith(_TURNED) and not hypothesis.name.startswith(
+                _TURNED):  # a start's own solution keeps its name (a rough pose is a start)
+            distinct[same[0]] = replace(distinct[same[0]], name=hypothesis.name)
+    return distinct
+
+
+def _up(cloud: o3d.geometry.PointCloud, voxel_m: float) -> np.ndarray:
+    """The normal of the cloud's largest plane (the grate, a floor), facing its sensor."""
+    o3d.utility.random.seed(0)
+    model, _ = cloud.segment_plane(voxel_m / 2, 3, 200)
+    normal = np.asarray(model[:3]) / np.linalg.norm(model[:3])
+    return normal if model[3] > 0 else -normal  # the sensor (origin) on its positive side
+
+
+def _grate_axis(source: Prepared, target: Prepared, transform: np.ndarray,
+                config: CalibrationConfig, grate: GrateConfig
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(up, grate centre) in the target frame, from a zero adjustment of both clouds
+    fused by `transform`; None where it finds no grate."""
+    from calibration.zero_adjust import ZeroAdjustError, zero_adjust
+
+    moved = np.asarray(source.at(source.finest_voxel_m).points)
+    views = [(np.asarray(target.at(target.finest_voxel_m).points), np.zeros(3)),
+             (moved @ transform[:3, :3].T + transform[:3, 3], transform[:3, 3])]
+    try:
+        world = zero_adjust(views, config, grate=grate).world_from_reference
+    except ZeroAdjustError:
+        return None
+    return world[2, :3], np.linalg.inv(world)[:3, 3]
+
+
+def symmetric_variants(source: Prepared, target: Prepared, transform: np.ndarray,
+                       config: CalibrationConfig, grate: GrateConfig | None
+                       ) -> list[tuple[str, np.ndarray]]:
+    """`transform` turned by 90, 180 and 270 degrees about the grate's vertical axis:
+    the other answers a grate's symmetry allows (mirror; a grid's quarter turns), which
+    a feature match may never have proposed. The axis is the grate centre's, found by
+    a zero adjustment of the clouds fused by `transform` (a symmetric answer fuses the
+    grate onto itself, so its centre is the turn's); failing that, a few pivots (the
+    moved source's centroid, the target's, their midpoint) about the largest plane's
+    normal."""
+    voxel_m = config.icp_voxels_m[0]
+    axis = _grate_axis(source, target, transform, config, grate) if grate else None
+    if axis is not None:
+        up, centre = axis
+        pivots = {"grate": centre}
+    else:
+        target_cloud = target.at(voxel_m)
+        up = _up(target_cloud, voxel_m)
+        moved = np.asarray(source.at(voxel_m).points) @ transform[:3, :3].T + transform[:3, 3]
+        centres = [moved.mean(axis=0), np.asarray(target_cloud.points).mean(axis=0)]
+        pivots = {"source": centres[0], "target": centres[1],
+                  "middle": np.mean(centres, axis=0)}
+    variants = []
+    for degrees in (90, 180, 270):
+        turn = np.eye(4)
+        turn[:3, :3] = o3d.geometry.get_rotation_matrix_from_axis_angle(
+            up * np.radians(degrees))
+        for where, pivot in pivots.items():
+            about = turn.copy()
+            about[:3, 3] = pivot - turn[:3, :3] @ pivot
+            variants.append((f"{_TURNED}{degrees}-{where}", about @ transform))
+    return variants
+
+
+def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
+               starts: Sequence[tuple[str, np.ndarray]], symmetric: bool = False,
+               grate: GrateConfig | None = None) -> list[Hypothesis]:
+    """Every start refined at the scoring scales and scored, best first, one per
+    distinct solution. With `symmetric`, the best start's `symmetric_variants` are
+    tried too: each refined at the coarsest scale, the best few of all at both."""
+    coarse, scales = config.icp_voxels_m[0], config.icp_voxels_m[:_SCORE_SCALES]
+    if not symmetric:
+        return _distinct([_scored(source, target, name, start, scales)
+                          for name, start in starts])
+    first = _distinct([_scored(source, target, name, start, [coarse])
+                       for name, start in starts])
+    variants = [_scored(source, target, name, start, [coarse]) for name, start
+                in symmetric_variants(source, target, first[0].transform, config, grate)]
+    shortlist = _distinct(first + variants)[:_SHORTLIST]
+    return _distinct([_scored(source, target, h.name, h.transform, scales[1:] or scales)
+                      for h in shortlist])
+
+
+def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
+    metres, degrees = pose_difference(a, b)
+    return metres <= _SAME_POSE_M and degrees <= _SAME_POSE_DEG
+
+
+def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
+                  guesses: Sequence[tuple[str, np.ndarray]] = (),
+                  record: list[Hypothesis] | None = None,
+                  grate: GrateConfig | None = None) -> Alignment:
+    """Best alignment of source onto target from the rough guesses, or without any from
+    several feature matches.
+
+    Every start and the best one's `symmetric_variants` are refined at the
+    first two ICP scales and scored (Hypothesis). Without a rough pose the best
+    must beat every other distinct solution by `_MIN_SCORE_MARGIN`; with one,
+    the rough pose's own solution is kept unless a turned variant beats it by
+    that margin (then the rough pose is wrong: refused). The kept one is refined
+    to the finest scale and checked
+    against the quality thresholds. Raises RegistrationError saying what to
+    give instead. `record`, when given, receives the scored hypotheses (the
+    benchmark measures their distributions).
+    """
     for role, cloud in (("source", source), ("target", target)):
         spread = normal_spread(cloud, _CHECK_VOXEL_M)
         if spread < _MIN_NORMAL_SPREAD:
@@ -231,15 +421,31 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                 f"{_MIN_NORMAL_SPREAD}): an alignment would slide on it; the sensor looks "
                 f"elsewhere than the grate or the clouds do not overlap; check its aim")
     starts = list(guesses) or [
-        ("features", coarse_by_features(source, target, config.feature_voxel_m))]
-    scored = []
-    for name, start in starts:
-        transform = np.asarray(_icp(source, target, start, coarse_voxel).transformation)
-        scored.append((mutual_see_through(source, target, transform, _CHECK_VOXEL_M),
-                       name, transform))
-    _, name, start = min(scored, key=lambda item: item[0])
-    alignment = refine(source, target, start, config.icp_voxels_m[1:] or config.icp_voxels_m,
-                       name)
+        (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m, seed))
+        for seed in _RANSAC_SEEDS]
+    ranked = hypotheses(source, target, config, starts, symmetric=True, grate=grate)
+    if record is not None:
+        record.extend(ranked)
+    best = ranked[0]
+    if guesses:  # the rough pose decides between near-equal answers, not against a clear one
+        own = next((h for h in ranked if h.name in {name for name, _ in guesses}), None)
+        if own is None or best.score - own.score >= _MIN_SCORE_MARGIN:
+            metres, degrees = pose_difference(best.transform, own.transform) if own else (0, 0)
+            raise RegistrationError(
+                f"the rough pose looks wrong: the same clouds turned {degrees:.0f} deg about "
+                f"the grate ({metres:.2f} m away) fit clearly better (score {best.score:.3f} "
+                f"against {own.score if own else float('nan'):.3f}); check --init FILE or "
+                f"position_m/look_at_m (a sensor on the other side? a camera turned?)")
+        best = own
+    elif len(ranked) > 1 and best.score - ranked[1].score < _MIN_SCORE_MARGIN:
+        metres, degrees = pose_difference(best.transform, ranked[1].transform)
+        raise RegistrationError(
+            f"ambiguous: two alignments {metres:.2f} m / {degrees:.0f} deg apart explain the "
+            f"clouds almost equally well (scores {best.score:.3f} and {ranked[1].score:.3f}, "
+            f"need a margin of {_MIN_SCORE_MARGIN}): a symmetric grate has mirror solutions; "
+            f"give a rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m)")
+    finer = config.icp_voxels_m[_SCORE_SCALES:] or config.icp_voxels_m[-1:]
+    alignment = refine(source, target, best.transform, finer, best.name)
     through = mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M)
     problem = ""
     if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:
@@ -260,15 +466,78 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     raise RegistrationError(problem)
 
 
+@dataclass(frozen=True)
+class TopAgreement:
+    """How far apart the sensors' own fits of the bar-top plane are (world frame)."""
+
+    step_m: float  # largest height difference at the grate centre
+    tilt_deg: float  # largest angle between two sensors' plane normals
+    points: dict[str, int]  # bar-top points each sensor's fit used
+
+    def problem(self) -> str:
+        """"" when the sensors agree, else what is wrong and what to give instead."""
+        if self.step_m <= MAX_TOP_STEP_M and self.tilt_deg <= MAX_TOP_TILT_DEG:
+            return ""
+        return (f"the sensors do not see the grate top as one plane: their bar tops are "
+                f"{self.step_m * 1000:.1f} mm apart in height (max {MAX_TOP_STEP_M * 1000:.0f}"
+                f" mm) and {self.tilt_deg:.2f} deg apart in tilt (max {MAX_TOP_TILT_DEG} "
+                f"deg): the alignment is wrong; give a rough pose (--init FILE, or "
+                f"position_m/look_at_m)")
+
+
+#: the grate-top check's limits (see TopAgreement; measured by bench_calibration)
+MAX_TOP_STEP_M = 0.003
+MAX_TOP_TILT_DEG = 0.15
+_TOP_BANDS_M = (0.03, 0.01)
+_MIN_TOP_POINTS = 500
+
+
+def grate_top_agreement(world_m: dict[str, np.ndarray], x_range: tuple[float, float],
+                        y_range: tuple[float, float]) -> TopAgreement | None:
+    """Each sensor's own least-squares plane of its points near z = 0 over the grate
+    area (bands of 3 then 1 cm about the fit), compared pairwise. None when fewer than
+    two sensors see enough of the bar tops to fit one."""
+    centre = np.array([np.mean(x_range), np.mean(y_range)])
+    fits = {}
+    for name, points in world_m.items():
+        inside = ((points[:, 0] >= x_range[0]) & (points[:, 0] <= x_range[1])
+                  & (points[:, 1] >= y_range[0]) & (points[:, 1] <= y_range[1]))
+        points = points[inside]
+        coefficients = np.zeros(3)  # z = a (x - cx) + b (y - cy) + c
+        near = np.zeros(len(points), dtype=bool)
+        for band in _TOP_BANDS_M:
+            design = np.column_stack([points[:, :2] - centre, np.ones(len(points))])
+            near = np.abs(points[:, 2] - design @ coefficients) <= band
+            if near.sum() < _MIN_TOP_POINTS:
+                break
+            coefficients = np.linalg.lstsq(design[near], points[near, 2], rcond=None)[0]
+        if near.sum() >= _MIN_TOP_POINTS:
+            normal = np.array([-coefficients[0], -coefficients[1], 1.0])
+            fits[name] = (coefficients[2], normal / np.linalg.norm(normal), int(near.sum()))
+    if len(fits) < 2:
+        return None
+    names = list(fits)
+    steps, tilts = [], []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            steps.append(abs(fits[a][0] - fits[b][0]))
+            tilts.append(float(np.degrees(np.arccos(np.clip(fits[a][1] @ fits[b][1], -1, 1)))))
+    return TopAgreement(max(steps), max(tilts), {name: fit[2] for name, fit in fits.items()})
+
+
 def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
                      reference: str, rough: dict[str, np.ndarray] | None = None,
-                     progress: Callable[[str], None] | None = None
+                     progress: Callable[[str], None] | None = None,
+                     record: list[tuple[str, str, Hypothesis]] | None = None,
+                     grate: GrateConfig | None = None
                      ) -> dict[str, tuple[np.ndarray, Alignment | None, str]]:
     """Every sensor's pose in the reference sensor's frame.
 
     Each sensor is registered to the reference first, or else chained through an
     already registered sensor it overlaps. `rough` (sensor -> world poses, e.g. the
-    config's mounting poses) seeds the coarse step. Returns name -> (sensor ->
+    config's mounting poses) seeds the coarse step. `record` receives every scored
+    hypothesis as (sensor, partner, hypothesis). `grate` ([site.grate]) lets the
+    symmetric hypotheses turn about the grate's own axis. Returns name -> (sensor ->
     reference transform, its alignment or None for the reference, registered_to).
     """
     if reference not in clouds_m:
@@ -288,11 +557,16 @@ def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
                 guesses = []
                 if rough and name in rough and partner in rough:
                     guesses.append(("pose", np.linalg.inv(rough[partner]) @ rough[name]))
+                scored: list[Hypothesis] = []
                 try:
-                    alignment = register_pair(prepared[name], prepared[partner], config, guesses)
+                    alignment = register_pair(prepared[name], prepared[partner], config, guesses,
+                                              scored, grate)
                 except RegistrationError as exc:
                     failures[name] = f"sensor {name!r} onto {partner!r}: {exc}"
                     continue
+                finally:
+                    if record is not None:
+                        record.extend((name, partner, hypothesis) for hypothesis in scored)
                 done[name] = (done[partner][0] @ alignment.transform, alignment, partner)
                 pending.remove(name)
                 progressed = True

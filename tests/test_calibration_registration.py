@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from calibration.calfile import CalibrationError
-from calibration.registration import Prepared, mutual_see_through, see_through_fraction
+from calibration.registration import (
+    Prepared,
+    grate_top_agreement,
+    mutual_see_through,
+    see_through_fraction,
+)
 from calibration.sources import SensorCloud
 from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
@@ -127,3 +132,49 @@ def test_an_alignment_hidden_behind_one_sensors_surface_is_caught_from_the_other
     assert see_through_fraction(b, a, behind, 0.04) == 0.0
     assert mutual_see_through(b, a, behind, 0.04) > 0.9
     assert mutual_see_through(b, a, np.eye(4), 0.04) == 0.0
+
+
+def _turned_about_the_grate(pose: np.ndarray, degrees: float) -> np.ndarray:
+    """`pose` carried around the grate centre's vertical axis (a mirror-image mounting)."""
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.radians(np.array([0.0, 0.0, degrees])))[0]
+    return turn @ pose
+
+
+def test_a_symmetric_empty_grate_is_refused_without_a_rough_pose(tmp_path):
+    """Point-symmetric sensors over the bare, symmetric grate: the mirror answer (b where a
+    is, turned 180 degrees) explains the clouds as well as the truth. Refused, not guessed,
+    with what to give instead."""
+    config = _config(tmp_path, rocks=(0, 0))
+    truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
+             "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
+    with pytest.raises(CalibrationError, match=r"--init FILE, or .*position_m/look_at_m"):
+        solve(_clouds(config, truth), config, rough=None)
+
+
+def test_a_mirror_rough_pose_is_refused_on_a_loaded_grate(tmp_path):
+    """A rough pose that puts sensor b on the wrong side (turned 180 degrees about the
+    grate centre): ICP settles on the mirror answer, and the same answer turned back (the
+    truth) explains the rocks clearly better, so the rough pose is refused as wrong."""
+    config = _config(tmp_path)
+    truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
+             "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
+    rough = {"a": truth["a"], "b": _turned_about_the_grate(truth["b"], 180.0)}
+    with pytest.raises(CalibrationError, match="the rough pose looks wrong: .* turned 180 deg"):
+        solve(_clouds(config, truth), config, rough)
+
+
+def test_the_grate_top_check_flags_a_sensor_whose_bar_tops_are_tilted_or_lifted():
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1.5, 1.5, (20_000, 2))
+    top = np.column_stack([xy, rng.normal(0.0, 0.004, len(xy))])
+    tilt = cv2.Rodrigues(np.radians(np.array([0.4, 0.0, 0.0])))[0]
+    ranges = ((-1.5, 1.5), (-1.5, 1.5))
+    agree = grate_top_agreement({"a": top, "b": top[::-1] + [0.0, 0.0, 0.0005]}, *ranges)
+    assert agree is not None and not agree.problem()
+    tilted = grate_top_agreement({"a": top, "b": top @ tilt.T}, *ranges)
+    assert tilted is not None and "one plane" in tilted.problem() and tilted.tilt_deg > 0.3
+    lifted = grate_top_agreement({"a": top, "b": top + [0.0, 0.0, 0.006]}, *ranges)
+    assert lifted is not None and lifted.step_m == pytest.approx(0.006, abs=0.001)
+    assert "--init" in lifted.problem()
+    assert grate_top_agreement({"a": top, "b": top + [5.0, 0.0, 0.0]}, *ranges) is None

@@ -80,3 +80,89 @@ def test_a_view_without_a_large_horizontal_plane_is_refused():
     with pytest.raises(ZeroAdjustError, match="no near-horizontal plane"):
         zero_adjust([(wall, np.zeros(3))], CalibrationConfig(), grate=GRATE,
                     up_hint=np.array([0.0, -1.0, 0.0]))
+
+
+def _sim_views(grate: dict, site: dict, rocks: bool = True
+               ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, GrateConfig]:
+    """Both default sim sensors' points in the left sensor's frame (true poses, half
+    resolution), the left sensor's true pose and the grate."""
+    from drivers.sim import Optics, SimWorld
+    from edge.config import load_config
+    from edge.poses import sensor_transforms
+
+    config = load_config()
+    sim = config.sim.model_copy(update={
+        "process": False, "seed": 4, "rocks": (3, 6) if rocks else (0, 0),
+        "site": config.sim.site.model_copy(update=site)})
+    config = config.model_copy(update={"sim": sim, "site": config.site.model_copy(update={
+        "grate": config.site.grate.model_copy(update=grate)})})
+    world = SimWorld(config, optics=Optics(width=320, height=240))
+    poses = sensor_transforms(config)
+    reference = np.linalg.inv(poses["left"])
+    views = []
+    for name, pose in poses.items():
+        xyz = world.render(name, pose, seq=0, timestamp_s=0.0).xyz_m.reshape(-1, 3)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)].astype(float)
+        to_reference = reference @ pose
+        views.append((xyz @ to_reference[:3, :3].T + to_reference[:3, 3], to_reference[:3, 3]))
+    return views, poses["left"], config.site.grate
+
+
+def _assert_on_the_bar_tops(adjustment, left_pose: np.ndarray, grate: GrateConfig) -> None:
+    true_to_found = adjustment.world_from_reference @ np.linalg.inv(left_pose)
+    corners = np.array([[x, y, grate.top_z, 1.0] for x in grate.x_range for y in grate.y_range])
+    assert np.abs((corners @ true_to_found.T)[:, 2]).max() < 0.003
+    assert np.degrees(np.arccos(np.clip(true_to_found[2, 2], -1, 1))) < 0.2
+
+
+@pytest.mark.parametrize(("grate", "site"), [
+    ({"floor_z": -1.3}, {"surround": "floor", "floor_margin_m": 4.0}),
+    ({"kind": "grid", "floor_z": -1.0}, {"surround": "floor"}),
+    ({"floor_z": -1.6}, {"surround": "deck", "deck_side": "+x", "deck_offset_m": 0.5}),
+    ({"kind": "grid", "floor_z": -1.6},
+     {"surround": "deck", "deck_side": "-x", "deck_offset_m": -0.6}),
+], ids=["floor-larger-than-the-grate", "grid-over-a-floor", "deck-above", "grid-deck-below"])
+def test_the_bar_tops_are_found_over_a_larger_floor_and_beside_a_deck(grate, site):
+    views, left_pose, grate_config = _sim_views(grate, site)
+    adjustment = zero_adjust(views, CalibrationConfig(), grate=grate_config)
+    _assert_on_the_bar_tops(adjustment, left_pose, grate_config)
+    assert adjustment.x_range[1] - adjustment.x_range[0] < 3.6  # the grate, not the floor
+
+
+def _two_grates(rng: np.random.Generator) -> np.ndarray:
+    """A grizzly at z = 0 over a second one (a screen deck) at z = -0.6, over a floor at
+    -1.8, all seen from CAMERA_WORLD: two planes that are both seen through."""
+    xy = rng.uniform(-1.5, 1.5, (150_000, 2))
+    pitch = GRATE.mesh_m + GRATE.bar_width_m
+    upper = np.abs(((xy[:, 0] + pitch / 2) % pitch) - pitch / 2) < GRATE.bar_width_m / 2
+    lower = np.abs(((xy[:, 1] + pitch / 2) % pitch) - pitch / 2) < GRATE.bar_width_m / 2
+    parts = [np.column_stack([xy[upper], np.zeros(upper.sum())])]
+    for mask, z in ((~upper & lower, -0.6), (~upper & ~lower, -1.8)):
+        crossing = np.column_stack([xy[mask], np.zeros(mask.sum())])
+        parts.append(CAMERA_WORLD + (crossing - CAMERA_WORLD) * (CAMERA_WORLD[2] - z)
+                     / CAMERA_WORLD[2])
+    points = np.vstack(parts)
+    return points + rng.normal(0.0, 0.004, points.shape)
+
+
+def test_two_see_through_planes_are_refused_unless_a_rough_pose_picks_one():
+    rng = np.random.default_rng(8)
+    pose = _reference_pose(0.0)
+    in_reference = (_two_grates(rng) - pose[:3, 3]) @ pose[:3, :3]
+    views = [(in_reference, np.zeros(3))]
+    with pytest.raises(ZeroAdjustError, match=r"two planes 0\.6\d m apart.*--init"):
+        zero_adjust(views, CalibrationConfig(), grate=GRATE)
+    rough_top = np.linalg.inv(pose) @ [0.02, -0.03, 0.04, 1.0]  # 5 cm off the bar tops
+    adjustment = zero_adjust(views, CalibrationConfig(), grate=GRATE, top_hint_m=rough_top[:3])
+    true_to_found = adjustment.world_from_reference @ np.linalg.inv(pose)
+    assert abs(true_to_found[2, 3]) < 0.003
+
+
+def test_a_grate_covered_so_that_nothing_is_seen_through_is_refused():
+    rng = np.random.default_rng(9)
+    xy = rng.uniform(-2.5, 2.5, (60_000, 2))  # a solid slab: a deck, not a grate
+    slab = np.column_stack([xy, np.zeros(len(xy))]) + rng.normal(0.0, 0.004, (len(xy), 3))
+    pose = _reference_pose(0.0)
+    with pytest.raises(ZeroAdjustError, match="seen through"):
+        zero_adjust([((slab - pose[:3, 3]) @ pose[:3, :3], np.zeros(3))], CalibrationConfig(),
+                    grate=GRATE)

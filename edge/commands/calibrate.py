@@ -31,7 +31,7 @@ from calibration.calfile import (
     write_calibration,
 )
 from calibration.check import combined_rmse_m, pair_residuals, world_points
-from calibration.registration import register_sensors
+from calibration.registration import RegistrationError, grate_top_agreement, register_sensors
 from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
 from drivers.sim_config import SimSensorConfig
@@ -148,8 +148,11 @@ def _registration_limits(config: Config, names: list[str]) -> CalibrationConfig:
 
 def solve(clouds: dict[str, SensorCloud], config: Config,
           rough: dict[str, np.ndarray] | None = None, origin_m: np.ndarray | None = None,
-          bar: tqdm | None = None) -> tuple[Calibration, ZeroAdjustment]:
-    """Registration then zero adjustment: the calibration of these clouds (not written)."""
+          bar: tqdm | None = None, record: list | None = None
+          ) -> tuple[Calibration, ZeroAdjustment]:
+    """Registration then zero adjustment, then the grate-top agreement of the sensors:
+    the calibration of these clouds (not written). `record` receives the scored
+    registration hypotheses (see `register_sensors`)."""
     names = list(clouds)
     reference = config.calibration.reference or names[0]
     if reference not in clouds:
@@ -162,7 +165,7 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
 
     registered = register_sensors({name: cloud.points_m for name, cloud in clouds.items()},
                                   _registration_limits(config, names), reference, rough,
-                                  progress)
+                                  progress, record, config.site.grate)
     if bar is not None:
         bar.update(1)
         bar.set_description("zero adjustment")
@@ -170,10 +173,19 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
              for name, (transform, _, _) in registered.items()]
     hints = {}
     if rough and reference in rough:
-        rotation = rough[reference][:3, :3]
-        hints = {"up_hint": rotation.T @ [0.0, 0.0, 1.0], "x_hint": rotation.T @ [1.0, 0.0, 0.0]}
+        rotation, position = rough[reference][:3, :3], rough[reference][:3, 3]
+        top = np.array([np.mean(config.site.grate.x_range), np.mean(config.site.grate.y_range),
+                        config.site.grate.top_z])
+        hints = {"up_hint": rotation.T @ [0.0, 0.0, 1.0], "x_hint": rotation.T @ [1.0, 0.0, 0.0],
+                 "top_hint_m": rotation.T @ (top - position)}
     adjustment = zero_adjust(views, config.calibration, grate=config.site.grate,
                              origin_m=origin_m, **hints)
+    world = {name: world_points(clouds[name].points_m,
+                                adjustment.world_from_reference @ transform)
+             for name, (transform, _, _) in registered.items()}
+    agreement = grate_top_agreement(world, adjustment.x_range, adjustment.y_range)
+    if agreement is not None and agreement.problem():
+        raise RegistrationError(agreement.problem())
     if bar is not None:
         bar.update(1)
     sensors = {}
