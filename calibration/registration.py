@@ -62,8 +62,12 @@ _SAME_POSE_DEG = 2.0
 _TURNED = "turned-"
 #: hypotheses refined at every scoring scale (the best after the coarsest)
 _SHORTLIST = 4
-#: the best solution's score must exceed every other solution's by this much
-_MIN_SCORE_MARGIN = 0.002
+#: the best solution's score must exceed every other solution's by this much (the
+#: mirror of a bare symmetric grate differs from the truth by up to 0.002 of noise)
+_MIN_SCORE_MARGIN = 0.005
+#: a turned variant must beat a given rough pose's own solution by this much to refuse
+#: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
+_ROUGH_WRONG_MARGIN = 0.01
 _VIEW_CELL_RAD = np.radians(0.5)
 _CELL_ROW = 100_000  # view cell key: azimuth cell * _CELL_ROW + elevation cell
 _FREE_SPACE_MARGIN_M = 0.05
@@ -407,7 +411,7 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     first two ICP scales and scored (Hypothesis). Without a rough pose the best
     must beat every other distinct solution by `_MIN_SCORE_MARGIN`; with one,
     the rough pose's own solution is kept unless a turned variant beats it by
-    that margin (then the rough pose is wrong: refused). The kept one is refined
+    `_ROUGH_WRONG_MARGIN` (then the rough pose is wrong: refused). The kept one is refined
     to the finest scale and checked
     against the quality thresholds. Raises RegistrationError saying what to
     give instead. `record`, when given, receives the scored hypotheses (the
@@ -429,7 +433,7 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     best = ranked[0]
     if guesses:  # the rough pose decides between near-equal answers, not against a clear one
         own = next((h for h in ranked if h.name in {name for name, _ in guesses}), None)
-        if own is None or best.score - own.score >= _MIN_SCORE_MARGIN:
+        if own is None or best.score - own.score >= _ROUGH_WRONG_MARGIN:
             metres, degrees = pose_difference(best.transform, own.transform) if own else (0, 0)
             raise RegistrationError(
                 f"the rough pose looks wrong: the same clouds turned {degrees:.0f} deg about "
