@@ -54,8 +54,10 @@ _RANSAC_SEEDS = (1, 2)
 _RANSAC_ITERATIONS = 35_000
 #: the ICP scales a hypothesis is scored at (the first two of icp_voxels_m)
 _SCORE_SCALES = 2
-#: a hypothesis pairing fewer of its points (at the scoring scales) does not compete
+#: a hypothesis pairing fewer of its points (at the scoring scales) does not compete,
+#: nor one that puts the two sensors closer than this (two housings cannot overlap)
 _MIN_HYPOTHESIS_FITNESS = 0.3
+_MIN_SENSOR_GAP_M = 0.2
 #: two hypotheses closer than this are one solution
 _SAME_POSE_M = 0.05
 _SAME_POSE_DEG = 2.0
@@ -275,7 +277,9 @@ class Hypothesis:
     see opposite bar sides, the mirror overlays like on like: fitness 0.95
     against 0.61), but it puts surfaces, rocks first, where the other sensor
     sees through (3.3 % against 0.2 %). A hypothesis below the fitness gate
-    scores -1.
+    scores -1, and so does one that puts both sensors at the same place (the
+    mirror of point-symmetric mountings over a bare grate: fitness 0.999,
+    see-through 0.00005, the source sensor where the target is).
     """
 
     name: str
@@ -286,7 +290,10 @@ class Hypothesis:
 
     @property
     def score(self) -> float:
-        return -self.see_through if self.fitness >= _MIN_HYPOTHESIS_FITNESS else -1.0
+        if (self.fitness < _MIN_HYPOTHESIS_FITNESS
+                or np.linalg.norm(self.transform[:3, 3]) < _MIN_SENSOR_GAP_M):
+            return -1.0
+        return -self.see_through
 
 
 def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -388,7 +395,9 @@ def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
                           for name, start in starts])
     first = _distinct([_scored(source, target, name, start, [coarse])
                        for name, start in starts])
-    variants = [_scored(source, target, name, start, [coarse]) for name, start
+    # from twice the coarsest voxel: a pivot a few centimetres off the grate's true
+    # axis moves a half turn twice as far, beyond the coarsest scale's reach
+    variants = [_scored(source, target, name, start, [2 * coarse, coarse]) for name, start
                 in symmetric_variants(source, target, first[0].transform, config, grate)]
     shortlist = _distinct(first + variants)[:_SHORTLIST]
     return _distinct([_scored(source, target, h.name, h.transform, scales[1:] or scales)
@@ -431,6 +440,11 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     if record is not None:
         record.extend(ranked)
     best = ranked[0]
+    if best.score <= -1.0:
+        raise RegistrationError(
+            f"no alignment pairs enough points (fitness {best.fitness:.2f}, need "
+            f"{_MIN_HYPOTHESIS_FITNESS}) with the sensors apart: check that both sensors see "
+            f"the grate and overlap; give a rough pose (--init FILE, or position_m/look_at_m)")
     if guesses:  # the rough pose decides between near-equal answers, not against a clear one
         own = next((h for h in ranked if h.name in {name for name, _ in guesses}), None)
         if own is None or best.score - own.score >= _ROUGH_WRONG_MARGIN:
@@ -460,8 +474,8 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"right (--units), and that no sensor looks elsewhere")
     elif through > config.max_see_through:
         problem = (
-            f"best alignment puts {through:.0%} of one sensor's points where the other sees "
-            f"through (max {config.max_see_through:.0%}): probably the mirror image of a "
+            f"best alignment puts {through:.2%} of one sensor's points where the other sees "
+            f"through (max {config.max_see_through:.2%}): probably the mirror image of a "
             f"symmetric scene; give a rough pose (--init FILE, or position_m/look_at_m)")
     if not problem:
         return alignment
