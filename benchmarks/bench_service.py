@@ -146,7 +146,8 @@ def write_recording(directory: str, config_path: str | None, scenes: int, frames
         raise SystemExit("bench_service: the config has no simulated sensor to record")
     poses = {name: sim_pose(config, name) for name in names}
     rate_hz = min(config.sensors[name].rate_hz for name in names)
-    writer = RecordingWriter(Path(directory), {name: sim_serial(config, name) for name in names})
+    writer = RecordingWriter(Path(directory), {name: sim_serial(config, name) for name in names},
+                             existing="overwrite")
     for scene in range(scenes):
         world = SimWorld(config, seed=[seed, scene])
         for index in range(frames):

@@ -179,6 +179,14 @@ def _read_boom(table: object, path: Path) -> BoomCalibration:
     return boom
 
 
+def _number(value: object, where: str) -> float:
+    """A finite number from the file (a bool or a string is not one)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
+            value):
+        raise CalibrationError(f"{where}: must be a finite number, got {value!r}")
+    return float(value)
+
+
 def read_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     try:
@@ -199,8 +207,8 @@ def read_calibration(path: str | Path) -> Calibration:
         sensors[name] = SensorCalibration(
             serial=str(table.get("serial", "")),
             transform=_check_transform(table["transform"], where),
-            fitness=float(table.get("fitness", 1.0)),
-            rmse_m=float(table.get("rmse_m", 0.0)),
+            fitness=_number(table.get("fitness", 1.0), f"{where}.fitness"),
+            rmse_m=_number(table.get("rmse_m", 0.0), f"{where}.rmse_m"),
             registered_to=str(table.get("registered_to", "")),
         )
     boom = _read_boom(data["boom"], path) if "boom" in data else None

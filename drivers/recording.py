@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import re
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,13 +24,23 @@ from calibration.calfile import (
     stereo_table,
 )
 from edge import __version__
+from edge.errors import DataError, UsageError
+from edge.files import PARTIAL, output_directory, written_whole
 from edge.model import Frame
 
 META_FILE = "meta.json"
 _FRAME_FILE = re.compile(r"^(\d+)_(.+)\.npz$")
 
 
-class RecordingError(Exception):
+#: what numpy raises on a frame file that is not a whole .npz (0 bytes, truncated, torn)
+NPZ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+#: the per-pixel arrays of a ToF frame that must have its range image's height and width
+_PIXEL_ARRAYS = ("intensity", "confidence", "truth_ids")
+#: what a writer may do with a directory that already holds files
+EXISTING = ("refuse", "append", "overwrite")
+
+
+class RecordingError(DataError):
     """A recording that cannot be read; the message names the file."""
 
 
@@ -47,20 +59,53 @@ def frame_file_name(seq: int, sensor: str) -> str:
 
 
 class RecordingWriter:
-    """Writes frames into a recording directory; `meta.json` is written first."""
+    """Writes frames into a recording directory, each file whole or not at all: written
+    under a temporary name, fsynced, renamed (`edge.files.written_whole`), so a full disk
+    or a crash leaves only whole frames and a whole `meta.json`, written first."""
 
     def __init__(self, directory: Path, sensors: dict[str, str],
-                 stereo: dict[str, StereoCalibration | None] | None = None) -> None:
+                 stereo: dict[str, StereoCalibration | None] | None = None, *,
+                 existing: str = "refuse") -> None:
         """`stereo`: every stereo sensor with its calibration (None: not known), kept in
-        `meta.json` (an empty table for None)."""
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
+        `meta.json` (an empty table for None). `existing`, for a directory that already
+        holds files: "refuse" (UsageError: two sessions must not mix silently),
+        "append" (a recording of the same sensors and serials; sequence numbers go on
+        after its last), "overwrite" (its recording files are removed first)."""
+        if existing not in EXISTING:
+            raise ValueError(f"existing must be one of {EXISTING}, got {existing!r}")
+        self.directory = output_directory(Path(directory), option=None)
+        self._seq_offset = 0
+        present = sorted(self.directory.iterdir())
+        if present and existing == "refuse":
+            raise UsageError(f"{self.directory}: not empty ({len(present)} entries); "
+                             f"--append to add to the recording there, --overwrite to "
+                             f"replace it")
+        if present and existing == "append":
+            self._seq_offset = self._appendable(sensors)
+            return
+        if present:
+            for path in present:
+                if path.name == META_FILE or _FRAME_FILE.match(path.name) or (
+                        path.name.startswith(".") and PARTIAL in path.name):
+                    path.unlink()
         meta: dict[str, object] = {"sensors": sensors, "units": "m",
                                    "software_version": __version__}
         if stereo:
             meta["stereo"] = {name: stereo_table(calibration) if calibration else {}
                               for name, calibration in stereo.items()}
-        (self.directory / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        with written_whole(self.directory / META_FILE) as temp:
+            temp.write_text(json.dumps(meta, indent=2) + "\n")
+
+    def _appendable(self, sensors: dict[str, str]) -> int:
+        """The sequence-number offset for frames appended to the recording here."""
+        try:
+            meta = read_meta(self.directory)
+        except RecordingError as exc:
+            raise UsageError(f"--append: {exc}") from None
+        if meta.sensors != sensors:
+            raise UsageError(f"--append: {self.directory / META_FILE} records sensors "
+                             f"{meta.sensors}, these are {sensors}")
+        return max((seq for seq, _, _ in frame_files(self.directory)), default=-1) + 1
 
     def write(self, frame: Frame) -> Path:
         """A ToF frame (`xyz`) or a stereo pair (`left`, `right`, and the `xyz` it
@@ -86,8 +131,11 @@ class RecordingWriter:
             arrays["confidence"] = np.asarray(frame.confidence, dtype=np.uint16)
         if frame.truth_ids is not None:
             arrays["truth_ids"] = np.asarray(frame.truth_ids, dtype=np.int32)
-        path = self.directory / frame_file_name(frame.seq, frame.sensor)
-        np.savez_compressed(path, **arrays)
+        seq = frame.seq + self._seq_offset
+        arrays["seq"] = np.int64(seq)
+        path = self.directory / frame_file_name(seq, frame.sensor)
+        with written_whole(path) as temp:
+            np.savez_compressed(temp, **arrays)
         return path
 
 
@@ -138,10 +186,17 @@ def read_frame(path: Path, sensor: str | None = None, serial: str = "") -> Frame
             )
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such recording frame") from None
-    except (OSError, ValueError, KeyError) as exc:
-        raise RecordingError(f"{path}: not a recording frame ({exc})") from None
+    except NPZ_ERRORS as exc:
+        raise RecordingError(f"{path}: not a recording frame ({exc or type(exc).__name__})"
+                             ) from None
     if xyz is not None and (xyz.ndim != 3 or xyz.shape[2] != 3):
         raise RecordingError(f"{path}: xyz has shape {xyz.shape}, expected H x W x 3")
+    if xyz is not None and not images:
+        for field_name in _PIXEL_ARRAYS:
+            array = getattr(frame, field_name)
+            if array is not None and array.shape != xyz.shape[:2]:
+                raise RecordingError(f"{path}: {field_name} has shape {array.shape}, xyz "
+                                     f"{xyz.shape[0]} x {xyz.shape[1]} pixels")
     if images:
         left, right = images["left"], images["right"]
         if (left.shape != right.shape or left.ndim not in (2, 3) or left.dtype != np.uint8

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.base import FrameIncomplete, FrameTimeout, Sensor, SensorDisconnected
-from drivers.recording import RecordingError, frame_files, read_frame, read_meta
+from drivers.recording import NPZ_ERRORS, RecordingError, frame_files, read_frame, read_meta
 from edge.config import ConfigError
 from edge.model import Frame
 
@@ -151,8 +151,9 @@ class ReplaySensor(Sensor):
         try:
             with np.load(path, allow_pickle=False) as data:
                 return int(data["timestamp_ns"]) * 1e-9
-        except (OSError, ValueError, KeyError) as exc:
-            raise ConfigError(f"{path}: not a recording frame ({exc})") from None
+        except NPZ_ERRORS as exc:  # a 0-byte or truncated file too
+            raise ConfigError(f"{path}: not a recording frame "
+                              f"({exc or type(exc).__name__})") from None
 
     @property
     def serial(self) -> str:

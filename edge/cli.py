@@ -9,7 +9,9 @@ import logging
 import sys
 
 from edge import __version__
-from edge.config import ConfigError
+from edge.errors import CommandError, os_error_line
+
+log = logging.getLogger("edge")
 
 #: subcommand -> (module under edge.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -52,11 +54,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.handler(args) or 0)
-    except ConfigError as exc:
+    except CommandError as exc:  # ConfigError too
         print(f"edge {args.command}: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
+    except OSError as exc:  # a file no command foresaw failing
+        print(f"edge {args.command}: {os_error_line(exc)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        log.debug("traceback", exc_info=True)
+        print(f"edge {args.command}: internal error: {type(exc).__name__}: {exc} "
+              f"(--log-level DEBUG prints the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -33,12 +33,15 @@ from edge.config_types import (
     PositiveFloat,
     Section,
 )
+from edge.errors import CommandError
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("service.toml")
 
 
-class ConfigError(Exception):
+class ConfigError(CommandError):
     """A configuration that cannot be used; the message is one line naming the key."""
+
+    exit_code = 2
 
 
 def check_rigid(matrix: Matrix4 | None) -> Matrix4 | None:
@@ -547,6 +550,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: config file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 

@@ -25,7 +25,8 @@ from edge.model import ServiceState
 
 log = logging.getLogger(__name__)
 
-DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow", "stale")
+DROP_REASONS = ("timeout", "incomplete", "sequence_gap", "sync_miss", "queue_overflow", "stale",
+                "malformed", "repeated", "future")
 #: pipeline stages timed per frame set; "total" is frame acquisition to plan decision.
 #: "acquisition" (a frame's acquisition time to its hand-over by the driver) and "pairing"
 #: (a frame set's oldest frame to the set formed) are ages: where frames get old before

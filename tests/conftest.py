@@ -1,8 +1,20 @@
-"""Session set-up shared by every test module."""
+"""Session set-up shared by every test module, and the rule every test keeps: no child
+process outlives it."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import time
+from collections.abc import Iterator
+
 import pytest
+from process_support import live_children
+
+#: how long a test's children may take to end after it (a station's close, a killed
+#: worker's reaping) on a loaded machine
+CHILDREN_GRACE_S = 30.0
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -14,3 +26,21 @@ def compiled_pipeline_loops() -> None:
     from edge.warm_up import warm_up
 
     warm_up(load_config())
+
+
+@pytest.fixture(autouse=True)
+def no_child_outlives_its_test() -> Iterator[None]:
+    """Fails the test that leaves a child process running (a simulated station never
+    closed, a worker never ended), and kills what it left: a leaked child at the end of
+    the session kept multiprocessing's exit handler waiting for it."""
+    before = set(live_children(os.getpid()))
+    yield
+    deadline_s = time.monotonic() + CHILDREN_GRACE_S
+    while (left := {pid: command for pid, command in live_children(os.getpid()).items()
+                    if pid not in before}) and time.monotonic() < deadline_s:
+        time.sleep(0.1)
+    if left:
+        for pid in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        pytest.fail(f"child processes outlived the test: {left}")

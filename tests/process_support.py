@@ -25,6 +25,23 @@ def spawned_children(parent_pid: int) -> list[int]:
     return found
 
 
+def live_children(parent_pid: int) -> dict[int, str]:
+    """The running (not yet ended) child processes of `parent_pid` other than
+    multiprocessing's resource tracker (one per interpreter, by design), by pid: their
+    command lines."""
+    found = {}
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            fields = _stat_fields(int(proc.name))
+            command = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(
+                errors="replace").strip()
+        except OSError:
+            continue  # ended meanwhile
+        if int(fields[1]) == parent_pid and fields[0] != "Z" and "resource_tracker" not in command:
+            found[int(proc.name)] = command
+    return found
+
+
 def niceness(pid: int) -> int:
     return int(_stat_fields(pid)[16])
 

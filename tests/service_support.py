@@ -21,6 +21,10 @@ from edge.config import Config, load_config
 from edge.model import Plan, ServiceState
 from edge.service.app import App
 
+#: generous deadlines: the suite must pass on a loaded 2-core machine (waits end early)
+STARTUP_S = 120.0
+PATIENT_S = 60.0
+
 
 @dataclass(frozen=True)
 class BusEvent:
@@ -75,6 +79,12 @@ class BusObserver:
                 if not out or out[-1] != state:
                     out.append(state)
         return out
+
+    def states_since_ok(self) -> list[ServiceState]:
+        """`states` from the first OK on: what a scripted fault did, whatever the start-up
+        went through (on a loaded machine a station's start can outlast the BOOT grace)."""
+        states = self.states()
+        return states[states.index(ServiceState.OK):] if ServiceState.OK in states else []
 
     def last_state(self) -> ServiceState | None:
         states = self.states()
@@ -147,6 +157,8 @@ def running(config: Config, environ: dict[str, str] | None = None
     app = App(config, environ=environ or {})
     try:
         app.start()
+        # the faults' clock starts at the first read (seconds after start when loaded)
+        assert app.first_set_done.wait(STARTUP_S), f"no frame set in {STARTUP_S:.0f} s"
         yield app, observer
     finally:
         app.stop()

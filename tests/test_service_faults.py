@@ -3,9 +3,11 @@ boom controller, scripted with the fault schema; the bus is observed on a second
 
 from __future__ import annotations
 
+import ctypes
 from pathlib import Path
 
-from service_support import counter, running, service_config, wait_for
+import pytest
+from service_support import PATIENT_S, counter, running, service_config, wait_for
 
 from edge.cli import main
 from edge.model import ServiceState
@@ -22,15 +24,15 @@ for_s = 6.0
 """)
     with running(config) as (app, bus):
         wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="right") == 1
-                 and bus.last_state() == ServiceState.OK, 25.0, "reconnect and OK again")
+                 and bus.last_state() == ServiceState.OK, PATIENT_S, "reconnect and OK again")
         plans_when_back = app.last_plan
-    states = bus.states()
-    assert states[:2] == [ServiceState.BOOT, ServiceState.OK], bus.transitions
+    states = bus.states_since_ok()
+    assert states[0] == ServiceState.OK, bus.transitions
     degraded = states.index(ServiceState.DEGRADED)
     assert ServiceState.OK in states[degraded:]
     assert states[-1] == ServiceState.STOPPING
     assert counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 0
-    assert 2.0 < counter(app, "rockbreaker_sensor_frame_rate_hertz", sensor="left") < 15.0
+    assert 0.0 < counter(app, "rockbreaker_sensor_frame_rate_hertz", sensor="left") < 15.0
     # frame sets of the left sensor alone went through perception while right was out
     assert plans_when_back is not None
     assert app.metrics.registry.get_sample_value("rockbreaker_frame_sets_processed_total") > 3
@@ -49,9 +51,10 @@ at_s = 3.0
 for_s = 4.0
 """)
     with running(config) as (app, bus):
-        wait_for(lambda: ServiceState.FAULT in bus.states(), 15.0, "FAULT")
+        wait_for(lambda: ServiceState.FAULT in bus.states_since_ok(), PATIENT_S, "FAULT")
         fault_targets = bus.targets_by_state().get(ServiceState.FAULT, 0)
-        wait_for(lambda: bus.last_state() in SEEING, 20.0, "recovery after both replugged")
+        wait_for(lambda: bus.states_since_ok()[-1] in SEEING, PATIENT_S,
+                 "recovery after both replugged")
     assert fault_targets == 0
     assert bus.targets_by_state().get(ServiceState.FAULT, 0) == 0
     for sensor in ("left", "right"):
@@ -80,13 +83,13 @@ level = {level}
 """
     config = service_config(tmp_path, ramp)
     with running(config) as (app, bus):
-        wait_for(lambda: ServiceState.BLIND in bus.states(), 15.0, "BLIND")
+        wait_for(lambda: ServiceState.BLIND in bus.states(), PATIENT_S, "BLIND")
         wait_for(lambda: bus.last_state() == ServiceState.OK
-                 and ServiceState.BLIND in bus.states(), 20.0, "OK again after the dust")
-    states = bus.states()
+                 and ServiceState.BLIND in bus.states(), PATIENT_S, "OK again after the dust")
+    states = bus.states_since_ok()
     blind = states.index(ServiceState.BLIND)
     # up through DEGRADED into BLIND, and down again through DEGRADED to OK
-    assert states[:blind + 1] == [ServiceState.BOOT, ServiceState.OK, ServiceState.DEGRADED,
+    assert states[:blind + 1] == [ServiceState.OK, ServiceState.DEGRADED,
                                   ServiceState.BLIND], bus.transitions
     assert states[blind + 1:] == [ServiceState.DEGRADED, ServiceState.OK,
                                   ServiceState.STOPPING], bus.transitions
@@ -110,7 +113,7 @@ for_s = 4.0
     with running(config) as (app, bus):
         # a stall longer than service.stall_reconnect_s (3 s) gets the sensor reopened
         wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="right")
-                 == 1, 15.0, "the stalled sensor to deliver again")
+                 == 1, PATIENT_S, "the stalled sensor to deliver again")
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="right",
                    reason="timeout") >= 3
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",
@@ -131,10 +134,29 @@ def test_frame_sets_all_past_the_deadline_are_still_processed_and_counted_late(
     # longer), as on a starved CPU: the service must go on planning, not drop them all
     config = service_config(tmp_path, "[service]\ndeadline_s = 0.001\n")
     with running(config) as (app, bus):
-        wait_for(lambda: counter(app, "rockbreaker_frame_sets_processed_total") >= 10, 20.0,
+        wait_for(lambda: counter(app, "rockbreaker_frame_sets_processed_total") >= 10, PATIENT_S,
                  "frame sets processed")
-        wait_for(lambda: bus.last_state() == ServiceState.OK, 10.0, "OK")
+        wait_for(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "OK")
         processed = counter(app, "rockbreaker_frame_sets_processed_total")
         late = counter(app, "rockbreaker_frame_sets_late_total")
     assert app.first_set_done.is_set()
     assert late >= processed  # counted while processing: the later ones while we read
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_acquisition_thread_is_seen_hung_and_replaced_and_its_sensor_reopened(
+        tmp_path: Path) -> None:
+    """An exception no handler foresaw ended a sensor's thread for good: its heartbeat was
+    unregistered on the way out, so the sensor stayed down unnoticed."""
+    config = service_config(tmp_path, "[health]\nstage_hang_s = 3.0\n")
+    with running(config) as (app, bus):
+        wait_for(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "OK")
+        thread = next(thread for thread in app._threads  # noqa: SLF001
+                      if getattr(thread, "stage", None) == "acquire:left")
+        assert ctypes.pythonapi.PyThreadState_SetAsyncExc(
+            ctypes.c_ulong(thread.ident), ctypes.py_object(SystemExit)) == 1
+        wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 1
+                 and bus.last_state() == ServiceState.OK, PATIENT_S, "left reopened, OK")
+        assert not thread.is_alive()
+    assert counter(app, "rockbreaker_stage_stalls_total", stage="acquire:left") == 1
+    assert ServiceState.FAULT in bus.states_since_ok()

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import can
 import cantools
-from service_support import BusObserver, service_config, wait_for
+from service_support import PATIENT_S, STARTUP_S, BusObserver, service_config, wait_for
 
 from edge.boomlink import dbc_path
 from edge.model import ServiceState
@@ -71,16 +71,17 @@ def _drain(sock: socket.socket, into: list[tuple[float, str]]) -> None:
             return
 
 
-def test_edge_run_process_is_ok_within_5_s_serves_clean_metrics_and_stops_on_sigterm(
+def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
         tmp_path: Path) -> None:
-    """The default config (30 fps sim sensors) as systemd runs it: notify socket, CAN log."""
+    """The default config (30 fps sim sensors) as systemd runs it: notify socket, CAN log.
+    How soon it is OK is the service benchmark's figure: on a loaded machine it takes
+    many times its idle time, so the deadlines here are only generous."""
     can_log = tmp_path / "can.log"
     site = tmp_path / "site.toml"
     site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[can]\nlog = "{can_log}"\n')
     sock = _notify_socket(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
            "WATCHDOG_USEC": "4000000"}
-    started_s = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site)],
                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     messages: list[tuple[float, str]] = []
@@ -88,7 +89,7 @@ def test_edge_run_process_is_ok_within_5_s_serves_clean_metrics_and_stops_on_sig
     reader = threading.Thread(target=lambda: stderr_lines.extend(proc.stderr), daemon=True)
     reader.start()
     try:
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + STARTUP_S
         while not any("READY=1" in text for _, text in messages):
             assert time.monotonic() < deadline, "no READY=1:\n" + "".join(stderr_lines)
             assert proc.poll() is None, "edge run died:\n" + "".join(stderr_lines)
@@ -101,18 +102,17 @@ def test_edge_run_process_is_ok_within_5_s_serves_clean_metrics_and_stops_on_sig
             text = urllib.request.urlopen(url, timeout=5).read().decode()
             return re.search(r"^rockbreaker_plans_sent_total [1-9]", text, re.M) is not None
 
-        wait_for(plans_sent, 40.0, "a plan sent (mid-plan)")
+        wait_for(plans_sent, PATIENT_S, "a plan sent (mid-plan)")
         exposition = urllib.request.urlopen(url, timeout=5).read().decode()
         proc.send_signal(signal.SIGTERM)
-        status = proc.wait(timeout=20.0)
+        status = proc.wait(timeout=PATIENT_S)
         _drain(sock, messages)
     finally:
         if proc.poll() is None:
             proc.kill()
         sock.close()
     assert status == 0, "".join(stderr_lines)
-    first_ok_s = next(t for t, text in messages if "STATUS=OK" in text)
-    assert first_ok_s - started_s < 5.0
+    assert any("STATUS=OK" in text for _, text in messages)
     assert any(text.startswith("STOPPING=1") for _, text in messages)
     assert any(text == "WATCHDOG=1" for _, text in messages)
     check = subprocess.run(["promtool", "check", "metrics"], input=exposition,

@@ -33,13 +33,14 @@ def _sensor(world, *faults, rate_hz=500.0, started_s_ago=0.0) -> SimSensor:
 
 def test_from_config_builds_both_default_sensors_on_one_world():
     config = load_config()
-    context = SensorContext()
-    left = create_sensor("left", config, context)
-    right = create_sensor("right", config, context)
-    assert isinstance(left, SimSensor)
-    assert left.world is right.world is shared_world(config, context)
-    assert (left.serial, right.serial) == ("SIM-LEFT", "SIM-RIGHT")
-    np.testing.assert_allclose(left.sensor_to_world[:3, 3], config.sensors["left"].position_m)
+    with SensorContext() as context:  # closed: its station's children end
+        left = create_sensor("left", config, context)
+        right = create_sensor("right", config, context)
+        assert isinstance(left, SimSensor)
+        assert left.world is right.world is shared_world(config, context)
+        assert (left.serial, right.serial) == ("SIM-LEFT", "SIM-RIGHT")
+        np.testing.assert_allclose(left.sensor_to_world[:3, 3],
+                                   config.sensors["left"].position_m)
 
 
 def test_frames_come_in_sequence_with_monotonic_timestamps(world):
@@ -152,9 +153,10 @@ def test_faults_are_read_from_the_config_file(tmp_path):
     with pytest.raises(ConfigError, match=r"sensors\.right\.faults\.0\.level"):
         create_sensor("right", config, SensorContext())
     site.write_text('[[sensors.right.faults]]\nkind = "disconnect"\nat_s = 0.0\n')
-    sensor = create_sensor("right", load_config(site), SensorContext())
-    with pytest.raises(SensorDisconnected):
-        sensor.open()
+    with SensorContext() as context:
+        sensor = create_sensor("right", load_config(site), context)
+        with pytest.raises(SensorDisconnected, match="unplugged"):
+            sensor.open()
 
 
 def test_synchronised_free_run_triggers_on_the_shared_clock_grid(world):

@@ -4,22 +4,28 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
 
 import numpy as np
 import pytest
 from process_support import niceness
 
 from drivers import create_sensor
-from drivers.base import SensorDisconnected
+from drivers.base import FrameTimeout, SensorDisconnected
 from drivers.context import SensorContext
 from drivers.sim import SimWorld, shared_world
+from drivers.sim import station as station_module
 from drivers.sim.shared import WORLD_KEY
-from drivers.sim.station import SimStation
+from drivers.sim.station import EXIT_ORPHANED, TERM_GRACE_S, SimStation
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 from edge.service.app import App
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -167,10 +173,79 @@ def test_the_child_ignores_a_terminal_interrupt_and_ends_when_closed(config):
     pose = sensor_transforms(config)["left"]
     station.frame("left", pose, seq=0, timestamp_s=0.0)
     process = station._process  # noqa: SLF001
-    for signum in (signal.SIGINT, signal.SIGTERM):  # a Ctrl-C or systemd's stop reaches the group
-        os.kill(process.pid, signum)
+    os.kill(process.pid, signal.SIGINT)  # a Ctrl-C reaches the group
     time.sleep(0.3)
     assert process.is_alive()
     assert station.frame("left", pose, seq=1, timestamp_s=0.0).xyz_m is not None
     station.close()
     assert process.exitcode == 0
+
+
+def test_after_a_sigterm_the_children_serve_out_the_grace_then_end_unclosed(config):
+    """systemd's stop signals the whole group, multiprocessing's exit handler terminates
+    the children of a station never closed: both end, the grace giving a stopping service
+    the time to close its station first."""
+    station = SimStation(config)
+    try:
+        pose = sensor_transforms(config)["left"]
+        station.frame("left", pose, seq=0, timestamp_s=0.0)
+        children = (station._process, station._physics)  # noqa: SLF001
+        for child in children:
+            os.kill(child.pid, signal.SIGTERM)
+        assert station.frame("left", pose, seq=1, timestamp_s=0.0).xyz_m is not None
+        for child in children:
+            child.join(TERM_GRACE_S + 30.0)  # generous: a loaded machine
+            assert child.exitcode == EXIT_ORPHANED, child.name
+    finally:
+        station.close()
+
+
+def test_the_children_end_when_their_parent_is_killed(tmp_path):
+    script = ("import sys, time\n"
+              "from drivers.sim.station import SimStation\n"
+              "from edge.config import load_config\n"
+              "station = SimStation(load_config())\n"
+              "print(station._process.pid, station._physics.pid, flush=True)\n"
+              "time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        children = [int(pid) for pid in parent.stdout.readline().split()]
+        assert len(children) == 2
+    finally:
+        parent.kill()
+        parent.wait(30.0)
+    deadline_s = time.monotonic() + 30.0
+    while (alive := [pid for pid in children if _running(pid)]) and (
+            time.monotonic() < deadline_s):
+        time.sleep(0.1)
+    assert not alive
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_a_child_that_does_not_answer_is_a_timeout_and_its_late_answer_is_passed_over(
+        config, monkeypatch):
+    monkeypatch.setattr(station_module, "REPLY_TIMEOUT_S", 0.5)
+    station = SimStation(config)
+    try:
+        pose = sensor_transforms(config)["left"]
+        first = station.frame("left", pose, seq=0, timestamp_s=0.0)
+        process = station._process  # noqa: SLF001
+        os.kill(process.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(FrameTimeout, match="did not answer"):
+                station.frame("left", pose, seq=1, timestamp_s=0.0)
+        finally:
+            os.kill(process.pid, signal.SIGCONT)
+        later = station.frame("left", pose, seq=0, timestamp_s=0.0)  # the same frame again
+        assert np.array_equal(later.xyz_m, first.xyz_m, equal_nan=True)
+        assert station.truth_rocks()  # the control pipe is in step too
+    finally:
+        station.close()

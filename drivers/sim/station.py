@@ -22,12 +22,20 @@ lock 40-55 ms on both processors, the frames waiting behind it.)
 
 Per simulated sensor one pipe and one shared frame buffer (a sensor thread
 waits only for its own frame, never behind a strike); one control pipe for
-strikes and ground truth. The children exit when the parent closes the pipes
-or dies (end of file on every pipe).
+strikes and ground truth.
+
+No child outlives its parent: each ends at end of file on its pipes (the
+parent closed the station, or died), when its parent process is gone (it looks
+every `PARENT_POLL_S`, for a child stuck in a cast when the parent died), and
+at the latest `TERM_GRACE_S` after a SIGTERM. The grace keeps a service's stop
+clean when systemd signals the whole group (the service closes the station
+first), and bounds multiprocessing's exit handler, which terminates and then
+joins every daemonic child of a parent that never closed its station.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import multiprocessing
 import multiprocessing.synchronize
@@ -43,7 +51,7 @@ from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
 
-from drivers.base import SensorDisconnected
+from drivers.base import FrameTimeout, SensorDisconnected
 from drivers.sim.optics import Optics, ViewUpdate
 from drivers.sim.world import SimWorld, TruthRock, is_sim_tof, sim_pose, sim_serial, stereo_rig
 from edge.config import Config, ConfigError
@@ -57,12 +65,22 @@ _FIELDS = (("xyz_m", 3, np.float32), ("intensity", 1, np.uint16),
 #: ... of a simulated stereo pair (`images` left and right, the left camera's truth)
 _STEREO_FIELDS = (("left", 1, np.uint8), ("right", 1, np.uint8), ("truth_ids", 1, np.int32),
                   ("truth_depth_m", 1, np.float32))
-#: how long close() waits for the child before terminating it
-CLOSE_TIMEOUT_S = 5.0
+#: how long close() waits for a child to end before terminating it, and then before
+#: killing it (a niced child on a loaded machine takes seconds to exit)
+CLOSE_TIMEOUT_S = 15.0
+#: how long a frame waits for the render child's answer before it is a FrameTimeout
+#: (below the service's stage hang limit; a loaded machine renders in milliseconds)
+REPLY_TIMEOUT_S = 5.0
 #: how long the station waits for its render child to come up (imports, scene, first casts)
 START_TIMEOUT_S = 60.0
 #: how often it looks whether the child is still alive meanwhile
 START_POLL_S = 0.1
+#: how often a child looks whether its parent process is still there
+PARENT_POLL_S = 0.5
+#: how long after a SIGTERM a child ends by itself if its pipes are not closed first
+TERM_GRACE_S = 2.0
+#: a child's exit status when it ended because of a SIGTERM or a parent gone
+EXIT_ORPHANED = 128 + signal.SIGTERM
 #: the render child's niceness: simulated cameras yield the processors to the service, as
 #: real cameras, imaging on their own hardware, take nothing from it
 NICENESS = 10
@@ -123,44 +141,59 @@ class SimStation:
         self._layouts = {name: _Layout(config, name) for name in names}
         self._buffers = {name: SharedMemory(create=True, size=_frame_bytes(self._layouts[name]))
                          for name in names}
-        self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()))
         pipes = {name: context.Pipe() for name in names}
         control, child_control = context.Pipe()
-        serving = context.Event()
         to_physics, physics_end = context.Pipe()
+        self._serving = context.Event()
         self._pipes = {name: parent for name, (parent, _) in pipes.items()}
+        self._requests = itertools.count()
+        # also at interpreter exit, before multiprocessing's exit handler joins the children
+        self._finalizer = weakref.finalize(self, _release, list(self._buffers.values()),
+                                           [*self._pipes.values(), control])
         self._locks = {name: threading.Lock() for name in names}
         self._control = control
         self._control_lock = threading.Lock()
         self._serials = {name: sim_serial(config, name) for name in names}
         buffer_names = {name: buffer.name for name, buffer in self._buffers.items()}
-        self._physics = context.Process(target=_serve_physics, name="sim-physics",
-                                        daemon=True, args=(config, self.start_s, physics_end))
+        parent_pid = os.getpid()
+        self._physics = context.Process(
+            target=_serve_physics, name="sim-physics", daemon=True,
+            args=(config, self.start_s, physics_end, parent_pid))
         self._process = context.Process(
             target=_serve, name="sim-station", daemon=True,
             args=(config, self.start_s, buffer_names,
                   {name: child for name, (_, child) in pipes.items()}, child_control,
-                  to_physics, serving))
+                  to_physics, parent_pid, self._serving))
         self._physics.start()
         self._process.start()
         for _, child in pipes.values():
             child.close()
         for end in (child_control, to_physics, physics_end):
             end.close()
-        self._wait_until_serving(serving)
+        self._wait_until_serving()
 
-    def _wait_until_serving(self, serving: multiprocessing.synchronize.Event) -> None:
+    def _wait_until_serving(self) -> None:
         """Return once the render child serves frames: a sensor opened before would stamp
         its first frame, then wait seconds for the child's start-up, and the service would
         get that frame seconds old, which no camera delivers. A child that ends or never
-        serves fails the first frame instead (SensorDisconnected), as before."""
-        deadline_s = time.monotonic() + START_TIMEOUT_S
-        while not serving.wait(START_POLL_S):
-            if not self._process.is_alive():
-                return
-            if time.monotonic() > deadline_s:
+        serves fails the first frame instead (SensorDisconnected, FrameTimeout)."""
+        try:
+            if not self._serving_within(START_TIMEOUT_S):
                 log.warning("simulated station not serving after %.0f s", START_TIMEOUT_S)
-                return
+        except SensorDisconnected:
+            return
+
+    def _serving_within(self, wait_s: float) -> bool:
+        """Whether the render child serves frames, waited for up to `wait_s`;
+        SensorDisconnected when it ended before it did."""
+        deadline_s = time.monotonic() + wait_s
+        while not self._serving.wait(min(START_POLL_S, max(0.0, deadline_s - time.monotonic()))):
+            if not self._process.is_alive():
+                raise SensorDisconnected(f"simulated station process ended (exit code "
+                                         f"{self._process.exitcode})")
+            if time.monotonic() >= deadline_s:
+                return False
+        return True
 
     @property
     def version(self) -> int:
@@ -170,11 +203,13 @@ class SimStation:
 
     def frame(self, sensor_name: str, sensor_to_world: np.ndarray, *, seq: int,
               timestamp_s: float, dust: float | None = None) -> Frame:
-        """As `SimWorld.frame`, rendered in the child; SensorDisconnected when it is gone."""
+        """As `SimWorld.frame`, rendered in the child (the first waits for it to serve);
+        SensorDisconnected when it is gone, FrameTimeout when it does not answer within
+        `REPLY_TIMEOUT_S` (its late answer is passed over by the next frame)."""
         pipe = self._pipes[sensor_name]
         with self._locks[sensor_name]:
             reply = self._ask(pipe, (np.asarray(sensor_to_world, dtype=float), seq,
-                                     timestamp_s, dust))
+                                     timestamp_s, dust), timeout_s=REPLY_TIMEOUT_S)
             layout = self._layouts[sensor_name]
             views = _frame_views(self._buffers[sensor_name].buf, layout)
             arrays = {name: view.copy() for name, view in views.items()}
@@ -192,10 +227,24 @@ class SimStation:
         with self._control_lock:
             return self._ask(self._control, ("truth", None))
 
-    def _ask(self, pipe: Connection, request: object) -> object:
+    def _ask(self, pipe: Connection, request: tuple, timeout_s: float | None = None
+             ) -> object:
+        """One request and its answer; answers to earlier requests that timed out are
+        passed over (each is numbered)."""
+        number = next(self._requests)
+        if timeout_s is not None and not self._serving_within(START_TIMEOUT_S):
+            raise FrameTimeout(f"simulated station not serving after {START_TIMEOUT_S:.0f} s")
+        deadline_s = None if timeout_s is None else time.monotonic() + timeout_s
         try:
-            pipe.send(request)
-            status, value = pipe.recv()
+            pipe.send((number, *request))
+            while True:
+                if deadline_s is not None and not pipe.poll(
+                        max(0.0, deadline_s - time.monotonic())):
+                    raise FrameTimeout(f"simulated station did not answer within "
+                                       f"{timeout_s:.0f} s")
+                answered, status, value = pipe.recv()
+                if answered == number:
+                    break
         except (EOFError, OSError):
             raise SensorDisconnected(
                 f"simulated station process ended (exit code {self._process.exitcode})"
@@ -216,10 +265,17 @@ class SimStation:
                             process.name, CLOSE_TIMEOUT_S)
                 process.terminate()
                 process.join(CLOSE_TIMEOUT_S)
+            if process.is_alive():
+                log.warning("simulated station's %s did not end on SIGTERM; killing it",
+                            process.name)
+                process.kill()
+                process.join()
         self._finalizer()
 
 
-def _release(buffers: list[SharedMemory]) -> None:
+def _release(buffers: list[SharedMemory], pipes: list[Connection]) -> None:
+    for pipe in pipes:
+        pipe.close()  # the children end at end of file
     for buffer in buffers:
         try:
             buffer.close()
@@ -231,11 +287,26 @@ def _release(buffers: list[SharedMemory]) -> None:
 # --- the render process ---------------------------------------------------------------
 
 
-def _ignore_interrupts() -> None:
-    # Ctrl-C and systemd's SIGTERM reach the whole group: a child ends when the service
-    # closes its pipes, not before, so the service's last frames and its stop stay clean.
+def _end_with_parent(parent_pid: int) -> None:
+    """A child's exits besides end of file: Ctrl-C (the whole group gets it) is ignored,
+    the service closes the station when it stops; a SIGTERM (systemd's stop reaches the
+    whole group, multiprocessing's exit handler terminates) ends the child `TERM_GRACE_S`
+    later, when the service has had the time to close it; a parent gone ends it at once."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+    def terminated(signum: int, frame: object) -> None:
+        timer = threading.Timer(TERM_GRACE_S, os._exit, args=(EXIT_ORPHANED,))
+        timer.daemon = True  # an end by end of file meanwhile does not wait for it
+        timer.start()
+
+    signal.signal(signal.SIGTERM, terminated)
+
+    def watch_parent() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(EXIT_ORPHANED)
+
+    threading.Thread(target=watch_parent, name="watch-parent", daemon=True).start()
 
 
 def _poses(config: Config, names: Iterable[str]) -> dict[str, np.ndarray]:
@@ -252,9 +323,8 @@ def _poses(config: Config, names: Iterable[str]) -> dict[str, np.ndarray]:
 
 def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
            pipes: dict[str, Connection], control: Connection, to_physics: Connection,
-           serving: multiprocessing.synchronize.Event) -> None:
-    os.nice(NICENESS)
-    _ignore_interrupts()
+           parent_pid: int, serving: multiprocessing.synchronize.Event) -> None:
+    _end_with_parent(parent_pid)
     world = SimWorld(config)  # its first load is the physics process's: same seed, same rocks
     world.start_s = start_s
     # cast every view before the first request: first frames come together
@@ -268,18 +338,21 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
                for name in pipes]
     for thread in threads:
         thread.start()
+    # niced once up: at 10 from the start, a loaded machine's other work kept the imports,
+    # scene and first casts from the processors for tens of seconds
+    os.nice(NICENESS)
     serving.set()
     while True:
         try:
-            op, argument = control.recv()
+            number, op, argument = control.recv()
         except (EOFError, OSError):
             break
         try:
             value = physics.strike(argument) if op == "break" else world.truth_rocks()
         except Exception as exc:  # a simulator bug is the caller's error, not the child's end
-            control.send(("error", f"{type(exc).__name__}: {exc}"))
+            control.send((number, "error", f"{type(exc).__name__}: {exc}"))
             continue
-        control.send(("ok", value))
+        control.send((number, "ok", value))
     to_physics.close()
     for thread in threads:
         thread.join(CLOSE_TIMEOUT_S)
@@ -291,7 +364,7 @@ def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMe
                   layout: _Layout) -> None:
     while True:
         try:
-            pose, seq, timestamp_s, dust = pipe.recv()
+            number, pose, seq, timestamp_s, dust = pipe.recv()
         except (EOFError, OSError):
             return
         try:
@@ -300,9 +373,9 @@ def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMe
                 view[...] = frame.images[field] if field in frame.images else getattr(frame,
                                                                                       field)
         except Exception as exc:
-            pipe.send(("error", f"{type(exc).__name__}: {exc}"))
+            pipe.send((number, "error", f"{type(exc).__name__}: {exc}"))
             continue
-        pipe.send(("ok", world.version))
+        pipe.send((number, "ok", world.version))
 
 
 class _PhysicsLink:
@@ -350,12 +423,12 @@ class _PhysicsLink:
 # --- the physics process --------------------------------------------------------------
 
 
-def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
+def _serve_physics(config: Config, start_s: float, pipe: Connection, parent_pid: int
+                   ) -> None:
     """Strikes on request, loads when due on the station's clock; every change sent to
     the render process as the rocks' order, those rocks that are new or moved, and what
     it did to the cameras' views (cast here, at this process's priority)."""
-    os.nice(PHYSICS_NICENESS)
-    _ignore_interrupts()
+    _end_with_parent(parent_pid)
     world = SimWorld(config)
     world.start_s = start_s
     simulated = [name for name in config.sensors if is_sim_tof(config, name)]
@@ -363,6 +436,7 @@ def _serve_physics(config: Config, start_s: float, pipe: Connection) -> None:
         world.view(name, pose)  # from now on every change keeps it current
     sent = world.rocks
     sent_version, sent_views = world.views()
+    os.nice(PHYSICS_NICENESS)  # once up, as the render process
     while True:
         try:
             point_m = pipe.recv() if pipe.poll(ADVANCE_PERIOD_S) else None

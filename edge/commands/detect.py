@@ -7,8 +7,12 @@ input (each frame set of a directory) it writes DIR/STEM.json (the plan) and
 DIR/STEM.labels.npy (int32, one label per input point in file order: the index
 of its rock in the JSON `rocks` list, or -1). For a recording the input points
 are the pixels, row by row, of each sensor's image, sensors in name order; a
-directory's frame sets are named STEM = DIRNAME_SEQ. A bad input is reported on
-one line naming the file and skipped; the exit code is then 1.
+directory's frame sets are named STEM = DIRNAME_SEQ. A bad input (a torn or
+empty frame file, arrays of disagreeing shapes, a frame set short of one of the
+recording's sensors) is reported on one line naming the file and skipped; the
+exit code is then 1. Every output is written whole or not at all (temporary
+name, fsync, rename; the JSON last); an --out that is not a directory is exit
+2, one that cannot be written or fills up exit 1.
 """
 
 from __future__ import annotations
@@ -24,9 +28,17 @@ from typing import Any
 
 import numpy as np
 
-from drivers.recording import RecordingError, frame_files, read_frame, read_meta
+from drivers.recording import (
+    RecordingError,
+    frame_file_name,
+    frame_files,
+    read_frame,
+    read_meta,
+)
 from edge.cloud_file import SUFFIXES, CloudFileError, read_cloud
 from edge.config import Config, load_config
+from edge.errors import DataError
+from edge.files import output_directory, written_whole
 from edge.model import Frame, FrameSet, FusedCloud, Plan
 from edge.perception import SEGMENTERS, create_segmenter
 from edge.perception.fusion import fuse, label_pixels, prepare_points
@@ -34,7 +46,7 @@ from edge.planning import make_plan
 from edge.poses import sensor_transforms
 
 
-class InputError(Exception):
+class InputError(DataError):
     """An input that cannot be processed; the message names the file."""
 
 
@@ -72,8 +84,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     pipeline = args.pipeline or config.pipeline.name
     segmenter = create_segmenter(config, pipeline)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_directory(Path(args.out))
     dataset = _BevAutoLabels(out, config, pipeline) if args.dataset == "bev" else None
     failed = 0
     for raw in args.inputs:
@@ -154,17 +165,22 @@ def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, 
     if model is not None:
         document["model"] = {"name": model["name"], "sha256": model["sha256"],
                              "format": model["format"]}
-    (out / f"{job.stem}.json").write_text(json.dumps(document, indent=2) + "\n")
-    np.save(out / f"{job.stem}.labels.npy", labels)
+    # each output whole or not at all: a reader never takes a torn file for a result
+    with written_whole(out / f"{job.stem}.labels.npy") as temp:
+        np.save(temp, labels)
     if job.depth_m is not None:
-        np.save(out / f"{job.stem}.depth.npy", job.depth_m.astype(np.float32))
+        with written_whole(out / f"{job.stem}.depth.npy") as temp:
+            np.save(temp, job.depth_m.astype(np.float32))
     if render:
         from edge.ui.render import png_bytes, render_view
         from edge.ui.scene import build_scene
 
         scene = build_scene(job.cloud.points_m, plan, config.site.grate, config.ui.resolution_m)
         image = render_view(scene, config.site.grate.top_z)
-        (out / f"{job.stem}.png").write_bytes(png_bytes(image))
+        with written_whole(out / f"{job.stem}.png") as temp:
+            temp.write_bytes(png_bytes(image))
+    with written_whole(out / f"{job.stem}.json") as temp:  # the plan last: it names the rest
+        temp.write_text(json.dumps(document, indent=2) + "\n")
     return segmentation.labels
 
 
@@ -243,14 +259,22 @@ def _recorded_stereo(directory: Path) -> dict[str, Any]:
 
 def _recording_jobs(directory: Path, config: Config) -> Iterator[Job]:
     try:
-        stereo = read_meta(directory).stereo
+        meta = read_meta(directory)
     except RecordingError as exc:
         raise InputError(str(exc)) from None
-    by_seq: dict[int, dict[str, Frame]] = {}
+    stereo = meta.stereo
+    files: dict[int, dict[str, Path]] = {}
     for seq, sensor, path in frame_files(directory):
-        by_seq.setdefault(seq, {})[sensor] = _read_frame(path)
-    if not by_seq:
+        files.setdefault(seq, {})[sensor] = path
+    if not files:
         raise InputError(f"{directory}: recording has no frames")
+    for seq, found in files.items():  # a frame set short of a sensor is no frame set
+        missing = sorted(set(meta.sensors) - set(found))
+        if missing:
+            raise InputError(f"{directory}: frame set {seq} has no file for sensor "
+                             f"{', '.join(missing)} ({frame_file_name(seq, missing[0])})")
+    by_seq = {seq: {sensor: _read_frame(path) for sensor, path in found.items()}
+              for seq, found in files.items()}
     for seq, frames in by_seq.items():
         yield _frame_set_job(f"{directory.name}_{seq:06d}", str(directory),
                              FrameSet(seq, frames), config, directory, dict(stereo))

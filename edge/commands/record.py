@@ -5,6 +5,12 @@ turn, written as `meta.json` plus one `SEQ_NAME.npz` per frame and sensor
 (metres, sensor frame, NaN invalid), which the replay driver and `edge detect`
 read back. Timeouts and incomplete buffers are retried and counted; a lost
 sensor ends the recording with exit 1 (what was written stays valid).
+
+Each file is written whole or not at all (temporary name, fsync, rename): a
+full disk ends the recording with one line naming the file, exit 1, and
+leaves only whole frames. An --out that already holds files is refused
+(exit 2) unless --append (a recording of the same sensors and serials: its
+sequence numbers go on) or --overwrite.
 """
 
 from __future__ import annotations
@@ -25,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--timeout", type=float, default=2.0, help="seconds to wait for one frame (default 2)"
     )
+    existing = parser.add_mutually_exclusive_group()
+    existing.add_argument("--append", action="store_true",
+                          help="add to the recording in --out (same sensors and serials)")
+    existing.add_argument("--overwrite", action="store_true",
+                          help="replace the recording in --out")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
             sensor.open()
             opened.append(sensor)
         writer = RecordingWriter(args.out, {name: s.serial for name, s in sensors.items()},
-                                 stereo)
+                                 stereo, existing="append" if args.append else
+                                 "overwrite" if args.overwrite else "refuse")
         with tqdm(total=args.frames * len(sensors), unit="frame", desc="record") as progress:
             for _ in range(args.frames):
                 for name, sensor in sensors.items():

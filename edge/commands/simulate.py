@@ -13,6 +13,7 @@ surrounds it and the sensor poses drawn from the seed triple (SEED, i, 1).
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
 from pathlib import Path
@@ -28,6 +29,7 @@ from drivers.sim.layout import sample_layout
 from drivers.sim.world import sim_serial, stereo_rig
 from edge import __version__
 from edge.config import Config, ConfigError, load_config
+from edge.files import output_directory, written_whole
 from edge.geometry import look_at_transform
 from edge.model import Frame
 from edge.stereo.depth import StereoDepth
@@ -164,7 +166,7 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
     stereo = {name: stereo_rig(config, name).calibration(name) for name in poses
               if config.sensors[name].camera == "stereo"}
     recording = RecordingWriter(out / stem, {name: sim_serial(config, name) for name in poses},
-                                stereo)
+                                stereo, existing="overwrite")  # the scene, generated again
     for frame in raw.values():
         recording.write(frame)
     # a stereo pair's points are its measured depth, as a blaze's are its measured ranges
@@ -172,9 +174,11 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
               if name in stereo else frame for name, frame in raw.items()}
     points, labels = fuse_truth(frames, poses)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    if not o3d.io.write_point_cloud(str(out / f"{stem}.ply"), cloud):
-        raise OSError(f"{out / stem}.ply: Open3D could not write the point cloud")
-    np.save(out / f"{stem}.labels.npy", labels)
+    with written_whole(out / f"{stem}.ply") as temp:
+        if not o3d.io.write_point_cloud(str(temp), cloud):
+            raise OSError(errno.EIO, "Open3D could not write the point cloud", str(temp))
+    with written_whole(out / f"{stem}.labels.npy") as temp:
+        np.save(temp, labels)
     grate = config.site.grate
     document = {
         "scene": index,
@@ -194,7 +198,8 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
         },
         "rocks": ground_truth(world, points, labels),
     }
-    (out / f"{stem}.json").write_text(json.dumps(document, indent=1) + "\n")
+    with written_whole(out / f"{stem}.json") as temp:
+        temp.write_text(json.dumps(document, indent=1) + "\n")
     return document
 
 
@@ -205,19 +210,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"edge simulate: --seed must not be negative, got {seed}", file=sys.stderr)
         return 2
     poses = sim_poses(config)
-    out: Path = args.out
+    out = output_directory(args.out)
     if args.dataset == "bev":
         return _bev_dataset(out, config, seed, args.dust, args.scenes)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
-                          file=sys.stderr):
-            dust = scene_dust(config, seed, index) if args.dust is None else args.dust
-            write_scene(out, index, config, seed, dust, poses)
-    except OSError as exc:
-        where = exc.filename or out
-        print(f"edge simulate: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+    for index in tqdm(range(args.scenes), desc="simulate", unit="scene", delay=1.0,
+                      file=sys.stderr):
+        dust = scene_dust(config, seed, index) if args.dust is None else args.dust
+        write_scene(out, index, config, seed, dust, poses)
     return 0
 
 

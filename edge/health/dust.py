@@ -109,7 +109,8 @@ class DustMonitor:
         score counts such returns, and a moved rock is not noise.
         """
         range_m = np.where(valid, np.linalg.norm(xyz, axis=1), np.nan)
-        if self._mean_range is None or self._var_range is None or self._age is None:
+        if (self._mean_range is None or self._var_range is None or self._age is None
+                or self._mean_range.shape != range_m.shape):  # a new resolution: start over
             self._mean_range = range_m.copy()
             self._var_range = np.zeros_like(range_m)
             self._age = np.zeros(range_m.shape, dtype=np.int32)

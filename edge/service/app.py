@@ -474,6 +474,7 @@ class App:
         return any(health.level.level != DustLevel.CLEAR for health in self._health.values())
 
     def _facts(self) -> Facts:
+        self._replace_dead_acquisition(time.monotonic())
         link_fault = False
         stats = self.link.stats() if self.link is not None else {}
         if isinstance(stats, dict):
@@ -490,6 +491,18 @@ class App:
             first_set_done=self.first_set_done.is_set(),
             uptime_s=time.monotonic() - self.context.start_monotonic_s,
         )
+
+    def _replace_dead_acquisition(self, now_s: float) -> None:
+        """A sensor's thread that ended without a stop is replaced once the supervisor has
+        seen its silent stage as hung (counted, FAULT): the new one reopens the sensor."""
+        hung = {result.name for result in self.heartbeats.hung(now_s)}
+        for index, thread in enumerate(self._threads):
+            if (isinstance(thread, Acquisition) and thread.ident is not None
+                    and not thread.is_alive() and not self._stop.is_set()
+                    and f"stage {thread.stage}" in hung):
+                log.error("%s: acquisition thread ended; starting a new one", thread.sensor.name)
+                self._threads[index] = thread.successor()
+                self._threads[index].start()
 
     def _publish(self, state: ServiceState, facts: Facts) -> None:
         now_s = time.monotonic()

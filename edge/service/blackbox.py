@@ -25,6 +25,7 @@ from pathlib import Path
 
 from drivers.recording import RecordingWriter
 from edge.config import BlackBoxConfig
+from edge.errors import OutputError
 from edge.metrics import BLACKBOX_REASONS as REASONS
 from edge.model import FrameSet
 
@@ -96,13 +97,14 @@ class BlackBox:
         partial = target.with_name(f".{target.name}.partial")
         try:
             sensors = sorted({name for s in sets for name in s.frames})
-            writer = RecordingWriter(partial, {n: self._serials.get(n, "") for n in sensors})
+            writer = RecordingWriter(partial, {n: self._serials.get(n, "") for n in sensors},
+                                     existing="overwrite")  # left by a crash
             for frame_set in sets:
                 for frame in frame_set.frames.values():
                     if frame.xyz_m is not None:
                         writer.write(frame)
             partial.rename(target)
-        except OSError as exc:
+        except (OSError, OutputError) as exc:  # OutputError: a frame file, disk full
             log.error("black box %s not written: %s", target, exc)
             shutil.rmtree(partial, ignore_errors=True)
             return
