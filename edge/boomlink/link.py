@@ -96,6 +96,7 @@ class BoomLink:
         self._sensors_up = tuple(False for _ in self._sensor_names)
         self._dust = False
         self._status_counter = 0
+        self._state_sent: ServiceState | None = None  # the state of the last EDGE_STATUS sent
         self._target_counter = 0
         self._frames_sent = {STATUS: 0, TARGET: 0}
         self._refused = dict.fromkeys(REFUSE_REASONS, 0)
@@ -255,7 +256,7 @@ class BoomLink:
                     break
                 if self._wake.wait(remaining):
                     self._wake.clear()
-                    self._guarded(lambda: self._transmit(self._due_plan(on_offer=True)))
+                    self._guarded(self._send_offered)
             if self._stopping.is_set():
                 break
             self._guarded(self._tick)
@@ -263,6 +264,19 @@ class BoomLink:
             if skipped:
                 with self._lock:
                     self._status_overruns += skipped
+
+    def _send_offered(self) -> None:
+        """A plan just offered goes out at once; if the state changed since the last
+        EDGE_STATUS (FAULT -> OK, say), a status saying so goes first, so the controller
+        never sees targets after a status whose state forbids them."""
+        plan = self._due_plan(on_offer=True)
+        if plan is None:
+            return
+        with self._lock:
+            stale_status = self._state_sent != self._state
+        if stale_status:
+            self._send_status()
+        self._transmit(plan)
 
     def _tick(self) -> None:
         self._bus.maintain()
@@ -294,6 +308,7 @@ class BoomLink:
             with self._lock:
                 self._status_counter += 1
                 self._frames_sent[STATUS] += 1
+                self._state_sent = status.state
 
     def _due_plan(self, *, on_offer: bool) -> CurrentPlan | None:
         with self._lock:
