@@ -99,3 +99,18 @@ def test_the_oldest_snapshots_go_first_to_keep_the_disk_budget(tmp_path):
     kept = sorted(p.name for p in (tmp_path / "bb").iterdir())
     assert kept == sorted(path.name for _, path, _ in written[-2:])
     assert box.disk_bytes() <= 2.5 * one_mb * 1e6
+
+
+def test_a_snapshot_records_the_newest_sets_sensors_in_every_set(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock)
+    box.offer(_frame_set(0))
+    clock.now_s += 0.5
+    one_sensor = _frame_set(1)
+    del one_sensor.frames["right"]  # the right camera just unplugged
+    box.offer(one_sensor)
+    target = box.snapshot("fault")
+    assert box.wait(30.0)
+    assert sorted(p.name for p in target.glob("*.npz")) == ["000000_left.npz",
+                                                            "000001_left.npz"]
+    assert json.loads((target / "meta.json").read_text())["sensors"] == {"left": "S-left"}

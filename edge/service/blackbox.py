@@ -5,7 +5,8 @@ Frame sets are kept at `[blackbox] rate_hz` (not every one: two 640 x 480 ToF
 frames are 7.4 MB) for `seconds`, so memory is bounded by `seconds x rate_hz`
 frame sets. A snapshot (on a transition to FAULT or BLIND, `POST /api/snapshot`,
 SIGUSR1) copies that list and writes it on a thread of its own into
-`directory/STAMP_REASON/` as a recording `edge detect` reads; it is written
+`directory/STAMP_REASON/` as a recording `edge detect` reads (the sensors of
+the newest frame set, from every held set that has them all); it is written
 under a dot-name and renamed when whole. Then the oldest snapshots are removed
 until the directory is within `disk_budget_mb`. One snapshot is written at a
 time; a request meanwhile, or before any frame set is held, is refused
@@ -95,22 +96,26 @@ class BlackBox:
 
     def _write(self, sets: list[FrameSet], target: Path, reason: str) -> None:
         partial = target.with_name(f".{target.name}.partial")
+        # A recording's frame sets all carry the same sensors: those of the newest frame
+        # set (what the service saw last); older sets without one of them are left out.
+        sensors = sorted(name for name, frame in sets[-1].frames.items()
+                         if frame.xyz_m is not None)
+        whole = [s for s in sets if all(name in s.frames and s.frames[name].xyz_m is not None
+                                        for name in sensors)]
         try:
-            sensors = sorted({name for s in sets for name in s.frames})
             writer = RecordingWriter(partial, {n: self._serials.get(n, "") for n in sensors},
                                      existing="overwrite")  # left by a crash
-            for frame_set in sets:
-                for frame in frame_set.frames.values():
-                    if frame.xyz_m is not None:
-                        writer.write(frame)
+            for frame_set in whole:
+                for name in sensors:
+                    writer.write(frame_set.frames[name])
             partial.rename(target)
         except (OSError, OutputError) as exc:  # OutputError: a frame file, disk full
             log.error("black box %s not written: %s", target, exc)
             shutil.rmtree(partial, ignore_errors=True)
             return
         size = _size_bytes(target)
-        log.warning("black box: %d frame sets (%s) written to %s, %.1f MB", len(sets), reason,
-                    target, size / 1e6)
+        log.warning("black box: %d frame sets of %s (%s) written to %s, %.1f MB", len(whole),
+                    ", ".join(sensors), reason, target, size / 1e6)
         self._prune()
         if self._on_written is not None:
             self._on_written(reason, target, size)
