@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.calfile import CalibrationError
+from calibration.model import CalibrationError
 
 COLUMNS = ("world_x", "world_y", "world_z", "boom_x", "boom_y", "boom_z")
 MIN_PAIRS = 4

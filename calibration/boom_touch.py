@@ -19,7 +19,7 @@ import can
 import numpy as np
 
 from calibration.boom import PointPairs
-from calibration.calfile import Calibration, CalibrationError
+from calibration.model import Calibration, CalibrationError
 from edge.boomlink.clock import SYSTEM_CLOCK, Clock
 from edge.boomlink.codec import ToolSample
 from edge.boomlink.tool_receiver import ToolReceiver

@@ -26,64 +26,18 @@ import shutil
 import stat
 import tempfile
 import tomllib
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
-
-class CalibrationError(Exception):
-    """A calibration file that cannot be used; the message names the file and key."""
-
-
-@dataclass(frozen=True)
-class SensorCalibration:
-    serial: str
-    transform: np.ndarray  # 4 x 4, sensor -> world, metres
-    fitness: float = 1.0
-    rmse_m: float = 0.0
-    registered_to: str = ""  # the sensor this one was aligned to ("" for the reference)
-
-
-@dataclass(frozen=True)
-class StereoCalibration:
-    """A stereo pair: pinhole intrinsics + OpenCV distortion of both cameras and the
-    right camera's pose in the left camera's frame (`right_to_left`, metres)."""
-
-    image_size: tuple[int, int]  # width, height in pixels
-    left_matrix: np.ndarray  # 3 x 3
-    left_distortion: np.ndarray  # OpenCV (k1, k2, p1, p2, k3)
-    right_matrix: np.ndarray
-    right_distortion: np.ndarray
-    right_to_left: np.ndarray  # 4 x 4
-    rms_px: float
-    pairs: int
-    sensor: str = ""
-
-    @property
-    def baseline_m(self) -> float:
-        return float(np.linalg.norm(self.right_to_left[:3, 3]))
-
-
-@dataclass(frozen=True)
-class BoomCalibration:
-    """The measured world -> boom base transform (`edge calibrate boom`) and its quality."""
-
-    transform: np.ndarray  # 4 x 4, world -> boom base, metres, rigid
-    rmse_m: float
-    pairs: int
-    residuals_m: tuple[float, ...] = ()
-    source: str = ""  # "live" or the pairs file
-    date: str = ""
-
-
-@dataclass(frozen=True)
-class Calibration:
-    sensors: dict[str, SensorCalibration]
-    meta: dict[str, object] = field(default_factory=dict)
-    stereo: StereoCalibration | None = None
-    boom: BoomCalibration | None = None
+from calibration.model import (
+    BoomCalibration,
+    Calibration,
+    CalibrationError,
+    SensorCalibration,
+    StereoCalibration,
+)
 
 
 def _check_transform(value: object, where: str) -> np.ndarray:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 
-from calibration.calfile import CalibrationError
+from calibration.model import CalibrationError
 from edge.config import CalibrationConfig, GrateConfig
 
 reg = o3d.pipelines.registration

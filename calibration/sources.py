@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-from calibration.calfile import CalibrationError
+from calibration.model import CalibrationError
 from drivers.base import SensorError
 from drivers.context import SensorContext
 from edge.cloud_file import CloudFileError, read_cloud

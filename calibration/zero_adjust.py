@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from calibration.calfile import CalibrationError
+from calibration.model import CalibrationError
 from edge.config import CalibrationConfig, GrateConfig
 
 _MAX_PLANES = 10

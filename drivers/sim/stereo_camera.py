@@ -44,7 +44,7 @@ import cv2
 import numba
 import numpy as np
 
-from calibration.calfile import StereoCalibration
+from calibration.model import StereoCalibration
 from drivers.sim.optics import NoisePool, _cast_in_chunks
 from edge.model import Frame
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from calibration.calfile import StereoCalibration
+from calibration.model import StereoCalibration
 from edge.config import StereoConfig
 from edge.model import Frame
 from edge.stereo.plane_sweep import plane_sweep_disparity

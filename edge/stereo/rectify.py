@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.calfile import StereoCalibration
+from calibration.model import StereoCalibration
 
 
 @dataclass(frozen=True)
