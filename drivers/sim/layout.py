@@ -18,6 +18,9 @@ from edge.config import Config
 
 DECK_SIDES = ("+x", "-x", "+y", "-y")
 
+#: third seed word of the generator that draws a scene's station (its rocks use the pair)
+LAYOUT_STREAM = 1
+
 
 def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
     return float(rng.uniform(bounds[0], bounds[1]))
@@ -73,3 +76,10 @@ def sample_layout(config: Config, rng: np.random.Generator) -> Config:
         "sim": sim,
         "sensors": sensors,
     })
+
+
+def scene_layout(config: Config, seed: int, index: int) -> Config:
+    """The station of scene `index` of `seed`: drawn from the seed triple (seed, index,
+    LAYOUT_STREAM), so `edge simulate` and the training scenes put a scene on the same
+    station and the scene's rocks, drawn from (seed, index), do not move with it."""
+    return sample_layout(config, np.random.default_rng([seed, index, LAYOUT_STREAM]))

@@ -17,7 +17,7 @@ import errno
 import json
 import sys
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -25,9 +25,10 @@ from tqdm import tqdm
 
 from drivers.recording import RecordingWriter
 from drivers.sim import SimWorld
-from drivers.sim.layout import sample_layout
+from drivers.sim.layout import scene_layout
 from drivers.sim.world import sim_serial, stereo_rig
 from edge import __version__
+from edge.commands.arguments import count, one_line_errors
 from edge.config import Config, ConfigError, load_config
 from edge.files import output_directory, written_whole
 from edge.geometry import look_at_transform
@@ -36,26 +37,6 @@ from edge.stereo.depth import StereoDepth
 
 #: the third seed word of the generator that draws a scene's dust level
 DUST_STREAM = 0xD057
-
-
-def _one_line_error(parser: argparse.ArgumentParser) -> None:
-    """Bad arguments: one line on stderr and exit 2 (argparse would print its usage too)."""
-
-    def error(message: str) -> NoReturn:
-        print(f"edge simulate: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-    parser.error = error  # type: ignore[method-assign]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
 
 
 def _dust_level(text: str) -> float:
@@ -69,9 +50,9 @@ def _dust_level(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    _one_line_error(parser)
+    one_line_errors(parser, "edge simulate")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
-    parser.add_argument("--scenes", required=True, type=_positive_int, help="number of scenes")
+    parser.add_argument("--scenes", required=True, type=count, help="number of scenes")
     parser.add_argument("--seed", type=int, default=None, help="seed (default: [sim] seed)")
     parser.add_argument("--dust", type=_dust_level, default=None,
                         help="dust level 0..1 (default: [sim] dust)")
@@ -132,16 +113,12 @@ def ground_truth(world: SimWorld, points: np.ndarray, labels: np.ndarray) -> lis
     return rocks
 
 
-#: third seed word of a scene's layout draw (the scene's rocks use the pair alone)
-LAYOUT_STREAM = 1
-
-
 def scene_config(config: Config, seed: int, index: int) -> Config:
     """The config scene `index` is generated with: `config` itself, or with
     `[sim.layouts] vary` a station drawn for that scene alone."""
     if not config.sim.layouts.vary:
         return config
-    return sample_layout(config, np.random.default_rng([seed, index, LAYOUT_STREAM]))
+    return scene_layout(config, seed, index)
 
 
 def scene_dust(config: Config, seed: int, index: int) -> float:

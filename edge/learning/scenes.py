@@ -97,15 +97,14 @@ def make_scene(config: Config, spec: SceneSpec, seed: int, index: int, *,
     point, which fusion knows unless `misregister` (then fusion uses the configured
     pose: a 5 deg error is the rotation test of Kern et al. as a calibration fault)."""
     from drivers.sim import SimWorld
-    from drivers.sim.layout import sample_layout
-    from edge.commands.simulate import LAYOUT_STREAM
+    from drivers.sim.layout import scene_layout
     from edge.perception.fusion import fuse
 
     rng = np.random.default_rng([seed, index, 1])
     local = scene_config(config, spec, rng)
     if config.sim.layouts.vary or rng.random() < spec.layout_share:
         # the station `edge simulate` draws for scene `index` of `seed`
-        local = sample_layout(local, np.random.default_rng([seed, index, LAYOUT_STREAM]))
+        local = scene_layout(local, seed, index)
     world = SimWorld(local, seed=[seed, index])
     level = float(rng.uniform(0.0, spec.dust_max)) if dust is None else dust
     configured = sensor_transforms(local)
