@@ -39,26 +39,16 @@ from machine import describe_machine
 from edge.config import load_config
 from edge.service.app import App
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from browser_support import open_chromium  # noqa: E402  (the page test's browser)
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 
 
 def open_page(url: str, profile_dir: Path):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--window-size=1200,800",
-                 f"--user-data-dir={profile_dir}"):
-        options.add_argument(flag)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver = open_chromium(profile_dir)
     driver.get(url)
     return driver
-
 
 def frame_shown(driver) -> str | None:
     return driver.execute_script("return document.body.dataset.frameId || null")

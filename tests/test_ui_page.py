@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from browser_support import have_chromium, open_chromium
 from service_support import service_config, wait_for
 from ui_support import check_schema, get
 
@@ -18,11 +18,9 @@ from edge.service.app import App
 from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 SCREENSHOTS = Path(__file__).resolve().parent.parent / "out" / "screenshots"
 
-pytestmark = pytest.mark.skipif(not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)),
+pytestmark = pytest.mark.skipif(not have_chromium(),
                                 reason="Debian's chromium and chromium-driver are not installed")
 
 
@@ -41,19 +39,7 @@ def service(tmp_path_factory) -> Iterator[App]:
 
 @pytest.fixture
 def browser(tmp_path) -> Iterator[object]:
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--window-size=1200,800",
-                 f"--user-data-dir={tmp_path / 'chromium'}"):
-        options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(60)
+    driver = open_chromium(tmp_path / "chromium", console_log=True)
     try:
         yield driver
     finally:
