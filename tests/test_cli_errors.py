@@ -218,3 +218,18 @@ def test_a_bad_input_through_the_real_command_is_one_line_without_traceback(tmp_
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr and str(empty) in lines[0]
+
+
+@pytest.mark.parametrize(("argv", "names"), [
+    (["simulate", "--scenes", "0", "--out", "OUT"], ["edge simulate", "--scenes", "at least 1"]),
+    (["train", "bev", "--out", "m.onnx", "--epochs", "two"], ["edge train", "--epochs", "'two'"]),
+    (["train", "bev", "--out", "m.onnx", "--resolution", "inf"],
+     ["edge train", "--resolution", "finite"]),
+])
+def test_a_bad_count_or_number_argument_is_one_line_exit_2(tmp_path, capsys, argv, names):
+    argv = [str(tmp_path / "out") if arg == "OUT" else arg for arg in argv]
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert exited.value.code == 2
+    _one_line(capsys, *names)
+    assert not (tmp_path / "out").exists()

@@ -10,57 +10,29 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import NoReturn
 
+from edge.commands.arguments import count, one_line_errors, positive
 from edge.config import load_config
 
 
-def _one_line_error(parser: argparse.ArgumentParser) -> None:
-    def error(message: str) -> NoReturn:
-        print(f"edge train: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-    parser.error = error  # type: ignore[method-assign]
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be above 0, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    _one_line_error(parser)
+    one_line_errors(parser, "edge train")
     parser.add_argument("task", choices=["bev"], help="which model: bev (BEV instances)")
     parser.add_argument("--out", required=True, type=Path, help="ONNX file to write")
-    parser.add_argument("--scenes", type=_count, default=600, help="training scenes")
-    parser.add_argument("--val-scenes", type=_count, default=60,
+    parser.add_argument("--scenes", type=count, default=600, help="training scenes")
+    parser.add_argument("--val-scenes", type=count, default=60,
                         help="validation scenes (early stopping)")
-    parser.add_argument("--test-scenes", type=_count, default=30,
+    parser.add_argument("--test-scenes", type=count, default=30,
                         help="held-back scenes for the card's metrics")
-    parser.add_argument("--epochs", type=_count, default=40, help="most epochs")
+    parser.add_argument("--epochs", type=count, default=40, help="most epochs")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resolution", type=_positive, default=0.02, help="metres per pixel")
-    parser.add_argument("--threads", type=_count, default=1, help="PyTorch threads")
-    parser.add_argument("--workers", type=_count, default=1,
+    parser.add_argument("--resolution", type=positive, default=0.02, help="metres per pixel")
+    parser.add_argument("--threads", type=count, default=1, help="PyTorch threads")
+    parser.add_argument("--workers", type=count, default=1,
                         help="processes simulating the scenes (the same scenes either way)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="directory keeping the simulated samples for later runs")
-    parser.add_argument("--time-limit", type=_positive, default=None,
+    parser.add_argument("--time-limit", type=positive, default=None,
                         help="start no epoch after this many minutes")
     parser.add_argument("--config", help="site config merged over service.toml")
 
