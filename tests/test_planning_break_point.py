@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
+from mesh_support import SLOPED_PROFILE_XZ, box, prism
 
 from edge.config import PlanningConfig
 from edge.planning.break_point import find_break_point
@@ -22,28 +23,6 @@ def _sample(mesh: o3d.geometry.TriangleMesh, points: int = 30000) -> tuple[np.nd
     return xyz[keep], normals[keep]
 
 
-def _box(size_m, at_m=(0.0, 0.0, 0.0)) -> o3d.geometry.TriangleMesh:
-    mesh = o3d.geometry.TriangleMesh.create_box(*size_m)
-    return mesh.translate((at_m[0] - size_m[0] / 2, at_m[1] - size_m[1] / 2, at_m[2]))
-
-
-def _prism(profile_xz, depth_m: float) -> o3d.geometry.TriangleMesh:
-    """The polygon `profile_xz` (star-shaped from its first vertex) extruded along y."""
-    n = len(profile_xz)
-    front = [(x, 0.0, z) for x, z in profile_xz]
-    back = [(x, depth_m, z) for x, z in profile_xz]
-    triangles = []
-    for i in range(n):
-        j = (i + 1) % n
-        triangles += [(i, n + j, j), (i, n + i, n + j)]  # outward
-    for i in range(1, n - 1):
-        triangles += [(0, i, i + 1), (n, n + i + 1, n + i)]
-    return o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.array(front + back)),
-        o3d.utility.Vector3iVector(np.array(triangles)),
-    )
-
-
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     cosine = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
     return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
@@ -51,7 +30,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.mark.parametrize("with_normals", [True, False], ids=["given-normals", "estimated"])
 def test_break_point_on_a_box_top_is_the_top_face_centroid_with_vertical_normal(with_normals):
-    points, normals = _sample(_box((0.8, 0.6, 0.5), at_m=(0.3, -0.2, 0.0)))
+    points, normals = _sample(box((0.8, 0.6, 0.5), (0.3, -0.2)))
     spot = find_break_point(points, normals if with_normals else None, CONFIG)
     np.testing.assert_allclose(spot.point_m, (0.3, -0.2, 0.5), atol=0.005)
     assert _angle_deg(spot.normal, np.array([0.0, 0.0, 1.0])) < 1.0
@@ -61,7 +40,7 @@ def test_break_point_on_a_box_top_is_the_top_face_centroid_with_vertical_normal(
 
 def test_rock_with_a_sloped_top_gets_the_flat_patch_not_the_peak():
     # a plateau at 0.4 m for x in [0, 0.4], then a 37 degree slope up to a 0.7 m ridge
-    mesh = _prism([(0.0, 0.0), (0.8, 0.0), (0.8, 0.7), (0.4, 0.4), (0.0, 0.4)], depth_m=0.8)
+    mesh = prism(SLOPED_PROFILE_XZ, depth_m=0.8)
     points, normals = _sample(mesh)
     spot = find_break_point(points, None, CONFIG)
     np.testing.assert_allclose(spot.point_m, (0.2, 0.4, 0.4), atol=0.03)
@@ -81,8 +60,8 @@ def test_pyramid_without_a_flat_patch_is_hard_and_aimed_at_its_top():
 
 
 def test_break_point_of_an_l_shaped_top_lies_on_the_patch_not_at_its_outside_centroid():
-    arm_a = _box((0.8, 0.2, 0.4), at_m=(0.4, 0.1, 0.0))
-    arm_b = _box((0.2, 0.6, 0.4), at_m=(0.1, 0.5, 0.0))
+    arm_a = box((0.8, 0.2, 0.4), (0.4, 0.1))
+    arm_b = box((0.2, 0.6, 0.4), (0.1, 0.5))
     points, normals = _sample(arm_a + arm_b)
     seam = (np.abs(points[:, 1] - 0.2) < 1e-6) & (points[:, 0] < 0.2) & (points[:, 2] < 0.4 - 1e-6)
     points, normals = points[~seam], normals[~seam]
@@ -95,7 +74,7 @@ def test_break_point_of_an_l_shaped_top_lies_on_the_patch_not_at_its_outside_cen
 
 
 def test_unknown_normals_are_estimated_like_missing_ones():
-    points, _ = _sample(_box((0.7, 0.7, 0.5)))
+    points, _ = _sample(box((0.7, 0.7, 0.5)))
     unknown = np.full_like(points, np.nan)
     with_nan = find_break_point(points, unknown, CONFIG)
     without = find_break_point(points, None, CONFIG)
@@ -108,7 +87,7 @@ def test_partly_unknown_normals_are_planned_from_the_known_ones_without_open3d(m
     import edge.planning.break_point as break_point
 
     monkeypatch.setattr(break_point, "o3d", None)  # any Open3D use would raise
-    points, normals = _sample(_box((0.8, 0.6, 0.5), at_m=(0.3, -0.2, 0.0)))
+    points, normals = _sample(box((0.8, 0.6, 0.5), (0.3, -0.2)))
     normals = normals.copy()
     normals[np.random.default_rng(4).random(len(normals)) < 0.6] = np.nan
     spot = find_break_point(points, normals, CONFIG)
@@ -118,7 +97,7 @@ def test_partly_unknown_normals_are_planned_from_the_known_ones_without_open3d(m
 
 
 def test_larger_patch_radius_needs_more_area_before_a_patch_counts():
-    points, normals = _sample(_box((0.6, 0.6, 0.6)))
+    points, normals = _sample(box((0.6, 0.6, 0.6)))
     strict = PlanningConfig(min_patch_area_m2=1.0)
     assert find_break_point(points, normals, strict).hard
     assert not find_break_point(points, normals, CONFIG).hard
@@ -188,8 +167,7 @@ def test_sparse_voxel_grid_gives_the_dense_grids_break_point(monkeypatch):
     # search in its sorted cell codes instead; the answer must not depend on which.
     import edge.planning.break_point as break_point
 
-    points, normals = _sample(_prism([(0.0, 0.0), (0.8, 0.0), (0.8, 0.7), (0.4, 0.4),
-                                      (0.0, 0.4)], depth_m=0.8))
+    points, normals = _sample(prism(SLOPED_PROFILE_XZ, depth_m=0.8))
     dense = find_break_point(points, normals, CONFIG)
     monkeypatch.setattr(break_point, "_DENSE_GRID_CELLS", 0)
     sparse = find_break_point(points, normals, CONFIG)

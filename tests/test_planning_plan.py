@@ -7,6 +7,7 @@ import open3d as o3d
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mesh_support import SLOPED_PROFILE_XZ, box, prism
 
 from edge.config import load_config
 from edge.model import FusedCloud, Plan, Rock, Segmentation
@@ -15,27 +16,9 @@ from edge.planning import make_plan
 CONFIG = load_config()  # mesh_m = 0.5, top_z = 0
 
 
-def _box(size_m, centre_xy, base_z=0.0) -> o3d.geometry.TriangleMesh:
-    mesh = o3d.geometry.TriangleMesh.create_box(*size_m)
-    return mesh.translate((centre_xy[0] - size_m[0] / 2, centre_xy[1] - size_m[1] / 2, base_z))
-
-
 def _sloped(corner_xy) -> o3d.geometry.TriangleMesh:
     """0.8 x 0.8 m: a plateau at 0.4 m on its low-x half, a slope up to 0.7 m on the other."""
-    profile = [(0.0, 0.0), (0.8, 0.0), (0.8, 0.7), (0.4, 0.4), (0.0, 0.4)]
-    n = len(profile)
-    vertices = [(x, 0.0, z) for x, z in profile] + [(x, 0.8, z) for x, z in profile]
-    triangles = []
-    for i in range(n):
-        j = (i + 1) % n
-        triangles += [(i, n + j, j), (i, n + i, n + j)]  # outward
-    for i in range(1, n - 1):
-        triangles += [(0, i, i + 1), (n, n + i + 1, n + i)]
-    mesh = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.array(vertices, dtype=float)),
-        o3d.utility.Vector3iVector(np.array(triangles)),
-    )
-    return mesh.translate((corner_xy[0], corner_xy[1], 0.0))
+    return prism(SLOPED_PROFILE_XZ, depth_m=0.8).translate((corner_xy[0], corner_xy[1], 0.0))
 
 
 def _scene(meshes, points_per_rock: int = 12000):
@@ -64,10 +47,10 @@ def _plan(points, normals, rocks, labels, **segmentation) -> Plan:
 
 
 SCENE = [
-    _box((0.7, 0.7, 0.6), (-0.8, -0.6)),  # oversize, top at 0.6
-    _box((1.2, 0.3, 0.3), (0.5, -0.9)),  # long and thin: passes lengthwise
-    _box((0.6, 0.6, 0.5), (0.6, 0.6), base_z=0.3),  # oversize, resting high: top at 0.8
-    _box((0.3, 0.3, 0.25), (-0.7, 0.8)),  # gravel
+    box((0.7, 0.7, 0.6), (-0.8, -0.6)),  # oversize, top at 0.6
+    box((1.2, 0.3, 0.3), (0.5, -0.9)),  # long and thin: passes lengthwise
+    box((0.6, 0.6, 0.5), (0.6, 0.6), base_z=0.3),  # oversize, resting high: top at 0.8
+    box((0.3, 0.3, 0.25), (-0.7, 0.8)),  # gravel
     _sloped((-0.4, 0.0)),  # oversize, top at 0.7
 ]
 
