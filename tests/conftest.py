@@ -8,6 +8,7 @@ import os
 import signal
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from process_support import live_children
@@ -44,3 +45,15 @@ def no_child_outlives_its_test() -> Iterator[None]:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         pytest.fail(f"child processes outlived the test: {left}")
+
+
+@pytest.fixture(scope="session")
+def simulated_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One scene of `edge simulate` (seed 11, the default config): scene_0000.ply, its
+    truth (.labels.npy, .json) and scene_0000/, both sensors' frames as a recording.
+    Read by the command tests of several modules; a test that alters it works on a copy."""
+    from edge.cli import main
+
+    directory = tmp_path_factory.mktemp("simulated")
+    assert main(["simulate", "--out", str(directory), "--scenes", "1", "--seed", "11"]) == 0
+    return directory

@@ -19,13 +19,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_CARD = ROOT / "edge" / "models" / "bev.card.json"
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    directory = tmp_path_factory.mktemp("sim")
-    assert main(["simulate", "--out", str(directory), "--scenes", "1", "--seed", "11"]) == 0
-    return directory
-
-
 def test_simulate_dataset_bev_is_readable_as_coco_and_yolo(tmp_path: Path) -> None:
     out = tmp_path / "data"
     assert main(["simulate", "--dataset", "bev", "--out", str(out), "--scenes", "2",
@@ -35,9 +28,9 @@ def test_simulate_dataset_bev_is_readable_as_coco_and_yolo(tmp_path: Path) -> No
 
 
 def test_detect_dataset_bev_writes_the_geometric_pipelines_auto_labels(
-        scene: Path, tmp_path: Path) -> None:
+        simulated_scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "labelled"
-    assert main(["detect", str(scene / "scene_0000"), "--out", str(out), "--dataset",
+    assert main(["detect", str(simulated_scene / "scene_0000"), "--out", str(out), "--dataset",
                  "bev"]) == 0
     plan = json.loads((out / "scene_0000_000000.json").read_text())
     assert plan["pipeline"] == "geometric" and "model" not in plan

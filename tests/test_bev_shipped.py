@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import pytest
 from bev_dataset_support import check_dataset
 
 from edge.cli import main
@@ -25,18 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_CARD = ROOT / "edge" / "models" / "bev.card.json"
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    directory = tmp_path_factory.mktemp("sim")
-    assert main(["simulate", "--out", str(directory), "--scenes", "1", "--seed", "11"]) == 0
-    return directory
-
-
 def test_detect_bev_on_a_simulated_scene_names_its_model_and_finds_the_rocks(
-        scene: Path, tmp_path: Path) -> None:
+        simulated_scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    ply = scene / "scene_0000.ply"
-    assert main(["detect", str(ply), str(scene / "scene_0000"), "--pipeline", "bev",
+    ply = simulated_scene / "scene_0000.ply"
+    assert main(["detect", str(ply), str(simulated_scene / "scene_0000"), "--pipeline", "bev",
                  "--out", str(out), "--dataset", "bev"]) == 0
     card = json.loads(SHIPPED_CARD.read_text())
     plan = json.loads((out / "scene_0000.json").read_text())
@@ -46,8 +38,8 @@ def test_detect_bev_on_a_simulated_scene_names_its_model_and_finds_the_rocks(
     points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
     labels = np.load(out / "scene_0000.labels.npy")
     assert labels.shape == (len(points),) and labels.max() == len(plan["rocks"]) - 1
-    truth = np.load(scene / "scene_0000.labels.npy")
-    document = json.loads((scene / "scene_0000.json").read_text())
+    truth = np.load(simulated_scene / "scene_0000.labels.npy")
+    document = json.loads((simulated_scene / "scene_0000.json").read_text())
     boulders = [rock["id"] for rock in document["rocks"]
                 if not rock["gravel"] and rock["n_points"] > 2000]
     assert boulders

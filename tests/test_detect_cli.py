@@ -7,21 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import pytest
 from perception_support import cloud_points
 
 from edge.cli import main
 
 ROCK_KEYS = {"id", "centroid", "extent", "n_points", "oversize", "break_point", "normal",
              "difficulty", "order"}
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    """One simulated scene (`edge simulate`): PLY, truth and a recording directory."""
-    directory = tmp_path_factory.mktemp("sim")
-    assert main(["simulate", "--out", str(directory), "--scenes", "1", "--seed", "5"]) == 0
-    return directory
 
 
 def _check_plan(path: Path, labels_path: Path, input_points: int) -> dict:
@@ -45,10 +36,10 @@ def _check_plan(path: Path, labels_path: Path, input_points: int) -> dict:
     return plan
 
 
-def test_simulated_scene_through_edge_detect_matches_the_truth(scene, tmp_path):
+def test_simulated_scene_through_edge_detect_matches_the_truth(simulated_scene, tmp_path):
     out = tmp_path / "out"
-    ply = scene / "scene_0000.ply"
-    assert main(["detect", str(ply), str(scene / "scene_0000"), "--out", str(out)]) == 0
+    ply = simulated_scene / "scene_0000.ply"
+    assert main(["detect", str(ply), str(simulated_scene / "scene_0000"), "--out", str(out)]) == 0
     points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
     plan = _check_plan(out / "scene_0000.json", out / "scene_0000.labels.npy", len(points))
     assert plan["source"] == str(ply) and plan["rocks"]
@@ -56,21 +47,21 @@ def test_simulated_scene_through_edge_detect_matches_the_truth(scene, tmp_path):
     _check_plan(out / "scene_0000_000000.json", out / "scene_0000_000000.labels.npy",
                 2 * 480 * 640)
     # The biggest rocks found are simulated rocks, not grate or air.
-    truth = np.load(scene / "scene_0000.labels.npy")
+    truth = np.load(simulated_scene / "scene_0000.labels.npy")
     labels = np.load(out / "scene_0000.labels.npy")
     assert (truth[labels == 0] >= 0).mean() > 0.95
 
 
-def test_a_recording_frame_is_placed_with_its_sensor_pose(scene, tmp_path):
-    frame = scene / "scene_0000" / "000000_left.npz"
+def test_a_recording_frame_is_placed_with_its_sensor_pose(simulated_scene, tmp_path):
+    frame = simulated_scene / "scene_0000" / "000000_left.npz"
     assert main(["detect", str(frame), "--out", str(tmp_path)]) == 0
     _check_plan(tmp_path / "000000_left.json", tmp_path / "000000_left.labels.npy", 480 * 640)
 
 
-def test_render_writes_the_view_of_each_plan_beside_it(scene, tmp_path):
+def test_render_writes_the_view_of_each_plan_beside_it(simulated_scene, tmp_path):
     import cv2
 
-    assert main(["detect", str(scene / "scene_0000.ply"), "--out", str(tmp_path),
+    assert main(["detect", str(simulated_scene / "scene_0000.ply"), "--out", str(tmp_path),
                  "--render"]) == 0
     plan = json.loads((tmp_path / "scene_0000.json").read_text())
     image = cv2.imread(str(tmp_path / "scene_0000.png"), cv2.IMREAD_COLOR)
@@ -80,14 +71,14 @@ def test_render_writes_the_view_of_each_plan_beside_it(scene, tmp_path):
     assert (red.sum() > 200) == (oversize > 0)  # oversize outlines drawn in red
 
 
-def test_a_recordings_labels_cover_the_pixels_the_checkerboard_left_out(scene, tmp_path):
+def test_a_recordings_labels_cover_the_pixels_the_checkerboard_left_out(simulated_scene, tmp_path):
     out = tmp_path / "out"
-    assert main(["detect", str(scene / "scene_0000"), "--out", str(out)]) == 0
+    assert main(["detect", str(simulated_scene / "scene_0000"), "--out", str(out)]) == 0
     labels = np.load(out / "scene_0000_000000.labels.npy").reshape(2, 480, 640)
     rows, cols = np.indices((480, 640))
     sampled = (rows + cols) % 2 == 0  # the default pixel_stride = 2
     for index, name in enumerate(["left", "right"]):
-        truth = np.load(scene / "scene_0000" / f"000000_{name}.npz")["truth_ids"]
+        truth = np.load(simulated_scene / "scene_0000" / f"000000_{name}.npz")["truth_ids"]
         found = labels[index] >= 0
         on_rock = truth >= 0
         assert found[on_rock & sampled].mean() > 0.8
@@ -137,8 +128,8 @@ def test_bad_inputs_are_reported_one_line_each_and_the_rest_processed(tmp_path, 
     assert (tmp_path / "out" / "good.json").exists()
 
 
-def test_a_frame_of_a_sensor_without_pose_is_a_bad_input(scene, tmp_path, capsys):
-    frame = np.load(scene / "scene_0000" / "000000_left.npz")
+def test_a_frame_of_a_sensor_without_pose_is_a_bad_input(simulated_scene, tmp_path, capsys):
+    frame = np.load(simulated_scene / "scene_0000" / "000000_left.npz")
     strange = tmp_path / "000000_middle.npz"
     np.savez(strange, **{key: frame[key] for key in frame.files})
     assert main(["detect", str(strange), "--out", str(tmp_path / "out")]) == 1
