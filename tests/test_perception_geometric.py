@@ -58,7 +58,7 @@ GRAVEL_AGAINST = ((0.0, 0.0, 0.45, 0.4, 0.45), (0.3, 0.25, 0.12, 0.12, 0.3))
 def test_gravel_in_a_boulders_box_is_kept_apart_by_the_concave_valley_between_them():
     cloud, result = _segment(GRAVEL_AGAINST)
     assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
-    # The seed's box rules alone (no boundary test) absorb the stone into the boulder.
+    # The paper's box rules alone (no boundary test) absorb the stone into the boulder.
     cloud, seed_rule = _segment(GRAVEL_AGAINST, merge_max_concave=1.0)
     assert len(seed_rule.rocks) == 1
 
@@ -150,11 +150,11 @@ def _two_patches(tilt: float):
 
 
 @pytest.mark.parametrize(("tilt", "merged"), [(0.3, True), (-0.3, False)])
-def test_pieces_with_a_long_convex_seam_merge_beyond_the_seed_distance(tilt, merged):
+def test_pieces_with_a_long_convex_seam_merge_beyond_the_merge_distance(tilt, merged):
     from edge.perception import geometric
     cells, normal, member, first, second = _two_patches(tilt)
     # Centroids 0.4 m apart (> merge_distance_m) and boxes that barely touch: the
-    # seed's rules keep the pieces apart; the long seam merges them unless a valley.
+    # paper's rules keep the pieces apart; the long seam merges them unless a valley.
     p = _config().pipeline.geometric
     assert len(set(geometric._merge(cells, normal, member, first, second, 0.02,
                                     p.model_copy(update={"merge_min_contacts": 0})))) == 2

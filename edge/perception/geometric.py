@@ -217,10 +217,11 @@ class _Voxels:
         not run from one rock onto the next. Returned per point (NaN for outliers):
         the planner's flat patches read them.
 
-        On a 600 000-point fused cloud this replaced a KD-tree search per cropped point
-        (Open3D's estimate_normals, 0.1-0.45 s) with one 3 x 3 covariance per voxel.
-        (Image normals masked the same way lost boulders on the frame path: 196 of 208
-        against 202 at 0.045, tuning seed 2 of the varied simulator.)"""
+        Per voxel, not per point: one 3 x 3 covariance per voxel, where Open3D's
+        estimate_normals searches a KD-tree per cropped point (0.1-0.45 s on a
+        600 000-point fused cloud). Not image normals: masked the same way, they lost
+        boulders on the frame path (196 of 208 against 202 at 0.045, tuning seed 2 of
+        the varied simulator)."""
         weight = self.grid.counts[self.linear].astype(np.float64)
         estimated, variation = kernels.voxel_normals(
             self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,

@@ -1,17 +1,15 @@
 """Compiled loops of the geometric segmenter (numba): voxel grid, flood fill, merges, labels.
 
-The seed's flood fill is sequential by nature (a voxel belongs to the first
-seed that reaches it), and binning, outlier counts and voxel means are one
-pass over the points each: as numpy array programs they cost a large
-temporary per step (a 12-byte cell per voxel of the whole grid, a row per
-neighbour offset). As compiled loops they touch each point and each
+The flood fill of Lampinen & Mattila 2021 is sequential by nature (a voxel
+belongs to the first seed that reaches it), and binning, outlier counts and
+voxel means are one pass over the points each: as numpy array programs they
+cost a large temporary per step (a 12-byte cell per voxel of the whole grid, a
+row per neighbour offset). As compiled loops they touch each point and each
 neighbour once, release the GIL (the service's other threads keep running)
 and are cached on disk after the first compile (`cache=True`; the systemd
 unit points NUMBA_CACHE_DIR at its cache directory).
 
-Arithmetic mirrors the numpy formulation it replaced operation by operation
-(float64 for binning and means, float32 for the neighbour tests), so results
-are the same to the bit.
+Arithmetic: float64 for binning and means, float32 for the neighbour tests.
 """
 
 from __future__ import annotations

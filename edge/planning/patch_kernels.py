@@ -6,11 +6,8 @@ the break point most of `make_plan`'s time. As compiled loops each point and
 each neighbour is touched once, the GIL is released (the service's CAN status
 thread keeps running), and the compiled code is cached on disk (`cache=True`).
 
-Arithmetic mirrors the numpy formulation it replaced operation by operation
-(the same float64 expressions in the same order, sums in point order, a
-3-term einsum as (x0 y0 + x2 y2) + x1 y1), and
-voxels keep their numbering (ascending grid cell), so the answers are the
-same to the bit.
+Arithmetic is float64 with sums in point order; voxels are numbered by
+ascending grid cell, so a cloud's plan is the same on every run.
 
 The grid: a point's cell is (point - lowest point) / voxel size, truncated, per
 axis, plus a margin of `pad` empty cells on every side, so that a neighbour up
@@ -30,7 +27,7 @@ import numpy as np
 
 from edge.union_find import component_labels, find_root
 
-#: error_model "numpy": float division by zero follows IEEE, as in the numpy it replaced
+#: error_model "numpy": float division by zero gives inf or NaN (IEEE), no exception
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
