@@ -17,14 +17,17 @@ from edge.cli import main
 from edge.files import PARTIAL
 
 ROOT = Path(__file__).resolve().parents[1]
+#: `edge record` on the default sim sensors without the station's processes: what these
+#: tests pin (refusals, appends, partial files) is the command's, not the simulator's
+IN_PROCESS = "[sim]\nprocess = false\n"
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    """One simulated scene: a PLY and a two-sensor recording directory."""
-    directory = tmp_path_factory.mktemp("scene")
-    assert main(["simulate", "--out", str(directory), "--scenes", "1", "--seed", "3"]) == 0
-    return directory
+def in_process(tmp_path_factory) -> str:
+    """A site config path: the default config with the simulator in the caller's process."""
+    site = tmp_path_factory.mktemp("site") / "in_process.toml"
+    site.write_text(IN_PROCESS)
+    return str(site)
 
 
 def _one_line(capsys, *names: object) -> str:
@@ -64,21 +67,23 @@ def test_a_config_that_is_not_utf8_is_one_line_exit_2(tmp_path, capsys, command)
 
 @pytest.mark.parametrize("damage", ["empty", "truncated"])
 def test_a_torn_recording_frame_is_one_line_exit_1_and_the_rest_is_detected(
-        scene, tmp_path, capsys, damage):
-    recording = _copy_recording(scene, tmp_path / "rec")
+        simulated_scene, tmp_path, capsys, damage):
+    recording = _copy_recording(simulated_scene, tmp_path / "rec")
     torn = next(path for path in recording.iterdir() if path.suffix == ".npz")
     data = torn.read_bytes()
     torn.write_bytes(b"" if damage == "empty" else data[:len(data) // 2])
     out = tmp_path / "out"
-    assert main(["detect", str(torn), str(scene / "scene_0000.ply"), "--out", str(out)]) == 1
+    assert main(["detect", str(torn), str(simulated_scene / "scene_0000.ply"), "--out",
+                 str(out)]) == 1
     _one_line(capsys, torn, "not a recording frame")
     assert (out / "scene_0000.json").is_file()  # the good input still went through
     assert main(["detect", str(recording), "--out", str(out)]) == 1
     _one_line(capsys, torn)
 
 
-def test_a_torn_frame_of_a_replayed_recording_is_one_line_at_start(scene, tmp_path, capsys):
-    recording = _copy_recording(scene, tmp_path / "rec")
+def test_a_torn_frame_of_a_replayed_recording_is_one_line_at_start(simulated_scene, tmp_path,
+                                                                   capsys):
+    recording = _copy_recording(simulated_scene, tmp_path / "rec")
     torn = next(path for path in recording.iterdir() if path.suffix == ".npz")
     torn.write_bytes(torn.read_bytes()[:100])
     site = tmp_path / "site.toml"
@@ -89,8 +94,8 @@ def test_a_torn_frame_of_a_replayed_recording_is_one_line_at_start(scene, tmp_pa
     _one_line(capsys, torn)
 
 
-def test_truth_ids_of_another_shape_is_a_bad_frame(scene, tmp_path, capsys):
-    recording = _copy_recording(scene, tmp_path / "rec")
+def test_truth_ids_of_another_shape_is_a_bad_frame(simulated_scene, tmp_path, capsys):
+    recording = _copy_recording(simulated_scene, tmp_path / "rec")
     path = next(path for path in recording.iterdir() if path.suffix == ".npz")
     with np.load(path) as data:
         arrays = dict(data)
@@ -100,22 +105,22 @@ def test_truth_ids_of_another_shape_is_a_bad_frame(scene, tmp_path, capsys):
     _one_line(capsys, path, "truth_ids has shape")
 
 
-def test_a_frame_set_short_of_a_sensor_is_an_error(scene, tmp_path, capsys):
-    recording = _copy_recording(scene, tmp_path / "rec")
+def test_a_frame_set_short_of_a_sensor_is_an_error(simulated_scene, tmp_path, capsys):
+    recording = _copy_recording(simulated_scene, tmp_path / "rec")
     (recording / "000000_right.npz").unlink()
     assert main(["detect", str(recording), "--out", str(tmp_path / "out")]) == 1
     _one_line(capsys, recording, "no file for sensor right", "000000_right.npz")
 
 
 def test_a_calibration_file_with_a_word_for_a_number_is_one_line_exit_2(
-        scene, tmp_path, capsys):
+        simulated_scene, tmp_path, capsys):
     calibration = tmp_path / "calibration.toml"
     calibration.write_text('[sensors.left]\ntransform = [[1.0, 0.0, 0.0, 0.0], '
                            '[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 3.0], '
                            '[0.0, 0.0, 0.0, 1.0]]\nfitness = "high"\n')
     site = tmp_path / "site.toml"
     site.write_text(f'[calibration]\nfile = "{calibration}"\n')
-    frame = scene / "scene_0000" / "000000_left.npz"
+    frame = simulated_scene / "scene_0000" / "000000_left.npz"
     assert main(["detect", str(frame), "--config", str(site),
                  "--out", str(tmp_path / "out")]) == 2
     _one_line(capsys, calibration, "fitness", "'high'")
@@ -124,14 +129,16 @@ def test_a_calibration_file_with_a_word_for_a_number_is_one_line_exit_2(
 @pytest.mark.parametrize("command", [
     ["detect", "PLY", "--out", "OUT"],
     ["simulate", "--scenes", "1", "--out", "OUT"],
-    ["record", "--frames", "1", "--out", "OUT"],
+    ["record", "--frames", "1", "--out", "OUT", "--config", "SITE"],
 ])
 def test_an_out_that_is_a_file_is_exit_2_and_one_under_a_file_exit_1(
-        scene, tmp_path, capsys, command):
+        simulated_scene, in_process, tmp_path, capsys, command):
     taken = tmp_path / "taken"
     taken.write_text("not a directory\n")
     for out, status in ((taken, 2), (taken / "sub", 1)):
-        argv = [str(out) if arg == "OUT" else str(scene / "scene_0000.ply") if arg == "PLY"
+        argv = [str(out) if arg == "OUT"
+                else str(simulated_scene / "scene_0000.ply") if arg == "PLY"
+                else in_process if arg == "SITE"
                 else arg for arg in command]
         assert main(argv) == status
         _one_line(capsys, out)
@@ -153,20 +160,20 @@ def _full_after(monkeypatch, name: str, calls: int) -> None:
     monkeypatch.setattr(np, name, writer)
 
 
-def test_detect_on_a_full_disk_is_one_line_and_leaves_no_output(scene, tmp_path, capsys,
+def test_detect_on_a_full_disk_is_one_line_and_leaves_no_output(simulated_scene, tmp_path, capsys,
                                                                  monkeypatch):
     _full_after(monkeypatch, "save", 0)
     out = tmp_path / "out"
-    assert main(["detect", str(scene / "scene_0000.ply"), "--out", str(out)]) == 1
+    assert main(["detect", str(simulated_scene / "scene_0000.ply"), "--out", str(out)]) == 1
     _one_line(capsys, out / "scene_0000.labels.npy", "No space left on device")
     assert list(out.iterdir()) == []
 
 
 def test_record_on_a_full_disk_is_one_line_and_leaves_only_whole_frames(
-        tmp_path, capsys, monkeypatch):
+        in_process, tmp_path, capsys, monkeypatch):
     _full_after(monkeypatch, "savez_compressed", 3)
     out = tmp_path / "rec"
-    assert main(["record", "--frames", "3", "--out", str(out)]) == 1
+    assert main(["record", "--frames", "3", "--out", str(out), "--config", in_process]) == 1
     _one_line(capsys, out, "No space left on device")
     _no_partials(out)
     kept = list(frame_files(out))
@@ -175,25 +182,31 @@ def test_record_on_a_full_disk_is_one_line_and_leaves_only_whole_frames(
         read_frame(path)  # whole
 
 
-def test_record_refuses_a_directory_in_use_unless_appending_or_overwriting(tmp_path, capsys):
+def test_record_refuses_a_directory_in_use_unless_appending_or_overwriting(
+        in_process, tmp_path, capsys):
     out = tmp_path / "rec"
-    assert main(["record", "--frames", "2", "--out", str(out)]) == 0
+
+    def record(frames: int, *flags: str) -> int:
+        return main(["record", "--frames", str(frames), "--out", str(out), *flags,
+                     "--config", in_process])
+
+    assert record(2) == 0
     capsys.readouterr()
-    assert main(["record", "--frames", "1", "--out", str(out)]) == 2
+    assert record(1) == 2
     _one_line(capsys, out, "--append", "--overwrite")
-    assert main(["record", "--frames", "2", "--out", str(out), "--append"]) == 0
+    assert record(2, "--append") == 0
     seqs = sorted({seq for seq, _, _ in frame_files(out)})
     assert len(seqs) == 4 and seqs == sorted(set(seqs))  # the second session's follow on
     assert seqs[2] > seqs[1]
-    assert main(["record", "--frames", "1", "--out", str(out), "--overwrite"]) == 0
+    assert record(1, "--overwrite") == 0
     assert len({seq for seq, _, _ in frame_files(out)}) == 1
 
 
-def test_record_appends_only_to_a_recording_of_the_same_sensors(tmp_path, capsys):
+def test_record_appends_only_to_a_recording_of_the_same_sensors(in_process, tmp_path, capsys):
     out = tmp_path / "rec"
-    assert main(["record", "--frames", "1", "--out", str(out)]) == 0
+    assert main(["record", "--frames", "1", "--out", str(out), "--config", in_process]) == 0
     site = tmp_path / "site.toml"
-    site.write_text('[sensors.left]\nserial = "OTHER"\n')
+    site.write_text(IN_PROCESS + '[sensors.left]\nserial = "OTHER"\n')
     capsys.readouterr()
     assert main(["record", "--frames", "1", "--out", str(out), "--append",
                  "--config", str(site)]) == 2
