@@ -132,13 +132,15 @@ def test_two_devices_stream_at_once_through_one_shared_harvester(viky, device_fa
     assert all(b > a for a, b in zip(ids["0"], ids["0"][1:], strict=False))
 
 
-def test_2000_frames_stream_without_buffer_starvation(device_factory):
+def test_a_hundred_times_the_buffer_pool_streams_without_buffer_starvation(device_factory):
+    # 4 buffers (GenICamDevice's num_buffers): a buffer not queued back would stall the
+    # stream within 4 frames; 400 at 200 Hz is 2 s
     device = device_factory("2")
-    seqs = [device.fetch(2.0).seq for _ in range(2000)]
+    seqs = [device.fetch(2.0).seq for _ in range(400)]
     stats = device.stats()
-    assert stats["frames"] == 2000 and stats["timeout"] == 0 and stats["reconnects"] == 0
+    assert stats["frames"] == 400 and stats["timeout"] == 0 and stats["reconnects"] == 0
     # seq keeps the device's frame-id gaps: it advances by 1 + frames missed
-    assert seqs[-1] - seqs[0] == 1999 + stats["sequence_gap"]
+    assert seqs[-1] - seqs[0] == 399 + stats["sequence_gap"]
 
 
 def test_a_fetch_timeout_is_a_counted_drop_not_a_hang(device_factory):
