@@ -1,7 +1,8 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
-pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 80 s; its resident
+pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 45 s; its resident
 memory and its helper processes', read from /proc/PID/status, must stay flat after
-warm-up.
+warm-up. A leak of the loop's size (a frame, a cloud per frame set) shows within seconds;
+the slow drift a 30-minute run would show is benchmarks/bench_service.py's to measure.
 
 The scene is held still (no simulated strikes, no new loads): every new load makes the
 simulator and Open3D build differently sized scenes and trees, which raises the
@@ -10,6 +11,7 @@ itself (docs/operations.md has both measurements)."""
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -23,12 +25,14 @@ from pathlib import Path
 from process_support import rss_mib, spawned_children
 
 ROOT = Path(__file__).resolve().parent.parent
-WARMUP_S = 20.0
-#: the residual worker starts with the first residual (10 s) and imports Open3D: on a
-#: loaded machine it can still be growing at WARMUP_S
-HELPERS_WARMUP_S = 40.0
-SOAK_S = 80.0
-SAMPLE_S = 4.0
+WARMUP_S = 15.0
+SOAK_S = 45.0
+SAMPLE_S = 3.0
+#: the residual worker starts with the first residual and imports Open3D: its floor counts
+#: from the first residual reported, over at least this span (later residuals every 5 s)
+HELPERS_SPAN_S = 24.0
+#: the first residual at idle priority on a loaded machine
+RESIDUAL_DEADLINE_S = 180.0
 #: allowed rise of the RSS floor (not the peak: allocator noise) from the first to the last
 #: third after warm-up; measured on a still scene: about +11 MiB in 100 s
 GROWTH_LIMIT_MIB = 30.0
@@ -61,9 +65,9 @@ def sample(url: str, name: str) -> float:
 
 def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> None:
     site = tmp_path / "site.toml"
-    # the registration residual every 10 s: its first full-resolution computation sets
-    # the allocator's high-water mark inside the warm-up, the later ones must not grow it
-    site.write_text('[metrics]\nport = 0\nregistration_interval_s = 10.0\n[ui]\nport = 0\n'
+    # the registration residual every 5 s: its first full-resolution computation sets
+    # the helpers' high-water mark, the later ones must not grow it
+    site.write_text('[metrics]\nport = 0\nregistration_interval_s = 5.0\n[ui]\nport = 0\n'
                     '[can]\nchannel = "soak"\n'
                     '[boom_sim]\nenabled = false\n[sim]\nload_interval_s = 1000000.0\n')
     env = {**os.environ, "MALLOC_ARENA_MAX": "2"}
@@ -83,17 +87,26 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
             time.sleep(0.1)
         url = f"http://127.0.0.1:{ports[0]}/metrics"
         start = time.monotonic()
-        while (elapsed := time.monotonic() - start) < SOAK_S:
+        first_residual_s = None
+        while True:
+            elapsed = time.monotonic() - start
             assert proc.poll() is None, "".join(stderr)
             samples.append((elapsed, rss_mib(proc.pid)))
             helpers.append((elapsed, children_rss_mib(proc.pid)))
             frames.append(sample(url, "rockbreaker_frames_total"))
+            if first_residual_s is None and math.isfinite(
+                    sample(url, "rockbreaker_registration_rmse_meters")):
+                first_residual_s = elapsed
+            if (elapsed >= SOAK_S and first_residual_s is not None
+                    and elapsed >= first_residual_s + HELPERS_SPAN_S):
+                break
+            assert elapsed < RESIDUAL_DEADLINE_S, "no registration residual: " + "".join(stderr)
             time.sleep(SAMPLE_S)
         processed = sample(url, "rockbreaker_frame_sets_processed_total")
         stalls = sample(url, "rockbreaker_stage_stalls_total")
         residual_m = sample(url, "rockbreaker_registration_rmse_meters")
         proc.send_signal(signal.SIGTERM)
-        status = proc.wait(timeout=20.0)
+        status = proc.wait(timeout=60.0)  # a stop on a loaded machine
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -101,7 +114,7 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     growth = floor_growth_mib(samples, WARMUP_S)
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
     assert all(mib > 0 for t, mib in helpers if t >= WARMUP_S), helpers  # the station
-    growth = floor_growth_mib(helpers, HELPERS_WARMUP_S)
+    growth = floor_growth_mib(helpers, first_residual_s)
     assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS floor rose {growth:.0f} MiB: {helpers}"
     # the residual worker answered (the two sensors' noise, not misalignment)
     assert 0.0 < residual_m < 0.02
