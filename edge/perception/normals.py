@@ -58,8 +58,7 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
         first_row, last_row, first_col, last_col = pixel_bounds
         top, bottom = max(first_row - margin, 0), min(last_row + 1 + margin, height)
         left, right = max(first_col - margin, 0), min(last_col + 1 + margin, width)
-    image, valid = _zero_invalid(np.ascontiguousarray(xyz_m[top:bottom, left:right],
-                                                      dtype=np.float32))
+    image, valid = _zero_invalid(xyz_m[top:bottom, left:right])
     speckle = np.zeros(image.shape[:2], dtype=np.bool_)
     if speckle_m > 0:
         _drop_speckles(image, cv2.medianBlur(image, 3), valid, np.float32(speckle_m), speckle)
@@ -73,10 +72,12 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
 
 @_jit
 def _zero_invalid(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(copy of the image with invalid pixels zeroed, 255 where valid): box sums over
-    the copy and the mask give the valid pixels' sum and count per window."""
+    """(float32 copy of the image, any layout (the region of a larger one), with invalid
+    pixels zeroed; 255 where valid): box sums over the copy and the mask give the valid
+    pixels' sum and count per window. The one pass is the region's only copy (a
+    contiguous copy made first cost as much again)."""
     height, width = xyz.shape[:2]
-    image = np.empty_like(xyz)
+    image = np.empty((height, width, 3), dtype=np.float32)
     valid = np.empty((height, width), dtype=np.uint8)
     for row in range(height):
         for col in range(width):
