@@ -27,9 +27,13 @@ one core), the helper processes' (the simulator's beside the service's), and the
 share of the machine's processors busy over the run (what other jobs took).
 `--profile S` samples the interpreter lock with py-spy for S seconds in the middle of
 the run (`pip install .[bench]`): samples by thread and the functions holding it.
+`--priority N` runs it at nice N in a scheduler group of its own (see `take_priority`);
+the nice levels it ran at are in the figures either way. The metrics endpoint and the
+operator page listen on ports the system picks.
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--mode both|replay|sim]
-        [--config FILE] [--profile 20] [--json OUT] [--results DIR | --no-results]
+        [--config FILE] [--profile 20] [--priority -10] [--json OUT]
+        [--results DIR | --no-results]
 """
 
 from __future__ import annotations
@@ -259,8 +263,16 @@ def summarize_profile(path: Path, seconds: float, top: int = 15) -> dict:
 # --- one mode --------------------------------------------------------------------------
 
 
+def on_free_ports(config: Config) -> Config:
+    """`config` with its metrics endpoint and operator page on ports the system picks: a
+    benchmark must not fail, or measure another service, because a port is taken."""
+    return config.model_copy(update={
+        "metrics": config.metrics.model_copy(update={"port": 0}),
+        "ui": config.ui.model_copy(update={"port": 0})})
+
+
 def run_mode(mode: str, args: argparse.Namespace) -> dict:
-    config = load_config(args.config)
+    config = on_free_ports(load_config(args.config))
     recording = None
     if mode == "replay":
         recording = ensure_recording(args)
@@ -360,6 +372,7 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         lat, aimed = np.array([np.nan]), np.array([True])
     return {
         "machine": describe_machine(),
+        "priority": priority(),
         "duration_s": args.duration,
         "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
         "frames": frames,
@@ -455,6 +468,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="replay mode: scale of the half-normal extra delay, s")
     parser.add_argument("--profile", type=float, default=0.0,
                         help="seconds of py-spy interpreter-lock samples mid-run (0: none)")
+    parser.add_argument("--priority", type=int, default=None,
+                        help="run at this nice level in a scheduler group of its own "
+                             "(a new session whose autogroup gets the same nice; "
+                             "negative needs root)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--results", type=Path, default=RESULTS_DIR,
                         help="write the run's figures as one new file in this directory")
@@ -475,8 +492,45 @@ def commit() -> str:
     return head + ("-dirty" if dirty else "")
 
 
+AUTOGROUP = Path("/proc/self/autogroup")
+
+
+def take_priority(nice: int, argv: list[str]) -> None:
+    """Run this benchmark at `nice` against the machine's other work. With the kernel's
+    autogroups (sched_autogroup_enabled) a nice level orders threads only within their
+    session's group, and each session's group gets an equal share whatever the nice of
+    its processes: `nice -n -10` alone left the service a third of a core beside seven
+    sessions' jobs at nice 15. So the benchmark runs in a session of its own (re-executed
+    under `setsid --wait` when it leads its process group) whose group gets `nice` too."""
+    if os.getsid(0) != os.getpid():
+        try:
+            os.setsid()
+        except PermissionError:  # a process group leader: setsid(1) forks first
+            code = subprocess.run(["setsid", "--wait", sys.executable, __file__, *argv]
+                                  ).returncode
+            raise SystemExit(code) from None
+    try:
+        if AUTOGROUP.exists():
+            AUTOGROUP.write_text(f"{nice}\n")
+        os.setpriority(os.PRIO_PROCESS, 0, nice)  # before any thread: threads inherit it
+    except OSError as exc:
+        raise SystemExit(f"bench_service: --priority {nice}: {exc.strerror or exc}") from None
+
+
+def priority() -> dict:
+    """This process's nice level and its scheduler autogroup's (None without autogroups)."""
+    try:
+        group = AUTOGROUP.read_text().split()
+        group_nice = int(group[-1]) if group else None
+    except (OSError, ValueError):
+        group_nice = None
+    return {"nice": os.getpriority(os.PRIO_PROCESS, 0), "autogroup_nice": group_nice}
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    if args.priority is not None:
+        take_priority(args.priority, list(argv if argv is not None else sys.argv[1:]))
     begun = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     checked_out = commit()  # before the run: the tree may move while it runs
     if args.mode == "both":
@@ -495,7 +549,7 @@ def main(argv: list[str] | None = None) -> None:
     document = {"command": " ".join(["benchmarks/bench_service.py",
                                      *(argv if argv is not None else sys.argv[1:])]),
                 "commit": checked_out, "started": begun,
-                "machine": describe_machine(), "modes": modes,
+                "machine": describe_machine(), "priority": priority(), "modes": modes,
                 "summary": {mode: summary(result) for mode, result in modes.items()}}
     text = json.dumps(document if args.mode == "both" else modes[args.mode], indent=2)
     print(json.dumps(document["summary"], indent=2))
