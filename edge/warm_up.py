@@ -4,9 +4,9 @@ numba compiles a kernel on its first call: seconds, once per installation,
 since the machine code is cached on disk (next to the sources, or in
 NUMBA_CACHE_DIR: the systemd unit's cache directory). Every new process still
 loads it from that cache on the first call, a few tenths of a second. Running
-fusion, the configured segmenter and the planner once on a small synthetic
-frame at start-up moves that cost before the sensors start, so the first real
-frame set meets its deadline; install.sh runs it once so that not even the
+fusion, the dust score, the configured segmenter and the planner once on a small
+synthetic frame at start-up moves that cost before the sensors start, so the first
+real frame set meets its deadline; install.sh runs it once so that not even the
 first start after an install compiles.
 """
 
@@ -44,6 +44,7 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     `on_stage(name)` is called as each stage (fusion, segmentation, planning) begins;
     `segmenter`: the one the service will use (default: made from the config), so a
     model's session is made once."""
+    from edge.health.dust import DustMonitor
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
     from edge.planning import make_plan
@@ -53,6 +54,7 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     frame_set = FrameSet(0, {"warm-up": _dome_frame(config)})
     announce("fusion")
     cloud = fuse(frame_set, {"warm-up": np.eye(4)}, config)
+    DustMonitor(config, np.eye(4)).update(frame_set.frames["warm-up"])  # each frame's too
     announce(f"segmentation ({config.pipeline.name})")
     segmenter = create_segmenter(config) if segmenter is None else segmenter
     segmentation = segmenter.segment(cloud)

@@ -15,6 +15,7 @@ import enum
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from edge.config import Config
@@ -73,26 +74,34 @@ class DustMonitor:
         depth was not computed)."""
         if frame.xyz_m is None:
             return None
-        xyz = np.asarray(frame.xyz_m[::STRIDE, ::STRIDE], dtype=np.float64).reshape(-1, 3)
-        valid = np.isfinite(xyz).all(axis=1)
-        n_pixels = max(1, valid.size)
-        n_valid = int(valid.sum())
-        valid_ratio = n_valid / n_pixels
+        # one compiled signature whatever the driver's dtypes (warm_up loads it at start)
+        xyz = np.ascontiguousarray(frame.xyz_m[::STRIDE, ::STRIDE], dtype=np.float64)
+        height, width = xyz.shape[:2]
+        # a new resolution: every pixel's range history starts over
+        fresh = self._mean_range is None or self._mean_range.shape != (height * width,)
+        if fresh:
+            self._mean_range = np.full(height * width, np.nan)
+            self._var_range = np.zeros(height * width)
+            self._age = np.zeros(height * width, dtype=np.int32)
+        confidence = (np.full((height, width), np.inf, dtype=np.float32)
+                      if frame.confidence is None else np.ascontiguousarray(
+                          frame.confidence[::STRIDE, ::STRIDE], dtype=np.float32))
+        n_valid, n_low, n_air, noise_m = _tof_scores(
+            xyz, confidence, float(self._health.low_confidence),
+            self._rotation[2].copy(), float(self._translation[2]), self._top_z,
+            self._top_z + self._health.air_margin_m, self._mean_range, self._var_range,
+            self._age, fresh)
+        valid_ratio = n_valid / max(1, height * width)
         # a stereo pair's depth is valid on fewer pixels than a blaze's in clear air
         clear = (self._health.stereo_valid_ratio_clear if "left" in frame.images
                  else self._health.valid_ratio_clear)
         missing = _clip01((clear - valid_ratio) / clear)
-        low_confidence = 0.0
-        if frame.confidence is not None and n_valid:
-            confidence = frame.confidence[::STRIDE, ::STRIDE].reshape(-1)
-            low_confidence = float((confidence[valid] < self._health.low_confidence).mean())
-        world_z = np.full(xyz.shape[0], np.nan)
-        world_z[valid] = xyz[valid] @ self._rotation[2] + self._translation[2]
-        air = 0.0
-        if n_valid:
-            air_ratio = float((world_z[valid] > self._top_z + self._health.air_margin_m).mean())
-            air = _clip01(air_ratio / self._health.air_ratio_full)
-        bar_noise = self._bar_noise_score(xyz, valid, world_z)
+        low_confidence = n_low / n_valid if frame.confidence is not None and n_valid else 0.0
+        air = _clip01(n_air / n_valid / self._health.air_ratio_full) if n_valid else 0.0
+        bar_noise = 0.0
+        if noise_m == noise_m:  # NaN: no bar-top pixel with a settled history
+            clear_m, full_m = self._health.bar_noise_clear_m, self._health.bar_noise_full_m
+            bar_noise = _clip01((noise_m - clear_m) / (full_m - clear_m))
         image = (image_dust_score(frame.images["left"], self._health.image_contrast_clear,
                                   self._health.image_texture_clear)
                  if "left" in frame.images else 0.0)
@@ -101,37 +110,55 @@ class DustMonitor:
         self._index = raw if self._index is None else (1 - weight) * self._index + weight * raw
         return DustReading(self._index, raw, missing, low_confidence, air, bar_noise, image)
 
-    def _bar_noise_score(self, xyz: np.ndarray, valid: np.ndarray, world_z: np.ndarray) -> float:
-        """Temporal range jitter on the bar tops, from a per-pixel running variance.
 
-        A jump larger than NOISE_JUMP_M (a return in the air, a rock that moved)
-        restarts that pixel's history instead of entering its variance: the air
-        score counts such returns, and a moved rock is not noise.
-        """
-        range_m = np.where(valid, np.linalg.norm(xyz, axis=1), np.nan)
-        if (self._mean_range is None or self._var_range is None or self._age is None
-                or self._mean_range.shape != range_m.shape):  # a new resolution: start over
-            self._mean_range = range_m.copy()
-            self._var_range = np.zeros_like(range_m)
-            self._age = np.zeros(range_m.shape, dtype=np.int32)
-            return 0.0
-        delta = range_m - self._mean_range
-        restart = valid & ~(np.abs(delta) <= NOISE_JUMP_M)
-        update = valid & ~restart
-        self._mean_range[restart] = range_m[restart]
-        self._var_range[restart] = 0.0
-        self._age[restart] = 0
-        self._mean_range[update] += NOISE_ALPHA * delta[update]
-        self._var_range[update] = (1 - NOISE_ALPHA) * (self._var_range[update]
-                                                       + NOISE_ALPHA * delta[update] ** 2)
-        self._age[update] += 1
-        on_bars = (update & (self._age >= NOISE_WARMUP_FRAMES)
-                   & (np.abs(world_z - self._top_z) < BAR_TOP_TOLERANCE_M))
-        if not on_bars.any():
-            return 0.0
-        noise_m = float(np.sqrt(np.median(self._var_range[on_bars])))
-        clear, full = self._health.bar_noise_clear_m, self._health.bar_noise_full_m
-        return _clip01((noise_m - clear) / (full - clear))
+@numba.njit(cache=True, nogil=True)
+def _tof_scores(xyz: np.ndarray, confidence: np.ndarray, low_confidence: float,
+                rotation_z: np.ndarray, translation_z: float, top_z: float, air_z: float,
+                mean_range: np.ndarray, var_range: np.ndarray, age: np.ndarray,
+                fresh: bool) -> tuple[int, int, int, float]:
+    """One pass over the subsampled range image (its pixels in row-major order are the
+    entries of the per-pixel history arrays, updated in place): (valid pixels, valid
+    ones below `low_confidence`, valid ones above `air_z` in the world, bar-top range
+    noise in metres or NaN). A single compiled loop, where two dozen numpy steps on
+    these few thousand pixels held the interpreter lock for most of a millisecond per
+    frame, right when the perception stage starts on the frame set (measured).
+
+    Bar noise: the temporal range jitter on the bar tops, from a per-pixel running
+    variance (`fresh`: histories start with this frame, no score). A jump larger than
+    NOISE_JUMP_M (a return in the air, a rock that moved) restarts that pixel's
+    history instead of entering its variance: the air score counts such returns, and
+    a moved rock is not noise."""
+    height, width = xyz.shape[:2]
+    settled = np.empty(height * width)
+    n_valid = n_low = n_air = n_settled = 0
+    for row in range(height):
+        for col in range(width):
+            at = row * width + col
+            x, y, z = xyz[row, col, 0], xyz[row, col, 1], xyz[row, col, 2]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                continue
+            n_valid += 1
+            if confidence[row, col] < low_confidence:
+                n_low += 1
+            world_z = x * rotation_z[0] + y * rotation_z[1] + z * rotation_z[2] + translation_z
+            if world_z > air_z:
+                n_air += 1
+            range_m = np.sqrt(x * x + y * y + z * z)
+            if fresh:
+                mean_range[at] = range_m
+                continue
+            delta = range_m - mean_range[at]
+            if not abs(delta) <= NOISE_JUMP_M:
+                mean_range[at], var_range[at], age[at] = range_m, 0.0, 0
+                continue
+            mean_range[at] += NOISE_ALPHA * delta
+            var_range[at] = (1 - NOISE_ALPHA) * (var_range[at] + NOISE_ALPHA * delta * delta)
+            age[at] += 1
+            if age[at] >= NOISE_WARMUP_FRAMES and abs(world_z - top_z) < BAR_TOP_TOLERANCE_M:
+                settled[n_settled] = var_range[at]
+                n_settled += 1
+    noise_m = np.sqrt(np.median(settled[:n_settled])) if n_settled else np.nan
+    return n_valid, n_low, n_air, noise_m
 
 
 def image_contrast_texture(image: np.ndarray) -> tuple[float, float]:
