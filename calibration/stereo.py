@@ -28,6 +28,7 @@ from calibration.calfile import (
     read_calibration,
     write_calibration,
 )
+from edge.arguments import Number
 from edge.config import Config
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
@@ -136,7 +137,9 @@ def add_stereo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--right", nargs="+", type=Path, metavar="IMG")
     parser.add_argument("--board", type=board_size, required=True, metavar="COLSxROWS",
                         help="inner corners of the chessboard, e.g. 9x6")
-    parser.add_argument("--square-m", type=float, required=True, metavar="S",
+    # a chessboard square over a metre is no calibration board (a wrong unit, mm for m)
+    parser.add_argument("--square-m", type=Number(above=0.0, at_most=1.0), required=True,
+                        metavar="S",
                         help="side of one chessboard square in metres")
     parser.add_argument("--sensor", default="", metavar="NAME",
                         help="the stereo sensor's name in the config (recorded in the file)")
@@ -154,8 +157,6 @@ def _read_image(path: Path) -> np.ndarray:
 
 def run_stereo(args: argparse.Namespace, config: Config) -> int:
     """The `edge calibrate stereo` subcommand."""
-    if args.square_m <= 0:
-        raise CalibrationError(f"--square-m must be positive, got {args.square_m}")
     if args.pairs:
         paths = find_pairs(args.pairs)
     else:

@@ -9,6 +9,7 @@ import logging
 import sys
 
 from edge import __version__
+from edge.arguments import OneLineParser
 from edge.errors import CommandError, os_error_line
 
 log = logging.getLogger("edge")
@@ -28,9 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The parser; only the `selected` subcommand's module is imported."""
-    parser = argparse.ArgumentParser(prog="edge", description=__doc__)
+    parser = OneLineParser(prog="edge", description=__doc__)
     parser.add_argument("--version", action="version", version=f"edge {__version__}")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    parser.add_argument("--log-level", default="INFO", type=str.upper,
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         if name != selected:
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     selected = next((arg for arg in argv if arg in COMMANDS), None)
     args = build_parser(selected).parse_args(argv)
     logging.basicConfig(
-        level=args.log_level.upper(),
+        level=args.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )

@@ -10,7 +10,6 @@ its `driver` key from the driver registry.
 from __future__ import annotations
 
 import copy
-import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -607,15 +606,6 @@ def _describe(exc: ValidationError, sources: list[Path]) -> str:
             break
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     return f"{where}config key {key}: {message}{more}"
-
-
-def positive_seconds(value: float | None, option: str) -> float | None:
-    """A command-line duration: None, or a positive finite number (ConfigError otherwise:
-    `nan` compares false with everything and would pass a plain `> 0` test)."""
-    if value is not None and not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{option}: must be a positive finite number of seconds, "
-                          f"got {value!r}")
-    return value
 
 
 def merge_site(base: dict[str, Any], site: dict[str, Any]) -> dict[str, Any]:

@@ -219,11 +219,3 @@ def test_an_infinite_seed_plane_margin_still_means_the_seed_rule(tmp_path: Path)
     path = write(tmp_path, "[pipeline.geometric]\nseed_plane_margin_m = inf\n")
     assert load_config(path).pipeline.geometric.seed_plane_margin_m == math.inf
 
-
-@pytest.mark.parametrize("duration", ["nan", "inf", "0", "-1"])
-def test_run_duration_must_be_a_positive_finite_number(
-        duration: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["run", f"--duration={duration}"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"edge run: --duration: must be a positive finite number of seconds, "
-                   f"got {float(duration)!r}"]

@@ -35,20 +35,11 @@ from calibration.registration import RegistrationError, grate_top_agreement, reg
 from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
 from drivers.sim_config import SimSensorConfig
+from edge.arguments import Numbers
 from edge.config import CalibrationConfig, Config, ConfigError, load_config
 from edge.geometry import look_at_transform
 
 DEFAULT_OUT = "calibration.toml"
-
-
-def _origin(text: str) -> np.ndarray:
-    try:
-        values = [float(part) for part in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != 3:
-        raise argparse.ArgumentTypeError(f"--origin wants X,Y,Z in metres, got {text!r}")
-    return np.array(values)
 
 
 def _ply(text: str) -> tuple[str, str]:
@@ -70,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coarse", choices=("auto", "features"), default="auto",
                         help="auto: --init, else the config's position_m/look_at_m, else "
                              "FPFH features; features: FPFH features only")
-    parser.add_argument("--origin", type=_origin, metavar="X,Y,Z",
+    parser.add_argument("--origin", type=Numbers(3, "X,Y,Z in metres"), metavar="X,Y,Z",
                         help="world origin in the grate-centred frame (default: grate centre)")
     parser.add_argument("--out", metavar="FILE",
                         help=f"calibration file to write (--check: to read); default "
@@ -222,7 +213,8 @@ def _calibrate(args: argparse.Namespace, config: Config) -> int:
         if len(clouds) < 2:
             raise CalibrationError(f"need at least two sensors, got {sorted(clouds)}")
         rough = _rough_poses(args, config, list(clouds))
-        calibration, adjustment = solve(clouds, config, rough, args.origin, bar)
+        origin = None if args.origin is None else np.array(args.origin)
+        calibration, adjustment = solve(clouds, config, rough, origin, bar)
     if previous is not None:
         calibration = replace(calibration, stereo=previous.stereo, boom=previous.boom)
     write_calibration(out, calibration)

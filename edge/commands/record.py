@@ -20,16 +20,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from edge.arguments import COUNT, SECONDS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="site config merged over service.toml")
-    parser.add_argument("--frames", type=int, required=True, help="frames to record per sensor")
+    parser.add_argument("--frames", type=COUNT, required=True, help="frames to record per sensor")
     parser.add_argument("--out", required=True, type=Path, help="recording directory")
     parser.add_argument("--preload", action="store_true",
                         help="replay sensors decode their recording once at start "
                              "(config key sensors.NAME.preload)")
     parser.add_argument(
-        "--timeout", type=float, default=2.0, help="seconds to wait for one frame (default 2)"
+        "--timeout", type=SECONDS, default=2.0, help="seconds to wait for one frame (default 2)"
     )
     existing = parser.add_mutually_exclusive_group()
     existing.add_argument("--append", action="store_true",
@@ -48,9 +50,6 @@ def run(args: argparse.Namespace) -> int:
     from edge.config import load_config
     from edge.stereo.sensor import is_stereo
 
-    if args.frames < 1:
-        print("edge record: --frames must be at least 1", file=sys.stderr)
-        return 2
     config = load_config(args.config)
     if args.preload:
         from drivers.replay import preloaded

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 
-from edge.config import load_config, positive_seconds
+from edge.arguments import SECONDS
+from edge.config import load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="site config merged over the built-in service.toml")
-    parser.add_argument("--duration", metavar="SECONDS", type=float, default=None,
+    parser.add_argument("--duration", metavar="SECONDS", type=SECONDS, default=None,
                         help="stop after this many seconds (default: run until signalled)")
     parser.add_argument("--preload", action="store_true",
                         help="replay sensors decode their recording once at start and hold it "
@@ -22,7 +23,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    duration_s = positive_seconds(args.duration, "--duration")
     config = load_config(args.config)
     if args.preload:
         from drivers.replay import preloaded
@@ -30,4 +30,4 @@ def run(args: argparse.Namespace) -> int:
         config = preloaded(config)
     from edge.service.app import App
 
-    return App(config).run(duration_s)
+    return App(config).run(args.duration)

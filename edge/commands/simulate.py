@@ -28,7 +28,7 @@ from drivers.sim import SimWorld
 from drivers.sim.layout import scene_layout
 from drivers.sim.world import sim_serial, stereo_rig
 from edge import __version__
-from edge.commands.arguments import count, one_line_errors
+from edge.arguments import COUNT, SEED, Number
 from edge.config import Config, ConfigError, load_config
 from edge.files import output_directory, written_whole
 from edge.geometry import look_at_transform
@@ -39,22 +39,11 @@ from edge.stereo.depth import StereoDepth
 DUST_STREAM = 0xD057
 
 
-def _dust_level(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"dust level must be 0..1, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    one_line_errors(parser, "edge simulate")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
-    parser.add_argument("--scenes", required=True, type=count, help="number of scenes")
-    parser.add_argument("--seed", type=int, default=None, help="seed (default: [sim] seed)")
-    parser.add_argument("--dust", type=_dust_level, default=None,
+    parser.add_argument("--scenes", required=True, type=COUNT, help="number of scenes")
+    parser.add_argument("--seed", type=SEED, default=None, help="seed (default: [sim] seed)")
+    parser.add_argument("--dust", type=Number(at_least=0.0, at_most=1.0), default=None,
                         help="dust level 0..1 (default: [sim] dust)")
     parser.add_argument("--config", default=None, help="site config merged over service.toml")
     parser.add_argument("--dataset", choices=["bev"], default=None,
@@ -183,9 +172,6 @@ def write_scene(out: Path, index: int, config: Config, seed: int, dust: float,
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     seed = config.sim.seed if args.seed is None else args.seed
-    if seed < 0:
-        print(f"edge simulate: --seed must not be negative, got {seed}", file=sys.stderr)
-        return 2
     poses = sim_poses(config)
     out = output_directory(args.out)
     if args.dataset == "bev":

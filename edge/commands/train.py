@@ -11,36 +11,35 @@ import argparse
 import sys
 from pathlib import Path
 
-from edge.commands.arguments import count, one_line_errors, positive
+from edge.arguments import COUNT, LONGEST_WAIT_S, SEED, Number
 from edge.config import load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    one_line_errors(parser, "edge train")
     parser.add_argument("task", choices=["bev"], help="which model: bev (BEV instances)")
     parser.add_argument("--out", required=True, type=Path, help="ONNX file to write")
-    parser.add_argument("--scenes", type=count, default=600, help="training scenes")
-    parser.add_argument("--val-scenes", type=count, default=60,
+    parser.add_argument("--scenes", type=COUNT, default=600, help="training scenes")
+    parser.add_argument("--val-scenes", type=COUNT, default=60,
                         help="validation scenes (early stopping)")
-    parser.add_argument("--test-scenes", type=count, default=30,
+    parser.add_argument("--test-scenes", type=COUNT, default=30,
                         help="held-back scenes for the card's metrics")
-    parser.add_argument("--epochs", type=count, default=40, help="most epochs")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resolution", type=positive, default=0.02, help="metres per pixel")
-    parser.add_argument("--threads", type=count, default=1, help="PyTorch threads")
-    parser.add_argument("--workers", type=count, default=1,
+    parser.add_argument("--epochs", type=COUNT, default=40, help="most epochs")
+    parser.add_argument("--seed", type=SEED, default=0)
+    # a pixel over half a metre is as big as the rocks the model must tell apart
+    parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
+                        help="metres per pixel")
+    parser.add_argument("--threads", type=COUNT, default=1, help="PyTorch threads")
+    parser.add_argument("--workers", type=COUNT, default=1,
                         help="processes simulating the scenes (the same scenes either way)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="directory keeping the simulated samples for later runs")
-    parser.add_argument("--time-limit", type=positive, default=None,
+    parser.add_argument("--time-limit", type=Number(above=0.0, at_most=LONGEST_WAIT_S / 60),
+                        default=None,
                         help="start no epoch after this many minutes")
     parser.add_argument("--config", help="site config merged over service.toml")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seed < 0:
-        print(f"edge train: --seed must not be negative, got {args.seed}", file=sys.stderr)
-        return 2
     if args.out.suffix != ".onnx":
         print(f"edge train: --out must name an .onnx file, got {args.out}", file=sys.stderr)
         return 2
