@@ -357,7 +357,9 @@ class PlanningConfig(Section):
     confirm_frames: Annotated[int, Field(ge=1)] = 3
     track_radius_m: PositiveFloat = 0.15
     track_forget_frames: Annotated[int, Field(ge=0)] = 10
-    max_age_s: PositiveFloat = 0.5
+    # bounded as every safety limit: a value far above the default would let the very
+    # thing it guards against through (here: targets from data seconds old)
+    max_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.5
 
 
 # --- boom link ------------------------------------------------------------------------
@@ -377,11 +379,11 @@ class CanConfig(Section):
     # otherwise (a survey)
     boom_transform: Matrix4 | None = None
     log: str = ""
-    controller_timeout_s: PositiveFloat = 0.5
+    controller_timeout_s: Annotated[float, Field(gt=0, le=2.0)] = 0.5  # 20 BOOM_STATUS cycles
     trust_after_frames: Annotated[int, Field(ge=2, le=16)] = 3
-    future_tolerance_s: PositiveFloat = 0.1
+    future_tolerance_s: Annotated[float, Field(gt=0, le=1.0)] = 0.1
     max_targets: Annotated[int, Field(ge=1, le=16)] = 16
-    plan_hold_s: PositiveFloat = 2.0
+    plan_hold_s: Annotated[float, Field(gt=0, le=10.0)] = 2.0
     send_timeout_s: PositiveFloat = 0.01
     retry_initial_s: PositiveFloat = 0.01
     retry_max_s: PositiveFloat = 1.0
@@ -446,8 +448,8 @@ class HealthConfig(Section):
     bar_noise_full_m: PositiveFloat = 0.08
     image_contrast_clear: Annotated[float, Field(gt=0, le=1)] = 0.35  # stereo: clear view's
     image_texture_clear: Annotated[float, Field(gt=0, le=1)] = 0.0065  # ... grey-level figures
-    sensor_lost_s: PositiveFloat = 1.0
-    stage_hang_s: PositiveFloat = 8.0
+    sensor_lost_s: Annotated[float, Field(gt=0, le=60.0)] = 1.0
+    stage_hang_s: Annotated[float, Field(gt=0, le=60.0)] = 8.0
 
     @model_validator(mode="after")
     def _check(self) -> HealthConfig:

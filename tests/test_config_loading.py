@@ -219,3 +219,20 @@ def test_an_infinite_seed_plane_margin_still_means_the_seed_rule(tmp_path: Path)
     path = write(tmp_path, "[pipeline.geometric]\nseed_plane_margin_m = inf\n")
     assert load_config(path).pipeline.geometric.seed_plane_margin_m == math.inf
 
+
+#: the safety limits and the most each may be: past it a limit lets through what it guards
+#: against (a silent or future-stamped controller believed, stale targets, a hung stage)
+SAFETY_LIMITS = [("can", "controller_timeout_s", 2.0), ("can", "future_tolerance_s", 1.0),
+                 ("can", "plan_hold_s", 10.0), ("planning", "max_age_s", 2.0),
+                 ("health", "sensor_lost_s", 60.0), ("health", "stage_hang_s", 60.0)]
+
+
+def test_a_safety_limit_past_its_bound_is_one_line_naming_the_key(tmp_path: Path) -> None:
+    for table, key, most in SAFETY_LIMITS:
+        assert getattr(getattr(load_config(write(tmp_path, f"[{table}]\n{key} = {most}\n")),
+                               table), key) == most
+        path = write(tmp_path, f"[{table}]\n{key} = {most * 10}\n")
+        with pytest.raises(ConfigError) as error:
+            load_config(path)
+        assert str(error.value).startswith(f"{path}:2: config key {table}.{key}: "), error
+        assert "less than or equal to" in str(error.value)
