@@ -9,7 +9,7 @@ import time
 
 import pytest
 from boomlink_support import make_config, make_plan, wait_for
-from service_support import running, service_config
+from service_support import PATIENT_S, running, service_config
 from service_support import wait_for as wait_until
 
 from edge.boomlink import BoomLink, SimBoomController
@@ -90,19 +90,43 @@ def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(fa
         controller.stop()
 
 
-def test_the_whole_service_sends_no_target_to_a_frozen_controller(tmp_path):
-    """The issue's scenario end to end (stepping, future and silent are the same path
-    through the link, pinned above without the service's cost)."""
-    config = service_config(tmp_path, '[boom_sim]\nfault = "frozen"\n')
+#: what the link counts when it sees each mode
+SEEN_AS = {"frozen": ("rx_rejects", "repeat"), "stepping": ("rx_rejects", "jump"),
+           "future": ("rx_rejects", "future"), "silent": ("controller_timeouts", None)}
+#: how long each mode is watched once the link has seen it (a healthy controller got
+#: about 38 target frames a second from this service)
+WINDOW_S = 1.5
+
+
+def _seen(stats: dict, fault: str) -> int:
+    key, reason = SEEN_AS[fault]
+    return stats[key][reason] if reason else stats[key]
+
+
+def test_the_whole_service_sends_no_target_to_a_frozen_stepping_future_or_silent_controller(
+        tmp_path):
+    """The issue's scenarios end to end, one service through all four: the simulated
+    controller turns hostile, and healthy again between modes (trust and targets back)."""
+    boom = "".join(f"{key} = {value}\n" for key, value in FAST_BOOM.items())
+    config = service_config(tmp_path, f"[boom_sim]\n{boom}")
     with running(config) as (app, bus):
-        wait_until(lambda: bus.last_state() == ServiceState.OK, 30.0, "the service seeing")
-        seeing_s = time.monotonic()
-        time.sleep(6.0)  # the issue's observation window: 228 target frames left in it
-        stats = app.link.stats()
-        statuses = [event for event in bus.snapshot()
-                    if event.name == "EDGE_STATUS" and event.t_s > seeing_s]
-    assert sum(bus.targets_by_state().values()) == 0
-    assert stats["targets_sent"] == 0 and stats["controller_trust"] != "TRUSTED"
-    assert len(statuses) >= 30
-    assert all(event.signals["ControllerSilent"] == 1 for event in statuses)
-    assert stats["rx_rejects"]["repeat"] >= 30
+        wait_until(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "the service seeing")
+        for fault in FAULTS:
+            sent = app.link.stats()["targets_sent"]
+            wait_until(lambda sent=sent: app.link.stats()["targets_sent"] > sent, PATIENT_S,
+                       f"targets to the healthy controller before {fault}")
+            before = app.link.stats()
+            app.controller.turn(fault)
+            wait_until(lambda: not app.link.stats()["controller_alive"], PATIENT_S,
+                       f"the link seeing {fault}")
+            since_s = time.monotonic()
+            time.sleep(WINDOW_S)
+            events = [event for event in bus.snapshot() if event.t_s > since_s]
+            after = app.link.stats()
+            app.controller.turn("none")
+            statuses = [event for event in events if event.name == "EDGE_STATUS"]
+            assert not [event for event in events if event.name == "EDGE_TARGET"], fault
+            assert after["controller_trust"] != "TRUSTED", fault
+            assert len(statuses) >= 5, fault
+            assert all(event.signals["ControllerSilent"] == 1 for event in statuses), fault
+            assert _seen(after, fault) > _seen(before, fault), fault

@@ -19,7 +19,9 @@ frame byte for byte (same alive counter) forever, `stepping` steps the alive
 counter by 2, `future` stamps every frame FUTURE_S ahead of the wall clock
 (python-can's virtual bus keeps a sender's timestamp; on a real bus the
 receiving host stamps frames, and a clock stepped back looks the same),
-`silent` sends nothing.
+`silent` sends nothing. `turn(fault)` switches it to another mode (or back to
+"none") mid-run, as a controller that fails and is mended: the whole-service
+test takes one service through every mode.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import collections
 import logging
 import threading
 import time
+import typing
 from collections.abc import Callable
 
 import can
@@ -53,7 +56,7 @@ from edge.boomlink.codec import (
     encode_boom_tool,
     frame_id,
 )
-from edge.config import Config, ConfigError
+from edge.config import BoomSimConfig, Config, ConfigError
 from edge.model import ServiceState
 
 log = logging.getLogger(__name__)
@@ -65,6 +68,8 @@ PARKED_TIP_M = (1.0, 0.0, 1.0)
 STRIKES_KEPT = 100
 #: how far ahead of the wall clock `fault = "future"` stamps its frames
 FUTURE_S = 3600.0
+#: the modes of `[boom_sim] fault`, "none" (a healthy controller) first
+FAULTS: tuple[str, ...] = typing.get_args(BoomSimConfig.model_fields["fault"].annotation)
 
 
 def true_boom_pose(config: Config) -> np.ndarray:
@@ -88,10 +93,9 @@ class SimBoomController:
         self._can = config.can
         self._sim = config.boom_sim
         self._on_strike = on_strike
-        if self._sim.fault == "future" and bus_factory is None and \
-                self._can.interface != "virtual":
-            raise ConfigError("config key boom_sim.fault: \"future\" needs can.interface = "
-                              "\"virtual\" (only it keeps the sender's timestamps)")
+        self._own_bus = bus_factory is None
+        self._check_fault(self._sim.fault)
+        self._turned: str | None = None
         virtual = {"preserve_timestamps": True} if self._can.interface == "virtual" else {}
         self._bus_factory = bus_factory or (
             lambda: can.Bus(interface=self._can.interface, channel=self._can.channel,
@@ -188,8 +192,24 @@ class SimBoomController:
         except Exception:
             log.exception("sim boom controller: step failed")
 
+    def turn(self, fault: str) -> None:
+        """Be the controller of `[boom_sim] fault = fault` from now on, whatever the config
+        said (ValueError for an unknown mode, ConfigError for one this bus cannot do)."""
+        if fault not in FAULTS:
+            raise ValueError(f"no such fault mode {fault!r}; one of {', '.join(FAULTS)}")
+        self._check_fault(fault)
+        self._turned = fault
+
+    def _check_fault(self, fault: str) -> None:
+        if fault == "future" and self._own_bus and self._can.interface != "virtual":
+            raise ConfigError("config key boom_sim.fault: \"future\" needs can.interface = "
+                              "\"virtual\" (only it keeps the sender's timestamps)")
+
     def _fault(self) -> str:
-        """The hostile mode in force now ("none" before fault_at_s)."""
+        """The hostile mode in force now ("none" before fault_at_s, the last `turn`'s once
+        there was one)."""
+        if self._turned is not None:
+            return self._turned
         if time.monotonic() - self._started_s < self._sim.fault_at_s:
             return "none"
         return self._sim.fault
