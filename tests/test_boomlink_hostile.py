@@ -13,6 +13,7 @@ from service_support import PATIENT_S, running, service_config
 from service_support import wait_for as wait_until
 
 from edge.boomlink import BoomLink, SimBoomController
+from edge.config import ConfigError
 from edge.model import ServiceState
 
 FAST_BOOM = {"strike_delay_s": 0.3, "strike_s": 0.1}
@@ -130,3 +131,12 @@ def test_the_whole_service_sends_no_target_to_a_frozen_stepping_future_or_silent
             assert len(statuses) >= 5, fault
             assert all(event.signals["ControllerSilent"] == 1 for event in statuses), fault
             assert _seen(after, fault) > _seen(before, fault), fault
+
+
+def test_the_simulated_controller_refuses_a_real_bus():
+    """Left enabled in a site config for the breaker PC, it would answer for the boom."""
+    with pytest.raises(ConfigError, match=r"boom_sim.enabled: .*socketcan 'can0'"):
+        SimBoomController(make_config({"interface": "socketcan", "channel": "can0"}),
+                          lambda point: None)
+    SimBoomController(make_config({"interface": "socketcan", "channel": "vcan0"}),
+                      lambda point: None)  # a Linux virtual CAN device is a simulation too

@@ -72,6 +72,12 @@ FUTURE_S = 3600.0
 FAULTS: tuple[str, ...] = typing.get_args(BoomSimConfig.model_fields["fault"].annotation)
 
 
+def simulated_bus(interface: str, channel: str) -> bool:
+    """Whether a bus can only be simulated: python-can's virtual interface or a Linux
+    vcan device (the only buses the simulated controller may join)."""
+    return interface == "virtual" or (interface == "socketcan" and channel.startswith("vcan"))
+
+
 def true_boom_pose(config: Config) -> np.ndarray:
     """The simulated boom's true world -> boom base pose: `[boom_sim] boom_transform`, else
     the service's (a perfectly calibrated boom), else the world frame itself."""
@@ -94,6 +100,11 @@ class SimBoomController:
         self._sim = config.boom_sim
         self._on_strike = on_strike
         self._own_bus = bus_factory is None
+        if not simulated_bus(self._can.interface, self._can.channel):
+            raise ConfigError(
+                f"config key boom_sim.enabled: a simulated boom controller on "
+                f"{self._can.interface} {self._can.channel!r} would speak for the boom on "
+                f"a real bus: set [boom_sim] enabled = false (a virtual or vcan bus only)")
         self._check_fault(self._sim.fault)
         self._turned: str | None = None
         virtual = {"preserve_timestamps": True} if self._can.interface == "virtual" else {}
