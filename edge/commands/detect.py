@@ -18,6 +18,7 @@ name, fsync, rename; the JSON last); an --out that is not a directory is exit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -87,21 +88,22 @@ def run(args: argparse.Namespace) -> int:
     out = output_directory(Path(args.out))
     dataset = _BevAutoLabels(out, config, pipeline) if args.dataset == "bev" else None
     failed = 0
-    for raw in args.inputs:
-        path = Path(raw)
-        try:
-            for job in _jobs(path, config):
-                labels = _detect(job, segmenter, pipeline, config, out, render=args.render)
-                if dataset is not None:
-                    dataset.add(job, labels)
-        except InputError as exc:
-            print(f"edge detect: {exc}", file=sys.stderr)
-            failed += 1
-        except ValueError as exc:  # data the pipeline cannot take (e.g. a cloud far too big)
-            print(f"edge detect: {path}: {exc}", file=sys.stderr)
-            failed += 1
-    if dataset is not None:
-        dataset.close()
+    # the data set is finished after the last input, or removed when the command fails
+    with dataset.writer if dataset is not None else contextlib.nullcontext():
+        for raw in args.inputs:
+            path = Path(raw)
+            try:
+                for job in _jobs(path, config):
+                    labels = _detect(job, segmenter, pipeline, config, out,
+                                     render=args.render)
+                    if dataset is not None:
+                        dataset.add(job, labels)
+            except InputError as exc:
+                print(f"edge detect: {exc}", file=sys.stderr)
+                failed += 1
+            except ValueError as exc:  # data the pipeline cannot take (a cloud far too big)
+                print(f"edge detect: {path}: {exc}", file=sys.stderr)
+                failed += 1
     return 1 if failed else 0
 
 
@@ -115,20 +117,17 @@ class _BevAutoLabels:
 
         self._grid = grid_from_config(
             config, config.pipeline.bev.resolution_m or DEFAULT_RESOLUTION_M)
-        self._writer = BevDatasetWriter(out, channels=CHANNELS,
-                                        metres_per_pixel=self._grid.resolution_m,
-                                        source=f"edge detect, auto-labels of {pipeline}")
+        self.writer = BevDatasetWriter(out, channels=CHANNELS,
+                                       metres_per_pixel=self._grid.resolution_m,
+                                       source=f"edge detect, auto-labels of {pipeline}")
 
     def add(self, job: Job, labels: np.ndarray) -> None:
         from edge.learning.bev_data import instance_map
         from edge.perception.bev import project
 
         bev = project(job.cloud.points_m, self._grid, intensity=job.cloud.intensity)
-        self._writer.add(job.stem, bev.image,
-                         instance_map(bev.pixel_of_point, labels, bev.counts.shape))
-
-    def close(self) -> None:
-        self._writer.close()
+        self.writer.add(job.stem, bev.image,
+                        instance_map(bev.pixel_of_point, labels, bev.counts.shape))
 
 
 def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, *,

@@ -195,9 +195,8 @@ def _bev_dataset(out: Path, config: Config, seed: int, dust: float | None, scene
 
     grid = grid_from_config(config, config.pipeline.bev.resolution_m or DEFAULT_RESOLUTION_M)
     spec = configured_spec(config)
-    try:
-        writer = BevDatasetWriter(out, channels=CHANNELS, metres_per_pixel=grid.resolution_m,
-                                  source=f"edge simulate, seed {seed}")
+    with BevDatasetWriter(out, channels=CHANNELS, metres_per_pixel=grid.resolution_m,
+                          source=f"edge simulate, seed {seed}") as writer:
         for index in tqdm(range(scenes), desc="simulate", unit="scene", delay=1.0,
                           file=sys.stderr):
             level = scene_dust(config, seed, index) if dust is None else dust
@@ -205,9 +204,4 @@ def _bev_dataset(out: Path, config: Config, seed: int, dust: float | None, scene
             bev = project(cloud.points_m, grid, intensity=cloud.intensity)
             writer.add(f"scene_{index:04d}", bev.image,
                        instance_map(bev.pixel_of_point, cloud.truth_ids, bev.counts.shape))
-        writer.close()
-    except OSError as exc:
-        where = exc.filename or out
-        print(f"edge simulate: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
     return 0

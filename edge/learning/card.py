@@ -18,6 +18,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from edge.files import written_whole
+
 
 class CardError(Exception):
     """A model that cannot be used; the message is one line naming the file."""
@@ -70,8 +72,8 @@ def write_card(model_path: Path, card: dict[str, Any]) -> ModelCard:
     """Validate `card` (its sha256 filled in from the file) and write it beside the model."""
     document = dict(card, sha256=sha256_of(model_path))
     checked = ModelCard.model_validate(document)
-    card_path(model_path).write_text(json.dumps(checked.model_dump(mode="json"), indent=1)
-                                     + "\n")
+    with written_whole(card_path(model_path)) as temp:
+        temp.write_text(json.dumps(checked.model_dump(mode="json"), indent=1) + "\n")
     return checked
 
 

@@ -12,21 +12,35 @@ Polygons are the outer contours of the instance masks (OpenCV), vertices at pixe
 centres; an instance in several pieces keeps its largest; one under 3 vertices or
 enclosing less than a pixel is left out of the labels (it cannot be a polygon).
 Instance ids of a mask are any integers (-1 none). Needs no PyTorch.
+
+Each file is written whole or not at all (`edge.files.written_whole`), the COCO file
+last: it lists the images, so a data set with an annotations.json is complete. A
+directory that holds a data set already is refused (UsageError): the YOLO reader takes
+every image in images/, and a second data set would mix with the first. A writer left
+by an exception (a full disk, an interrupt) removes the files it wrote.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterable
+from contextlib import AbstractContextManager
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import cv2
 import numpy as np
 
+from edge.errors import UsageError
+from edge.files import output_directory, written_whole
+
 CATEGORY = {"id": 1, "name": "rock"}
 #: a contour enclosing less (a line, a corner of three pixels) rasterises to nothing
 MIN_POLYGON_AREA_PX = 1.0
+#: the files and directories of a data set, the ones a second data set would mix with
+DATASET_FILES = ("annotations.json", "data.yaml")
+DATASET_DIRECTORIES = ("images", "labels")
 
 
 def mask_polygon(mask: np.ndarray) -> np.ndarray | None:
@@ -43,13 +57,21 @@ def mask_polygon(mask: np.ndarray) -> np.ndarray | None:
 
 
 class BevDatasetWriter:
-    """Writes samples as they come; `close` writes the COCO and data files."""
+    """Writes samples as they come; `close` writes the data and COCO files. As a context
+    manager: closed when the block ends, its files removed when the block raises."""
 
     def __init__(self, out: Path, *, channels: tuple[str, ...], metres_per_pixel: float,
                  source: str) -> None:
         self.out = out
-        (out / "images").mkdir(parents=True, exist_ok=True)
-        (out / "labels").mkdir(parents=True, exist_ok=True)
+        held = [name for name in DATASET_FILES if (out / name).exists()] + [
+            f"{name}/" for name in DATASET_DIRECTORIES
+            if (out / name).is_dir() and any((out / name).iterdir())]
+        if held:
+            raise UsageError(f"{out}: holds a data set already ({', '.join(held)}); a second "
+                             f"would mix with it: write to another --out or remove it")
+        for name in DATASET_DIRECTORIES:
+            output_directory(out / name, option=None)
+        self._written: list[Path] = []
         self._coco: dict[str, Any] = {
             "info": {"description": f"rockbreaker BEV instances ({source})",
                      "channels": list(channels), "metres_per_pixel": metres_per_pixel},
@@ -64,8 +86,9 @@ class BevDatasetWriter:
                                                       np.float32)])
         pixels = np.round(planes * 255).astype(np.uint8).transpose(1, 2, 0)[:, :, ::-1]
         name = f"images/{stem}.png"
-        if not cv2.imwrite(str(self.out / name), np.ascontiguousarray(pixels)):
-            raise OSError(f"{self.out / name}: OpenCV could not write the image")
+        with self._whole(self.out / name) as temp:
+            if not cv2.imwrite(str(temp), np.ascontiguousarray(pixels)):
+                raise OSError(f"{self.out / name}: OpenCV could not write the image")
         image_id = len(self._coco["images"]) + 1
         self._coco["images"].append({"id": image_id, "file_name": name, "width": width,
                                      "height": height})
@@ -86,21 +109,41 @@ class BevDatasetWriter:
             normalised = polygon / np.array([width, height])
             lines.append("0 " + " ".join(f"{v:.6f}" for v in normalised.reshape(-1)))
             written += 1
-        (self.out / "labels" / f"{stem}.txt").write_text("\n".join(lines)
-                                                         + ("\n" if lines else ""))
+        with self._whole(self.out / "labels" / f"{stem}.txt") as temp:
+            temp.write_text("\n".join(lines) + ("\n" if lines else ""))
         return written
 
     def close(self) -> None:
-        (self.out / "annotations.json").write_text(json.dumps(self._coco) + "\n")
-        (self.out / "data.yaml").write_text(
-            f"path: {self.out.resolve()}\ntrain: images\nval: images\nnames:\n  0: rock\n")
+        with self._whole(self.out / "data.yaml") as temp:
+            temp.write_text(f"path: {self.out.resolve()}\ntrain: images\nval: images\n"
+                            f"names:\n  0: rock\n")
+        with self._whole(self.out / "annotations.json") as temp:  # last: it lists the rest
+            temp.write_text(json.dumps(self._coco) + "\n")
+
+    def remove(self) -> None:
+        """Remove the files written so far (a data set that cannot be finished)."""
+        for path in self._written:
+            path.unlink(missing_ok=True)
+        self._written.clear()
+
+    def _whole(self, path: Path) -> AbstractContextManager[Path]:
+        self._written.append(path)
+        return written_whole(path)
+
+    def __enter__(self) -> BevDatasetWriter:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
+                 traceback: TracebackType | None) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.remove()
 
 
 def write_bev_dataset(out: Path, samples: Iterable[tuple[str, np.ndarray, np.ndarray]], *,
                       channels: tuple[str, ...], metres_per_pixel: float, source: str) -> int:
     """All `samples` (stem, image, instances); returns the number of instances written."""
-    writer = BevDatasetWriter(out, channels=channels, metres_per_pixel=metres_per_pixel,
-                              source=source)
-    total = sum(writer.add(stem, image, instances) for stem, image, instances in samples)
-    writer.close()
-    return total
+    with BevDatasetWriter(out, channels=channels, metres_per_pixel=metres_per_pixel,
+                          source=source) as writer:
+        return sum(writer.add(stem, image, instances) for stem, image, instances in samples)

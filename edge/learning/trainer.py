@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from edge.files import written_whole
+
 #: a batch maker: (sample indices, generator) -> (inputs, targets)
 Batcher = Callable[[Sequence[int], np.random.Generator], tuple[torch.Tensor, torch.Tensor]]
 Loss = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -141,8 +143,9 @@ def export_onnx(model: nn.Module, example: torch.Tensor, path: Path, *,
     path.parent.mkdir(parents=True, exist_ok=True)
     axes = {0: "batch", 2: "height", 3: "width"} if dynamic_size else {0: "batch"}
     dynamic = {input_name: axes, **{name: dict(axes) for name in output_names}}
-    with warnings.catch_warnings():  # the TorchScript exporter's deprecation notices
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(model, (example,), str(path), input_names=[input_name],
+    # whole or not at all: the service must never load a torn model
+    with warnings.catch_warnings(), written_whole(path) as temp:
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's
+        torch.onnx.export(model, (example,), str(temp), input_names=[input_name],
                           output_names=list(output_names), dynamic_axes=dynamic,
                           opset_version=17, dynamo=False)
