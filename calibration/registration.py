@@ -22,10 +22,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import open3d as o3d
 
 from calibration.model import CalibrationError
+from calibration.zero_adjust import ZeroAdjustError, ZeroAdjustment, zero_adjust
 from edge.config import CalibrationConfig, GrateConfig
 
 reg = o3d.pipelines.registration
@@ -57,16 +59,32 @@ _SCORE_SCALES = 2
 #: a hypothesis pairing fewer of its points (at the scoring scales) does not compete,
 #: nor one that puts the two sensors closer than this (two housings cannot overlap)
 _MIN_HYPOTHESIS_FITNESS = 0.3
+#: nor one whose points fall where the other sensor has measurements less than this
+#: (both ways): a pose metres off the grate reads no see-through for want of overlap
+#: (right answers on the tuning stations: 0.44-0.70; their mirrors alike)
+_MIN_OVERLAP = 0.15
 _MIN_SENSOR_GAP_M = 0.2
 #: two hypotheses closer than this are one solution
 _SAME_POSE_M = 0.05
 _SAME_POSE_DEG = 2.0
 _TURNED = "turned-"
+_GRATE = "grate-"
+#: the grate starts' shift search: height maps on cells of this size, agreeing within
+#: this height, over the grate and this margin, shifted up to this many bar pitches
+_MAP_CELL_M = 0.04
+_MAP_AGREE_M = 0.03
+_MAP_MARGIN_M = 0.3
+_MAP_REACH_PITCHES = 0.75
 #: hypotheses refined at every scoring scale (the best after the coarsest)
 _SHORTLIST = 4
-#: the best solution's score must exceed every other solution's by this much (the
-#: mirror of a bare symmetric grate differs from the truth by up to 0.002 of noise)
-_MIN_SCORE_MARGIN = 0.005
+#: the best solution's see-through must be below every other solution's by this much
+#: and this many times: a right answer's see-through is noise (flying pixels: 0 to
+#: 0.0005 on the tuning stations, 0.0018 on the test station), a wrong one puts rock
+#: surfaces in free space (0.003 for the nearest mirror, 60 times its truth's; 0.02 and
+#: up for the rest); the mirror of a bare symmetric grate differs from the truth by up
+#: to 0.002 of noise, at most twice it
+_MIN_SCORE_MARGIN = 0.002
+_MIN_SCORE_RATIO = 4.0
 #: a turned variant must beat a given rough pose's own solution by this much to refuse
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
@@ -111,6 +129,19 @@ class Prepared:
         self._thinned: dict[float, o3d.geometry.PointCloud] = {finest_voxel_m: base}
         self._sparse: dict[float, o3d.geometry.PointCloud] = {}
         self._features: dict[float, reg.Feature] = {}
+        self._grate: dict[str, ZeroAdjustment | None] = {}
+
+    def grate(self, config: CalibrationConfig, grate: GrateConfig) -> ZeroAdjustment | None:
+        """This sensor's own zero adjustment (its view alone), None where it finds no grate
+        or no bars (computed once: every partner uses it)."""
+        if "grate" not in self._grate:
+            try:
+                found = zero_adjust([(np.asarray(self.at(self.finest_voxel_m).points),
+                                      np.zeros(3))], config, grate=grate)
+                self._grate["grate"] = found if found.bars_found else None
+            except ZeroAdjustError:
+                self._grate["grate"] = None
+        return self._grate["grate"]
 
     def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
         """Voxel-thinned cloud with unit normals facing the sensor (at the origin)."""
@@ -202,18 +233,52 @@ def refine(source: Prepared, target: Prepared, init: np.ndarray,
     return Alignment(transform, float(result.fitness), float(result.inlier_rmse), coarse)
 
 
-def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarray,
-                         voxel_m: float) -> float:
-    """Fraction of moved source points the target sensor should have seen but looked past.
+def midway(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rigid transform halfway from `a` to `b` (half the rotation and the shift)."""
+    delta = np.linalg.inv(a) @ b
+    half = np.eye(4)
+    half[:3, :3] = cv2.Rodrigues(cv2.Rodrigues(delta[:3, :3])[0] / 2)[0]
+    half[:3, 3] = delta[:3, 3] / 2
+    return a @ half
 
-    A wrong alignment puts surfaces in the target's free space (between the
-    target sensor and what it measured); a right one does not. This tells a
-    symmetric grate's mirror answer from the true one, which fitness cannot.
-    A moved point counts when it lies in front of every target point of its
-    view cell *and the eight around it*: on one cell alone, a bar edge that
-    the target's points reached only in the next cell read as free space, so
-    the true pose of two sensors on opposite sides (which see opposite bar
-    sides) scored 7.5 % and its mirror image 2.5 %.
+
+def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
+                     voxels_m: Sequence[float], coarse: str = "init") -> Alignment:
+    """`refine` of source onto target and of target onto source, met halfway.
+
+    Each direction's answer is biased towards its target's normals and its source's
+    sampling (range noise tilts the normals, the sparse stride drops points); the
+    two biases are near mirror images, so their midpoint is closer to the truth. On
+    nine tuning stations (seeds 100 and 101, quarter resolution, from the pose at
+    the scoring scales) one direction ended 0.7-2.1 mm off (median 1.1), the
+    midpoint 0.45-1.4 mm (median 1.0); all source points instead of 40k: 0.1-1.9 mm
+    (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. Quality
+    figures: the forward direction's.
+    """
+    forward = refine(source, target, init, voxels_m, coarse)
+    backward = refine(target, source, np.linalg.inv(init), voxels_m, coarse)
+    return replace(forward, transform=midway(forward.transform,
+                                             np.linalg.inv(backward.transform)))
+
+
+@dataclass(frozen=True)
+class ViewCheck:
+    """What the target sensor's view says about moved source points: `through`, the
+    fraction of those it has measurements for that it looked past; `overlap`, the
+    fraction of all of them that fall where it has measurements at all."""
+
+    through: float
+    overlap: float
+
+
+def view_check(source: Prepared, target: Prepared, transform: np.ndarray, voxel_m: float
+               ) -> ViewCheck:
+    """Moved source points against the target sensor's view (see `see_through_fraction`).
+
+    A moved point overlaps when the target measured something in its view cell
+    (0.5 degree); a pose that puts the source's surfaces off the target's view
+    (a hypothesis metres off the grate) overlaps little and, with few points
+    to look past, would read no see-through at all.
     """
     target_points = np.asarray(target.at(voxel_m).points)
     moved = np.asarray(source.at(voxel_m).points) @ transform[:3, :3].T + transform[:3, 3]
@@ -227,8 +292,8 @@ def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarr
 
     target_cells, target_range, target_ahead = cells(target_points)
     target_cells, target_range = target_cells[target_ahead], target_range[target_ahead]
-    if not len(target_cells):
-        return 1.0
+    if not len(target_cells) or not len(moved):
+        return ViewCheck(1.0, 0.0)
     order = np.lexsort((target_range, target_cells))
     unique_cells, first = np.unique(target_cells[order], return_index=True)
     nearest_range = target_range[order][first]
@@ -241,22 +306,47 @@ def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarr
     seen, _ = look_up(moved_cells)
     seen &= ahead
     if not np.any(seen):
-        return 1.0
+        return ViewCheck(1.0, 0.0)
     around = np.full(len(moved_cells), np.inf)
     for offset in (-_CELL_ROW - 1, -_CELL_ROW, -_CELL_ROW + 1, -1, 0, 1,
                    _CELL_ROW - 1, _CELL_ROW, _CELL_ROW + 1):
         hit, slot = look_up(moved_cells + offset)
         around[hit] = np.minimum(around[hit], nearest_range[slot[hit]])
     through = moved_range[seen] < around[seen] - _FREE_SPACE_MARGIN_M
-    return float(np.mean(through))
+    return ViewCheck(float(np.mean(through)), float(np.mean(seen)))
+
+
+def see_through_fraction(source: Prepared, target: Prepared, transform: np.ndarray,
+                         voxel_m: float) -> float:
+    """Fraction of moved source points the target sensor should have seen but looked past.
+
+    A wrong alignment puts surfaces in the target's free space (between the
+    target sensor and what it measured); a right one does not. This tells a
+    symmetric grate's mirror answer from the true one, which fitness cannot.
+    A moved point counts when it lies in front of every target point of its
+    view cell *and the eight around it*: on one cell alone, a bar edge that
+    the target's points reached only in the next cell read as free space, so
+    the true pose of two sensors on opposite sides (which see opposite bar
+    sides) scored 7.5 % and its mirror image 2.5 %.
+    """
+    return view_check(source, target, transform, voxel_m).through
+
+
+def mutual_view_check(source: Prepared, target: Prepared, transform: np.ndarray,
+                      voxel_m: float) -> ViewCheck:
+    """The worse of the two directions (larger see-through, smaller overlap): a wrong
+    alignment can keep out of one sensor's free space and still cut deep into the
+    other's."""
+    forward = view_check(source, target, transform, voxel_m)
+    backward = view_check(target, source, np.linalg.inv(transform), voxel_m)
+    return ViewCheck(max(forward.through, backward.through),
+                     min(forward.overlap, backward.overlap))
 
 
 def mutual_see_through(source: Prepared, target: Prepared, transform: np.ndarray,
                        voxel_m: float) -> float:
-    """The larger see-through fraction of the two directions: a wrong alignment can keep
-    out of one sensor's free space and still cut deep into the other's."""
-    return max(see_through_fraction(source, target, transform, voxel_m),
-               see_through_fraction(target, source, np.linalg.inv(transform), voxel_m))
+    """The larger see-through fraction of the two directions (`mutual_view_check`)."""
+    return mutual_view_check(source, target, transform, voxel_m).through
 
 
 def normal_spread(cloud: Prepared, voxel_m: float) -> float:
@@ -287,10 +377,11 @@ class Hypothesis:
     fitness: float
     rmse_m: float
     see_through: float
+    overlap: float
 
     @property
     def score(self) -> float:
-        if (self.fitness < _MIN_HYPOTHESIS_FITNESS
+        if (self.fitness < _MIN_HYPOTHESIS_FITNESS or self.overlap < _MIN_OVERLAP
                 or np.linalg.norm(self.transform[:3, 3]) < _MIN_SENSOR_GAP_M):
             return -1.0
         return -self.see_through
@@ -306,8 +397,9 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def _scored(source: Prepared, target: Prepared, name: str, start: np.ndarray,
             scales: Sequence[float]) -> Hypothesis:
     alignment = refine(source, target, start, scales, name)
+    view = mutual_view_check(source, target, alignment.transform, _CHECK_VOXEL_M)
     return Hypothesis(name, alignment.transform, alignment.fitness, alignment.rmse_m,
-                      mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M))
+                      view.through, view.overlap)
 
 
 def _distinct(scored: Sequence[Hypothesis]) -> list[Hypothesis]:
@@ -337,8 +429,6 @@ def _grate_axis(source: Prepared, target: Prepared, transform: np.ndarray,
                 ) -> tuple[np.ndarray, np.ndarray] | None:
     """(up, grate centre) in the target frame, from a zero adjustment of both clouds
     fused by `transform`; None where it finds no grate."""
-    from calibration.zero_adjust import ZeroAdjustError, zero_adjust
-
     moved = np.asarray(source.at(source.finest_voxel_m).points)
     views = [(np.asarray(target.at(target.finest_voxel_m).points), np.zeros(3)),
              (moved @ transform[:3, :3].T + transform[:3, 3], transform[:3, 3])]
@@ -383,6 +473,83 @@ def symmetric_variants(source: Prepared, target: Prepared, transform: np.ndarray
     return variants
 
 
+def _height_map(points_m: np.ndarray, corner_m: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """Highest z per _MAP_CELL_M cell of a `shape` raster from `corner_m` (x, y), NaN
+    where nothing."""
+    cells = np.floor((points_m[:, :2] - corner_m) / _MAP_CELL_M).astype(np.int64)
+    inside = np.all((cells >= 0) & (cells < shape), axis=1)
+    flat = cells[inside, 0] * shape[1] + cells[inside, 1]
+    heights = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(heights, flat, points_m[inside, 2])
+    heights[np.isinf(heights)] = np.nan
+    return heights.reshape(shape)
+
+
+def map_shift(source_m: np.ndarray, target_m: np.ndarray, half_m: np.ndarray,
+              reach_m: float) -> np.ndarray:
+    """The in-plane (x, y) shift of the source points, within `reach_m` each way, that makes
+    most cells of the two height maps agree (both seen, heights within _MAP_AGREE_M) less
+    those that disagree. Both point sets in one grate frame (z up, z = 0 on the bar tops).
+
+    A zero adjustment's grate centre is the centre of the openings one sensor sees,
+    off by up to half a bar pitch where rocks or the view hide a part of the grate,
+    and a start that far off lets ICP settle one bar over; the rocks' heights (and
+    the grate's outline) are where the two views agree only at the right shift.
+    """
+    reach = int(round(reach_m / _MAP_CELL_M))
+    shape = np.ceil(2 * half_m / _MAP_CELL_M).astype(int)
+    source = _height_map(source_m, -half_m, shape)
+    target = _height_map(target_m, -half_m - reach * _MAP_CELL_M, shape + 2 * reach)
+    rows, cols = shape
+    seen = ~np.isnan(source)
+    best, best_shift = -np.inf, (0, 0)
+    for dx in range(2 * reach + 1):
+        for dy in range(2 * reach + 1):
+            window = target[dx:dx + rows, dy:dy + cols]
+            both = seen & ~np.isnan(window)
+            agree = np.abs(source[both] - window[both]) <= _MAP_AGREE_M
+            value = 2 * int(agree.sum()) - int(both.sum())
+            if value > best:
+                best, best_shift = value, (dx, dy)
+    # a source cell (i, j) lies on target cell (i + dx, j + dy), whose centre is reach
+    # cells further along: the source moves by (dx - reach, dy - reach) cells
+    return (np.array(best_shift) - reach) * _MAP_CELL_M
+
+
+def grate_starts(source: Prepared, target: Prepared, config: CalibrationConfig,
+                 grate: GrateConfig) -> list[tuple[str, np.ndarray]]:
+    """Source -> target starts from each sensor's own view of the grate: both zero
+    adjustments put the bar tops at z = 0, y along the bars and the origin at the grate
+    centre, so the relative pose is one of the grate's symmetries (a half turn; a grid's
+    quarter turns) composed with them, each shifted in the plane to where the two height
+    maps agree best (`map_shift`). Empty where either sensor finds no grate or no bars.
+    On the tuning stations the right start was within 4-21 cm and 0.3 deg before the
+    shift."""
+    source_grate, target_grate = source.grate(config, grate), target.grate(config, grate)
+    if source_grate is None or target_grate is None:
+        return []
+    to_target_world = target_grate.world_from_reference
+    target_m = _moved(np.asarray(target.at(_MAP_CELL_M).points), to_target_world)
+    half = np.array([np.ptp(target_grate.x_range), np.ptp(target_grate.y_range)]) / 2 \
+        + _MAP_MARGIN_M
+    reach_m = (grate.mesh_m + grate.bar_width_m) * _MAP_REACH_PITCHES
+    starts = []
+    for degrees in (0, 90, 180, 270) if grate.kind == "grid" else (0, 180):
+        turn = np.eye(4)
+        turn[:3, :3] = o3d.geometry.get_rotation_matrix_from_axis_angle(
+            np.array([0.0, 0.0, np.radians(degrees)]))
+        turned = turn @ source_grate.world_from_reference
+        shift = np.eye(4)
+        shift[:2, 3] = map_shift(_moved(np.asarray(source.at(_MAP_CELL_M).points), turned),
+                                 target_m, half, reach_m)
+        starts.append((f"{_GRATE}{degrees}", np.linalg.inv(to_target_world) @ shift @ turned))
+    return starts
+
+
+def _moved(points_m: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    return points_m @ transform[:3, :3].T + transform[:3, 3]
+
+
 def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
                starts: Sequence[tuple[str, np.ndarray]], symmetric: bool = False,
                grate: GrateConfig | None = None) -> list[Hypothesis]:
@@ -404,6 +571,14 @@ def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
                       for h in shortlist])
 
 
+def clearly_better(best: Hypothesis, other: Hypothesis) -> bool:
+    """Whether `best` beats `other` by `_MIN_SCORE_MARGIN` of score and, where `other`
+    competes, with `_MIN_SCORE_RATIO` times less see-through."""
+    if best.score - other.score < _MIN_SCORE_MARGIN:
+        return False
+    return other.score <= -1.0 or other.see_through >= _MIN_SCORE_RATIO * best.see_through
+
+
 def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
     metres, degrees = pose_difference(a, b)
     return metres <= _SAME_POSE_M and degrees <= _SAME_POSE_DEG
@@ -414,17 +589,18 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                   record: list[Hypothesis] | None = None,
                   grate: GrateConfig | None = None) -> Alignment:
     """Best alignment of source onto target from the rough guesses, or without any from
-    several feature matches.
+    the grate each sensor sees on its own (`grate_starts`), or where either finds no
+    grate from several feature matches.
 
-    Every start and the best one's `symmetric_variants` are refined at the
-    first two ICP scales and scored (Hypothesis). Without a rough pose the best
-    must beat every other distinct solution by `_MIN_SCORE_MARGIN`; with one,
-    the rough pose's own solution is kept unless a turned variant beats it by
-    `_ROUGH_WRONG_MARGIN` (then the rough pose is wrong: refused). The kept one is refined
-    to the finest scale and checked
-    against the quality thresholds. Raises RegistrationError saying what to
-    give instead. `record`, when given, receives the scored hypotheses (the
-    benchmark measures their distributions).
+    Every start (and, from a rough pose or feature matches, the best one's
+    `symmetric_variants`) is refined at the first two ICP scales and scored
+    (Hypothesis). Without a rough pose the best must be `clearly_better` than
+    every other distinct solution; with one, the rough pose's own solution is
+    kept unless a turned variant beats it by `_ROUGH_WRONG_MARGIN` (then the
+    rough pose is wrong: refused). The kept one is refined to the finest scales
+    both ways (`refine_both_ways`) and checked against the quality thresholds.
+    Raises RegistrationError saying what to give instead. `record`, when given,
+    receives the scored hypotheses (the benchmark measures their distributions).
     """
     for role, cloud in (("source", source), ("target", target)):
         spread = normal_spread(cloud, _CHECK_VOXEL_M)
@@ -433,10 +609,14 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                 f"the {role} sensor sees almost only one plane (normal spread {spread:.4f} < "
                 f"{_MIN_NORMAL_SPREAD}): an alignment would slide on it; the sensor looks "
                 f"elsewhere than the grate or the clouds do not overlap; check its aim")
-    starts = list(guesses) or [
-        (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m, seed))
-        for seed in _RANSAC_SEEDS]
-    ranked = hypotheses(source, target, config, starts, symmetric=True, grate=grate)
+    starts = list(guesses) or (grate_starts(source, target, config, grate) if grate else [])
+    if starts and not guesses:
+        ranked = hypotheses(source, target, config, starts)
+    else:
+        starts = starts or [
+            (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m,
+                                                    seed)) for seed in _RANSAC_SEEDS]
+        ranked = hypotheses(source, target, config, starts, symmetric=True, grate=grate)
     if record is not None:
         record.extend(ranked)
     best = ranked[0]
@@ -455,15 +635,16 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                 f"against {own.score if own else float('nan'):.3f}); check --init FILE or "
                 f"position_m/look_at_m (a sensor on the other side? a camera turned?)")
         best = own
-    elif len(ranked) > 1 and best.score - ranked[1].score < _MIN_SCORE_MARGIN:
+    elif len(ranked) > 1 and not clearly_better(best, ranked[1]):
         metres, degrees = pose_difference(best.transform, ranked[1].transform)
         raise RegistrationError(
             f"ambiguous: two alignments {metres:.2f} m / {degrees:.0f} deg apart explain the "
-            f"clouds almost equally well (scores {best.score:.3f} and {ranked[1].score:.3f}, "
-            f"need a margin of {_MIN_SCORE_MARGIN}): a symmetric grate has mirror solutions; "
-            f"give a rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m)")
+            f"clouds almost equally well (scores {best.score:.4f} and {ranked[1].score:.4f}, "
+            f"need a margin of {_MIN_SCORE_MARGIN} and {_MIN_SCORE_RATIO:.0f} times the "
+            f"see-through): a symmetric grate has mirror solutions; give a rough pose "
+            f"(--init FILE, or [sensors.NAME] position_m/look_at_m)")
     finer = config.icp_voxels_m[_SCORE_SCALES:] or config.icp_voxels_m[-1:]
-    alignment = refine(source, target, best.transform, finer, best.name)
+    alignment = refine_both_ways(source, target, best.transform, finer, best.name)
     through = mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M)
     problem = ""
     if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:

@@ -8,9 +8,13 @@ import pytest
 
 from calibration.calfile import CalibrationError
 from calibration.registration import (
+    Hypothesis,
     Prepared,
+    clearly_better,
     grate_top_agreement,
+    map_shift,
     mutual_see_through,
+    mutual_view_check,
     see_through_fraction,
 )
 from calibration.sources import SensorCloud
@@ -87,8 +91,9 @@ def test_known_poses_are_recovered_from_rough_mounting_poses(tmp_path):
     assert abs(world_y_of_bars[1]) > np.cos(np.radians(0.5))  # y runs along the bars
 
 
-def test_known_poses_are_recovered_from_features_alone_without_a_rough_pose(tmp_path):
-    """1.1 m apart on one side, aimed at different points; no prior at all."""
+def test_known_poses_are_recovered_without_a_rough_pose(tmp_path):
+    """1.1 m apart on one side, aimed at different points; no prior at all: the grate each
+    sensor sees on its own gives the starts."""
     config = _config(tmp_path)
     truth = {"a": look_at_transform(np.array([-0.6, -1.2, 3.2]), np.array([0.0, 0.2, 0.0])),
              "b": look_at_transform(np.array([0.5, -1.3, 3.0]), np.array([0.2, 0.0, 0.0]))}
@@ -132,6 +137,56 @@ def test_an_alignment_hidden_behind_one_sensors_surface_is_caught_from_the_other
     assert see_through_fraction(b, a, behind, 0.04) == 0.0
     assert mutual_see_through(b, a, behind, 0.04) > 0.9
     assert mutual_see_through(b, a, np.eye(4), 0.04) == 0.0
+
+
+def test_a_pose_that_puts_one_view_off_the_other_reads_no_overlap_and_does_not_compete():
+    """Moved 12 m aside, B's patch is nowhere in A's view: nothing to look past, so no
+    see-through either; the missing overlap is what keeps such a pose from competing."""
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 120)), -1)
+    wall = np.column_stack([grid.reshape(-1, 2), np.full(grid[..., 0].size, 3.0)])
+    a, b = Prepared(wall, 0.015), Prepared(wall[np.all(np.abs(wall[:, :2]) < 0.4, 1)], 0.015)
+    aside = np.eye(4)
+    aside[0, 3] = 12.0
+    far, right = mutual_view_check(b, a, aside, 0.04), mutual_view_check(b, a, np.eye(4), 0.04)
+    assert far.overlap == 0.0 and right.overlap > 0.9
+    fits = {"fitness": 0.9, "rmse_m": 0.01}
+    assert Hypothesis("far", aside, **fits, see_through=far.through,
+                      overlap=far.overlap).score == -1.0
+    assert Hypothesis("overlapping", aside, **fits, see_through=right.through,
+                      overlap=right.overlap).score == 0.0
+
+
+def test_a_best_answer_must_beat_the_next_by_a_margin_and_a_ratio_of_see_through():
+    """The measured cases: a right answer (0.00005) against its mirror (0.003) is clear;
+    two noise-level answers of a bare grate (0.001 and 0.002, or 0 and 0.0015) are not;
+    a rival that does not compete (fitness gate) never blocks."""
+    apart = np.eye(4)
+    apart[0, 3] = 2.0  # sensors 2 m apart
+
+    def scored(see_through: float, fitness: float = 0.6) -> Hypothesis:
+        return Hypothesis("h", apart, fitness, 0.01, see_through, overlap=0.5)
+
+    right, mirror = scored(0.00005), scored(0.003)
+    assert clearly_better(right, mirror)
+    assert not clearly_better(scored(0.001), scored(0.002))
+    assert not clearly_better(scored(0.0), scored(0.0015))
+    assert clearly_better(right, scored(0.0, fitness=0.2))
+
+
+def test_the_map_shift_finds_where_two_views_of_the_rocks_agree():
+    """Two views of one loaded grate top, the second shifted by (0.28, -0.16) m and each
+    seeing a part of it: the height maps agree at the shift back, within a cell."""
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-1.5, 1.5, (60_000, 2))
+    z = np.zeros(len(xy))
+    for centre, radius, height in zip(rng.uniform(-1.2, 1.2, (8, 2)), rng.uniform(0.15, 0.4, 8),
+                                      rng.uniform(0.2, 0.6, 8), strict=True):
+        inside = np.linalg.norm(xy - centre, axis=1) < radius
+        z[inside] = np.maximum(z[inside], height)
+    scene = np.column_stack([xy, z])
+    shifted = scene[scene[:, 0] > -0.8] + [0.28, -0.16, 0.0]
+    shift = map_shift(shifted, scene[scene[:, 0] < 0.9], np.array([1.8, 1.8]), 0.4)
+    assert np.allclose(shift, [-0.28, 0.16], atol=0.04)
 
 
 def _turned_about_the_grate(pose: np.ndarray, degrees: float) -> np.ndarray:
