@@ -112,7 +112,7 @@ def _hypothesis_rows(record: list, clouds: dict[str, SensorCloud],
         rows.append({
             "name": hypothesis.name, "fitness": hypothesis.fitness,
             "rmse_m": hypothesis.rmse_m, "see_through": hypothesis.see_through,
-            "overlap": hypothesis.overlap,
+            "overlap": hypothesis.overlap, "rocks": hypothesis.rocks,
             "score": hypothesis.score, "error_m": metres, "error_deg": degrees,
             "right": metres <= RIGHT_M and degrees <= RIGHT_DEG,
             "top_step_m": agreement.step_m if agreement else None,
@@ -191,7 +191,7 @@ def distributions(rows: list[dict]) -> str:
     for label, right in (("right", True), ("wrong", False)):
         chosen = [h for h in hypotheses if h["right"] == right]
         lines.append(f"{label} hypotheses: {len(chosen)}")
-        for key in ("score", "fitness", "see_through", "overlap", "rmse_m", "top_step_m",
+        for key in ("score", "fitness", "see_through", "overlap", "rocks", "rmse_m", "top_step_m",
                     "top_tilt_deg"):
             values = [h[key] for h in chosen if h.get(key) is not None]
             if values:

@@ -75,16 +75,24 @@ _MAP_CELL_M = 0.04
 _MAP_AGREE_M = 0.03
 _MAP_MARGIN_M = 0.3
 _MAP_REACH_PITCHES = 0.75
+#: rock agreement: cells higher than this above the bar tops, at least this many
+_ROCK_M = 0.05
+_MIN_ROCK_CELLS = 20
 #: hypotheses refined at every scoring scale (the best after the coarsest)
 _SHORTLIST = 4
 #: the best solution's see-through must be below every other solution's by this much
 #: and this many times: a right answer's see-through is noise (flying pixels: 0 to
-#: 0.0005 on the tuning stations, 0.0018 on the test station), a wrong one puts rock
-#: surfaces in free space (0.003 for the nearest mirror, 60 times its truth's; 0.02 and
-#: up for the rest); the mirror of a bare symmetric grate differs from the truth by up
-#: to 0.002 of noise, at most twice it
+#: 0.0005 on the loaded tuning stations, 0.0018 on the test station), a wrong one puts
+#: rock surfaces in free space (0.003 for the nearest mirror, 60 times its truth; 0.02
+#: and up for the rest). On a bare grate see-through cannot decide (the truth of two
+#: sensors on one side reads 0.003, its mirror 0.0002), so the rocks must agree too:
+#: by this much more of the rock cells than under the other solution
 _MIN_SCORE_MARGIN = 0.002
 _MIN_SCORE_RATIO = 4.0
+_MIN_ROCK_MARGIN = 0.2
+#: without rock agreement (feature-match starts: no grate of the sensor's own) the
+#: see-through margin alone: above the bare-grate noise of 0.003
+_MIN_SCORE_MARGIN_BLIND = 0.005
 #: a turned variant must beat a given rough pose's own solution by this much to refuse
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
@@ -378,6 +386,8 @@ class Hypothesis:
     rmse_m: float
     see_through: float
     overlap: float
+    #: `rock_agreement` under this pose, None where the target found no grate of its own
+    rocks: float | None = None
 
     @property
     def score(self) -> float:
@@ -516,6 +526,31 @@ def map_shift(source_m: np.ndarray, target_m: np.ndarray, half_m: np.ndarray,
     return (np.array(best_shift) - reach) * _MAP_CELL_M
 
 
+def rock_agreement(source: Prepared, target: Prepared, transform: np.ndarray,
+                   target_grate: ZeroAdjustment) -> float:
+    """Of the height-map cells (grate and margin, in the target's own grate frame) where
+    either sensor sees something above the bar tops and both see something, the
+    fraction where both see it at one height; 0 with fewer than _MIN_ROCK_CELLS.
+
+    A bare symmetric grate looks the same from its mirror pose, and see-through
+    cannot tell them apart (two sensors on one side: the truth reads 0.003 of
+    bar-edge noise, the mirror 0.0002); rocks can: the mirror sets them down where
+    the other sensor sees bars or the floor.
+    """
+    world = target_grate.world_from_reference
+    half = np.array([np.ptp(target_grate.x_range), np.ptp(target_grate.y_range)]) / 2 \
+        + _MAP_MARGIN_M
+    shape = np.ceil(2 * half / _MAP_CELL_M).astype(int)
+    maps = [_height_map(_moved(np.asarray(cloud.at(_MAP_CELL_M).points), pose), -half, shape)
+            for cloud, pose in ((target, world), (source, world @ transform))]
+    with np.errstate(invalid="ignore"):
+        both = ~np.isnan(maps[0]) & ~np.isnan(maps[1])
+        rocks = both & ((maps[0] > _ROCK_M) | (maps[1] > _ROCK_M))
+    if rocks.sum() < _MIN_ROCK_CELLS:
+        return 0.0
+    return float(np.mean(np.abs(maps[0][rocks] - maps[1][rocks]) <= _MAP_AGREE_M))
+
+
 def grate_starts(source: Prepared, target: Prepared, config: CalibrationConfig,
                  grate: GrateConfig) -> list[tuple[str, np.ndarray]]:
     """Source -> target starts from each sensor's own view of the grate: both zero
@@ -572,11 +607,21 @@ def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
 
 
 def clearly_better(best: Hypothesis, other: Hypothesis) -> bool:
-    """Whether `best` beats `other` by `_MIN_SCORE_MARGIN` of score and, where `other`
-    competes, with `_MIN_SCORE_RATIO` times less see-through."""
-    if best.score - other.score < _MIN_SCORE_MARGIN:
-        return False
-    return other.score <= -1.0 or other.see_through >= _MIN_SCORE_RATIO * best.see_through
+    """Whether `best` beats a competing `other` by `_MIN_SCORE_MARGIN` of score with
+    `_MIN_SCORE_RATIO` times less see-through, and by `_MIN_ROCK_MARGIN` of rock
+    agreement (where both have one; else by `_MIN_SCORE_MARGIN_BLIND` of score). A
+    rival that does not compete (score -1) never blocks."""
+    if other.score <= -1.0:
+        return best.score > -1.0
+    if best.rocks is None or other.rocks is None:
+        return best.score - other.score >= _MIN_SCORE_MARGIN_BLIND
+    return (best.score - other.score >= _MIN_SCORE_MARGIN
+            and other.see_through >= _MIN_SCORE_RATIO * best.see_through
+            and best.rocks - other.rocks >= _MIN_ROCK_MARGIN)
+
+
+def _share(value: float | None) -> str:
+    return "unknown" if value is None else f"{value:.0%}"
 
 
 def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
@@ -611,7 +656,10 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                 f"elsewhere than the grate or the clouds do not overlap; check its aim")
     starts = list(guesses) or (grate_starts(source, target, config, grate) if grate else [])
     if starts and not guesses:
-        ranked = hypotheses(source, target, config, starts)
+        target_grate = target.grate(config, grate) if grate else None
+        assert target_grate is not None, "grate starts come from both sensors' grates"
+        ranked = [replace(h, rocks=rock_agreement(source, target, h.transform, target_grate))
+                  for h in hypotheses(source, target, config, starts)]
     else:
         starts = starts or [
             (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m,
@@ -639,10 +687,11 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
         metres, degrees = pose_difference(best.transform, ranked[1].transform)
         raise RegistrationError(
             f"ambiguous: two alignments {metres:.2f} m / {degrees:.0f} deg apart explain the "
-            f"clouds almost equally well (scores {best.score:.4f} and {ranked[1].score:.4f}, "
-            f"need a margin of {_MIN_SCORE_MARGIN} and {_MIN_SCORE_RATIO:.0f} times the "
-            f"see-through): a symmetric grate has mirror solutions; give a rough pose "
-            f"(--init FILE, or [sensors.NAME] position_m/look_at_m)")
+            f"clouds almost equally well (see-through {best.see_through:.4f} and "
+            f"{ranked[1].see_through:.4f}, rocks agreeing {_share(best.rocks)} and "
+            f"{_share(ranked[1].rocks)}): a symmetric grate has mirror solutions; give a "
+            f"rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m), or put rocks "
+            f"on the grate")
     finer = config.icp_voxels_m[_SCORE_SCALES:] or config.icp_voxels_m[-1:]
     alignment = refine_both_ways(source, target, best.transform, finer, best.name)
     through = mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M)

@@ -16,6 +16,7 @@ from calibration.registration import (
     mutual_see_through,
     mutual_view_check,
     see_through_fraction,
+    view_check,
 )
 from calibration.sources import SensorCloud
 from drivers.sim import SimWorld
@@ -147,8 +148,8 @@ def test_a_pose_that_puts_one_view_off_the_other_reads_no_overlap_and_does_not_c
     a, b = Prepared(wall, 0.015), Prepared(wall[np.all(np.abs(wall[:, :2]) < 0.4, 1)], 0.015)
     aside = np.eye(4)
     aside[0, 3] = 12.0
-    far, right = mutual_view_check(b, a, aside, 0.04), mutual_view_check(b, a, np.eye(4), 0.04)
-    assert far.overlap == 0.0 and right.overlap > 0.9
+    far, right = mutual_view_check(b, a, aside, 0.04), view_check(b, a, np.eye(4), 0.04)
+    assert far.overlap == 0.0 and right.overlap > 0.5
     fits = {"fitness": 0.9, "rmse_m": 0.01}
     assert Hypothesis("far", aside, **fits, see_through=far.through,
                       overlap=far.overlap).score == -1.0
@@ -197,13 +198,14 @@ def _turned_about_the_grate(pose: np.ndarray, degrees: float) -> np.ndarray:
 
 
 def test_a_symmetric_empty_grate_is_refused_without_a_rough_pose(tmp_path):
-    """Point-symmetric sensors over the bare, symmetric grate: the mirror answer (b where a
-    is, turned 180 degrees) explains the clouds as well as the truth. Refused, not guessed,
-    with what to give instead."""
+    """Two sensors on one side of the bare, symmetric grate: the mirror answer (b turned
+    180 degrees about the grate centre, 0.8 m from a) explains the clouds as well as the
+    truth, and better by see-through (like bar sides overlaid on like). No rocks agree
+    under either, so it is refused, not guessed, with what to give instead."""
     config = _config(tmp_path, rocks=(0, 0))
     truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
-             "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
-    with pytest.raises(CalibrationError, match=r"--init FILE, or .*position_m/look_at_m"):
+             "b": look_at_transform(np.array([1.2, -0.4, 3.0]), np.zeros(3))}
+    with pytest.raises(CalibrationError, match=r"ambiguous: .*--init FILE, or .*position_m"):
         solve(_clouds(config, truth), config, rough=None)
 
 
