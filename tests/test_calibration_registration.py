@@ -157,21 +157,26 @@ def test_a_pose_that_puts_one_view_off_the_other_reads_no_overlap_and_does_not_c
                       overlap=right.overlap).score == 0.0
 
 
-def test_a_best_answer_must_beat_the_next_by_a_margin_and_a_ratio_of_see_through():
-    """The measured cases: a right answer (0.00005) against its mirror (0.003) is clear;
-    two noise-level answers of a bare grate (0.001 and 0.002, or 0 and 0.0015) are not;
+def test_a_best_answer_must_beat_the_next_by_see_through_and_rock_agreement():
+    """The measured cases: a right answer (see-through 0.00005, rocks 0.83) against its
+    mirror (0.003, rocks 0) is clear; two noise-level answers (0.001 and 0.002, or 0 and
+    0.0015) are not; nor a bare grate's mirror that reads better by see-through with no
+    rocks to agree; without rock figures (feature starts) 0.005 of see-through is needed;
     a rival that does not compete (fitness gate) never blocks."""
     apart = np.eye(4)
     apart[0, 3] = 2.0  # sensors 2 m apart
 
-    def scored(see_through: float, fitness: float = 0.6) -> Hypothesis:
-        return Hypothesis("h", apart, fitness, 0.01, see_through, overlap=0.5)
+    def scored(see_through: float, rocks: float | None = 0.8,
+               fitness: float = 0.6) -> Hypothesis:
+        return Hypothesis("h", apart, fitness, 0.01, see_through, 0.5, rocks)
 
-    right, mirror = scored(0.00005), scored(0.003)
-    assert clearly_better(right, mirror)
-    assert not clearly_better(scored(0.001), scored(0.002))
-    assert not clearly_better(scored(0.0), scored(0.0015))
-    assert clearly_better(right, scored(0.0, fitness=0.2))
+    assert clearly_better(scored(0.00005, 0.83), scored(0.003, 0.0))
+    assert not clearly_better(scored(0.001), scored(0.002, 0.0))
+    assert not clearly_better(scored(0.0), scored(0.0015, 0.0))
+    assert not clearly_better(scored(0.0002, 0.0), scored(0.003, 0.0))  # bare grate mirror
+    assert not clearly_better(scored(0.00005, None), scored(0.003, None))
+    assert clearly_better(scored(0.00005, None), scored(0.006, None))
+    assert clearly_better(scored(0.00005), scored(0.0, 0.9, fitness=0.2))
 
 
 def test_the_map_shift_finds_where_two_views_of_the_rocks_agree():
