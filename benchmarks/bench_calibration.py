@@ -1,7 +1,7 @@
 """Calibration on random simulated stations: accepted right, refused, or accepted wrong.
 
     .venv/bin/python benchmarks/bench_calibration.py [--layouts N] [--first I] [--seed S]
-                                  [--pixel-step K] [--out FILE] [--skip-rough]
+                                  [--pixel-step K] [--out FILE] [--skip-rough | --skip-features]
     .venv/bin/python benchmarks/bench_calibration.py --report FILE...
 
 Each layout is a station drawn by `drivers.sim.layout.sample_layout` from the
@@ -121,7 +121,8 @@ def _hypothesis_rows(record: list, clouds: dict[str, SensorCloud],
     return rows
 
 
-def run_layout(seed: int, index: int, skip_rough: bool, pixel_step: int = 1) -> dict:
+def run_layout(seed: int, index: int, skip_rough: bool, pixel_step: int = 1,
+               skip_features: bool = False) -> dict:
     config = sample_layout(_base_config(), np.random.default_rng([seed, index, 1]))
     truth = sim_poses(config)
     world = SimWorld(config, seed=[seed, index])
@@ -142,7 +143,8 @@ def run_layout(seed: int, index: int, skip_rough: bool, pixel_step: int = 1) -> 
         "points": min(len(c.points_m) for c in clouds.values()),
     }
     record: list = []
-    row["features"] = _outcome(config, clouds, truth, None, record)
+    if not skip_features:
+        row["features"] = _outcome(config, clouds, truth, None, record)
     row["hypotheses"] = _hypothesis_rows(record, clouds, truth, config)
     if not skip_rough:
         rng = np.random.default_rng([seed, index, 2])
@@ -213,13 +215,13 @@ def report(files: list[Path]) -> None:
     rows = sorted((row for f in files for row in json.loads(f.read_text())["rows"]),
                   key=lambda row: row["layout"])
     for row in rows:
-        print(f"{row['layout']:3d} {row['kind']:7s} {row['surround']:7s} "
-              f"features: {_line(row['features'])}")
-        if "rough" in row:
-            print(f"{'':21s} rough:    {_line(row['rough'])}")
-    print(summary(rows, "features"))
-    if any("rough" in row for row in rows):
-        print(summary(rows, "rough"))
+        for mode in ("features", "rough"):
+            if mode in row:
+                print(f"{row['layout']:3d} {row['kind']:7s} {row['surround']:7s} "
+                      f"{mode + ':':9s} {_line(row[mode])}")
+    for mode in ("features", "rough"):
+        if any(mode in row for row in rows):
+            print(summary(rows, mode))
     print(distributions(rows))
 
 
@@ -231,6 +233,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=2027)
     parser.add_argument("--out", type=Path, help="JSON file for every row and hypothesis")
     parser.add_argument("--skip-rough", action="store_true", help="features runs only")
+    parser.add_argument("--skip-features", action="store_true", help="rough-pose runs only")
     parser.add_argument("--report", type=Path, nargs="+",
                         help="only summarise these --out files (chunks run in parallel)")
     parser.add_argument("--pixel-step", type=int, default=1,
@@ -242,20 +245,20 @@ def main() -> None:
     print(f"machine: {describe_machine()}", flush=True)
     rows = []
     for index in range(args.first, args.first + args.layouts):
-        row = run_layout(args.seed, index, args.skip_rough, args.pixel_step)
+        row = run_layout(args.seed, index, args.skip_rough, args.pixel_step, args.skip_features)
         rows.append(row)
         where = (f"{row['kind']:7s} {row['surround']:7s} h {row['heights_m'][0]:.1f}/"
                  f"{row['heights_m'][1]:.1f} b {row['baseline_m']:.1f}")
-        print(f"{index:3d} {where}  features: {_line(row['features'])}", flush=True)
-        if "rough" in row:
-            print(f"{'':32s}  rough:    {_line(row['rough'])}", flush=True)
+        for mode in ("features", "rough"):
+            if mode in row:
+                print(f"{index:3d} {where}  {mode + ':':9s} {_line(row[mode])}", flush=True)
         if args.out:
             args.out.write_text(json.dumps({"seed": args.seed, "machine": describe_machine(),
                                             "pixel_step": args.pixel_step, "rows": rows},
                                            indent=1) + "\n")
-    print(summary(rows, "features"))
-    if not args.skip_rough:
-        print(summary(rows, "rough"))
+    for mode in ("features", "rough"):
+        if any(mode in row for row in rows):
+            print(summary(rows, mode))
     print(f"machine at the end: {describe_machine()}")
 
 

@@ -96,6 +96,11 @@ _MIN_SCORE_MARGIN_BLIND = 0.005
 #: a turned variant must beat a given rough pose's own solution by this much to refuse
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
+#: a rough pose points at the best solution this close to it: each sensor 10 cm and 5
+#: degrees off makes the relative pose up to 10 degrees and 0.2 m + 3 m x 5 degrees off;
+#: the nearest other answer of a symmetric grate is a quarter turn away
+_ROUGH_REACH_M = 0.5
+_ROUGH_REACH_DEG = 12.0
 _VIEW_CELL_RAD = np.radians(0.5)
 _CELL_ROW = 100_000  # view cell key: azimuth cell * _CELL_ROW + elevation cell
 _FREE_SPACE_MARGIN_M = 0.05
@@ -620,6 +625,13 @@ def clearly_better(best: Hypothesis, other: Hypothesis) -> bool:
             and best.rocks - other.rocks >= _MIN_ROCK_MARGIN)
 
 
+def _near_rough(transform: np.ndarray, rough: np.ndarray) -> bool:
+    """Whether `transform` is the answer a rough pose points at: within _ROUGH_REACH_M and
+    _ROUGH_REACH_DEG of it."""
+    metres, degrees = pose_difference(transform, rough)
+    return metres <= _ROUGH_REACH_M and degrees <= _ROUGH_REACH_DEG
+
+
 def _share(value: float | None) -> str:
     return "unknown" if value is None else f"{value:.0%}"
 
@@ -637,12 +649,14 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     the grate each sensor sees on its own (`grate_starts`), or where either finds no
     grate from several feature matches.
 
-    Every start (and, from a rough pose or feature matches, the best one's
+    Every start (the rough pose and the grate starts; where there are no
+    grate starts, the rough pose or feature matches and the best one's
     `symmetric_variants`) is refined at the first two ICP scales and scored
     (Hypothesis). Without a rough pose the best must be `clearly_better` than
-    every other distinct solution; with one, the rough pose's own solution is
-    kept unless a turned variant beats it by `_ROUGH_WRONG_MARGIN` (then the
-    rough pose is wrong: refused). The kept one is refined to the finest scales
+    every other distinct solution; with one, the best solution near it
+    (`_near_rough`: ICP from a rough start can settle a bar over, where a grate
+    start does not) is kept unless another beats it by `_ROUGH_WRONG_MARGIN`
+    (then the rough pose is wrong: refused). The kept one is refined to the finest scales
     both ways (`refine_both_ways`) and checked against the quality thresholds.
     Raises RegistrationError saying what to give instead. `record`, when given,
     receives the scored hypotheses (the benchmark measures their distributions).
@@ -654,14 +668,14 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                 f"the {role} sensor sees almost only one plane (normal spread {spread:.4f} < "
                 f"{_MIN_NORMAL_SPREAD}): an alignment would slide on it; the sensor looks "
                 f"elsewhere than the grate or the clouds do not overlap; check its aim")
-    starts = list(guesses) or (grate_starts(source, target, config, grate) if grate else [])
-    if starts and not guesses:
+    from_grate = grate_starts(source, target, config, grate) if grate else []
+    if from_grate:
         target_grate = target.grate(config, grate) if grate else None
         assert target_grate is not None, "grate starts come from both sensors' grates"
         ranked = [replace(h, rocks=rock_agreement(source, target, h.transform, target_grate))
-                  for h in hypotheses(source, target, config, starts)]
+                  for h in hypotheses(source, target, config, list(guesses) + from_grate)]
     else:
-        starts = starts or [
+        starts = list(guesses) or [
             (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m,
                                                     seed)) for seed in _RANSAC_SEEDS]
         ranked = hypotheses(source, target, config, starts, symmetric=True, grate=grate)
@@ -674,7 +688,8 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"{_MIN_HYPOTHESIS_FITNESS}) with the sensors apart: check that both sensors see "
             f"the grate and overlap; give a rough pose (--init FILE, or position_m/look_at_m)")
     if guesses:  # the rough pose decides between near-equal answers, not against a clear one
-        own = next((h for h in ranked if h.name in {name for name, _ in guesses}), None)
+        own = next((h for h in ranked if any(_near_rough(h.transform, start)
+                                             for _, start in guesses)), None)
         if own is None or best.score - own.score >= _ROUGH_WRONG_MARGIN:
             metres, degrees = pose_difference(best.transform, own.transform) if own else (0, 0)
             raise RegistrationError(
