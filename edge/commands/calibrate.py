@@ -60,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="calibration TOML whose transforms are the rough poses")
     parser.add_argument("--coarse", choices=("auto", "features"), default="auto",
                         help="auto: --init, else the config's position_m/look_at_m, else "
-                             "FPFH features; features: FPFH features only")
+                             "the grate each sensor sees (FPFH features where a sensor finds "
+                             "none); features: as with neither, the config's poses ignored")
     parser.add_argument("--origin", type=Numbers(3, "X,Y,Z in metres"), metavar="X,Y,Z",
                         help="world origin in the grate-centred frame (default: grate centre)")
     parser.add_argument("--out", metavar="FILE",
