@@ -105,8 +105,8 @@ class SensorHealth:
             self._metrics.set_temperature(self.name, frame.temperature_state)
 
     def score_dust(self, frame: Frame) -> None:
-        """The frame's dust index and level (0.5 ms a frame, idle machine: not on perception's path;
-        the state that gates targets follows at the supervisor's rate anyway)."""
+        """The frame's dust index and level (0.3 ms a frame: not on perception's path; the
+        state that gates targets follows at the supervisor's rate anyway)."""
         reading = self.dust.update(frame)
         self.dust_index = None if reading is None else float(reading.index)
         self.level.update(self.dust_index)
