@@ -8,10 +8,22 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.calfile import CalibrationError, read_calibration
+from calibration.calfile import read_calibration
+from calibration.model import Calibration, CalibrationError
 from drivers.sim_config import SimSensorConfig
 from edge.config import Config, ConfigError
 from edge.geometry import look_at_transform
+
+
+def configured_calibration(config: Config) -> Calibration | None:
+    """The `[calibration] file`, read; None when the key is unset. A file that cannot be
+    used is a ConfigError naming the file and key (the service's and commands' error)."""
+    if not config.calibration.file:
+        return None
+    try:
+        return read_calibration(Path(config.calibration.file))
+    except CalibrationError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def sensor_transforms(config: Config, connected_serials: dict[str, str] | None = None
@@ -22,12 +34,9 @@ def sensor_transforms(config: Config, connected_serials: dict[str, str] | None =
     must match `connected_serials` (name -> serial of the live device) where
     those are known; otherwise only simulated sensors have a pose.
     """
-    if config.calibration.file:
+    calibration = configured_calibration(config)
+    if calibration is not None:
         path = Path(config.calibration.file)
-        try:
-            calibration = read_calibration(path)
-        except CalibrationError as exc:
-            raise ConfigError(str(exc)) from None
         transforms = {}
         for name in config.sensors:
             if name not in calibration.sensors:
@@ -70,14 +79,10 @@ def with_boom_frame(config: Config) -> Config:
     can = config.can
     if can.target_frame != "boom":
         return config
-    measured, path = None, None
-    if config.calibration.file:
-        path = Path(config.calibration.file)
-        try:
-            stored = read_calibration(path).boom
-        except CalibrationError as exc:
-            raise ConfigError(str(exc)) from None
-        measured = None if stored is None else stored.transform
+    calibration = configured_calibration(config)
+    path = Path(config.calibration.file) if calibration is not None else None
+    stored = None if calibration is None else calibration.boom
+    measured = None if stored is None else stored.transform
     configured = None if can.boom_transform is None else np.array(can.boom_transform)
     if measured is None and configured is None:
         where = f"no [boom] table in {path}" if path else "no [calibration] file"

@@ -18,13 +18,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from calibration.calfile import CalibrationError, StereoCalibration, read_calibration
+from calibration.model import StereoCalibration
 from drivers import backend_class
 from drivers.base import FrameIncomplete, Sensor
 from drivers.context import SensorContext
 from drivers.recording import RecordingError, read_meta
 from edge.config import Config, ConfigError
 from edge.model import Frame
+from edge.poses import configured_calibration
 from edge.stereo.depth import StereoDepth
 
 
@@ -49,14 +50,10 @@ def stereo_calibration(config: Config, name: str,
     """The calibration stereo sensor `name` is rectified with; ConfigError if none.
     `recorded`: a recording's calibrations (`edge detect`), after the calibration file."""
     sensor = config.sensors.get(name)
-    if config.calibration.file:
-        path = Path(config.calibration.file)
-        try:
-            stereo = read_calibration(path).stereo
-        except CalibrationError as exc:
-            raise ConfigError(str(exc)) from None
-        if stereo is not None and stereo.sensor in ("", name):
-            return stereo
+    calibration = configured_calibration(config)
+    stereo = None if calibration is None else calibration.stereo
+    if stereo is not None and stereo.sensor in ("", name):
+        return stereo
     if recorded and recorded.get(name) is not None:
         return recorded[name]  # type: ignore[return-value]
     if sensor is not None and sensor.driver == "sim" and sensor.camera == "stereo":
