@@ -250,44 +250,34 @@ def test_a_serial_that_is_not_there_fails_open_naming_the_present_ones(viky):
     device.close()
 
 
-def test_set_node_reports_a_missing_feature_and_leaves_the_device_alone(viky, caplog):
-    device = GenICamDevice("cam", [viky], "0", small_intensity(20.0))
-    device.open()
-    try:
-        with caplog.at_level("INFO", logger="drivers.genicam"):
-            assert not set_node(device.node_map, "OperatingMode", "LongRange", sensor="cam")
-        assert "cam: device has no OperatingMode" in caplog.text
-    finally:
-        device.close()
+def test_set_node_reports_a_missing_feature_and_leaves_the_device_alone(device_factory,
+                                                                         caplog):
+    device = device_factory("0", rate_hz=20.0)
+    with caplog.at_level("INFO", logger="drivers.genicam"):
+        assert not set_node(device.node_map, "OperatingMode", "LongRange", sensor="cam")
+    assert "cam: device has no OperatingMode" in caplog.text
 
 
-def test_a_caller_that_closes_and_reopens_a_lost_device_gets_it_back_as_a_reconnect(viky):
-    device = GenICamDevice("cam", [viky], "1", small_intensity(100.0))
-    device.open()
-    try:
+def test_a_caller_that_closes_and_reopens_a_lost_device_gets_it_back_as_a_reconnect(
+        viky, device_factory):
+    device = device_factory("1", rate_hz=100.0)
+    device.fetch(2.0)
+    shared = SharedHarvester.acquire([viky])
+    with shared.lock.exclusive():
+        shared.harvester.image_acquirers[0].destroy()
+    shared.release()
+    with pytest.raises(SensorDisconnected, match="acquirer destroyed"):
         device.fetch(2.0)
-        shared = SharedHarvester.acquire([viky])
-        with shared.lock.exclusive():
-            shared.harvester.image_acquirers[0].destroy()
-        shared.release()
-        with pytest.raises(SensorDisconnected, match="acquirer destroyed"):
-            device.fetch(2.0)
-        device.close()  # what the service's acquisition thread does on SensorDisconnected
-        device.open()
-        device.fetch(2.0)
-        assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
-    finally:
-        device.close()
-
-
-def test_scan3d_description_is_read_from_the_range_component(viky):
-    device = GenICamDevice("cam", [viky], "2", small_intensity(20.0))
+    device.close()  # what the service's acquisition thread does on SensorDisconnected
     device.open()
-    try:
-        # viky: per-coordinate scale 1, offset 0, no invalid flag, millimetres, no intrinsics
-        assert read_scan3d(device.node_map, "cam") == Scan3d(unit_m=1e-3)
-    finally:
-        device.close()
+    device.fetch(2.0)
+    assert device.stats()["reconnects"] == 1 and device.stats()["lost"] == 1
+
+
+def test_scan3d_description_is_read_from_the_range_component(device_factory):
+    device = device_factory("2", rate_hz=20.0)
+    # viky: per-coordinate scale 1, offset 0, no invalid flag, millimetres, no intrinsics
+    assert read_scan3d(device.node_map, "cam") == Scan3d(unit_m=1e-3)
 
 
 def test_feature_reads_a_value_and_gives_the_default_for_a_missing_or_lost_device(viky):
