@@ -23,7 +23,9 @@ def test_average_keeps_pixels_valid_in_at_least_half_the_frames():
 
 def test_live_capture_reads_the_configured_sim_sensors_with_their_serials(tmp_path):
     site = tmp_path / "site.toml"
-    site.write_text("[sensors.left]\nrate_hz = 200.0\n[sensors.right]\nrate_hz = 200.0\n")
+    # the simulated world in this process: what is pinned is the capture's
+    site.write_text("[sim]\nprocess = false\n"
+                    "[sensors.left]\nrate_hz = 200.0\n[sensors.right]\nrate_hz = 200.0\n")
     config = load_config(site)
     ticks: list[str] = []
     clouds = capture_live(config, ["left", "right"], 2, ticks.append)
@@ -37,7 +39,8 @@ def test_live_capture_reads_the_configured_sim_sensors_with_their_serials(tmp_pa
 
 def test_live_capture_of_a_disconnected_sensor_fails_naming_it(tmp_path):
     site = tmp_path / "site.toml"
-    site.write_text("[[sensors.right.faults]]\nkind = \"disconnect\"\nat_s = 0.0\n")
+    site.write_text("[sim]\nprocess = false\n"
+                    "[[sensors.right.faults]]\nkind = \"disconnect\"\nat_s = 0.0\n")
     config = load_config(site)
     with pytest.raises(CalibrationError, match="sensor 'right'"):
         capture_live(config, ["right"], 2)

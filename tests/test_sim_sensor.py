@@ -147,12 +147,16 @@ def test_fault_window_is_timed_from_the_service_start(world):
 
 
 def test_faults_are_read_from_the_config_file(tmp_path):
+    # the world in this process: the faults are the sensor's, not the station's
     site = tmp_path / "site.toml"
-    site.write_text('[[sensors.right.faults]]\nkind = "drop"\nat_s = 0.0\nlevel = 1.5\n')
+    site.write_text('[sim]\nprocess = false\n'
+                    '[[sensors.right.faults]]\nkind = "drop"\nat_s = 0.0\nlevel = 1.5\n')
     config = load_config(site)
-    with pytest.raises(ConfigError, match=r"sensors\.right\.faults\.0\.level"):
-        create_sensor("right", config, SensorContext())
-    site.write_text('[[sensors.right.faults]]\nkind = "disconnect"\nat_s = 0.0\n')
+    with SensorContext() as context, pytest.raises(
+            ConfigError, match=r"sensors\.right\.faults\.0\.level"):
+        create_sensor("right", config, context)
+    site.write_text('[sim]\nprocess = false\n'
+                    '[[sensors.right.faults]]\nkind = "disconnect"\nat_s = 0.0\n')
     with SensorContext() as context:
         sensor = create_sensor("right", load_config(site), context)
         with pytest.raises(SensorDisconnected, match="unplugged"):
