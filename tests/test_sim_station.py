@@ -33,8 +33,10 @@ def config() -> Config:
     return load_config()
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def station(config):
+    """One station for the tests that only read its frames (a strike changes the world:
+    that test has a station of its own)."""
     station = SimStation(config)
     yield station
     station.close()
@@ -73,20 +75,24 @@ def test_frames_handed_out_are_copies_that_the_next_frame_leaves_alone(config, s
     assert np.array_equal(first.xyz_m, kept, equal_nan=True)
 
 
-def test_a_strike_through_the_station_breaks_the_rock_every_sensor_sees(config, station):
+def test_a_strike_through_the_station_breaks_the_rock_every_sensor_sees(config):
     poses = sensor_transforms(config)
-    target = next(rock for rock in station.truth_rocks() if rock.oversize)
-    before = {name: station.frame(name, pose, seq=0, timestamp_s=station.start_s)
-              for name, pose in poses.items()}
-    assert any(target.id in frame.truth_ids for frame in before.values())
-    version = station.version
-    assert station.break_rock_near(np.r_[target.centroid_m[:2], target.bounds_m[1, 2]])
-    assert not station.break_rock_near(np.array([50.0, 50.0, 0.0]))
-    assert target.id not in {rock.id for rock in station.truth_rocks()}
-    for name, pose in poses.items():
-        frame = station.frame(name, pose, seq=1, timestamp_s=station.start_s)
-        assert target.id not in frame.truth_ids
-    assert station.version == version + 1
+    station = SimStation(config)
+    try:
+        target = next(rock for rock in station.truth_rocks() if rock.oversize)
+        before = {name: station.frame(name, pose, seq=0, timestamp_s=station.start_s)
+                  for name, pose in poses.items()}
+        assert any(target.id in frame.truth_ids for frame in before.values())
+        version = station.version
+        assert station.break_rock_near(np.r_[target.centroid_m[:2], target.bounds_m[1, 2]])
+        assert not station.break_rock_near(np.array([50.0, 50.0, 0.0]))
+        assert target.id not in {rock.id for rock in station.truth_rocks()}
+        for name, pose in poses.items():
+            frame = station.frame(name, pose, seq=1, timestamp_s=station.start_s)
+            assert target.id not in frame.truth_ids
+        assert station.version == version + 1
+    finally:
+        station.close()
 
 
 def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
@@ -110,7 +116,10 @@ def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
         assert not np.array_equal(latest.truth_ids, first.truth_ids)
         assert set(np.unique(latest.truth_ids)) - {-1} <= after
         physics = station._physics  # noqa: SLF001 - its priority is the point
-        assert niceness(physics.pid) > niceness(station._process.pid)  # noqa: SLF001
+        lowest = niceness(physics.pid)
+        # below the render child, or both at 19, the lowest there is (a suite run at nice
+        # 15 puts the render child there too)
+        assert lowest > niceness(station._process.pid) or lowest == 19  # noqa: SLF001
     finally:
         station.close()
     assert station._physics.exitcode == 0  # noqa: SLF001
@@ -232,11 +241,12 @@ def _running(pid: int) -> bool:
 
 def test_a_child_that_does_not_answer_is_a_timeout_and_its_late_answer_is_passed_over(
         config, monkeypatch):
-    monkeypatch.setattr(station_module, "REPLY_TIMEOUT_S", 0.5)
     station = SimStation(config)
     try:
         pose = sensor_transforms(config)["left"]
         first = station.frame("left", pose, seq=0, timestamp_s=0.0)
+        # short only for the stopped child: a loaded machine's first frame takes longer
+        monkeypatch.setattr(station_module, "REPLY_TIMEOUT_S", 0.5)
         process = station._process  # noqa: SLF001
         os.kill(process.pid, signal.SIGSTOP)
         try:
@@ -244,6 +254,7 @@ def test_a_child_that_does_not_answer_is_a_timeout_and_its_late_answer_is_passed
                 station.frame("left", pose, seq=1, timestamp_s=0.0)
         finally:
             os.kill(process.pid, signal.SIGCONT)
+            monkeypatch.undo()
         later = station.frame("left", pose, seq=0, timestamp_s=0.0)  # the same frame again
         assert np.array_equal(later.xyz_m, first.xyz_m, equal_nan=True)
         assert station.truth_rocks()  # the control pipe is in step too
