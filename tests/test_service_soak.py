@@ -1,8 +1,9 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
-pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 45 s; its resident
-memory and its helper processes', read from /proc/PID/status, must stay flat after
-warm-up. A leak of the loop's size (a frame, a cloud per frame set) shows within seconds;
-the slow drift a 30-minute run would show is benchmarks/bench_service.py's to measure.
+pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 30 s after a 15-s
+warm-up from its first frame set; its resident memory and its helper processes', read
+from /proc/PID/status, must stay flat after warm-up. A leak of the loop's size (a frame,
+a cloud per frame set) shows within seconds; the slow drift a 30-minute run would show
+is benchmarks/bench_service.py's to measure.
 
 The scene is held still (no simulated strikes, no new loads): every new load makes the
 simulator and Open3D build differently sized scenes and trees, which raises the
@@ -25,14 +26,17 @@ from pathlib import Path
 from process_support import rss_mib, spawned_children
 
 ROOT = Path(__file__).resolve().parent.parent
+#: the service's warm-up, from its first frame set processed (perception's allocations
+#: reach their high-water mark over the first sets; on a loaded machine the first set
+#: comes tens of seconds after start), and the span sampled after it
 WARMUP_S = 15.0
-SOAK_S = 45.0
+SPAN_S = 30.0
 SAMPLE_S = 3.0
 #: the residual worker starts with the first residual and imports Open3D: its floor counts
 #: from the first residual reported, over at least this span (later residuals every 5 s)
 HELPERS_SPAN_S = 24.0
-#: the first residual at idle priority on a loaded machine
-RESIDUAL_DEADLINE_S = 180.0
+#: for the first frame set and the first residual (idle priority) on a loaded machine
+FIRST_DEADLINE_S = 180.0
 #: allowed rise of the RSS floor (not the peak: allocator noise) from the first to the last
 #: third after warm-up; measured on a still scene: about +11 MiB in 100 s
 GROWTH_LIMIT_MIB = 30.0
@@ -87,33 +91,38 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
             time.sleep(0.1)
         url = f"http://127.0.0.1:{ports[0]}/metrics"
         start = time.monotonic()
-        first_residual_s = None
+        first_set_s = first_residual_s = None
         while True:
             elapsed = time.monotonic() - start
             assert proc.poll() is None, "".join(stderr)
             samples.append((elapsed, rss_mib(proc.pid)))
             helpers.append((elapsed, children_rss_mib(proc.pid)))
             frames.append(sample(url, "rockbreaker_frames_total"))
+            if first_set_s is None and sample(url, "rockbreaker_frame_sets_processed_total"):
+                first_set_s = elapsed
             if first_residual_s is None and math.isfinite(
                     sample(url, "rockbreaker_registration_rmse_meters")):
                 first_residual_s = elapsed
-            if (elapsed >= SOAK_S and first_residual_s is not None
+            if (first_set_s is not None and elapsed >= first_set_s + WARMUP_S + SPAN_S
+                    and first_residual_s is not None
                     and elapsed >= first_residual_s + HELPERS_SPAN_S):
                 break
-            assert elapsed < RESIDUAL_DEADLINE_S, "no registration residual: " + "".join(stderr)
+            started = first_set_s is not None and first_residual_s is not None
+            assert started or elapsed < FIRST_DEADLINE_S, \
+                "no frame set or no residual: " + "".join(stderr)
             time.sleep(SAMPLE_S)
         processed = sample(url, "rockbreaker_frame_sets_processed_total")
         stalls = sample(url, "rockbreaker_stage_stalls_total")
         residual_m = sample(url, "rockbreaker_registration_rmse_meters")
         proc.send_signal(signal.SIGTERM)
-        status = proc.wait(timeout=60.0)  # a stop on a loaded machine
+        status = proc.wait(timeout=120.0)  # a stop on a loaded machine: its station's ends
     finally:
         if proc.poll() is None:
             proc.kill()
     assert status == 0, "".join(stderr)
-    growth = floor_growth_mib(samples, WARMUP_S)
+    growth = floor_growth_mib(samples, first_set_s + WARMUP_S)
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
-    assert all(mib > 0 for t, mib in helpers if t >= WARMUP_S), helpers  # the station
+    assert all(mib > 0 for t, mib in helpers if t >= first_set_s), helpers  # the station
     growth = floor_growth_mib(helpers, first_residual_s)
     assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS floor rose {growth:.0f} MiB: {helpers}"
     # the residual worker answered (the two sensors' noise, not misalignment)
