@@ -438,7 +438,9 @@ class HealthConfig(Section):
     dust_degraded: Fraction = 0.25
     dust_blind: Fraction = 0.5
     dust_hysteresis: Fraction = 0.05
-    dust_smoothing: Annotated[float, Field(gt=0, le=1)] = 0.3
+    # the newest frame weighs at least 5 %: at 0.05 a view gone opaque at once reads BLIND
+    # after 14 frames; a weight near 0 would never let the index rise (nor targets stop)
+    dust_smoothing: Annotated[float, Field(ge=0.05, le=1)] = 0.3
     low_confidence: Annotated[int, Field(ge=0, le=65535)] = 1000
     air_margin_m: PositiveFloat = 1.5
     air_ratio_full: Annotated[float, Field(gt=0, le=1)] = 0.2

@@ -236,3 +236,7 @@ def test_a_safety_limit_past_its_bound_is_one_line_naming_the_key(tmp_path: Path
             load_config(path)
         assert str(error.value).startswith(f"{path}:2: config key {table}.{key}: "), error
         assert "less than or equal to" in str(error.value)
+    # and the dust index's smoothing: a weight near 0 would never let the index reach BLIND
+    path = write(tmp_path, "[health]\ndust_smoothing = 0.001\n")
+    with pytest.raises(ConfigError, match=rf"{path}:2: config key health.dust_smoothing: "):
+        load_config(path)
