@@ -20,7 +20,7 @@ from drivers.context import SensorContext
 from drivers.sim import SimWorld, shared_world
 from drivers.sim import station as station_module
 from drivers.sim.shared import WORLD_KEY
-from drivers.sim.station import EXIT_ORPHANED, TERM_GRACE_S, SimStation
+from drivers.sim.station import GRACE_SIGNAL, TERM_GRACE_S, SimStation
 from edge.config import Config, load_config
 from edge.poses import sensor_transforms
 from edge.service.app import App
@@ -190,21 +190,38 @@ def test_the_child_ignores_a_terminal_interrupt_and_ends_when_closed(config):
     assert process.exitcode == 0
 
 
+def _handles_sigterm(pid: int) -> bool:
+    """Whether the process has a SIGTERM handler of its own (a child past its imports)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
 def test_after_a_sigterm_the_children_serve_out_the_grace_then_end_unclosed(config):
     """systemd's stop signals the whole group, multiprocessing's exit handler terminates
-    the children of a station never closed: both end, the grace giving a stopping service
-    the time to close its station first."""
+    the children of a station never closed: both end, and no sooner than the grace that
+    gives a stopping service the time to close its station first (a lower bound: a
+    loaded machine can only make it longer)."""
     station = SimStation(config)
     try:
-        pose = sensor_transforms(config)["left"]
-        station.frame("left", pose, seq=0, timestamp_s=0.0)
+        station.frame("left", sensor_transforms(config)["left"], seq=0, timestamp_s=0.0)
         children = (station._process, station._physics)  # noqa: SLF001
+        # the physics child may still be importing: a SIGTERM then would be the default's
+        deadline_s = time.monotonic() + 120.0
+        while not all(_handles_sigterm(child.pid) for child in children) and (
+                time.monotonic() < deadline_s):
+            time.sleep(0.1)
+        signalled_s = time.monotonic()
         for child in children:
             os.kill(child.pid, signal.SIGTERM)
-        assert station.frame("left", pose, seq=1, timestamp_s=0.0).xyz_m is not None
+        ends = {station._process: {-GRACE_SIGNAL},  # noqa: SLF001
+                # or at end of file on its pipe, when the render child went first
+                station._physics: {-GRACE_SIGNAL, 0}}  # noqa: SLF001
         for child in children:
-            child.join(TERM_GRACE_S + 30.0)  # generous: a loaded machine
-            assert child.exitcode == EXIT_ORPHANED, child.name
+            child.join(120.0)  # generous: children at nice 19 on a loaded machine
+            assert child.exitcode in ends[child], child.name
+            assert time.monotonic() - signalled_s >= TERM_GRACE_S, child.name
     finally:
         station.close()
 

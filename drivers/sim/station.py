@@ -30,7 +30,10 @@ every `PARENT_POLL_S`, for a child stuck in a cast when the parent died), and
 at the latest `TERM_GRACE_S` after a SIGTERM. The grace keeps a service's stop
 clean when systemd signals the whole group (the service closes the station
 first), and bounds multiprocessing's exit handler, which terminates and then
-joins every daemonic child of a parent that never closed its station.
+joins every daemonic child of a parent that never closed its station. The
+grace is the kernel's timer: at its end SIGALRM's default action ends the
+process, whatever its threads are doing, however long they wait for a
+processor (the children run at nice 19 once up).
 """
 
 from __future__ import annotations
@@ -79,7 +82,9 @@ START_POLL_S = 0.1
 PARENT_POLL_S = 0.5
 #: how long after a SIGTERM a child ends by itself if its pipes are not closed first
 TERM_GRACE_S = 2.0
-#: a child's exit status when it ended because of a SIGTERM or a parent gone
+#: the signal that ends it then (its default action, taken by the kernel)
+GRACE_SIGNAL = signal.SIGALRM
+#: a child's exit status when it ended because its parent is gone
 EXIT_ORPHANED = 128 + signal.SIGTERM
 #: the render child's niceness: simulated cameras yield the processors to the service, as
 #: real cameras, imaging on their own hardware, take nothing from it
@@ -291,13 +296,19 @@ def _end_with_parent(parent_pid: int) -> None:
     """A child's exits besides end of file: Ctrl-C (the whole group gets it) is ignored,
     the service closes the station when it stops; a SIGTERM (systemd's stop reaches the
     whole group, multiprocessing's exit handler terminates) ends the child `TERM_GRACE_S`
-    later, when the service has had the time to close it; a parent gone ends it at once."""
+    later, when the service has had the time to close it; a parent gone ends it at once.
+
+    The SIGTERM handler only starts the kernel's timer (a second SIGTERM keeps the first
+    deadline): nothing is started from a signal handler, which runs wherever the main
+    thread was interrupted (a thread started there waits on threading's own lock, which
+    that code may hold), and no thread of the child need get a processor or the
+    interpreter lock at the deadline."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(GRACE_SIGNAL, signal.SIG_DFL)
 
     def terminated(signum: int, frame: object) -> None:
-        timer = threading.Timer(TERM_GRACE_S, os._exit, args=(EXIT_ORPHANED,))
-        timer.daemon = True  # an end by end of file meanwhile does not wait for it
-        timer.start()
+        if signal.getitimer(signal.ITIMER_REAL)[0] == 0.0:
+            signal.setitimer(signal.ITIMER_REAL, TERM_GRACE_S)
 
     signal.signal(signal.SIGTERM, terminated)
 
