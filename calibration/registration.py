@@ -96,10 +96,12 @@ _MIN_SCORE_MARGIN_BLIND = 0.005
 #: a turned variant must beat a given rough pose's own solution by this much to refuse
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
-#: a rough pose points at the best solution this close to it: each sensor 10 cm and 5
-#: degrees off makes the relative pose up to 10 degrees and 0.2 m + 3 m x 5 degrees off;
-#: the nearest other answer of a symmetric grate is a quarter turn away
-_ROUGH_REACH_M = 0.5
+#: a rough pose points at the best solution this close to it: rough poses of the
+#: benchmark (each sensor 5-10 cm and 2.5-5 degrees off, turned about the world origin)
+#: put the relative pose up to 0.69 m / 9.2 degrees off on the tuning seeds 100 and 101
+#: (80 stations); the nearest other answer of a symmetric grate is a quarter turn away,
+#: and a bar over loses on score
+_ROUGH_REACH_M = 1.0
 _ROUGH_REACH_DEG = 12.0
 _VIEW_CELL_RAD = np.radians(0.5)
 _CELL_ROW = 100_000  # view cell key: azimuth cell * _CELL_ROW + elevation cell
