@@ -166,8 +166,10 @@ def _bar_contrast(uv: np.ndarray, angles_rad: np.ndarray, bin_m: float, pitch_m:
     scores = np.empty(len(angles_rad))
     for i, angle in enumerate(angles_rad):
         across = uv @ np.array([-np.sin(angle), np.cos(angle)])
-        counts = np.bincount(np.floor((across - across.min()) / bin_m).astype(np.int64))
-        counts = counts.astype(float)
+        # at least a window long: np.convolve's "same" returns the longer of the two
+        # (a patch of openings narrower than two pitches crashed the single-view fit)
+        counts = np.bincount(np.floor((across - across.min()) / bin_m).astype(np.int64),
+                             minlength=len(window)).astype(float)
         detail = counts - np.convolve(counts, window / len(window), mode="same")
         scores[i] = float(detail @ detail) / len(uv) ** 2
     return scores

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.zero_adjust import ZeroAdjustError, zero_adjust
+from calibration.zero_adjust import ZeroAdjustError, bar_angle, zero_adjust
 from edge.config import CalibrationConfig, GrateConfig
 
 GRATE = GrateConfig()  # bars 0.12 m, openings 0.5 m, over [-1.5, 1.5] x [-1.5, 1.5]
@@ -166,3 +166,10 @@ def test_a_grate_covered_so_that_nothing_is_seen_through_is_refused():
     with pytest.raises(ZeroAdjustError, match="seen through"):
         zero_adjust([((slab - pose[:3, 3]) @ pose[:3, :3], np.zeros(3))], CalibrationConfig(),
                     grate=GRATE)
+
+
+def test_bar_angle_of_a_patch_narrower_than_two_bar_pitches_is_no_crash():
+    """A single sensor's view of a layer can hold only a few openings in a strip
+    narrower than the smoothing window (two pitches): no bars, not a traceback."""
+    strip = np.random.default_rng(1).uniform([0.0, 0.0], [0.05, 0.05], (300, 2))
+    assert bar_angle(strip, 0.1, 0.5) is None
