@@ -8,12 +8,16 @@ grate centre (Kern et al.'s rotation test as a mounting change the calibration k
 `--misregistered` adds the same turn unknown to fusion (a 5 deg calibration fault);
 "random stations": each scene on a station drawn from `[sim.layouts]` (grate kind,
 bars, surround, camera heights, baseline, yaw, roll).
-Printed per condition and pipeline: one-to-one rate, mean IoU of matched boulders, ED_XY,
-MAE, e_norm and R^2 per axis (edge.learning.bev_eval), and the median milliseconds per
-frame set (bev: projection, inference and mapping); then the resolution table: what the
-pixel size alone costs (the truth's own masks at that size mapped back to the points:
-the ceiling any model at that size can reach) and the projection and inference time of
-the shipped network at that size.
+Printed per condition and pipeline: one-to-one rate, mean IoU of matched boulders on the
+points and on the BEV pixels, Kern et al.'s mean IoU (rock and background pixels),
+ED_XY, MAE, e_norm and R^2 per axis (edge.learning.bev_eval), the median CPU time
+(process time, all threads) and wall milliseconds per frame set (bev: projection,
+inference and mapping); on clean scenes also the bev pipeline with V1 centroids and
+with every point its pixel's instance (no 3-D refinement below the top layer); then the
+resolution table: what the pixel size alone costs (the truth's own masks at that size
+mapped back to the points, with and without the refinement: the ceiling any model at
+that size can reach) and the projection and inference time of the shipped network at
+that size.
 
     .venv/bin/python benchmarks/bench_bev.py --scenes 20 --seed 77
 """
@@ -41,6 +45,7 @@ from edge.model import Segmentation  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.bev import grid_from_config, project  # noqa: E402
 from edge.perception.centroids import rocks_v2  # noqa: E402
+from edge.perception.mask_refine import refine_labels  # noqa: E402
 
 RESOLUTIONS_M = (0.01, 0.015, 0.02, 0.03)
 
@@ -52,11 +57,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="site config merged over service.toml")
     parser.add_argument("--misregistered", action="store_true",
                         help="also the +-5 deg turn unknown to fusion")
-    parser.add_argument("--resolution-scenes", type=int, default=5)
+    parser.add_argument("--resolution-scenes", type=int, default=5,
+                        help="scenes of the resolution table (0: no table)")
+    parser.add_argument("--condition", action="append", default=None,
+                        help="run only this condition (repeatable; e.g. clean)")
     args = parser.parse_args(argv)
     config = load_config(args.config)
     segmenters = {"geometric": create_segmenter(config, "geometric"),
                   "bev": create_segmenter(config, "bev")}
+    variants = {"bev, V1 centroids": create_segmenter(_bev_config(config, centroids="v1"),
+                                                      "bev"),
+                "bev, pixel labels only": create_segmenter(
+                    _bev_config(config, refine_depth_m=0.0), "bev")}
     stations = dataclasses.replace(EVALUATION, layout_share=1.0)
     conditions = [("clean", {}), ("dust 3 %", {"dust": 0.03}),
                   ("left +5 deg", {"rotate_sensor": ("left", 5.0)}),
@@ -67,6 +79,11 @@ def main(argv: list[str] | None = None) -> int:
                         {"rotate_sensor": ("left", 5.0), "misregister": True}),
                        ("left -5 deg, not calibrated",
                         {"rotate_sensor": ("left", -5.0), "misregister": True})]
+    if args.condition:
+        unknown = set(args.condition) - {label for label, _ in conditions}
+        if unknown:
+            parser.error(f"unknown condition {sorted(unknown)[0]!r}")
+        conditions = [c for c in conditions if c[0] in args.condition]
     bev = segmenters["bev"]
     model_mb = Path(bev.model_path).stat().st_size / 1e6
     print(f"machine: {describe_machine()}; scenes per condition: {args.scenes}, seed pairs "
@@ -74,35 +91,50 @@ def main(argv: list[str] | None = None) -> int:
           f"({bev.card.sha256[:12]}, {model_mb:.2f} MB, "
           f"{bev.card.input.metres_per_pixel} m/px); times: medians over the scenes")
     print()
-    print("| condition | pipeline | one-to-one | mean IoU | ED_XY mm | MAE x / y / z mm "
-          "| e_norm x / y / z % | R^2 x / y / z | ms per frame set |")
-    print("|" + "---|" * 9)
+    print("| condition | pipeline | one-to-one | mean IoU points | mean IoU BEV px "
+          "| Kern et al. mIoU | ED_XY mm | MAE x / y / z mm | e_norm x / y / z % "
+          "| R^2 x / y / z | CPU ms | wall ms per frame set |")
+    print("|" + "---|" * 12)
     for label, options in conditions:
-        metrics = {name: PaperMetrics() for name in segmenters}
-        times: dict[str, list[dict[str, float]]] = {name: [] for name in segmenters}
+        chosen = {**segmenters, **variants} if label == "clean" else segmenters
+        metrics = {name: PaperMetrics() for name in chosen}
+        times: dict[str, list[dict[str, float]]] = {name: [] for name in chosen}
         for index in range(args.scenes):
             settings = dict(options)
             spec = settings.pop("spec", EVALUATION)
             scene = make_scene(config, spec, args.seed, index, **settings)
             cloud = scene.cloud
-            for name, segmenter in segmenters.items():
+            pixels = (project(cloud.points_m, bev.grid).pixel_of_point,
+                      bev.grid.shape[0] * bev.grid.shape[1])
+            for name, segmenter in chosen.items():
+                cpu = time.process_time()
                 segmentation = segmenter.segment(cloud)
+                cpu_ms = (time.process_time() - cpu) * 1e3
                 metrics[name].add(cloud.points_m, segmentation, cloud.truth_ids,
-                                  scene.boulder_ids)
-                times[name].append(segmentation.timing_ms)
-        for name in segmenters:
+                                  scene.boulder_ids, pixels=pixels)
+                times[name].append({**segmentation.timing_ms, "cpu": cpu_ms})
+        for name in chosen:
             print(_row(label, name, metrics[name].summary(), times[name]))
         sys.stdout.flush()
     print()
-    _resolution_table(config, bev, args)
+    if args.resolution_scenes > 0:
+        _resolution_table(config, bev, args)
     return 0
+
+
+def _bev_config(config, **update):
+    """`config` with `[pipeline.bev]` keys replaced."""
+    bev = config.pipeline.bev.model_copy(update=update)
+    return config.model_copy(update={"pipeline": config.pipeline.model_copy(
+        update={"bev": bev})})
 
 
 def _row(label: str, name: str, s: dict[str, float], times: list[dict[str, float]]) -> str:
     def get(key: str, scale: float = 1.0, digits: int = 1) -> str:
         return f"{s[key] * scale:.{digits}f}" if key in s else "-"
 
-    if name == "bev":
+    cpu = statistics.median(t["cpu"] for t in times)
+    if name.startswith("bev"):
         parts = {stage: statistics.median(t[stage] for t in times)
                  for stage in ("bev_projection", "inference", "mapping", "total")}
         timing = (f"{parts['total']:.1f} (projection {parts['bev_projection']:.1f}, "
@@ -111,28 +143,32 @@ def _row(label: str, name: str, s: dict[str, float], times: list[dict[str, float
         timing = f"{statistics.median(t['total'] for t in times):.1f}"
     return (f"| {label} | {name} | {s['one_to_one'] * 100:.1f} % "
             f"({int(s['matched'])}/{int(s['boulders'])}) | {get('mean_iou', 1, 3)} "
+            f"| {get('mask_iou_px', 1, 3)} | {get('paper_miou', 1, 3)} "
             f"| {get('ed_xy_m', 1e3)} "
             f"| {get('mae_x_m', 1e3)} / {get('mae_y_m', 1e3)} / {get('mae_z_m', 1e3)} "
             f"| {get('e_norm_x_pct')} / {get('e_norm_y_pct')} / {get('e_norm_z_pct')} "
-            f"| {get('r2_x', 1, 4)} / {get('r2_y', 1, 4)} / {get('r2_z', 1, 3)} | {timing} |")
+            f"| {get('r2_x', 1, 4)} / {get('r2_y', 1, 4)} / {get('r2_z', 1, 3)} "
+            f"| {cpu:.1f} | {timing} |")
 
 
 def _resolution_table(config, bev, args: argparse.Namespace) -> None:
     print(f"Resolution (ceiling: the truth's own masks at that pixel size, each pixel the "
-          f"id most of its points carry, mapped back to the points, V2 centroids; "
+          f"id most of its points carry, mapped back to the points with the 3-D refinement "
+          f"below the top layer (in brackets: without), V2 centroids as configured; "
           f"{args.resolution_scenes} clean scenes; "
           f"timing: projection and the shipped network's inference at that image size)")
     print()
-    print("| m per pixel | image px | ceiling one-to-one | ceiling mean IoU | ceiling ED_XY mm "
-          "| projection ms | inference ms |")
+    print("| m per pixel | image px | ceiling one-to-one | ceiling mean IoU points "
+          "(pixel labels only) | ceiling ED_XY mm | projection ms | inference ms |")
     print("|" + "---|" * 7)
+    params = config.pipeline.bev
     scenes = [make_scene(config, EVALUATION, args.seed, i) for i in range(args.resolution_scenes)]
     session, name = bev._session, bev._session.get_inputs()[0].name
     multiple = bev.card.input.multiple
     for resolution in RESOLUTIONS_M:
         grid = grid_from_config(config, resolution)
         rows, cols = grid.shape
-        metrics = PaperMetrics()
+        metrics, plain = PaperMetrics(), PaperMetrics()
         projection_ms, inference_ms = [], []
         for scene in scenes:
             cloud = scene.cloud
@@ -143,19 +179,25 @@ def _resolution_table(config, bev, args: argparse.Namespace) -> None:
             labels = np.full(len(cloud.points_m), -1, dtype=np.int32)
             inside = image.pixel_of_point >= 0
             labels[inside] = instances.reshape(-1)[image.pixel_of_point[inside]]
-            rocks = rocks_v2(cloud.points_m, labels, neighbors=16, std_ratio=1.0,
-                             max_points=1500)
-            metrics.add(cloud.points_m, Segmentation(labels, rocks), cloud.truth_ids,
-                        scene.boulder_ids)
+            for scores, refine_m in ((plain, 0.0), (metrics, params.refine_depth_m)):
+                refined = refine_labels(cloud.points_m, labels, image.pixel_of_point,
+                                        image.top_point, depth_m=refine_m,
+                                        cell_m=params.refine_cell_m).copy()
+                rocks = rocks_v2(cloud.points_m, refined, neighbors=params.sor_neighbors,
+                                 std_ratio=params.sor_std_ratio,
+                                 max_points=params.sor_max_points)
+                scores.add(cloud.points_m, Segmentation(refined, rocks), cloud.truth_ids,
+                           scene.boulder_ids)
             padded = np.zeros((1, 3, rows + (-rows % multiple), cols + (-cols % multiple)),
                               dtype=np.float32)
             padded[0, :, :rows, :cols] = image.image
             started = time.perf_counter()
             session.run(None, {name: padded})
             inference_ms.append((time.perf_counter() - started) * 1e3)
-        s = metrics.summary()
+        s, p = metrics.summary(), plain.summary()
         print(f"| {resolution} | {rows} x {cols} | {s['one_to_one'] * 100:.1f} % "
               f"| {s.get('mean_iou', float('nan')):.3f} "
+              f"({p.get('mean_iou', float('nan')):.3f}) "
               f"| {s.get('ed_xy_m', float('nan')) * 1e3:.1f} "
               f"| {statistics.median(projection_ms):.1f} "
               f"| {statistics.median(inference_ms):.1f} |")

@@ -321,6 +321,8 @@ class BevConfig(Section):
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6
+    refine_depth_m: NonNegativeFloat = 0.05  # deeper below the pixel's top: 3-D relabel
+    refine_cell_m: PositiveFloat = 0.03  # ... grown from placed points this near
 
     @model_validator(mode="after")
     def _check(self) -> BevConfig:

@@ -13,6 +13,7 @@ from edge.config import Config, ConfigError, load_config
 from edge.model import FusedCloud
 from edge.perception.bev import BevGrid, project
 from edge.perception.centroids import rocks_v1, rocks_v2
+from edge.perception.mask_refine import refine_labels
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 0.02
@@ -178,3 +179,22 @@ def test_centroid_v2_drops_outliers_and_v1_clusters_the_masks() -> None:
     v1 = rocks_v1(cloud, v1_labels)
     assert len(v1) == 2
     assert _agreement(v1_labels[:-1], truth) > 0.95
+
+
+def test_points_under_an_overhang_take_the_nearest_top_layer_instance() -> None:
+    # rock 1's flank: a vertical strip at x = 0.38 m, z 0.05-0.25, below its top (z 0.26
+    # from x = 0.42); rock 0's overhang (z 0.4) covers the flank's pixel (x 0.3-0.4), so
+    # the pixel's instance is rock 0's
+    flank = np.array([[0.38, 0.25, z] for z in np.arange(0.25, 0.04, -0.02)])
+    rock1_top = np.array([[x, 0.25, 0.26] for x in np.arange(0.42, 0.6, 0.02)])
+    overhang = np.array([[x, 0.25, 0.4] for x in np.arange(0.1, 0.39, 0.02)])
+    points = np.vstack([flank, rock1_top, overhang])
+    image = project(points, _grid())
+    pixel_instance = np.where(points[:, 0] < 0.4, 0, 1).astype(np.int32)
+    refined = refine_labels(points, pixel_instance.copy(), image.pixel_of_point,
+                            image.top_point, depth_m=0.08, cell_m=0.05)
+    assert (refined[:len(flank)] == 1).all()  # grown down from rock 1's top edge
+    assert (refined[len(flank):] == pixel_instance[len(flank):]).all()
+    unchanged = refine_labels(points, pixel_instance.copy(), image.pixel_of_point,
+                              image.top_point, depth_m=0.0, cell_m=0.05)
+    assert (unchanged == pixel_instance).all()

@@ -32,28 +32,36 @@ class BevSample:
     instances: np.ndarray  # H x W int32, -1 background, 0.. instance
 
 
+def pixel_majority(pixel_of_point: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Per flat pixel (`size` of them) the value most of its points carry (ties: the
+    smaller), -1 for a pixel without points; values are ids >= -1 (-1 may win)."""
+    inside = pixel_of_point >= 0
+    pixels = pixel_of_point[inside]
+    chosen = np.asarray(values, dtype=np.int64)[inside]
+    out = np.full(size, -1, dtype=np.int64)
+    if len(pixels) == 0:
+        return out
+    span = int(chosen.max()) + 2
+    pairs, counts = np.unique(pixels * span + (chosen + 1), return_counts=True)
+    pixel, value = pairs // span, pairs % span - 1
+    order = np.lexsort((-counts, pixel))  # per pixel, the most frequent id first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pixel[order][1:] != pixel[order][:-1]
+    out[pixel[order][first]] = value[order][first]
+    return out
+
+
 def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, int]
                  ) -> np.ndarray:
     """H x W instance indices 0..K-1 (in order of id), -1 none: each pixel takes the id
     most of its points carry (-1, dust or nothing, may win). Every point of a pixel gets
     the pixel's label when masks come back to the points, so the majority is the label
     that loses the fewest points; it also keeps a pixel whose top is a dust return."""
-    inside = pixel_of_point >= 0
-    pixels = pixel_of_point[inside]
-    values = np.asarray(ids, dtype=np.int64)[inside]
-    out = np.full(shape[0] * shape[1], -1, dtype=np.int32)
-    if len(pixels) == 0:
-        return out.reshape(shape)
-    span = int(values.max()) + 2
-    pairs, counts = np.unique(pixels * span + (values + 1), return_counts=True)
-    pixel, value = pairs // span, pairs % span - 1
-    order = np.lexsort((-counts, pixel))  # per pixel, the most frequent id first
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = pixel[order][1:] != pixel[order][:-1]
-    winner_pixel, winner = pixel[order][first], value[order][first]
+    winner = pixel_majority(pixel_of_point, ids, shape[0] * shape[1])
+    out = np.full(len(winner), -1, dtype=np.int32)
     known = winner >= 0
     _, compact = np.unique(winner[known], return_inverse=True)
-    out[winner_pixel[known]] = compact.astype(np.int32)
+    out[known] = compact.astype(np.int32)
     return out.reshape(shape)
 
 
@@ -102,13 +110,14 @@ def cached_sample(cache: Path | None, config: Config, grid: BevGrid,
                   channels: tuple[str, ...], spec: SceneSpec, seed: int, index: int
                   ) -> BevSample:
     """`simulated_sample`, kept in `cache` (a directory) under a name made of everything
-    the sample depends on, so a second training run on the same scenes skips the
-    simulator (the simulator's own version is not in the name: clear the cache after
-    changing it)."""
+    the sample depends on (the config but its `[pipeline]`, whose share is the grid),
+    so a second training run on the same scenes skips the simulator (the simulator's
+    own version is not in the name: clear the cache after changing it)."""
     if cache is None:
         return simulated_sample(config, grid, channels, spec, seed, index)
-    key = hashlib.sha256(repr((config.model_dump(mode="json"), grid, channels, spec, seed,
-                               index)).encode()).hexdigest()[:20]
+    scene_keys = config.model_dump(mode="json", exclude={"pipeline"})  # the grid has its part
+    key = hashlib.sha256(repr((scene_keys, grid, channels, spec, seed, index)).encode()
+                         ).hexdigest()[:20]
     path = cache / f"bev_{seed}_{index}_{key}.npz"
     if path.is_file():
         with np.load(path) as stored:

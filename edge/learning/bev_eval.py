@@ -7,6 +7,15 @@ reported centroid (`Rock.centroid_m`: V1 or V2) and the boulder's visible centro
 mean of its points in the cloud); MAE per axis; e_norm per axis, MAE over the
 boulder's visible size on that axis (the paper's s_axis), as a percentage; R^2 per
 axis of reported against true centroids.
+
+Kern et al. measure IoU on the BEV image instead (binary rock/background masks against
+labelled ones, MATLAB's mean IoU over the two classes): given the scene's BEV pixel of
+every point, `add` also scores the pixels, each pixel the label (and the truth id)
+most of its points carry: `mask_iou_px`, the mean pixel IoU of the matched boulders'
+masks, and `paper_miou`, the mean of the rock and background IoU of the data set's
+pooled confusion matrix (rock: any rock's pixels, gravel too). Point IoU is the
+stricter measure: a top view hides the points under an overhang from the pixels but
+not from the points.
 """
 
 from __future__ import annotations
@@ -15,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.learning.bev_data import pixel_majority
 from edge.model import Segmentation
 from edge.perception.scoring import IOU_MIN
 
@@ -29,12 +39,27 @@ class PaperMetrics:
     predicted_m: list[np.ndarray] = field(default_factory=list)
     truth_m: list[np.ndarray] = field(default_factory=list)
     size_m: list[np.ndarray] = field(default_factory=list)
+    mask_ious_px: list[float] = field(default_factory=list)
+    #: pooled pixel counts: rock in both, rock in the truth only, in the prediction only,
+    #: rock in neither
+    confusion_px: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
 
     def add(self, points_m: np.ndarray, segmentation: Segmentation, truth_ids: np.ndarray,
             boulder_ids: frozenset[int] | set[int],
-            min_points: int = MIN_VISIBLE_POINTS) -> None:
+            min_points: int = MIN_VISIBLE_POINTS,
+            pixels: tuple[np.ndarray, int] | None = None) -> None:
+        """One scene; `pixels` (the BEV pixel of each point, -1 outside, and the image's
+        pixel count) adds the pixel measures."""
         labels = np.asarray(segmentation.labels)
         truth_ids = np.asarray(truth_ids)
+        truth_px = pred_px = None
+        if pixels is not None:
+            pixel_of_point, size = pixels
+            truth_px = pixel_majority(pixel_of_point, truth_ids, size)
+            pred_px = pixel_majority(pixel_of_point, labels, size)
+            rock_t, rock_p = truth_px >= 0, pred_px >= 0
+            self.confusion_px += [np.sum(rock_t & rock_p), np.sum(rock_t & ~rock_p),
+                                  np.sum(~rock_t & rock_p), np.sum(~rock_t & ~rock_p)]
         ids, sizes = np.unique(truth_ids[truth_ids >= 0], return_counts=True)
         truth_size = dict(zip(ids.tolist(), sizes.tolist(), strict=True))
         boulders = [i for i in truth_size if i in boulder_ids and truth_size[i] >= min_points]
@@ -66,11 +91,23 @@ class PaperMetrics:
             self.predicted_m.append(np.asarray(centroid[cluster], dtype=float))
             self.truth_m.append(visible.mean(axis=0))
             self.size_m.append(np.ptp(visible, axis=0))
+            if truth_px is not None and pred_px is not None:
+                mask_t, mask_p = truth_px == truth, pred_px == cluster
+                union = np.sum(mask_t | mask_p)
+                self.mask_ious_px.append(float(np.sum(mask_t & mask_p) / union) if union
+                                         else 0.0)
 
     def summary(self) -> dict[str, float]:
         out: dict[str, float] = {
             "boulders": self.boulders, "matched": self.matched,
             "one_to_one": self.matched / self.boulders if self.boulders else 1.0}
+        both, truth_only, pred_only, neither = (int(v) for v in self.confusion_px)
+        if both + truth_only + pred_only:
+            rock = both / (both + truth_only + pred_only)
+            background = neither / max(neither + truth_only + pred_only, 1)
+            out["paper_miou"] = (rock + background) / 2
+        if self.mask_ious_px:
+            out["mask_iou_px"] = float(np.mean(self.mask_ious_px))
         if not self.matched:
             return out
         predicted, truth = np.array(self.predicted_m), np.array(self.truth_m)

@@ -3,7 +3,9 @@
     fused cloud -> `bev.project` (height, intensity, density; the inverse point map)
                 -> ONNX model (onnxruntime, one session for the process's life)
                 -> instance map (`instance_decode`, by the card's `format`)
-                -> each point takes its pixel's instance -> rocks (`centroids` V2 or V1)
+                -> each point takes its pixel's instance, or below the pixel's top
+                   layer the nearest top-layer point's (`mask_refine`)
+                -> rocks (`centroids` V2 or V1)
 
 The model is the shipped one (`edge/models/bev.onnx`) unless `[pipeline.bev] model`
 names another; its card (`NAME.card.json`) must match the file's SHA-256 and fit what
@@ -26,6 +28,7 @@ from edge.model import FusedCloud, Segmentation
 from edge.perception.bev import CHANNELS, grid_from_config, project
 from edge.perception.centroids import rocks_v1, rocks_v2
 from edge.perception.instance_decode import decode_edge, decode_ultralytics_seg
+from edge.perception.mask_refine import refine_labels
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "bev.onnx"
 CLASSES = ("rock",)
@@ -118,6 +121,8 @@ class BevSegmenter:
         labels = np.full(len(points), -1, dtype=np.int32)
         inside = bev.pixel_of_point >= 0
         labels[inside] = instances.reshape(-1)[bev.pixel_of_point[inside]]
+        labels = refine_labels(points, labels, bev.pixel_of_point, bev.top_point,
+                               depth_m=params.refine_depth_m, cell_m=params.refine_cell_m)
         if params.centroids == "v1":
             labelled = labels >= 0
             labels[labelled] = np.unique(labels[labelled], return_inverse=True)[1]
