@@ -317,7 +317,7 @@ class BevConfig(Section):
     sor_neighbors: Annotated[int, Field(ge=1)] = 16
     sor_std_ratio: PositiveFloat = 1.0
     sor_max_points: Annotated[int, Field(ge=16)] = 500
-    foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.4
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6
