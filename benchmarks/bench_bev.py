@@ -7,7 +7,8 @@ pairs (--seed, i); `edge train bev` trains on (its seed, 0..) and holds back
 grate centre (Kern et al.'s rotation test as a mounting change the calibration knows);
 `--misregistered` adds the same turn unknown to fusion (a 5 deg calibration fault);
 "random stations": each scene on a station drawn from `[sim.layouts]` (grate kind,
-bars, surround, camera heights, baseline, yaw, roll).
+bars, surround, camera heights, baseline, yaw, roll), left out when the config's
+`[sim.layouts] vary` draws one for every scene anyway (benchmarks/varied-sim.toml).
 Printed per condition and pipeline: one-to-one rate, mean IoU of matched boulders on the
 points and on the BEV pixels, Kern et al.'s mean IoU (rock and background pixels),
 ED_XY, MAE, e_norm and R^2 per axis (edge.learning.bev_eval), the median CPU time
@@ -72,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     stations = dataclasses.replace(EVALUATION, layout_share=1.0)
     conditions = [("clean", {}), ("dust 3 %", {"dust": 0.03}),
                   ("left +5 deg", {"rotate_sensor": ("left", 5.0)}),
-                  ("left -5 deg", {"rotate_sensor": ("left", -5.0)}),
-                  ("random stations", {"spec": stations})]
+                  ("left -5 deg", {"rotate_sensor": ("left", -5.0)})]
+    if not config.sim.layouts.vary:  # else every scene is on a drawn station already
+        conditions.append(("random stations", {"spec": stations}))
     if args.misregistered:
         conditions += [("left +5 deg, not calibrated",
                         {"rotate_sensor": ("left", 5.0), "misregister": True}),
