@@ -333,10 +333,28 @@ class BevConfig(Section):
         return self
 
 
+class ImageConfig(Section):
+    """Niu et al. 2019: rocks found by a 2D detector on a stereo sensor's rectified left
+    picture, lifted to 3D with its depth; see docs/stereo.md."""
+
+    model: str = ""  # ONNX file (its NAME.card.json beside it); "": the shipped model
+    threads: Annotated[int, Field(ge=1, le=64)] = 1  # onnxruntime intra-op threads
+    foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.3
+    min_mask_pixels: Annotated[int, Field(ge=1)] = 20  # at the model's resolution
+    lift: Literal["box", "mask"] = "box"  # a detection's points: its box (paper) | mask
+    depth_gap_m: PositiveFloat = 0.08  # a box's depths split where sorted depths jump more
+    centroid: Literal["box_centre", "robust"] = "box_centre"  # paper | median of the rock
+    break_point: Literal["centroid", "planner"] = "centroid"  # paper | flat-patch search
+    normal_points: Annotated[int, Field(ge=3)] = 1000  # nearest points of the normal's RANSAC
+    order: Literal["depth", "planner"] = "depth"  # nearest the camera first | planner's
+
+
 class PipelineConfig(Section):
-    name: Literal["geometric", "bev"] = "geometric"
+    name: Literal["geometric", "bev", "image"] = "geometric"
     geometric: GeometricConfig = GeometricConfig()
     bev: BevConfig = BevConfig()
+    image: ImageConfig = ImageConfig()
 
 
 class PlanningConfig(Section):

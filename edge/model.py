@@ -23,13 +23,18 @@ class ServiceState(enum.IntEnum):
     STOPPING = 5
 
 
+#: `Frame.images` key of a stereo frame's rectified left picture, once its depth is made
+RECTIFIED_LEFT = "rectified_left"
+
+
 @dataclass(frozen=True, slots=True)
 class Frame:
     """One acquisition of one sensor.
 
     `xyz_m` is organized (H x W x 3, float32, sensor frame, NaN invalid) for
     ToF sensors and None for 2D cameras, whose pictures are in `images`
-    (e.g. {"left": ..., "right": ...} for a stereo pair). `truth_ids` is the
+    (e.g. {"left": ..., "right": ...} for a stereo pair, plus RECTIFIED_LEFT once its
+    depth is made). `truth_ids` is the
     simulator's per-pixel rock id (-1 none), None for real sensors; for a
     simulated stereo pair it is the left camera's, with `truth_depth_m` (H x W
     float32, metres along the left camera's optical axis, NaN: nothing in range).
@@ -62,6 +67,16 @@ class FrameSet:
 
 
 @dataclass(frozen=True, slots=True)
+class View:
+    """A stereo sensor's rectified left picture and its depth, kept in a fused cloud for
+    the pipelines that look at pictures (the image pipeline): pixel (row, col) of both
+    is the flat pixel index the cloud's `source` names for that sensor."""
+
+    picture: np.ndarray  # H x W uint8, rectified left camera, dust motes removed
+    depth_m: np.ndarray  # H x W float32, along the rectified left camera's axis, NaN invalid
+
+
+@dataclass(frozen=True, slots=True)
 class FusedCloud:
     """World-frame points of one frame set after cropping and grate removal.
 
@@ -71,7 +86,8 @@ class FusedCloud:
     the file), so labels can always be carried back to every input point.
     `normals` may be filled by fusion where the input was organized.
     `truth_ids` carries the simulator's rock id per point when known; `intensity`
-    (N float32) the sensor's intensity per point where the input had one.
+    (N float32) the sensor's intensity per point where the input had one. `views`: the
+    rectified left picture and depth of each stereo sensor in `sensors`, by name.
     """
 
     frame_set_id: int
@@ -82,6 +98,7 @@ class FusedCloud:
     normals: np.ndarray | None = None
     truth_ids: np.ndarray | None = None
     intensity: np.ndarray | None = None
+    views: dict[str, View] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,13 +118,19 @@ class Segmentation:
 
     `labels` has one int32 per `FusedCloud.points_m` row: the index of its rock
     in `rocks`, or -1. `normals` (N x 3, NaN where unknown) are kept because
-    planning needs them for the flat-patch search.
+    planning needs them for the flat-patch search. A segmenter may aim itself (the
+    image pipeline, Niu et al. 2019): `aims` maps a rock id to its break point and unit
+    normal (world frame), which planning then uses instead of its flat-patch search, and
+    `order_keys` maps every rock id to a key planning strikes in ascending order (the
+    depth from the camera) instead of its own order.
     """
 
     labels: np.ndarray
     rocks: list[Rock]
     normals: np.ndarray | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    aims: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
+    order_keys: dict[int, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)

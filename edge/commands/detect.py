@@ -133,6 +133,9 @@ class _BevAutoLabels:
 def _detect(job: Job, segmenter: Any, pipeline: str, config: Config, out: Path, *,
             render: bool = False) -> np.ndarray:
     """Segment and plan one job, write its JSON and labels; the cloud's labels."""
+    if getattr(segmenter, "needs_views", False) and not job.cloud.views:
+        raise InputError(f"{job.source}: the {pipeline} pipeline needs a stereo sensor's "
+                         f"pictures (a recording of one), this input has none")
     started = time.perf_counter()
     segmentation = segmenter.segment(job.cloud)
     plan = make_plan(job.cloud, segmentation, config)

@@ -1,13 +1,17 @@
 """Train a model from scratch on simulated scenes (needs the `train` extra: PyTorch).
 
-`edge train bev --out FILE.onnx [--scenes N] [--epochs E] [--seed S]` writes the ONNX
-model and FILE.card.json beside it (input spec, classes, training data and seed,
-metrics on held-back scenes, SHA-256). Deterministic for a seed on one machine.
+`edge train bev|image --out FILE.onnx [--scenes N] [--epochs E] [--seed S]` writes the
+ONNX model and FILE.card.json beside it (input spec, classes, training data and seed,
+metrics on held-back scenes, SHA-256). `bev`: the BEV instance model (Kern et al. 2024);
+`image`: the image pipeline's rock detector (Niu et al. 2019) on simulated stereo
+pictures. Deterministic for a seed on one machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import sys
 from pathlib import Path
 
@@ -16,18 +20,22 @@ from edge.config import load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("task", choices=["bev"], help="which model: bev (BEV instances)")
+    parser.add_argument("task", choices=["bev", "image"],
+                        help="which model: bev (BEV instances), image (2D rock detector)")
     parser.add_argument("--out", required=True, type=Path, help="ONNX file to write")
-    parser.add_argument("--scenes", type=COUNT, default=600, help="training scenes")
-    parser.add_argument("--val-scenes", type=COUNT, default=60,
-                        help="validation scenes (early stopping)")
-    parser.add_argument("--test-scenes", type=COUNT, default=30,
-                        help="held-back scenes for the card's metrics")
-    parser.add_argument("--epochs", type=COUNT, default=40, help="most epochs")
+    parser.add_argument("--scenes", type=COUNT, default=None,
+                        help="training scenes (default: bev 600, image 400)")
+    parser.add_argument("--val-scenes", type=COUNT, default=None,
+                        help="validation scenes, early stopping (default: bev 60, image 40)")
+    parser.add_argument("--test-scenes", type=COUNT, default=None,
+                        help="held-back scenes for the card's metrics (default: bev 30, "
+                             "image 40)")
+    parser.add_argument("--epochs", type=COUNT, default=None,
+                        help="most epochs (default: bev 40, image 30)")
     parser.add_argument("--seed", type=SEED, default=0)
     # a pixel over half a metre is as big as the rocks the model must tell apart
     parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
-                        help="metres per pixel")
+                        help="bev: metres per pixel")
     parser.add_argument("--threads", type=COUNT, default=1, help="PyTorch threads")
     parser.add_argument("--workers", type=COUNT, default=1,
                         help="processes simulating the scenes (the same scenes either way)")
@@ -49,20 +57,38 @@ def run(args: argparse.Namespace) -> int:
         print("edge train: needs PyTorch, the 'train' extra: pip install '.[train]'",
               file=sys.stderr)
         return 2
-    from edge.learning.bev_train import TrainBevSettings, main_json, train_bev
-
     config = load_config(args.config)
-    settings = TrainBevSettings(
-        out=args.out, scenes=args.scenes, val_scenes=args.val_scenes,
-        test_scenes=args.test_scenes, epochs=args.epochs, seed=args.seed,
-        resolution_m=args.resolution, threads=args.threads, workers=args.workers, cache=args.cache,
-        config_file=args.config,
-        time_limit_s=None if args.time_limit is None else args.time_limit * 60)
+    time_limit_s = None if args.time_limit is None else args.time_limit * 60
+    if args.task == "image":
+        from edge.learning.image_train import TrainImageSettings, train_image
+        from edge.learning.image_train import main_json as headline
+
+        image = TrainImageSettings(out=args.out, seed=args.seed, threads=args.threads,
+                                   workers=args.workers, cache=args.cache,
+                                   config_file=args.config, time_limit_s=time_limit_s)
+        image = dataclasses.replace(image, **_given(args, image))
+        train = functools.partial(train_image, config, image)
+    else:
+        from edge.learning.bev_train import TrainBevSettings, train_bev
+        from edge.learning.bev_train import main_json as headline
+
+        bev = TrainBevSettings(out=args.out, seed=args.seed, resolution_m=args.resolution,
+                               threads=args.threads, workers=args.workers, cache=args.cache,
+                               config_file=args.config, time_limit_s=time_limit_s)
+        bev = dataclasses.replace(bev, **_given(args, bev))
+        train = functools.partial(train_bev, config, bev)
     try:
-        card = train_bev(config, settings)
+        card = train()
     except OSError as exc:
         print(f"edge train: cannot write {exc.filename or args.out}: {exc.strerror or exc}",
               file=sys.stderr)
         return 2
-    print(main_json(card))
+    print(headline(card))
     return 0
+
+
+def _given(args: argparse.Namespace, settings: object) -> dict[str, int]:
+    """The sizes given on the command line (the others keep the task's defaults)."""
+    keys = ("scenes", "val_scenes", "test_scenes", "epochs")
+    return {key: getattr(args, key) for key in keys if getattr(args, key) is not None
+            and hasattr(settings, key)}

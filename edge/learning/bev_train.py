@@ -68,8 +68,10 @@ class TrainBevSettings:
     progress: bool = True
 
 
-class _Batches:
-    """Batches of augmented, cropped samples with their targets, made on demand."""
+class CropBatches:
+    """Batches of augmented, cropped samples with their targets, made on demand: any
+    samples with an `image` (C x H x W) and its `instances` (H x W), the image
+    detector's too (`edge.learning.image_train`)."""
 
     def __init__(self, samples: Sequence[BevSample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, intensity_plane: int | None) -> None:
@@ -148,9 +150,9 @@ def train_bev(config: Config, settings: TrainBevSettings) -> dict[str, Any]:
                                threads=settings.threads, progress=settings.progress,
                                time_limit_s=settings.time_limit_s)
     result = fit(model,
-                 _Batches(train, grid.resolution_m, settings.crop_px, True, model.multiple,
+                 CropBatches(train, grid.resolution_m, settings.crop_px, True, model.multiple,
                           intensity), len(train),
-                 _Batches(val, grid.resolution_m, None, False, model.multiple, None), len(val),
+                 CropBatches(val, grid.resolution_m, None, False, model.multiple, None), len(val),
                  bev_loss, fit_settings)
     rows, cols = grid.shape
     padded = (rows + (-rows % model.multiple), cols + (-cols % model.multiple))

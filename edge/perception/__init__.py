@@ -17,6 +17,7 @@ if TYPE_CHECKING:
 SEGMENTERS: dict[str, str] = {
     "geometric": "edge.perception.geometric:GeometricSegmenter",
     "bev": "edge.perception.bev_segmenter:BevSegmenter",
+    "image": "edge.perception.image_segmenter:ImageSegmenter",
 }
 
 

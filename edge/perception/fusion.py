@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from edge.config import Config
-from edge.model import Frame, FrameSet, FusedCloud
+from edge.model import RECTIFIED_LEFT, Frame, FrameSet, FusedCloud, View
 from edge.perception.normals import organized_normals, orient_up
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
@@ -74,10 +74,22 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
                          (0,), np.int32) if with_truth else None,
         intensity=_stack([part.intensity for part in parts if part.intensity is not None],
                          (0,), np.float32) if with_intensity else None,
+        views=_views(frame_set, names),
     )
     if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
     return cloud
+
+
+def _views(frame_set: FrameSet, names: tuple[str, ...]) -> dict[str, View]:
+    """The rectified left picture and depth of every stereo frame among `names`."""
+    views = {}
+    for name in names:
+        frame = frame_set.frames[name]
+        picture = frame.images.get(RECTIFIED_LEFT)
+        if picture is not None and frame.xyz_m is not None:
+            views[name] = View(picture, np.asarray(frame.xyz_m)[..., 2])
+    return views
 
 
 def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
@@ -272,6 +284,7 @@ def _without_major_plane(cloud: FusedCloud, config: Config) -> FusedCloud:
         normals=None if cloud.normals is None else cloud.normals[keep],
         truth_ids=None if cloud.truth_ids is None else cloud.truth_ids[keep],
         intensity=None if cloud.intensity is None else cloud.intensity[keep],
+        views=cloud.views,
     )
 
 

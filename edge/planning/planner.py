@@ -136,7 +136,9 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
               aim: bool = True) -> Plan:
     """The plan for `cloud`: `segmentation.rocks` in order, one oversize flag each, and a
     target per oversize rock, sorted by striking order. `aim` False: no targets, so no
-    break points (the most of a plan's time), for a frame set no target may leave from."""
+    break points (the most of a plan's time), for a frame set no target may leave from.
+    A rock the segmentation aimed (`Segmentation.aims`) is struck there; with
+    `Segmentation.order_keys` targets go in ascending key order."""
     started = time.perf_counter()
     planning = config.planning
     grate = config.site.grate
@@ -159,23 +161,37 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
     ):
         if not aim or not big or shape is None:  # break points only where the boom has work
             continue
-        rock_normals = None if normals is None else _rows_as_float64(normals, indices)
-        spot = find_break_point(points, rock_normals, planning)
-        target = Target(
-            rock_id=rock.id,
-            break_point_m=spot.point_m,
-            normal=spot.normal,
-            difficulty=break_difficulty(shape, spot.patch_area_m2, spot.point_m, planning),
-            order=-1,
-            hard=spot.hard,
-        )
+        given = None if segmentation.aims is None else segmentation.aims.get(rock.id)
+        if given is not None:  # the segmenter aimed (image pipeline: Niu et al. 2019)
+            point, normal = (np.asarray(value, dtype=np.float64) for value in given)
+            # no flat patch was searched: the patch term is the least, as for a flat top
+            target = Target(rock_id=rock.id, break_point_m=point, normal=normal,
+                            difficulty=break_difficulty(shape, shape.footprint_area_m2, point,
+                                                        planning),
+                            order=-1)
+        else:
+            rock_normals = None if normals is None else _rows_as_float64(normals, indices)
+            spot = find_break_point(points, rock_normals, planning)
+            target = Target(
+                rock_id=rock.id,
+                break_point_m=spot.point_m,
+                normal=spot.normal,
+                difficulty=break_difficulty(shape, spot.patch_area_m2, spot.point_m, planning),
+                order=-1,
+                hard=spot.hard,
+            )
         candidates.append((shape.top_z_m, target))
     aimed = time.perf_counter()
-    sequence = breaking_order(
-        [top for top, _ in candidates],
-        [target.difficulty for _, target in candidates],
-        planning.order_tie_m,
-    )
+    if segmentation.order_keys is not None:  # the segmenter's order (nearest the camera)
+        keys = segmentation.order_keys
+        sequence = sorted(range(len(candidates)),
+                          key=lambda at: (keys.get(candidates[at][1].rock_id, np.inf), at))
+    else:
+        sequence = breaking_order(
+            [top for top, _ in candidates],
+            [target.difficulty for _, target in candidates],
+            planning.order_tie_m,
+        )
     targets = [
         dataclasses.replace(candidates[index][1], order=position)
         for position, index in enumerate(sequence)

@@ -44,7 +44,7 @@ from edge.service.residual import ResidualWorker
 from edge.service.summary import RunRecord, summary_lines
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
-from edge.stereo.sensor import create_sensor
+from edge.stereo.sensor import create_sensor, refuse_without_pictures
 from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer, SnapshotUnavailable
 
@@ -219,6 +219,7 @@ class App:
         self.link.start()
         self.metrics.add_boomlink(self.link.stats)
         segmenter = create_segmenter(config)  # a model that does not fit refuses here
+        refuse_without_pictures(config, segmenter)
         model = getattr(segmenter, "model_info", {})
         self.metrics.set_model(segmenter.name, model.get("name", ""), model.get("sha256", ""))
         self._warm_up(segmenter)

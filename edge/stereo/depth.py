@@ -4,8 +4,9 @@ Depth is metres along the rectified left camera's optical axis (NaN invalid),
 z = f b / d for disparity d; the cloud is that camera's frame (x right, y
 down, z forward), H x W x 3 float32, so fusion, health and every segmenter
 take a stereo frame like a ToF frame. `with_depth` makes that Frame: `xyz_m`
-filled, the raw pictures kept in `images`, and simulator truth (per raw left
-pixel) moved to the rectified pixel grid.
+filled, the raw pictures kept in `images` with the rectified left one beside them
+(`RECTIFIED_LEFT`, for the image pipeline), and simulator truth (per raw left pixel)
+moved to the rectified pixel grid.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from calibration.model import StereoCalibration
 from edge.config import StereoConfig
-from edge.model import Frame
+from edge.model import RECTIFIED_LEFT, Frame
 from edge.stereo.plane_sweep import plane_sweep_disparity
 from edge.stereo.rectify import Rectifier
 from edge.stereo.sgbm import SgbmMatcher
@@ -94,7 +95,8 @@ class StereoDepth:
         if frame.truth_depth_m is not None:
             truth_depth = self._truth_depth(np.asarray(frame.truth_depth_m, np.float32))
         return replace(frame, xyz_m=result.xyz_m, truth_ids=truth_ids,
-                       truth_depth_m=truth_depth), result
+                       truth_depth_m=truth_depth,
+                       images={**frame.images, RECTIFIED_LEFT: result.left}), result
 
     def _truth_depth(self, raw_depth_m: np.ndarray) -> np.ndarray:
         """The raw left camera's depth on the rectified grid, along the rectified axis.

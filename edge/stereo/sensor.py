@@ -113,3 +113,13 @@ def create_sensor(name: str, config: Config, context: SensorContext) -> Sensor:
     if is_stereo(config, name):
         return DepthSensor.from_config(name, config, context)
     return backend_class(config.sensors[name].driver).from_config(name, config, context)
+
+
+def refuse_without_pictures(config: Config, segmenter: Any) -> None:
+    """ConfigError when `segmenter` looks at pictures (`needs_views`: the image pipeline)
+    and none of the configured sensors is a stereo pair: it would never find a rock."""
+    if getattr(segmenter, "needs_views", False) and not any(
+            is_stereo(config, name) for name in config.sensors):
+        raise ConfigError(f"config key pipeline.name: the {segmenter.name} pipeline needs a "
+                          f"stereo sensor's pictures; none of sensors "
+                          f"{', '.join(sorted(config.sensors))} is a stereo pair")

@@ -1,0 +1,169 @@
+"""Image detector benchmark: precision and recall at IoU 0.75 (Niu et al. 2019's criterion)
+on unseen simulated pictures, side by side with a baseline, and the image pipeline's
+boulders one-to-one.
+
+Each scene is a simulated stereo pair, its depth (`[stereo]`, the plane sweep by
+default) and its rectified left picture with the simulator's truth per pixel:
+
+- `varied`: stations, loads, baselines, exposures and dust drawn as for training
+  (`edge.learning.image_data`), from a seed the model never saw (training: seed 0);
+- `default`: the pair of bench_stereo (3.4 m up, looking at the grate centre, baseline
+  0.3 m) over the config's own loads, at each --dust level.
+
+Detector: the shipped model (or --model) through `ImageDetector`, at the image
+pipeline's thresholds. Baseline: the boxes of the geometric pipeline's clusters
+(Lampinen & Mattila 2021) on the same pair's depth cloud, each cluster's box the
+bounding box of its pixels (clusters of BASELINE_MIN_POINTS points or more). Both are
+scored by `edge.learning.image_eval` against the
+boxes of the boulders seen on at least MIN_BOX_PIXELS pixels; a box on a smaller
+boulder or on gravel counts neither way. One-to-one: `edge.perception.scoring` on the
+pair's cloud (boulders of at least 300 fused points), the image pipeline's rocks (its
+boxes lifted, the default, and its masks, `lift = "mask"`) and the geometric
+pipeline's. CPU ms: the detector's processor time per picture (this
+process, all threads), median over the scenes.
+
+    .venv/bin/python benchmarks/bench_image.py --scenes 40 --seed 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from machine import describe_machine  # noqa: E402
+
+from drivers.sim import SimWorld  # noqa: E402
+from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
+from drivers.sim_config import SimSensorConfig  # noqa: E402
+from edge.config import Config, load_config  # noqa: E402
+from edge.learning.image_data import SENSOR, ImageSpec, scene_station, truth_boxes  # noqa: E402
+from edge.learning.image_eval import IOU_MIN, DetectionCounts  # noqa: E402
+from edge.model import RECTIFIED_LEFT, FrameSet  # noqa: E402
+from edge.perception import create_segmenter  # noqa: E402
+from edge.perception.fusion import fuse  # noqa: E402
+from edge.perception.scoring import Score, score  # noqa: E402
+from edge.stereo.depth import StereoDepth  # noqa: E402
+
+MIN_VISIBLE_POINTS = 300
+#: baseline clusters smaller than this are not boxes (stereo noise makes many fragments;
+#: a counted boulder, 400 pixels, has about 200 points at the fusion's pixel stride 2)
+BASELINE_MIN_POINTS = 100
+POSE = {"position_m": (0.2, -1.6, 3.4), "look_at_m": (0.0, 0.0, 0.0)}
+
+
+def cluster_boxes(labels: np.ndarray, pixels: np.ndarray, width: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes, sizes) of the labelled clusters: the bounding boxes of their pixels."""
+    boxes, sizes = [], []
+    for label in np.unique(labels[labels >= 0]):
+        mine = pixels[labels == label]
+        if len(mine) < BASELINE_MIN_POINTS:
+            continue
+        rows, cols = mine // width, mine % width
+        boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
+        sizes.append(len(mine))
+    return np.array(boxes, dtype=float).reshape(-1, 4), np.array(sizes, dtype=float)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=9)
+    parser.add_argument("--dust", type=float, nargs="+", default=[0.0, 0.03])
+    parser.add_argument("--model", help="ONNX detector (default: the shipped one)")
+    parser.add_argument("--config", help="site config merged over service.toml")
+    args = parser.parse_args(argv)
+    base = load_config(args.config)
+    if args.model:
+        image = base.pipeline.image.model_copy(update={"model": args.model})
+        base = base.model_copy(update={"pipeline": base.pipeline.model_copy(
+            update={"image": image})})
+    image_segmenter = create_segmenter(base, "image")
+    masks = base.model_copy(update={"pipeline": base.pipeline.model_copy(update={
+        "image": base.pipeline.image.model_copy(update={"lift": "mask"})})})
+    mask_segmenter = create_segmenter(masks, "image")
+    geometric = create_segmenter(base, "geometric")
+    conditions: list[tuple[str, float | None]] = [("varied", None)]
+    conditions += [("default", dust) for dust in args.dust]
+    print(f"machine: {describe_machine()}; {args.scenes} scenes per condition, seed "
+          f"{args.seed}; model {image_segmenter.model_info['name']} "
+          f"({image_segmenter.model_info['sha256'][:12]}); IoU {IOU_MIN}")
+    print("| scenes | dust | method | TP | FP | FN | precision | recall | one-to-one "
+          "| detector CPU ms |")
+    print("|" + "---|" * 10)
+    for name, dust in conditions:
+        detector, baseline = DetectionCounts(), DetectionCounts()
+        ones = {name: Score(0, 0, (), ()) for name in ("image", "mask", "geometric")}
+        cpu_ms = []
+        for index in range(args.scenes):
+            local, level = _station(base, name, args.seed, index, dust)
+            frame, boulders, gravel = _pair(local, args.seed, index, level)
+            counted, ignored = truth_boxes(frame.truth_ids, boulders)
+            ignored = np.vstack([ignored, *truth_boxes(frame.truth_ids, gravel)])
+            picture = frame.images[RECTIFIED_LEFT]
+            started = time.process_time()
+            found = image_segmenter.detector.detect(picture)
+            cpu_ms.append((time.process_time() - started) * 1e3)
+            detector.add(found.boxes, found.scores, counted, ignored)
+            cloud = fuse(FrameSet(index, {SENSOR: frame}), {SENSOR: sim_pose(local, SENSOR)},
+                         local)
+            segmentation = geometric.segment(cloud)
+            boxes, sizes = cluster_boxes(segmentation.labels, cloud.source[:, 1],
+                                         picture.shape[1])
+            baseline.add(boxes, sizes, counted, ignored)
+            truth = set(boulders.tolist())
+            ones["geometric"] += score(cloud.points_m, segmentation.labels, cloud.truth_ids,
+                                       truth, MIN_VISIBLE_POINTS)
+            ones["image"] += score(cloud.points_m, image_segmenter.segment(cloud).labels,
+                                   cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
+            ones["mask"] += score(cloud.points_m, mask_segmenter.segment(cloud).labels,
+                                  cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
+        level_text = f"0-{ImageSpec().dust_max:.2f}" if dust is None else f"{dust:.2f}"
+        for method, counts, one, ms in (
+                ("detector (image pipeline)", detector, ones["image"],
+                 f"{statistics.median(cpu_ms):.1f}"),
+                ("geometric clusters' boxes (baseline)", baseline, ones["geometric"], "")):
+            print(f"| {name} | {level_text} | {method} | {counts.true_positives} "
+                  f"| {counts.false_positives} | {counts.false_negatives} "
+                  f"| {counts.precision * 100:.2f} % | {counts.recall * 100:.2f} % "
+                  f"| {one.rate * 100:.1f} % ({one.correct}/{one.boulders}) | {ms} |",
+                  flush=True)
+        one = ones["mask"]
+        print(f"| {name} | {level_text} | the same detections, `lift = \"mask\"` | | | | | "
+              f"| {one.rate * 100:.1f} % ({one.correct}/{one.boulders}) | |", flush=True)
+    return 0
+
+
+def _station(base: Config, name: str, seed: int, index: int, dust: float | None
+             ) -> tuple[Config, float]:
+    if name == "varied":
+        return scene_station(base, ImageSpec(), seed, index)
+    pair = SimSensorConfig(camera="stereo", rate_hz=15.0, **POSE)
+    return base.model_copy(update={"sensors": {SENSOR: pair}}), float(dust or 0.0)
+
+
+def _pair(local: Config, seed: int, index: int, dust: float):
+    """The pair's frame with its depth (rectified truth), boulder and gravel ids."""
+    world = SimWorld(local, seed=[seed, index])
+    try:
+        raw = world.render(SENSOR, sim_pose(local, SENSOR), seq=index, timestamp_s=0.0,
+                           dust=dust)
+        rocks = world.truth_rocks()
+    finally:
+        world.close()
+    depth = StereoDepth(stereo_rig(local, SENSOR).calibration(SENSOR), local.stereo)
+    frame, _ = depth.with_depth(raw)
+    boulders = np.array([rock.id for rock in rocks if not rock.gravel], dtype=np.int32)
+    gravel = np.array([rock.id for rock in rocks if rock.gravel], dtype=np.int32)
+    return frame, boulders, gravel
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""Image detector samples: a simulated stereo pair's rectified left picture, its boulders.
+
+A scene (seed, index) is a station drawn from `[sim.layouts]` ranges (grate kind, bars,
+surround; the pair 2.5-5 m above the bars, off the grate centre, any roll), a load as
+`edge.learning.scenes` draws it, a baseline of 0.1-0.5 m, an exposure of 3-5 ms and dust
+up to `dust_max`. The pair is rendered by the simulator and its left picture rectified
+with the rig's exact calibration and cleared of dust motes, as the service's depth path
+does (`edge.stereo.depth`), so the detector sees in training what it sees at run time.
+
+Truth is per rectified pixel: the rock id (-1 none) and which ids are boulders (gravel is
+background: the detector looks for boulders). A boulder's box is the bounding box of its
+visible pixels, edges exclusive (x0, y0, x1, y1), as the detector reports boxes; one
+with fewer than `MIN_BOX_PIXELS` visible pixels is not counted either way in scoring.
+The network sees the picture `INPUT_DOWNSAMPLE` times smaller (area average, 0..1).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge.config import Config
+
+#: the stereo sensor of a training scene
+SENSOR = "pair"
+#: the network's input is the rectified left picture this many times smaller
+INPUT_DOWNSAMPLE = 2
+#: a boulder seen on fewer rectified pixels is neither found nor missed in scoring
+MIN_BOX_PIXELS = 400
+#: the detector's only input channel
+CHANNELS = ("grey",)
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """How training scenes vary (the defaults are the training distribution)."""
+
+    rocks_max: tuple[int, int] = (4, 16)
+    rock_size_m: tuple[float, float] = (0.25, 1.0)
+    gravel: tuple[int, int] = (0, 40)
+    dust_max: float = 0.1
+    baseline_m: tuple[float, float] = (0.1, 0.5)
+    exposure_s: tuple[float, float] = (0.003, 0.005)
+
+
+@dataclass(frozen=True)
+class ImageSample:
+    """One rectified left picture and its truth (full resolution)."""
+
+    left: np.ndarray  # H x W uint8
+    truth_ids: np.ndarray  # H x W int32, -1 none
+    boulders: np.ndarray  # int32 truth ids of the boulders (not gravel)
+
+    @property
+    def image(self) -> np.ndarray:
+        """1 x h x w float32: the network's input."""
+        return network_input(self.left)
+
+    @property
+    def instances(self) -> np.ndarray:
+        """h x w int32 at the network's resolution: boulder index 0.., -1 elsewhere."""
+        small = self.truth_ids[::INPUT_DOWNSAMPLE, ::INPUT_DOWNSAMPLE]
+        keep = np.isin(small, self.boulders)
+        out = np.full(small.shape, -1, dtype=np.int32)
+        if keep.any():
+            out[keep] = np.unique(small[keep], return_inverse=True)[1].astype(np.int32)
+        return out
+
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(counted boulders' boxes K x 4, the others' boxes M x 4), x0 y0 x1 y1."""
+        return truth_boxes(self.truth_ids, self.boulders)
+
+
+def network_input(left: np.ndarray) -> np.ndarray:
+    """1 x h x w float32 in 0..1: the picture averaged down by INPUT_DOWNSAMPLE."""
+    height, width = left.shape[:2]
+    small = cv2.resize(left, (width // INPUT_DOWNSAMPLE, height // INPUT_DOWNSAMPLE),
+                       interpolation=cv2.INTER_AREA)
+    return (small.astype(np.float32) / 255.0)[None]
+
+
+def truth_boxes(truth_ids: np.ndarray, boulders: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (x0, y0, x1 exclusive, y1 exclusive) of the boulders seen on at least
+    MIN_BOX_PIXELS pixels, and of the other boulders seen at all (ignored in scoring)."""
+    counted, ignored = [], []
+    for rock in np.asarray(boulders).tolist():
+        rows, cols = np.nonzero(truth_ids == rock)
+        if len(rows) == 0:
+            continue
+        box = [cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]
+        (counted if len(rows) >= MIN_BOX_PIXELS else ignored).append(box)
+    return (np.array(counted, dtype=np.float64).reshape(-1, 4),
+            np.array(ignored, dtype=np.float64).reshape(-1, 4))
+
+
+def scene_station(config: Config, spec: ImageSpec, seed: int, index: int
+                  ) -> tuple[Config, float]:
+    """The config of scene (seed, index) with its one stereo sensor, and its dust."""
+    from drivers.sim.layout import sample_layout
+    from drivers.sim_config import SimSensorConfig
+    from edge.learning.scenes import SceneSpec, scene_config
+
+    rng = np.random.default_rng([seed, index, 11])
+    pair = SimSensorConfig(camera="stereo", position_m=(0.0, 0.0, 3.4),
+                           look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0,
+                           baseline_m=float(rng.uniform(*spec.baseline_m)),
+                           exposure_time_s=float(rng.uniform(*spec.exposure_s)))
+    local = config.model_copy(update={"sensors": {SENSOR: pair}})
+    load = SceneSpec(rocks_max=spec.rocks_max, rock_size_m=spec.rock_size_m,
+                     gravel=spec.gravel, strides=(1,))
+    local = scene_config(local, load, rng)
+    local = sample_layout(local, np.random.default_rng([seed, index, 12]))
+    return local, float(rng.uniform(0.0, spec.dust_max))
+
+
+def configured_station(config: Config, sensor: str) -> Config:
+    """`config` with only stereo sensor `sensor`, renamed SENSOR (a fixed-pose scene)."""
+    return config.model_copy(update={"sensors": {SENSOR: config.sensors[sensor]}})
+
+
+def render_sample(local: Config, seed: int, index: int, dust: float) -> ImageSample:
+    """The rectified left picture of `local`'s stereo sensor over load (seed, index)."""
+    from drivers.sim import SimWorld
+    from drivers.sim.world import sim_pose, stereo_rig
+    from edge.stereo.depth import despeckle
+    from edge.stereo.rectify import Rectifier
+
+    world = SimWorld(local, seed=[seed, index])
+    try:
+        frame = world.render(SENSOR, sim_pose(local, SENSOR), seq=index, timestamp_s=0.0,
+                             dust=dust)
+        boulders = np.array(sorted(rock.id for rock in world.truth_rocks()
+                                   if not rock.gravel), dtype=np.int32)
+    finally:
+        world.close()
+    rectifier = Rectifier(stereo_rig(local, SENSOR).calibration(SENSOR))
+    left = despeckle(rectifier.rectify("left", frame.images["left"]))
+    ids = rectifier.rectify("left", np.asarray(frame.truth_ids, np.float32) + 1.0,
+                            nearest=True)
+    truth = np.nan_to_num(ids, nan=0.0).astype(np.int32) - 1
+    return ImageSample(left, truth, boulders)
+
+
+def simulated_sample(config: Config, spec: ImageSpec, seed: int, index: int) -> ImageSample:
+    """Training scene `index` of `seed`."""
+    local, dust = scene_station(config, spec, seed, index)
+    return render_sample(local, seed, index, dust)
+
+
+def cached_sample(cache: Path | None, config: Config, spec: ImageSpec, seed: int,
+                  index: int) -> ImageSample:
+    """`simulated_sample`, kept in `cache` under a name made of what it depends on (clear
+    the cache after changing the simulator)."""
+    if cache is None:
+        return simulated_sample(config, spec, seed, index)
+    key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index,
+                               INPUT_DOWNSAMPLE)).encode()).hexdigest()[:20]
+    path = cache / f"image_{seed}_{index}_{key}.npz"
+    if path.is_file():
+        with np.load(path) as stored:
+            return ImageSample(stored["left"], stored["truth_ids"], stored["boulders"])
+    sample = simulated_sample(config, spec, seed, index)
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".part.npz")
+    np.savez_compressed(partial, left=sample.left, truth_ids=sample.truth_ids,
+                        boulders=sample.boulders)
+    partial.replace(path)
+    return sample
+
+
+def simulated_samples(config: Config, spec: ImageSpec, seed: int, indices: range,
+                      progress: bool = False, workers: int = 1,
+                      cache: Path | None = None) -> list[ImageSample]:
+    """One sample per scene index, in index order, simulated in `workers` processes."""
+    import functools
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    make = functools.partial(cached_sample, cache, config, spec, seed)
+    bar = functools.partial(tqdm, total=len(indices), desc="scenes", unit="scene",
+                            disable=not progress, mininterval=5.0)
+    if workers <= 1:
+        return [make(index) for index in bar(indices)]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        return list(bar(pool.map(make, indices, chunksize=2)))

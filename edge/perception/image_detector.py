@@ -1,0 +1,118 @@
+"""The 2D rock detector of the `image` pipeline: rectified left picture -> boxes.
+
+The model is an ONNX file with a card (`edge.learning.card`, task `image-detect`, format
+`edge`): one grey channel of the card's height x width (the picture is averaged down to
+it, 0..1), and the `edge` instance planes of the BEV pipeline (foreground, centre
+heatmap, offsets to the centre; `instance_decode.decode_edge`). Each instance is one
+detection: its box is the bounding box of its pixels scaled back to the picture (edges
+exclusive), its score the highest centre-heatmap value among them. The shipped model is
+`edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge.learning.card import CardError, ModelCard, check_input, read_card
+from edge.perception.instance_decode import decode_edge
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "image.onnx"
+CHANNELS = ("grey",)
+CLASSES = ("rock",)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One picture's detections, best score first."""
+
+    boxes: np.ndarray  # K x 4 float64: x0, y0, x1, y1 in picture pixels, edges exclusive
+    scores: np.ndarray  # K float64, 0..1
+    instances: np.ndarray  # h x w int32 at the model's resolution: detection index, -1 none
+    scale: tuple[float, float]  # picture pixels per model pixel (x, y)
+
+
+def _sigmoid(values: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-values))
+
+
+class ImageDetector:
+    """One model, one onnxruntime session; `detect` a picture. A model whose card does
+    not fit raises CardError (one line naming the file)."""
+
+    def __init__(self, path: Path, *, threads: int = 1, foreground_min: float = 0.5,
+                 centre_min: float = 0.2, min_pixels: int = 6) -> None:
+        import onnxruntime
+
+        card = read_card(path)
+        spec = card.input
+        check_input(card, path, task="image-detect", channels=CHANNELS,
+                    size=(spec.height, spec.width), metres_per_pixel=None, classes=CLASSES)
+        if card.format != "edge":
+            raise CardError(f"{path}: format {card.format!r}: the image pipeline runs "
+                            f"edge-format detectors")
+        if card.offset_scale_px is None:
+            raise CardError(f"{path}: an edge-format card needs offset_scale_px")
+        self.card: ModelCard = card
+        self.path = path
+        self._foreground_min = foreground_min
+        self._centre_min = centre_min
+        self._min_pixels = min_pixels
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self._session = onnxruntime.InferenceSession(
+                str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise CardError(f"{path}: onnxruntime cannot load it: "
+                            f"{str(exc).splitlines()[0]}") from None
+        self._input = self._session.get_inputs()[0].name
+
+    def network_input(self, picture: np.ndarray) -> np.ndarray:
+        """1 x 1 x h x w float32 (0..1) of an 8-bit grey picture at the card's size."""
+        spec = self.card.input
+        if picture.ndim == 3:
+            picture = cv2.cvtColor(picture, cv2.COLOR_BGR2GRAY)
+        if picture.shape[:2] != (spec.height, spec.width):
+            picture = cv2.resize(picture, (spec.width, spec.height),
+                                 interpolation=cv2.INTER_AREA)
+        return (np.asarray(picture, dtype=np.float32) / 255.0)[None, None]
+
+    def detect(self, picture: np.ndarray) -> Detections:
+        """The boxes of one rectified left picture (8-bit grey, any size)."""
+        spec = self.card.input
+        height, width = picture.shape[:2]
+        planes = self._session.run(None, {self._input: self.network_input(picture)})[0][0]
+        return decode_detections(planes, scale=(width / spec.width, height / spec.height),
+                                 foreground_min=self._foreground_min,
+                                 centre_min=self._centre_min,
+                                 offset_scale_px=float(self.card.offset_scale_px or 1.0),
+                                 min_pixels=self._min_pixels)
+
+
+def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
+                      foreground_min: float, centre_min: float, offset_scale_px: float,
+                      min_pixels: int) -> Detections:
+    """Detections from an `edge` model's 4 x h x w planes."""
+    rows, cols = planes.shape[1:]
+    instances = decode_edge(planes, np.ones((rows, cols), dtype=bool),
+                            foreground_min=foreground_min, centre_min=centre_min,
+                            offset_scale_px=offset_scale_px, min_pixels=min_pixels)
+    count = int(instances.max()) + 1 if instances.size else 0
+    boxes = np.empty((count, 4))
+    scores = np.empty(count)
+    heat = _sigmoid(planes[1].astype(np.float64))
+    for k in range(count):
+        rr, cc = np.nonzero(instances == k)
+        boxes[k] = (cc.min() * scale[0], rr.min() * scale[1], (cc.max() + 1) * scale[0],
+                    (rr.max() + 1) * scale[1])
+        scores[k] = heat[rr, cc].max()
+    order = np.argsort(-scores, kind="stable")
+    renumber = np.full(count + 1, -1, dtype=np.int32)
+    renumber[order] = np.arange(count, dtype=np.int32)
+    return Detections(boxes[order], scores[order], renumber[instances], scale)

@@ -1,0 +1,187 @@
+"""The image pipeline (Niu et al. 2019): detections scored at IoU 0.75, boxes decoded from
+the model's planes, each box lifted to its rock by depth, struck at its centroid on the
+RANSAC plane, nearest the camera first; `edge detect --pipeline image` end to end with
+a model the test builds, and the refusals."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.recording import RecordingWriter
+from drivers.sim.world import SimWorld, sim_pose, stereo_rig
+from drivers.sim_config import SimSensorConfig
+from edge.config import Config, SimConfig
+from edge.learning.image_eval import DetectionCounts, box_iou
+from edge.perception.image_detector import decode_detections
+from edge.perception.image_segmenter import dominant_depth_run
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_detections_count_at_iou_075_with_duplicates_false_and_small_boulders_ignored():
+    truth = np.array([[0, 0, 100, 100], [200, 0, 300, 100]], dtype=float)
+    ignored = np.array([[400, 0, 420, 20]], dtype=float)
+    boxes = np.array([[0, 0, 100, 90],      # IoU 0.9: found
+                      [0, 0, 100, 80],      # the same boulder again: false
+                      [200, 0, 300, 70],    # IoU 0.7: not good enough, false
+                      [401, 0, 420, 20]])   # a boulder too small to count: left out
+    counts = DetectionCounts()
+    counts.add(boxes, np.array([0.9, 0.8, 0.7, 0.6]), truth, ignored)
+    assert (counts.true_positives, counts.false_positives, counts.false_negatives) == (1, 2, 1)
+    assert counts.precision == pytest.approx(1 / 3) and counts.recall == pytest.approx(0.5)
+    assert box_iou(boxes[:1], truth[:1])[0, 0] == pytest.approx(0.9)
+
+
+def test_decoded_boxes_cover_each_instance_scaled_back_to_the_picture_best_first():
+    planes = np.full((4, 12, 16), -10.0, dtype=np.float32)
+    planes[0, 2:6, 3:9] = 10.0   # instance A: rows 2-5, cols 3-8
+    planes[0, 8:11, 12:15] = 10.0  # instance B
+    planes[1, 4, 6] = 0.0        # A's centre, score 0.5
+    planes[1, 9, 13] = 10.0      # B's centre, score ~1
+    planes[2:] = 0.0
+    found = decode_detections(planes, scale=(2.0, 2.0), foreground_min=0.5, centre_min=0.3,
+                              offset_scale_px=32.0, min_pixels=4)
+    np.testing.assert_allclose(found.boxes, [[24, 16, 30, 22], [6, 4, 18, 12]])
+    assert found.scores[0] > 0.99 and found.scores[1] == pytest.approx(0.5)
+    assert (found.instances == 1).sum() == 24
+
+
+def test_a_box_takes_the_largest_run_of_depths_without_a_jump():
+    depths = np.array([3.50, 3.02, 3.55, 3.00, 3.52, 3.05, 3.53, 3.51])
+    np.testing.assert_array_equal(dominant_depth_run(depths, 0.08), [0, 2, 4, 6, 7])
+    assert len(dominant_depth_run(np.empty(0), 0.08)) == 0
+
+
+@pytest.fixture(scope="module")
+def stereo_scene(tmp_path_factory):
+    """A simulated pair over a pile, its depth, and a model whose detections are the
+    boulders' true pixels (so the test checks the lifting, not a network)."""
+    pytest.importorskip("torch")
+    from image_support import image_model
+
+    from edge.stereo.depth import StereoDepth
+
+    sensor = SimSensorConfig(camera="stereo", position_m=(-0.2, -1.6, 3.4),
+                             look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
+    config = Config(sensors={"cam": sensor}, sim=SimConfig(seed=5, process=False))
+    world = SimWorld(config)
+    raw = world.render("cam", sim_pose(config, "cam"), seq=0, timestamp_s=0.0)
+    boulders = sorted(rock.id for rock in world.truth_rocks() if not rock.gravel)
+    world.close()
+    calibration = stereo_rig(config, "cam").calibration("cam")
+    frame, _ = StereoDepth(calibration, config.stereo).with_depth(raw)
+    small = frame.truth_ids[::2, ::2]
+    instances = np.full(small.shape, -1, dtype=np.int32)
+    keep = np.isin(small, boulders)
+    instances[keep] = np.unique(small[keep], return_inverse=True)[1]
+    model = image_model(tmp_path_factory.mktemp("model") / "truth.onnx", instances)
+    pipeline = config.pipeline.model_copy(update={
+        "name": "image", "image": config.pipeline.image.model_copy(update={"model": str(model)})})
+    return config.model_copy(update={"pipeline": pipeline}), raw, frame, calibration
+
+
+def test_each_box_is_lifted_to_its_own_rock_and_struck_nearest_the_camera_first(stereo_scene):
+    from edge.model import FrameSet
+    from edge.perception.fusion import fuse
+    from edge.perception.image_segmenter import ImageSegmenter
+    from edge.planning import make_plan
+
+    config, _, frame, _ = stereo_scene
+    pose = sim_pose(config, "cam")
+    cloud = fuse(FrameSet(0, {"cam": frame}), {"cam": pose}, config)
+    assert set(cloud.views) == {"cam"}
+    segmentation = ImageSegmenter(config).segment(cloud)
+    assert len(segmentation.rocks) >= 4
+    majority = []
+    for rock in segmentation.rocks:
+        ids, counts = np.unique(cloud.truth_ids[rock.point_indices], return_counts=True)
+        majority.append(int(ids[np.argmax(counts)]))
+        assert counts.max() > 0.6 * rock.n_points  # mostly one boulder
+        # the paper's centroid: a point of the rock's surface
+        assert np.min(np.linalg.norm(cloud.points_m[rock.point_indices] - rock.centroid_m,
+                                     axis=1)) < 1e-9
+    assert len(set(majority)) == len(majority)  # one rock per boulder
+    depths = [segmentation.order_keys[rock.id] for rock in segmentation.rocks]
+    assert depths == sorted(depths)
+    plan = make_plan(cloud, segmentation, config)
+    assert plan.targets
+    camera = pose[:3, 3]
+    for target in plan.targets:
+        point, normal = segmentation.aims[target.rock_id]
+        np.testing.assert_allclose(target.break_point_m, point)
+        assert abs(np.linalg.norm(target.normal) - 1.0) < 1e-9 and target.normal[2] > 0.5
+        rock = segmentation.rocks[target.rock_id]
+        assert np.linalg.norm(point - rock.centroid_m) < 0.05  # on the plane at the centroid
+    order = [np.linalg.norm(t.break_point_m - camera) for t in plan.targets]
+    assert [t.order for t in plan.targets] == list(range(len(plan.targets)))
+    keys = [segmentation.order_keys[t.rock_id] for t in plan.targets]
+    assert keys == sorted(keys) and order[0] <= max(order)
+    # the planner's own break points and order when asked
+    planner = config.pipeline.image.model_copy(update={"break_point": "planner",
+                                                       "order": "planner"})
+    own = config.model_copy(update={"pipeline": config.pipeline.model_copy(
+        update={"image": planner})})
+    other = ImageSegmenter(own).segment(cloud)
+    assert other.aims is None and other.order_keys is None
+    assert make_plan(cloud, other, own).targets
+    # masks instead of boxes: a neighbour's corner in a box stays the neighbour's
+    masks = config.model_copy(update={"pipeline": config.pipeline.model_copy(update={
+        "image": config.pipeline.image.model_copy(update={"lift": "mask"})})})
+    for rock in ImageSegmenter(masks).segment(cloud).rocks:
+        _, counts = np.unique(cloud.truth_ids[rock.point_indices], return_counts=True)
+        assert counts.max() > 0.85 * rock.n_points
+
+
+def test_detect_pipeline_image_writes_a_plan_from_a_stereo_recording_and_refuses_a_cloud(
+        tmp_path, stereo_scene):
+    config, raw, _, calibration = stereo_scene
+    recording = tmp_path / "rec"
+    RecordingWriter(recording, {"cam": "SIM-CAM"}, {"cam": calibration}).write(raw)
+    cloud = tmp_path / "cloud.ply"
+    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+                     "property float y\nproperty float z\nend_header\n0 0 0.5\n")
+    site = tmp_path / "site.toml"
+    site.write_text(
+        '[sensors.cam]\ndriver = "sim"\ncamera = "stereo"\nposition_m = [-0.2, -1.6, 3.4]\n'
+        'look_at_m = [0.0, 0.0, 0.0]\n'
+        f'[pipeline.image]\nmodel = "{config.pipeline.image.model}"\n')
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [sys.executable, "-m", "edge", "detect", str(recording), str(cloud), "--config",
+         str(site), "--pipeline", "image", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 1, done.stderr  # the cloud: no pictures
+    errors = done.stderr.strip().splitlines()
+    assert len(errors) == 1 and "cloud.ply" in errors[0] and "stereo" in errors[0]
+    plan = json.loads((out / "rec_000000.json").read_text())
+    assert plan["pipeline"] == "image" and plan["model"]["name"] == "truth"
+    assert len(plan["rocks"]) >= 4
+    targets = [rock for rock in plan["rocks"] if rock["order"] is not None]
+    assert targets and sorted(rock["order"] for rock in targets) == list(range(len(targets)))
+    assert (np.load(out / "rec_000000.labels.npy") >= 0).sum() > 1000
+    assert np.load(out / "rec_000000.depth.npy").shape == (480, 640)
+
+
+def test_the_service_refuses_the_image_pipeline_without_a_stereo_sensor():
+    from types import SimpleNamespace
+
+    from edge.config import ConfigError, load_config
+    from edge.stereo.sensor import refuse_without_pictures
+
+    image = SimpleNamespace(name="image", needs_views=True)
+    config = load_config(None)  # two simulated blaze-101s
+    with pytest.raises(ConfigError, match=r"^config key pipeline.name: the image pipeline "
+                                          r"needs a stereo sensor's pictures; none of "
+                                          r"sensors left, right is a stereo pair$"):
+        refuse_without_pictures(config, image)
+    refuse_without_pictures(config, SimpleNamespace(name="geometric"))
+    pair = SimSensorConfig(camera="stereo", position_m=(0.2, -1.6, 3.4),
+                           look_at_m=(0.0, 0.0, 0.0))
+    refuse_without_pictures(config.model_copy(update={"sensors": {
+        **config.sensors, "right": pair}}), image)
