@@ -38,18 +38,20 @@ def test_detections_count_at_iou_075_with_duplicates_false_and_small_boulders_ig
     assert box_iou(boxes[:1], truth[:1])[0, 0] == pytest.approx(0.9)
 
 
-def test_decoded_boxes_cover_each_instance_scaled_back_to_the_picture_best_first():
+def test_decoded_boxes_cover_each_instance_but_its_strays_scaled_back_best_first():
     planes = np.full((4, 12, 16), -10.0, dtype=np.float32)
     planes[0, 2:6, 3:9] = 10.0   # instance A: rows 2-5, cols 3-8
     planes[0, 8:11, 12:15] = 10.0  # instance B
     planes[1, 4, 6] = 0.0        # A's centre, score 0.5
     planes[1, 9, 13] = 10.0      # B's centre, score ~1
     planes[2:] = 0.0
+    planes[0, 0, 15] = 10.0      # a stray pixel voting for A's centre: not in A's box
+    planes[2, 0, 15], planes[3, 0, 15] = 4 / 32, -9 / 32
     found = decode_detections(planes, scale=(2.0, 2.0), foreground_min=0.5, centre_min=0.3,
                               offset_scale_px=32.0, min_pixels=4)
     np.testing.assert_allclose(found.boxes, [[24, 16, 30, 22], [6, 4, 18, 12]])
     assert found.scores[0] > 0.99 and found.scores[1] == pytest.approx(0.5)
-    assert (found.instances == 1).sum() == 24
+    assert (found.instances == 1).sum() == 24 and found.instances[0, 15] == -1
 
 
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():
@@ -185,3 +187,28 @@ def test_the_service_refuses_the_image_pipeline_without_a_stereo_sensor():
                            look_at_m=(0.0, 0.0, 0.0))
     refuse_without_pictures(config.model_copy(update={"sensors": {
         **config.sensors, "right": pair}}), image)
+
+
+def test_a_tiny_image_training_run_writes_a_detector_the_pipeline_loads(tmp_path):
+    pytest.importorskip("torch")
+    out = tmp_path / "tiny.onnx"
+    done = subprocess.run([sys.executable, "-m", "edge", "train", "image", "--out", str(out),
+                           "--scenes", "1", "--val-scenes", "1", "--test-scenes", "1",
+                           "--epochs", "1", "--seed", "3"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    from edge.config import load_config
+    from edge.learning.card import read_card
+    from edge.perception.image_segmenter import ImageSegmenter
+
+    card = read_card(out)
+    assert card.task == "image-detect" and card.format == "edge"
+    assert card.input.channels == ("grey",) and (card.input.height, card.input.width) == (
+        240, 320)
+    assert card.trained["seed"] == 3 and card.trained["epochs"] == 1
+    assert {"precision", "recall", "iou_min", "scenes"} <= set(card.metrics)
+    assert json.loads(done.stdout.strip().splitlines()[-1])["sha256"] == card.sha256
+    assert "epoch 1/1" in done.stderr and "val" in done.stderr  # progress, validation
+    site = tmp_path / "site.toml"
+    site.write_text(f'[pipeline.image]\nmodel = "{out}"\n')
+    assert ImageSegmenter(load_config(site)).model_info["sha256"] == card.sha256

@@ -5,7 +5,8 @@ The model is an ONNX file with a card (`edge.learning.card`, task `image-detect`
 it, 0..1), and the `edge` instance planes of the BEV pipeline (foreground, centre
 heatmap, offsets to the centre; `instance_decode.decode_edge`). Each instance is one
 detection: its box is the bounding box of its pixels scaled back to the picture (edges
-exclusive), its score the highest centre-heatmap value among them. The shipped model is
+exclusive; pieces under a fifth of its largest are strays and left out), its score the
+highest centre-heatmap value among them. The shipped model is
 `edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
 """
 
@@ -95,6 +96,28 @@ class ImageDetector:
                                  min_pixels=self._min_pixels)
 
 
+#: an instance's pieces smaller than this share of its largest are strays, not its box's
+MIN_PIECE_SHARE = 0.2
+
+
+def _main_pieces(instances: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of instance `k`'s connected pieces of at least MIN_PIECE_SHARE of its
+    largest; the others become background in `instances`. A few pixels whose offsets
+    voted for a far centre would otherwise stretch the box over the pixels between."""
+    rr, cc = np.nonzero(instances == k)
+    top, left = rr.min(), cc.min()
+    mask = np.zeros((rr.max() - top + 1, cc.max() - left + 1), dtype=np.uint8)
+    mask[rr - top, cc - left] = 1
+    count, pieces, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if count <= 2:
+        return rr, cc
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    kept = np.flatnonzero(areas >= MIN_PIECE_SHARE * areas.max()) + 1
+    keep = np.isin(pieces[rr - top, cc - left], kept)
+    instances[rr[~keep], cc[~keep]] = -1
+    return rr[keep], cc[keep]
+
+
 def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
                       foreground_min: float, centre_min: float, offset_scale_px: float,
                       min_pixels: int) -> Detections:
@@ -108,7 +131,7 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
     scores = np.empty(count)
     heat = _sigmoid(planes[1].astype(np.float64))
     for k in range(count):
-        rr, cc = np.nonzero(instances == k)
+        rr, cc = _main_pieces(instances, k)
         boxes[k] = (cc.min() * scale[0], rr.min() * scale[1], (cc.max() + 1) * scale[0],
                     (rr.max() + 1) * scale[1])
         scores[k] = heat[rr, cc].max()
