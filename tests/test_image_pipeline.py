@@ -204,7 +204,7 @@ def test_a_tiny_image_training_run_writes_a_detector_the_pipeline_loads(tmp_path
     card = read_card(out)
     assert card.task == "image-detect" and card.format == "edge"
     assert card.input.channels == ("grey",) and (card.input.height, card.input.width) == (
-        240, 320)
+        120, 160)
     assert card.trained["seed"] == 3 and card.trained["epochs"] == 1
     assert {"precision", "recall", "iou_min", "scenes"} <= set(card.metrics)
     assert json.loads(done.stdout.strip().splitlines()[-1])["sha256"] == card.sha256

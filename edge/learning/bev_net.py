@@ -65,14 +65,16 @@ class BevUNet(nn.Module):
         return self.head(x)
 
 
-def bev_loss(output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Foreground BCE + `HEAT_WEIGHT` x MSE of the sigmoid heatmap against the Gaussians
-    (Panoptic-DeepLab's weighting, which brings peaks up within a few hundred steps
-    where a focal loss took thousands) + `OFFSET_WEIGHT` x L1 on foreground offsets."""
+def bev_loss(output: torch.Tensor, target: torch.Tensor, *, fg_weight: float = 1.0,
+             offset_weight: float = OFFSET_WEIGHT) -> torch.Tensor:
+    """`fg_weight` x foreground BCE + `HEAT_WEIGHT` x MSE of the sigmoid heatmap against
+    the Gaussians (Panoptic-DeepLab's weighting, which brings peaks up within a few
+    hundred steps where a focal loss took thousands) + `offset_weight` x L1 on
+    foreground offsets."""
     fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
     fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
     fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
     centre_loss = nn.functional.mse_loss(torch.sigmoid(centre_logit), heat)
     mask = fg.unsqueeze(1)
     offset_loss = ((offsets - offset_target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
-    return fg_loss + HEAT_WEIGHT * centre_loss + OFFSET_WEIGHT * offset_loss
+    return fg_weight * fg_loss + HEAT_WEIGHT * centre_loss + offset_weight * offset_loss

@@ -28,7 +28,7 @@ from edge.config import Config
 #: the stereo sensor of a training scene
 SENSOR = "pair"
 #: the network's input is the rectified left picture this many times smaller
-INPUT_DOWNSAMPLE = 2
+INPUT_DOWNSAMPLE = 4
 #: a boulder seen on fewer rectified pixels is neither found nor missed in scoring
 MIN_BOX_PIXELS = 400
 #: the detector's only input channel
@@ -158,8 +158,8 @@ def cached_sample(cache: Path | None, config: Config, spec: ImageSpec, seed: int
     the cache after changing the simulator)."""
     if cache is None:
         return simulated_sample(config, spec, seed, index)
-    key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index,
-                               INPUT_DOWNSAMPLE)).encode()).hexdigest()[:20]
+    key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index)
+                              ).encode()).hexdigest()[:20]
     path = cache / f"image_{seed}_{index}_{key}.npz"
     if path.is_file():
         with np.load(path) as stored:

@@ -18,6 +18,7 @@ precision and recall at IoU 0.75, measured through the runtime detector (onnxrun
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import platform
 import sys
@@ -46,7 +47,12 @@ from edge.learning.trainer import FitSettings, export_onnx, fit
 
 TEST_INDEX_BASE = 1_000_000
 #: the centre heatmap's Gaussian at the model's resolution (pixels)
-CENTRE_SIGMA_PX = 3.0
+CENTRE_SIGMA_PX = 2.0
+#: the BEV loss with the foreground weighted up and the offsets down: a picture's rock
+#: and background are far less apart than a BEV image's occupied and empty pixels, and
+#: at the BEV weights the foreground had barely moved from its prior after 1800 steps
+FG_WEIGHT = 5.0
+OFFSET_WEIGHT = 2.0
 
 
 @dataclass(frozen=True)
@@ -57,10 +63,9 @@ class TrainImageSettings:
     test_scenes: int = 40
     epochs: int = 30
     seed: int = 0
-    crop_px: int = 96
-    batch_size: int = 4
-    #: five levels: the deepest sees about 150 model pixels, the largest boulder's span
-    widths: tuple[int, ...] = (8, 16, 32, 64, 64)
+    crop_px: int = 64
+    batch_size: int = 8
+    widths: tuple[int, ...] = (8, 16, 32, 64)
     threads: int = 1
     workers: int = 1
     cache: Path | None = None
@@ -96,8 +101,9 @@ def train_image(config: Config, settings: TrainImageSettings) -> dict[str, Any]:
                  CropBatches(train, sigma_scale, settings.crop_px, True, model.multiple, None),
                  len(train),
                  CropBatches(val, sigma_scale, None, False, model.multiple, None), len(val),
-                 bev_loss, fit_settings)
-    rows, cols = train[0].image.shape[1:] if train else (240, 320)
+                 functools.partial(bev_loss, fg_weight=FG_WEIGHT, offset_weight=OFFSET_WEIGHT),
+                 fit_settings)
+    rows, cols = train[0].image.shape[1:] if train else (120, 160)
     out = settings.out
     export_onnx(model, torch.zeros(1, len(CHANNELS), rows, cols), out)
     card: dict[str, Any] = {
