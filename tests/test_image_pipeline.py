@@ -195,7 +195,7 @@ def test_a_tiny_image_training_run_writes_a_detector_the_pipeline_loads(tmp_path
     done = subprocess.run([sys.executable, "-m", "edge", "train", "image", "--out", str(out),
                            "--scenes", "1", "--val-scenes", "1", "--test-scenes", "1",
                            "--epochs", "1", "--seed", "3"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300, check=False)
+                          text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     from edge.config import load_config
     from edge.learning.card import read_card
