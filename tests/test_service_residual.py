@@ -3,6 +3,7 @@ at idle priority, never waited for past its time or a stop, replaced after an ov
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import threading
@@ -79,3 +80,28 @@ def test_one_sensor_has_no_residual_and_starts_no_worker(scene, worker):
     assert worker.rmse_m(alone, transforms, timeout_s=PATIENT_S,
                          halt=threading.Event()) is None
     assert _niceness_of_workers() == []
+
+
+def test_a_close_from_another_thread_ends_a_request_in_flight_with_none(scene, worker):
+    frame_set, transforms = scene
+    # clouds far larger than a pipe's buffer: the cold worker is still starting, so the
+    # request is blocked in sending them when the service's stop closes the worker
+    heavy = FrameSet(1, {name: dataclasses.replace(frame, xyz_m=np.tile(frame.xyz_m, (8, 1, 1)))
+                         for name, frame in frame_set.frames.items()})
+    outcome: list[object] = []
+
+    def request() -> None:
+        try:
+            outcome.append(worker.rmse_m(heavy, transforms, timeout_s=PATIENT_S,
+                                         halt=halt))
+        except Exception as exc:  # what the service's registration loop would log
+            outcome.append(exc)
+
+    halt = threading.Event()
+    thread = threading.Thread(target=request)
+    thread.start()
+    time.sleep(0.2)
+    halt.set()
+    worker.close()
+    thread.join(PATIENT_S)
+    assert outcome == [None]

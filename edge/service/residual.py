@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 NICENESS = 19
 #: how often a waiting caller looks at its halt event
 POLL_S = 0.25
+#: how long `close` waits for a request in flight to meet its killed worker
+CLOSE_WAIT_S = 5.0
 
 
 def _serve(requests: Connection) -> None:
@@ -78,11 +80,14 @@ def _receive_clouds(pipe: Connection) -> tuple[dict[str, np.ndarray], dict[str, 
 
 class ResidualWorker:
     """`rmse_m` of a frame set, computed in the worker process. Called from one thread
-    (the service's registration loop) at a time."""
+    (the service's registration loop) at a time; `close` may come from another (the
+    service's stop) while a request is in flight, and that request then ends with None."""
 
     def __init__(self) -> None:
         self._process: BaseProcess | None = None
         self._pipe: Connection | None = None
+        # held by a request: its pipe is closed only by that request, never under it
+        self._in_use = threading.RLock()
 
     def rmse_m(self, frame_set: FrameSet, transforms: dict[str, np.ndarray], *,
                timeout_s: float, halt: threading.Event) -> float | None:
@@ -92,6 +97,13 @@ class ResidualWorker:
         clouds = sensor_clouds(frame_set, transforms)
         if len(clouds) < 2 or halt.is_set():
             return None
+        with self._in_use:
+            return self._request(frame_set, clouds, transforms, timeout_s=timeout_s,
+                                 halt=halt)
+
+    def _request(self, frame_set: FrameSet, clouds: dict[str, np.ndarray],
+                 transforms: dict[str, np.ndarray], *, timeout_s: float,
+                 halt: threading.Event) -> float | None:
         pipe = self._pipe or self._start()
         try:
             # the worker waits in recv between requests: this returns once it reads
@@ -108,8 +120,9 @@ class ResidualWorker:
                     return None
             status, value = pipe.recv()
         except (EOFError, OSError):
-            log.warning("registration residual worker ended (exit code %s); replacing it",
-                        self._process.exitcode if self._process else None)
+            if not halt.is_set():
+                log.warning("registration residual worker ended (exit code %s); "
+                            "replacing it", self._process.exitcode if self._process else None)
             self.close()
             return None
         if status == "error":
@@ -126,10 +139,21 @@ class ResidualWorker:
         return self._pipe
 
     def close(self) -> None:
-        """End the worker process (a computation in progress is abandoned)."""
-        if self._process is None or self._pipe is None:
+        """End the worker process (a computation in progress is abandoned). The kill
+        comes first: a request blocked in sending or waiting on the other thread then
+        meets a broken pipe and lets go, and only then is the pipe closed."""
+        process = self._process
+        if process is None:
             return
-        self._pipe.close()
-        self._process.kill()
-        self._process.join()
-        self._process = self._pipe = None
+        process.kill()
+        if not self._in_use.acquire(timeout=CLOSE_WAIT_S):
+            log.error("registration residual request still in flight %.0f s after its "
+                      "worker was killed", CLOSE_WAIT_S)
+            return
+        try:
+            if self._process is process and self._pipe is not None:
+                self._pipe.close()
+                process.join()
+                self._process = self._pipe = None
+        finally:
+            self._in_use.release()
