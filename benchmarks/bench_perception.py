@@ -14,9 +14,12 @@ clean and with dust. Per scene both paths see the same frames:
 
 Printed per condition: boulders clustered one-to-one (edge.perception.scoring), XY
 centroid error mean / median, milliseconds (median over the scenes of the fastest of
---repeat runs: the machine is shared) and, for the file path, the ratio of our time
-(crop + segmentation) to the baseline's (crop + baseline); then one-to-one per rock
-shape family.
+--repeat runs: the machine is shared; for the frame path also the median process
+time of fusion plus segmentation, which load does not stretch) and, for the file
+path, the ratio of our time (crop + segmentation) to the baseline's (crop +
+baseline); then one-to-one per rock
+shape family, and the misses of each path by kind (edge.perception.scoring: merge,
+split, partial, none) per rock shape family.
 
     .venv/bin/python benchmarks/bench_perception.py --scenes 20 --seed 1
 """
@@ -24,6 +27,7 @@ shape family.
 from __future__ import annotations
 
 import argparse
+import pickle
 import statistics
 import sys
 import time
@@ -44,7 +48,7 @@ from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
 from edge.perception.fusion import fuse, prepare_points  # noqa: E402
-from edge.perception.scoring import Score, score  # noqa: E402
+from edge.perception.scoring import MISS_KINDS, Score, score  # noqa: E402
 
 MIN_VISIBLE_POINTS = 300  # a boulder with fewer points in the scored cloud is not counted
 DEFAULT_CONFIG = Path(__file__).with_name("varied-sim.toml")
@@ -65,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="site config merged over service.toml (default: %(default)s)")
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the Open3D baseline (accuracy runs)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="keep each scene's rendered frames and truth here and reuse "
+                             "them (a rerun of the same seed skips the simulator)")
     args = parser.parse_args(argv)
     config = load_config(args.config)
     ours = create_segmenter(config)
@@ -77,19 +84,17 @@ def main(argv: list[str] | None = None) -> int:
         points: dict[str, list[int]] = defaultdict(list)
         for index in range(args.scenes):
             scene = scene_config(config, args.seed, index)  # the drawn station, [sim.layouts]
-            world = SimWorld(scene, seed=(args.seed, index))
             transforms = sim_poses(scene)
-            truth = world.truth_rocks()
-            boulders = {rock.id for rock in truth if not rock.gravel}
-            variant = _variant(scene, {rock.id: rock.shape for rock in truth if not rock.gravel})
-            frames = {name: world.render(name, transform, seq=index, timestamp_s=0.0,
-                                         dust=dust)
-                      for name, transform in transforms.items()}
+            frames, truth = _scene(scene, args.seed, index, dust, transforms, args.cache)
+            family_of = {rock: shape for rock, (shape, gravel) in truth.items() if not gravel}
+            boulders = set(family_of)
+            variant = _variant(scene, family_of)
             # the service's path
             cloud, elapsed = _fastest(partial(fuse, FrameSet(index, frames), transforms, scene),
-                                      args.repeat)
+                                      args.repeat, times["frame fusion cpu"])
             times["frame fusion"].append(elapsed)
-            segmentation, elapsed = _fastest(partial(ours.segment, cloud), args.repeat)
+            segmentation, elapsed = _fastest(partial(ours.segment, cloud), args.repeat,
+                                             times["frame geometric cpu"])
             times["frame geometric"].append(elapsed)
             points["frame"].append(len(cloud.points_m))
             _add(scores, groups, ("frame", "geometric"), cloud.points_m, segmentation.labels,
@@ -108,6 +113,23 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((dust, dict(scores), dict(groups), dict(times), dict(points)))
     _print(rows, args)
     return 0
+
+
+def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
+           cache: Path | None) -> tuple[dict, dict[int, tuple[str, bool]]]:
+    """Scene `index`'s frames per sensor and its rocks' (shape family, gravel) by id,
+    from the simulator or from `cache` (pickles this benchmark wrote: trusted input)."""
+    path = cache / f"{seed}_{index}_{dust:.2f}.pkl" if cache else None
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
+    world = SimWorld(scene, seed=(seed, index))
+    truth = {rock.id: (rock.shape, rock.gravel) for rock in world.truth_rocks()}
+    frames = {name: world.render(name, transform, seq=index, timestamp_s=0.0, dust=dust)
+              for name, transform in transforms.items()}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(pickle.dumps((frames, truth)))
+    return frames, truth
 
 
 def _file_path(segmenter, points: np.ndarray, config):
@@ -142,13 +164,18 @@ def _add(scores: dict, groups: dict, key: tuple[str, str], points: np.ndarray,
             points, labels, truth_ids, ids, MIN_VISIBLE_POINTS)
 
 
-def _fastest(run, repeat: int):
-    """(result, milliseconds of the fastest of `repeat` runs)."""
-    best = float("inf")
+def _fastest(run, repeat: int, cpu: list[float] | None = None):
+    """(result, milliseconds of the fastest of `repeat` runs); with `cpu`, the process
+    time of the fastest in CPU terms is appended to it (a loaded machine stretches the
+    wall time, not the CPU time a run needs)."""
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(max(repeat, 1)):
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         result = run()
         best = min(best, (time.perf_counter() - started) * 1e3)
+        best_cpu = min(best_cpu, (time.process_time() - started_cpu) * 1e3)
+    if cpu is not None:
+        cpu.append(best_cpu)
     return result, best
 
 
@@ -170,7 +197,11 @@ def _print(rows: list, args: argparse.Namespace) -> None:
             if path == "frame":
                 fusion = statistics.median(times["frame fusion"])
                 seg = statistics.median(times["frame geometric"])
-                ms, ratio = f"{seg:.1f} seg + {fusion:.1f} fusion = {seg + fusion:.1f}", ""
+                cpu = statistics.median(np.add(times["frame fusion cpu"],
+                                               times["frame geometric cpu"]))
+                ms = (f"{seg:.1f} seg + {fusion:.1f} fusion = {seg + fusion:.1f} "
+                      f"(CPU {cpu:.1f})")
+                ratio = ""
             else:
                 ms_value = statistics.median(times[f"file {name}"])
                 ms, ratio = f"{ms_value:.1f} crop + seg", f"{ms_value / base:.2f}"
@@ -192,6 +223,19 @@ def _print(rows: list, args: argparse.Namespace) -> None:
                 s = groups.get((path, "geometric", *group))
                 cells.append(f"{s.rate * 100:.1f}% ({s.correct}/{s.boulders})" if s else "-")
         print(f"| {group[0]}: {group[1]} | " + " | ".join(cells) + " |")
+    print()
+    print("misses by kind per rock shape family (geometric; " + ", ".join(MISS_KINDS) + "):")
+    print("| rock shape | " + " | ".join(f"{path} dust {dust:.2f}" for dust, *_ in rows
+                                         for path in PATHS) + " |")
+    print("|" + "---|" * (1 + 2 * len(rows)))
+    for group in (name for name in names if name[0] == "rock shape"):
+        cells = []
+        for _, _, groups, _, _ in rows:
+            for path in PATHS:
+                s = groups.get((path, "geometric", *group))
+                kinds = [kind for _, kind in s.misses] if s else []
+                cells.append(" / ".join(str(kinds.count(kind)) for kind in MISS_KINDS))
+        print(f"| {group[1]} | " + " | ".join(cells) + " |")
 
 
 def _mean(values: np.ndarray) -> float:

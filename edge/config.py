@@ -297,10 +297,11 @@ class GeometricConfig(Section):
     merge_max_concave: Fraction = 0.1
     convexity_tolerance_deg: Annotated[float, Field(ge=0, lt=180)] = 10.0
     fragment_rounds: Annotated[int, Field(ge=0)] = 4
-    fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 5.0
+    fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 2.0
     merge_min_contacts: Annotated[int, Field(ge=0)] = 30
     merge_seam_max_concave: Fraction = 0.02
     seed_plane_margin_m: NonNegativeOrInf = 0.01
+    fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
 
 
 class BevConfig(Section):

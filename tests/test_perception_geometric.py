@@ -84,9 +84,13 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
     slope = np.where(points[:, 0] < 0, 0.6, 0.05)
     normals = (np.column_stack([slope, np.zeros_like(slope), np.ones_like(slope)])
                / np.hypot(slope, 1.0)[:, None]).astype(np.float32)
-    seed_rule = _config(fill_concavity_deg=180.0)
+    seed_rule = _config(fill_concavity_deg=180.0, fill_seed_concavity_deg=180.0)
     assert len(GeometricSegmenter(seed_rule).segment(
         FusedCloud(0, 0.0, points, normals=normals)).rocks) == 1
+    # the seed's outlook alone stops the fill at the crease too
+    seed_outlook = _config(fill_concavity_deg=180.0)
+    assert len(GeometricSegmenter(seed_outlook).segment(
+        FusedCloud(0, 0.0, points, normals=normals)).rocks) == 2
     config = _config()
     cloud = FusedCloud(0, 0.0, points, normals=normals)
     result = GeometricSegmenter(config).segment(cloud)
@@ -330,6 +334,8 @@ def _sequential_algorithm_1(position, normal, cell, order, p):
     claimed = np.full(len(position), -1)
     cosine = math.cos(math.radians(p.angle_threshold_deg))
     bend = 2 * math.sin(math.radians(p.fill_concavity_deg) / 2)
+    seed_bend = (2 * math.sin(math.radians(p.fill_seed_concavity_deg) / 2)
+                 if p.fill_seed_concavity_deg < 180 else math.inf)
     for start in order:
         if claimed[start] >= 0:
             continue
@@ -350,6 +356,9 @@ def _sequential_algorithm_1(position, normal, cell, order, p):
                 step = position[current] - position[candidate]
                 turn = (normal[current] - normal[candidate]) @ step
                 convex = turn >= -bend * np.linalg.norm(step)
+                reach = position[start] - position[candidate]
+                outlook = (normal[start] - normal[candidate]) @ reach
+                convex = convex and outlook >= -seed_bend * np.linalg.norm(reach)
                 if normal[current] @ normal[candidate] > cosine and lower and convex:
                     claimed[candidate] = start
                     cluster.append(candidate)
@@ -357,11 +366,14 @@ def _sequential_algorithm_1(position, normal, cell, order, p):
 
 
 @pytest.mark.parametrize("domes", [None, TOUCHING])
-@pytest.mark.parametrize("fill_concavity_deg", [5.0, 180.0])
-def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavity_deg):
+@pytest.mark.parametrize(("fill_concavity_deg", "fill_seed_concavity_deg"),
+                         [(5.0, 15.0), (180.0, 180.0)])
+def test_compiled_flood_fill_equals_the_sequential_algorithm(domes, fill_concavity_deg,
+                                                             fill_seed_concavity_deg):
     from edge.perception import geometric
 
-    config = _config(fill_concavity_deg=fill_concavity_deg)
+    config = _config(fill_concavity_deg=fill_concavity_deg,
+                     fill_seed_concavity_deg=fill_seed_concavity_deg)
     frame, transform = overhead_frame(domes=domes, spacing_m=0.03) if domes else overhead_frame(
         spacing_m=0.03)
     cloud = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)

@@ -49,3 +49,17 @@ def test_centroid_error_is_measured_against_the_visible_points():
     assert result.correct == 2
     assert np.isclose(result.xy_errors_m[0], 0.5)  # mean of 0..18 vs 0..19
     assert result.rate == 1.0
+
+
+def test_each_miss_is_named_by_its_kind():
+    big = np.column_stack([np.arange(100, dtype=float), np.zeros(100), np.zeros(100)])
+    truth = np.repeat([0, 1, 2, 3, 4], 20)
+    labels = np.full(100, -1)
+    labels[:40] = 0           # boulders 0 and 1 in one cluster: a merge
+    labels[40:50] = 1         # boulder 2 in two halves: a split
+    labels[50:60] = 2
+    labels[60:68] = 3         # boulder 3: 8 of 20 points, the rest unlabelled
+    result = score(big, labels, truth, {0, 1, 2, 3, 4}, 1)  # boulder 4: no cluster
+    assert result.correct == 0
+    assert dict(result.misses) == {0: "merge", 1: "merge", 2: "split", 3: "partial",
+                                   4: "none"}

@@ -26,7 +26,11 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    else lower by `depth_threshold_m`. Not in the paper: nor across a concave bend,
    where the two normals turn towards each other by more than
    `fill_concavity_deg` (the valley between touching boulders, which the
-   angle test alone lets the fill run down through). Run as the literal,
+   angle test alone lets the fill run down through), nor onto a voxel whose
+   normal and the cluster's seed's turn towards each other by more than
+   `fill_seed_concavity_deg` (a convex boulder lies below every tangent plane of
+   its own, so a voxel in the seed's concave outlook is another rock's, even where
+   the smoothed normals of a shallow seam let the step-by-step test pass). Run as the literal,
    sequential Algorithm 1 (compiled: `geometric_kernels.seeded_flood_fill`),
    breadth-first over adjacency lists of the voxels within the search radius.
 5. Post-processing: clusters whose bounding boxes overlap by more than
@@ -200,6 +204,7 @@ class _Voxels:
         # One contiguous float32 row per axis for the neighbour tests.
         self.position32 = np.ascontiguousarray(self.position_m.T, dtype=np.float32)
         self.normal32 = np.ascontiguousarray(self.normal.T, dtype=np.float32)
+        self.unmasked_normal = self.normal  # before surface_normals' variation test
         self.column = self.linear // grid.shape[2]  # flat (ix * ny + iy) of the grid column
         self.node_of_point = np.full(len(points), -1, dtype=np.int64)
         self.node_of_point[grid.index] = node
@@ -227,6 +232,7 @@ class _Voxels:
             self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
             NORMAL_MIN_VOXELS)
         normal = estimated.astype(np.float64)
+        self.unmasked_normal = normal.copy()
         if max_variation < 1.0:
             normal[variation > max_variation] = np.nan
         self.normal = normal
@@ -273,14 +279,17 @@ class _Voxels:
         """Index of the voxel whose cluster claims each voxel (its root): Algorithm 1 in
         the `order` of `priority` over the `neighbours` lists, Algorithm 2's merge condition
         read as intended (module docstring), and no step across a concave bend of more
-        than `fill_concavity_deg`."""
+        than `fill_concavity_deg` between neighbours or `fill_seed_concavity_deg`
+        between the candidate and the cluster's seed."""
         concave = (2.0 * math.sin(math.radians(p.fill_concavity_deg) / 2)
                    if p.fill_concavity_deg < 180 else -1.0)
         return kernels.seeded_flood_fill(
             order, self.start, self.adjacent, self.position32, self.normal32,
             np.float32(2.0 - 2.0 * math.cos(math.radians(p.angle_threshold_deg))),
             np.float32(concave), np.float32(p.normal_z_threshold),
-            np.float32(p.depth_threshold_m), np.float32(p.height_tolerance_m))
+            np.float32(p.depth_threshold_m), np.float32(p.height_tolerance_m),
+            np.float32(2.0 * math.sin(math.radians(p.fill_seed_concavity_deg) / 2)
+                       if p.fill_seed_concavity_deg < 180 else -1.0))
 
 
 def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarray,
@@ -335,12 +344,16 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
         label = np.full(len(member), -1, dtype=np.int64)
         if core.any():
             compact = _dense(member[core])
-            index = np.full(len(member), -1, dtype=np.int64)
-            index[core] = np.arange(int(core.sum()))
-            label[core] = _merge(voxels.position_m[core], voxels.normal[core], compact,
-                                 *kernels.core_pairs(index, first, second), voxels.voxel_m, p)
+            label[core] = compact
             label = kernels.attach_fragments(voxels.position_m, label, first, second,
                                              p.fragment_rounds)
+            # Seams read the core's normals and a masked rim's unmasked ones; the voxels
+            # of slivers and specks (fragments with normals of their own) are left out.
+            seam_normal = np.where(core[:, None], voxels.normal, np.where(
+                np.isnan(voxels.normal[:, :1]), voxels.unmasked_normal, np.nan))
+            merged = _merge_clusters(voxels.position_m[core], compact, voxels.position_m,
+                                     seam_normal, label, first, second, voxels.voxel_m, p)
+            label = np.where(label >= 0, merged[np.maximum(label, 0)], -1)
     kept = label >= 0
     label[kept] = _dense(label[kept])
     return label.astype(np.int32)
@@ -356,9 +369,52 @@ def _dense(ids: np.ndarray) -> np.ndarray:
 
 def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
            second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
-    """Merged cluster per voxel: the box rules of Lampinen & Mattila 2021, and with
-    `merge_max_concave` below 1 only clusters whose common boundary (the
-    `first`/`second` voxel pairs within the search radius) is not mostly a concave
+    """Merged cluster per voxel (`_merge_rounds`), the seams read from the `first`/`second`
+    voxel pairs between the clusters' own voxels."""
+    count = int(member.max()) + 1
+    return _merge_rounds(cells, member, count, _seams(cells, normal, member, first, second,
+                                                      count, p), voxel, p)[member]
+
+
+def _merge_clusters(core_cells: np.ndarray, core_member: np.ndarray, cells: np.ndarray,
+                    seam_normal: np.ndarray, label: np.ndarray, first: np.ndarray,
+                    second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
+    """Merged cluster of every cluster (`_merge_rounds`): boxes, sizes and centroids from
+    the clusters' `core_cells`, seams from the voxel pairs of `label` (the clusters with
+    their rims attached) and `seam_normal`.
+
+    The rims matter for the seams: a file cloud's voxels have no normal (`NaN`) where
+    their neighbourhood bends (`_Voxels.surface_normals`), on a boulder's ridges too, so
+    two faces of one boulder filled from two seeds are two clusters with a band of
+    normal-less rim voxels between them and no voxel pair of their own within the
+    search radius: they never merged (tuning seeds 5 and 7: a tipped rock in three
+    pieces, a faceted one in four). Once each rim voxel has joined its nearest cluster,
+    the pieces touch, and the boundary test reads the rim's unmasked normals
+    (`seam_normal`): across a ridge they turn away from each other, in the valley
+    between two rocks towards each other."""
+    count = int(core_member.max()) + 1
+    return _merge_rounds(core_cells, core_member, count,
+                         _seams(cells, seam_normal, label, first, second, count, p), voxel, p)
+
+
+def _seams(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
+           second: np.ndarray, count: int, p: GeometricConfig
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster pair keys, boundary voxel pairs, concave ones among them) of the clusters
+    in `member` (-1: none) that touch; empty when the boundary test is off."""
+    if not (p.merge_max_concave < 1.0 or p.merge_min_contacts > 0):
+        return np.empty(0, dtype=np.int64), np.empty(0), np.empty(0)
+    return kernels.cluster_seams(*kernels.boundary_pairs(
+        cells, normal, member, first, second,
+        2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2)), count)
+
+
+def _merge_rounds(cells: np.ndarray, member: np.ndarray, count: int,
+                  seams: tuple[np.ndarray, np.ndarray, np.ndarray], voxel: float,
+                  p: GeometricConfig) -> np.ndarray:
+    """Merged cluster of every cluster: the box rules of Lampinen & Mattila 2021, and with
+    `merge_max_concave` below 1 only clusters whose common boundary (`seams`: the voxel
+    pairs within the search radius) is not mostly a concave
     valley. With `merge_min_contacts`, clusters sharing at least that many boundary
     pairs also merge when the box rules would not
     (a large boulder split on its flanks, the pieces' centroids too far apart for
@@ -369,23 +425,17 @@ def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.
     (n_a - n_b) . (p_a - p_b) / |p_a - p_b| < -2 sin(tolerance / 2)): the valley
     between two boulders, or between a boulder and the gravel against it; the pieces
     of one boulder meet at a ridge or a smooth bend.
-    Boxes are the axis-aligned bounds of the clusters' voxels. The rounds
-    (`kernels.merge_rounds`, compiled) work on the clusters' boxes, sizes, coordinate
-    sums and seams, so a round costs the number of clusters, not of voxels.
+    Boxes are the axis-aligned bounds of the clusters' voxels (`cells`, `member`). The
+    rounds (`kernels.merge_rounds`, compiled) work on the clusters' boxes, sizes,
+    coordinate sums and seams, so a round costs the number of clusters, not of voxels.
     """
-    count = int(member.max()) + 1
     lo, hi, size, total = kernels.cluster_boxes(cells, member, count, voxel / 2)
     boundary = p.merge_max_concave < 1.0 or p.merge_min_contacts > 0
-    keys, contacts, valleys = np.empty(0, dtype=np.int64), np.empty(0), np.empty(0)
-    if boundary:
-        keys, contacts, valleys = kernels.cluster_seams(*kernels.boundary_pairs(
-            cells, normal, member, first, second,
-            2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2)), count)
-    merged = kernels.merge_rounds(
+    keys, contacts, valleys = seams
+    return kernels.merge_rounds(
         lo, hi, size, total, keys, contacts, valleys, boundary, SMALL_BOX_VOXELS * voxel,
         p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
         p.merge_seam_max_concave)
-    return merged[member]
 
 
 def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:

@@ -310,7 +310,8 @@ def unshadowed_seeds(candidates: np.ndarray, upright: np.ndarray, column: np.nda
 def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray,
                       position: np.ndarray, normal: np.ndarray, spread_max: np.float32,
                       concave_limit: np.float32, normal_z_threshold: np.float32,
-                      depth_threshold_m: np.float32, height_tolerance_m: np.float32
+                      depth_threshold_m: np.float32, height_tolerance_m: np.float32,
+                      seed_concave_limit: np.float32
                       ) -> np.ndarray:
     """Lampinen & Mattila 2021, Algorithm 1: the root voxel of the cluster that claims each voxel.
 
@@ -318,8 +319,10 @@ def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray
     breadth-first through its neighbours (the adjacency lists of `neighbours`: within
     the search radius) that the current voxel admits (Algorithm 2: normals closer than
     `spread_max` = |n1 - n2|^2, not turning towards each other by more than
-    `concave_limit` per metre of distance (negative: test off), and the candidate
-    lower as the current voxel's normal z demands). `position`, `normal`: 3 x N float32.
+    `concave_limit` per metre of distance (negative: test off), nor the candidate's
+    and the cluster's first voxel's by more than `seed_concave_limit` per metre
+    (negative: off), and the candidate lower as the current voxel's normal z demands).
+    `position`, `normal`: 3 x N float32.
     Which voxels a cluster claims does not depend on the order it visits them in.
     """
     size = start.shape[0] - 1
@@ -333,6 +336,8 @@ def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray
         root[seed] = seed
         queue[0] = seed
         head, tail = 0, 1
+        sx, sy, sz = px[seed], py[seed], pz[seed]
+        tx, ty, tz = qx[seed], qy[seed], qz[seed]
         while head < tail:
             current = queue[head]
             head += 1
@@ -353,6 +358,12 @@ def seeded_flood_fill(order: np.ndarray, start: np.ndarray, adjacent: np.ndarray
                         mx * dx + my * dy + mz * drop
                         >= -concave_limit * np.sqrt(dx * dx + dy * dy + drop * drop)):
                     continue
+                if seed_concave_limit >= 0:
+                    ex, ey, ez = sx - px[candidate], sy - py[candidate], sz - pz[candidate]
+                    if not ((tx - qx[candidate]) * ex + (ty - qy[candidate]) * ey
+                            + (tz - qz[candidate]) * ez
+                            >= -seed_concave_limit * np.sqrt(ex * ex + ey * ey + ez * ez)):
+                        continue
                 if drop > depth_threshold_m or (upright and drop > -height_tolerance_m):
                     root[candidate] = seed
                     queue[tail] = candidate
@@ -684,20 +695,23 @@ def _summed_seams(key: np.ndarray, contacts: np.ndarray, valleys: np.ndarray
 def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
                    first: np.ndarray, second: np.ndarray, concave_limit: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(cluster, cluster, concave) for the voxel pairs that join two different clusters.
-    A pair is concave when the normals turn towards each other by more than
-    `concave_limit` per metre: (n_a - n_b) . (p_a - p_b) < -limit |p_a - p_b|."""
+    """(cluster, cluster, concave) for the voxel pairs that join two different clusters
+    (`member` -1: in none). A pair is concave when the normals turn towards each other
+    by more than `concave_limit` per metre: (n_a - n_b) . (p_a - p_b) < -limit
+    |p_a - p_b|. A pair with a voxel without a normal says nothing and is left out."""
     left = np.empty(first.shape[0], dtype=np.int64)
     right = np.empty(first.shape[0], dtype=np.int64)
     concave = np.empty(first.shape[0], dtype=np.bool_)
     pairs = 0
     for pair in range(first.shape[0]):
         a, b = first[pair], second[pair]
-        if member[a] == member[b]:
+        if member[a] == member[b] or member[a] < 0 or member[b] < 0:
             continue
         ox, oy, oz = cells[a, 0] - cells[b, 0], cells[a, 1] - cells[b, 1], cells[a, 2] - cells[b, 2]
         turn = ((normal[a, 0] - normal[b, 0]) * ox + (normal[a, 1] - normal[b, 1]) * oy
                 + (normal[a, 2] - normal[b, 2]) * oz)
+        if not np.isfinite(turn):
+            continue
         left[pairs], right[pairs] = member[a], member[b]
         concave[pairs] = turn < -concave_limit * np.sqrt(ox * ox + oy * oy + oz * oz)
         pairs += 1

@@ -10,6 +10,12 @@ half of its points is split (IoU exactly 0.5 at an even split) and fails.
 Kern et al. 2024: XY Euclidean error and MAE per axis between the matched cluster's
 centroid and the boulder's visible centroid (the mean of its points in the
 same cloud).
+
+Every boulder that fails gets the kind of its miss (`MISS_KINDS`, for the benchmark's
+tables): `merge` (a cluster holds more than half of it and of another boulder),
+`split` (at least two clusters hold a fifth of it each), `none` (no cluster holds any
+of its points), else `partial` (its cluster misses too much of it or holds too much
+else: the rest of it unlabelled, or gravel and background taken in).
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 IOU_MIN = 0.5
+MISS_KINDS = ("merge", "split", "partial", "none")
+SPLIT_SHARE = 0.2  # a piece holding this share of a boulder counts towards a split
 
 
 @dataclass(frozen=True)
@@ -29,6 +37,7 @@ class Score:
     correct: int
     xy_errors_m: tuple[float, ...]
     axis_errors_m: tuple[tuple[float, float, float], ...]
+    misses: tuple[tuple[int, str], ...] = ()  # (boulder id, one of MISS_KINDS) per miss
 
     @property
     def rate(self) -> float:
@@ -37,7 +46,7 @@ class Score:
     def __add__(self, other: Score) -> Score:
         return Score(self.boulders + other.boulders, self.correct + other.correct,
                      self.xy_errors_m + other.xy_errors_m,
-                     self.axis_errors_m + other.axis_errors_m)
+                     self.axis_errors_m + other.axis_errors_m, self.misses + other.misses)
 
 
 def score(points_m: np.ndarray, labels: np.ndarray, truth_ids: np.ndarray,
@@ -67,14 +76,31 @@ def score(points_m: np.ndarray, labels: np.ndarray, truth_ids: np.ndarray,
         iou = common / (truth_size[truth] + cluster_size[cluster] - common)
         if iou >= best.get(truth, (0.0, -1))[0]:
             best[truth] = (iou, cluster)
-    correct, xy, axes = 0, [], []
+    pieces: dict[int, list[int]] = {}  # boulder -> points in each cluster holding some
+    for (truth, _), common in zip(pairs.tolist(), shared.tolist(), strict=True):
+        pieces.setdefault(truth, []).append(common)
+    correct, xy, axes, misses = 0, [], [], []
     for truth in boulders:
         iou, cluster = best.get(truth, (0.0, -1))
         if (iou < IOU_MIN or (truth, cluster) not in majority
                 or len(holds.get(cluster, [])) > 1):
+            misses.append((truth, _miss_kind(truth, truth_size[truth], holds,
+                                             pieces.get(truth, []))))
             continue
         correct += 1
         error = points_m[labels == cluster].mean(axis=0) - points_m[truth_ids == truth].mean(axis=0)
         xy.append(float(np.hypot(error[0], error[1])))
         axes.append(tuple(float(e) for e in np.abs(error)))
-    return Score(len(boulders), correct, tuple(xy), tuple(axes))
+    return Score(len(boulders), correct, tuple(xy), tuple(axes), tuple(misses))
+
+
+def _miss_kind(truth: int, size: int, holds: dict[int, list[int]], pieces: list[int]) -> str:
+    """The kind of a missed boulder's miss (module docstring): `pieces` are its point
+    counts in each cluster holding some of it."""
+    if any(truth in held and len(held) > 1 for held in holds.values()):
+        return "merge"
+    if not pieces:
+        return "none"
+    if sum(common >= SPLIT_SHARE * size for common in pieces) >= 2:
+        return "split"
+    return "partial"
