@@ -127,8 +127,8 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     # boulder's seed, and the higher rock's fill runs down over the whole boulder.
     ranks = np.argsort(voxels.priority(p.seed_radius_m, p.seed_normal_z_min))
     assert ranks[tops[0]] > ranks[tops[1]]
-    # (with the fill's own test against the seed's outlook off: that one stops it too)
-    assert len(_segment(STACKED, 1, seed_plane_margin_m=math.inf,
+    # (with the fill's tests as they were before the seed's outlook: that stops it too)
+    assert len(_segment(STACKED, 1, seed_plane_margin_m=math.inf, fill_concavity_deg=5.0,
                         fill_seed_concavity_deg=180.0)[1].rocks) == 1
     # That rock lies far above the boulder top's tangent plane: it is not the same
     # surface, so the boulder keeps its seed, filled first (lowest seed first).
