@@ -130,3 +130,22 @@ def check_input(card: ModelCard, model_path: Path, *, task: str, channels: tuple
     if classes is not None and not set(classes) <= set(card.classes):
         raise CardError(f"{where}: model classes {list(card.classes)} lack "
                         f"{sorted(set(classes) - set(card.classes))}")
+
+
+def cpu_session(path: Path, threads: int) -> Any:
+    """An onnxruntime session on the CPU for the model at `path` (`threads` for one
+    operator, one operator at a time, warnings off); CardError when onnxruntime cannot
+    load it. onnxruntime is imported here, so a pipeline that never runs a model never
+    pays for it."""
+    import onnxruntime
+
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    try:
+        return onnxruntime.InferenceSession(str(path), options,
+                                            providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        raise CardError(f"{path}: onnxruntime cannot load it: "
+                        f"{str(exc).splitlines()[0]}") from None

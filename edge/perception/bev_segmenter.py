@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.config import Config, ConfigError
-from edge.learning.card import CardError, ModelCard, check_input, read_card
+from edge.learning.card import CardError, ModelCard, check_input, cpu_session, read_card
 from edge.model import FusedCloud, Segmentation
 from edge.perception.bev import CHANNELS, grid_from_config, project
 from edge.perception.centroids import rocks_v1, rocks_v2
@@ -44,8 +44,6 @@ class BevSegmenter:
     name = "bev"
 
     def __init__(self, config: Config) -> None:
-        import onnxruntime
-
         self._params = params = config.pipeline.bev
         path = model_path(config)
         try:
@@ -71,16 +69,10 @@ class BevSegmenter:
             raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self.card: ModelCard = card
         self.model_path = path
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = params.threads
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
         try:
-            self._session = onnxruntime.InferenceSession(
-                str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise ConfigError(f"config key pipeline.bev.model: {path}: onnxruntime cannot "
-                              f"load it: {str(exc).splitlines()[0]}") from None
+            self._session = cpu_session(path, params.threads)
+        except CardError as exc:
+            raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self._input = self._session.get_inputs()[0].name
 
     @property

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from edge.learning.card import CardError, ModelCard, check_input, read_card
+from edge.learning.card import CardError, ModelCard, check_input, cpu_session, read_card
 from edge.perception.instance_decode import decode_edge
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "image.onnx"
@@ -46,8 +46,6 @@ class ImageDetector:
 
     def __init__(self, path: Path, *, threads: int = 1, foreground_min: float = 0.5,
                  centre_min: float = 0.2, min_pixels: int = 6) -> None:
-        import onnxruntime
-
         card = read_card(path)
         spec = card.input
         check_input(card, path, task="image-detect", channels=CHANNELS,
@@ -62,16 +60,7 @@ class ImageDetector:
         self._foreground_min = foreground_min
         self._centre_min = centre_min
         self._min_pixels = min_pixels
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        try:
-            self._session = onnxruntime.InferenceSession(
-                str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise CardError(f"{path}: onnxruntime cannot load it: "
-                            f"{str(exc).splitlines()[0]}") from None
+        self._session = cpu_session(path, threads)
         self._input = self._session.get_inputs()[0].name
 
     def network_input(self, picture: np.ndarray) -> np.ndarray:
