@@ -1,8 +1,8 @@
 """Surface normals from the image structure of organized sensor frames (clouds read
 from files get theirs on the segmenter's voxel grid, `geometric.py`).
 
-The seed (002) estimates normals on the organized ToF image with integral
-images, which costs a few box filters instead of one neighbour search per
+Lampinen & Mattila 2021 estimate normals on the organized ToF image with
+integral images, which costs a few box filters instead of one neighbour search per
 point. Here: the xyz image is box-averaged over the valid pixels (OpenCV box
 filter, i.e. an integral-image mean), and the normal is the cross product of
 the horizontal and vertical differences of those means (PCL's
