@@ -16,6 +16,7 @@ import numba
 import numpy as np
 
 from edge.model import Rock
+from edge.perception.cells import cell_index
 from edge.perception.geometric import rocks_from_labels
 
 #: SOR's neighbour search cell: blaze points on the grate lie 5-10 mm apart, so the 27
@@ -54,16 +55,7 @@ def sor_inliers(points: np.ndarray, neighbors: int, std_ratio: float, cell_m: fl
     point with fewer candidates there averages what it has, and one with none is an
     outlier). Open3D's version took 0.1-1 s per frame set on these machines."""
     n = points.shape[0]
-    low = points[0].copy()
-    for i in range(n):
-        for a in range(3):
-            low[a] = min(low[a], points[i, a])
-    cells = np.empty((n, 3), dtype=np.int64)
-    dims = np.zeros(3, dtype=np.int64)
-    for i in range(n):
-        for a in range(3):
-            cells[i, a] = int((points[i, a] - low[a]) / cell_m)
-            dims[a] = max(dims[a], cells[i, a] + 1)
+    cells, dims = cell_index(points, cell_m)
     keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
     order = np.argsort(keys)
     sorted_keys = keys[order]

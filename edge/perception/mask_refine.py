@@ -17,6 +17,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from edge.perception.cells import cell_index
+
 
 def refine_labels(points_m: np.ndarray, labels: np.ndarray, pixel_of_point: np.ndarray,
                   top_point: np.ndarray, *, depth_m: float, cell_m: float) -> np.ndarray:
@@ -43,16 +45,10 @@ def _grow_down(points: np.ndarray, labels: np.ndarray, depth: np.ndarray,
     """Deep points, shallowest first, take the label of the nearest point already
     placed (the top layer, then the deep points resolved before them) within the 27
     cells around them, and are placed themselves; one with none keeps its label and is
-    not placed. Cells live in a hash table with chaining (`head`, `chain`)."""
+    not placed. The cells (`cell_index`) live in a hash table with chaining (`head`,
+    `chain`): points join it as they are placed."""
     n = points.shape[0]
-    low = points[0].copy()
-    for i in range(n):
-        for a in range(3):
-            low[a] = min(low[a], points[i, a])
-    cells = np.empty((n, 3), dtype=np.int64)
-    for i in range(n):
-        for a in range(3):
-            cells[i, a] = int((points[i, a] - low[a]) / cell_m)
+    cells, _ = cell_index(points, cell_m)
     size = 1
     while size < 2 * n:
         size *= 2
