@@ -10,8 +10,6 @@ pictures. Deterministic for a seed on one machine.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import functools
 import sys
 from pathlib import Path
 
@@ -59,36 +57,31 @@ def run(args: argparse.Namespace) -> int:
         return 2
     config = load_config(args.config)
     time_limit_s = None if args.time_limit is None else args.time_limit * 60
+    shared = {"out": args.out, "seed": args.seed, "threads": args.threads,
+              "workers": args.workers, "cache": args.cache, "config_file": args.config,
+              "time_limit_s": time_limit_s, **_given(args)}
+    from edge.learning.training_run import TrainingTask, headline_json, train
+
+    task: TrainingTask
     if args.task == "image":
-        from edge.learning.image_train import TrainImageSettings, train_image
-        from edge.learning.image_train import main_json as headline
+        from edge.learning.image_train import ImageTraining, TrainImageSettings
 
-        image = TrainImageSettings(out=args.out, seed=args.seed, threads=args.threads,
-                                   workers=args.workers, cache=args.cache,
-                                   config_file=args.config, time_limit_s=time_limit_s)
-        image = dataclasses.replace(image, **_given(args, image))
-        train = functools.partial(train_image, config, image)
+        task = ImageTraining(config, TrainImageSettings(**shared))
     else:
-        from edge.learning.bev_train import TrainBevSettings, train_bev
-        from edge.learning.bev_train import main_json as headline
+        from edge.learning.bev_train import BevTraining, TrainBevSettings
 
-        bev = TrainBevSettings(out=args.out, seed=args.seed, resolution_m=args.resolution,
-                               threads=args.threads, workers=args.workers, cache=args.cache,
-                               config_file=args.config, time_limit_s=time_limit_s)
-        bev = dataclasses.replace(bev, **_given(args, bev))
-        train = functools.partial(train_bev, config, bev)
+        task = BevTraining(config, TrainBevSettings(resolution_m=args.resolution, **shared))
     try:
-        card = train()
+        card = train(task)
     except OSError as exc:
         print(f"edge train: cannot write {exc.filename or args.out}: {exc.strerror or exc}",
               file=sys.stderr)
         return 2
-    print(headline(card))
+    print(headline_json(card, task.headline))
     return 0
 
 
-def _given(args: argparse.Namespace, settings: object) -> dict[str, int]:
+def _given(args: argparse.Namespace) -> dict[str, int]:
     """The sizes given on the command line (the others keep the task's defaults)."""
     keys = ("scenes", "val_scenes", "test_scenes", "epochs")
-    return {key: getattr(args, key) for key in keys if getattr(args, key) is not None
-            and hasattr(settings, key)}
+    return {key: getattr(args, key) for key in keys if getattr(args, key) is not None}

@@ -10,6 +10,7 @@ are (row, col) from a pixel to its instance's centre, in pixels over `OFFSET_SCA
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.config import Config
+from edge.learning import sample_sets
 from edge.learning.scenes import SceneSpec, make_scene
 from edge.perception.bev import BevGrid, project
 
@@ -109,25 +111,17 @@ def simulated_sample(config: Config, grid: BevGrid, channels: tuple[str, ...],
 def cached_sample(cache: Path | None, config: Config, grid: BevGrid,
                   channels: tuple[str, ...], spec: SceneSpec, seed: int, index: int
                   ) -> BevSample:
-    """`simulated_sample`, kept in `cache` (a directory) under a name made of everything
-    the sample depends on (the config but its `[pipeline]`, whose share is the grid),
-    so a second training run on the same scenes skips the simulator (the simulator's
-    own version is not in the name: clear the cache after changing it)."""
+    """`simulated_sample`, kept in `cache` (a directory; `sample_sets.stored_sample`)
+    under a name made of everything the sample depends on (the config but its
+    `[pipeline]`, whose share is the grid), so a second training run on the same scenes
+    skips the simulator."""
+    make = functools.partial(simulated_sample, config, grid, channels, spec, seed, index)
     if cache is None:
-        return simulated_sample(config, grid, channels, spec, seed, index)
+        return make()
     scene_keys = config.model_dump(mode="json", exclude={"pipeline"})  # the grid has its part
     key = hashlib.sha256(repr((scene_keys, grid, channels, spec, seed, index)).encode()
                          ).hexdigest()[:20]
-    path = cache / f"bev_{seed}_{index}_{key}.npz"
-    if path.is_file():
-        with np.load(path) as stored:
-            return BevSample(stored["image"], stored["instances"])
-    sample = simulated_sample(config, grid, channels, spec, seed, index)
-    cache.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".part.npz")
-    np.savez_compressed(partial, image=sample.image, instances=sample.instances)
-    partial.replace(path)
-    return sample
+    return sample_sets.stored_sample(cache / f"bev_{seed}_{index}_{key}.npz", BevSample, make)
 
 
 def simulated_samples(config: Config, grid: BevGrid, channels: tuple[str, ...],
@@ -135,16 +129,6 @@ def simulated_samples(config: Config, grid: BevGrid, channels: tuple[str, ...],
                       workers: int = 1, cache: Path | None = None) -> list[BevSample]:
     """One sample per scene index, in index order; `workers` > 1 simulates in that many
     processes (each scene depends on its seed pair only, so the samples are the same)."""
-    import functools
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    from tqdm import tqdm
-
     make = functools.partial(cached_sample, cache, config, grid, channels, spec, seed)
-    bar = functools.partial(tqdm, total=len(indices), desc="scenes", unit="scene",
-                            disable=not progress, mininterval=5.0)
-    if workers <= 1:
-        return [make(index) for index in bar(indices)]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        return list(bar(pool.map(make, indices, chunksize=4)))
+    return sample_sets.simulated_samples(make, indices, progress=progress, workers=workers,
+                                         chunksize=4)

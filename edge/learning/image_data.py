@@ -16,6 +16,7 @@ The network sees the picture `INPUT_DOWNSAMPLE` times smaller (area average, 0..
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,7 @@ import cv2
 import numpy as np
 
 from edge.config import Config
+from edge.learning import sample_sets
 
 #: the stereo sensor of a training scene
 SENSOR = "pair"
@@ -154,39 +156,20 @@ def simulated_sample(config: Config, spec: ImageSpec, seed: int, index: int) -> 
 
 def cached_sample(cache: Path | None, config: Config, spec: ImageSpec, seed: int,
                   index: int) -> ImageSample:
-    """`simulated_sample`, kept in `cache` under a name made of what it depends on (clear
-    the cache after changing the simulator)."""
+    """`simulated_sample`, kept in `cache` (a directory; `sample_sets.stored_sample`)
+    under a name made of what it depends on."""
+    make = functools.partial(simulated_sample, config, spec, seed, index)
     if cache is None:
-        return simulated_sample(config, spec, seed, index)
+        return make()
     key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index)
                               ).encode()).hexdigest()[:20]
-    path = cache / f"image_{seed}_{index}_{key}.npz"
-    if path.is_file():
-        with np.load(path) as stored:
-            return ImageSample(stored["left"], stored["truth_ids"], stored["boulders"])
-    sample = simulated_sample(config, spec, seed, index)
-    cache.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".part.npz")
-    np.savez_compressed(partial, left=sample.left, truth_ids=sample.truth_ids,
-                        boulders=sample.boulders)
-    partial.replace(path)
-    return sample
+    return sample_sets.stored_sample(cache / f"image_{seed}_{index}_{key}.npz", ImageSample, make)
 
 
 def simulated_samples(config: Config, spec: ImageSpec, seed: int, indices: range,
                       progress: bool = False, workers: int = 1,
                       cache: Path | None = None) -> list[ImageSample]:
     """One sample per scene index, in index order, simulated in `workers` processes."""
-    import functools
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    from tqdm import tqdm
-
     make = functools.partial(cached_sample, cache, config, spec, seed)
-    bar = functools.partial(tqdm, total=len(indices), desc="scenes", unit="scene",
-                            disable=not progress, mininterval=5.0)
-    if workers <= 1:
-        return [make(index) for index in bar(indices)]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        return list(bar(pool.map(make, indices, chunksize=2)))
+    return sample_sets.simulated_samples(make, indices, progress=progress, workers=workers,
+                                         chunksize=2)
