@@ -87,7 +87,7 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
     seed_rule = _config(fill_concavity_deg=180.0, fill_seed_concavity_deg=180.0)
     assert len(GeometricSegmenter(seed_rule).segment(
         FusedCloud(0, 0.0, points, normals=normals)).rocks) == 1
-    # the seed's outlook alone stops the fill at the crease too
+    # the seed voxel's outlook alone stops the fill at the crease too
     seed_outlook = _config(fill_concavity_deg=180.0)
     assert len(GeometricSegmenter(seed_outlook).segment(
         FusedCloud(0, 0.0, points, normals=normals)).rocks) == 2
@@ -127,7 +127,7 @@ def test_a_boulder_keeps_its_seed_beside_a_higher_rock_above_its_tangent_plane()
     # boulder's seed, and the higher rock's fill runs down over the whole boulder.
     ranks = np.argsort(voxels.priority(p.seed_radius_m, p.seed_normal_z_min))
     assert ranks[tops[0]] > ranks[tops[1]]
-    # (with the fill's tests as they were before the seed's outlook: that stops it too)
+    # (with the fill's tests as they were before the seed voxel's outlook: that stops it too)
     assert len(_segment(STACKED, 1, seed_plane_margin_m=math.inf, fill_concavity_deg=5.0,
                         fill_seed_concavity_deg=180.0)[1].rocks) == 1
     # That rock lies far above the boulder top's tangent plane: it is not the same

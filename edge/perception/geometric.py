@@ -27,11 +27,11 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    where the two normals turn towards each other by more than
    `fill_concavity_deg` (the valley between touching boulders, which the
    angle test alone lets the fill run down through), nor onto a voxel whose
-   normal and the cluster's seed's turn towards each other by more than
+   normal and the cluster's seed voxel's turn towards each other by more than
    `fill_seed_concavity_deg` (a convex boulder lies below every tangent plane of
-   its own, so a voxel in the seed's concave outlook is another rock's, even where
-   the smoothed normals of a shallow seam let the step-by-step test pass). Run as the literal,
-   sequential Algorithm 1 (compiled: `geometric_kernels.seeded_flood_fill`),
+   its own, so a voxel in the seed voxel's concave outlook is another rock's, even
+   where the smoothed normals of a shallow seam let the step-by-step test pass).
+   Run as the literal, sequential Algorithm 1 (compiled: `geometric_kernels.seeded_flood_fill`),
    breadth-first over adjacency lists of the voxels within the search radius.
 5. Post-processing: clusters whose bounding boxes overlap by more than
    `merge_overlap` of the smaller box, or touch with centroids closer than
