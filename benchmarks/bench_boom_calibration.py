@@ -16,7 +16,7 @@ Baselines, in the same run: the identity the service shipped with before
 rigidity), which absorbs non-rigid sets and, from points all on the grate's
 plane, cannot recover the z axis at all. Bad sets (scaled, sheared, pairs out
 of order, one point 3 cm off, collinear, bunched, three pairs) must all be
-refused. Nothing here was tuned: the 10 mm residual limit is the issue's
+refused. Nothing here was tuned: the 10 mm residual limit is the requirement's
 default and the other limits are module constants fixed before this
 benchmark existed.
 """

@@ -42,7 +42,7 @@ from edge.commands.calibrate import solve
 from edge.commands.simulate import sim_poses
 from edge.config import Config, load_config
 
-#: the issue's ranges: sensors 0.8-3 m apart, 3-4.5 m high, any yaw; grids, grizzlies,
+#: the required ranges: sensors 0.8-3 m apart, 3-4.5 m high, any yaw; grids, grizzlies,
 #: floors and decks
 RANGES = {"sensor_height_m": (3.0, 4.5), "baseline_m": (0.8, 3.0)}
 #: a hypothesis this close to the truth converged to it (at the scoring scales)

@@ -106,7 +106,7 @@ def _seen(stats: dict, fault: str) -> int:
 
 def test_the_whole_service_sends_no_target_to_a_frozen_stepping_future_or_silent_controller(
         tmp_path):
-    """The issue's scenarios end to end, one service through all four: the simulated
+    """The hostile-controller scenarios end to end, one service through all four: the simulated
     controller turns hostile, and healthy again between modes (trust and targets back)."""
     boom = "".join(f"{key} = {value}\n" for key, value in FAST_BOOM.items())
     config = service_config(tmp_path, f"[boom_sim]\n{boom}")

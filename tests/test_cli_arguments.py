@@ -63,7 +63,7 @@ def test_every_numeric_option_takes_a_checked_type():
              if action.type in (int, float)]
     assert not plain
     options = {(tuple(path), option) for path, option, _ in NUMERIC}
-    # the ones the issue named, and every command that has numbers
+    # the options known to have taken bad numbers, and every command that has them
     assert {(("record",), "--timeout"), (("record",), "--frames"), (("run",), "--duration"),
             (("calibrate", "stereo"), "--square-m"), (("calibrate",), "--origin"),
             (("simulate",), "--dust"), (("train",), "--resolution")} <= options
