@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bev_dataset_support import check_dataset
+from training_support import train_tiny
 
 from edge.cli import main
 
@@ -63,20 +64,10 @@ def test_edge_run_refuses_a_model_whose_card_does_not_fit_with_one_line(
 def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     out = tmp_path / "tiny.onnx"
-    done = subprocess.run([sys.executable, "-m", "edge", "train", "bev", "--out", str(out),
-                           "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1",
-                           "--epochs", "1", "--seed", "4"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300, check=False)
-    assert done.returncode == 0, done.stderr[-2000:]
-    from edge.learning.card import read_card
-
-    card = read_card(out)
-    assert card.task == "bev-instance" and card.format == "edge"
-    assert card.trained["seed"] == 4 and card.trained["epochs"] == 1
+    card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300)
+    assert card.task == "bev-instance"
     assert card.input.channels == ("height", "intensity", "density")
     assert {"one_to_one", "boulders", "scenes"} <= set(card.metrics)
-    assert json.loads(done.stdout.strip().splitlines()[-1])["sha256"] == card.sha256
-    assert "epoch 1/1" in done.stderr  # the progress bar
     site = tmp_path / "site.toml"
     site.write_text(f'[pipeline.bev]\nmodel = "{out}"\n')
     from edge.config import load_config

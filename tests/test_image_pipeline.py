@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from training_support import train_tiny
 
 from drivers.recording import RecordingWriter
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
@@ -192,23 +193,15 @@ def test_the_service_refuses_the_image_pipeline_without_a_stereo_sensor():
 def test_a_tiny_image_training_run_writes_a_detector_the_pipeline_loads(tmp_path):
     pytest.importorskip("torch")
     out = tmp_path / "tiny.onnx"
-    done = subprocess.run([sys.executable, "-m", "edge", "train", "image", "--out", str(out),
-                           "--scenes", "1", "--val-scenes", "1", "--test-scenes", "1",
-                           "--epochs", "1", "--seed", "3"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=600, check=False)
-    assert done.returncode == 0, done.stderr[-2000:]
+    card, stderr = train_tiny("image", out, scenes=1, seed=3, timeout_s=600)
     from edge.config import load_config
-    from edge.learning.card import read_card
     from edge.perception.image_segmenter import ImageSegmenter
 
-    card = read_card(out)
-    assert card.task == "image-detect" and card.format == "edge"
+    assert card.task == "image-detect"
     assert card.input.channels == ("grey",) and (card.input.height, card.input.width) == (
         120, 160)
-    assert card.trained["seed"] == 3 and card.trained["epochs"] == 1
     assert {"precision", "recall", "iou_min", "scenes"} <= set(card.metrics)
-    assert json.loads(done.stdout.strip().splitlines()[-1])["sha256"] == card.sha256
-    assert "epoch 1/1" in done.stderr and "val" in done.stderr  # progress, validation
+    assert "val" in stderr  # the validation loss every epoch
     site = tmp_path / "site.toml"
     site.write_text(f'[pipeline.image]\nmodel = "{out}"\n')
     assert ImageSegmenter(load_config(site)).model_info["sha256"] == card.sha256
