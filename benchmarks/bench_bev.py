@@ -4,7 +4,7 @@ Both segment the same fused clouds of scenes none of which was used in training 
 pairs (--seed, i); `edge train bev` trains on (its seed, 0..) and holds back
 (its seed, 1000000..)), drawn like the service's default scenes. Conditions: clean,
 3 % dust, and one sensor ("left") turned by +-5 deg about the vertical through the
-grate centre (Kern et al.'s rotation test as a mounting change the calibration knows);
+grate centre (the rotation test of Kern et al. 2024 as a mounting change the calibration knows);
 `--misregistered` adds the same turn unknown to fusion (a 5 deg calibration fault);
 "random stations": each scene on a station drawn from `[sim.layouts]` (grate kind,
 bars, surround, camera heights, baseline, yaw, roll), left out when the config's

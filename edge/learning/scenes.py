@@ -95,7 +95,7 @@ def make_scene(config: Config, spec: SceneSpec, seed: int, index: int, *,
     """Scene `index` of `seed`. `dust` overrides the drawn level; `rotate_sensor`
     (name, degrees) turns that sensor's true pose about the vertical through its aim
     point, which fusion knows unless `misregister` (then fusion uses the configured
-    pose: a 5 deg error is the rotation test of Kern et al. as a calibration fault)."""
+    pose: a 5 deg error is the rotation test of Kern et al. 2024 as a calibration fault)."""
     from drivers.sim import SimWorld
     from drivers.sim.layout import scene_layout
     from edge.perception.fusion import fuse
