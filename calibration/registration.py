@@ -97,10 +97,11 @@ _MIN_SCORE_MARGIN_BLIND = 0.005
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
 #: a rough pose points at the best solution this close to it: rough poses of the
-#: benchmark (each sensor 5-10 cm and 2.5-5 degrees off, turned about the world origin)
-#: put the relative pose up to 0.69 m / 9.2 degrees off on the tuning seeds 100 and 101
-#: (80 stations); the nearest other answer of a symmetric grate is a quarter turn away,
-#: and a bar over loses on score
+#: benchmark (each sensor 5-10 cm and 2.5-5 degrees off, turned about its own position)
+#: put the relative pose up to 0.32 m / 9.2 degrees off on the tuning seeds 100 and 101
+#: (80 stations; the turn of one sensor swings the other's position about it); the
+#: nearest other answer of a symmetric grate is a quarter turn away, and a bar over
+#: loses on score
 _ROUGH_REACH_M = 1.0
 _ROUGH_REACH_DEG = 12.0
 _VIEW_CELL_RAD = np.radians(0.5)
@@ -151,12 +152,17 @@ class Prepared:
         or no bars (computed once: every partner uses it)."""
         if "grate" not in self._grate:
             try:
-                found = zero_adjust([(np.asarray(self.at(self.finest_voxel_m).points),
-                                      np.zeros(3))], config, grate=grate)
+                found = zero_adjust([(self.base_m, np.zeros(3))], config, grate=grate)
                 self._grate["grate"] = found if found.bars_found else None
             except ZeroAdjustError:
                 self._grate["grate"] = None
         return self._grate["grate"]
+
+    @property
+    def base_m(self) -> np.ndarray:
+        """The cleaned base points (sensor frame): thinned to the finest voxel, outliers
+        removed."""
+        return np.asarray(self._thinned[self.finest_voxel_m].points)
 
     def at(self, voxel_m: float) -> o3d.geometry.PointCloud:
         """Voxel-thinned cloud with unit normals facing the sensor (at the origin)."""
@@ -790,7 +796,15 @@ def grate_top_agreement(world_m: dict[str, np.ndarray], x_range: tuple[float, fl
     return TopAgreement(max(steps), max(tilts), {name: fit[2] for name, fit in fits.items()})
 
 
-def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
+def prepare_clouds(clouds_m: dict[str, np.ndarray], config: CalibrationConfig
+                   ) -> dict[str, Prepared]:
+    """Every sensor's cloud thinned, cleaned and given normals once (`Prepared`), at the
+    finest ICP voxel: what `register_sensors` registers and the zero adjustment reads."""
+    finest_m = min(config.icp_voxels_m)
+    return {name: Prepared(points, finest_m) for name, points in clouds_m.items()}
+
+
+def register_sensors(prepared: dict[str, Prepared], config: CalibrationConfig,
                      reference: str, rough: dict[str, np.ndarray] | None = None,
                      progress: Callable[[str], None] | None = None,
                      record: list[tuple[str, str, Hypothesis]] | None = None,
@@ -801,17 +815,16 @@ def register_sensors(clouds_m: dict[str, np.ndarray], config: CalibrationConfig,
     Each sensor is registered to the reference first, or else chained through an
     already registered sensor it overlaps. `rough` (sensor -> world poses, e.g. the
     config's mounting poses) seeds the coarse step. `record` receives every scored
-    hypothesis as (sensor, partner, hypothesis). `grate` ([site.grate]) lets the
-    symmetric hypotheses turn about the grate's own axis. Returns name -> (sensor ->
+    hypothesis as (sensor, partner, hypothesis). `grate` ([site.grate]) gives the
+    grate starts and lets the symmetric hypotheses turn about the grate's own axis.
+    `prepared` comes from `prepare_clouds`. Returns name -> (sensor ->
     reference transform, its alignment or None for the reference, registered_to).
     """
-    if reference not in clouds_m:
+    if reference not in prepared:
         raise RegistrationError(f"reference sensor {reference!r} has no cloud")
-    finest_m = min(config.icp_voxels_m)
-    prepared = {name: Prepared(points, finest_m) for name, points in clouds_m.items()}
     done: dict[str, tuple[np.ndarray, Alignment | None, str]] = {
         reference: (np.eye(4), None, "")}
-    pending = [name for name in clouds_m if name != reference]
+    pending = [name for name in prepared if name != reference]
     failures: dict[str, str] = {}
     while pending:
         progressed = False

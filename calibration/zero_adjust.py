@@ -9,11 +9,11 @@ seen *through*: the sensors see points below it inside its own footprint
 That is what tells the grate from a larger floor, bin or ore below it and
 from a deck beside it at another height, whichever is higher or larger; a
 station floor flush with the bars is part of the same plane. Two see-through
-planes at different heights are refused unless a rough pose says which is
-the grate. The bars' direction is the in-plane angle at which the openings'
-projection profile is most peaked (one peak per bar; a grid's cross bars
-make a second, weaker or equal, direction); the plane itself is refined by
-least squares.
+planes at different heights are refused unless a hint (a rough pose, or one
+sensor's own view of the grate) says which is the grate. The bars' direction
+is the in-plane angle at which the openings' projection profile is most
+peaked (one peak per bar; a grid's cross bars make a second, weaker or equal,
+direction); the plane itself is refined by least squares.
 """
 
 from __future__ import annotations
@@ -74,6 +74,12 @@ class ZeroAdjustment:
     plane_rmse_m: float
     plane_points: int
     bars_found: bool
+
+    @property
+    def origin_in_reference_m(self) -> np.ndarray:
+        """The world origin (the grate centre on the bar tops, unless `origin_m` moved
+        it) in the reference frame."""
+        return np.linalg.inv(self.world_from_reference)[:3, 3]
 
     def grate_toml(self) -> str:
         """`[site.grate]` lines ready to paste into the site config."""
@@ -332,9 +338,10 @@ def zero_adjust(views: Sequence[tuple[np.ndarray, np.ndarray]], config: Calibrat
     (from a rough mounting pose); without them up is the largest plane's normal
     and x the reference camera's x. `origin_m` (x, y, z in the grate-centred
     frame) moves the origin away from the grate centre. `top_hint_m` (a point on
-    the bar tops by the rough pose, reference frame) decides between two
-    see-through planes. The grate's extent is that of its openings (the station
-    floor around it is often flush with the bars).
+    the bar tops by the rough pose or by one sensor's own zero adjustment,
+    reference frame) decides between two see-through planes. The grate's extent
+    is that of its openings (the station floor around it is often flush with the
+    bars).
     """
     thinned = _thin(np.vstack([points for points, _ in views]), config.plane_distance_m)
     search_voxel_m = _SEARCH_VOXELS * config.plane_distance_m

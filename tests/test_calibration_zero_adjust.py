@@ -173,3 +173,44 @@ def test_bar_angle_of_a_patch_narrower_than_two_bar_pitches_is_no_crash():
     narrower than the smoothing window (two pitches): no bars, not a traceback."""
     strip = np.random.default_rng(1).uniform([0.0, 0.0], [0.05, 0.05], (300, 2))
     assert bar_angle(strip, 0.1, 0.5) is None
+
+
+def test_a_deck_read_as_seen_through_is_told_from_the_grate_by_one_sensors_own_view():
+    """A tuning station (seed 103, layout 14: a grizzly, a deck 0.33 m below the bars
+    0.2 m beside it): with both sensors' raw points the deck's plane takes in rock
+    faces at its height across the gap, its footprint closes over the gap, and the
+    floor seen down the gap reads as its openings, so two planes are seen through
+    (9 % of the deck's area, the limit 8 %: a change to the footprint that reads
+    the deck as solid ends the refusal below, and this station stops being the
+    case). The reference sensor's own zero adjustment (what `edge calibrate`
+    hands the fused one without a rough pose) says which is the grate."""
+    from calibration.registration import Prepared
+    from drivers.sim import SimWorld
+    from drivers.sim.layout import sample_layout
+    from edge.commands.simulate import sim_poses
+    from edge.config import load_config
+
+    config = load_config()
+    layouts = config.sim.layouts.model_copy(update={"sensor_height_m": (3.0, 4.5),
+                                                    "baseline_m": (0.8, 3.0)})
+    config = config.model_copy(update={"sim": config.sim.model_copy(
+        update={"process": False, "layouts": layouts})})
+    config = sample_layout(config, np.random.default_rng([103, 14, 1]))
+    poses = sim_poses(config)
+    world = SimWorld(config, seed=[103, 14])
+    reference = np.linalg.inv(poses["left"])
+    views, own = [], {}
+    for name, pose in poses.items():
+        xyz = world.render(name, pose, seq=0, timestamp_s=0.0).xyz_m[::2, ::2].reshape(-1, 3)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)].astype(float)
+        own[name] = xyz
+        to_reference = reference @ pose
+        views.append((xyz @ to_reference[:3, :3].T + to_reference[:3, 3], to_reference[:3, 3]))
+    grate = config.site.grate
+    with pytest.raises(ZeroAdjustError, match=r"two planes 0\.3\d m apart"):
+        zero_adjust(views, config.calibration, grate=grate)
+    alone = Prepared(own["left"], 0.015).grate(config.calibration, grate)
+    assert alone is not None
+    adjustment = zero_adjust(views, config.calibration, grate=grate,
+                             top_hint_m=alone.origin_in_reference_m)
+    _assert_on_the_bar_tops(adjustment, poses["left"], grate)

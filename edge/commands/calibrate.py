@@ -31,7 +31,12 @@ from calibration.calfile import (
     write_calibration,
 )
 from calibration.check import combined_rmse_m, pair_residuals, world_points
-from calibration.registration import RegistrationError, grate_top_agreement, register_sensors
+from calibration.registration import (
+    RegistrationError,
+    grate_top_agreement,
+    prepare_clouds,
+    register_sensors,
+)
 from calibration.sources import SensorCloud, capture_live, read_cloud_file
 from calibration.zero_adjust import ZeroAdjustment, zero_adjust
 from drivers.sim_config import SimSensorConfig
@@ -155,15 +160,24 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
             bar.set_description(f"registering {what}")
             bar.refresh()
 
-    registered = register_sensors({name: cloud.points_m for name, cloud in clouds.items()},
-                                  _registration_limits(config, names), reference, rough,
-                                  progress, record, config.site.grate)
+    limits = _registration_limits(config, names)
+    prepared = prepare_clouds({name: cloud.points_m for name, cloud in clouds.items()}, limits)
+    registered = register_sensors(prepared, limits, reference, rough, progress, record,
+                                  config.site.grate)
     if bar is not None:
         bar.update(1)
         bar.set_description("zero adjustment")
-    views = [(world_points(clouds[name].points_m, transform), transform[:3, 3])
+    # the registration's cleaned clouds: flying pixels removed, fewer points to thin
+    views = [(world_points(prepared[name].base_m, transform), transform[:3, 3])
              for name, (transform, _, _) in registered.items()]
-    hints = {}
+    hints: dict[str, np.ndarray] = {}
+    own = prepared[reference].grate(limits, config.site.grate)
+    if own is not None:
+        # the reference sensor's own view of the grate (the registration's grate starts
+        # came from it) says which of two see-through planes is the bar tops: a deck
+        # beside the grate whose inliers take in rock tops at its height can read as
+        # seen through once both sensors' points fill it
+        hints = {"top_hint_m": own.origin_in_reference_m}
     if rough and reference in rough:
         rotation, position = rough[reference][:3, :3], rough[reference][:3, 3]
         top = np.array([np.mean(config.site.grate.x_range), np.mean(config.site.grate.y_range),
