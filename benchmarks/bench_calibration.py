@@ -10,9 +10,12 @@ below or a deck beside; two sensors 3-4.5 m above the bars, 0.8-3 m apart, any
 yaw and roll), seen by two sim sensors at full resolution (640 x 480, ~300k
 valid points each) with the default load. `edge.commands.calibrate.solve`
 runs as `edge calibrate` does, twice: without a rough pose (features), and
-from a rough pose with each sensor 5-10 cm and 2.5-5 degrees off its true pose
-(uniform magnitudes, random directions). Per run: accepted or refused (and
-why), the relative pose error, the grate top's height error over the grate
+from a rough pose with each sensor 5-10 cm and 2.5-5 degrees off its true pose,
+turned about its own position (uniform magnitudes, random directions). Per
+run: accepted or refused (and why), the relative pose error (at the right
+sensor's origin, where a rotation error weighs by the 3-4.5 m lever), the same
+error on the grate (the largest distance between where the found and the true
+relative pose put a grate corner), the grate top's height error over the grate
 corners, the world z tilt, and wall / CPU seconds.
 
 Every scored registration hypothesis is written to --out (JSON) with its
@@ -61,13 +64,16 @@ def _base_config() -> Config:
 
 
 def _nudged(rng: np.random.Generator, pose: np.ndarray) -> np.ndarray:
-    """`pose` moved 5-10 cm and turned 2.5-5 degrees, in random directions."""
+    """`pose` (sensor -> world) with the sensor moved 5-10 cm and turned 2.5-5 degrees
+    about its own position, in random directions: a rough pose "within 10 cm and 5 deg"
+    as a tape and an inclinometer give it. (Turning about the world origin, as before,
+    also moved a sensor 4 m up by up to 35 cm.)"""
     axis, offset = rng.normal(size=3), rng.normal(size=3)
-    nudge = np.eye(4)
-    nudge[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis)
-                                  * np.radians(rng.uniform(2.5, 5.0)))[0]
-    nudge[:3, 3] = offset / np.linalg.norm(offset) * rng.uniform(0.05, 0.10)
-    return nudge @ pose
+    nudged = pose.copy()
+    nudged[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis)
+                                   * np.radians(rng.uniform(2.5, 5.0)))[0] @ pose[:3, :3]
+    nudged[:3, 3] += offset / np.linalg.norm(offset) * rng.uniform(0.05, 0.10)
+    return nudged
 
 
 def _outcome(config: Config, clouds: dict[str, SensorCloud], truth: dict[str, np.ndarray],
@@ -80,15 +86,21 @@ def _outcome(config: Config, clouds: dict[str, SensorCloud], truth: dict[str, np
                 "cpu_s": time.process_time() - cpu}
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     found = {n: s.transform for n, s in calibration.sensors.items()}
-    metres, degrees = pose_difference(np.linalg.inv(truth["left"]) @ truth["right"],
-                                      np.linalg.inv(found["left"]) @ found["right"])
+    true_relative = np.linalg.inv(truth["left"]) @ truth["right"]
+    found_relative = np.linalg.inv(found["left"]) @ found["right"]
+    metres, degrees = pose_difference(true_relative, found_relative)
     true_to_found = found["left"] @ np.linalg.inv(truth["left"])
     grate = config.site.grate
     corners = np.array([[x, y, grate.top_z, 1.0] for x in grate.x_range for y in grate.y_range])
+    # the grate corners as the right sensor sees them, put into the left's frame by the
+    # found and by the true relative pose: the registration's error where the targets are
+    in_right = corners @ np.linalg.inv(truth["right"]).T
+    on_grate = np.linalg.norm((in_right @ (found_relative - true_relative).T)[:, :3], axis=1)
     return {
         "accepted": True,
         "pose_mm": metres * 1000,
         "pose_deg": degrees,
+        "grate_mm": float(on_grate.max() * 1000),
         "top_mm": float(np.max(np.abs((corners @ true_to_found.T)[:, 2])) * 1000),
         "tilt_deg": float(np.degrees(np.arccos(np.clip(true_to_found[2, 2], -1, 1)))),
         "wall_s": wall,
@@ -167,6 +179,7 @@ def _line(outcome: dict) -> str:
     if not outcome["accepted"]:
         return f"refused ({outcome['reason'][:60]}) {outcome['cpu_s']:.1f} cpu s"
     return (f"{_verdict(outcome):7s} {outcome['pose_mm']:6.2f} mm {outcome['pose_deg']:6.3f} deg "
+            f"on the grate {outcome.get('grate_mm', float('nan')):5.2f} mm "
             f"top {outcome['top_mm']:5.2f} mm tilt {outcome['tilt_deg']:5.3f} deg "
             f"{outcome['wall_s']:5.1f} wall / {outcome['cpu_s']:5.1f} cpu s")
 
