@@ -38,9 +38,13 @@ reg = o3d.pipelines.registration
 _NORMAL_CELL_VOXELS = 2.5
 _NORMAL_RADIUS_VOXELS = 8.0
 _NORMAL_NEIGHBOURS = 30
-#: source points per ICP call at most (an even stride): on the benchmark layouts the
-#: pose from 40k points is within 0.5 mm of the pose from all, at a third of the time
+#: source points per ICP call at most (an even stride): while hypotheses are scored, the
+#: pose from 40k points is within 0.5 mm of the pose from all, at a third of the time;
+#: the final two-way refinement's precision is the source points' noise averaged, so it
+#: takes more (tuning stations, quarter resolution: 40k ended 0.26-2.04 mm off, 80k
+#: 0.30-1.63 mm, at 1.6 times the CPU)
 _ICP_SOURCE_POINTS = 40_000
+_FINAL_SOURCE_POINTS = 80_000
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
 #: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
@@ -143,7 +147,7 @@ class Prepared:
             np.asarray(base.points), _NORMAL_CELL_VOXELS * finest_voxel_m,
             _NORMAL_RADIUS_VOXELS * finest_voxel_m))
         self._thinned: dict[float, o3d.geometry.PointCloud] = {finest_voxel_m: base}
-        self._sparse: dict[float, o3d.geometry.PointCloud] = {}
+        self._sparse: dict[tuple[float, int], o3d.geometry.PointCloud] = {}
         self._features: dict[float, reg.Feature] = {}
         self._grate: dict[str, ZeroAdjustment | None] = {}
 
@@ -181,16 +185,17 @@ class Prepared:
             self._features[voxel_m] = reg.compute_fpfh_feature(self.at(voxel_m), search)
         return self._features[voxel_m]
 
-    def sparse(self, voxel_m: float) -> o3d.geometry.PointCloud:
-        """`at(voxel_m)` with at most _ICP_SOURCE_POINTS points (an even stride)."""
-        if voxel_m not in self._sparse:
+    def sparse(self, voxel_m: float, most: int = _ICP_SOURCE_POINTS
+               ) -> o3d.geometry.PointCloud:
+        """`at(voxel_m)` with at most `most` points (an even stride)."""
+        if (voxel_m, most) not in self._sparse:
             cloud = self.at(voxel_m)
             count = len(cloud.points)
-            if count > _ICP_SOURCE_POINTS:
-                keep = np.arange(_ICP_SOURCE_POINTS) * count // _ICP_SOURCE_POINTS
+            if count > most:
+                keep = np.arange(most) * count // most
                 cloud = cloud.select_by_index(keep.tolist())
-            self._sparse[voxel_m] = cloud
-        return self._sparse[voxel_m]
+            self._sparse[voxel_m, most] = cloud
+        return self._sparse[voxel_m, most]
 
 
 def _cell_normals(points_m: np.ndarray, cell_m: float, radius_m: float) -> np.ndarray:
@@ -233,22 +238,25 @@ def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float,
     return np.asarray(result.transformation)
 
 
-def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float
-         ) -> reg.RegistrationResult:
+def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float,
+         source_points: int = _ICP_SOURCE_POINTS) -> reg.RegistrationResult:
     estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m))
     return reg.registration_icp(
-        source.sparse(voxel_m), target.at(voxel_m), _MAX_DISTANCE_VOXELS * voxel_m, init,
-        estimation, reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                               max_iteration=_ICP_ITERATIONS))
+        source.sparse(voxel_m, source_points), target.at(voxel_m),
+        _MAX_DISTANCE_VOXELS * voxel_m, init, estimation,
+        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                   max_iteration=_ICP_ITERATIONS))
 
 
 def refine(source: Prepared, target: Prepared, init: np.ndarray,
-           voxels_m: Sequence[float], coarse: str = "init") -> Alignment:
-    """Multi-scale point-to-plane ICP with a Tukey kernel, coarse voxel to fine."""
+           voxels_m: Sequence[float], coarse: str = "init",
+           source_points: int = _ICP_SOURCE_POINTS) -> Alignment:
+    """Multi-scale point-to-plane ICP with a Tukey kernel, coarse voxel to fine, from at
+    most `source_points` source points per scale."""
     transform = np.asarray(init, dtype=float)
     result = None
     for voxel_m in voxels_m:
-        result = _icp(source, target, transform, voxel_m)
+        result = _icp(source, target, transform, voxel_m, source_points)
         transform = np.asarray(result.transformation)
     assert result is not None, "voxels_m must not be empty"
     return Alignment(transform, float(result.fitness), float(result.inlier_rmse), coarse)
@@ -273,11 +281,13 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
     nine tuning stations (seeds 100 and 101, quarter resolution, from the pose at
     the scoring scales) one direction ended 0.7-2.1 mm off (median 1.1), the
     midpoint 0.45-1.4 mm (median 1.0); all source points instead of 40k: 0.1-1.9 mm
-    (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. Quality
-    figures: the forward direction's.
+    (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. Each
+    direction from _FINAL_SOURCE_POINTS source points. Quality figures: the
+    forward direction's.
     """
-    forward = refine(source, target, init, voxels_m, coarse)
-    backward = refine(target, source, np.linalg.inv(init), voxels_m, coarse)
+    forward = refine(source, target, init, voxels_m, coarse, _FINAL_SOURCE_POINTS)
+    backward = refine(target, source, np.linalg.inv(init), voxels_m, coarse,
+                      _FINAL_SOURCE_POINTS)
     return replace(forward, transform=midway(forward.transform,
                                              np.linalg.inv(backward.transform)))
 
