@@ -243,7 +243,7 @@ class CalibrationConfig(Section):
     min_fitness: Fraction = 0.3
     max_rmse_m: PositiveFloat = 0.025
     stereo_max_rmse_m: PositiveFloat = 0.03  # ... where a stereo sensor's depth takes part
-    max_see_through: Fraction = 0.0025
+    max_see_through: Fraction = 0.004
     plane_distance_m: PositiveFloat = 0.02
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     min_grate_size_m: PositiveFloat = 1.0
