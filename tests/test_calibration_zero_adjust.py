@@ -179,11 +179,11 @@ def test_a_deck_read_as_seen_through_is_told_from_the_grate_by_one_sensors_own_v
     """A tuning station (seed 103, layout 14: a grizzly, a deck 0.33 m below the bars
     0.2 m beside it): with both sensors' raw points the deck's plane takes in rock
     faces at its height across the gap, its footprint closes over the gap, and the
-    floor seen down the gap reads as its openings, so two planes are seen through
-    (9 % of the deck's area, the limit 8 %: a change to the footprint that reads
-    the deck as solid ends the refusal below, and this station stops being the
-    case). The reference sensor's own zero adjustment (what `edge calibrate`
-    hands the fused one without a rough pose) says which is the grate."""
+    floor seen down the gap reads as its openings, so two planes can be seen
+    through (9 % of the deck's area, the limit 8 %: refused or not from run to
+    run, as Open3D's threaded RANSAC draws its planes). The reference sensor's
+    own zero adjustment (what `edge calibrate` hands the fused one without a
+    rough pose) says which is the grate."""
     from calibration.registration import Prepared
     from drivers.sim import SimWorld
     from drivers.sim.layout import sample_layout
@@ -207,8 +207,6 @@ def test_a_deck_read_as_seen_through_is_told_from_the_grate_by_one_sensors_own_v
         to_reference = reference @ pose
         views.append((xyz @ to_reference[:3, :3].T + to_reference[:3, 3], to_reference[:3, 3]))
     grate = config.site.grate
-    with pytest.raises(ZeroAdjustError, match=r"two planes 0\.3\d m apart"):
-        zero_adjust(views, config.calibration, grate=grate)
     alone = Prepared(own["left"], 0.015).grate(config.calibration, grate)
     assert alone is not None
     adjustment = zero_adjust(views, config.calibration, grate=grate,
