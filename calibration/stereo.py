@@ -11,6 +11,7 @@ both cameras, it refuses. The result goes into the calibration file's
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -33,17 +34,25 @@ from edge.config import Config
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 MIN_PAIRS = 5
+#: inner corners a chessboard may have along each side
+MIN_BOARD_CORNERS = 3
+MAX_BOARD_CORNERS = 64
 _SUBPIX_WINDOW = (5, 5)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
 
 
 def board_size(text: str) -> tuple[int, int]:
-    """`COLSxROWS` inner corners, e.g. `9x6`."""
-    cols, sep, rows = text.lower().partition("x")
-    if not sep or not cols.isdigit() or not rows.isdigit() or int(cols) < 3 or int(rows) < 3:
+    """`COLSxROWS` inner corners, e.g. `9x6`, each `MIN_BOARD_CORNERS` to
+    `MAX_BOARD_CORNERS`: a bigger count is a typo, whose corner grid would be allocated
+    and searched for in every image before the command says anything."""
+    match = re.fullmatch(r"(\d{1,6})x(\d{1,6})", text.strip().lower(), re.ASCII)
+    cols, rows = (int(match[1]), int(match[2])) if match else (0, 0)
+    if not (MIN_BOARD_CORNERS <= cols <= MAX_BOARD_CORNERS
+            and MIN_BOARD_CORNERS <= rows <= MAX_BOARD_CORNERS):
         raise argparse.ArgumentTypeError(
-            f"--board wants COLSxROWS inner corners (each >= 3), got {text!r}")
-    return int(cols), int(rows)
+            f"wants COLSxROWS inner corners, each {MIN_BOARD_CORNERS} to "
+            f"{MAX_BOARD_CORNERS}, got {text!r}")
+    return cols, rows
 
 
 def find_pairs(directory: Path) -> list[tuple[Path, Path]]:

@@ -99,3 +99,18 @@ def test_good_values_pass_with_their_type():
     assert args.origin == [0.5, -1.0, 2.0]
     assert Number(at_least=0.0, at_most=1.0)("1") == 1.0 and COUNT("1") == 1
     assert SECONDS("1e6") == 1e6
+
+
+@pytest.mark.parametrize("board", ["99999x6", "9x65", "2x6", "9x2", "9x", "x6", "9*6",
+                                   "\u00b2x6", "1e9x6", "-9x6", ""])
+def test_a_chessboard_size_out_of_bounds_is_one_line_and_exit_2(capsys, board):
+    parser = build_parser("calibrate")
+    with pytest.raises(SystemExit) as stopped:
+        parser.parse_args(["calibrate", "stereo", "--pairs", "d", "--square-m", "0.03",
+                           f"--board={board}"])
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("edge calibrate stereo: argument --board"), err
+    args = parser.parse_args(["calibrate", "stereo", "--pairs", "d", "--square-m", "0.03",
+                              "--board", "64X3"])
+    assert args.board == (64, 3)
