@@ -3,6 +3,7 @@ within a disk budget, readable by `edge detect`."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.recording import frame_files, read_frame
 from edge.config import BlackBoxConfig
 from edge.model import Frame, FrameSet
 from edge.service.blackbox import BlackBox, SnapshotRefused
@@ -114,3 +116,24 @@ def test_a_snapshot_records_the_newest_sets_sensors_in_every_set(tmp_path):
     assert sorted(p.name for p in target.glob("*.npz")) == ["000000_left.npz",
                                                             "000001_left.npz"]
     assert json.loads((target / "meta.json").read_text())["sensors"] == {"left": "S-left"}
+
+
+def test_a_snapshot_numbers_each_frame_set_whole_when_the_sensors_numbers_part(tmp_path):
+    """A frame dropped by one sensor leaves its sequence numbers one behind the other's:
+    the files of a frame set must still share one number, or `edge detect` finds every
+    set short of a sensor."""
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock)
+    for number in range(3):
+        frame_set = _frame_set(number, 4)
+        frame_set.frames["right"] = dataclasses.replace(frame_set.frames["right"],
+                                                        seq=number + 7)
+        box.offer(frame_set)
+        clock.now_s += 0.5
+    target = box.snapshot("fault")
+    assert box.wait(30.0)
+    numbers: dict[int, set[str]] = {}
+    for seq, sensor, _ in frame_files(target):
+        numbers.setdefault(seq, set()).add(sensor)
+    assert numbers == {number: {"left", "right"} for number in range(3)}
+    assert read_frame(target / "000002_right.npz").seq == 2

@@ -6,7 +6,9 @@ frames are 7.4 MB) for `seconds`, so memory is bounded by `seconds x rate_hz`
 frame sets. A snapshot (on a transition to FAULT or BLIND, `POST /api/snapshot`,
 SIGUSR1) copies that list and writes it on a thread of its own into
 `directory/STAMP_REASON/` as a recording `edge detect` reads (the sensors of
-the newest frame set, from every held set that has them all); it is written
+the newest frame set, from every held set that has them all; each set's frames
+numbered by the frame set, as `edge detect` pairs them, not by their sensors'
+sequence numbers, which part when one sensor drops a frame); it is written
 under a dot-name and renamed when whole. Then the oldest snapshots are removed
 until the directory is within `disk_budget_mb`. One snapshot is written at a
 time; a request meanwhile, or before any frame set is held, is refused
@@ -16,6 +18,7 @@ time; a request meanwhile, or before any frame set is held, is refused
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import shutil
 import threading
@@ -106,8 +109,9 @@ class BlackBox:
             writer = RecordingWriter(partial, {n: self._serials.get(n, "") for n in sensors},
                                      existing="overwrite")  # left by a crash
             for frame_set in whole:
-                for name in sensors:
-                    writer.write(frame_set.frames[name])
+                for name in sensors:  # the sensors' own numbers part after a drop
+                    writer.write(dataclasses.replace(frame_set.frames[name],
+                                                     seq=frame_set.id))
             partial.rename(target)
         except (OSError, OutputError) as exc:  # OutputError: a frame file, disk full
             log.error("black box %s not written: %s", target, exc)
