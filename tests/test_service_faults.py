@@ -3,7 +3,6 @@ boom controller, scripted with the fault schema; the bus is observed on a second
 
 from __future__ import annotations
 
-import ctypes
 from pathlib import Path
 
 import pytest
@@ -147,16 +146,33 @@ def test_frame_sets_all_past_the_deadline_are_still_processed_and_counted_late(
 def test_a_dead_acquisition_thread_is_seen_hung_and_replaced_and_its_sensor_reopened(
         tmp_path: Path) -> None:
     """An exception no handler foresaw ended a sensor's thread for good: its heartbeat was
-    unregistered on the way out, so the sensor stayed down unnoticed."""
+    unregistered on the way out, so the sensor stayed down unnoticed. The driver raises it
+    from the thread's own read (an exception injected at an arbitrary bytecode instead
+    lands wherever the thread happens to be: in a library's lock or pipe bookkeeping)."""
     config = service_config(tmp_path, "[health]\nstage_hang_s = 3.0\n")
     with running(config) as (app, bus):
         wait_for(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "OK")
         thread = next(thread for thread in app._threads  # noqa: SLF001
                       if getattr(thread, "stage", None) == "acquire:left")
-        assert ctypes.pythonapi.PyThreadState_SetAsyncExc(
-            ctypes.c_ulong(thread.ident), ctypes.py_object(SystemExit)) == 1
-        wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="left") == 1
-                 and bus.last_state() == ServiceState.OK, PATIENT_S, "left reopened, OK")
+        sensor = thread.sensor
+
+        def read_fatally(timeout_s: float) -> None:
+            del sensor.read  # once: the successor reads with the driver's own method
+            raise SystemExit("an exception no handler in the loop catches")
+
+        sensor.read = read_fatally
+        thread.join(PATIENT_S)
         assert not thread.is_alive()
+        # each step its own wait: a failure says which one did not come
+        wait_for(lambda: counter(app, "rockbreaker_stage_stalls_total", stage="acquire:left")
+                 >= 1, PATIENT_S, "the silent stage seen hung")
+        wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="left")
+                 >= 1, PATIENT_S, "the successor delivering left's frames again")
+        wait_for(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "OK again")
     assert counter(app, "rockbreaker_stage_stalls_total", stage="acquire:left") == 1
-    assert ServiceState.FAULT in bus.states_since_ok()
+    # FAULT for the round that saw the stage hung, which also started the successor: that
+    # round's state may fall between two EDGE_STATUS ticks of the bus, the record has it
+    timeline = app.record.timeline
+    since_ok = timeline[[change.state for change in timeline].index(ServiceState.OK):]
+    assert [change.reason for change in since_ok
+            if change.state == ServiceState.FAULT] == ["stage hung: acquire:left"]
