@@ -167,8 +167,12 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
     if bar is not None:
         bar.update(1)
         bar.set_description("zero adjustment")
-    # the registration's cleaned clouds: flying pixels removed, fewer points to thin
-    views = [(world_points(prepared[name].base_m, transform), transform[:3, 3])
+    # the raw clouds, not the registration's cleaned ones: the outlier removal drops
+    # sparse points seen through the openings far below, and the bar tops are the plane
+    # seen through (tuning seeds 100-103, ten stations: 5-10 % less of the grate's
+    # footprint read as looked through; two held-out flush-floor stations fell below
+    # the 8 % that a grate needs)
+    views = [(world_points(clouds[name].points_m, transform), transform[:3, 3])
              for name, (transform, _, _) in registered.items()]
     hints: dict[str, np.ndarray] = {}
     own = prepared[reference].grate(limits, config.site.grate)
