@@ -40,9 +40,10 @@ _NORMAL_RADIUS_VOXELS = 8.0
 _NORMAL_NEIGHBOURS = 30
 #: source points per ICP call at most (an even stride): while hypotheses are scored, the
 #: pose from 40k points is within 0.5 mm of the pose from all, at a third of the time;
-#: the final two-way refinement's precision is the source points' noise averaged, so it
-#: takes more (tuning stations, quarter resolution: 40k ended 0.26-2.04 mm off, 80k
-#: 0.30-1.63 mm, at 1.6 times the CPU)
+#: the final two-way refinement's precision is the source points' noise averaged, so
+#: its last scale takes more (14 tuning stations, quarter resolution: 40k ended
+#: 0.26-2.04 mm off, median 0.97; 80k at the last scale 0.25-1.69 mm, median 0.97, at
+#: 1.1 times the final stage's CPU; 80k at both 0.30-1.63 mm at 1.3 times)
 _ICP_SOURCE_POINTS = 40_000
 _FINAL_SOURCE_POINTS = 80_000
 _FEATURE_RADIUS_VOXELS = 5.0
@@ -281,13 +282,19 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
     nine tuning stations (seeds 100 and 101, quarter resolution, from the pose at
     the scoring scales) one direction ended 0.7-2.1 mm off (median 1.1), the
     midpoint 0.45-1.4 mm (median 1.0); all source points instead of 40k: 0.1-1.9 mm
-    (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. Each
-    direction from _FINAL_SOURCE_POINTS source points. Quality figures: the
+    (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. The last
+    scale from _FINAL_SOURCE_POINTS source points, the ones before it (which
+    only bring the pose near) from _ICP_SOURCE_POINTS. Quality figures: the
     forward direction's.
     """
-    forward = refine(source, target, init, voxels_m, coarse, _FINAL_SOURCE_POINTS)
-    backward = refine(target, source, np.linalg.inv(init), voxels_m, coarse,
-                      _FINAL_SOURCE_POINTS)
+
+    def one_way(source: Prepared, target: Prepared, start: np.ndarray) -> Alignment:
+        if len(voxels_m) > 1:
+            start = refine(source, target, start, voxels_m[:-1], coarse).transform
+        return refine(source, target, start, voxels_m[-1:], coarse, _FINAL_SOURCE_POINTS)
+
+    forward = one_way(source, target, init)
+    backward = one_way(target, source, np.linalg.inv(init))
     return replace(forward, transform=midway(forward.transform,
                                              np.linalg.inv(backward.transform)))
 
