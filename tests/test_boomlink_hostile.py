@@ -5,7 +5,9 @@ the link alone, and the whole service."""
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Callable
 
 import pytest
 from boomlink_support import make_config, make_plan, wait_for
@@ -44,18 +46,59 @@ def _offer_for(link: BoomLink, seconds: float) -> int:
     return taken
 
 
-@pytest.mark.parametrize("fault", FAULTS)
-def test_a_controller_hostile_from_the_start_is_never_trusted_and_gets_no_target(fault):
+def _on_every_rig(run: Callable[[str], dict]) -> dict[str, dict | BaseException]:
+    """`run(fault)` for every fault at once, each on a rig of its own (a channel of its
+    own): the four watches take one window of real time instead of four. What each gave,
+    or what it raised, by fault."""
+    outcomes: dict[str, dict | BaseException] = {}
+
+    def one(fault: str) -> None:
+        try:
+            outcomes[fault] = run(fault)
+        except BaseException as exc:  # re-raised by that fault's own test
+            outcomes[fault] = exc
+
+    threads = [threading.Thread(target=one, args=(fault,), name=f"rig-{fault}")
+               for fault in FAULTS]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return outcomes
+
+
+def _outcome(outcomes: dict[str, dict | BaseException], fault: str) -> dict:
+    outcome = outcomes[fault]
+    if isinstance(outcome, BaseException):
+        raise outcome
+    return outcome
+
+
+def _hostile_from_the_start(fault: str) -> dict:
     link, controller = _rig(fault, 0.0)
     try:
-        assert _offer_for(link, 2.0) == 0
-        stats = link.stats()
-        assert stats["targets_sent"] == 0 and stats["frames_sent"]["EDGE_TARGET"] == 0
-        assert not stats["controller_alive"] and stats["controller_trust"] != "TRUSTED"
-        assert controller.plans_accepted == 0
+        taken = _offer_for(link, 2.0)
+        return {"taken": taken, "stats": link.stats(),
+                "plans_accepted": controller.plans_accepted}
     finally:
         link.stop()
         controller.stop()
+
+
+@pytest.fixture(scope="module")
+def hostile_from_the_start() -> dict[str, dict | BaseException]:
+    return _on_every_rig(_hostile_from_the_start)
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_controller_hostile_from_the_start_is_never_trusted_and_gets_no_target(
+        fault, hostile_from_the_start):
+    outcome = _outcome(hostile_from_the_start, fault)
+    assert outcome["taken"] == 0
+    stats = outcome["stats"]
+    assert stats["targets_sent"] == 0 and stats["frames_sent"]["EDGE_TARGET"] == 0
+    assert not stats["controller_alive"] and stats["controller_trust"] != "TRUSTED"
+    assert outcome["plans_accepted"] == 0
 
 
 def test_the_same_rig_with_a_healthy_controller_sends_targets():
@@ -69,26 +112,41 @@ def test_the_same_rig_with_a_healthy_controller_sends_targets():
         controller.stop()
 
 
-@pytest.mark.parametrize("fault", FAULTS)
-def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(fault):
+def _turning_hostile(fault: str) -> dict:
     link, controller = _rig(fault, 1.0)
     try:
-        assert wait_for(lambda: link.stats()["controller_alive"])
-        assert wait_for(lambda: not link.stats()["controller_alive"], timeout_s=5.0,
-                        tick=lambda: link.offer_plan(make_plan([(0.1, 0.2, 0.3)])))
+        alive = wait_for(lambda: link.stats()["controller_alive"])
+        seen = alive and wait_for(lambda: not link.stats()["controller_alive"], timeout_s=5.0,
+                                  tick=lambda: link.offer_plan(make_plan([(0.1, 0.2, 0.3)])))
         before = link.stats()
-        assert _offer_for(link, 2.0) == 0
-        after = link.stats()
-        assert after["targets_sent"] == before["targets_sent"]
-        assert after["frames_sent"]["EDGE_TARGET"] == before["frames_sent"]["EDGE_TARGET"]
-        assert not after["controller_alive"]
-        if fault == "silent":
-            assert after["controller_timeouts"] >= 1
-        else:
-            assert after["controller_trust_losses"] == 1
+        taken = _offer_for(link, 2.0) if seen else None
+        return {"alive": alive, "seen": seen, "before": before, "taken": taken,
+                "after": link.stats()}
     finally:
         link.stop()
         controller.stop()
+
+
+@pytest.fixture(scope="module")
+def turning_hostile() -> dict[str, dict | BaseException]:
+    return _on_every_rig(_turning_hostile)
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(
+        fault, turning_hostile):
+    outcome = _outcome(turning_hostile, fault)
+    assert outcome["alive"], "the controller was never heard before it turned"
+    assert outcome["seen"], "the link did not see the controller turn within 5 s"
+    before, after = outcome["before"], outcome["after"]
+    assert outcome["taken"] == 0
+    assert after["targets_sent"] == before["targets_sent"]
+    assert after["frames_sent"]["EDGE_TARGET"] == before["frames_sent"]["EDGE_TARGET"]
+    assert not after["controller_alive"]
+    if fault == "silent":
+        assert after["controller_timeouts"] >= 1
+    else:
+        assert after["controller_trust_losses"] == 1
 
 
 #: what the link counts when it sees each mode
