@@ -3,6 +3,7 @@ niceness and resident memory (for the tests of the helper processes and the soak
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 
@@ -28,17 +29,22 @@ def spawned_children(parent_pid: int) -> list[int]:
 def live_children(parent_pid: int) -> dict[int, str]:
     """The running (not yet ended) child processes of `parent_pid` other than
     multiprocessing's resource tracker (one per interpreter, by design), by pid: their
-    command lines."""
+    command lines. Read before and after every test, so only the children's command lines
+    are read."""
     found = {}
-    for proc in Path("/proc").glob("[0-9]*"):
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
         try:
-            fields = _stat_fields(int(proc.name))
-            command = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(
-                errors="replace").strip()
+            fields = _stat_fields(int(name))
+            if int(fields[1]) != parent_pid or fields[0] == "Z":
+                continue
+            command = Path(f"/proc/{name}/cmdline").read_bytes().replace(
+                b"\0", b" ").decode(errors="replace").strip()
         except OSError:
             continue  # ended meanwhile
-        if int(fields[1]) == parent_pid and fields[0] != "Z" and "resource_tracker" not in command:
-            found[int(proc.name)] = command
+        if "resource_tracker" not in command:
+            found[int(name)] = command
     return found
 
 
