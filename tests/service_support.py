@@ -15,8 +15,10 @@ from pathlib import Path
 
 import can
 import cantools
+import pytest
 
 from edge.boomlink import dbc_path
+from edge.cli import main
 from edge.config import Config, load_config
 from edge.model import Plan, ServiceState
 from edge.service.app import App
@@ -166,6 +168,25 @@ def running(config: Config, environ: dict[str, str] | None = None
         observer.close()
         supervisor_log.removeHandler(handler)
         supervisor_log.setLevel(level)
+
+
+def refused_run(site: Path, capsys: pytest.CaptureFixture[str],
+                caplog: pytest.LogCaptureFixture) -> str:
+    """`edge run --config site` in this process, refused at its start: exit 2, one line
+    on stderr, nothing logged at ERROR on the way out (what `--log-level ERROR` would
+    have printed too); that line. The conftest checks that no child outlived it.
+    (One `edge run` process test, test_service_stop's, covers the real process; each
+    of these refusals in a process of its own cost 2 s of imports.)"""
+    capsys.readouterr()
+    with caplog.at_level(logging.ERROR):
+        status = main(["run", "--config", str(site), "--duration", "5"])
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert status == 2, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert not [record for record in caplog.records if record.levelno >= logging.ERROR], \
+        caplog.text
+    return lines[0]
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:

@@ -4,8 +4,6 @@ refusing boom-frame targets without a measured boom transform."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tomllib
 import uuid
 from pathlib import Path
@@ -13,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from service_support import refused_run
 
 from calibration import calfile
 from calibration.boom import BoomCalibrationError, PointPairs, fit_boom, read_pairs
@@ -269,15 +268,12 @@ def test_a_configured_transform_must_agree_with_the_measured_one(tmp_path):
         with_boom_frame(load_config(site))
 
 
-def test_the_service_refuses_to_start_with_boom_frame_targets_and_no_measured_frame(tmp_path):
+def test_the_service_refuses_to_start_with_boom_frame_targets_and_no_measured_frame(
+        tmp_path, capsys, caplog):
     site = tmp_path / "site.toml"
-    site.write_text('[can]\ntarget_frame = "boom"\n')
-    result = subprocess.run([sys.executable, "-m", "edge", "run", "--config", str(site),
-                             "--duration", "5"], capture_output=True, text=True, cwd=ROOT,
-                            timeout=120)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "never measured" in lines[0] and "edge calibrate boom" in lines[0]
+    site.write_text('[can]\ntarget_frame = "boom"\n[metrics]\nport = 0\n[ui]\nport = 0\n')
+    line = refused_run(site, capsys, caplog)
+    assert "never measured" in line and "edge calibrate boom" in line
 
 
 def test_recalibrating_the_sensors_keeps_the_boom_table(tmp_path, monkeypatch, capsys):

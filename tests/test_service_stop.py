@@ -16,7 +16,14 @@ from pathlib import Path
 
 import can
 import cantools
-from service_support import PATIENT_S, STARTUP_S, BusObserver, service_config, wait_for
+from service_support import (
+    PATIENT_S,
+    STARTUP_S,
+    BusObserver,
+    refused_run,
+    service_config,
+    wait_for,
+)
 
 from edge.boomlink import dbc_path
 from edge.model import ServiceState
@@ -126,29 +133,21 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
     assert ServiceState.OK in states
 
 
-def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Path) -> None:
+def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Path, capsys,
+                                                                   caplog) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
         site = tmp_path / "site.toml"
         site.write_text(f"[metrics]\nport = {port}\n[ui]\nport = 0\n")
-        result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
-                                 "--config", str(site), "--duration", "1"],
-                                cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and f"metrics.port: cannot listen on 127.0.0.1:{port}" in lines[0]
+        line = refused_run(site, capsys, caplog)
+    assert f"metrics.port: cannot listen on 127.0.0.1:{port}" in line
 
 
 def test_edge_run_with_a_missing_calibration_file_exits_2_after_cleaning_up(
-        tmp_path: Path) -> None:
+        tmp_path: Path, capsys, caplog) -> None:
     site = tmp_path / "site.toml"
     missing = tmp_path / "nowhere" / "calibration.toml"
     site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[calibration]\nfile = "{missing}"\n')
-    result = subprocess.run([sys.executable, "-m", "edge", "--log-level", "ERROR", "run",
-                             "--config", str(site), "--duration", "5"],
-                            cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(missing) in lines[0], result.stderr
+    assert str(missing) in refused_run(site, capsys, caplog)
