@@ -5,19 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivers.recording import frame_files, read_frame
+from edge.cli import main
 from edge.config import BlackBoxConfig
 from edge.model import Frame, FrameSet
 from edge.service.blackbox import BlackBox, SnapshotRefused
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 class _Clock:
@@ -72,9 +69,7 @@ def test_a_snapshot_is_a_recording_that_edge_detect_reads(tmp_path):
     assert json.loads((target / "meta.json").read_text())["sensors"] == {
         "left": "S-left", "right": "S-right"}
     out = tmp_path / "detect"
-    result = subprocess.run([sys.executable, "-m", "edge", "detect", str(target), "--out",
-                             str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
+    assert main(["detect", str(target), "--out", str(out)]) == 0
     assert len(list(out.glob("*.json"))) == 3
 
 
