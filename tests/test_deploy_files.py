@@ -24,12 +24,13 @@ def _run(*args: str, **kwargs) -> subprocess.CompletedProcess:
 
 
 def test_unit_passes_systemd_analyze_verify_silently(tmp_path: Path) -> None:
-    # verify also checks that ExecStart exists: point it at this checkout's `edge`,
-    # which is what install.sh puts at /opt/rockbreaker/venv/bin/edge.
+    # verify also checks that ExecStart exists: point it at the `edge` of the environment
+    # running the tests (install.sh puts it at /opt/rockbreaker/venv/bin/edge); the
+    # checkout need not hold that environment (a worktree, a clone using another's).
     text = UNIT.read_text()
     assert f"ExecStart={INSTALLED_EDGE} run --config /etc/rockbreaker/service.toml" in text
     local = tmp_path / UNIT.name
-    local.write_text(text.replace(INSTALLED_EDGE, str(ROOT / ".venv/bin/edge")))
+    local.write_text(text.replace(INSTALLED_EDGE, str(Path(sys.executable).parent / "edge")))
     result = _run("systemd-analyze", "verify", str(local))
     assert result.returncode == 0, result.stderr
     assert result.stdout == "" and result.stderr == ""
