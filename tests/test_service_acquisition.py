@@ -60,7 +60,11 @@ def test_backoff_doubles_from_the_minimum_and_is_capped() -> None:
 
 def test_unplugged_sim_sensor_is_reopened_and_counted_once(tmp_path: Path) -> None:
     site = tmp_path / "site.toml"
+    # the simulated world in this process: the unplug is the sensor's fault, not the
+    # station's, and what is pinned is the acquisition thread's handling of it
     site.write_text("""
+[sim]
+process = false
 [sensors.left]
 rate_hz = 10.0
 [[sensors.left.faults]]
@@ -95,7 +99,7 @@ reconnect_max_s = 0.4
     finally:
         stop.set()
         thread.join(5.0)
-        context.close()  # the simulated station's child processes
+        context.close()
     assert not thread.is_alive()
     assert metrics.reconnects.labels("left")._value.get() == 1
     assert len(delivered) > count_after  # frames flow again after the replug
