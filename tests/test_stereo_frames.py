@@ -4,8 +4,6 @@ depth, `edge run` with a simulated stereo pair sending targets over the virtual 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,6 +15,7 @@ from drivers.recording import RecordingWriter, read_frame, read_meta
 from drivers.replay import ReplaySensor
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
 from drivers.sim_config import SimSensorConfig
+from edge.cli import main
 from edge.config import Config, SimConfig, load_config
 from edge.model import ServiceState
 from edge.stereo.sensor import is_stereo, stereo_calibration
@@ -81,18 +80,15 @@ def load_config_text(tmp_path: Path, text: str) -> Config:
 
 def test_edge_record_then_detect_writes_the_plan_and_the_depth_map(tmp_path):
     site = tmp_path / "site.toml"
-    site.write_text(EXAMPLE.read_text() + "\n[sim]\nseed = 3\n")
+    # the commands in this process, the simulated world too: what is pinned is the
+    # recording and the detection, not the station's processes
+    site.write_text(EXAMPLE.read_text() + "\n[sim]\nseed = 3\nprocess = false\n")
     recording = tmp_path / "rec"
-    record = subprocess.run(
-        [sys.executable, "-m", "edge", "record", "--config", str(site), "--frames", "1",
-         "--out", str(recording)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert record.returncode == 0, record.stderr
+    assert main(["record", "--config", str(site), "--frames", "1",
+                 "--out", str(recording)]) == 0
     assert "right" in read_meta(recording).stereo
     out = tmp_path / "out"
-    detect = subprocess.run(
-        [sys.executable, "-m", "edge", "detect", str(recording), "--config", str(site),
-         "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert detect.returncode == 0, detect.stderr
+    assert main(["detect", str(recording), "--config", str(site), "--out", str(out)]) == 0
     stem = f"rec_{0:06d}"
     plan = json.loads((out / f"{stem}.json").read_text())
     depth = np.load(out / f"{stem}.depth.npy")
@@ -121,10 +117,7 @@ def test_edge_run_with_a_simulated_stereo_pair_sends_targets_over_the_bus(tmp_pa
 
 def test_edge_simulate_writes_a_stereo_pairs_scene_that_replays_as_stereo(tmp_path):
     out = tmp_path / "scenes"
-    result = subprocess.run(
-        [sys.executable, "-m", "edge", "simulate", "--out", str(out), "--scenes", "1",
-         "--config", str(EXAMPLE)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
+    assert main(["simulate", "--out", str(out), "--scenes", "1", "--config", str(EXAMPLE)]) == 0
     truth = json.loads((out / "scene_0000.json").read_text())
     assert truth["sensors"]["right"]["valid_pixels"] > 0.5 * 640 * 480  # the pair's depth
     meta = read_meta(out / "scene_0000")
@@ -133,8 +126,6 @@ def test_edge_simulate_writes_a_stereo_pairs_scene_that_replays_as_stereo(tmp_pa
 
 
 def test_detect_reports_a_pair_it_cannot_match_on_one_line_and_goes_on(tmp_path, pair, capsys):
-    from edge.cli import main
-
     config, frames = pair
     calibration = stereo_rig(config, "cam").calibration("cam")
     small = tmp_path / "small"
