@@ -116,7 +116,13 @@ class BusObserver:
 
 
 def service_config(tmp_path: Path, extra: str = "", rate_hz: float = 10.0) -> Config:
-    """The default config with test-friendly overrides and a bus channel of its own."""
+    """The default config with test-friendly overrides and a bus channel of its own.
+
+    The simulated world runs in the test's process (`[sim] process = false`): what these
+    tests script are the sensors' faults, the link's and the stages', not the station's.
+    A station's two children cost 5-8 s of CPU to start and close, and on a loaded
+    machine, niced to 19, tens of seconds of wall; the station has its own tests
+    (test_sim_station.py) and runs in the `edge run` process tests and the soak."""
     path = tmp_path / "site.toml"
     path.write_text(f"""
 [sensors.left]
@@ -129,6 +135,8 @@ channel = "svc-{uuid.uuid4().hex[:12]}"
 port = 0
 [ui]
 port = 0
+[sim]
+process = false
 [blackbox]
 directory = "{tmp_path / 'blackbox'}"
 {extra}

@@ -71,8 +71,8 @@ def test_hung_perception_stops_watchdog_pings_until_it_moves_again(tmp_path: Pat
         with running(config, environ) as (app, bus):
             wait_for(lambda: systemd.times("READY=1"), 10.0, "READY=1")
             wait_for(lambda: len(systemd.times("WATCHDOG=1")) >= 2, 5.0, "watchdog pings")
-            # A cold numba cache can keep the first frames (compiled in the simulated
-            # station) longer than this test's 2 s hang limit: that FAULT must be over
+            # A cold numba cache can keep the first frames (the simulator's compiled
+            # loops) longer than this test's 2 s hang limit: that FAULT must be over
             # before the one this test makes, or it would be taken for it.
             wait_for(lambda: bus.last_state() == ServiceState.OK, 10.0, "OK before the hang")
             hanging = HangingSegmenter(app.worker.segmenter)
@@ -134,17 +134,20 @@ for_s = {ABSENT_FOR_S}
             ready_text = next(text for _, text in systemd.messages if "READY=1" in text)
             wait_for(lambda: len([t for t in systemd.times("WATCHDOG=1") if t > ready_s]) >= 2,
                      5.0, "watchdog pings while FAULT")
-            statuses_before = [event for event in bus.snapshot()
-                               if event.name == "EDGE_STATUS" and event.t_s > ready_s]
-            targets_before = bus.targets_by_state()
             wait_for(lambda: bus.last_state() == ServiceState.OK, 40.0,
                      "OK once the cameras come")
             wait_for(lambda: app.link.stats()["targets_sent"] > 0, 30.0, "targets after it")
+            # the scripted absence, on the sensors' fault clock: `running` returns only
+            # after the first frame set, which comes once the cameras are back (BOOT then,
+            # until that set, is not the absence's)
+            back_s = app.context.start_monotonic_s + ABSENT_FOR_S
+            absent = [event for event in bus.snapshot() if ready_s < event.t_s < back_s]
     finally:
         systemd.close()
     assert ready_text.startswith("READY=1\nSTATUS=FAULT: no sensor delivers frames: ")
     assert "left absent" in ready_text and "right absent" in ready_text
-    assert statuses_before
-    assert {ServiceState(e.signals["State"]) for e in statuses_before} == {ServiceState.FAULT}
-    assert sum(targets_before.values()) == 0
+    statuses = [event for event in absent if event.name == "EDGE_STATUS"]
+    assert statuses
+    assert {ServiceState(e.signals["State"]) for e in statuses} == {ServiceState.FAULT}
+    assert not [event for event in absent if event.name == "EDGE_TARGET"]
     assert len(systemd.times("READY=1")) == 1
