@@ -152,9 +152,16 @@ def test_a_controller_that_turns_hostile_gets_no_target_once_the_link_sees_it(
 #: what the link counts when it sees each mode
 SEEN_AS = {"frozen": ("rx_rejects", "repeat"), "stepping": ("rx_rejects", "jump"),
            "future": ("rx_rejects", "future"), "silent": ("controller_timeouts", None)}
-#: how long each mode is watched once the link has seen it (a healthy controller got
-#: about 38 target frames a second from this service)
+#: how long each mode is watched at least once the link has seen it (a healthy controller
+#: got about 38 target frames a second from this service) ...
 WINDOW_S = 1.5
+#: ... and how many EDGE_STATUS frames at least (10 Hz; a starved transmit thread skips
+#: the ticks it missed, so on a loaded machine the window lasts until they came)
+WINDOW_STATUSES = 5
+#: freshness limits at their widest: on a loaded machine a frame set is seconds old by the
+#: time its plan is offered, and the default limits would refuse every plan, leaving the
+#: zero-targets assertions below nothing to refuse
+LOADED_MACHINE = {"max_age_s": 2.0, "plan_hold_s": 10.0}
 
 
 def _seen(stats: dict, fault: str) -> int:
@@ -162,32 +169,51 @@ def _seen(stats: dict, fault: str) -> int:
     return stats[key][reason] if reason else stats[key]
 
 
+def _statuses_since(bus, since_s: float) -> int:
+    return sum(1 for event in bus.snapshot()
+               if event.t_s > since_s and event.name == "EDGE_STATUS")
+
+
+def _trusted(link: BoomLink) -> bool:
+    stats = link.stats()
+    return bool(stats["controller_alive"]) and stats["controller_trust"] == "TRUSTED"
+
+
 def test_the_whole_service_sends_no_target_to_a_frozen_stepping_future_or_silent_controller(
         tmp_path):
-    """The hostile-controller scenarios end to end, one service through all four: the simulated
-    controller turns hostile, and healthy again between modes (trust and targets back)."""
+    """The hostile-controller scenarios end to end, one service through all four: the
+    simulated controller turns hostile, and healthy again between modes. Each mode starts
+    from a controller the link trusts (in-sequence frames counted back to TRUSTED), so the
+    window sees the hostile mode alone, not a trust still being regained."""
     boom = "".join(f"{key} = {value}\n" for key, value in FAST_BOOM.items())
-    config = service_config(tmp_path, f"[boom_sim]\n{boom}")
+    config = service_config(tmp_path, f"[boom_sim]\n{boom}[planning]\n"
+                                      f"max_age_s = {LOADED_MACHINE['max_age_s']}\n")
+    config = config.model_copy(update={"can": config.can.model_copy(
+        update={"plan_hold_s": LOADED_MACHINE["plan_hold_s"]})})  # [can] is the helper's
     with running(config) as (app, bus):
         wait_until(lambda: bus.last_state() == ServiceState.OK, PATIENT_S, "the service seeing")
+        wait_until(lambda: _trusted(app.link), PATIENT_S, "the link trusting the controller")
+        # the healthy controller gets targets: the zero counts below are refusals
+        wait_until(lambda: app.link.stats()["targets_sent"] > 0, PATIENT_S,
+                   "targets to the healthy controller")
         for fault in FAULTS:
-            sent = app.link.stats()["targets_sent"]
-            wait_until(lambda sent=sent: app.link.stats()["targets_sent"] > sent, PATIENT_S,
-                       f"targets to the healthy controller before {fault}")
+            wait_until(lambda: _trusted(app.link), PATIENT_S,
+                       f"the link trusting the healthy controller again before {fault}")
             before = app.link.stats()
             app.controller.turn(fault)
             wait_until(lambda: not app.link.stats()["controller_alive"], PATIENT_S,
                        f"the link seeing {fault}")
             since_s = time.monotonic()
-            time.sleep(WINDOW_S)
+            wait_until(lambda since_s=since_s: time.monotonic() - since_s >= WINDOW_S
+                       and _statuses_since(bus, since_s) >= WINDOW_STATUSES, PATIENT_S,
+                       f"{WINDOW_STATUSES} EDGE_STATUS frames while {fault}")
             events = [event for event in bus.snapshot() if event.t_s > since_s]
             after = app.link.stats()
             app.controller.turn("none")
-            statuses = [event for event in events if event.name == "EDGE_STATUS"]
             assert not [event for event in events if event.name == "EDGE_TARGET"], fault
             assert after["controller_trust"] != "TRUSTED", fault
-            assert len(statuses) >= 5, fault
-            assert all(event.signals["ControllerSilent"] == 1 for event in statuses), fault
+            assert all(event.signals["ControllerSilent"] == 1
+                       for event in events if event.name == "EDGE_STATUS"), fault
             assert _seen(after, fault) > _seen(before, fault), fault
 
 
