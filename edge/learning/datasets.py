@@ -23,7 +23,6 @@ by an exception (a full disk, an interrupt) removes the files it wrote.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
 from contextlib import AbstractContextManager
 from pathlib import Path
 from types import TracebackType
@@ -140,10 +139,3 @@ class BevDatasetWriter:
         else:
             self.remove()
 
-
-def write_bev_dataset(out: Path, samples: Iterable[tuple[str, np.ndarray, np.ndarray]], *,
-                      channels: tuple[str, ...], metres_per_pixel: float, source: str) -> int:
-    """All `samples` (stem, image, instances); returns the number of instances written."""
-    with BevDatasetWriter(out, channels=channels, metres_per_pixel=metres_per_pixel,
-                          source=source) as writer:
-        return sum(writer.add(stem, image, instances) for stem, image, instances in samples)
