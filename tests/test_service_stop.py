@@ -112,13 +112,18 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
         wait_for(plans_sent, PATIENT_S, "a plan sent (mid-plan)")
         exposition = urllib.request.urlopen(url, timeout=5).read().decode()
         proc.send_signal(signal.SIGTERM)
+        signalled_s = time.monotonic()
         status = proc.wait(timeout=PATIENT_S)
+        stop_s = time.monotonic() - signalled_s
         _drain(sock, messages)
     finally:
         if proc.poll() is None:
             proc.kill()
         sock.close()
     assert status == 0, "".join(stderr_lines)
+    # within the unit's stop timeout, past which systemd kills it (a simulated station's
+    # children tearing their interpreters down at nice 19 once took 20 s of it)
+    assert stop_s < _unit_timeout_stop_s(), "".join(stderr_lines)
     assert any("STATUS=OK" in text for _, text in messages)
     assert any(text.startswith("STOPPING=1") for _, text in messages)
     assert any(text == "WATCHDOG=1" for _, text in messages)
@@ -131,6 +136,11 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
               for msg in can.LogReader(str(can_log)) if msg.arbitration_id == status_id]
     assert states[-1] == ServiceState.STOPPING
     assert ServiceState.OK in states
+
+
+def _unit_timeout_stop_s() -> float:
+    unit = (ROOT / "deploy" / "rockbreaker-edge.service").read_text()
+    return float(re.search(r"^TimeoutStopSec=(\d+)$", unit, re.M).group(1))
 
 
 def test_edge_run_with_the_metrics_port_taken_exits_2_with_one_line(tmp_path: Path, capsys,

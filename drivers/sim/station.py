@@ -45,10 +45,11 @@ import multiprocessing.synchronize
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 import weakref
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 
@@ -162,11 +163,11 @@ class SimStation:
         buffer_names = {name: buffer.name for name, buffer in self._buffers.items()}
         parent_pid = os.getpid()
         self._physics = context.Process(
-            target=_serve_physics, name="sim-physics", daemon=True,
-            args=(config, self.start_s, physics_end, parent_pid))
+            target=_serve_then_exit, name="sim-physics", daemon=True,
+            args=(_serve_physics, config, self.start_s, physics_end, parent_pid))
         self._process = context.Process(
-            target=_serve, name="sim-station", daemon=True,
-            args=(config, self.start_s, buffer_names,
+            target=_serve_then_exit, name="sim-station", daemon=True,
+            args=(_serve, config, self.start_s, buffer_names,
                   {name: child for name, (_, child) in pipes.items()}, child_control,
                   to_physics, parent_pid, self._serving))
         self._physics.start()
@@ -287,6 +288,18 @@ def _release(buffers: list[SharedMemory], pipes: list[Connection]) -> None:
             buffer.unlink()
         except (BufferError, FileNotFoundError):
             pass  # a view still exported, or already gone: the OS frees it at exit
+
+
+def _serve_then_exit(serve: Callable[..., None], *args: object) -> None:
+    """A child's `serve`, and the process ended as soon as it returns (exit status 0):
+    a child has nothing to save, and the interpreter's teardown (its modules, the world's
+    arrays, at nice 19 on a loaded machine) took 9 to 25 s after the station closed the
+    pipes, most of a service's stop and past systemd's TimeoutStopSec. An exception
+    still ends it through multiprocessing (exit status 1, the traceback on stderr)."""
+    serve(*args)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 # --- the render process ---------------------------------------------------------------
