@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from service_support import running, service_config, wait_for
+from service_support import STARTUP_S, running, service_config, wait_for
 
 from drivers.recording import RecordingWriter, read_frame, read_meta
 from drivers.replay import ReplaySensor
@@ -103,16 +103,22 @@ def test_edge_record_then_detect_writes_the_plan_and_the_depth_map(tmp_path):
 
 
 def test_edge_run_with_a_simulated_stereo_pair_sends_targets_over_the_bus(tmp_path):
-    config = service_config(tmp_path, rate_hz=15.0)
+    # A pair's depth costs a loaded machine seconds a frame set: at 5 Hz, with the
+    # freshness limits at their widest, its plans are still fresh enough to go out (at the
+    # defaults, 15 Hz, 0.5 s and 2 s, every plan was refused at load 12-45).
+    config = service_config(tmp_path, "[planning]\nmax_age_s = 2.0\n", rate_hz=5.0)
     example = load_config(EXAMPLE)
     # the stereo pair alone: every target comes from its depth
-    config = config.model_copy(update={"sensors": {"right": example.sensors["right"]},
-                                       "stereo": example.stereo})
+    config = config.model_copy(update={
+        "sensors": {"right": example.sensors["right"].model_copy(update={"rate_hz": 5.0})},
+        "stereo": example.stereo,
+        "can": config.can.model_copy(update={"plan_hold_s": 10.0})})
     with running(config) as (app, bus):
-        wait_for(lambda: any(e.name == "EDGE_TARGET" for e in bus.snapshot()), 120.0,
+        wait_for(lambda: any(e.name == "EDGE_TARGET" for e in bus.snapshot()), STARTUP_S,
                  "a target on the bus")
-        assert bus.last_state() in (ServiceState.OK, ServiceState.DEGRADED)
-        assert app.last_plan is not None
+        assert app.last_plan is not None and app.last_plan.rocks
+    # every target went out while the service saw (whatever the load made of the states)
+    assert set(bus.targets_by_state()) <= {ServiceState.OK, ServiceState.DEGRADED}
 
 
 def test_edge_simulate_writes_a_stereo_pairs_scene_that_replays_as_stereo(tmp_path):
