@@ -246,3 +246,21 @@ def test_a_bad_count_or_number_argument_is_one_line_exit_2(tmp_path, capsys, arg
     assert exited.value.code == 2
     _one_line(capsys, *names)
     assert not (tmp_path / "out").exists()
+
+
+def test_record_numbers_frame_sets_so_a_dropped_buffer_leaves_every_set_whole(
+        in_process, tmp_path, capsys):
+    """A camera that drops buffers counts on past them; the recording numbers each turn
+    of reads as one frame set, so `edge detect` finds every sensor in every set."""
+    site = tmp_path / "site.toml"
+    site.write_text(IN_PROCESS + '[[sensors.right.faults]]\nkind = "drop"\nat_s = 0.0\n'
+                    'level = 0.6\n')
+    out = tmp_path / "rec"
+    assert main(["record", "--frames", "3", "--out", str(out), "--config", str(site)]) == 0
+    kept = list(frame_files(out))
+    assert sorted((seq, sensor) for seq, sensor, _ in kept) == [
+        (seq, sensor) for seq in range(3) for sensor in ("left", "right")]
+    assert all(read_frame(path).seq == seq for seq, _, path in kept)
+    capsys.readouterr()
+    sets = sorted(str(path) for _, sensor, path in kept if sensor == "left")
+    assert main(["detect", *sets, "--out", str(tmp_path / "plans"), "--config", in_process]) == 0

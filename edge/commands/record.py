@@ -3,7 +3,10 @@
 Works with any 3D driver (blaze, sim, replay): N frames per sensor, read in
 turn, written as `meta.json` plus one `SEQ_NAME.npz` per frame and sensor
 (metres, sensor frame, NaN invalid), which the replay driver and `edge detect`
-read back. Timeouts and incomplete buffers are retried and counted; a lost
+read back. SEQ numbers the frame set (one frame of each sensor, read in the same
+turn), not a sensor's own counter: two cameras count from their own open and a
+dropped buffer moves one on, so their own numbers part, and `edge detect` pairs
+a recording's frames by SEQ. Timeouts and incomplete buffers are retried and counted; a lost
 sensor ends the recording with exit 1 (what was written stays valid).
 
 Each file is written whole or not at all (temporary name, fsync, rename): a
@@ -16,6 +19,7 @@ sequence numbers go on) or --overwrite.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -72,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                                  stereo, existing="append" if args.append else
                                  "overwrite" if args.overwrite else "refuse")
         with tqdm(total=args.frames * len(sensors), unit="frame", desc="record") as progress:
-            for _ in range(args.frames):
+            for frame_set in range(args.frames):
                 for name, sensor in sensors.items():
                     while True:
                         try:
@@ -85,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
                             break
                         if sum(dropped.values()) > 10 * args.frames * len(sensors):
                             raise FrameTimeout(f"{name}: too many dropped frames")
-                    writer.write(frame)
+                    writer.write(dataclasses.replace(frame, seq=frame_set))
                     progress.update()
     except (SensorError, RecordingError, OSError) as exc:
         print(f"edge record: {exc}", file=sys.stderr)
