@@ -73,6 +73,18 @@ def test_a_snapshot_is_a_recording_that_edge_detect_reads(tmp_path):
     assert len(list(out.glob("*.json"))) == 3
 
 
+def test_a_partial_snapshot_cut_short_is_removed_by_the_next(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock)
+    stale = tmp_path / "bb" / ".20261220T000000.000Z_fault.partial"
+    stale.mkdir(parents=True)
+    (stale / "000000_left.npz").write_bytes(b"torn")
+    box.offer(_frame_set(0))
+    box.snapshot("request")
+    assert box.wait(30.0)
+    assert not stale.exists() and len(list((tmp_path / "bb").iterdir())) == 1
+
+
 def test_nothing_held_is_refused_and_nothing_written(tmp_path):
     box, written = _box(tmp_path, _Clock())
     with pytest.raises(SnapshotRefused, match="no frame set"):

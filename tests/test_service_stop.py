@@ -27,7 +27,8 @@ from service_support import (
 
 from edge.boomlink import dbc_path
 from edge.model import ServiceState
-from edge.service.app import App
+from edge.service.app import STOP_BUDGET_S, App
+from edge.service.stop_budget import StopBudget
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -161,3 +162,15 @@ def test_edge_run_with_a_missing_calibration_file_exits_2_after_cleaning_up(
     missing = tmp_path / "nowhere" / "calibration.toml"
     site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[calibration]\nfile = "{missing}"\n')
     assert str(missing) in refused_run(site, capsys, caplog)
+
+
+def test_every_wait_of_a_stop_draws_on_one_budget_within_the_units_stop_timeout():
+    now_s = [0.0]
+    budget = StopBudget(15.0, clock=lambda: now_s[0])
+    assert budget.wait_s(5.0) == 5.0
+    now_s[0] = 12.0  # three threads stuck 4 s each
+    assert budget.wait_s(5.0) == 3.0
+    now_s[0] = 16.0
+    assert budget.wait_s(30.0) == 0.0  # the black box's wait included
+    # seconds left after the budget for the sensors' close and the link's STOPPING frames
+    assert _unit_timeout_stop_s() >= STOP_BUDGET_S + 3.0

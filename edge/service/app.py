@@ -41,6 +41,7 @@ from edge.service.notify import Notifier
 from edge.service.perception import STAGES as PERCEPTION_STAGES
 from edge.service.perception import PerceptionWorker
 from edge.service.residual import ResidualWorker
+from edge.service.stop_budget import StopBudget
 from edge.service.summary import RunRecord, summary_lines
 from edge.service.supervisor import TARGET_STATES, Facts, Supervisor
 from edge.service.sync import FrameSynchronizer
@@ -56,6 +57,9 @@ RATE_WINDOW_S = 5.0
 RATE_TOLERANCE = 0.2
 #: how long stop() waits for each thread before giving up on it
 JOIN_TIMEOUT_S = 5.0
+#: all of stop()'s waits together: within deploy's TimeoutStopSec (20 s), with the
+#: seconds left for closing sensors, the link's STOPPING frames and the endpoint
+STOP_BUDGET_S = 15.0
 #: states whose start writes the black box
 BLACKBOX_STATES = {ServiceState.FAULT: "fault", ServiceState.BLIND: "blind"}
 #: the longest stop() waits for a black box being written
@@ -310,9 +314,10 @@ class App:
             return
         self._stopping.set()
         log.info("stopping")
+        budget = StopBudget(STOP_BUDGET_S)
         if self.supervisor is not None and self.supervisor.ident is not None:
             self.supervisor.stop()
-            self.supervisor.join(JOIN_TIMEOUT_S)
+            self.supervisor.join(budget.wait_s(JOIN_TIMEOUT_S))
         self.metrics.set_state(ServiceState.STOPPING)
         if self.link is not None:
             self.link.set_status(ServiceState.STOPPING, self.sensors_up(), self._dusty())
@@ -325,10 +330,10 @@ class App:
         for thread in [*self._threads, *(self.worker.threads if self.worker else ())]:
             if thread.ident is None:
                 continue  # start() failed before it was started
-            thread.join(JOIN_TIMEOUT_S)
+            thread.join(budget.wait_s(JOIN_TIMEOUT_S))
             if not thread.is_alive():
                 continue
-            log.error("thread %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
+            log.error("thread %s did not stop in time", thread.name)
             if isinstance(thread, Acquisition):
                 owned.discard(thread.sensor.name)  # stuck in the driver: close it from here
         for name, sensor in self._sensors.items():
@@ -339,8 +344,10 @@ class App:
             except Exception as exc:
                 log.warning("%s: close failed: %s", name, exc)
         self._residual.close()
-        if self.blackbox is not None and not self.blackbox.wait(BLACKBOX_WAIT_S):
-            log.error("black box still being written after %.0f s", BLACKBOX_WAIT_S)
+        if self.blackbox is not None and not self.blackbox.wait(budget.wait_s(BLACKBOX_WAIT_S)):
+            log.error("black box still being written at the end of the stop budget "
+                      "(%.0f s); its partial directory is removed by the next snapshot",
+                      STOP_BUDGET_S)
         if self.ui is not None:
             self.ui.close()
         if self.controller is not None:

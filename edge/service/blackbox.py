@@ -9,7 +9,8 @@ SIGUSR1) copies that list and writes it on a thread of its own into
 the newest frame set, from every held set that has them all; each set's frames
 numbered by the frame set, as `edge detect` pairs them, not by their sensors'
 sequence numbers, which part when one sensor drops a frame); it is written
-under a dot-name and renamed when whole. Then the oldest snapshots are removed
+under a dot-name and renamed when whole (the dot-names a kill or a stop cut short
+are removed by the next snapshot). Then the oldest snapshots are removed
 until the directory is within `disk_budget_mb`. One snapshot is written at a
 time; a request meanwhile, or before any frame set is held, is refused
 (and counted), not queued.
@@ -99,6 +100,8 @@ class BlackBox:
 
     def _write(self, sets: list[FrameSet], target: Path, reason: str) -> None:
         partial = target.with_name(f".{target.name}.partial")
+        for stale in self.directory.glob(".*.partial"):  # cut short by a kill or a stop
+            shutil.rmtree(stale, ignore_errors=True)
         # A recording's frame sets all carry the same sensors: those of the newest frame
         # set (what the service saw last); older sets without one of them are left out.
         sensors = sorted(name for name, frame in sets[-1].frames.items()
