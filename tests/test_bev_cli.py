@@ -5,13 +5,12 @@ tiny `edge train bev` end to end."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from bev_dataset_support import check_dataset
+from service_support import refused_run
 from training_support import train_tiny
 
 from edge.cli import main
@@ -43,7 +42,7 @@ def test_detect_dataset_bev_writes_the_geometric_pipelines_auto_labels(
 
 
 def test_edge_run_refuses_a_model_whose_card_does_not_fit_with_one_line(
-        tmp_path: Path) -> None:
+        tmp_path: Path, capsys, caplog) -> None:
     pytest.importorskip("torch")
     from bev_support import edge_model, edge_planes
 
@@ -53,12 +52,8 @@ def test_edge_run_refuses_a_model_whose_card_does_not_fit_with_one_line(
     site = tmp_path / "site.toml"
     site.write_text(f'[metrics]\nport = 0\n[ui]\nenabled = false\n[pipeline]\nname = "bev"\n'
                     f'[pipeline.bev]\nmodel = "{model}"\n')
-    done = subprocess.run([sys.executable, "-m", "edge", "run", "--config", str(site)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
-    assert done.returncode == 2
-    errors = [line for line in done.stderr.splitlines() if "pipeline.bev.model" in line]
-    assert len(errors) == 1 and "model takes channels ['height', 'colour']" in errors[0]
-    assert "Traceback" not in done.stderr
+    line = refused_run(site, capsys, caplog)
+    assert "pipeline.bev.model" in line and "model takes channels ['height', 'colour']" in line
 
 
 def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -> None:
