@@ -61,6 +61,16 @@ def floor_growth_mib(samples: list[tuple[float, float]], warmup_s: float) -> flo
     return min(after_warmup[-third:]) - min(after_warmup[:third])
 
 
+def high_water_growth_mib(samples: list[tuple[float, float]], since_s: float) -> float:
+    """Rise of the high-water mark of the last third after `since_s` over all before it.
+    For the helpers, whose residual worker frees its cloud between residuals: a floor
+    over a third catches a trough or not by where the 3-s samples fall against the 5-s
+    computations (a loaded machine stretches them), while a leak raises every peak."""
+    after = [mib for t, mib in samples if t >= since_s]
+    third = max(1, len(after) // 3)
+    return max(after[-third:]) - max(after[:-third])
+
+
 def sample(url: str, name: str) -> float:
     text = urllib.request.urlopen(url, timeout=5).read().decode()
     return sum(float(value) for value in
@@ -123,8 +133,8 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     growth = floor_growth_mib(samples, first_set_s + WARMUP_S)
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
     assert all(mib > 0 for t, mib in helpers if t >= first_set_s), helpers  # the station
-    growth = floor_growth_mib(helpers, first_residual_s)
-    assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS floor rose {growth:.0f} MiB: {helpers}"
+    growth = high_water_growth_mib(helpers, first_residual_s)
+    assert growth < GROWTH_LIMIT_MIB, f"helpers' RSS peak rose {growth:.0f} MiB: {helpers}"
     # the residual worker answered (the two sensors' noise, not misalignment)
     assert 0.0 < residual_m < 0.02
     # the sensors kept streaming to the end (the rate itself depends on the machine's load)

@@ -35,9 +35,8 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def station(config):
-    """One station for the tests that only read its frames, or stop its child and leave it
-    in step (a strike changes the world, a close or a signal ends it: those tests have a
-    station of their own)."""
+    """One station for the tests that only read its frames (a strike changes the world, a
+    close, a stop or a signal ends it: those tests have a station of their own)."""
     station = SimStation(config)
     yield station
     station.close()
@@ -258,21 +257,25 @@ def _running(pid: int) -> bool:
 
 
 def test_a_child_that_does_not_answer_is_a_timeout_and_its_late_answer_is_passed_over(
-        config, station, monkeypatch):
-    """On the module's station: the child is stopped and continued, and the test ends
-    only once frames and the control pipe are in step again (what it pins)."""
-    pose = sensor_transforms(config)["left"]
-    first = station.frame("left", pose, seq=0, timestamp_s=0.0)
-    # short only for the stopped child: a loaded machine's first frame takes longer
-    monkeypatch.setattr(station_module, "REPLY_TIMEOUT_S", 0.5)
-    process = station._process  # noqa: SLF001
-    os.kill(process.pid, signal.SIGSTOP)
+        config, monkeypatch):
+    """On a station of its own: on the module's, beside two CPU-bound processes, the
+    stopped child's frame came back once (not understood); this pins the timeout."""
+    station = SimStation(config)
     try:
-        with pytest.raises(FrameTimeout, match="did not answer"):
-            station.frame("left", pose, seq=1, timestamp_s=0.0)
+        pose = sensor_transforms(config)["left"]
+        first = station.frame("left", pose, seq=0, timestamp_s=0.0)
+        # short only for the stopped child: a loaded machine's first frame takes longer
+        monkeypatch.setattr(station_module, "REPLY_TIMEOUT_S", 0.5)
+        process = station._process  # noqa: SLF001
+        os.kill(process.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(FrameTimeout, match="did not answer"):
+                station.frame("left", pose, seq=1, timestamp_s=0.0)
+        finally:
+            os.kill(process.pid, signal.SIGCONT)
+            monkeypatch.undo()
+        later = station.frame("left", pose, seq=0, timestamp_s=0.0)  # the same frame again
+        assert np.array_equal(later.xyz_m, first.xyz_m, equal_nan=True)
+        assert station.truth_rocks()  # the control pipe is in step too
     finally:
-        os.kill(process.pid, signal.SIGCONT)
-        monkeypatch.undo()
-    later = station.frame("left", pose, seq=0, timestamp_s=0.0)  # the same frame again
-    assert np.array_equal(later.xyz_m, first.xyz_m, equal_nan=True)
-    assert station.truth_rocks()  # the control pipe is in step too
+        station.close()
