@@ -1,5 +1,6 @@
 """Training samples kept in a cache directory: made once, read back equal, no partial
-file left, a failed make leaves nothing; tiny samples, no simulator."""
+file left, a failed make or a failed write (full disk: its own temporary name, fsynced,
+renamed) leaves nothing; tiny samples, no simulator."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from edge.learning import sample_sets
 from edge.learning.bev_data import BevSample
 from edge.learning.sample_sets import simulated_samples, stored_sample
 
@@ -35,6 +37,18 @@ def test_a_sample_that_cannot_be_made_leaves_no_file(tmp_path: Path) -> None:
     with pytest.raises(AssertionError):
         stored_sample(tmp_path / "bev_0_2_key.npz", BevSample, _never)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_write_that_fails_leaves_no_sample_and_no_temporary_file(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sample_sets.np, "savez_compressed", full_disk)
+    path = tmp_path / "cache" / "bev_1_0_key.npz"
+    with pytest.raises(OSError, match="No space"):
+        stored_sample(path, BevSample, lambda: _sample(1))
+    assert list(path.parent.iterdir()) == []
 
 
 def test_samples_come_in_index_order() -> None:
