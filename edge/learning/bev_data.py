@@ -6,6 +6,11 @@ The instance of a pixel is the simulator's truth id most of its points carry
 An instance's centre is the mean of its pixels' centres. The heatmap is a Gaussian of
 `CENTRE_SIGMA_M` around each centre (the peak 1 exactly at the centre pixel); offsets
 are (row, col) from a pixel to its instance's centre, in pixels over `OFFSET_SCALE_PX`.
+A model that also has the `boundary` plane (`BOUNDARY_OUTPUTS`) learns where an instance
+touches another: a pixel whose 3 x 3 neighbourhood holds a pixel of another instance
+(background does not count: the foreground plane draws that edge). Touching boulders
+are told apart by the valley between them, which a few convolutions see, where an
+offset must reach the centre of a rock up to 25 pixels away.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from edge.config import Config
@@ -26,6 +32,8 @@ CENTRE_SIGMA_M = 0.045
 OFFSET_SCALE_PX = 32.0
 #: output planes of an `edge`-format BEV model, in order
 EDGE_OUTPUTS = ("foreground", "centre", "offset_row", "offset_col")
+#: ... and with the instance-boundary plane after them
+BOUNDARY_OUTPUTS = (*EDGE_OUTPUTS, "boundary")
 
 
 @dataclass(frozen=True)
@@ -67,11 +75,15 @@ def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, 
     return out.reshape(shape)
 
 
-def targets(instances: np.ndarray, resolution_m: float) -> np.ndarray:
-    """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS)."""
+def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False
+            ) -> np.ndarray:
+    """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS);
+    with `boundary` 5 x H x W, the instance-boundary plane last (BOUNDARY_OUTPUTS)."""
     rows, cols = instances.shape
-    out = np.zeros((4, rows, cols), dtype=np.float32)
+    out = np.zeros((5 if boundary else 4, rows, cols), dtype=np.float32)
     out[0] = instances >= 0
+    if boundary:
+        out[4] = instance_boundaries(instances)
     sigma = max(CENTRE_SIGMA_M / resolution_m, 1.0)
     reach = int(np.ceil(3 * sigma))
     count = int(instances.max()) + 1 if instances.size else 0
@@ -96,6 +108,19 @@ def targets(instances: np.ndarray, resolution_m: float) -> np.ndarray:
         blob = np.exp(-((yy - r0) ** 2 + (xx - c0) ** 2) / (2 * sigma * sigma))
         out[1, top:bottom, left:right] = np.maximum(out[1, top:bottom, left:right], blob)
     return out
+
+
+def instance_boundaries(instances: np.ndarray) -> np.ndarray:
+    """H x W bool: the pixels of an instance with a pixel of another instance (not
+    background) among their 8 neighbours."""
+    labels = instances.astype(np.int32)
+    kernel = np.ones((3, 3), np.uint8)
+    # background as the largest label for the minimum, the smallest for the maximum
+    low = np.where(labels >= 0, labels, np.iinfo(np.int32).max).astype(np.float32)
+    high = labels.astype(np.float32)
+    lowest = cv2.erode(low, kernel, borderType=cv2.BORDER_REPLICATE)
+    highest = cv2.dilate(high, kernel, borderType=cv2.BORDER_REPLICATE)
+    return (labels >= 0) & ((lowest < labels) | (highest > labels))
 
 
 def simulated_sample(config: Config, grid: BevGrid, channels: tuple[str, ...],

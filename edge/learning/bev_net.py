@@ -2,8 +2,9 @@
 
 A compact U-Net: `widths` channels per level (each level halves the image), two 3 x 3
 convolutions with batch norm and ReLU per block, transposed-convolution upsampling with
-skip connections, and a 1 x 1 head with one plane per `EDGE_OUTPUTS` entry (foreground
-and centre as logits, offsets raw). Fully convolutional: any image whose sides are a
+skip connections, and a 1 x 1 head with one plane per output (`EDGE_OUTPUTS`:
+foreground and centre as logits, offsets raw; `BOUNDARY_OUTPUTS` adds the
+instance-boundary logit). Fully convolutional: any image whose sides are a
 multiple of 2**(levels - 1) runs; the BEV segmenter pads to that.
 """
 
@@ -16,6 +17,9 @@ from edge.learning.bev_data import EDGE_OUTPUTS
 
 HEAT_WEIGHT = 200.0
 OFFSET_WEIGHT = 10.0
+#: the boundary plane's BCE, its rare positives (a few % of the pixels) weighted up
+BOUNDARY_WEIGHT = 2.0
+BOUNDARY_POSITIVE_WEIGHT = 4.0
 
 
 def _block(inputs: int, outputs: int) -> nn.Sequential:
@@ -27,7 +31,8 @@ def _block(inputs: int, outputs: int) -> nn.Sequential:
 
 
 class BevUNet(nn.Module):
-    def __init__(self, in_channels: int, widths: tuple[int, ...] = (16, 32, 48, 64)) -> None:
+    def __init__(self, in_channels: int, widths: tuple[int, ...] = (16, 32, 48, 64),
+                 outputs: int = len(EDGE_OUTPUTS)) -> None:
         super().__init__()
         self.widths = widths
         self.down = nn.ModuleList()
@@ -42,7 +47,7 @@ class BevUNet(nn.Module):
             self.up.append(nn.ConvTranspose2d(previous, width, 2, stride=2))
             self.merge.append(_block(2 * width, width))
             previous = width
-        self.head = nn.Conv2d(previous, len(EDGE_OUTPUTS), 1)
+        self.head = nn.Conv2d(previous, outputs, 1)
         # centre logits start low: the heatmap is nearly all zero
         with torch.no_grad():
             self.head.bias[1] = -4.0
@@ -70,11 +75,17 @@ def bev_loss(output: torch.Tensor, target: torch.Tensor, *, fg_weight: float = 1
     """`fg_weight` x foreground BCE + `HEAT_WEIGHT` x MSE of the sigmoid heatmap against
     the Gaussians (Panoptic-DeepLab's weighting, which brings peaks up within a few
     hundred steps where a focal loss took thousands) + `offset_weight` x L1 on
-    foreground offsets."""
+    foreground offsets; with a fifth (boundary) plane in both, + `BOUNDARY_WEIGHT` x its
+    BCE with the positives weighted `BOUNDARY_POSITIVE_WEIGHT`."""
     fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
     fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
     fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
     centre_loss = nn.functional.mse_loss(torch.sigmoid(centre_logit), heat)
     mask = fg.unsqueeze(1)
     offset_loss = ((offsets - offset_target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
-    return fg_weight * fg_loss + HEAT_WEIGHT * centre_loss + offset_weight * offset_loss
+    loss = fg_weight * fg_loss + HEAT_WEIGHT * centre_loss + offset_weight * offset_loss
+    if output.shape[1] > 4 and target.shape[1] > 4:
+        positive = torch.tensor(BOUNDARY_POSITIVE_WEIGHT, dtype=output.dtype)
+        loss = loss + BOUNDARY_WEIGHT * nn.functional.binary_cross_entropy_with_logits(
+            output[:, 4], target[:, 4], pos_weight=positive)
+    return loss

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from edge.config import Config
-from edge.learning.bev_data import simulated_samples
+from edge.learning.bev_data import BOUNDARY_OUTPUTS, simulated_samples
 from edge.learning.bev_eval import PaperMetrics
 from edge.learning.bev_net import bev_loss
 from edge.learning.scenes import EVALUATION, SceneSpec, make_scene
@@ -52,6 +52,7 @@ class BevTraining(TrainingTask):
     card_task = "bev-instance"
     channels = CHANNELS
     headline = ("one_to_one", "mean_iou", "ed_xy_m")
+    outputs = BOUNDARY_OUTPUTS
 
     def __init__(self, config: Config, settings: TrainBevSettings) -> None:
         super().__init__(config, settings)
@@ -68,8 +69,8 @@ class BevTraining(TrainingTask):
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
         resolution_m = self.grid.resolution_m
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
-                            intensity, INTENSITY_DROPOUT),
-                CropBatches(val, resolution_m, None, False, multiple))
+                            intensity, INTENSITY_DROPOUT, boundary=True),
+                CropBatches(val, resolution_m, None, False, multiple, boundary=True))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return bev_loss(output, target)

@@ -83,7 +83,7 @@ class CropBatches:
 
     def __init__(self, samples: Sequence[Sample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, blank_plane: int | None = None,
-                 blank_probability: float = 0.0) -> None:
+                 blank_probability: float = 0.0, boundary: bool = False) -> None:
         self.samples = samples
         self.resolution_m = resolution_m
         self.crop_px = crop_px
@@ -91,6 +91,7 @@ class CropBatches:
         self.multiple = multiple
         self.blank_plane = blank_plane
         self.blank_probability = blank_probability
+        self.boundary = boundary
 
     def __call__(self, chosen: Sequence[int], rng: np.random.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,7 +108,7 @@ class CropBatches:
                 if self.blank_plane is not None and rng.random() < self.blank_probability:
                     image = image.copy()
                     image[self.blank_plane] = 0.0
-            goal = targets(np.ascontiguousarray(instances), self.resolution_m)
+            goal = targets(np.ascontiguousarray(instances), self.resolution_m, self.boundary)
             image = np.ascontiguousarray(image, dtype=np.float32)
             if self.crop_px is not None:
                 image, goal = self._crop(image, goal, rng)
@@ -144,6 +145,8 @@ class TrainingTask(ABC):
     channels: ClassVar[tuple[str, ...]]
     #: the card's metrics on the command's last line
     headline: ClassVar[tuple[str, ...]]
+    #: the model's output planes, in order (the card's `outputs`)
+    outputs: ClassVar[tuple[str, ...]] = EDGE_OUTPUTS
 
     def __init__(self, config: Config, settings: TrainSettings) -> None:
         self.config = config
@@ -197,7 +200,7 @@ def train(task: TrainingTask) -> dict[str, Any]:
     val_samples = task.samples(range(settings.scenes, settings.scenes + settings.val_scenes))
     data_s = time.monotonic() - started
     torch.manual_seed(settings.seed)
-    model = BevUNet(len(task.channels), settings.widths)
+    model = BevUNet(len(task.channels), settings.widths, len(task.outputs))
     train_batches, val_batches = task.batches(train_samples, val_samples, model.multiple)
     fit_settings = FitSettings(epochs=settings.epochs, batch_size=settings.batch_size,
                                patience=settings.patience, seed=settings.seed,
@@ -213,7 +216,7 @@ def train(task: TrainingTask) -> dict[str, Any]:
         "task": task.card_task,
         "format": "edge",
         "input": task.card_input(train_samples, model.multiple),
-        "outputs": list(EDGE_OUTPUTS),
+        "outputs": list(task.outputs),
         "offset_scale_px": OFFSET_SCALE_PX,
         "classes": ["rock"],
         "trained": {
