@@ -105,6 +105,44 @@ def test_edge_format_model_separates_two_touching_blocks(tmp_path: Path) -> None
         model.with_name("fixed.card.json").read_text())["sha256"]
 
 
+def test_a_boundary_plane_separates_blocks_whose_offsets_point_at_one_centre(
+        tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes
+
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    points, truth = _blocks()
+    instances = np.full((32, 32), -1, dtype=np.int32)
+    instances[10:20, 5:26] = 0  # the offsets see one rock: both blocks vote for (15, 15)
+    edge = np.zeros((32, 32), dtype=bool)
+    edge[10:20, 14:16] = True  # the two pixel columns where A meets B
+    planes = edge_planes(instances, [(15, 15)], 32.0, boundary=edge)
+    model = edge_model(tmp_path / "boundary.onnx", planes, metres_per_pixel=RES)
+    result = BevSegmenter(_config(tmp_path, model)).segment(_cloud(points))
+    assert len(result.rocks) == 2
+    assert _agreement(result.labels, truth) == 1.0
+    planes = edge_planes(instances, [(15, 15)], 32.0, boundary=np.zeros_like(edge))
+    model = edge_model(tmp_path / "no-edge.onnx", planes, metres_per_pixel=RES)
+    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
+
+
+def test_boundary_targets_mark_where_instances_touch_not_where_background_begins() -> None:
+    from edge.learning.bev_data import instance_boundaries, targets
+
+    instances = np.full((8, 10), -1, dtype=np.int32)
+    instances[2:6, 1:5] = 0
+    instances[2:6, 5:8] = 1  # touches 0 along columns 4 | 5
+    instances[0, 9] = 2  # alone in a corner
+    edge = instance_boundaries(instances)
+    expected = np.zeros_like(edge)
+    expected[2:6, 4:6] = True
+    assert np.array_equal(edge, expected)
+    planes = targets(instances, RES, boundary=True)
+    assert planes.shape == (5, 8, 10) and np.array_equal(planes[4] > 0, expected)
+    assert targets(instances, RES).shape == (4, 8, 10)
+
+
 def test_ultralytics_seg_export_is_decoded_without_ultralytics(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from bev_support import ultralytics_seg_model

@@ -30,10 +30,6 @@ from edge.perception.bev import BevGrid, project
 
 CENTRE_SIGMA_M = 0.045
 OFFSET_SCALE_PX = 32.0
-#: output planes of an `edge`-format BEV model, in order
-EDGE_OUTPUTS = ("foreground", "centre", "offset_row", "offset_col")
-#: ... and with the instance-boundary plane after them
-BOUNDARY_OUTPUTS = (*EDGE_OUTPUTS, "boundary")
 
 
 @dataclass(frozen=True)

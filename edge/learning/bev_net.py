@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from edge.learning.bev_data import EDGE_OUTPUTS
+from edge.perception.instance_decode import EDGE_OUTPUTS
 
 HEAT_WEIGHT = 200.0
 OFFSET_WEIGHT = 10.0

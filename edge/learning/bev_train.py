@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from edge.config import Config
-from edge.learning.bev_data import BOUNDARY_OUTPUTS, simulated_samples
+from edge.learning.bev_data import simulated_samples
 from edge.learning.bev_eval import PaperMetrics
 from edge.learning.bev_net import bev_loss
 from edge.learning.scenes import EVALUATION, SceneSpec, make_scene
@@ -32,6 +32,7 @@ from edge.learning.training_run import (
     TrainSettings,
 )
 from edge.perception.bev import CHANNELS, grid_from_config
+from edge.perception.instance_decode import BOUNDARY_OUTPUTS
 
 INTENSITY_DROPOUT = 0.2
 

@@ -29,10 +29,11 @@ import torch
 
 from edge import __version__
 from edge.config import Config
-from edge.learning.bev_data import EDGE_OUTPUTS, OFFSET_SCALE_PX, targets
+from edge.learning.bev_data import OFFSET_SCALE_PX, targets
 from edge.learning.bev_net import BevUNet
 from edge.learning.card import write_card
 from edge.learning.trainer import Batcher, FitSettings, export_onnx, fit
+from edge.perception.instance_decode import EDGE_OUTPUTS
 
 #: the held-back scenes are the seed pairs (seed, TEST_INDEX_BASE + i)
 TEST_INDEX_BASE = 1_000_000

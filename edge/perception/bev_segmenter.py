@@ -2,7 +2,8 @@
 
     fused cloud -> `bev.project` (height, intensity, density; the inverse point map)
                 -> ONNX model (onnxruntime, one session for the process's life)
-                -> instance map (`instance_decode`, by the card's `format`)
+                -> instance map (`instance_decode`, by the card's `format` and
+                   `outputs`: centres and offsets, or the instance-boundary plane)
                 -> each point takes its pixel's instance, or below the pixel's top
                    layer the nearest top-layer point's (`mask_refine`)
                 -> rocks (`centroids` V2 or V1)
@@ -27,7 +28,13 @@ from edge.learning.card import CardError, ModelCard, check_input, cpu_session, r
 from edge.model import FusedCloud, Segmentation
 from edge.perception.bev import CHANNELS, grid_from_config, project
 from edge.perception.centroids import rocks_v1, rocks_v2
-from edge.perception.instance_decode import decode_edge, decode_ultralytics_seg
+from edge.perception.instance_decode import (
+    BOUNDARY_OUTPUTS,
+    EDGE_OUTPUTS,
+    decode_edge,
+    decode_edge_boundaries,
+    decode_ultralytics_seg,
+)
 from edge.perception.mask_refine import refine_labels
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "bev.onnx"
@@ -65,6 +72,10 @@ class BevSegmenter:
                                 f"segmentation (edge, ultralytics-seg)")
             if card.format == "edge" and card.offset_scale_px is None:
                 raise CardError(f"{path}: an edge-format card needs offset_scale_px")
+            if card.format == "edge" and card.outputs not in ((), EDGE_OUTPUTS, BOUNDARY_OUTPUTS):
+                raise CardError(f"{path}: an edge-format card's outputs are "
+                                f"{list(EDGE_OUTPUTS)} or {list(BOUNDARY_OUTPUTS)}, not "
+                                f"{list(card.outputs)}")
         except CardError as exc:
             raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self.card: ModelCard = card
@@ -98,7 +109,12 @@ class BevSegmenter:
         timing["inference"], last = (now - last) * 1e3, now
         occupied = bev.counts > 0
         params = self._params
-        if self.card.format == "edge":
+        if self.card.format == "edge" and self.card.outputs == BOUNDARY_OUTPUTS:
+            instances = decode_edge_boundaries(outputs[0][0], occupied,
+                                               foreground_min=params.foreground_min,
+                                               boundary_max=params.boundary_max,
+                                               min_pixels=params.min_mask_pixels)
+        elif self.card.format == "edge":
             instances = decode_edge(outputs[0][0], occupied,
                                     foreground_min=params.foreground_min,
                                     centre_min=params.centre_min,

@@ -5,7 +5,12 @@ foreground and centre-heatmap logits, offsets (row, col) from each pixel to its
 instance's centre in units of the card's `offset_scale_px`. Centres are heatmap peaks
 (the maximum of their 5 x 5 neighbourhood, at least `centre_min`); every foreground
 pixel joins the centre nearest to where its offset points (Panoptic-DeepLab's
-grouping).
+grouping). A model with the fifth, instance-boundary plane (`BOUNDARY_OUTPUTS`) is
+grouped by it instead (`decode_edge_boundaries`): the foreground away from boundaries
+(probability under `boundary_max`) falls into 4-connected pieces, one instance each,
+and the rest of the foreground joins them by a watershed on the boundary probability
+(the least boundary-like pixel next to a piece first), so an instance is one connected
+piece and two rocks meet where the model sees the edge between them.
 
 `ultralytics-seg` (an Ultralytics YOLOv8/YOLO11 segmentation export, decoded here
 without Ultralytics): output 0 is 1 x (4 + classes + M) x N (box centre x, y, width,
@@ -21,9 +26,16 @@ Both return an H x W int32 instance map (-1 none); instances smaller than
 
 from __future__ import annotations
 
+import heapq
+
 import cv2
+import numba
 import numpy as np
 
+#: output planes of an `edge`-format BEV model, in order ...
+EDGE_OUTPUTS = ("foreground", "centre", "offset_row", "offset_col")
+#: ... and of one with the instance-boundary plane after them
+BOUNDARY_OUTPUTS = (*EDGE_OUTPUTS, "boundary")
 PEAK_WINDOW_PX = 5
 NMS_IOU = 0.7
 MASK_THRESHOLD = 0.5
@@ -56,6 +68,64 @@ def decode_edge(planes: np.ndarray, occupied: np.ndarray, *, foreground_min: flo
     distance = (centres ** 2).sum(axis=1)[None, :] - 2.0 * votes @ centres.T
     instances[rr, cc] = np.argmin(distance, axis=1).astype(np.int32)
     return _compact(instances, min_pixels)
+
+
+def decode_edge_boundaries(planes: np.ndarray, occupied: np.ndarray, *,
+                           foreground_min: float, boundary_max: float, min_pixels: int
+                           ) -> np.ndarray:
+    """Instance map of an `edge` model's 5 x H x W output (`BOUNDARY_OUTPUTS`), grouped by
+    its boundary plane; only `occupied` pixels can be foreground. A piece of foreground
+    without any pixel under `boundary_max` is an instance of its own."""
+    rows, cols = occupied.shape
+    planes = planes[:, :rows, :cols]
+    foreground = (_sigmoid(planes[0]) > foreground_min) & occupied
+    boundary = _sigmoid(planes[4].astype(np.float64))
+    interior = (foreground & (boundary < boundary_max)).astype(np.uint8)
+    _, pieces = cv2.connectedComponents(interior, connectivity=4)
+    seeds = pieces.astype(np.int32) - 1
+    instances = _watershed(seeds, foreground, boundary)
+    left = (foreground & (instances < 0)).astype(np.uint8)
+    if left.any():
+        _, rest = cv2.connectedComponents(left, connectivity=4)
+        base = int(instances.max()) + 1
+        instances[rest > 0] = base + rest[rest > 0] - 1
+    return _compact(instances, min_pixels)
+
+
+@numba.njit(cache=True, nogil=True)
+def _watershed(seeds: np.ndarray, mask: np.ndarray, cost: np.ndarray
+               ) -> np.ndarray:  # pragma: no cover - compiled
+    """Seeded watershed (Meyer's flooding) on a 4-connected grid: the `mask` pixels
+    join the labelled neighbour's instance in order of their `cost`, the lowest
+    first (ties: the first queued); pixels no seed reaches stay -1."""
+    rows, cols = seeds.shape
+    out = seeds.copy()
+    heap = [(0.0, np.int64(0), np.int64(0), np.int64(0), np.int64(0))]
+    heap.pop()
+    order = 0
+    steps = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    for r in range(rows):
+        for c in range(cols):
+            if out[r, c] < 0:
+                continue
+            for dr, dc in steps:
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < rows and 0 <= cc < cols and mask[rr, cc] and out[rr, cc] < 0:
+                    heapq.heappush(heap, (cost[rr, cc], np.int64(order), np.int64(rr),
+                                          np.int64(cc), np.int64(out[r, c])))
+                    order += 1
+    while len(heap) > 0:
+        _, _, r, c, label = heapq.heappop(heap)
+        if out[r, c] >= 0:
+            continue
+        out[r, c] = label
+        for dr, dc in steps:
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < rows and 0 <= cc < cols and mask[rr, cc] and out[rr, cc] < 0:
+                heapq.heappush(heap, (cost[rr, cc], np.int64(order), np.int64(rr),
+                                      np.int64(cc), label))
+                order += 1
+    return out
 
 
 def decode_ultralytics_seg(boxes: np.ndarray, prototypes: np.ndarray, size: tuple[int, int],
