@@ -192,6 +192,12 @@ def test_model_cards_that_do_not_fit_are_refused_with_one_line(tmp_path: Path) -
                      channels=("height", "colour"))
     assert "model takes channels ['height', 'colour'], the pipeline makes only" in _refusal(
         tmp_path, odd)
+    plain = edge_model(tmp_path / "plain.onnx", planes, metres_per_pixel=RES)
+    card = json.loads(plain.with_name("plain.card.json").read_text())
+    card["outputs"] = ["foreground", "boundary"]
+    plain.with_name("plain.card.json").write_text(json.dumps(card))
+    assert "an edge-format card's outputs are ['foreground', 'centre', 'offset_row', " \
+        "'offset_col'] or" in _refusal(tmp_path, plain)
     card = json.loads(fixed.with_name("yolo.card.json").read_text())
     card["classes"] = ["ore"]
     fixed.with_name("yolo.card.json").write_text(json.dumps(card))
