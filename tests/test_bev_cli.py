@@ -62,6 +62,7 @@ def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -
     card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300)
     assert card.task == "bev-instance"
     assert card.input.channels == ("height", "intensity", "density")
+    assert card.outputs[-1] == "boundary"  # grouped by the instance-boundary plane
     assert {"one_to_one", "boulders", "scenes"} <= set(card.metrics)
     site = tmp_path / "site.toml"
     site.write_text(f'[pipeline.bev]\nmodel = "{out}"\n')
