@@ -28,6 +28,8 @@ WARM_UP_PIXELS = (120, 100)
 WARM_UP_SPACING_M = 0.01  # a real sensor's spacing: normals see no depth edge
 WARM_UP_DOME_RADIUS_M = 0.45
 WARM_UP_DOME_HEIGHT_M = 0.4
+#: the synthetic sensor's height above the grate top (fusion turns normals towards it)
+WARM_UP_SENSOR_HEIGHT_M = 3.0
 
 
 log = logging.getLogger(__name__)
@@ -52,9 +54,10 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     announce = on_stage or (lambda _name: None)
     start_s = time.monotonic()
     frame_set = FrameSet(0, {"warm-up": _dome_frame(config)})
+    pose = _sensor_pose(config)
     announce("fusion")
-    cloud = fuse(frame_set, {"warm-up": np.eye(4)}, config)
-    DustMonitor(config, np.eye(4)).update(frame_set.frames["warm-up"])  # each frame's too
+    cloud = fuse(frame_set, {"warm-up": pose}, config)
+    DustMonitor(config, pose).update(frame_set.frames["warm-up"])  # each frame's too
     announce(f"segmentation ({config.pipeline.name})")
     segmenter = create_segmenter(config) if segmenter is None else segmenter
     segmentation = segmenter.segment(cloud)
@@ -123,9 +126,21 @@ class WarmUpProgress:
             thread.join(2.0)
 
 
+def _sensor_pose(config: Config) -> np.ndarray:
+    """Sensor -> world transform of the synthetic sensor: `WARM_UP_SENSOR_HEIGHT_M` above
+    the middle of the grate, its axes along the world's."""
+    grate = config.site.grate
+    pose = np.eye(4)
+    pose[:3, 3] = ((grate.x_range[0] + grate.x_range[1]) / 2,
+                   (grate.y_range[0] + grate.y_range[1]) / 2,
+                   grate.top_z + WARM_UP_SENSOR_HEIGHT_M)
+    return pose
+
+
 def _dome_frame(config: Config) -> Frame:
-    """An organized world-frame image (identity pose) of an oversize dome on the grate
-    top, with the grate around it, as a ToF sensor straight above would see it."""
+    """An organized image of an oversize dome on the grate top, with the grate around
+    it, as a ToF sensor straight above would see it, in that sensor's frame
+    (`_sensor_pose`)."""
     grate = config.site.grate
     centre_x = (grate.x_range[0] + grate.x_range[1]) / 2
     centre_y = (grate.y_range[0] + grate.y_range[1]) / 2
@@ -135,9 +150,9 @@ def _dome_frame(config: Config) -> Frame:
     xx, yy = np.meshgrid(x, y)
     inside = 1.0 - ((xx - centre_x) ** 2 + (yy - centre_y) ** 2) / WARM_UP_DOME_RADIUS_M ** 2
     zz = grate.top_z + WARM_UP_DOME_HEIGHT_M * np.sqrt(np.clip(inside, 0.0, None))
-    xyz = np.stack([xx, yy, zz], axis=2).astype(np.float32)
+    xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
     return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
-                 xyz_m=xyz)
+                 xyz_m=xyz.astype(np.float32))
 
 
 if __name__ == "__main__":  # install.sh: fill the service's cache once, as its user

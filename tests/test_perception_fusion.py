@@ -10,7 +10,7 @@ from edge.config import load_config
 from edge.geometry import look_at_transform
 from edge.model import Frame, FrameSet
 from edge.perception.fusion import fuse, prepare_points
-from edge.perception.normals import organized_normals, orient_up
+from edge.perception.normals import organized_normals, orient_towards
 
 
 def _config(**fusion):
@@ -106,17 +106,44 @@ def test_prepare_points_names_each_point_by_its_index_in_the_file():
     assert cloud.normals is None  # the segmenter estimates them on its voxel grid
 
 
-def test_organized_normals_of_a_tilted_plane_are_its_normal_pointing_up():
-    normal = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
-    transform = look_at_transform(np.array([0.2, 0.1, 3.0]), np.zeros(3))
-    u, v = np.meshgrid(np.linspace(-1, 1, 64), np.linspace(-1, 1, 48))
-    z = -(normal[0] * u + normal[1] * v) / normal[2]
-    world = np.stack([u, v, z], axis=-1).reshape(-1, 3)
+def _plane_frame(normal: np.ndarray, centre: np.ndarray, camera: np.ndarray
+                 ) -> tuple[Frame, np.ndarray, np.ndarray]:
+    """(organized frame of a 0.6 x 0.4 m plane patch with `normal` through `centre`, seen
+    from `camera`, in that camera's frame; its sensor -> world transform; the world
+    points)."""
+    transform = look_at_transform(camera, centre)
+    along = np.cross(normal, [0.0, 1.0, 0.0])
+    along /= np.linalg.norm(along)
+    across = np.cross(along, normal)
+    u, v = np.meshgrid(np.linspace(-0.3, 0.3, 64), np.linspace(-0.2, 0.2, 48))
+    world = centre + u[..., None] * across + v[..., None] * along
     inverse = np.linalg.inv(transform)
-    sensor = (world @ inverse[:3, :3].T + inverse[:3, 3]).reshape(48, 64, 3).astype(np.float32)
+    sensor = world.reshape(-1, 3) @ inverse[:3, :3].T + inverse[:3, 3]
+    frame = Frame("side", "", 0, 0.0, sensor.reshape(48, 64, 3).astype(np.float32))
+    return frame, transform, world.reshape(-1, 3)
+
+
+def test_organized_normals_of_a_tilted_plane_are_its_normal_facing_the_sensor():
+    normal = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    camera = np.array([0.2, 0.1, 3.0])
+    frame, transform, world = _plane_frame(normal, np.zeros(3), camera)
     pixels = np.arange(48 * 64)
-    estimated = orient_up(organized_normals(sensor, pixels, 5) @ transform[:3, :3].T)
+    estimated = orient_towards(organized_normals(frame.xyz_m, pixels, 5) @ transform[:3, :3].T,
+                               world, camera)
     np.testing.assert_allclose(estimated, np.broadcast_to(normal, estimated.shape), atol=1e-3)
+
+
+def test_fused_normals_of_an_overhanging_face_point_out_of_it_towards_the_sensor():
+    # A face tilted 17 deg past vertical, seen from a camera beside and above it: its
+    # outside faces down and towards the camera. Oriented "up" it pointed into the rock.
+    normal = np.array([np.cos(np.radians(17)), 0.0, -np.sin(np.radians(17))])
+    frame, transform, _ = _plane_frame(normal, np.array([0.0, 0.0, 0.4]),
+                                       np.array([2.5, 0.0, 2.5]))
+    cloud = fuse(FrameSet(0, {"side": frame}), {"side": transform}, _config(pixel_stride=1))
+    known = np.isfinite(cloud.normals[:, 2])
+    assert known.mean() > 0.8
+    np.testing.assert_allclose(cloud.normals[known], np.broadcast_to(
+        normal, (known.sum(), 3)), atol=1e-3)
 
 
 def test_organized_normals_are_nan_where_a_window_side_has_no_valid_pixel():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from edge.config import load_config
@@ -10,7 +9,7 @@ from edge.model import FrameSet
 from edge.perception import create_segmenter
 from edge.perception.fusion import fuse
 from edge.planning import make_plan
-from edge.warm_up import _dome_frame
+from edge.warm_up import _dome_frame, _sensor_pose
 
 OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
 
@@ -23,7 +22,8 @@ def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None
         path = tmp_path / "site.toml"
         path.write_text(site)
     config = load_config(path)
-    cloud = fuse(FrameSet(0, {"warm-up": _dome_frame(config)}), {"warm-up": np.eye(4)}, config)
+    cloud = fuse(FrameSet(0, {"warm-up": _dome_frame(config)}),
+                 {"warm-up": _sensor_pose(config)}, config)
     segmentation = create_segmenter(config).segment(cloud)
     assert len(segmentation.rocks) == 1
     assert len(make_plan(cloud, segmentation, config).targets) == 1

@@ -24,7 +24,7 @@ import open3d as o3d
 
 from edge.config import Config
 from edge.model import RECTIFIED_LEFT, Frame, FrameSet, FusedCloud, View
-from edge.perception.normals import organized_normals, orient_up
+from edge.perception.normals import organized_normals, orient_towards
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
 RANSAC_VOXEL_M = 0.05
@@ -39,7 +39,7 @@ class FrameCrop:
     cropped on its own, so the service crops each frame as it arrives (docs/operations.md)."""
 
     points_m: np.ndarray  # N x 3 float64, world frame
-    normals: np.ndarray  # N x 3 float32, oriented up
+    normals: np.ndarray  # N x 3 float32, oriented towards the sensor
     pixels: np.ndarray  # N int64, flat index into the frame's image
     truth_ids: np.ndarray | None  # N int32
     intensity: np.ndarray | None = None  # N float32, where the frame has an intensity image
@@ -112,10 +112,11 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
     pixels, points, bounds = _pixels_in_box(world, low, high, config.fusion.pixel_stride)
     # Normals of the world image (differences do not see the translation), worked out on
     # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
-    normals = orient_up(organized_normals(world, pixels, config.fusion.normal_window_px,
-                                          config.fusion.normal_max_step_m,
-                                          config.fusion.normal_speckle_m,
-                                          pixel_bounds=bounds))
+    normals = orient_towards(organized_normals(world, pixels, config.fusion.normal_window_px,
+                                               config.fusion.normal_max_step_m,
+                                               config.fusion.normal_speckle_m,
+                                               pixel_bounds=bounds),
+                             points, np.asarray(transform, dtype=np.float64)[:3, 3])
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
     intensity = (None if frame.intensity is None

@@ -6,8 +6,9 @@ integral images, which costs a few box filters instead of one neighbour search p
 point. Here: the xyz image is box-averaged over the valid pixels (OpenCV box
 filter, i.e. an integral-image mean), and the normal is the cross product of
 the horizontal and vertical differences of those means (PCL's
-AVERAGE_3D_GRADIENT). Normals leave oriented up (world z >= 0), the direction
-the boulders' tops face and the one the merge condition compares.
+AVERAGE_3D_GRADIENT). Normals leave oriented towards the sensor that saw them
+(`orient_towards`): every surface a camera sees faces it, so the sign is that of the
+surface's outside on a steep or overhanging flank too, where "up" is a coin toss.
 """
 
 from __future__ import annotations
@@ -46,8 +47,7 @@ def organized_normals(xyz_m: np.ndarray, pixels: np.ndarray, window_px: int,
     window, its sums and the median (a camera sees the grate in part of its image);
     every pixel gets the normal the whole image gives it.
 
-    The sign is left as the cross product gives it; `orient_up` fixes it after
-    the rotation to the world frame.
+    The sign is left as the cross product gives it; `orient_towards` fixes it.
     """
     if pixels.size == 0:
         return np.empty((0, 3), dtype=np.float32)
@@ -138,7 +138,23 @@ def _window_normals(sums: np.ndarray, counts: np.ndarray, speckle: np.ndarray,
     return normals
 
 
-def orient_up(normals: np.ndarray) -> np.ndarray:
-    """Flip every normal whose world z is negative (in place)."""
-    normals *= np.where(normals[:, 2] < 0, -1.0, 1.0).astype(normals.dtype)[:, None]
+@_jit
+def orient_towards(normals: np.ndarray, points_m: np.ndarray, viewpoint_m: np.ndarray
+                   ) -> np.ndarray:
+    """Flip (in place) every normal that points away from `viewpoint_m` (the sensor's
+    origin, in the points' frame): n . (viewpoint - p) < 0.
+
+    A surface a camera sees faces the camera, so this is the side the rock's outside
+    is on, whatever the face's slope. Oriented "up" (world z >= 0) instead, a face
+    within a few degrees of vertical got a sign by its noise, pixel by pixel: the mean
+    normal of a voxel on it cancelled to a short, arbitrary vector, and an overhanging
+    face seen from the side pointed into its rock, so the fill's angle and concavity
+    tests read steep flanks wrongly. For every face seen from above the two agree."""
+    for at in range(normals.shape[0]):
+        facing = np.float32(0.0)
+        for axis in range(3):
+            facing += normals[at, axis] * np.float32(viewpoint_m[axis] - points_m[at, axis])
+        if facing < 0:
+            for axis in range(3):
+                normals[at, axis] = -normals[at, axis]
     return normals
