@@ -294,7 +294,7 @@ class GeometricConfig(Section):
     merge_overlap: Fraction = 0.5
     merge_distance_m: NonNegativeFloat = 0.325
     min_cluster_points: Annotated[int, Field(ge=1)] = 10
-    merge_max_concave: Fraction = 0.1
+    merge_max_concave: Fraction = 0.15
     convexity_tolerance_deg: Annotated[float, Field(ge=0, lt=180)] = 10.0
     fragment_rounds: Annotated[int, Field(ge=0)] = 4
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 2.0

@@ -168,6 +168,23 @@ def test_pieces_with_a_long_convex_seam_merge_beyond_the_merge_distance(tilt, me
     assert (len(set(label)) == 1) is merged
 
 
+@pytest.mark.parametrize(("valleys", "merged"), [(12, True), (20, False)])
+def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys, merged):
+    # Two pieces of one box-overlapping cluster pair, 100 boundary pairs between them:
+    # pieces of one boulder meet 0-30 % concave (tuning seeds), two boulders over 40 %.
+    from edge.perception.geometric_kernels import merge_rounds
+    lo = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    hi = np.array([[0.3, 0.3, 0.3], [0.4, 0.3, 0.3]])
+    size = np.array([100.0, 100.0])
+    total = (lo + hi) / 2 * size[:, None]
+    p = _config().pipeline.geometric
+    label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
+                         np.array([float(valleys)]), True, 0.08, p.merge_overlap,
+                         p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
+                         p.merge_seam_max_concave)
+    assert bool(label[0] == label[1]) is merged
+
+
 def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
     cloud, result = _segment()
     assert result.labels.shape == (len(cloud.points_m),) and result.labels.dtype == np.int32
