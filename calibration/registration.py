@@ -46,6 +46,21 @@ _NORMAL_NEIGHBOURS = 30
 #: 1.1 times the final stage's CPU; 80k at both 0.30-1.63 mm at 1.3 times)
 _ICP_SOURCE_POINTS = 40_000
 _FINAL_SOURCE_POINTS = 80_000
+#: the final two-way refinement registers the grate region only: the bar tops' box (both
+#: sensors' own grates, in the target's grate frame) this much wider each way, from this
+#: far below the bar tops (the bars' sides; not the floor seen through the openings) to
+#: this far above (the rocks). Far surfaces (a deck or floor below, 5-6 m from the
+#: sensors) carry range noise that grows with the square of the range, along oblique
+#: rays, which tilts their normals: on the deck stations of tuning seeds 100-102 the
+#: whole clouds left the relative pose tilted 0.02-0.035 deg (1.1-2.0 mm at the sensor),
+#: the grate region 0.006-0.019 deg (0.29-0.86 mm) at a fifth of the CPU. A region from
+#: each sensor's own grate box alone (different edges for the two clouds) with 0.1 m
+#: margin ended 1.6-6 mm off: the region is one box, cut from both clouds alike
+_REGION_MARGIN_M = 0.3
+_REGION_BELOW_M = 0.2
+_REGION_ABOVE_M = 2.0
+#: too few points in the region (a sensor that sees little of the grate): whole clouds
+_MIN_REGION_POINTS = 5_000
 _FEATURE_RADIUS_VOXELS = 5.0
 _MAX_DISTANCE_VOXELS = 2.5
 #: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
@@ -239,14 +254,19 @@ def coarse_by_features(source: Prepared, target: Prepared, voxel_m: float,
     return np.asarray(result.transformation)
 
 
-def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float,
-         source_points: int = _ICP_SOURCE_POINTS) -> reg.RegistrationResult:
+def _icp_clouds(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                init: np.ndarray, voxel_m: float) -> reg.RegistrationResult:
     estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m))
     return reg.registration_icp(
-        source.sparse(voxel_m, source_points), target.at(voxel_m),
-        _MAX_DISTANCE_VOXELS * voxel_m, init, estimation,
+        source, target, _MAX_DISTANCE_VOXELS * voxel_m, init, estimation,
         reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                    max_iteration=_ICP_ITERATIONS))
+
+
+def _icp(source: Prepared, target: Prepared, init: np.ndarray, voxel_m: float,
+         source_points: int = _ICP_SOURCE_POINTS) -> reg.RegistrationResult:
+    return _icp_clouds(source.sparse(voxel_m, source_points), target.at(voxel_m), init,
+                       voxel_m)
 
 
 def refine(source: Prepared, target: Prepared, init: np.ndarray,
@@ -272,9 +292,54 @@ def midway(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a @ half
 
 
+@dataclass(frozen=True)
+class Region:
+    """A box in a frame of its own: `frame` maps the target sensor's frame into it (the
+    target's grate frame: z up from the bar tops), `low` / `high` its corners there."""
+
+    frame: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+
+    def inside(self, points_m: np.ndarray, target_from_points: np.ndarray) -> np.ndarray:
+        """Which points (in a frame that `target_from_points` maps into the target's) lie
+        in the box."""
+        moved = _moved(points_m, self.frame @ target_from_points)
+        return np.all((moved >= self.low) & (moved <= self.high), axis=1)
+
+
+def grate_region(source_grate: ZeroAdjustment | None, target_grate: ZeroAdjustment | None,
+                 target_from_source: np.ndarray) -> Region | None:
+    """The grate region both sensors' final refinement registers: in the target's own
+    grate frame (else the source's, carried into the target by `target_from_source`), the
+    box around every corner of the sensors' own grates, _REGION_MARGIN_M wider each way,
+    from _REGION_BELOW_M below the bar tops to _REGION_ABOVE_M above. None where neither
+    sensor found a grate of its own."""
+    grates = [(g, frame) for g, frame in ((target_grate, np.eye(4)),
+                                          (source_grate, target_from_source)) if g is not None]
+    if not grates:
+        return None
+    reference, _ = grates[0]
+    frame = reference.world_from_reference @ (np.eye(4) if target_grate is not None
+                                              else np.linalg.inv(target_from_source))
+    corners = []
+    for found, target_from_own in grates:
+        own_corners = np.array([[x, y, 0.0] for x in found.x_range for y in found.y_range])
+        in_own = _moved(own_corners, np.linalg.inv(found.world_from_reference))
+        corners.append(_moved(in_own, frame @ target_from_own))
+    corners = np.vstack(corners)
+    margin = np.array([_REGION_MARGIN_M, _REGION_MARGIN_M, 0.0])
+    low, high = corners.min(axis=0) - margin, corners.max(axis=0) + margin
+    low[2], high[2] = -_REGION_BELOW_M, _REGION_ABOVE_M
+    return Region(frame, low, high)
+
+
 def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
-                     voxels_m: Sequence[float], coarse: str = "init") -> Alignment:
-    """`refine` of source onto target and of target onto source, met halfway.
+                     voxels_m: Sequence[float], coarse: str = "init",
+                     region: Region | None = None) -> Alignment:
+    """`refine` of source onto target and of target onto source, met halfway; with
+    `region`, of the points in it only (`grate_region`), both clouds cut alike, the
+    source by `init`.
 
     Each direction's answer is biased towards its target's normals and its source's
     sampling (range noise tilts the normals, the sparse stride drops points); the
@@ -284,19 +349,42 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
     midpoint 0.45-1.4 mm (median 1.0); all source points instead of 40k: 0.1-1.9 mm
     (median 0.9) at up to twice the time; generalized ICP: 0.6-2.4 mm. The last
     scale from _FINAL_SOURCE_POINTS source points, the ones before it (which
-    only bring the pose near) from _ICP_SOURCE_POINTS. Quality figures: the
-    forward direction's.
+    only bring the pose near) from _ICP_SOURCE_POINTS. Quality figures: of the
+    whole clouds under the midpoint (fitness and RMSE keep the meaning their
+    thresholds were chosen with).
     """
 
-    def one_way(source: Prepared, target: Prepared, start: np.ndarray) -> Alignment:
-        if len(voxels_m) > 1:
-            start = refine(source, target, start, voxels_m[:-1], coarse).transform
-        return refine(source, target, start, voxels_m[-1:], coarse, _FINAL_SOURCE_POINTS)
+    if region is not None and min(int(region.inside(source.base_m, init).sum()),
+                                  int(region.inside(target.base_m, np.eye(4)).sum())
+                                  ) < _MIN_REGION_POINTS:
+        region = None
+
+    def cut(cloud: Prepared, voxel_m: float, most: int | None) -> o3d.geometry.PointCloud:
+        """`cloud` at `voxel_m` (in the region), at most `most` points (an even stride)."""
+        if region is None:
+            return cloud.sparse(voxel_m, most) if most else cloud.at(voxel_m)
+        thinned = cloud.at(voxel_m)
+        pose = init if cloud is source else np.eye(4)
+        keep = np.flatnonzero(region.inside(np.asarray(thinned.points), pose))
+        if most and len(keep) > most:
+            keep = keep[np.arange(most) * len(keep) // most]
+        return thinned.select_by_index(keep.tolist())
+
+    def one_way(moving: Prepared, fixed: Prepared, start: np.ndarray) -> np.ndarray:
+        for voxel_m in voxels_m:
+            most = _FINAL_SOURCE_POINTS if voxel_m == voxels_m[-1] else _ICP_SOURCE_POINTS
+            start = np.asarray(_icp_clouds(cut(moving, voxel_m, most), cut(fixed, voxel_m, None),
+                                           start, voxel_m).transformation)
+        return start
 
     forward = one_way(source, target, init)
     backward = one_way(target, source, np.linalg.inv(init))
-    return replace(forward, transform=midway(forward.transform,
-                                             np.linalg.inv(backward.transform)))
+    transform = midway(forward, np.linalg.inv(backward))
+    # the quality figures on the whole clouds, as the thresholds were chosen
+    finest = voxels_m[-1]
+    quality = reg.evaluate_registration(source.sparse(finest), target.at(finest),
+                                        _MAX_DISTANCE_VOXELS * finest, transform)
+    return Alignment(transform, float(quality.fitness), float(quality.inlier_rmse), coarse)
 
 
 @dataclass(frozen=True)
@@ -733,7 +821,9 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m), or put rocks "
             f"on the grate")
     finer = config.icp_voxels_m[_SCORE_SCALES:] or config.icp_voxels_m[-1:]
-    alignment = refine_both_ways(source, target, best.transform, finer, best.name)
+    region = grate_region(source.grate(config, grate), target.grate(config, grate),
+                          best.transform) if grate else None
+    alignment = refine_both_ways(source, target, best.transform, finer, best.name, region)
     through = mutual_see_through(source, target, alignment.transform, _CHECK_VOXEL_M)
     problem = ""
     if alignment.fitness < config.min_fitness or alignment.rmse_m > config.max_rmse_m:

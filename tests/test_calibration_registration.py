@@ -11,6 +11,7 @@ from calibration.registration import (
     Hypothesis,
     Prepared,
     clearly_better,
+    grate_region,
     grate_top_agreement,
     map_shift,
     mutual_see_through,
@@ -19,6 +20,7 @@ from calibration.registration import (
     view_check,
 )
 from calibration.sources import SensorCloud
+from calibration.zero_adjust import ZeroAdjustment
 from drivers.sim import SimWorld
 from edge.commands.calibrate import solve
 from edge.config import Config, load_config
@@ -240,3 +242,33 @@ def test_the_grate_top_check_flags_a_sensor_whose_bar_tops_are_tilted_or_lifted(
     assert lifted is not None and lifted.step_m == pytest.approx(0.006, abs=0.001)
     assert "--init" in lifted.problem()
     assert grate_top_agreement({"a": top, "b": top + [5.0, 0.0, 0.0]}, *ranges) is None
+
+
+def _own_grate(world_from_sensor: np.ndarray, x_range: tuple[float, float],
+               y_range: tuple[float, float]) -> ZeroAdjustment:
+    return ZeroAdjustment(world_from_sensor, x_range, y_range, 0.0, 0.003, 1000, True)
+
+
+def test_the_final_refinement_region_holds_both_grates_and_rocks_not_the_floor_or_deck():
+    """The final ICP registers one box, cut alike from both clouds: both sensors' own
+    grates (each sees a part) 0.3 m wider, from the bars' sides up to the rocks; a deck
+    below beside the grate and the floor seen through the openings (far, noisy
+    surfaces whose normals the range noise tilts) stay out."""
+    target_pose = np.eye(4)  # the target sensor's frame is its grate frame here
+    source_pose = np.eye(4)
+    source_pose[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.0, np.pi]))[0]  # the other side
+    source_pose[:3, 3] = [2.0, 0.0, 0.0]
+    target_from_source = np.linalg.inv(target_pose) @ source_pose
+    source_grate = _own_grate(np.linalg.inv(source_pose), (-1.0, 1.5), (-1.5, 1.5))
+    target_grate = _own_grate(target_pose, (-1.5, 1.0), (-1.5, 1.5))
+    region = grate_region(source_grate, target_grate, target_from_source)
+    assert region is not None
+    world = np.array([[0.0, 0.0, 0.0], [1.4, 1.4, 0.0], [1.75, 0.0, -0.1], [0.2, 0.1, 1.2],
+                      [0.0, 0.0, -0.8], [2.4, 0.0, -0.7], [-2.0, 0.0, 0.0]])
+    expected = [True, True, True, True, False, False, False]
+    assert list(region.inside(world, np.eye(4))) == expected
+    in_source = world @ source_pose[:3, :3] - source_pose[:3, :3].T @ source_pose[:3, 3]
+    assert list(region.inside(in_source, target_from_source)) == expected
+    alone = grate_region(source_grate, None, target_from_source)
+    assert alone is not None and list(alone.inside(world, np.eye(4)))[:2] == [True, True]
+    assert grate_region(None, None, target_from_source) is None
