@@ -27,7 +27,7 @@ import numpy as np
 import open3d as o3d
 
 from calibration.model import CalibrationError
-from calibration.zero_adjust import ZeroAdjustError, ZeroAdjustment, zero_adjust
+from calibration.zero_adjust import View, ZeroAdjustError, ZeroAdjustment, zero_adjust
 from edge.config import CalibrationConfig, GrateConfig
 
 reg = o3d.pipelines.registration
@@ -166,13 +166,17 @@ class Prepared:
         self._sparse: dict[tuple[float, int], o3d.geometry.PointCloud] = {}
         self._features: dict[float, reg.Feature] = {}
         self._grate: dict[str, ZeroAdjustment | None] = {}
+        #: the raw points as the zero adjustments read them (thinned once, shared)
+        self.view = View(points_m, np.zeros(3))
 
     def grate(self, config: CalibrationConfig, grate: GrateConfig) -> ZeroAdjustment | None:
         """This sensor's own zero adjustment (its view alone), None where it finds no grate
         or no bars (computed once: every partner uses it)."""
         if "grate" not in self._grate:
             try:
-                found = zero_adjust([(self.base_m, np.zeros(3))], config, grate=grate)
+                # the raw points, as the fused zero adjustment reads them: the outlier
+                # removal drops the sparse points seen through the openings
+                found = zero_adjust([self.view], config, grate=grate)
                 self._grate["grate"] = found if found.bars_found else None
             except ZeroAdjustError:
                 self._grate["grate"] = None
