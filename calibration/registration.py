@@ -358,8 +358,17 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
     thresholds were chosen with).
     """
 
-    if region is not None and min(int(region.inside(source.base_m, init).sum()),
-                                  int(region.inside(target.base_m, np.eye(4)).sum())
+    inside: dict[tuple[int, float], np.ndarray] = {}  # each cloud and scale cut once
+
+    def kept(cloud: Prepared, voxel_m: float) -> np.ndarray:
+        assert region is not None
+        if (id(cloud), voxel_m) not in inside:
+            pose = init if cloud is source else np.eye(4)
+            inside[id(cloud), voxel_m] = np.flatnonzero(
+                region.inside(np.asarray(cloud.at(voxel_m).points), pose))
+        return inside[id(cloud), voxel_m]
+
+    if region is not None and min(len(kept(cloud, voxels_m[-1])) for cloud in (source, target)
                                   ) < _MIN_REGION_POINTS:
         region = None
 
@@ -367,12 +376,10 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
         """`cloud` at `voxel_m` (in the region), at most `most` points (an even stride)."""
         if region is None:
             return cloud.sparse(voxel_m, most) if most else cloud.at(voxel_m)
-        thinned = cloud.at(voxel_m)
-        pose = init if cloud is source else np.eye(4)
-        keep = np.flatnonzero(region.inside(np.asarray(thinned.points), pose))
+        keep = kept(cloud, voxel_m)
         if most and len(keep) > most:
             keep = keep[np.arange(most) * len(keep) // most]
-        return thinned.select_by_index(keep.tolist())
+        return cloud.at(voxel_m).select_by_index(keep.tolist())
 
     def one_way(moving: Prepared, fixed: Prepared, start: np.ndarray) -> np.ndarray:
         for voxel_m in voxels_m:
