@@ -66,7 +66,11 @@ _MAX_DISTANCE_VOXELS = 2.5
 #: voxel of the plausibility checks (normal spread, see-through), whatever the ICP scales
 _CHECK_VOXEL_M = 0.04
 _MIN_NORMAL_SPREAD = 0.01
-_SOR_NEIGHBOURS = 16
+#: statistical outlier removal over this many neighbours (Kern et al. 2024 used 16): 8
+#: removes as many points (198.1k of 203.8k kept against 198.2k on tuning station 101/3),
+#: registers as well (tuning stations 101/18, 100/6, 101/3, 101/2, both modes: 0.16-0.52
+#: mm against 0.21-0.48) and costs 0.9 CPU s instead of 1.4 per full frame
+_SOR_NEIGHBOURS = 8
 _SOR_STD_RATIO = 1.0
 _ICP_ITERATIONS = 40
 #: without a rough pose: one RANSAC feature match per seed, each a coarse hypothesis
