@@ -25,8 +25,14 @@ physics processes and the registration residual's worker) with its growth and sl
 after `--warmup`, and CPU: the service process's and each of its threads' (percent of
 one core), the helper processes' (the simulator's beside the service's), and the
 share of the machine's processors busy over the run (what other jobs took).
-`--profile S` samples the interpreter lock with py-spy for S seconds in the middle of
-the run (`pip install .[bench]`): samples by thread and the functions holding it.
+Where the time went: each plan's latency cut into the hand-overs of the loop
+(`loop_trace`: the median plan's segments, and the slowest 1 %'s with each segment's
+share of their excess over the median; for a replay, the recorded frames the slowest
+began with), each thread's time runnable but waiting for a processor (the kernel's
+schedstat), the service's page faults, and the processors' time stolen by a virtual
+machine's host. `--profile S` samples the interpreter lock with py-spy for S seconds in
+the middle of the run (`pip install .[bench]`): samples by thread and the functions
+holding it.
 `--priority N` runs it at nice N in a scheduler group of its own (see `take_priority`);
 the nice levels it ran at are in the figures either way. The metrics endpoint and the
 operator page listen on ports the system picks.
@@ -52,11 +58,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from machine import describe_machine
 
-from edge.config import Config, load_config
-from edge.metrics import DROP_REASONS, STAGES
-from edge.service.app import App
+# The service measured is this checkout's, not whichever one the environment installed
+# in editable mode (a worktree's run measured the main tree's code before).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from loop_trace import LoopTrace, install, summarize  # noqa: E402
+from machine import describe_machine  # noqa: E402
+
+from edge.config import Config, load_config  # noqa: E402
+from edge.metrics import DROP_REASONS, STAGES  # noqa: E402
+from edge.service.app import App  # noqa: E402
 
 #: the frame-to-plan p99 target of the simulator-driven mode (docs/operations.md)
 TARGET_LATENCY_S = 0.1
@@ -82,11 +94,20 @@ def cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
     return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
 
 
-def machine_jiffies() -> tuple[int, int]:
-    """(busy, total) jiffies of all processors since boot, from /proc/stat."""
+def page_faults(pid: int | str = "self") -> tuple[int, int]:
+    """(minor, major) page faults of a process so far: a minor one maps a fresh page
+    (zeroed: the cost of memory handed back and taken again), a major one reads it from
+    disk (a page the kernel reclaimed)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[7]), int(fields[9])
+
+
+def machine_jiffies() -> tuple[int, int, int]:
+    """(busy, total, stolen) jiffies of all processors since boot, from /proc/stat;
+    stolen: a virtual machine's processors held back by its host (counted as busy)."""
     values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     idle = values[3] + values[4]  # idle + iowait
-    return sum(values) - idle, sum(values)
+    return sum(values) - idle, sum(values), values[7]
 
 
 def thread_cpu_s() -> dict[str, float]:
@@ -100,6 +121,23 @@ def thread_cpu_s() -> dict[str, float]:
             seconds[name] = cpu_s("self", thread.native_id)
         except OSError:
             continue  # ended meanwhile
+    return seconds
+
+
+def thread_schedstat_s() -> dict[str, tuple[float, float]]:
+    """(seconds on a processor, seconds runnable but waiting for one) of each thread of
+    this process, by thread name, from the kernel's schedstat: latency that is neither
+    work nor a wait for data shows as the second."""
+    seconds: dict[str, tuple[float, float]] = {}
+    for thread in threading.enumerate():
+        if thread.native_id is None:
+            continue
+        name = thread.name if thread.name not in seconds else f"{thread.name}#{thread.native_id}"
+        try:
+            fields = Path(f"/proc/self/task/{thread.native_id}/schedstat").read_text().split()
+        except OSError:
+            continue  # ended meanwhile, or a kernel without schedstat
+        seconds[name] = (int(fields[0]) * 1e-9, int(fields[1]) * 1e-9)
     return seconds
 
 
@@ -278,17 +316,23 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         recording = ensure_recording(args)
         config = replay_config(config, recording, args)
     fastest_hz = max((sensor.rate_hz for sensor in config.sensors.values()), default=30.0)
-    record = PlanRecord(int(args.duration * fastest_hz * 1.1) + 1000)
+    capacity = int(args.duration * fastest_hz * 1.1) + 1000
+    record = PlanRecord(capacity)
+    trace = LoopTrace(list(config.sensors), capacity)
+    install(trace)
 
-    def on_plan(_frame_set, plan, latency_s: float) -> None:
-        record.add(time.monotonic() - start, latency_s, plan.aimed)
+    def on_plan(frame_set, plan, latency_s: float) -> None:
+        now_s = time.monotonic()
+        record.add(now_s - start, latency_s, plan.aimed)
+        trace.add(frame_set, now_s)
 
     app = App(config, environ={}, on_plan=on_plan)
     start = time.monotonic()
     app.start()
     started = time.monotonic()
     service_cpu0, threads_cpu0, helpers_cpu0 = cpu_s(), thread_cpu_s(), helper_cpu_s()
-    busy0, total0 = machine_jiffies()
+    sched0, faults0 = thread_schedstat_s(), page_faults()
+    busy0, total0, stolen0 = machine_jiffies()
     rss: list[tuple[float, float]] = []
     helpers_rss: dict[str, list[tuple[float, float]]] = {name: [] for name in HELPERS}
     profile_at_s = max(0.0, args.duration / 2 - args.profile / 2) if args.profile else None
@@ -311,7 +355,8 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     sample(time.monotonic() - start)
     wall_s = time.monotonic() - started
     service_cpu, threads_cpu, helpers_cpu = cpu_s(), thread_cpu_s(), helper_cpu_s()
-    busy1, total1 = machine_jiffies()
+    sched, faults1 = thread_schedstat_s(), page_faults()
+    busy1, total1, stolen1 = machine_jiffies()
     app.stop()
     profile = None
     if profiler is not None:
@@ -321,11 +366,14 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     if recording is not None and not args.recording:
         shutil.rmtree(recording, ignore_errors=True)
     result = figures(app, config, record, args)
+    frames_per_sensor = None if recording is None else (
+        len(list(recording.glob("*.npz"))) // max(len(app.names), 1))
+    rows, first_seq = trace.filled()
     result.update({
         "mode": mode,
         "recording": None if recording is None else {
             "path": str(recording), "made_from": recording_note(recording),
-            "frames_per_sensor": len(list(recording.glob("*.npz"))) // max(len(app.names), 1),
+            "frames_per_sensor": frames_per_sensor,
             "replay_latency_s": args.replay_latency, "replay_jitter_s": args.replay_jitter},
         "cpu_percent_of_one_core": {
             "service": round(100 * (service_cpu - service_cpu0) / wall_s, 1),
@@ -335,7 +383,15 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
             "helpers": {name: round(100 * (seconds - helpers_cpu0.get(name, 0.0)) / wall_s, 1)
                         for name, seconds in helpers_cpu.items()},
         },
+        "run_queue_wait_percent": {
+            name: round(100 * (waited - sched0.get(name, (0.0, 0.0))[1]) / wall_s, 1)
+            for name, (_, waited) in sorted(sched.items())
+            if waited - sched0.get(name, (0.0, 0.0))[1] >= 0.0005 * wall_s},
+        "page_faults_per_s": {"minor": round((faults1[0] - faults0[0]) / wall_s, 1),
+                              "major": round((faults1[1] - faults0[1]) / wall_s, 2)},
+        "loop_trace": summarize(rows, first_seq, frames_per_sensor, trace.missed),
         "machine_busy_percent": round(100 * (busy1 - busy0) / max(total1 - total0, 1), 1),
+        "machine_stolen_percent": round(100 * (stolen1 - stolen0) / max(total1 - total0, 1), 1),
         "gil_profile": profile,
         "rss_mib": rss,
         "station_rss_mib": helpers_rss["sim-station"],
@@ -574,6 +630,9 @@ def summary(result: dict) -> dict:
             "rss_slope_after_warmup_mib_per_min": result["rss_slope_after_warmup_mib_per_min"],
             "cpu_service_percent": cpu["service"], "cpu_helpers_percent": cpu["helpers"],
             "machine_busy_percent": result["machine_busy_percent"],
+            "machine_stolen_percent": result["machine_stolen_percent"],
+            "slowest_1_percent_ms": (result["loop_trace"].get("slowest_1_percent")
+                                     or {}).get("mean_ms"),
             "gil_lock_held_share": (result["gil_profile"] or {}).get("lock_held_share"),
             "faults": result["faults"]}
 
