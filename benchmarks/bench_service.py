@@ -390,6 +390,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "page_faults_per_s": {"minor": round((faults1[0] - faults0[0]) / wall_s, 1),
                               "major": round((faults1[1] - faults0[1]) / wall_s, 2)},
         "loop_trace": summarize(rows, first_seq, frames_per_sensor, trace.missed),
+        "gc_pauses": trace.gc_figures(),
         "machine_busy_percent": round(100 * (busy1 - busy0) / max(total1 - total0, 1), 1),
         "machine_stolen_percent": round(100 * (stolen1 - stolen0) / max(total1 - total0, 1), 1),
         "gil_profile": profile,

@@ -5,9 +5,10 @@ say what the slowest plans spent. This trace times every frame set at each hand-
 in the benchmark's process only: `install()` wraps four of the loop's methods (the
 crop on arrival, the mailbox put, the planning stage's step, and reads the perception
 stage's own clock readings from what it hands on) before the service starts, and
-`add()` (from the App's `on_plan` hook) turns one frame set's readings into one row.
-Each wrap costs two clock readings and a store into arrays allocated before the run,
-so the trace neither slows the loop measurably nor shows as growth of its memory.
+`add()` (from the App's `on_plan` hook) turns one frame set's readings into one row;
+`gc.callbacks` times the collector's pauses. Each wrap costs two clock readings and a
+store into arrays allocated before the run, so the trace neither slows the loop
+measurably nor shows as growth of its memory.
 
 A plan's latency (oldest frame's trigger to the plan decision) is cut into SEGMENTS
 that add up to it:
@@ -24,6 +25,7 @@ that add up to it:
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 
@@ -56,6 +58,25 @@ class LoopTrace:
         self.missed = 0
         self._count = 0
         self._lock = threading.Lock()
+        #: per generation: collections, seconds in them, the longest
+        self.gc_pauses = {generation: [0, 0.0, 0.0] for generation in range(3)}
+        self._gc_started_s = 0.0
+
+    def on_gc(self, phase: str, info: dict) -> None:
+        """gc.callbacks: the collector's pauses (it holds the interpreter lock)."""
+        if phase == "start":
+            self._gc_started_s = time.perf_counter()
+            return
+        pause_s = time.perf_counter() - self._gc_started_s
+        pauses = self.gc_pauses[info["generation"]]
+        pauses[0] += 1
+        pauses[1] += pause_s
+        pauses[2] = max(pauses[2], pause_s)
+
+    def gc_figures(self) -> dict:
+        return {str(generation): {"collections": count, "total_ms": round(total * 1000, 1),
+                                  "max_ms": round(longest * 1000, 2)}
+                for generation, (count, total, longest) in self.gc_pauses.items()}
 
     # --- readings, from the service's threads -------------------------------------------
 
@@ -139,6 +160,7 @@ def install(trace: LoopTrace) -> None:
     FrameCrops.add = traced_add
     Mailbox.put = traced_put
     PerceptionWorker.plan = traced_plan
+    gc.callbacks.append(trace.on_gc)
 
 
 def summarize(rows: np.ndarray, first_seq: np.ndarray, frames_per_loop: int | None,
