@@ -34,6 +34,7 @@ from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, Plan, ServiceState
 from edge.service.acquisition import Acquisition, LatestFrames
+from edge.service.allocator import keep_freed_memory
 from edge.service.blackbox import BlackBox, SnapshotRefused
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
@@ -209,6 +210,11 @@ class App:
         from edge.boomlink import BoomLink
         from edge.perception import create_segmenter
         from edge.planning import TargetGate
+
+        # before any frame is allocated: a frame set's memory serves the next one
+        kept = keep_freed_memory()
+        if kept:
+            log.info("malloc keeps freed memory: %s set", ", ".join(kept))
 
         try:
             self.metrics_port = self.metrics.serve(config.metrics.host, config.metrics.port)
