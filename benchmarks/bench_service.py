@@ -34,7 +34,9 @@ machine's host. `--profile S` samples the interpreter lock with py-spy for S sec
 the middle of the run (`pip install .[bench]`): samples by thread and the functions
 holding it.
 `--priority N` runs it at nice N in a scheduler group of its own (see `take_priority`);
-the nice levels it ran at are in the figures either way. The metrics endpoint and the
+the nice levels it ran at are in the figures either way. `--realtime P` runs the
+service with `service.realtime_priority = P` (the frame path's threads at SCHED_FIFO,
+as the production config has them; the figures record the value). The metrics endpoint and the
 operator page listen on ports the system picks.
 
     .venv/bin/python benchmarks/bench_service.py --duration 300 [--mode both|replay|sim]
@@ -315,6 +317,9 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     if mode == "replay":
         recording = ensure_recording(args)
         config = replay_config(config, recording, args)
+    if args.realtime is not None:
+        config = config.model_copy(update={"service": config.service.model_copy(
+            update={"realtime_priority": args.realtime})})
     fastest_hz = max((sensor.rate_hz for sensor in config.sensors.values()), default=30.0)
     capacity = int(args.duration * fastest_hz * 1.1) + 1000
     record = PlanRecord(capacity)
@@ -330,6 +335,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     start = time.monotonic()
     app.start()
     started = time.monotonic()
+    trace.begin()
     service_cpu0, threads_cpu0, helpers_cpu0 = cpu_s(), thread_cpu_s(), helper_cpu_s()
     sched0, faults0 = thread_schedstat_s(), page_faults()
     busy0, total0, stolen0 = machine_jiffies()
@@ -390,7 +396,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "page_faults_per_s": {"minor": round((faults1[0] - faults0[0]) / wall_s, 1),
                               "major": round((faults1[1] - faults0[1]) / wall_s, 2)},
         "loop_trace": summarize(rows, first_seq, frames_per_sensor, trace.missed),
-        "gc_pauses": trace.gc_figures(),
+        "gc_pauses": trace.gc_figures(start),
         "machine_busy_percent": round(100 * (busy1 - busy0) / max(total1 - total0, 1), 1),
         "machine_stolen_percent": round(100 * (stolen1 - stolen0) / max(total1 - total0, 1), 1),
         "gil_profile": profile,
@@ -432,6 +438,7 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         "priority": priority(),
         "duration_s": args.duration,
         "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
+        "realtime_priority": config.service.realtime_priority,
         "frames": frames,
         "frame_rate_hz": {name: round((count or 0) / args.duration, 1)
                           for name, count in frames.items()},
@@ -529,6 +536,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="run at this nice level in a scheduler group of its own "
                              "(a new session whose autogroup gets the same nice; "
                              "negative needs root)")
+    parser.add_argument("--realtime", type=int, choices=range(100), default=None,
+                        metavar="0-99", help="service.realtime_priority for the run "
+                        "(default: the config's): the frame path's threads at SCHED_FIFO")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--results", type=Path, default=RESULTS_DIR,
                         help="write the run's figures as one new file in this directory")

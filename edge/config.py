@@ -493,6 +493,8 @@ class ServiceConfig(Section):
     reconnect_max_s: PositiveFloat = 5.0
     stall_reconnect_s: PositiveFloat = 3.0
     status_interval_s: PositiveFloat = 0.1
+    #: SCHED_FIFO priority of the threads on a frame's path (0: normal scheduling)
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 0
 
     @model_validator(mode="after")
     def _check(self) -> ServiceConfig:

@@ -38,6 +38,7 @@ from edge.config import Config
 from edge.metrics import Metrics
 from edge.model import Frame
 from edge.service.heartbeat import Heartbeats
+from edge.service.realtime import enter_realtime
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +163,7 @@ class Acquisition(threading.Thread):
         return thread
 
     def run(self) -> None:
+        enter_realtime(self._service.realtime_priority)
         failures = 0
         try:
             while not self._halt.is_set():

@@ -41,6 +41,7 @@ from edge.service.mailbox import Mailbox
 from edge.service.notify import Notifier
 from edge.service.perception import STAGES as PERCEPTION_STAGES
 from edge.service.perception import PerceptionWorker
+from edge.service.realtime import enter_realtime
 from edge.service.residual import ResidualWorker
 from edge.service.stop_budget import StopBudget
 from edge.service.summary import RunRecord, summary_lines
@@ -555,6 +556,7 @@ class App:
 
 
     def _sync_loop(self, frames: LatestFrames, mailbox: Mailbox[FrameSet]) -> None:
+        enter_realtime(self.config.service.realtime_priority)
         sync = FrameSynchronizer(self.config.service.sync_tolerance_s,
                                  lambda sensor: self.metrics.drop(sensor, "sync_miss"))
         while not self._stop.is_set():

@@ -46,6 +46,7 @@ from edge.model import Frame, FrameSet, FusedCloud, Plan, Segmentation
 from edge.perception.fusion import FrameCrop, crop_frame
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
+from edge.service.realtime import enter_realtime
 
 log = logging.getLogger(__name__)
 
@@ -83,13 +84,14 @@ class Stage(threading.Thread, Generic[T]):
     """A pipeline thread: the newest item from `inbox` through `step`, heartbeat each
     way. An exception in `step` costs that item's frame set only (counted, logged by
     `on_error`). `frame_set_of`: the frame set an item is of (its age, its drops);
-    `deadline_s` None: no item gives way to a newer one for age (it is the newest)."""
+    `deadline_s` None: no item gives way to a newer one for age (it is the newest);
+    `realtime_priority`: the thread's SCHED_FIFO priority (edge.service.realtime)."""
 
     def __init__(self, name: str, *, inbox: Mailbox[T], step: Callable[[T], object],
                  frame_set_of: Callable[[T], FrameSet], deadline_s: float | None,
                  on_stale: Callable[[FrameSet], None],
                  on_error: Callable[[FrameSet, Exception], None],
-                 heartbeats: Heartbeats) -> None:
+                 heartbeats: Heartbeats, realtime_priority: int = 0) -> None:
         super().__init__(name=name, daemon=True)
         self.stage = name
         self._inbox = inbox
@@ -99,6 +101,7 @@ class Stage(threading.Thread, Generic[T]):
         self._on_stale = on_stale
         self._on_error = on_error
         self._heartbeats = heartbeats
+        self._realtime_priority = realtime_priority
         self._halt = threading.Event()
         heartbeats.register(name)
 
@@ -106,6 +109,7 @@ class Stage(threading.Thread, Generic[T]):
         self._halt.set()
 
     def run(self) -> None:
+        enter_realtime(self._realtime_priority)
         while not self._halt.is_set():
             self._heartbeats.beat(self.stage)
             item = self._inbox.take(IDLE_WAIT_S)
@@ -216,10 +220,12 @@ class PerceptionWorker:
             Stage(PERCEPTION_STAGE, inbox=self.inbox, step=self._segment_into_mailbox,
                   frame_set_of=lambda frame_set: frame_set,
                   deadline_s=config.service.deadline_s, on_stale=self.drop_stale,
-                  on_error=self._failed, heartbeats=heartbeats),
+                  on_error=self._failed, heartbeats=heartbeats,
+                  realtime_priority=config.service.realtime_priority),
             Stage(PLANNING_STAGE, inbox=self._segmented, step=self.plan,
                   frame_set_of=lambda item: item.frame_set, deadline_s=None,
-                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats))
+                  on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats,
+                  realtime_priority=config.service.realtime_priority))
 
     def start(self) -> None:
         for thread in self.threads:
