@@ -39,6 +39,8 @@ SEGMENTS = ("arrival", "crop", "handover", "queued", "fusion", "segmentation",
             "to_planning", "planning")
 #: frames and frame sets remembered until their plan: a few periods are ever in flight
 RING = 512
+#: a collector pause longer than this is listed with its time
+LONG_PAUSE_S = 0.005
 
 
 class LoopTrace:
@@ -58,25 +60,41 @@ class LoopTrace:
         self.missed = 0
         self._count = 0
         self._lock = threading.Lock()
-        #: per generation: collections, seconds in them, the longest
+        #: per generation: collections, seconds in them, the longest; from `begin()` on
         self.gc_pauses = {generation: [0, 0.0, 0.0] for generation in range(3)}
+        #: (monotonic s, generation, ms) of the pauses over LONG_PAUSE_S, the first few
+        self.long_gc_pauses: list[tuple[float, int, float]] = []
         self._gc_started_s = 0.0
+        self._counting = False
+
+    def begin(self) -> None:
+        """Count the collector's pauses from now on (the service has started)."""
+        self._counting = True
 
     def on_gc(self, phase: str, info: dict) -> None:
         """gc.callbacks: the collector's pauses (it holds the interpreter lock)."""
         if phase == "start":
             self._gc_started_s = time.perf_counter()
             return
+        if not self._counting:
+            return
         pause_s = time.perf_counter() - self._gc_started_s
         pauses = self.gc_pauses[info["generation"]]
         pauses[0] += 1
         pauses[1] += pause_s
         pauses[2] = max(pauses[2], pause_s)
+        if pause_s > LONG_PAUSE_S and len(self.long_gc_pauses) < 20:
+            self.long_gc_pauses.append((time.monotonic(), info["generation"],
+                                        round(pause_s * 1000, 1)))
 
-    def gc_figures(self) -> dict:
-        return {str(generation): {"collections": count, "total_ms": round(total * 1000, 1),
-                                  "max_ms": round(longest * 1000, 2)}
-                for generation, (count, total, longest) in self.gc_pauses.items()}
+    def gc_figures(self, start_s: float) -> dict:
+        """Pauses per generation, and the long ones at seconds since `start_s`."""
+        return {"by_generation": {
+                    str(generation): {"collections": count, "total_ms": round(total * 1000, 1),
+                                      "max_ms": round(longest * 1000, 2)}
+                    for generation, (count, total, longest) in self.gc_pauses.items()},
+                "long": [{"at_s": round(at_s - start_s, 1), "generation": generation,
+                          "ms": ms} for at_s, generation, ms in self.long_gc_pauses]}
 
     # --- readings, from the service's threads -------------------------------------------
 
