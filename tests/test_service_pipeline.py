@@ -198,7 +198,9 @@ def test_frame_sets_are_segmented_while_one_is_planned_and_the_newest_goes_next(
         wait_until(lambda: script.segmented == [0, 1], "set 1 segmented while 0 is planned")
         assert processed == [] and stale(metrics, "left") == 0
         worker.inbox.put(frame_set(2))  # segmented while 0 is still planned: replaces 1
-        wait_until(lambda: script.segmented == [0, 1, 2], "set 2 segmented")
+        # segmented is noted before the set is handed on: wait for 2 to replace 1 (stale)
+        wait_until(lambda: script.segmented == [0, 1, 2] and stale(metrics, "left") == 1,
+                   "set 2 segmented and in 1's place")
         release.set()
         wait_until(lambda: processed == [0, 2], "sets 0 and 2 planned")
     finally:
