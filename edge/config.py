@@ -320,6 +320,7 @@ class BevConfig(Section):
     sor_max_points: Annotated[int, Field(ge=16)] = 500
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.4
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
+    grouping: Literal["centres", "boundary"] = "centres"  # edge format: how pixels group
     boundary_max: Annotated[float, Field(gt=0, lt=1)] = 0.5  # interior: boundary prob. below
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6

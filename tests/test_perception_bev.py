@@ -105,7 +105,7 @@ def test_edge_format_model_separates_two_touching_blocks(tmp_path: Path) -> None
         model.with_name("fixed.card.json").read_text())["sha256"]
 
 
-def test_a_boundary_plane_separates_blocks_whose_offsets_point_at_one_centre(
+def test_boundary_grouping_separates_blocks_whose_offsets_point_at_one_centre(
         tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from bev_support import edge_model, edge_planes
@@ -119,12 +119,15 @@ def test_a_boundary_plane_separates_blocks_whose_offsets_point_at_one_centre(
     edge[10:20, 14:16] = True  # the two pixel columns where A meets B
     planes = edge_planes(instances, [(15, 15)], 32.0, boundary=edge)
     model = edge_model(tmp_path / "boundary.onnx", planes, metres_per_pixel=RES)
-    result = BevSegmenter(_config(tmp_path, model)).segment(_cloud(points))
+    by_boundary = _config(tmp_path, model, 'grouping = "boundary"\n')
+    result = BevSegmenter(by_boundary).segment(_cloud(points))
     assert len(result.rocks) == 2
     assert _agreement(result.labels, truth) == 1.0
+    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
     planes = edge_planes(instances, [(15, 15)], 32.0, boundary=np.zeros_like(edge))
     model = edge_model(tmp_path / "no-edge.onnx", planes, metres_per_pixel=RES)
-    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
+    by_boundary = _config(tmp_path, model, 'grouping = "boundary"\n')
+    assert len(BevSegmenter(by_boundary).segment(_cloud(points)).rocks) == 1
 
 
 def test_boundary_targets_mark_where_instances_touch_not_where_background_begins() -> None:
@@ -193,6 +196,8 @@ def test_model_cards_that_do_not_fit_are_refused_with_one_line(tmp_path: Path) -
     assert "model takes channels ['height', 'colour'], the pipeline makes only" in _refusal(
         tmp_path, odd)
     plain = edge_model(tmp_path / "plain.onnx", planes, metres_per_pixel=RES)
+    assert "grouping = 'boundary' needs a model with the boundary plane" in _refusal(
+        tmp_path, plain, 'grouping = "boundary"\n')
     card = json.loads(plain.with_name("plain.card.json").read_text())
     card["outputs"] = ["foreground", "boundary"]
     plain.with_name("plain.card.json").write_text(json.dumps(card))

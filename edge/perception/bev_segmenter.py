@@ -2,8 +2,9 @@
 
     fused cloud -> `bev.project` (height, intensity, density; the inverse point map)
                 -> ONNX model (onnxruntime, one session for the process's life)
-                -> instance map (`instance_decode`, by the card's `format` and
-                   `outputs`: centres and offsets, or the instance-boundary plane)
+                -> instance map (`instance_decode`, by the card's `format`; an `edge`
+                   model's by centres and offsets, or by its boundary plane when
+                   `[pipeline.bev] grouping = "boundary"`)
                 -> each point takes its pixel's instance, or below the pixel's top
                    layer the nearest top-layer point's (`mask_refine`)
                 -> rocks (`centroids` V2 or V1)
@@ -76,6 +77,10 @@ class BevSegmenter:
                 raise CardError(f"{path}: an edge-format card's outputs are "
                                 f"{list(EDGE_OUTPUTS)} or {list(BOUNDARY_OUTPUTS)}, not "
                                 f"{list(card.outputs)}")
+            if (card.format == "edge" and params.grouping == "boundary"
+                    and card.outputs != BOUNDARY_OUTPUTS):
+                raise CardError(f"{path}: pipeline.bev.grouping = 'boundary' needs a model "
+                                f"with the boundary plane (outputs {list(BOUNDARY_OUTPUTS)})")
         except CardError as exc:
             raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self.card: ModelCard = card
@@ -109,7 +114,7 @@ class BevSegmenter:
         timing["inference"], last = (now - last) * 1e3, now
         occupied = bev.counts > 0
         params = self._params
-        if self.card.format == "edge" and self.card.outputs == BOUNDARY_OUTPUTS:
+        if self.card.format == "edge" and params.grouping == "boundary":
             instances = decode_edge_boundaries(outputs[0][0], occupied,
                                                foreground_min=params.foreground_min,
                                                boundary_max=params.boundary_max,

@@ -5,7 +5,7 @@ foreground and centre-heatmap logits, offsets (row, col) from each pixel to its
 instance's centre in units of the card's `offset_scale_px`. Centres are heatmap peaks
 (the maximum of their 5 x 5 neighbourhood, at least `centre_min`); every foreground
 pixel joins the centre nearest to where its offset points (Panoptic-DeepLab's
-grouping). A model with the fifth, instance-boundary plane (`BOUNDARY_OUTPUTS`) is
+grouping). A model with the fifth, instance-boundary plane (`BOUNDARY_OUTPUTS`) may be
 grouped by it instead (`decode_edge_boundaries`): the foreground away from boundaries
 (probability under `boundary_max`) falls into 4-connected pieces, one instance each,
 and the rest of the foreground joins them by a watershed on the boundary probability
