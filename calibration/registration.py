@@ -27,7 +27,7 @@ import numpy as np
 import open3d as o3d
 
 from calibration.model import CalibrationError
-from calibration.zero_adjust import View, ZeroAdjustError, ZeroAdjustment, zero_adjust
+from calibration.zero_adjust import ZeroAdjustError, ZeroAdjustment, zero_adjust
 from edge.config import CalibrationConfig, GrateConfig
 
 reg = o3d.pipelines.registration
@@ -170,17 +170,19 @@ class Prepared:
         self._sparse: dict[tuple[float, int], o3d.geometry.PointCloud] = {}
         self._features: dict[float, reg.Feature] = {}
         self._grate: dict[str, ZeroAdjustment | None] = {}
-        #: the raw points as the zero adjustments read them (thinned once, shared)
-        self.view = View(points_m, np.zeros(3))
 
     def grate(self, config: CalibrationConfig, grate: GrateConfig) -> ZeroAdjustment | None:
         """This sensor's own zero adjustment (its view alone), None where it finds no grate
         or no bars (computed once: every partner uses it)."""
         if "grate" not in self._grate:
             try:
-                # the raw points, as the fused zero adjustment reads them: the outlier
-                # removal drops the sparse points seen through the openings
-                found = zero_adjust([self.view], config, grate=grate)
+                # the cleaned base, not the raw points the fused zero adjustment reads: for
+                # one sensor alone the sparse points the outlier removal drops (deck edges,
+                # rock faces) make a deck beside the grate read as seen through (station
+                # 29 of seed 2027, the reference sensor: raw points 8 % of the deck's area,
+                # two planes, no hint; the base: the bar tops), while the grate's openings
+                # keep enough points for one view
+                found = zero_adjust([(self.base_m, np.zeros(3))], config, grate=grate)
                 self._grate["grate"] = found if found.bars_found else None
             except ZeroAdjustError:
                 self._grate["grate"] = None

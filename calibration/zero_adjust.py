@@ -326,49 +326,14 @@ def _thin(points_m: np.ndarray, voxel_m: float) -> np.ndarray:
     return np.asarray(cloud.voxel_down_sample(voxel_m).points)
 
 
-class View:
-    """One sensor's points and its position, both in one frame, thinned once per voxel size.
-
-    A sensor's own zero adjustment (registration's grate starts) and the fused one
-    read the same raw points at the same voxel sizes; `moved` carries the thinned
-    points into the reference frame with the raw ones (a voxel average moves with
-    its points), so each sensor's cloud is thinned once, not once per zero
-    adjustment and use (full frames: 0.1-0.25 CPU s per thinning of 300k points).
-    """
-
-    def __init__(self, points_m: np.ndarray, camera_m: np.ndarray,
-                 thinned: dict[float, np.ndarray] | None = None) -> None:
-        self.points_m = points_m
-        self.camera_m = np.asarray(camera_m, dtype=float)
-        self._thinned = dict(thinned or {})
-
-    def thinned(self, voxel_m: float) -> np.ndarray:
-        """The points voxel-averaged at `voxel_m`: from the finest cached thinning finer
-        than that, else from the raw points."""
-        if voxel_m not in self._thinned:
-            finer = [v for v in self._thinned if v < voxel_m]
-            source = self._thinned[max(finer)] if finer else self.points_m
-            self._thinned[voxel_m] = _thin(source, voxel_m)
-        return self._thinned[voxel_m]
-
-    def moved(self, transform: np.ndarray) -> View:
-        """This view in another frame (`transform` maps this frame into it)."""
-        def move(points: np.ndarray) -> np.ndarray:
-            return points @ transform[:3, :3].T + transform[:3, 3]
-        return View(move(self.points_m), move(self.camera_m[None])[0],
-                    {voxel: move(points) for voxel, points in self._thinned.items()})
-
-
-def zero_adjust(views: Sequence[View | tuple[np.ndarray, np.ndarray]],
-                config: CalibrationConfig, *,
+def zero_adjust(views: Sequence[tuple[np.ndarray, np.ndarray]], config: CalibrationConfig, *,
                 grate: GrateConfig, up_hint: np.ndarray | None = None,
                 x_hint: np.ndarray | None = None,
                 origin_m: np.ndarray | None = None,
                 top_hint_m: np.ndarray | None = None) -> ZeroAdjustment:
     """The world frame on the grate, from every sensor's points in the reference frame.
 
-    `views` holds (points, sensor position), both in the reference frame, or `View`s
-    of them (whose thinned points are kept for the next use).
+    `views` holds (points, sensor position), both in the reference frame.
     `up_hint` / `x_hint` are the expected world z / x in the reference frame
     (from a rough mounting pose); without them up is the largest plane's normal
     and x the reference camera's x. `origin_m` (x, y, z in the grate-centred
@@ -378,12 +343,7 @@ def zero_adjust(views: Sequence[View | tuple[np.ndarray, np.ndarray]],
     is that of its openings (the station floor around it is often flush with the
     bars).
     """
-    views = [view if isinstance(view, View) else View(*view) for view in views]
-    # the sensors' raw points thinned together (each sensor's own voxel averages,
-    # averaged again, left the grate top 0.2-0.4 mm further off on 4 of 6 tuning
-    # stations), a single view's from its cache
-    thinned = views[0].thinned(config.plane_distance_m) if len(views) == 1 else _thin(
-        np.vstack([view.points_m for view in views]), config.plane_distance_m)
+    thinned = _thin(np.vstack([points for points, _ in views]), config.plane_distance_m)
     search_voxel_m = _SEARCH_VOXELS * config.plane_distance_m
     sparse = _thin(thinned, search_voxel_m)
     if up_hint is None:
@@ -413,8 +373,8 @@ def zero_adjust(views: Sequence[View | tuple[np.ndarray, np.ndarray]],
             f"no near-horizontal plane at least {config.min_grate_size_m} m across (of "
             f"{len(planes)} planes found): check that the sensors see the grate, the units, "
             f"and [calibration] max_tilt_deg")
-    top = _grate_top(candidates, [(view.thinned(_FOOTPRINT_CELL_M), view.camera_m)
-                                  for view in views],
+    top = _grate_top(candidates, [(_thin(points, _FOOTPRINT_CELL_M), camera)
+                                  for points, camera in views],
                      grate, config.min_grate_size_m, x_hint, top_hint_m)
     z_axis, centroid, rmse = _fit_plane(top.points, up)
     near = np.abs((thinned - centroid) @ z_axis) <= config.plane_distance_m
@@ -425,7 +385,7 @@ def zero_adjust(views: Sequence[View | tuple[np.ndarray, np.ndarray]],
     u, v = _in_plane_basis(z_axis, x_hint)
     basis = np.stack([u, v], axis=1)
     footprint = _Footprint((inliers - centroid) @ basis, grate, config.min_grate_size_m)
-    holes = _openings([(view.thinned(_HOLE_VOXEL_M), view.camera_m) for view in views],
+    holes = _openings([(_thin(points, _HOLE_VOXEL_M), camera) for points, camera in views],
                       centroid, z_axis, basis)
     holes = holes[footprint.in_openings(holes)]
     region = holes if len(holes) >= _MIN_HOLE_POINTS else (inliers - centroid) @ basis

@@ -171,9 +171,8 @@ def solve(clouds: dict[str, SensorCloud], config: Config,
     # sparse points seen through the openings far below, and the bar tops are the plane
     # seen through (tuning seeds 100-103, ten stations: 5-10 % less of the grate's
     # footprint read as looked through; two held-out flush-floor stations fell below
-    # the 8 % that a grate needs); each sensor's raw points thinned once, for its own zero
-    # adjustment (the grate starts) and this one
-    views = [prepared[name].view.moved(transform)
+    # the 8 % that a grate needs)
+    views = [(world_points(clouds[name].points_m, transform), transform[:3, 3])
              for name, (transform, _, _) in registered.items()]
     hints: dict[str, np.ndarray] = {}
     own = prepared[reference].grate(limits, config.site.grate)
