@@ -51,9 +51,9 @@ _FINAL_SOURCE_POINTS = 80_000
 #: far below the bar tops (the bars' sides; not the floor seen through the openings) to
 #: this far above (the rocks). Far surfaces (a deck or floor below, 5-6 m from the
 #: sensors) carry range noise that grows with the square of the range, along oblique
-#: rays, which tilts their normals: on the deck stations of tuning seeds 100-102 the
-#: whole clouds left the relative pose tilted 0.02-0.035 deg (1.1-2.0 mm at the sensor),
-#: the grate region 0.006-0.019 deg (0.29-0.86 mm) at a fifth of the CPU. A region from
+#: rays, which tilts their normals: on four deck stations of tuning seeds 100-102 the
+#: whole clouds left the relative pose 0.011-0.035 deg off (0.68-2.0 mm at the sensor),
+#: the grate region 0.006-0.019 deg (0.28-0.86 mm) at a fifth of the CPU. A region from
 #: each sensor's own grate box alone (different edges for the two clouds) with 0.1 m
 #: margin ended 1.6-6 mm off: the region is one box, cut from both clouds alike
 _REGION_MARGIN_M = 0.3
