@@ -248,6 +248,18 @@ def test_the_children_end_when_their_parent_is_killed(tmp_path):
     assert not alive
 
 
+def _stopped_within(pid: int, wait_s: float) -> bool:
+    """Whether every thread of `pid` is stopped (state T) within `wait_s`: a group stop
+    reaches each thread of a process on its own way back to user space."""
+    deadline_s = time.monotonic() + wait_s
+    while True:
+        states = [(task / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                  for task in Path(f"/proc/{pid}/task").iterdir()]
+        if all(state in "Tt" for state in states) or time.monotonic() >= deadline_s:
+            return all(state in "Tt" for state in states)
+        time.sleep(0.01)
+
+
 def _running(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -269,8 +281,10 @@ def test_a_child_that_does_not_answer_is_a_timeout_and_its_late_answer_is_passed
         process = station._process  # noqa: SLF001
         os.kill(process.pid, signal.SIGSTOP)
         try:
+            assert _stopped_within(process.pid, 30.0), "the child's threads did not stop"
             with pytest.raises(FrameTimeout, match="did not answer"):
                 station.frame("left", pose, seq=1, timestamp_s=0.0)
+            assert _stopped_within(process.pid, 0.0), "the child was resumed meanwhile"
         finally:
             os.kill(process.pid, signal.SIGCONT)
             monkeypatch.undo()
