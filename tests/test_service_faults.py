@@ -52,8 +52,11 @@ for_s = 4.0
     with running(config) as (app, bus):
         wait_for(lambda: ServiceState.FAULT in bus.states_since_ok(), PATIENT_S, "FAULT")
         fault_targets = bus.targets_by_state().get(ServiceState.FAULT, 0)
-        wait_for(lambda: bus.states_since_ok()[-1] in SEEING, PATIENT_S,
-                 "recovery after both replugged")
+        # each sensor reconnects on its own thread's retry: under load one comes back
+        # seconds after the other, the state DEGRADED between
+        wait_for(lambda: bus.states_since_ok()[-1] in SEEING and all(
+            counter(app, "rockbreaker_sensor_reconnects_total", sensor=sensor) >= 1
+            for sensor in ("left", "right")), PATIENT_S, "recovery after both replugged")
     assert fault_targets == 0
     assert bus.targets_by_state().get(ServiceState.FAULT, 0) == 0
     for sensor in ("left", "right"):
