@@ -218,8 +218,7 @@ class Prepared:
             cloud = self.at(voxel_m)
             count = len(cloud.points)
             if count > most:
-                keep = np.arange(most) * count // most
-                cloud = cloud.select_by_index(keep.tolist())
+                cloud = cloud.select_by_index(_even_stride(count, most).tolist())
             self._sparse[voxel_m, most] = cloud
         return self._sparse[voxel_m, most]
 
@@ -301,6 +300,10 @@ def midway(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     half[:3, 3] = delta[:3, 3] / 2
     return a @ half
 
+
+def _even_stride(count: int, most: int) -> np.ndarray:
+    """`most` indices of `count` items at an even stride (the first always kept)."""
+    return np.arange(most) * count // most
 
 @dataclass(frozen=True)
 class Region:
@@ -384,7 +387,7 @@ def refine_both_ways(source: Prepared, target: Prepared, init: np.ndarray,
             return cloud.sparse(voxel_m, most) if most else cloud.at(voxel_m)
         keep = kept(cloud, voxel_m)
         if most and len(keep) > most:
-            keep = keep[np.arange(most) * len(keep) // most]
+            keep = keep[_even_stride(len(keep), most)]
         return cloud.at(voxel_m).select_by_index(keep.tolist())
 
     def one_way(moving: Prepared, fixed: Prepared, start: np.ndarray) -> np.ndarray:
