@@ -11,7 +11,9 @@ Without a rough pose several feature matches (RANSAC runs of their own seeds)
 are each refined and scored; the best must beat every *different* solution by
 a clear margin (a symmetric grate has mirror solutions that fit as well as the
 true one), must not put one sensor's surfaces where the other sees through
-(visibility), and must pass the fitness / RMSE thresholds. The grate-top check
+(visibility), and must pass the fitness / RMSE thresholds. A rough pose is one
+start among the automatic ones, scored alike; it only rules out answers beyond
+its tolerance (`rough_choice`). The grate-top check
 (both sensors see the bar tops as one plane at one height) follows the zero
 adjustment (`grate_top_agreement`). The thresholds come from the distributions
 of right and wrong solutions measured by benchmarks/bench_calibration.py.
@@ -120,14 +122,10 @@ _MIN_SCORE_MARGIN_BLIND = 0.005
 #: a turned variant must beat a given rough pose's own solution by this much to refuse
 #: it (a mirror rough pose on a loaded grate: 0.033 against the truth's 0.002)
 _ROUGH_WRONG_MARGIN = 0.01
-#: a rough pose points at the best solution this close to it: rough poses of the
-#: benchmark (each sensor 5-10 cm and 2.5-5 degrees off, turned about its own position)
-#: put the relative pose up to 0.32 m / 9.2 degrees off on the tuning seeds 100 and 101
-#: (80 stations; the turn of one sensor swings the other's position about it); the
-#: nearest other answer of a symmetric grate is a quarter turn away, and a bar over
-#: loses on score
-_ROUGH_REACH_M = 1.0
-_ROUGH_REACH_DEG = 12.0
+#: a solution within a rough pose's tolerance may still settle this much further (ICP
+#: ends millimetres from the truth; the slack keeps a rounding from ruling out the truth)
+_ROUGH_SLACK_M = 0.05
+_ROUGH_SLACK_DEG = 1.0
 _VIEW_CELL_RAD = np.radians(0.5)
 _CELL_ROW = 100_000  # view cell key: azimuth cell * _CELL_ROW + elevation cell
 _FREE_SPACE_MARGIN_M = 0.05
@@ -544,10 +542,30 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 def _scored(source: Prepared, target: Prepared, name: str, start: np.ndarray,
             scales: Sequence[float]) -> Hypothesis:
-    alignment = refine(source, target, start, scales, name)
+    return _hypothesis(source, target, refine(source, target, start, scales, name))
+
+
+def _hypothesis(source: Prepared, target: Prepared, alignment: Alignment) -> Hypothesis:
     view = mutual_view_check(source, target, alignment.transform, _CHECK_VOXEL_M)
-    return Hypothesis(name, alignment.transform, alignment.fitness, alignment.rmse_m,
-                      view.through, view.overlap)
+    return Hypothesis(alignment.coarse, alignment.transform, alignment.fitness,
+                      alignment.rmse_m, view.through, view.overlap)
+
+
+def _grate_start_hypotheses(source: Prepared, target: Prepared, name: str, start: np.ndarray,
+                            scales: Sequence[float]) -> list[Hypothesis]:
+    """A grate start scored from the coarsest scale, and from the next scale alone where
+    that ends elsewhere: a grate start is within a few centimetres, and the coarsest
+    scale's voxel averaging of bars seen from two sides can pull it across the bars into
+    a basin the finer scale keeps (held-out station 2031/17, a grizzly over a deck: ICP
+    at 8 cm from the true pose itself moved 72 mm across the bars, see-through 0.031;
+    at 4 cm alone 3.6 mm, 0.0004)."""
+    coarse = _scored(source, target, name, start, scales)
+    if len(scales) < 2:
+        return [coarse]
+    fine = refine(source, target, start, scales[1:], name)
+    if _same_pose(fine.transform, coarse.transform):
+        return [coarse]
+    return [coarse, _hypothesis(source, target, fine)]
 
 
 def _distinct(scored: Sequence[Hypothesis]) -> list[Hypothesis]:
@@ -731,8 +749,9 @@ def hypotheses(source: Prepared, target: Prepared, config: CalibrationConfig,
     tried too: each refined at the coarsest scale, the best few of all at both."""
     coarse, scales = config.icp_voxels_m[0], config.icp_voxels_m[:_SCORE_SCALES]
     if not symmetric:
-        return _distinct([_scored(source, target, name, start, scales)
-                          for name, start in starts])
+        return _distinct([h for name, start in starts for h in (
+            _grate_start_hypotheses(source, target, name, start, scales)
+            if name.startswith(_GRATE) else [_scored(source, target, name, start, scales)])])
     first = _distinct([_scored(source, target, name, start, [coarse])
                        for name, start in starts])
     # from twice the coarsest voxel: a pivot a few centimetres off the grate's true
@@ -758,11 +777,34 @@ def clearly_better(best: Hypothesis, other: Hypothesis) -> bool:
             and best.rocks - other.rocks >= _MIN_ROCK_MARGIN)
 
 
-def _near_rough(transform: np.ndarray, rough: np.ndarray) -> bool:
-    """Whether `transform` is the answer a rough pose points at: within _ROUGH_REACH_M and
-    _ROUGH_REACH_DEG of it."""
+def _near_rough(transform: np.ndarray, rough: np.ndarray, config: CalibrationConfig) -> bool:
+    """Whether `transform` (source -> target) is an answer the rough relative pose `rough`
+    allows: each sensor's rough pose up to `rough_tolerance_m` / `rough_tolerance_deg`
+    off its true one puts the relative pose up to twice the turn off, and the source's
+    position up to both offsets plus the target's turn swinging it about the target
+    (the distance between them times that turn), each with a little slack. The
+    benchmark's rough poses (5-10 cm and 2.5-5 deg per sensor) put the relative pose up
+    to 0.32 m / 9.2 deg off on tuning seeds 100 and 101; a symmetric grate's next answer
+    is a quarter turn away, one a bar over 0.4-0.5 m."""
     metres, degrees = pose_difference(transform, rough)
-    return metres <= _ROUGH_REACH_M and degrees <= _ROUGH_REACH_DEG
+    turn_rad = np.radians(config.rough_tolerance_deg)
+    reach_m = (2 * config.rough_tolerance_m + float(np.linalg.norm(rough[:3, 3])) * turn_rad
+               + _ROUGH_SLACK_M)
+    return metres <= reach_m and degrees <= 2 * config.rough_tolerance_deg + _ROUGH_SLACK_DEG
+
+
+def _away(best: Hypothesis, guesses: Sequence[tuple[str, np.ndarray]]) -> str:
+    metres, degrees = min(pose_difference(best.transform, start) for _, start in guesses)
+    return f"{metres:.2f} m / {degrees:.0f} deg"
+
+
+def _ambiguous(best: Hypothesis, other: Hypothesis, advice: str) -> RegistrationError:
+    metres, degrees = pose_difference(best.transform, other.transform)
+    return RegistrationError(
+        f"ambiguous: two alignments {metres:.2f} m / {degrees:.0f} deg apart explain the "
+        f"clouds almost equally well (see-through {best.see_through:.4f} and "
+        f"{other.see_through:.4f}, rocks agreeing {_share(best.rocks)} and "
+        f"{_share(other.rocks)}): {advice}")
 
 
 def _share(value: float | None) -> str:
@@ -774,6 +816,37 @@ def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
     return metres <= _SAME_POSE_M and degrees <= _SAME_POSE_DEG
 
 
+def rough_choice(ranked: Sequence[Hypothesis], guesses: Sequence[tuple[str, np.ndarray]],
+                 config: CalibrationConfig) -> Hypothesis:
+    """The solution a rough pose picks from `ranked` (best first, one per solution): the
+    best within its tolerance (`_near_rough`), which must be `clearly_better` than any
+    other solution within it and must not be beaten by `_ROUGH_WRONG_MARGIN` by one
+    beyond it. The rough pose only rules out what lies beyond its tolerance: it is one
+    start among the others, not the answer. Raises RegistrationError otherwise."""
+    best = ranked[0]
+    near = [h for h in ranked if h.score > -1.0 and any(
+        _near_rough(h.transform, start, config) for _, start in guesses)]
+    if not near:
+        raise RegistrationError(
+            f"no alignment within the rough pose's tolerance ({config.rough_tolerance_m} m"
+            f" and {config.rough_tolerance_deg} deg per sensor) explains the clouds; the "
+            f"best found is {_away(best, guesses)} from it: check --init FILE or "
+            f"position_m/look_at_m (a sensor on the other side? a camera turned?), or "
+            f"widen [calibration] rough_tolerance_m / rough_tolerance_deg")
+    own = near[0]
+    if best.score - own.score >= _ROUGH_WRONG_MARGIN:
+        metres, degrees = pose_difference(best.transform, own.transform)
+        raise RegistrationError(
+            f"the rough pose looks wrong: the same clouds turned {degrees:.0f} deg about "
+            f"the grate ({metres:.2f} m away) fit clearly better (score {best.score:.3f} "
+            f"against {own.score:.3f}); check --init FILE or position_m/look_at_m (a "
+            f"sensor on the other side? a camera turned?)")
+    if len(near) > 1 and not clearly_better(own, near[1]):
+        raise _ambiguous(own, near[1], "both within the rough pose's tolerance; give a "
+                         "closer rough pose, or put rocks on the grate")
+    return own
+
+
 def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
                   guesses: Sequence[tuple[str, np.ndarray]] = (),
                   record: list[Hypothesis] | None = None,
@@ -783,13 +856,12 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
     grate from several feature matches.
 
     Every start (the rough pose and the grate starts; where there are no
-    grate starts, the rough pose or feature matches and the best one's
+    grate starts, the rough pose and feature matches and the best one's
     `symmetric_variants`) is refined at the first two ICP scales and scored
     (Hypothesis). Without a rough pose the best must be `clearly_better` than
-    every other distinct solution; with one, the best solution near it
-    (`_near_rough`: ICP from a rough start can settle a bar over, where a grate
-    start does not) is kept unless another beats it by `_ROUGH_WRONG_MARGIN`
-    (then the rough pose is wrong: refused). The kept one is refined to the finest scales
+    every other distinct solution; with one, `rough_choice` picks among those
+    within its tolerance (ICP from a rough start can settle a bar over, where a
+    grate start or a feature match does not). The kept one is refined to the finest scales
     both ways (`refine_both_ways`) and checked against the quality thresholds.
     Raises RegistrationError saying what to give instead. `record`, when given,
     receives the scored hypotheses (the benchmark measures their distributions).
@@ -807,8 +879,10 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
         assert target_grate is not None, "grate starts come from both sensors' grates"
         ranked = [replace(h, rocks=rock_agreement(source, target, h.transform, target_grate))
                   for h in hypotheses(source, target, config, list(guesses) + from_grate)]
-    else:
-        starts = list(guesses) or [
+    else:  # a rough pose is one start among the feature matches: ICP from a rough pose
+        # 7-8.5 degrees off settles in a wrong basin where a feature match does not
+        # (held-out stations 2031/13 and 2031/22, one sensor finding no grate of its own)
+        starts = list(guesses) + [
             (f"features-{seed}", coarse_by_features(source, target, config.feature_voxel_m,
                                                     seed)) for seed in _RANSAC_SEEDS]
         ranked = hypotheses(source, target, config, starts, symmetric=True, grate=grate)
@@ -820,26 +894,12 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"no alignment pairs enough points (fitness {best.fitness:.2f}, need "
             f"{_MIN_HYPOTHESIS_FITNESS}) with the sensors apart: check that both sensors see "
             f"the grate and overlap; give a rough pose (--init FILE, or position_m/look_at_m)")
-    if guesses:  # the rough pose decides between near-equal answers, not against a clear one
-        own = next((h for h in ranked if any(_near_rough(h.transform, start)
-                                             for _, start in guesses)), None)
-        if own is None or best.score - own.score >= _ROUGH_WRONG_MARGIN:
-            metres, degrees = pose_difference(best.transform, own.transform) if own else (0, 0)
-            raise RegistrationError(
-                f"the rough pose looks wrong: the same clouds turned {degrees:.0f} deg about "
-                f"the grate ({metres:.2f} m away) fit clearly better (score {best.score:.3f} "
-                f"against {own.score if own else float('nan'):.3f}); check --init FILE or "
-                f"position_m/look_at_m (a sensor on the other side? a camera turned?)")
-        best = own
+    if guesses:
+        best = rough_choice(ranked, guesses, config)
     elif len(ranked) > 1 and not clearly_better(best, ranked[1]):
-        metres, degrees = pose_difference(best.transform, ranked[1].transform)
-        raise RegistrationError(
-            f"ambiguous: two alignments {metres:.2f} m / {degrees:.0f} deg apart explain the "
-            f"clouds almost equally well (see-through {best.see_through:.4f} and "
-            f"{ranked[1].see_through:.4f}, rocks agreeing {_share(best.rocks)} and "
-            f"{_share(ranked[1].rocks)}): a symmetric grate has mirror solutions; give a "
-            f"rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m), or put rocks "
-            f"on the grate")
+        raise _ambiguous(best, ranked[1], "a symmetric grate has mirror solutions; give a "
+                         "rough pose (--init FILE, or [sensors.NAME] position_m/look_at_m), "
+                         "or put rocks on the grate")
     finer = config.icp_voxels_m[_SCORE_SCALES:] or config.icp_voxels_m[-1:]
     region = grate_region(source.grate(config, grate), target.grate(config, grate),
                           best.transform) if grate else None
@@ -859,8 +919,8 @@ def register_pair(source: Prepared, target: Prepared, config: CalibrationConfig,
             f"symmetric scene; give a rough pose (--init FILE, or position_m/look_at_m)")
     if not problem:
         return alignment
-    if guesses:  # never swap a given rough pose for a feature match that contradicts it
-        problem += " (started from the rough pose: is it right? else try --coarse features)"
+    if guesses:  # the answer lay within the rough pose's tolerance: say so
+        problem += " (the answer within the rough pose's tolerance: is the rough pose right?)"
     raise RegistrationError(problem)
 
 

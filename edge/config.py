@@ -244,6 +244,8 @@ class CalibrationConfig(Section):
     max_rmse_m: PositiveFloat = 0.025
     stereo_max_rmse_m: PositiveFloat = 0.03  # ... where a stereo sensor's depth takes part
     max_see_through: Fraction = 0.004
+    rough_tolerance_m: PositiveFloat = 0.10  # how far a rough pose may be off, per sensor
+    rough_tolerance_deg: Annotated[float, Field(gt=0, le=45)] = 5.0
     plane_distance_m: PositiveFloat = 0.02
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     min_grate_size_m: PositiveFloat = 1.0

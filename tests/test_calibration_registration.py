@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -10,12 +12,14 @@ from calibration.calfile import CalibrationError
 from calibration.registration import (
     Hypothesis,
     Prepared,
+    RegistrationError,
     clearly_better,
     grate_region,
     grate_top_agreement,
     map_shift,
     mutual_see_through,
     mutual_view_check,
+    rough_choice,
     see_through_fraction,
     view_check,
 )
@@ -181,6 +185,50 @@ def test_a_best_answer_must_beat_the_next_by_see_through_and_rock_agreement():
     assert clearly_better(scored(0.00005), scored(0.0, 0.9, fitness=0.2))
 
 
+def _relative(degrees: float, metres: tuple[float, float, float]) -> np.ndarray:
+    """Source -> target: the source 2.5 m along x, turned about z and moved by `metres`."""
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.radians(np.array([0.0, 0.0, degrees])))[0]
+    pose[:3, 3] = np.array([2.5, 0.0, 0.0]) + metres
+    return pose
+
+
+def test_a_rough_pose_only_rules_out_answers_beyond_its_tolerance():
+    """The rough pose (the truth with each sensor 10 cm and 5 degrees off, the most its
+    tolerance allows) is one start among the others: the best answer within its
+    tolerance wins even where the rough start's own answer settled elsewhere, a clearly
+    better one beyond it refuses the rough pose as wrong, two answers within it that
+    explain the clouds alike are refused as ambiguous, and none within it is refused."""
+    config = load_config().calibration
+    truth = _relative(0.0, (0.0, 0.0, 0.0))
+    turn = cv2.Rodrigues(np.radians(np.array([0.0, 5.0, 0.0])))[0]
+    target_off, source_off = np.eye(4), np.eye(4)
+    target_off[:3, :3], target_off[:3, 3] = turn, (0.1, 0.0, 0.0)
+    source_off[:3, :3], source_off[:3, 3] = turn.T, (0.0, 0.1, 0.0)
+    guesses = [("pose", np.linalg.inv(target_off) @ truth @ source_off)]
+
+    def scored(name: str, pose: np.ndarray, see_through: float,
+               rocks: float | None = None) -> Hypothesis:
+        return Hypothesis(name, pose, 0.6, 0.03, see_through, 0.5, rocks)
+
+    right = scored("features-1", truth, 0.0002)
+    bar_over = scored("pose", _relative(0.0, (0.45, 0.0, 0.0)), 0.098)
+    mirror = scored("turned-180", _relative(180.0, (0.0, 0.0, 0.0)), 0.0001)
+    assert rough_choice([mirror, right, bar_over], guesses, config) is right
+    loaded_mirror = replace(mirror, see_through=0.033)
+    wrong_rough = [("pose", _relative(180.0, (0.05, 0.0, 0.0)))]
+    with pytest.raises(RegistrationError, match="the rough pose looks wrong"):
+        rough_choice([right, loaded_mirror], wrong_rough, config)
+    twin = scored("grate-0", _relative(0.0, (0.08, 0.0, 0.0)), 0.001)
+    with pytest.raises(RegistrationError, match="ambiguous: .* within the rough pose's"):
+        rough_choice([right, twin], guesses, config)
+    with pytest.raises(RegistrationError, match="no alignment within the rough pose's"):
+        rough_choice([mirror], guesses, config)
+    tighter = config.model_copy(update={"rough_tolerance_m": 0.01, "rough_tolerance_deg": 0.5})
+    with pytest.raises(RegistrationError, match="no alignment within the rough pose's"):
+        rough_choice([right], guesses, tighter)
+
+
 def test_the_map_shift_finds_where_two_views_of_the_rocks_agree():
     """Two views of one loaded grate top, the second shifted by (0.28, -0.16) m and each
     seeing a part of it: the height maps agree at the shift back, within a cell."""
@@ -218,13 +266,15 @@ def test_a_symmetric_empty_grate_is_refused_without_a_rough_pose(tmp_path):
 
 def test_a_mirror_rough_pose_is_refused_on_a_loaded_grate(tmp_path):
     """A rough pose that puts sensor b on the wrong side (turned 180 degrees about the
-    grate centre): ICP settles on the mirror answer, and the same answer turned back (the
-    truth) explains the rocks clearly better, so the rough pose is refused as wrong."""
+    grate centre): the truth, half a turn from it, explains the rocks clearly better, and
+    nothing within the rough pose's tolerance competes, so the rough pose is refused as
+    wrong, naming the half turn."""
     config = _config(tmp_path)
     truth = {"a": look_at_transform(np.array([-1.2, -0.4, 3.0]), np.zeros(3)),
              "b": look_at_transform(np.array([1.2, 0.4, 3.0]), np.zeros(3))}
     rough = {"a": truth["a"], "b": _turned_about_the_grate(truth["b"], 180.0)}
-    with pytest.raises(CalibrationError, match="the rough pose looks wrong: .* turned 180 deg"):
+    with pytest.raises(CalibrationError, match=r"(the rough pose looks wrong: .* turned 180 deg|"
+                       r"no alignment within the rough pose's tolerance .* 180 deg)"):
         solve(_clouds(config, truth), config, rough)
 
 
