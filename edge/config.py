@@ -302,6 +302,7 @@ class GeometricConfig(Section):
     fill_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 2.0
     merge_min_contacts: Annotated[int, Field(ge=0)] = 30
     merge_seam_max_concave: Fraction = 0.02
+    merge_min_convex_lead: Annotated[int, Field(ge=0)] = 5
     seed_plane_margin_m: NonNegativeOrInf = 0.01
     fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
 

@@ -181,8 +181,60 @@ def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys
     label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
                          np.array([float(valleys)]), True, 0.08, p.merge_overlap,
                          p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-                         p.merge_seam_max_concave)
+                         p.merge_seam_max_concave, np.array([0.0]), p.merge_min_convex_lead)
     assert bool(label[0] == label[1]) is merged
+
+
+@pytest.mark.parametrize(("lead", "merged"), [(5, True), (4, False), (-40, False)])
+def test_box_pieces_merge_over_a_concave_seam_whose_pairs_mostly_turn_away(lead, merged):
+    # 100 boundary pairs, 40 concave beyond the tolerance (more than merge_max_concave),
+    # yet their own normals turn away from each other more often than towards: one
+    # noisy boulder's seam (tuning seeds 2, 3, 5, 7), not the valley between two.
+    from edge.perception.geometric_kernels import merge_rounds
+    lo = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    hi = np.array([[0.3, 0.3, 0.3], [0.4, 0.3, 0.3]])
+    size = np.array([100.0, 100.0])
+    total = (lo + hi) / 2 * size[:, None]
+    p = _config().pipeline.geometric
+    label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
+                         np.array([40.0]), True, 0.08, p.merge_overlap,
+                         p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
+                         p.merge_seam_max_concave, np.array([float(lead)]),
+                         p.merge_min_convex_lead)
+    assert bool(label[0] == label[1]) is merged
+
+
+def test_a_seam_leads_only_by_its_clusters_own_normals():
+    # Two voxel pairs across clusters 0 | 1: one turning away (convex), one turning in;
+    # the second pair's rim voxel has no normal of its own, so it casts no vote.
+    from edge.perception.geometric_kernels import boundary_pairs
+    cells = np.array([[0.0, 0, 0], [0.02, 0, 0], [0.0, 0.02, 0], [0.02, 0.02, 0]])
+    normal = np.array([[-0.3, 0, 0.95], [0.3, 0, 0.95], [0.3, 0, 0.95], [-0.3, 0, 0.95]])
+    member = np.array([0, 1, 0, 1])
+    first, second = np.array([0, 2]), np.array([1, 3])
+    own = np.array([True, True, True, True])
+    _, _, _, lead = boundary_pairs(cells, normal, member, first, second, 0.17, own)
+    assert lead.tolist() == [1, -1]
+    own[3] = False
+    _, _, concave, lead = boundary_pairs(cells, normal, member, first, second, 0.17, own)
+    assert lead.tolist() == [1, 0] and concave.tolist() == [False, True]
+
+
+def test_only_image_normals_vote_in_a_seams_convex_lead(monkeypatch):
+    # A file cloud's voxel normals are fitted over a neighbourhood that straddles the
+    # seam itself, so its seams cast no votes; a frame's image normals do.
+    votes = []
+    real = kernels.boundary_pairs
+
+    def spy(*args):
+        votes.append(bool(args[-1].any()))
+        return real(*args)
+
+    monkeypatch.setattr(kernels, "boundary_pairs", spy)
+    cloud, _ = _segment(TOUCHING)
+    GeometricSegmenter(_config()).segment(
+        FusedCloud(0, 0.0, cloud.points_m))
+    assert votes == [True, False]
 
 
 def test_labels_index_rocks_and_rocks_hold_their_points_largest_first():
@@ -430,7 +482,8 @@ def test_box_candidates_include_every_touching_pair_once(seed, rounded):
     assert {(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(touch, 1)), strict=True)} <= pairs
 
 
-def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, small_box_m):
+def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, leads, p,
+                           small_box_m):
     """The merge rounds as the numpy array steps they were before they were compiled:
     the reference `merge_rounds` must equal, pair order and ties included."""
     from edge.perception.geometric_kernels import touching_boxes
@@ -453,7 +506,8 @@ def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, smal
         found = keys[at] == np.minimum(a, b) * count + np.maximum(a, b)
         merge = ((shared > p.merge_overlap * smaller)
                  | ((gap < p.merge_distance_m ** 2) & (shared > 0)))
-        merge &= found & (valleys[at] <= p.merge_max_concave * contacts[at])
+        merge &= found & ((valleys[at] <= p.merge_max_concave * contacts[at])
+                          | (leads[at] >= p.merge_min_convex_lead))
         merge |= (found & (valleys[at] <= p.merge_seam_max_concave * contacts[at])
                   & (contacts[at] >= p.merge_min_contacts))
         a, b, fraction = a[merge], b[merge], (shared / smaller)[merge]
@@ -476,6 +530,7 @@ def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, smal
                                 + np.maximum(left, right)[apart], return_inverse=True)
         contacts = np.bincount(where, contacts[apart], len(keys))
         valleys = np.bincount(where, valleys[apart], len(keys))
+        leads = np.bincount(where, leads[apart], len(keys))
         merged_lo, merged_hi = np.full((groups, 3), np.inf), np.full((groups, 3), -np.inf)
         np.minimum.at(merged_lo, group, lo)
         np.maximum.at(merged_hi, group, hi)
@@ -502,10 +557,13 @@ def test_compiled_merge_rounds_equal_the_numpy_rounds(seed):
     keys, where = np.unique(pairs.min(axis=1) * count + pairs.max(axis=1), return_inverse=True)
     contacts = np.bincount(where, rng.integers(1, 60, len(pairs)).astype(float), len(keys))
     valleys = np.floor(contacts * rng.choice([0.0, 0.01, 0.05, 0.5], len(keys)))
+    leads = np.round(contacts * rng.uniform(-1, 0.3, len(keys)))
     p = _config().pipeline.geometric
-    expected = _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, p, 0.08)
+    expected = _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, leads, p,
+                                      0.08)
     merged = merge_rounds(lo, hi, size, total, keys, contacts, valleys, True, 0.08,
                           p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave,
-                          p.merge_min_contacts, p.merge_seam_max_concave)
+                          p.merge_min_contacts, p.merge_seam_max_concave, leads,
+                          p.merge_min_convex_lead)
     assert len(np.unique(expected)) < count  # the case merges something
     np.testing.assert_array_equal(merged, expected)

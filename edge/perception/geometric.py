@@ -100,6 +100,7 @@ class GeometricSegmenter:
         voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
         fusion = self._fusion
+        image_normals = normals is not None
         if normals is None:  # a cloud from a file: normals on the voxel grid
             normals = voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation)
             clock.lap("normals")
@@ -109,7 +110,7 @@ class GeometricSegmenter:
         voxels.neighbours(p.search_radius_m)
         roots = voxels.flood_fill(order, p)
         clock.lap("flood_fill")
-        voxel_label = _post_process(voxels, roots, p, voxels.contacts)
+        voxel_label = _post_process(voxels, roots, p, voxels.contacts, image_normals)
         clock.lap("post_process")
         node = voxels.node_of_point
         labelled = node >= 0
@@ -320,8 +321,11 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
 
 
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
-                  contacts: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+                  contacts: tuple[np.ndarray, np.ndarray], image_normals: bool = True
+                  ) -> np.ndarray:
     """Cluster index per voxel after the merges, -1 where the cluster is too small.
+    `image_normals`: the voxels' normals came with the cloud (organized frames), so their
+    seams' pairs vote in the convex-lead rule (`_merge_clusters`).
 
     With `fragment_rounds` 0 this is the paper's rule: every cluster takes part in the box
     merges and those still under `min_cluster_points` are dropped. Otherwise the
@@ -336,7 +340,7 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
     first, second = contacts
     if p.fragment_rounds == 0:
         label = _merge(voxels.position_m, voxels.normal, member, first, second,
-                       voxels.voxel_m, p)
+                       voxels.voxel_m, p, np.isfinite(voxels.normal[:, 0]) & image_normals)
         kept = np.bincount(label) >= p.min_cluster_points
         label = np.where(kept[label], label, -1)
     else:
@@ -351,8 +355,9 @@ def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
             # of slivers and specks (fragments with normals of their own) are left out.
             seam_normal = np.where(core[:, None], voxels.normal, np.where(
                 np.isnan(voxels.normal[:, :1]), voxels.unmasked_normal, np.nan))
+            own = core & np.isfinite(voxels.normal[:, 0]) & image_normals
             merged = _merge_clusters(voxels.position_m[core], compact, voxels.position_m,
-                                     seam_normal, label, first, second, voxels.voxel_m, p)
+                                     seam_normal, own, label, first, second, voxels.voxel_m, p)
             label = np.where(label >= 0, merged[np.maximum(label, 0)], -1)
     kept = label >= 0
     label[kept] = _dense(label[kept])
@@ -368,17 +373,21 @@ def _dense(ids: np.ndarray) -> np.ndarray:
 
 
 def _merge(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
-           second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
+           second: np.ndarray, voxel: float, p: GeometricConfig,
+           own: np.ndarray | None = None) -> np.ndarray:
     """Merged cluster per voxel (`_merge_rounds`), the seams read from the `first`/`second`
-    voxel pairs between the clusters' own voxels."""
+    voxel pairs between the clusters' own voxels; the convex lead from the pairs of `own`
+    voxels (default: those with a normal)."""
     count = int(member.max()) + 1
-    return _merge_rounds(cells, member, count, _seams(cells, normal, member, first, second,
-                                                      count, p), voxel, p)[member]
+    own = np.isfinite(normal[:, 0]) if own is None else own
+    return _merge_rounds(cells, member, count, _seams(cells, normal, own, member, first,
+                                                      second, count, p), voxel, p)[member]
 
 
 def _merge_clusters(core_cells: np.ndarray, core_member: np.ndarray, cells: np.ndarray,
-                    seam_normal: np.ndarray, label: np.ndarray, first: np.ndarray,
-                    second: np.ndarray, voxel: float, p: GeometricConfig) -> np.ndarray:
+                    seam_normal: np.ndarray, own: np.ndarray, label: np.ndarray,
+                    first: np.ndarray, second: np.ndarray, voxel: float, p: GeometricConfig
+                    ) -> np.ndarray:
     """Merged cluster of every cluster (`_merge_rounds`): boxes, sizes and centroids from
     the clusters' `core_cells`, seams from the voxel pairs of `label` (the clusters with
     their rims attached) and `seam_normal`.
@@ -391,22 +400,30 @@ def _merge_clusters(core_cells: np.ndarray, core_member: np.ndarray, cells: np.n
     pieces, a faceted one in four). Once each rim voxel has joined its nearest cluster,
     the pieces touch, and the boundary test reads the rim's unmasked normals
     (`seam_normal`): across a ridge they turn away from each other, in the valley
-    between two rocks towards each other."""
+    between two rocks towards each other. The convex lead (`merge_min_convex_lead`) is
+    read only from the voxels flagged `own`: a kept cluster's voxels with image normals
+    (organized frames). A file cloud's voxel normals are fitted over `normal_radius_m`,
+    a neighbourhood that straddles the seam itself, and its rims' unmasked ones lean
+    both ways over a ridge or a step (tuning seeds 2, 3, 5, 7: a majority vote of the
+    file seams' pairs passed 16 seams between two boulders, and of the core pairs alone
+    merged a tipped rock and a slab, 1440 / 1441 boulders against 1441 without)."""
     count = int(core_member.max()) + 1
     return _merge_rounds(core_cells, core_member, count,
-                         _seams(cells, seam_normal, label, first, second, count, p), voxel, p)
+                         _seams(cells, seam_normal, own, label, first, second, count, p),
+                         voxel, p)
 
 
-def _seams(cells: np.ndarray, normal: np.ndarray, member: np.ndarray, first: np.ndarray,
-           second: np.ndarray, count: int, p: GeometricConfig
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(cluster pair keys, boundary voxel pairs, concave ones among them) of the clusters
-    in `member` (-1: none) that touch; empty when the boundary test is off."""
+def _seams(cells: np.ndarray, normal: np.ndarray, own: np.ndarray, member: np.ndarray,
+           first: np.ndarray, second: np.ndarray, count: int, p: GeometricConfig
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster pair keys, boundary voxel pairs, concave ones among them, convex lead of
+    the pairs of `own` normals) of the clusters in `member` (-1: none) that touch; empty
+    when the boundary test is off."""
     if not (p.merge_max_concave < 1.0 or p.merge_min_contacts > 0):
-        return np.empty(0, dtype=np.int64), np.empty(0), np.empty(0)
+        return np.empty(0, dtype=np.int64), np.empty(0), np.empty(0), np.empty(0)
     return kernels.cluster_seams(*kernels.boundary_pairs(
         cells, normal, member, first, second,
-        2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2)), count)
+        2.0 * math.sin(math.radians(p.convexity_tolerance_deg) / 2), own), count)
 
 
 def _merge_rounds(cells: np.ndarray, member: np.ndarray, count: int,
@@ -431,11 +448,11 @@ def _merge_rounds(cells: np.ndarray, member: np.ndarray, count: int,
     """
     lo, hi, size, total = kernels.cluster_boxes(cells, member, count, voxel / 2)
     boundary = p.merge_max_concave < 1.0 or p.merge_min_contacts > 0
-    keys, contacts, valleys = seams
+    keys, contacts, valleys, leads = seams
     return kernels.merge_rounds(
         lo, hi, size, total, keys, contacts, valleys, boundary, SMALL_BOX_VOXELS * voxel,
         p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-        p.merge_seam_max_concave)
+        p.merge_seam_max_concave, leads, p.merge_min_convex_lead)
 
 
 def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:

@@ -491,11 +491,12 @@ def _box_pairs(key: np.ndarray, cell: np.ndarray, top: np.ndarray, small: np.nda
 def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.ndarray,
                  keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
                  small_box_m: float, overlap: float, distance_sq_m2: float,
-                 max_concave: float, min_contacts: int, seam_max_concave: float
-                 ) -> np.ndarray:
+                 max_concave: float, min_contacts: int, seam_max_concave: float,
+                 leads: np.ndarray, min_convex_lead: int) -> np.ndarray:
     """`geometric._merge`'s rounds: the merged cluster (0, 1, ... in the order of each
     group's lowest cluster) of every cluster, from their boxes (`lo`, `hi`), voxel counts,
-    coordinate sums and, with `boundary`, seams (`cluster_seams`). Each round merges the
+    coordinate sums and, with `boundary`, seams (`cluster_seams`: `keys`, `contacts`,
+    `valleys`, convex `leads`). Each round merges the
     pairs `_round_merges` finds, each smaller cluster with its best partner only, until a
     round finds none. (Compiled: as a dozen numpy steps per round on a few thousand
     clusters the rounds held the interpreter lock for half the perception stage's share.)"""
@@ -504,14 +505,15 @@ def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nda
     while True:
         a, b, fraction = _round_merges(lo, hi, size, total, keys, contacts, valleys,
                                        boundary, small_box_m, overlap, distance_sq_m2,
-                                       max_concave, min_contacts, seam_max_concave)
+                                       max_concave, min_contacts, seam_max_concave,
+                                       leads, min_convex_lead)
         if a.shape[0] == 0:
             return merged
         group = _best_partner_groups(size, a, b, fraction)
         groups = group.max() + 1
         if boundary:  # the seams of merged clusters are the sums of their parts' seams
-            keys, contacts, valleys = _regrouped_seams(keys, contacts, valleys, count,
-                                                       group, groups)
+            keys, contacts, valleys, leads = _regrouped_seams(keys, contacts, valleys, leads,
+                                                              count, group, groups)
         lo, hi, size, total = _regrouped_boxes(lo, hi, size, total, group, groups)
         merged = group[merged]
         count = groups
@@ -521,13 +523,16 @@ def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nda
 def _round_merges(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.ndarray,
                   keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
                   small_box_m: float, overlap: float, distance_sq_m2: float,
-                  max_concave: float, min_contacts: int, seam_max_concave: float
+                  max_concave: float, min_contacts: int, seam_max_concave: float,
+                  leads: np.ndarray, min_convex_lead: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cluster, cluster, shared volume / smaller volume) of the pairs that merge this
     round, in candidate order: boxes touching on every axis (`touching_boxes`) and, with
     `min_contacts`, the seam pairs whose boxes do not touch (sharing no volume), where
     the overlap rule, the centroid distance rule or a long smooth seam holds and, with
-    `boundary`, the seam is not mostly concave (`geometric._merge` has the rules)."""
+    `boundary`, the seam is not mostly concave or, with `min_convex_lead`, its clusters'
+    own voxel pairs turn away from each other more often than towards each other by at
+    least that many (`geometric._merge_rounds` has the rules)."""
     count = lo.shape[0]
     first, second = touching_boxes(lo, hi, small_box_m)
     room = first.shape[0] + (keys.shape[0] if min_contacts > 0 else 0)
@@ -580,7 +585,9 @@ def _round_merges(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nd
                 wanted = min(i, j) * count + max(i, j)
                 at = min(np.searchsorted(keys, wanted), keys.shape[0] - 1)
                 at = at if keys[at] == wanted else -1
-            merge = merge and at >= 0 and valleys[at] <= max_concave * contacts[at]
+            merge = merge and at >= 0 and (
+                valleys[at] <= max_concave * contacts[at]
+                or (min_convex_lead > 0 and leads[at] >= min_convex_lead))
             if min_contacts > 0 and at >= 0:
                 # A long seam alone needs to be nearly free of valleys: two boulders side
                 # by side can meet along a long, mostly convex line too.
@@ -640,22 +647,23 @@ def _regrouped_boxes(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np
 
 
 @_jit
-def cluster_seams(left: np.ndarray, right: np.ndarray, concave: np.ndarray, count: int
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cluster_seams(left: np.ndarray, right: np.ndarray, concave: np.ndarray, lead: np.ndarray,
+                  count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(cluster pair key min * count + max, ascending; boundary voxel pairs; concave ones
-    among them) of every pair of clusters with a common boundary, from the voxel pairs
-    of `boundary_pairs`."""
+    among them; their convex lead, the sum of `lead`) of every pair of clusters with a
+    common boundary, from the voxel pairs of `boundary_pairs`."""
     pairs = left.shape[0]
     key = np.empty(pairs, dtype=np.int64)
     for pair in range(pairs):
         key[pair] = min(left[pair], right[pair]) * count + max(left[pair], right[pair])
-    return _summed_seams(key, np.ones(pairs), concave.astype(np.float64))
+    return _summed_seams(key, np.ones(pairs), concave.astype(np.float64),
+                         lead.astype(np.float64))
 
 
 @_jit
-def _regrouped_seams(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, count: int,
-                     group: np.ndarray, groups: int
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _regrouped_seams(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray,
+                     leads: np.ndarray, count: int, group: np.ndarray, groups: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The seams between groups: those of their clusters summed, seams within a group
     gone (`keys` over `count` clusters; the result's over `groups`)."""
     key = np.empty(keys.shape[0], dtype=np.int64)
@@ -668,18 +676,20 @@ def _regrouped_seams(keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray
             kept[seams] = seam
             seams += 1
     kept = kept[:seams]
-    return _summed_seams(key[:seams], contacts[kept], valleys[kept])
+    return _summed_seams(key[:seams], contacts[kept], valleys[kept], leads[kept])
 
 
 @_jit
-def _summed_seams(key: np.ndarray, contacts: np.ndarray, valleys: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(distinct keys ascending, sums of `contacts`, sums of `valleys` per key), each sum
-    in the rows' order."""
+def _summed_seams(key: np.ndarray, contacts: np.ndarray, valleys: np.ndarray,
+                  leads: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(distinct keys ascending, sums of `contacts`, `valleys` and `leads` per key), each
+    sum in the rows' order."""
     order = np.argsort(key, kind="mergesort")
     keys = np.empty(key.shape[0], dtype=np.int64)
     summed_contacts = np.zeros(key.shape[0])
     summed_valleys = np.zeros(key.shape[0])
+    summed_leads = np.zeros(key.shape[0])
     distinct = -1
     for row in order:
         if distinct < 0 or keys[distinct] != key[row]:
@@ -687,21 +697,26 @@ def _summed_seams(key: np.ndarray, contacts: np.ndarray, valleys: np.ndarray
             keys[distinct] = key[row]
         summed_contacts[distinct] += contacts[row]
         summed_valleys[distinct] += valleys[row]
+        summed_leads[distinct] += leads[row]
     distinct += 1
-    return keys[:distinct], summed_contacts[:distinct], summed_valleys[:distinct]
+    return (keys[:distinct], summed_contacts[:distinct], summed_valleys[:distinct],
+            summed_leads[:distinct])
 
 
 @_jit
 def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
-                   first: np.ndarray, second: np.ndarray, concave_limit: float
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(cluster, cluster, concave) for the voxel pairs that join two different clusters
-    (`member` -1: in none). A pair is concave when the normals turn towards each other
-    by more than `concave_limit` per metre: (n_a - n_b) . (p_a - p_b) < -limit
-    |p_a - p_b|. A pair with a voxel without a normal says nothing and is left out."""
+                   first: np.ndarray, second: np.ndarray, concave_limit: float,
+                   own: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(cluster, cluster, concave, lead) for the voxel pairs that join two different
+    clusters (`member` -1: in none). A pair is concave when the normals turn towards each
+    other by more than `concave_limit` per metre: (n_a - n_b) . (p_a - p_b) < -limit
+    |p_a - p_b|. A pair with a voxel without a normal says nothing and is left out. `lead`
+    is +1 where both voxels' normals are their clusters' `own` (the fill's) and turn away
+    from each other or are parallel, -1 where those turn towards each other at all, else 0."""
     left = np.empty(first.shape[0], dtype=np.int64)
     right = np.empty(first.shape[0], dtype=np.int64)
     concave = np.empty(first.shape[0], dtype=np.bool_)
+    lead = np.zeros(first.shape[0], dtype=np.int64)
     pairs = 0
     for pair in range(first.shape[0]):
         a, b = first[pair], second[pair]
@@ -714,8 +729,10 @@ def boundary_pairs(cells: np.ndarray, normal: np.ndarray, member: np.ndarray,
             continue
         left[pairs], right[pairs] = member[a], member[b]
         concave[pairs] = turn < -concave_limit * np.sqrt(ox * ox + oy * oy + oz * oz)
+        if own[a] and own[b]:
+            lead[pairs] = 1 if turn >= 0 else -1
         pairs += 1
-    return left[:pairs], right[:pairs], concave[:pairs]
+    return left[:pairs], right[:pairs], concave[:pairs], lead[:pairs]
 
 
 @_jit
