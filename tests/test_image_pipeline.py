@@ -18,6 +18,7 @@ from drivers.recording import RecordingWriter
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
 from drivers.sim_config import SimSensorConfig
 from edge.config import Config, SimConfig
+from edge.learning.image_data import box_targets, turned_boxes
 from edge.learning.image_eval import DetectionCounts, box_iou
 from edge.perception.image_detector import decode_detections
 from edge.perception.image_segmenter import dominant_depth_run
@@ -53,6 +54,46 @@ def test_decoded_boxes_cover_each_instance_but_its_strays_scaled_back_best_first
     np.testing.assert_allclose(found.boxes, [[24, 16, 30, 22], [6, 4, 18, 12]])
     assert found.scores[0] > 0.99 and found.scores[1] == pytest.approx(0.5)
     assert (found.instances == 1).sum() == 24 and found.instances[0, 15] == -1
+
+
+def test_box_targets_turn_and_flip_with_their_picture():
+    instances = np.full((7, 11), -1)
+    instances[1:4, 2:9] = 0
+    instances[5:7, 0:3] = 1
+    boxes = np.array([[2, 1, 9, 4], [0, 5, 3, 7]], dtype=float)  # the masks' own boxes
+    for turns in range(4):
+        for flipped in (False, True):
+            seen = np.rot90(instances, turns)
+            seen = seen[:, ::-1] if flipped else seen
+            got = turned_boxes(boxes, instances.shape, turns, flipped)
+            for k in range(2):
+                rows, cols = np.nonzero(seen == k)
+                np.testing.assert_allclose(
+                    got[k], [cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
+    planes = box_targets(instances, np.array([[1.5, 0.25, 9.0, 4.0], [0, 5, 3, 7]]))
+    # pixel (row 1, col 2): centre (2.5, 1.5); its box's left edge 1.0 away, top 1.25
+    np.testing.assert_allclose(planes[:, 1, 2], [1.0, 1.25, 6.5, 2.5])
+    assert (planes[:, 0, 0] == 0).all()
+
+
+def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
+    planes = np.full((8, 12, 16), -10.0, dtype=np.float32)
+    planes[0, 2:6, 3:9] = 10.0   # one instance: rows 2-5, cols 3-8
+    planes[1, 4, 6] = 10.0
+    planes[2:4] = 0.0
+    box = np.array([2.6, 1.3, 9.4, 6.2])  # finer than the model's pixels
+    rows, cols = np.mgrid[0:12, 0:16] + 0.5
+    planes[4] = np.log(np.maximum(cols - box[0], 0.25))
+    planes[5] = np.log(np.maximum(rows - box[1], 0.25))
+    planes[6] = np.log(np.maximum(box[2] - cols, 0.25))
+    planes[7] = np.log(np.maximum(box[3] - rows, 0.25))
+    planes[4, 3, 4] = np.log(40.0)  # one pixel's wild vote moves nothing
+    found = decode_detections(planes, scale=(2.0, 4.0), foreground_min=0.5, centre_min=0.3,
+                              offset_scale_px=32.0, min_pixels=4)
+    np.testing.assert_allclose(found.boxes, [box * (2.0, 4.0, 2.0, 4.0)], atol=1e-5)
+    masked = decode_detections(planes[:4], scale=(2.0, 4.0), foreground_min=0.5,
+                               centre_min=0.3, offset_scale_px=32.0, min_pixels=4)
+    np.testing.assert_allclose(masked.boxes, [[6, 8, 18, 24]])
 
 
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():

@@ -72,9 +72,59 @@ class ImageSample:
             out[keep] = np.unique(small[keep], return_inverse=True)[1].astype(np.int32)
         return out
 
+    @property
+    def instance_boxes(self) -> np.ndarray:
+        """K x 4 float64: the full-resolution box (x0, y0, x1, y1, edges exclusive) of
+        each of `instances`' boulders, in network pixels (over INPUT_DOWNSAMPLE): the
+        box the detector's box planes learn, not the coarser box of its network
+        pixels."""
+        small = self.truth_ids[::INPUT_DOWNSAMPLE, ::INPUT_DOWNSAMPLE]
+        present = np.unique(small[np.isin(small, self.boulders)])
+        boxes = np.empty((len(present), 4))
+        for k, rock in enumerate(present.tolist()):
+            rows, cols = np.nonzero(self.truth_ids == rock)
+            boxes[k] = (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
+        return boxes / INPUT_DOWNSAMPLE
+
     def boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(counted boulders' boxes K x 4, the others' boxes M x 4), x0 y0 x1 y1."""
         return truth_boxes(self.truth_ids, self.boulders)
+
+
+#: a box plane's target distance is at least this (network pixels): the planes are
+#: learnt as logarithms
+BOX_MIN_PX = 0.25
+
+
+def turned_boxes(boxes: np.ndarray, shape: tuple[int, int], turns: int, flipped: bool
+                 ) -> np.ndarray:
+    """`boxes` (K x 4, x0 y0 x1 y1 in pixel units of an image of `shape` rows x cols)
+    on that image turned `turns` quarter turns (np.rot90) and then, if `flipped`,
+    mirrored left to right."""
+    out = np.asarray(boxes, dtype=np.float64).reshape(-1, 4).copy()
+    rows, cols = shape
+    for _ in range(turns % 4):
+        # np.rot90: the new row is cols - x, the new column the old row
+        out = np.column_stack([out[:, 1], cols - out[:, 2], out[:, 3], cols - out[:, 0]])
+        rows, cols = cols, rows
+    if flipped:
+        out = np.column_stack([cols - out[:, 2], out[:, 1], cols - out[:, 0], out[:, 3]])
+    return out
+
+
+def box_targets(instances: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """4 x H x W float32: per pixel of instance k, the distances (left, top, right,
+    bottom; network pixels, at least BOX_MIN_PX) from the pixel's centre to the edges of
+    `boxes[k]`; 0 on background."""
+    out = np.zeros((4, *instances.shape), dtype=np.float32)
+    rr, cc = np.nonzero(instances >= 0)
+    if len(rr) == 0:
+        return out
+    box = np.asarray(boxes, dtype=np.float64)[instances[rr, cc]]
+    y, x = rr + 0.5, cc + 0.5
+    distances = np.stack([x - box[:, 0], y - box[:, 1], box[:, 2] - x, box[:, 3] - y])
+    out[:, rr, cc] = np.maximum(distances, BOX_MIN_PX)
+    return out
 
 
 def network_input(left: np.ndarray) -> np.ndarray:

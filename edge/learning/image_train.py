@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from edge.config import Config
@@ -30,9 +31,12 @@ from edge.learning.bev_net import bev_loss
 from edge.learning.image_data import (
     CHANNELS,
     INPUT_DOWNSAMPLE,
+    ImageSample,
     ImageSpec,
+    box_targets,
     simulated_sample,
     simulated_samples,
+    turned_boxes,
 )
 from edge.learning.image_eval import IOU_MIN, DetectionCounts
 from edge.learning.trainer import Batcher
@@ -43,6 +47,7 @@ from edge.learning.training_run import (
     TrainingTask,
     TrainSettings,
 )
+from edge.perception.image_detector import BOX_OUTPUTS
 
 #: the centre heatmap's Gaussian at the model's resolution (pixels)
 CENTRE_SIGMA_PX = 2.0
@@ -51,6 +56,8 @@ CENTRE_SIGMA_PX = 2.0
 #: at the BEV weights the foreground had barely moved from its prior after 1800 steps
 FG_WEIGHT = 5.0
 OFFSET_WEIGHT = 2.0
+#: the box planes' loss (-log IoU of each foreground pixel's box against its rock's)
+BOX_WEIGHT = 1.0
 #: the export's input size when there are no training samples to take it from
 DEFAULT_SIZE = (120, 160)
 
@@ -63,13 +70,46 @@ class TrainImageSettings(TrainSettings):
     epochs: int = 30
     crop_px: int = 64
     batch_size: int = 8
-    patience: int = 8
+    patience: int = 12
+    #: the first level twice the BEV default's: at a quarter of the picture's
+    #: resolution, 8 channels saw little of a rock's texture and edges (the detector
+    #: costs about 15 ms of processor time a picture instead of 6-10)
+    widths: tuple[int, ...] = (16, 24, 32, 64)
+
+
+class BoxCropBatches(CropBatches):
+    """The BEV task's crops with the box planes' targets after the `edge` planes': each
+    rock's full-resolution box, turned and flipped with its picture."""
+
+    def goal(self, sample: Sample, instances: np.ndarray, turns: int, flipped: bool
+             ) -> np.ndarray:
+        assert isinstance(sample, ImageSample)
+        boxes = turned_boxes(sample.instance_boxes, sample.instances.shape, turns, flipped)
+        return np.concatenate([super().goal(sample, instances, turns, flipped),
+                               box_targets(instances, boxes)])
+
+
+def box_loss(raw: torch.Tensor, target: torch.Tensor, foreground: torch.Tensor
+             ) -> torch.Tensor:
+    """Mean over `foreground` pixels of -log IoU (Yu et al. 2016's UnitBox, as FCOS
+    learns boxes) between the box of distances exp(`raw`) (B x 4 x H x W: left, top,
+    right, bottom) and the target's: scale-free, as the IoU 0.75 criterion is."""
+    predicted = torch.exp(raw.clamp(-6.0, 6.0))
+    left, top, right, bottom = predicted.unbind(1)
+    t_left, t_top, t_right, t_bottom = target.unbind(1)
+    area = (left + right) * (top + bottom)
+    t_area = (t_left + t_right) * (t_top + t_bottom)
+    common = ((torch.minimum(left, t_left) + torch.minimum(right, t_right))
+              * (torch.minimum(top, t_top) + torch.minimum(bottom, t_bottom)))
+    iou = (common + 1e-6) / (area + t_area - common + 1e-6)
+    return (-torch.log(iou) * foreground).sum() / foreground.sum().clamp(min=1.0)
 
 
 class ImageTraining(TrainingTask):
     card_task = "image-detect"
     channels = CHANNELS
     headline = ("precision", "recall")
+    outputs = BOX_OUTPUTS
 
     def __init__(self, config: Config, settings: TrainImageSettings) -> None:
         super().__init__(config, settings)
@@ -85,11 +125,13 @@ class ImageTraining(TrainingTask):
         # `targets` sizes the heatmap in metres over metres per pixel: this gives
         # CENTRE_SIGMA_PX
         sigma_scale = CENTRE_SIGMA_M / CENTRE_SIGMA_PX
-        return (CropBatches(train, sigma_scale, self.settings.crop_px, True, multiple),
-                CropBatches(val, sigma_scale, None, False, multiple))
+        return (BoxCropBatches(train, sigma_scale, self.settings.crop_px, True, multiple),
+                BoxCropBatches(val, sigma_scale, None, False, multiple))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return bev_loss(output, target, fg_weight=FG_WEIGHT, offset_weight=OFFSET_WEIGHT)
+        edge = bev_loss(output[:, :4], target[:, :4], fg_weight=FG_WEIGHT,
+                        offset_weight=OFFSET_WEIGHT)
+        return edge + BOX_WEIGHT * box_loss(output[:, 4:8], target[:, 4:8], target[:, 0])
 
     def export_size(self, train: Sequence[Sample], multiple: int) -> tuple[int, int]:
         if not train:

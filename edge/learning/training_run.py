@@ -100,16 +100,18 @@ class CropBatches:
         for index in chosen:
             sample = self.samples[int(index)]
             image, instances = sample.image, sample.instances
+            turns, flipped = 0, False
             if self.augment:
                 turns = int(rng.integers(4))
                 image = np.rot90(image, turns, axes=(1, 2))
                 instances = np.rot90(instances, turns)
                 if rng.random() < 0.5:
+                    flipped = True
                     image, instances = image[:, :, ::-1], instances[:, ::-1]
                 if self.blank_plane is not None and rng.random() < self.blank_probability:
                     image = image.copy()
                     image[self.blank_plane] = 0.0
-            goal = targets(np.ascontiguousarray(instances), self.resolution_m, self.boundary)
+            goal = self.goal(sample, np.ascontiguousarray(instances), turns, flipped)
             image = np.ascontiguousarray(image, dtype=np.float32)
             if self.crop_px is not None:
                 image, goal = self._crop(image, goal, rng)
@@ -118,6 +120,12 @@ class CropBatches:
             images.append(image)
             goals.append(goal)
         return torch.from_numpy(np.stack(images)), torch.from_numpy(np.stack(goals))
+
+    def goal(self, sample: Sample, instances: np.ndarray, turns: int, flipped: bool
+             ) -> np.ndarray:
+        """The target planes of `sample`, whose instance map turned `turns` quarter turns
+        (np.rot90) and then, if `flipped`, mirrored left to right is `instances`."""
+        return targets(instances, self.resolution_m, self.boundary)
 
     def _crop(self, image: np.ndarray, goal: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray]:

@@ -3,10 +3,15 @@
 The model is an ONNX file with a card (`edge.learning.card`, task `image-detect`, format
 `edge`): one grey channel of the card's height x width (the picture is averaged down to
 it, 0..1), and the `edge` instance planes of the BEV pipeline (foreground, centre
-heatmap, offsets to the centre; `instance_decode.decode_edge`). Each instance is one
-detection: its box is the bounding box of its pixels scaled back to the picture (edges
-exclusive; pieces under a fifth of its largest are strays and left out), its score the
-highest centre-heatmap value among them. The shipped model is
+heatmap, offsets to the centre; `instance_decode.decode_edge`), with four box planes
+after them in a model whose card's outputs are `BOX_OUTPUTS`. Each instance is one
+detection (pieces under a fifth of its largest are strays and left out), its score the
+highest centre-heatmap value among its pixels. Its box, edges exclusive, scaled back to
+the picture: with box planes, each of its pixels votes for a box (the logarithms of the
+distances from the pixel's centre to the box's left, top, right and bottom edges, in
+model pixels) and each edge is the median of the votes, so a box is as fine as the
+picture, not the model's pixels, and a pixel the mask misses does not shrink it;
+without them, the bounding box of its pixels. The shipped model is
 `edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
 """
 
@@ -19,11 +24,13 @@ import cv2
 import numpy as np
 
 from edge.learning.card import CardError, ModelCard, check_input, cpu_session, read_card
-from edge.perception.instance_decode import decode_edge
+from edge.perception.instance_decode import EDGE_OUTPUTS, decode_edge
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "image.onnx"
 CHANNELS = ("grey",)
 CLASSES = ("rock",)
+#: an `edge` detector's planes with the box planes (log distances to the box's edges)
+BOX_OUTPUTS = (*EDGE_OUTPUTS, "box_left", "box_top", "box_right", "box_bottom")
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,10 @@ class ImageDetector:
                             f"edge-format detectors")
         if card.offset_scale_px is None:
             raise CardError(f"{path}: an edge-format card needs offset_scale_px")
+        if card.outputs not in ((), EDGE_OUTPUTS, BOX_OUTPUTS):
+            raise CardError(f"{path}: an image detector's outputs are {list(EDGE_OUTPUTS)}, "
+                            f"optionally with {list(BOX_OUTPUTS[4:])} after them, not "
+                            f"{list(card.outputs)}")
         self.card: ModelCard = card
         self.path = path
         self._foreground_min = foreground_min
@@ -107,22 +118,36 @@ def _main_pieces(instances: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]
     return rr[keep], cc[keep]
 
 
+def _voted_box(log_distances: np.ndarray, rr: np.ndarray, cc: np.ndarray) -> np.ndarray:
+    """(x0, y0, x1, y1) in model pixels: per edge, the median of the votes of the pixels
+    (`rr`, `cc`) whose box planes are `log_distances` (4 x N: left, top, right,
+    bottom)."""
+    distance = np.exp(np.clip(log_distances.astype(np.float64), -6.0, 6.0))
+    x, y = cc + 0.5, rr + 0.5
+    votes = np.stack([x - distance[0], y - distance[1], x + distance[2], y + distance[3]])
+    return np.median(votes, axis=1)
+
+
 def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
                       foreground_min: float, centre_min: float, offset_scale_px: float,
                       min_pixels: int) -> Detections:
-    """Detections from an `edge` model's 4 x h x w planes."""
+    """Detections from an `edge` model's 4 x h x w planes, or 8 with the box planes."""
     rows, cols = planes.shape[1:]
-    instances = decode_edge(planes, np.ones((rows, cols), dtype=bool),
+    instances = decode_edge(planes[:4], np.ones((rows, cols), dtype=bool),
                             foreground_min=foreground_min, centre_min=centre_min,
                             offset_scale_px=offset_scale_px, min_pixels=min_pixels)
     count = int(instances.max()) + 1 if instances.size else 0
     boxes = np.empty((count, 4))
     scores = np.empty(count)
     heat = _sigmoid(planes[1].astype(np.float64))
+    voted = planes.shape[0] >= len(BOX_OUTPUTS)
     for k in range(count):
         rr, cc = _main_pieces(instances, k)
-        boxes[k] = (cc.min() * scale[0], rr.min() * scale[1], (cc.max() + 1) * scale[0],
-                    (rr.max() + 1) * scale[1])
+        if voted:
+            boxes[k] = _voted_box(planes[4:8, rr, cc], rr, cc)
+        else:
+            boxes[k] = (cc.min(), rr.min(), cc.max() + 1, rr.max() + 1)
+        boxes[k] *= (scale[0], scale[1], scale[0], scale[1])
         scores[k] = heat[rr, cc].max()
     order = np.argsort(-scores, kind="stable")
     renumber = np.full(count + 1, -1, dtype=np.int32)
