@@ -222,6 +222,8 @@ class StereoConfig(Section):
     lr_max_diff_px: NonNegativeFloat = 1.0  # left-right consistency: larger disagreement is NaN
     min_texture: NonNegativeFloat = 2.0  # window intensity std (0-255) below this is NaN
     uniqueness: Fraction = 0.03          # best cost must beat the second best by this fraction
+    # the depth cloud's normal window (pixels; [fusion] normal_window_px is a ToF frame's)
+    normal_window_px: Annotated[int, Field(ge=3, le=31)] = 13
 
     @model_validator(mode="after")
     def _check(self) -> StereoConfig:

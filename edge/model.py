@@ -51,6 +51,9 @@ class Frame:
     truth_ids: np.ndarray | None = None
     temperature_state: str | None = None
     truth_depth_m: np.ndarray | None = None
+    #: the window fusion takes this frame's normals over (a stereo frame's noisier depth
+    #: needs a wider one: `[stereo] normal_window_px`); None: `[fusion] normal_window_px`
+    normal_window_px: int | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -95,6 +95,7 @@ def test_depth_matches_the_rendered_truth_on_rock_surfaces(rendered, method):
     # the cloud is the depth along the rectified left optical axis, metres
     assert with_depth.xyz_m.shape == (480, 640, 3) and with_depth.xyz_m.dtype == np.float32
     np.testing.assert_array_equal(with_depth.xyz_m[..., 2], result.depth_m)
+    assert with_depth.normal_window_px == StereoConfig().normal_window_px
     assert np.isnan(with_depth.xyz_m[~valid]).all()
 
 
@@ -159,3 +160,37 @@ def test_a_clear_stereo_pair_is_clear_and_a_dusty_one_degraded_for_the_dust_moni
 
     assert index(0.0) < 0.1  # its fewer valid pixels are not counted as dust
     assert index(0.3) >= config.health.dust_degraded
+
+
+def test_a_stereo_frames_normals_take_its_window_and_a_tof_frames_fusions_unchanged():
+    from dataclasses import replace
+
+    from perception_support import overhead_frame
+
+    from edge.config import load_config
+    from edge.model import FrameSet
+    from edge.perception.fusion import fuse
+    from edge.perception.normals import organized_normals, orient_towards
+
+    config = load_config()
+    fusion = config.fusion
+    frame, transform = overhead_frame()
+    tof = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    world = frame.xyz_m @ transform[:3, :3].T.astype(np.float32) + transform[:3, 3]
+    pixels = tof.source[:, 1]
+    viewpoint = transform[:3, 3]
+    # a ToF frame: [fusion]'s window and depth-edge step, exactly as before
+    expected = orient_towards(organized_normals(
+        world.astype(np.float32), pixels, fusion.normal_window_px, fusion.normal_max_step_m,
+        fusion.normal_speckle_m), tof.points_m, viewpoint)
+    np.testing.assert_allclose(tof.normals, expected, atol=1e-6)
+    # a stereo frame: its own window, the step grown with it
+    stereo = fuse(FrameSet(0, {"top": replace(frame, normal_window_px=13)}),
+                  {"top": transform}, config)
+    wide = orient_towards(organized_normals(
+        world.astype(np.float32), pixels, 13, fusion.normal_max_step_m * 13 / 5,
+        fusion.normal_speckle_m), tof.points_m, viewpoint)
+    np.testing.assert_array_equal(stereo.source, tof.source)
+    np.testing.assert_allclose(stereo.normals, wide, atol=1e-6)
+    assert np.nanmax(np.abs(stereo.normals - tof.normals)) > 0.01
+    assert StereoConfig().normal_window_px == 13 and fusion.normal_window_px == 5

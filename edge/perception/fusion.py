@@ -110,10 +110,13 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
                          f"{xyz.shape}, expected H x W x 3")
     world = cv2.transform(xyz, matrix)
     pixels, points, bounds = _pixels_in_box(world, low, high, config.fusion.pixel_stride)
+    window_px, max_step_m = config.fusion.normal_window_px, config.fusion.normal_max_step_m
+    if frame.normal_window_px is not None:  # a stereo frame's: its differences span more
+        window_px = frame.normal_window_px
+        max_step_m *= window_px / config.fusion.normal_window_px
     # Normals of the world image (differences do not see the translation), worked out on
     # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
-    normals = orient_towards(organized_normals(world, pixels, config.fusion.normal_window_px,
-                                               config.fusion.normal_max_step_m,
+    normals = orient_towards(organized_normals(world, pixels, window_px, max_step_m,
                                                config.fusion.normal_speckle_m,
                                                pixel_bounds=bounds),
                              points, np.asarray(transform, dtype=np.float64)[:3, 3])

@@ -96,6 +96,7 @@ class StereoDepth:
             truth_depth = self._truth_depth(np.asarray(frame.truth_depth_m, np.float32))
         return replace(frame, xyz_m=result.xyz_m, truth_ids=truth_ids,
                        truth_depth_m=truth_depth,
+                       normal_window_px=self.settings.normal_window_px,
                        images={**frame.images, RECTIFIED_LEFT: result.left}), result
 
     def _truth_depth(self, raw_depth_m: np.ndarray) -> np.ndarray:
