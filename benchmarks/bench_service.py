@@ -57,6 +57,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +125,27 @@ def thread_cpu_s() -> dict[str, float]:
         except OSError:
             continue  # ended meanwhile
     return seconds
+
+
+#: the fixed work `reference_work_ms` times: an image-sized array's sort and sums, and a
+#: loop of interpreted arithmetic, as the loop's work mixes both
+REFERENCE_ARRAY = np.random.default_rng(0).random((240, 320), dtype=np.float32)
+
+
+def reference_work_ms(repeats: int = 3) -> float:
+    """Processor time (this thread's, ms) of one fixed piece of work, the least of
+    `repeats`: how fast the processors are just now. Waiting for a processor does not
+    count, so a rise is the machine's (its clock, its host's other guests sharing the
+    core and its caches), not the scheduler's."""
+    best = float("inf")
+    for _ in range(repeats):
+        begin = time.thread_time_ns()
+        np.sort(REFERENCE_ARRAY, axis=None).sum()
+        total = 0
+        for value in range(20_000):
+            total += value * value % 7
+        best = min(best, (time.thread_time_ns() - begin) / 1e6)
+    return best
 
 
 def thread_schedstat_s() -> dict[str, tuple[float, float]]:
@@ -328,7 +350,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
 
     def on_plan(frame_set, plan, latency_s: float) -> None:
         now_s = time.monotonic()
-        record.add(now_s - start, latency_s, plan.aimed)
+        record.add(now_s - start, latency_s, plan.aimed, len(plan.rocks))
         trace.add(frame_set, now_s)
 
     app = App(config, environ={}, on_plan=on_plan)
@@ -345,10 +367,14 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     profiler: subprocess.Popen | None = None
     profile_file = Path(tempfile.mkstemp(prefix="bench-gil-", suffix=".txt")[1])
 
+    readings: list[Reading] = []
+
     def sample(elapsed_s: float) -> None:
         rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
         for name, mib in helper_rss_mib().items():
             helpers_rss[name].append((round(elapsed_s, 1), round(mib, 1)))
+        readings.append(Reading(elapsed_s, cpu_s(), thread_cpu_s(), helper_cpu_s(),
+                                machine_jiffies(), reference_work_ms()))
 
     while (elapsed := time.monotonic() - start) < args.duration:
         sample(elapsed)
@@ -372,6 +398,9 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     if recording is not None and not args.recording:
         shutil.rmtree(recording, ignore_errors=True)
     result = figures(app, config, record, args)
+    for row in result["latency_ms_by_window"]:
+        row.update(window_breakdown(readings, record, trace, start, row["from_s"],
+                                    row["from_s"] + args.window))
     frames_per_sensor = None if recording is None else (
         len(list(recording.glob("*.npz"))) // max(len(app.names), 1))
     rows, first_seq = trace.filled()
@@ -409,6 +438,63 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     return result
 
 
+@dataclass(frozen=True)
+class Reading:
+    """One sample of the run's processor use, for the figures per window."""
+
+    at_s: float  # since the service's start
+    service_cpu_s: float
+    threads_cpu_s: dict[str, float]
+    helpers_cpu_s: dict[str, float]
+    jiffies: tuple[int, int, int]  # machine busy, total, stolen
+    reference_ms: float  # `reference_work_ms`
+
+
+def window_breakdown(readings: list[Reading], record: PlanRecord, trace: LoopTrace,
+                     start_s: float, from_s: float, to_s: float) -> dict:
+    """What one window of the run was made of, to tell a slow window's causes apart: the
+    rocks per plan and the median segments (a heavier pile), CPU per frame set of the
+    frame path and the station's (more work, or slower processors), the fixed work's
+    time (slower processors), the machine's busy and stolen shares (other work)."""
+    inside = [reading for reading in readings if from_s <= reading.at_s <= to_s]
+    planned_at_s, _, _, rocks = record.filled(with_rocks=True)
+    in_window = (planned_at_s >= from_s) & (planned_at_s < to_s)
+    result: dict = {
+        "rocks_per_plan": round(float(rocks[in_window].mean()), 1) if in_window.any()
+        else None,
+        "median_segments_ms": trace.medians_between(start_s + from_s, start_s + to_s)}
+    if len(inside) < 2:
+        return result
+    first, last = inside[0], inside[-1]
+    seconds = last.at_s - first.at_s
+    sets = int(((planned_at_s >= first.at_s) & (planned_at_s < last.at_s)).sum())
+
+    def per_set_ms(before: dict[str, float], after: dict[str, float],
+                   names: tuple[str, ...]) -> float | None:
+        used = sum(after.get(name, 0.0) - before.get(name, 0.0) for name in names)
+        return round(1000 * used / sets, 1) if sets else None
+
+    busy = last.jiffies[0] - first.jiffies[0]
+    total = max(last.jiffies[1] - first.jiffies[1], 1)
+    result.update({
+        "service_cpu_percent": round(100 * (last.service_cpu_s - first.service_cpu_s)
+                                     / seconds, 1),
+        "cpu_ms_per_frame_set": {
+            "acquisition": per_set_ms(first.threads_cpu_s, last.threads_cpu_s,
+                                      tuple(n for n in last.threads_cpu_s
+                                            if n.startswith("acquire-"))),
+            "perception": per_set_ms(first.threads_cpu_s, last.threads_cpu_s,
+                                     ("perception",)),
+            "planning": per_set_ms(first.threads_cpu_s, last.threads_cpu_s, ("planning",)),
+            "station": per_set_ms(first.helpers_cpu_s, last.helpers_cpu_s,
+                                  ("sim-station",))},
+        "reference_work_ms": round(float(np.median([r.reference_ms for r in inside])), 2),
+        "machine_busy_percent": round(100 * busy / total, 1),
+        "machine_stolen_percent": round(100 * (last.jiffies[2] - first.jiffies[2]) / total,
+                                        1)})
+    return result
+
+
 def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespace) -> dict:
     """The service's own counters and the plans' latency."""
     registry = app.metrics.registry
@@ -430,7 +516,7 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         total = registry.get_sample_value("rockbreaker_pipeline_latency_seconds_sum",
                                           {"stage": stage}) or 0
         stage_ms[stage] = round(1000 * total / count, 1) if count else None
-    planned_at_s, lat, aimed = record.filled()
+    planned_at_s, lat, aimed, _ = record.filled(with_rocks=True)
     if not lat.size:
         lat, aimed = np.array([np.nan]), np.array([True])
     return {
@@ -659,28 +745,34 @@ class PlanRecord:
         self.at_s = np.full(capacity, np.nan)
         self.latency_s = np.full(capacity, np.nan)
         self.aimed = np.zeros(capacity, dtype=bool)
+        self.rocks = np.zeros(capacity, dtype=np.int32)
         self.grown = False
         self._count = 0
         self._lock = threading.Lock()
 
-    def add(self, at_s: float, latency_s: float, aimed: bool) -> None:
+    def add(self, at_s: float, latency_s: float, aimed: bool, rocks: int = 0) -> None:
         with self._lock:
             if self._count == len(self.at_s):
                 self.at_s = np.concatenate([self.at_s, np.full(len(self.at_s), np.nan)])
                 self.latency_s = np.concatenate([self.latency_s,
                                                  np.full(len(self.latency_s), np.nan)])
                 self.aimed = np.concatenate([self.aimed, np.zeros(len(self.aimed), bool)])
+                self.rocks = np.concatenate([self.rocks, np.zeros(len(self.rocks), np.int32)])
                 self.grown = True
             self.at_s[self._count] = at_s
             self.latency_s[self._count] = latency_s
             self.aimed[self._count] = aimed
+            self.rocks[self._count] = rocks
             self._count += 1
 
-    def filled(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def filled(self, with_rocks: bool = False) -> tuple[np.ndarray, ...]:
+        """(seconds since start, latency s, aimed) of every plan so far; with_rocks:
+        and the rocks each plan found."""
         with self._lock:
             count = self._count
-            return (self.at_s[:count].copy(), self.latency_s[:count].copy(),
-                    self.aimed[:count].copy())
+            columns = (self.at_s[:count].copy(), self.latency_s[:count].copy(),
+                       self.aimed[:count].copy())
+            return (*columns, self.rocks[:count].copy()) if with_rocks else columns
 
 
 def _percentiles(latency_s: np.ndarray) -> dict[str, float | None]:

@@ -57,6 +57,7 @@ class LoopTrace:
         self._set_s = np.full((5, RING), np.nan)  # formed, started, fused, segmented, planning
         self.rows = np.full((capacity, len(SEGMENTS)), np.nan)
         self.first_seq = np.full(capacity, -1, dtype=np.int64)
+        self.done_s = np.full(capacity, np.nan)  # the plan decision, monotonic s
         self.missed = 0
         self._count = 0
         self._lock = threading.Lock()
@@ -145,11 +146,23 @@ class LoopTrace:
                                       fused_s - started_s, segmented_s - fused_s,
                                       planning_s - segmented_s, done_s - planning_s)
             self.first_seq[self._count] = min(frame.seq for frame in frame_set.frames.values())
+            self.done_s[self._count] = done_s
             self._count += 1
 
     def filled(self) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
             return self.rows[:self._count].copy(), self.first_seq[:self._count].copy()
+
+    def medians_between(self, from_s: float, to_s: float) -> dict[str, float] | None:
+        """Median segment times (ms) of the plans decided in [from_s, to_s) (monotonic
+        s): whether a slow window's time went to waiting for frames or to work."""
+        with self._lock:
+            done = self.done_s[:self._count]
+            rows = self.rows[:self._count][(done >= from_s) & (done < to_s)]
+        if not len(rows):
+            return None
+        return dict(zip(SEGMENTS, np.round(np.median(rows, axis=0) * 1000, 1).tolist(),
+                        strict=True))
 
 
 def install(trace: LoopTrace) -> None:
