@@ -368,8 +368,12 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     profile_file = Path(tempfile.mkstemp(prefix="bench-gil-", suffix=".txt")[1])
 
     readings: list[Reading] = []
+    pile: list[tuple[float, int, int, float]] = []
 
     def sample(elapsed_s: float) -> None:
+        rocks = station_rocks(app)
+        if rocks is not None:
+            pile.append((round(elapsed_s, 1), *rocks))
         rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
         for name, mib in helper_rss_mib().items():
             helpers_rss[name].append((round(elapsed_s, 1), round(mib, 1)))
@@ -399,7 +403,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         shutil.rmtree(recording, ignore_errors=True)
     result = figures(app, config, record, args)
     for row in result["latency_ms_by_window"]:
-        row.update(window_breakdown(readings, record, trace, start, row["from_s"],
+        row.update(window_breakdown(readings, pile, record, trace, start, row["from_s"],
                                     row["from_s"] + args.window))
     frames_per_sensor = None if recording is None else (
         len(list(recording.glob("*.npz"))) // max(len(app.names), 1))
@@ -429,6 +433,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "machine_busy_percent": round(100 * (busy1 - busy0) / max(total1 - total0, 1), 1),
         "machine_stolen_percent": round(100 * (stolen1 - stolen0) / max(total1 - total0, 1), 1),
         "gil_profile": profile,
+        "station_rocks": pile,
         "rss_mib": rss,
         "station_rss_mib": helpers_rss["sim-station"],
         "physics_rss_mib": helpers_rss["sim-physics"],
@@ -436,6 +441,23 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     })
     result.update(rss_after_warmup(rss, args.warmup))
     return result
+
+
+def station_rocks(app: App) -> tuple[int, int, float] | None:
+    """(rocks, oversize rocks, the oversize rocks' footprints' sum in m²) on the
+    simulated grate now, from the station's ground truth (None without a simulated
+    sensor): whether the pile the service sees grows, or changes, over a run."""
+    for sensor in list(app._sensors.values()):
+        world = getattr(sensor, "world", None)
+        if world is not None and hasattr(world, "truth_rocks"):
+            try:
+                truth = world.truth_rocks()
+            except Exception:  # the station closing: no sample
+                return None
+            return (len(truth), sum(rock.oversize for rock in truth),
+                    round(sum(float(rock.extent_m[0] * rock.extent_m[1]) for rock in truth
+                              if rock.oversize), 2))
+    return None
 
 
 @dataclass(frozen=True)
@@ -450,19 +472,29 @@ class Reading:
     reference_ms: float  # `reference_work_ms`
 
 
-def window_breakdown(readings: list[Reading], record: PlanRecord, trace: LoopTrace,
-                     start_s: float, from_s: float, to_s: float) -> dict:
+def window_breakdown(readings: list[Reading], pile: list[tuple[float, int, int, float]],
+                     record: PlanRecord, trace: LoopTrace, start_s: float, from_s: float,
+                     to_s: float) -> dict:
     """What one window of the run was made of, to tell a slow window's causes apart: the
-    rocks per plan and the median segments (a heavier pile), CPU per frame set of the
-    frame path and the station's (more work, or slower processors), the fixed work's
-    time (slower processors), the machine's busy and stolen shares (other work)."""
+    rocks per plan, their fused clouds' points and the median segments, the rocks and
+    oversize rocks on the simulated grate (a heavier pile),
+    CPU per frame set of the frame path and the station's (more work, or slower
+    processors), the fixed work's time (slower processors), the machine's busy and
+    stolen shares (other work)."""
     inside = [reading for reading in readings if from_s <= reading.at_s <= to_s]
+    on_grate = np.array([values for at_s, *values in pile if from_s <= at_s <= to_s]
+                        ).reshape(-1, 3)
     planned_at_s, _, _, rocks = record.filled(with_rocks=True)
     in_window = (planned_at_s >= from_s) & (planned_at_s < to_s)
     result: dict = {
         "rocks_per_plan": round(float(rocks[in_window].mean()), 1) if in_window.any()
         else None,
-        "median_segments_ms": trace.medians_between(start_s + from_s, start_s + to_s)}
+        **(trace.between(start_s + from_s, start_s + to_s) or {})}
+    if len(on_grate):
+        rocks_mean, oversize_mean, footprint_mean = on_grate.mean(axis=0).tolist()
+        result.update({"station_rocks_mean": round(rocks_mean, 1),
+                       "station_oversize_mean": round(oversize_mean, 1),
+                       "station_oversize_footprint_m2": round(footprint_mean, 2)})
     if len(inside) < 2:
         return result
     first, last = inside[0], inside[-1]

@@ -55,9 +55,11 @@ class LoopTrace:
         self._frame_out = np.full(shape, np.nan)
         self._set_id = np.full((2, RING), -1, dtype=np.int64)  # formed, segmented
         self._set_s = np.full((5, RING), np.nan)  # formed, started, fused, segmented, planning
+        self._set_points = np.zeros(RING, dtype=np.int64)  # the fused cloud's points
         self.rows = np.full((capacity, len(SEGMENTS)), np.nan)
         self.first_seq = np.full(capacity, -1, dtype=np.int64)
         self.done_s = np.full(capacity, np.nan)  # the plan decision, monotonic s
+        self.points = np.zeros(capacity, dtype=np.int64)  # the fused cloud's points
         self.missed = 0
         self._count = 0
         self._lock = threading.Lock()
@@ -114,10 +116,11 @@ class LoopTrace:
         self._set_s[0, slot] = at_s
 
     def segmented(self, frame_set_id: int, started_s: float, fused_s: float,
-                  segmented_s: float, planning_s: float) -> None:
+                  segmented_s: float, planning_s: float, points: int = 0) -> None:
         slot = frame_set_id % RING
         self._set_id[1, slot] = frame_set_id
         self._set_s[1:, slot] = (started_s, fused_s, segmented_s, planning_s)
+        self._set_points[slot] = points
 
     # --- one row per plan ---------------------------------------------------------------
 
@@ -147,22 +150,27 @@ class LoopTrace:
                                       planning_s - segmented_s, done_s - planning_s)
             self.first_seq[self._count] = min(frame.seq for frame in frame_set.frames.values())
             self.done_s[self._count] = done_s
+            self.points[self._count] = self._set_points[slot]
             self._count += 1
 
     def filled(self) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
             return self.rows[:self._count].copy(), self.first_seq[:self._count].copy()
 
-    def medians_between(self, from_s: float, to_s: float) -> dict[str, float] | None:
-        """Median segment times (ms) of the plans decided in [from_s, to_s) (monotonic
-        s): whether a slow window's time went to waiting for frames or to work."""
+    def between(self, from_s: float, to_s: float) -> dict | None:
+        """The plans decided in [from_s, to_s) (monotonic s): their median segment
+        times (ms), whether a slow window's time went to waiting for frames or to work,
+        and their fused clouds' median points, how heavy its frame sets were."""
         with self._lock:
             done = self.done_s[:self._count]
-            rows = self.rows[:self._count][(done >= from_s) & (done < to_s)]
+            inside = (done >= from_s) & (done < to_s)
+            rows, points = self.rows[:self._count][inside], self.points[:self._count][inside]
         if not len(rows):
             return None
-        return dict(zip(SEGMENTS, np.round(np.median(rows, axis=0) * 1000, 1).tolist(),
-                        strict=True))
+        return {"median_segments_ms": dict(zip(
+                    SEGMENTS, np.round(np.median(rows, axis=0) * 1000, 1).tolist(),
+                    strict=True)),
+                "median_cloud_points": int(np.median(points))}
 
 
 def install(trace: LoopTrace) -> None:
@@ -185,7 +193,8 @@ def install(trace: LoopTrace) -> None:
 
     def traced_plan(self: PerceptionWorker, segmented):
         trace.segmented(segmented.frame_set.id, segmented.started_s, segmented.fused_s,
-                        segmented.segmented_s, time.monotonic())
+                        segmented.segmented_s, time.monotonic(),
+                        len(segmented.cloud.points_m))
         return plan(self, segmented)
 
     FrameCrops.add = traced_add
