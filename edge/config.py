@@ -195,6 +195,9 @@ class SimConfig(Section):
     load_interval_s: PositiveFloat = 30.0
     clear_delay_s: NonNegativeFloat = 3.0
     process: bool = True
+    #: with service.realtime_priority > 0, the render process's cameras at SCHED_FIFO one
+    #: above the frame path (drivers/sim/station.py, camera_priority)
+    realtime_cameras: bool = True
     site: SimSiteConfig = SimSiteConfig()
     layouts: SimLayoutsConfig = SimLayoutsConfig()
 

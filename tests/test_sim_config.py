@@ -32,3 +32,17 @@ def test_a_sync_offset_beyond_one_period_is_rejected_with_its_key(tmp_path):
     site.write_text("[sensors.right]\nsync_offset_s = 0.05\n")
     with pytest.raises(ConfigError, match=r"sensors\.right.*sync_offset_s 0\.05"):
         load_config(site)
+
+
+@pytest.mark.parametrize("body, priority", [
+    ("", 0),  # no real-time frame path: the cameras at normal priority too
+    ("[service]\nrealtime_priority = 10\n", 11),
+    ("[service]\nrealtime_priority = 99\n", 99),
+    ("[service]\nrealtime_priority = 10\n[sim]\nrealtime_cameras = false\n", 0),
+])
+def test_simulated_cameras_render_one_above_a_realtime_frame_path(tmp_path, body, priority):
+    from drivers.sim.station import camera_priority
+
+    site = tmp_path / "site.toml"
+    site.write_text(body)
+    assert camera_priority(load_config(site)) == priority

@@ -358,7 +358,7 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
     buffers = {name: SharedMemory(name=buffer_name) for name, buffer_name in buffer_names.items()}
     threads = [threading.Thread(target=_serve_sensor, name=f"station-{name}", daemon=True,
                                 args=(world, name, pipes[name], buffers[name],
-                                      _Layout(config, name)))
+                                      _Layout(config, name), camera_priority(config)))
                for name in pipes]
     for thread in threads:
         thread.start()
@@ -384,8 +384,40 @@ def _serve(config: Config, start_s: float, buffer_names: dict[str, str],
         buffer.close()
 
 
+def camera_priority(config: Config) -> int:
+    """The SCHED_FIFO priority of the render threads (the cameras): one above the
+    service's frame path (`service.realtime_priority`) with `[sim] realtime_cameras`,
+    else 0 (normal priority), as without a real-time frame path.
+
+    A camera images on its own hardware: its frame is out a fixed time after the
+    trigger whatever the host does. A render thread at normal priority on the
+    service's processors instead waited for every frame-path thread at SCHED_FIFO to
+    block (a heavy pile's segmentation, the other sensor's crop): on a full grate the
+    frames reached the service 20-25 ms after their trigger against 9-11 ms on a light
+    one, the largest part of a plan's latency. One above the frame path, a frame's
+    render preempts the stages of the one before, as a camera's imaging does not wait
+    for them."""
+    service_priority = config.service.realtime_priority
+    if not config.sim.realtime_cameras or service_priority <= 0:
+        return 0
+    return min(service_priority + 1, 99)
+
+
+def _enter_fifo(priority: int) -> None:
+    """The calling thread at SCHED_FIFO `priority` (0: left as it is); refused (no
+    CAP_SYS_NICE, no RLIMIT_RTPRIO), it renders at normal priority and says so."""
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        log.warning("simulated camera: SCHED_FIFO %d refused (%s); rendering at normal "
+                    "priority", priority, exc.strerror or exc)
+
+
 def _serve_sensor(world: SimWorld, name: str, pipe: Connection, buffer: SharedMemory,
-                  layout: _Layout) -> None:
+                  layout: _Layout, priority: int = 0) -> None:
+    _enter_fifo(priority)
     while True:
         try:
             number, pose, seq, timestamp_s, dust = pipe.recv()
