@@ -20,7 +20,9 @@ boulder or on gravel counts neither way. One-to-one: `edge.perception.scoring` o
 pair's cloud (boulders of at least 300 fused points), the image pipeline's rocks (its
 boxes lifted, the default, and its masks, `lift = "mask"`) and the geometric
 pipeline's. CPU ms: the detector's processor time per picture (this
-process, all threads), median over the scenes.
+process, all threads), median over the scenes. `--compare MODEL ...`: other detectors
+scored on the same pictures and clouds (their boxes lifted), e.g. the model a new one
+would replace.
 
     .venv/bin/python benchmarks/bench_image.py --scenes 40 --seed 9
 """
@@ -78,18 +80,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=9)
     parser.add_argument("--dust", type=float, nargs="+", default=[0.0, 0.03])
     parser.add_argument("--model", help="ONNX detector (default: the shipped one)")
+    parser.add_argument("--compare", nargs="*", default=[],
+                        help="other ONNX detectors scored on the same scenes")
     parser.add_argument("--config", help="site config merged over service.toml")
     args = parser.parse_args(argv)
     base = load_config(args.config)
     if args.model:
-        image = base.pipeline.image.model_copy(update={"model": args.model})
-        base = base.model_copy(update={"pipeline": base.pipeline.model_copy(
-            update={"image": image})})
+        base = _with_model(base, args.model)
     image_segmenter = create_segmenter(base, "image")
     masks = base.model_copy(update={"pipeline": base.pipeline.model_copy(update={
         "image": base.pipeline.image.model_copy(update={"lift": "mask"})})})
     mask_segmenter = create_segmenter(masks, "image")
     geometric = create_segmenter(base, "geometric")
+    others = [create_segmenter(_with_model(base, path), "image") for path in args.compare]
     conditions: list[tuple[str, float | None]] = [("varied", None)]
     conditions += [("default", dust) for dust in args.dust]
     print(f"machine: {describe_machine()}; {args.scenes} scenes per condition, seed "
@@ -102,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         detector, baseline = DetectionCounts(), DetectionCounts()
         ones = {name: Score(0, 0, (), ()) for name in ("image", "mask", "geometric")}
         cpu_ms = []
+        other_counts = [DetectionCounts() for _ in others]
+        other_ones = [Score(0, 0, (), ()) for _ in others]
+        other_ms: list[list[float]] = [[] for _ in others]
         for index in range(args.scenes):
             local, level = _station(base, name, args.seed, index, dust)
             frame, boulders, gravel = _pair(local, args.seed, index, level)
@@ -125,11 +131,23 @@ def main(argv: list[str] | None = None) -> int:
                                    cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
             ones["mask"] += score(cloud.points_m, mask_segmenter.segment(cloud).labels,
                                   cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
+            for k, other in enumerate(others):
+                started = time.process_time()
+                found = other.detector.detect(picture)
+                other_ms[k].append((time.process_time() - started) * 1e3)
+                other_counts[k].add(found.boxes, found.scores, counted, ignored)
+                other_ones[k] += score(cloud.points_m, other.segment(cloud).labels,
+                                       cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
         level_text = f"0-{ImageSpec().dust_max:.2f}" if dust is None else f"{dust:.2f}"
-        for method, counts, one, ms in (
-                ("detector (image pipeline)", detector, ones["image"],
+        rows = [("detector (image pipeline)", detector, ones["image"],
                  f"{statistics.median(cpu_ms):.1f}"),
-                ("geometric clusters' boxes (baseline)", baseline, ones["geometric"], "")):
+                ("geometric clusters' boxes (baseline)", baseline, ones["geometric"], "")]
+        rows += [(f"detector {other.model_info['name']} "
+                  f"({other.model_info['sha256'][:12]})", counts, one,
+                  f"{statistics.median(ms):.1f}")
+                 for other, counts, one, ms in zip(others, other_counts, other_ones,
+                                                    other_ms, strict=True)]
+        for method, counts, one, ms in rows:
             print(f"| {name} | {level_text} | {method} | {counts.true_positives} "
                   f"| {counts.false_positives} | {counts.false_negatives} "
                   f"| {counts.precision * 100:.2f} % | {counts.recall * 100:.2f} % "
@@ -139,6 +157,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {level_text} | the same detections, `lift = \"mask\"` | | | | | "
               f"| {one.rate * 100:.1f} % ({one.correct}/{one.boulders}) | |", flush=True)
     return 0
+
+
+def _with_model(base: Config, path: str) -> Config:
+    image = base.pipeline.image.model_copy(update={"model": path})
+    return base.model_copy(update={"pipeline": base.pipeline.model_copy(
+        update={"image": image})})
 
 
 def _station(base: Config, name: str, seed: int, index: int, dust: float | None
