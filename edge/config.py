@@ -283,6 +283,7 @@ class FusionConfig(Section):
     normal_speckle_m: NonNegativeFloat = 0.06
     normal_radius_m: PositiveFloat = 0.05
     normal_max_variation: Fraction = 0.045
+    normal_noise_m: NonNegativeFloat = 0.012
 
 
 class GeometricConfig(Section):

@@ -330,6 +330,24 @@ def test_voxel_normals_are_left_unknown_where_a_cloud_steps_down():
     assert (normals[flat, 2] > 0.999).all()
 
 
+def test_a_far_sparse_plane_keeps_its_voxel_normals_once_its_noise_is_taken_off():
+    # Two returns per 20 mm voxel with 10 mm of range noise, as on a rock 5 m below the
+    # cameras: the noise alone puts the voxel centroids' surface variation over the
+    # threshold, unless the noise's share of the least eigenvalue is taken off.
+    rng = np.random.default_rng(5)
+    centres = np.mgrid[-0.3:0.3:0.02, -0.3:0.3:0.02].reshape(2, -1).T + 0.01
+    xy = np.repeat(centres, 2, axis=0) + rng.uniform(-0.01, 0.01, (2 * len(centres), 2))
+    points = np.column_stack([xy, 0.2 + rng.normal(0.0, 0.01, len(xy))])
+    known = []
+    for noise_m in (0.0, 0.01):
+        config = load_config()
+        config = config.model_copy(update={"fusion": config.fusion.model_copy(
+            update={"normal_noise_m": noise_m})})
+        normals = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, points)).normals
+        known.append(np.isfinite(normals[:, 2]).mean())
+    assert known[0] < 0.5 < 0.9 < known[1]
+
+
 def test_the_least_principal_axis_is_numpys_smallest_eigenvector():
     rng = np.random.default_rng(3)
     for _ in range(200):

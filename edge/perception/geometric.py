@@ -102,7 +102,8 @@ class GeometricSegmenter:
         fusion = self._fusion
         image_normals = normals is not None
         if normals is None:  # a cloud from a file: normals on the voxel grid
-            normals = voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation)
+            normals = voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation,
+                                             fusion.normal_noise_m)
             clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
                                 p.seed_plane_margin_m)
@@ -213,7 +214,8 @@ class _Voxels:
     def __len__(self) -> int:
         return len(self.linear)
 
-    def surface_normals(self, radius_m: float, max_variation: float) -> np.ndarray:
+    def surface_normals(self, radius_m: float, max_variation: float,
+                        noise_m: float = 0.0) -> np.ndarray:
         """Voxel normals from the voxel grid itself, for a cloud that came without any
         (a file): the least principal axis of the voxel centroids within `radius_m`,
         weighted by their inlier counts (`kernels.voxel_normals`). Where the voxels
@@ -231,7 +233,7 @@ class _Voxels:
         weight = self.grid.counts[self.linear].astype(np.float64)
         estimated, variation = kernels.voxel_normals(
             self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
-            NORMAL_MIN_VOXELS)
+            NORMAL_MIN_VOXELS, noise_m ** 2)
         normal = estimated.astype(np.float64)
         self.unmasked_normal = normal.copy()
         if max_variation < 1.0:

@@ -141,13 +141,17 @@ def voxel_means(points: np.ndarray, normals: np.ndarray, index: np.ndarray,
 
 @_jit
 def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
-                  position: np.ndarray, weight: np.ndarray, min_voxels: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  position: np.ndarray, weight: np.ndarray, min_voxels: int,
+                  noise_var_m2: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(unit normal per node, oriented up (z >= 0); its surface variation): the least
     principal axis of the `weight`-weighted centroids of the occupied voxels at `steps`
     around it (own voxel included), NaN with fewer than `min_voxels` of them, and the
     least eigenvalue over their sum (0 on a plane, 1/3 at most; 1 where unknown): high
-    where the voxels around bend over an edge or step down a depth edge. Principal
+    where the voxels around bend over an edge or step down a depth edge. The part of the
+    least eigenvalue that a point's noise (`noise_var_m2`, its variance, `weight` its
+    voxel's point count) puts into the weighted centroids, noise_var_m2 * voxels / total
+    weight, is taken off first: sparse voxels (two points each on a rock 5 m away) leave a
+    plane by their noise alone. Principal
     component analysis of a point's neighbours, as Open3D's estimate_normals does, but
     on the voxel grid: one small covariance per voxel instead of a KD-tree search per
     point."""
@@ -183,6 +187,7 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
                 moments[b, a] = moments[a, b]
         trace = moments[0, 0] + moments[1, 1] + moments[2, 2]
         x, y, z, least = _least_axis(moments)
+        least = max(least - noise_var_m2 * found / total, 0.0)
         variation[node] = least / trace if trace > 0 else 1.0
         sign = 1.0 if z >= 0 else -1.0
         normals[node, 0], normals[node, 1], normals[node, 2] = sign * x, sign * y, sign * z
