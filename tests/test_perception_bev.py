@@ -146,6 +146,23 @@ def test_boundary_targets_mark_where_instances_touch_not_where_background_begins
     assert targets(instances, RES).shape == (4, 8, 10)
 
 
+def test_offset_weights_count_each_instance_alike_and_more_where_they_touch() -> None:
+    from edge.learning.bev_data import FOCUS_REACH_PX, FOCUS_WEIGHT, targets
+
+    instances = np.full((20, 30), -1, dtype=np.int32)
+    instances[2:18, 1:17] = 0  # 256 px
+    instances[8:16, 17:25] = 1  # 64 px, touches 0 along columns 16 | 17
+    weights = targets(instances, RES, boundary=True, weights=True)[-1]
+    assert weights[instances < 0].sum() == 0.0
+    far = instances.copy()
+    far[:, 17 - FOCUS_REACH_PX - 1:17 + FOCUS_REACH_PX + 1] = -1
+    small, large = weights[far == 1], weights[far == 0]
+    assert np.allclose(small, small[0]) and np.allclose(large, large[0])
+    assert small[0] * 64 == pytest.approx(large[0] * 256)  # one instance, one share
+    assert weights[8, 17] == pytest.approx(FOCUS_WEIGHT * small[0])
+    assert weights[instances >= 0].mean() == pytest.approx(1.0)
+
+
 def test_ultralytics_seg_export_is_decoded_without_ultralytics(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from bev_support import ultralytics_seg_model

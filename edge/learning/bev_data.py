@@ -11,6 +11,13 @@ touches another: a pixel whose 3 x 3 neighbourhood holds a pixel of another inst
 (background does not count: the foreground plane draws that edge). Touching boulders
 are told apart by the valley between them, which a few convolutions see, where an
 offset must reach the centre of a rock up to 25 pixels away.
+
+The offsets' loss weighs each pixel by `offset_weights`: every instance alike in total
+(its pixels share one weight, however many they are, so the offsets of a small rock
+touching a large one count as much as the large one's: trained by area, they point at
+the large one's centre), and a pixel near another instance (within
+`FOCUS_REACH_PX`) `FOCUS_WEIGHT` times its share, where grouping goes wrong. The
+heatmap needs no such weights: each instance has one Gaussian of the same size.
 """
 
 from __future__ import annotations
@@ -30,6 +37,11 @@ from edge.perception.bev import BevGrid, project
 
 CENTRE_SIGMA_M = 0.045
 OFFSET_SCALE_PX = 32.0
+#: an instance of fewer pixels weighs what one of this many does (fragments, gravel)
+MIN_WEIGHED_PX = 50
+#: offsets within this many pixels of another instance weigh FOCUS_WEIGHT times more
+FOCUS_REACH_PX = 3
+FOCUS_WEIGHT = 3.0
 
 
 @dataclass(frozen=True)
@@ -71,15 +83,18 @@ def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, 
     return out.reshape(shape)
 
 
-def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False
-            ) -> np.ndarray:
+def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
+            weights: bool = False) -> np.ndarray:
     """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS);
-    with `boundary` 5 x H x W, the instance-boundary plane last (BOUNDARY_OUTPUTS)."""
+    with `boundary` the instance-boundary plane next (BOUNDARY_OUTPUTS); with `weights`
+    the offsets' weights (`offset_weights`) last, a plane no model predicts."""
     rows, cols = instances.shape
-    out = np.zeros((5 if boundary else 4, rows, cols), dtype=np.float32)
+    out = np.zeros((4 + boundary + weights, rows, cols), dtype=np.float32)
     out[0] = instances >= 0
     if boundary:
         out[4] = instance_boundaries(instances)
+    if weights:
+        out[-1] = offset_weights(instances)
     sigma = max(CENTRE_SIGMA_M / resolution_m, 1.0)
     reach = int(np.ceil(3 * sigma))
     count = int(instances.max()) + 1 if instances.size else 0
@@ -106,11 +121,28 @@ def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False
     return out
 
 
-def instance_boundaries(instances: np.ndarray) -> np.ndarray:
+def offset_weights(instances: np.ndarray) -> np.ndarray:
+    """H x W float32, 0 on background: 1 / the pixel's instance's size (at least
+    `MIN_WEIGHED_PX`), times `FOCUS_WEIGHT` within `FOCUS_REACH_PX` of another
+    instance; scaled so the foreground's mean is 1 (a loss may sum them as pixels)."""
+    out = np.zeros(instances.shape, dtype=np.float32)
+    inside = instances >= 0
+    if not inside.any():
+        return out
+    labels = instances[inside]
+    sizes = np.bincount(labels)
+    out[inside] = 1.0 / np.maximum(sizes[labels], MIN_WEIGHED_PX)
+    near = instance_boundaries(instances, FOCUS_REACH_PX)
+    out[near] *= FOCUS_WEIGHT
+    out[inside] /= out[inside].mean()
+    return out
+
+
+def instance_boundaries(instances: np.ndarray, reach_px: int = 1) -> np.ndarray:
     """H x W bool: the pixels of an instance with a pixel of another instance (not
-    background) among their 8 neighbours."""
+    background) within `reach_px` (a square: 1, its 8 neighbours)."""
     labels = instances.astype(np.int32)
-    kernel = np.ones((3, 3), np.uint8)
+    kernel = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
     # background as the largest label for the minimum, the smallest for the maximum
     low = np.where(labels >= 0, labels, np.iinfo(np.int32).max).astype(np.float32)
     high = labels.astype(np.float32)

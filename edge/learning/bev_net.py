@@ -71,20 +71,22 @@ class BevUNet(nn.Module):
 
 
 def bev_loss(output: torch.Tensor, target: torch.Tensor, *, fg_weight: float = 1.0,
-             offset_weight: float = OFFSET_WEIGHT) -> torch.Tensor:
+             offset_weight: float = OFFSET_WEIGHT, weighted: bool = False) -> torch.Tensor:
     """`fg_weight` x foreground BCE + `HEAT_WEIGHT` x MSE of the sigmoid heatmap against
     the Gaussians (Panoptic-DeepLab's weighting, which brings peaks up within a few
     hundred steps where a focal loss took thousands) + `offset_weight` x L1 on
-    foreground offsets; with a fifth (boundary) plane in both, + `BOUNDARY_WEIGHT` x its
-    BCE with the positives weighted `BOUNDARY_POSITIVE_WEIGHT`."""
+    foreground offsets (`weighted`: weighed by the target's last plane,
+    `bev_data.offset_weights`; else each foreground pixel alike); with a boundary plane
+    in both, + `BOUNDARY_WEIGHT` x its BCE with the positives weighted
+    `BOUNDARY_POSITIVE_WEIGHT`."""
     fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
     fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
     fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
     centre_loss = nn.functional.mse_loss(torch.sigmoid(centre_logit), heat)
-    mask = fg.unsqueeze(1)
+    mask = (target[:, -1] if weighted else fg).unsqueeze(1)
     offset_loss = ((offsets - offset_target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
     loss = fg_weight * fg_loss + HEAT_WEIGHT * centre_loss + offset_weight * offset_loss
-    if output.shape[1] > 4 and target.shape[1] > 4:
+    if output.shape[1] > 4 and target.shape[1] > 4 + weighted:
         positive = torch.tensor(BOUNDARY_POSITIVE_WEIGHT, dtype=output.dtype)
         loss = loss + BOUNDARY_WEIGHT * nn.functional.binary_cross_entropy_with_logits(
             output[:, 4], target[:, 4], pos_weight=positive)

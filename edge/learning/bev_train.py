@@ -4,9 +4,11 @@ What is the BEV task's own in a `training_run.train` run: scenes
 (`edge.learning.scenes`, domain-randomised) projected on the configured grid
 (`bev_data`), training samples as random crops with flips and quarter turns, the
 intensity channel blanked in `INTENSITY_DROPOUT` of them, so the model also serves
-clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`; the
-held-back scenes drawn like the service's own default scenes, measured through the
-runtime path (onnxruntime, the `bev` segmenter, V2 centroids) by the paper's metrics.
+clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`
+with the offsets weighed per instance and near other instances
+(`bev_data.offset_weights`); the held-back scenes drawn like the service's own default
+scenes, measured through the runtime path (onnxruntime, the `bev` segmenter, V2
+centroids) by the paper's metrics.
 """
 
 from __future__ import annotations
@@ -19,7 +21,12 @@ from typing import Any
 import torch
 
 from edge.config import Config
-from edge.learning.bev_data import simulated_samples
+from edge.learning.bev_data import (
+    FOCUS_REACH_PX,
+    FOCUS_WEIGHT,
+    MIN_WEIGHED_PX,
+    simulated_samples,
+)
 from edge.learning.bev_eval import PaperMetrics
 from edge.learning.bev_net import bev_loss
 from edge.learning.scenes import EVALUATION, SceneSpec, make_scene
@@ -70,11 +77,17 @@ class BevTraining(TrainingTask):
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
         resolution_m = self.grid.resolution_m
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
-                            intensity, INTENSITY_DROPOUT, boundary=True),
-                CropBatches(val, resolution_m, None, False, multiple, boundary=True))
+                            intensity, INTENSITY_DROPOUT, boundary=True, weights=True),
+                CropBatches(val, resolution_m, None, False, multiple, boundary=True,
+                            weights=True))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return bev_loss(output, target)
+        return bev_loss(output, target, weighted=True)
+
+    def card_trained(self) -> dict[str, Any]:
+        return {"offset_loss": (f"L1, each instance alike (under {MIN_WEIGHED_PX} px as "
+                                f"{MIN_WEIGHED_PX}), x{FOCUS_WEIGHT:g} within "
+                                f"{FOCUS_REACH_PX} px of another instance")}
 
     def export_size(self, train: Sequence[Sample], multiple: int) -> tuple[int, int]:
         rows, cols = self.grid.shape

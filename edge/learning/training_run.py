@@ -80,11 +80,14 @@ class CropBatches:
     the heatmap's Gaussian sized for `resolution_m` per pixel), made on demand. With
     `augment`: a random quarter turn, a flip half the time, and plane `blank_plane`
     zeroed with probability `blank_probability`. Samples are cut to `crop_px` squares
-    at random, or (None) padded whole to a multiple of `multiple`."""
+    at random, or (None) padded whole to a multiple of `multiple`. `boundary` and
+    `weights` add those target planes (`bev_data.targets`), made on the whole image
+    before the crop, so a rock the crop cuts keeps its whole size's weight."""
 
     def __init__(self, samples: Sequence[Sample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, blank_plane: int | None = None,
-                 blank_probability: float = 0.0, boundary: bool = False) -> None:
+                 blank_probability: float = 0.0, boundary: bool = False,
+                 weights: bool = False) -> None:
         self.samples = samples
         self.resolution_m = resolution_m
         self.crop_px = crop_px
@@ -93,6 +96,7 @@ class CropBatches:
         self.blank_plane = blank_plane
         self.blank_probability = blank_probability
         self.boundary = boundary
+        self.weights = weights
 
     def __call__(self, chosen: Sequence[int], rng: np.random.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -125,7 +129,7 @@ class CropBatches:
              ) -> np.ndarray:
         """The target planes of `sample`, whose instance map turned `turns` quarter turns
         (np.rot90) and then, if `flipped`, mirrored left to right is `instances`."""
-        return targets(instances, self.resolution_m, self.boundary)
+        return targets(instances, self.resolution_m, self.boundary, self.weights)
 
     def _crop(self, image: np.ndarray, goal: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray]:
