@@ -93,3 +93,26 @@ def test_training_is_deterministic_for_a_seed() -> None:
         weights.append(torch.cat([p.detach().flatten() for p in model.parameters()]))
         assert result.epochs_run == 4 and len(result.history) == 4
     assert torch.equal(weights[0], weights[1])
+
+def test_a_time_limit_ends_the_learning_rate_cycle_by_then() -> None:
+    torch = pytest.importorskip("torch")
+    from edge.learning.trainer import FitSettings, fit, one_cycle
+
+    assert one_cycle(0.0) == pytest.approx((1 / 25, 0.95))
+    assert one_cycle(0.15) == pytest.approx((1.0, 0.85))
+    assert one_cycle(1.0) == pytest.approx((1 / 25 / 1e4, 0.95))
+    data = np.random.default_rng(0).normal(size=(32, 3)).astype(np.float32)
+
+    def batch(chosen, rng):
+        index = np.asarray(chosen, dtype=np.int64)
+        return torch.from_numpy(data[index]), torch.from_numpy(data[index, :1])
+
+    ticks = iter(range(10**6))  # a clock one second on at every reading
+    model = torch.nn.Linear(3, 1)
+    settings = FitSettings(epochs=1000, batch_size=8, seed=7, progress=False,
+                           time_limit_s=40.0, clock=lambda: float(next(ticks)))
+    result = fit(model, batch, 32, batch, 32, torch.nn.functional.mse_loss, settings)
+    rates = [entry["learning_rate"] for entry in result.history]
+    assert result.stopped == "time" and result.epochs_run < 20
+    assert max(rates) > 0.5 * settings.learning_rate
+    assert rates[-1] < 1e-4 * settings.learning_rate

@@ -3,12 +3,16 @@
 `fit` trains any `nn.Module` on in-memory samples: deterministic for a seed (seeded
 generators, deterministic algorithms, fixed thread count), a progress bar per epoch,
 validation after every epoch, early stopping after `patience` epochs without a better
-validation loss, and the best epoch's weights restored. `export_onnx` writes the
+validation loss, and the best epoch's weights restored. The learning rate follows one
+cycle (`one_cycle`) over the epochs or, with a time limit, over whichever ends first,
+the epochs or the time: on a busy machine a run cut by its limit still ends annealed
+(then not deterministic: where it is in the cycle depends on the clock). `export_onnx` writes the
 module for onnxruntime. Pipelines bring their own samples, augmentation and loss.
 """
 
 from __future__ import annotations
 
+import math
 import random
 import sys
 import time
@@ -38,8 +42,10 @@ class FitSettings:
     seed: int = 0
     threads: int = 1
     progress: bool = True
-    #: stop starting new epochs after this many seconds (None: no limit)
+    #: stop starting new epochs after this many seconds (None: no limit); the learning
+    #: rate's cycle ends by then
     time_limit_s: float | None = None
+    clock: Callable[[], float] = time.monotonic
 
 
 @dataclass
@@ -71,12 +77,12 @@ def fit(model: nn.Module, train_batch: Batcher, train_size: int, val_batch: Batc
     optimiser = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate,
                                   weight_decay=settings.weight_decay)
     steps_per_epoch = max(1, int(np.ceil(train_size / settings.batch_size)))
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimiser, max_lr=settings.learning_rate, epochs=settings.epochs,
-        steps_per_epoch=steps_per_epoch, pct_start=0.15)
+    total_steps = settings.epochs * steps_per_epoch
     best_loss, best_epoch, best_state = float("inf"), -1, None
     result = FitResult(-1, float("inf"), 0)
-    started = time.monotonic()
+    clock = settings.clock
+    started = clock()
+    done = 0
     for epoch in range(settings.epochs):
         model.train()
         order = rng.permutation(train_size)
@@ -87,18 +93,26 @@ def fit(model: nn.Module, train_batch: Batcher, train_size: int, val_batch: Batc
         for step in bar:
             chosen = order[step * settings.batch_size:(step + 1) * settings.batch_size]
             inputs, target = train_batch(chosen, rng)
+            progress = done / max(total_steps - 1, 1)
+            if settings.time_limit_s is not None:
+                progress = max(progress, (clock() - started) / settings.time_limit_s)
+            rate, beta = one_cycle(min(progress, 1.0))
+            for group in optimiser.param_groups:
+                group["lr"] = settings.learning_rate * rate
+                group["betas"] = (beta, group["betas"][1])
             optimiser.zero_grad(set_to_none=True)
             loss = loss_fn(model(inputs), target)
             loss.backward()
             optimiser.step()
-            scheduler.step()
+            done += 1
             total += loss.item() * len(chosen)
             seen += len(chosen)
             bar.set_postfix(loss=f"{total / seen:.4f}")
         val_loss = evaluate_loss(model, val_batch, val_size, loss_fn, settings.batch_size)
         result.history.append({"epoch": epoch + 1, "train_loss": total / max(seen, 1),
-                               "val_loss": val_loss,
-                               "elapsed_s": round(time.monotonic() - started, 1)})
+                               "val_loss": val_loss, "learning_rate": float(
+                                   optimiser.param_groups[0]["lr"]),
+                               "elapsed_s": round(clock() - started, 1)})
         if settings.progress:
             print(f"epoch {epoch + 1}: train {total / max(seen, 1):.4f} val {val_loss:.4f}",
                   file=sys.stderr, flush=True)
@@ -110,13 +124,31 @@ def fit(model: nn.Module, train_batch: Batcher, train_size: int, val_batch: Batc
             result.stopped = "early"
             break
         if (settings.time_limit_s is not None
-                and time.monotonic() - started > settings.time_limit_s):
+                and clock() - started > settings.time_limit_s):
             result.stopped = "time"
             break
     if best_state is not None:
         model.load_state_dict(best_state)
     result.best_epoch, result.best_val_loss = best_epoch, best_loss
     return result
+
+
+def one_cycle(progress: float, warm_up: float = 0.15, start_div: float = 25.0,
+              final_div: float = 1e4, momenta: tuple[float, float] = (0.85, 0.95)
+              ) -> tuple[float, float]:
+    """(learning rate / its maximum, Adam's beta1) at `progress` 0..1 of one cycle
+    (Smith's, as torch's OneCycleLR: cosine): the rate from 1/`start_div` up to 1 over
+    the first `warm_up` share, then down to 1/(`start_div` x `final_div`); beta1 the
+    other way, from the high momentum to the low and back."""
+    def cosine(start: float, end: float, share: float) -> float:
+        return end + (start - end) / 2.0 * (math.cos(math.pi * share) + 1.0)
+
+    low, high = momenta
+    if progress < warm_up:
+        share = progress / warm_up
+        return cosine(1.0 / start_div, 1.0, share), cosine(high, low, share)
+    share = (progress - warm_up) / (1.0 - warm_up)
+    return cosine(1.0, 1.0 / (start_div * final_div), share), cosine(low, high, share)
 
 
 @torch.no_grad()
