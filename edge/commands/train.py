@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directory keeping the simulated samples for later runs")
     parser.add_argument("--time-limit", type=Number(above=0.0, at_most=LONGEST_WAIT_S / 60),
                         default=None,
-                        help="start no epoch after this many minutes")
+                        help="start no epoch after this many minutes (the learning "
+                             "rate's cycle ends by then)")
     parser.add_argument("--config", help="site config merged over service.toml")
 
 
