@@ -59,8 +59,10 @@ def test_edge_run_refuses_a_model_whose_card_does_not_fit_with_one_line(
 def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     out = tmp_path / "tiny.onnx"
-    card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300)
+    card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300,
+                         options=("--offset-weights", "instance"))
     assert card.task == "bev-instance"
+    assert card.trained["offset_loss"].startswith("L1, each instance alike")
     assert card.input.channels == ("height", "intensity", "density")
     assert card.outputs[-1] == "boundary"  # grouped by the instance-boundary plane
     assert {"one_to_one", "boulders", "scenes"} <= set(card.metrics)

@@ -14,14 +14,14 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def train_tiny(task: str, out: Path, *, scenes: int, seed: int, timeout_s: float
-               ) -> tuple[Any, str]:
-    """`edge train TASK --out OUT` on `scenes` training scenes, one validation and one
-    held-back scene, one epoch; returns (its model card, its stderr) after the checks
-    above."""
+def train_tiny(task: str, out: Path, *, scenes: int, seed: int, timeout_s: float,
+               options: tuple[str, ...] = ()) -> tuple[Any, str]:
+    """`edge train TASK --out OUT [OPTIONS]` on `scenes` training scenes, one validation
+    and one held-back scene, one epoch; returns (its model card, its stderr) after the
+    checks above."""
     done = subprocess.run([sys.executable, "-m", "edge", "train", task, "--out", str(out),
                            "--scenes", str(scenes), "--val-scenes", "1", "--test-scenes",
-                           "1", "--epochs", "1", "--seed", str(seed)], cwd=ROOT,
+                           "1", "--epochs", "1", "--seed", str(seed), *options], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout_s, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     from edge.learning.card import read_card

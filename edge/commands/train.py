@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # a pixel over half a metre is as big as the rocks the model must tell apart
     parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
                         help="bev: metres per pixel")
+    parser.add_argument("--offset-weights", choices=["area", "instance"], default="area",
+                        help="bev: the offsets' loss per pixel alike (area) or per "
+                             "instance alike, more where instances touch (instance)")
     parser.add_argument("--threads", type=COUNT, default=1, help="PyTorch threads")
     parser.add_argument("--workers", type=COUNT, default=1,
                         help="processes simulating the scenes (the same scenes either way)")
@@ -71,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         from edge.learning.bev_train import BevTraining, TrainBevSettings
 
-        task = BevTraining(config, TrainBevSettings(resolution_m=args.resolution, **shared))
+        task = BevTraining(config, TrainBevSettings(resolution_m=args.resolution,
+                                                    offset_weights=args.offset_weights,
+                                                    **shared))
     try:
         card = train(task)
     except OSError as exc:

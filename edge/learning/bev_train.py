@@ -4,11 +4,11 @@ What is the BEV task's own in a `training_run.train` run: scenes
 (`edge.learning.scenes`, domain-randomised) projected on the configured grid
 (`bev_data`), training samples as random crops with flips and quarter turns, the
 intensity channel blanked in `INTENSITY_DROPOUT` of them, so the model also serves
-clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`
-with the offsets weighed per instance and near other instances
-(`bev_data.offset_weights`); the held-back scenes drawn like the service's own default
-scenes, measured through the runtime path (onnxruntime, the `bev` segmenter, V2
-centroids) by the paper's metrics.
+clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`,
+the offsets weighed per pixel alike or (`offset_weights` "instance") per instance
+and near other instances (`bev_data.offset_weights`); the held-back scenes drawn like
+the service's own default scenes, measured through the runtime path (onnxruntime, the
+`bev` segmenter, V2 centroids) by the paper's metrics.
 """
 
 from __future__ import annotations
@@ -54,6 +54,9 @@ class TrainBevSettings(TrainSettings):
     batch_size: int = 4
     patience: int = 10
     resolution_m: float = 0.02
+    #: the offsets' L1 per foreground pixel alike ("area") or weighed by
+    #: `bev_data.offset_weights` ("instance")
+    offset_weights: str = "area"
 
 
 class BevTraining(TrainingTask):
@@ -65,6 +68,7 @@ class BevTraining(TrainingTask):
     def __init__(self, config: Config, settings: TrainBevSettings) -> None:
         super().__init__(config, settings)
         self.grid = grid_from_config(config, settings.resolution_m)
+        self.weighted = settings.offset_weights == "instance"
         self.spec = SceneSpec()
 
     def samples(self, indices: range) -> Sequence[Sample]:
@@ -75,16 +79,18 @@ class BevTraining(TrainingTask):
     def batches(self, train: Sequence[Sample], val: Sequence[Sample], multiple: int
                 ) -> tuple[Batcher, Batcher]:
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
-        resolution_m = self.grid.resolution_m
+        resolution_m, weights = self.grid.resolution_m, self.weighted
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
-                            intensity, INTENSITY_DROPOUT, boundary=True, weights=True),
+                            intensity, INTENSITY_DROPOUT, boundary=True, weights=weights),
                 CropBatches(val, resolution_m, None, False, multiple, boundary=True,
-                            weights=True))
+                            weights=weights))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return bev_loss(output, target, weighted=True)
+        return bev_loss(output, target, weighted=self.weighted)
 
     def card_trained(self) -> dict[str, Any]:
+        if not self.weighted:
+            return {"offset_loss": "L1, every foreground pixel alike"}
         return {"offset_loss": (f"L1, each instance alike (under {MIN_WEIGHED_PX} px as "
                                 f"{MIN_WEIGHED_PX}), x{FOCUS_WEIGHT:g} within "
                                 f"{FOCUS_REACH_PX} px of another instance")}
