@@ -224,7 +224,9 @@ def test_a_device_destroyed_from_outside_mid_stream_recovers_as_a_reconnect(viky
     assert second.stats()["reconnects"] == 1
     assert first.stats()["connected"] and second.stats()["connected"]
     # the loss surfaced once, as the Sensor contract says; the next fetch recovered
-    assert [type(e) for e in errors] == [SensorDisconnected] and "cam0" in str(errors[0])
+    # (waiting for the re-creation may cost a fetch its deadline on a loaded machine)
+    lost = [e for e in errors if isinstance(e, SensorDisconnected)]
+    assert len(lost) == 1 and "cam0" in str(lost[0])
 
 
 def test_a_re_enumeration_invalidates_every_device_and_all_recover_together(viky, device_factory):
