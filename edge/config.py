@@ -352,8 +352,9 @@ class ImageConfig(Section):
     model: str = ""  # ONNX file (its NAME.card.json beside it); "": the shipped model
     threads: Annotated[int, Field(ge=1, le=64)] = 1  # onnxruntime intra-op threads
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
-    centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.3
+    centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
     min_mask_pixels: Annotated[int, Field(ge=1)] = 20  # at the model's resolution
+    boxes: Literal["masks", "votes"] = "masks"  # masks' bounding boxes | the box planes' votes
     lift: Literal["box", "mask"] = "box"  # a detection's points: its box (paper) | mask
     depth_gap_m: PositiveFloat = 0.08  # a box's depths split where sorted depths jump more
     centroid: Literal["box_centre", "robust"] = "box_centre"  # paper | median of the rock

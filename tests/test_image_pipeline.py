@@ -96,6 +96,23 @@ def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
     np.testing.assert_allclose(masked.boxes, [[6, 8, 18, 24]])
 
 
+def test_a_box_head_detector_votes_its_boxes_unless_told_to_box_its_masks(tmp_path):
+    pytest.importorskip("torch")
+    from image_support import image_model
+
+    from edge.perception.image_detector import ImageDetector
+
+    instances = np.full((12, 16), -1)
+    instances[2:6, 3:9] = 0
+    box = np.array([2.6, 1.3, 9.4, 6.2])
+    model = image_model(tmp_path / "boxes.onnx", instances, boxes=box[None])
+    picture = np.zeros((48, 64), dtype=np.uint8)  # four picture pixels a model pixel
+    votes = ImageDetector(model, centre_min=0.3).detect(picture)
+    masks = ImageDetector(model, centre_min=0.3, boxes="masks").detect(picture)
+    np.testing.assert_allclose(votes.boxes, [box * 4], atol=1e-4)
+    np.testing.assert_allclose(masks.boxes, [[12, 8, 36, 24]])
+
+
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():
     depths = np.array([3.50, 3.02, 3.55, 3.00, 3.52, 3.05, 3.53, 3.51])
     np.testing.assert_array_equal(dominant_depth_run(depths, 0.08), [0, 2, 4, 6, 7])

@@ -166,7 +166,7 @@ class ImageTraining(TrainingTask):
         detector = ImageDetector(model, threads=params.threads,
                                  foreground_min=params.foreground_min,
                                  centre_min=params.centre_min,
-                                 min_pixels=params.min_mask_pixels)
+                                 min_pixels=params.min_mask_pixels, boxes=params.boxes)
         counts = DetectionCounts()
         for i in range(scenes):
             sample = simulated_sample(self.config, ImageSpec(), seed, TEST_INDEX_BASE + i)

@@ -11,7 +11,8 @@ the picture: with box planes, each of its pixels votes for a box (the logarithms
 distances from the pixel's centre to the box's left, top, right and bottom edges, in
 model pixels) and each edge is the median of the votes, so a box is as fine as the
 picture, not the model's pixels, and a pixel the mask misses does not shrink it;
-without them, the bounding box of its pixels. The shipped model is
+without them (or with `boxes = "masks"`), the bounding box of its pixels. The shipped
+model is
 `edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -52,7 +54,8 @@ class ImageDetector:
     not fit raises CardError (one line naming the file)."""
 
     def __init__(self, path: Path, *, threads: int = 1, foreground_min: float = 0.5,
-                 centre_min: float = 0.2, min_pixels: int = 6) -> None:
+                 centre_min: float = 0.2, min_pixels: int = 6,
+                 boxes: Literal["masks", "votes"] = "votes") -> None:
         card = read_card(path)
         spec = card.input
         check_input(card, path, task="image-detect", channels=CHANNELS,
@@ -71,6 +74,7 @@ class ImageDetector:
         self._foreground_min = foreground_min
         self._centre_min = centre_min
         self._min_pixels = min_pixels
+        self._votes = boxes == "votes"
         self._session = cpu_session(path, threads)
         self._input = self._session.get_inputs()[0].name
 
@@ -89,6 +93,8 @@ class ImageDetector:
         spec = self.card.input
         height, width = picture.shape[:2]
         planes = self._session.run(None, {self._input: self.network_input(picture)})[0][0]
+        if not self._votes:
+            planes = planes[:len(EDGE_OUTPUTS)]
         return decode_detections(planes, scale=(width / spec.width, height / spec.height),
                                  foreground_min=self._foreground_min,
                                  centre_min=self._centre_min,

@@ -85,7 +85,8 @@ class ImageSegmenter:
             self.detector = ImageDetector(path, threads=params.threads,
                                           foreground_min=params.foreground_min,
                                           centre_min=params.centre_min,
-                                          min_pixels=params.min_mask_pixels)
+                                          min_pixels=params.min_mask_pixels,
+                                          boxes=params.boxes)
         except CardError as exc:
             raise ConfigError(f"config key pipeline.image.model: {exc}") from None
         self.model_path = path
