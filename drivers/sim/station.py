@@ -87,8 +87,9 @@ TERM_GRACE_S = 2.0
 GRACE_SIGNAL = signal.SIGALRM
 #: a child's exit status when it ended because its parent is gone
 EXIT_ORPHANED = 128 + signal.SIGTERM
-#: the render child's niceness: simulated cameras yield the processors to the service, as
-#: real cameras, imaging on their own hardware, take nothing from it
+#: the render child's control thread's niceness (Linux renices only the calling thread:
+#: the render threads, started before, keep the service's priority, or SCHED_FIFO one
+#: above its frame path with realtime cameras, see `camera_priority`)
 NICENESS = 10
 #: the physics child's: below the cameras, which must not wait for a strike
 PHYSICS_NICENESS = 19
