@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -120,6 +121,10 @@ def test_new_loads_come_on_the_station_clock_and_reach_the_frames(config):
         # below the render child, or both at 19, the lowest there is (a suite run at nice
         # 15 puts the render child there too)
         assert lowest > niceness(station._process.pid) or lowest == 19  # noqa: SLF001
+        # its exit on end of file is pinned below, not the machine's load: at 19 beside
+        # other work a load's dump can outlast the close's wait (then SIGTERM ends it)
+        with contextlib.suppress(PermissionError):  # not root: the niceness it was given
+            os.setpriority(os.PRIO_PROCESS, physics.pid, os.getpriority(os.PRIO_PROCESS, 0))
     finally:
         station.close()
     assert station._physics.exitcode == 0  # noqa: SLF001
