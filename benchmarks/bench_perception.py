@@ -27,11 +27,13 @@ split, partial, none) per rock shape family.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import pickle
 import statistics
 import sys
 import time
 from collections import defaultdict
+from dataclasses import fields
 from functools import partial
 from pathlib import Path
 
@@ -44,7 +46,7 @@ from machine import describe_machine  # noqa: E402
 from drivers.sim import SimWorld  # noqa: E402
 from edge.commands.simulate import fuse_truth, scene_config, sim_poses  # noqa: E402
 from edge.config import load_config  # noqa: E402
-from edge.model import FrameSet  # noqa: E402
+from edge.model import Frame, FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
 from edge.perception.fusion import fuse, prepare_points  # noqa: E402
@@ -118,8 +120,17 @@ def main(argv: list[str] | None = None) -> int:
 def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
            cache: Path | None) -> tuple[dict, dict[int, tuple[str, bool]]]:
     """Scene `index`'s frames per sensor and its rocks' (shape family, gravel) by id,
-    from the simulator or from `cache` (pickles this benchmark wrote: trusted input)."""
-    path = cache / f"{seed}_{index}_{dust:.2f}.pkl" if cache else None
+    from the simulator or from `cache` (pickles this benchmark wrote: trusted input),
+    named after everything they depend on: the scene's config, the sensors' poses and
+    the `Frame` fields, so another config or a changed `Frame` simulates anew instead
+    of reading a stale or unreadable pickle."""
+    path = None
+    if cache is not None:
+        depends = (scene.model_dump(mode="json"), [f.name for f in fields(Frame)],
+                   {name: np.asarray(t).round(9).tolist() for name, t in transforms.items()},
+                   seed, index, dust)
+        key = hashlib.sha256(repr(depends).encode()).hexdigest()[:16]
+        path = cache / f"{seed}_{index}_{dust:.2f}_{key}.pkl"
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())
     world = SimWorld(scene, seed=(seed, index))
