@@ -168,10 +168,10 @@ def test_pieces_with_a_long_convex_seam_merge_beyond_the_merge_distance(tilt, me
     assert (len(set(label)) == 1) is merged
 
 
-@pytest.mark.parametrize(("valleys", "merged"), [(12, True), (20, False)])
-def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys, merged):
-    # Two pieces of one box-overlapping cluster pair, 100 boundary pairs between them:
-    # pieces of one boulder meet 0-30 % concave (tuning seeds), two boulders over 40 %.
+def _two_box_pieces_merge(valleys: float, lead: float) -> bool:
+    """Whether two box-overlapping pieces merge across 100 boundary pairs of which
+    `valleys` are concave, their own normals' convex lead `lead` (`merge_rounds` with
+    the default config)."""
     from edge.perception.geometric_kernels import merge_rounds
     lo = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     hi = np.array([[0.3, 0.3, 0.3], [0.4, 0.3, 0.3]])
@@ -179,10 +179,17 @@ def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys
     total = (lo + hi) / 2 * size[:, None]
     p = _config().pipeline.geometric
     label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
-                         np.array([float(valleys)]), True, 0.08, p.merge_overlap,
+                         np.array([valleys]), True, 0.08, p.merge_overlap,
                          p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-                         p.merge_seam_max_concave, np.array([0.0]), p.merge_min_convex_lead)
-    assert bool(label[0] == label[1]) is merged
+                         p.merge_seam_max_concave, np.array([lead]), p.merge_min_convex_lead)
+    return bool(label[0] == label[1])
+
+
+@pytest.mark.parametrize(("valleys", "merged"), [(12, True), (20, False)])
+def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys, merged):
+    # Two pieces of one box-overlapping cluster pair, 100 boundary pairs between them:
+    # pieces of one boulder meet 0-30 % concave (tuning seeds), two boulders over 40 %.
+    assert _two_box_pieces_merge(float(valleys), 0.0) is merged
 
 
 @pytest.mark.parametrize(("lead", "merged"), [(5, True), (4, False), (-40, False)])
@@ -190,18 +197,7 @@ def test_box_pieces_merge_over_a_concave_seam_whose_pairs_mostly_turn_away(lead,
     # 100 boundary pairs, 40 concave beyond the tolerance (more than merge_max_concave),
     # yet their own normals turn away from each other more often than towards: one
     # noisy boulder's seam (tuning seeds 2, 3, 5, 7), not the valley between two.
-    from edge.perception.geometric_kernels import merge_rounds
-    lo = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
-    hi = np.array([[0.3, 0.3, 0.3], [0.4, 0.3, 0.3]])
-    size = np.array([100.0, 100.0])
-    total = (lo + hi) / 2 * size[:, None]
-    p = _config().pipeline.geometric
-    label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
-                         np.array([40.0]), True, 0.08, p.merge_overlap,
-                         p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-                         p.merge_seam_max_concave, np.array([float(lead)]),
-                         p.merge_min_convex_lead)
-    assert bool(label[0] == label[1]) is merged
+    assert _two_box_pieces_merge(40.0, float(lead)) is merged
 
 
 def test_a_seam_leads_only_by_its_clusters_own_normals():

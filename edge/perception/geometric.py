@@ -215,7 +215,7 @@ class _Voxels:
         return len(self.linear)
 
     def surface_normals(self, radius_m: float, max_variation: float,
-                        noise_m: float = 0.0) -> np.ndarray:
+                        noise_m: float) -> np.ndarray:
         """Voxel normals from the voxel grid itself, for a cloud that came without any
         (a file): the least principal axis of the voxel centroids within `radius_m`,
         weighted by their inlier counts (`kernels.voxel_normals`). Where the voxels
@@ -323,7 +323,7 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
 
 
 def _post_process(voxels: _Voxels, roots: np.ndarray, p: GeometricConfig,
-                  contacts: tuple[np.ndarray, np.ndarray], image_normals: bool = True
+                  contacts: tuple[np.ndarray, np.ndarray], image_normals: bool
                   ) -> np.ndarray:
     """Cluster index per voxel after the merges, -1 where the cluster is too small.
     `image_normals`: the voxels' normals came with the cloud (organized frames), so their

@@ -142,7 +142,7 @@ def voxel_means(points: np.ndarray, normals: np.ndarray, index: np.ndarray,
 @_jit
 def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
                   position: np.ndarray, weight: np.ndarray, min_voxels: int,
-                  noise_var_m2: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                  noise_var_m2: float) -> tuple[np.ndarray, np.ndarray]:
     """(unit normal per node, oriented up (z >= 0); its surface variation): the least
     principal axis of the `weight`-weighted centroids of the occupied voxels at `steps`
     around it (own voxel included), NaN with fewer than `min_voxels` of them, and the
