@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offset-weights", choices=["area", "instance"], default="area",
                         help="bev: the offsets' loss per pixel alike (area) or per "
                              "instance alike, more where instances touch (instance)")
+    parser.add_argument("--widths", type=_widths, default=None,
+                        help="the network's channels per level, e.g. 8,16,32,64,128 (each "
+                             "level halves the image; default: bev 8,16,32,64, image "
+                             "16,24,32,64)")
     parser.add_argument("--threads", type=COUNT, default=1, help="PyTorch threads")
     parser.add_argument("--workers", type=COUNT, default=1,
                         help="processes simulating the scenes (the same scenes either way)")
@@ -87,7 +91,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _given(args: argparse.Namespace) -> dict[str, int]:
+def _widths(text: str) -> tuple[int, ...]:
+    """An argparse `type`: 2 to 6 channel counts (1 to 512) separated by commas."""
+    try:
+        widths = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        widths = ()
+    if not 2 <= len(widths) <= 6 or not all(1 <= width <= 512 for width in widths):
+        raise argparse.ArgumentTypeError(f"want 2 to 6 channel counts of 1-512 separated "
+                                         f"by commas, got {text!r}")
+    return widths
+
+
+def _given(args: argparse.Namespace) -> dict[str, int | tuple[int, ...]]:
     """The sizes given on the command line (the others keep the task's defaults)."""
-    keys = ("scenes", "val_scenes", "test_scenes", "epochs")
+    keys = ("scenes", "val_scenes", "test_scenes", "epochs", "widths")
     return {key: getattr(args, key) for key in keys if getattr(args, key) is not None}
