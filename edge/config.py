@@ -311,6 +311,7 @@ class GeometricConfig(Section):
     merge_min_convex_lead: Annotated[int, Field(ge=0)] = 5
     seed_plane_margin_m: NonNegativeOrInf = 0.01
     fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
+    voxel_normals: bool = True
 
 
 class BevConfig(Section):

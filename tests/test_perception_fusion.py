@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from perception_support import cloud_points, overhead_frame
@@ -13,9 +15,15 @@ from edge.perception.fusion import fuse, prepare_points
 from edge.perception.normals import organized_normals, orient_towards
 
 
-def _config(**fusion):
+def _config(voxel_normals: bool = False, **fusion):
+    """The default config with `fusion` keys; the frames' image normals on unless asked
+    (`voxel_normals`: the geometric pipeline estimates them on its voxel grid instead)."""
     config = load_config()
-    return config.model_copy(update={"fusion": config.fusion.model_copy(update=fusion)})
+    pipeline = config.pipeline.model_copy(update={"geometric": config.pipeline.geometric
+                                                  .model_copy(update={"voxel_normals":
+                                                                      voxel_normals})})
+    return config.model_copy(update={"fusion": config.fusion.model_copy(update=fusion),
+                                     "pipeline": pipeline})
 
 
 def test_fused_points_are_world_points_of_their_source_pixels():
@@ -42,6 +50,17 @@ def test_only_the_sampled_pixels_become_points_with_normals_from_every_pixel(pix
     np.testing.assert_array_equal(cloud.source, every.source[kept])
     np.testing.assert_array_equal(cloud.points_m, every.points_m[kept])
     np.testing.assert_array_equal(cloud.normals, every.normals[kept])
+
+
+def test_tof_frames_get_no_image_normals_where_the_pipeline_fits_them_on_its_voxels():
+    frame, transform = overhead_frame()
+    fitted = fuse(FrameSet(0, {"top": frame}), {"top": transform}, _config(voxel_normals=True))
+    image = fuse(FrameSet(0, {"top": frame}), {"top": transform}, _config())
+    assert fitted.normals is None and np.isfinite(image.normals).any()
+    np.testing.assert_array_equal(fitted.points_m, image.points_m)
+    stereo = replace(frame, normal_window_px=9)  # a stereo frame keeps its own
+    cloud = fuse(FrameSet(0, {"top": stereo}), {"top": transform}, _config(voxel_normals=True))
+    assert cloud.normals is not None and np.isfinite(cloud.normals).any()
 
 
 def test_bars_floor_and_everything_outside_the_grate_are_cropped():

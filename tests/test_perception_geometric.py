@@ -23,10 +23,14 @@ from edge.perception.scoring import score
 TOUCHING = ((-0.3, 0.0, 0.35, 0.3, 0.5), (0.3, 0.0, 0.35, 0.3, 0.3))
 
 
-def _config(**geometric):
+def _config(voxel_normals: bool = False, **geometric):
+    """The default config with `geometric` keys; frames keep their image normals unless
+    asked (`voxel_normals`: the default, fitted on the voxel grid, as for file clouds)."""
     config = load_config()
-    pipeline = config.pipeline.model_copy(
-        update={"geometric": config.pipeline.geometric.model_copy(update=geometric)})
+    pipeline = config.pipeline.model_copy(update={"geometric": config.pipeline.geometric
+                                                  .model_copy(update={**geometric,
+                                                                      "voxel_normals":
+                                                                      voxel_normals})})
     return config.model_copy(update={"pipeline": pipeline})
 
 
@@ -58,6 +62,15 @@ GRAVEL_AGAINST = ((0.0, 0.0, 0.45, 0.4, 0.45), (0.3, 0.25, 0.12, 0.12, 0.3))
 def test_gravel_in_a_boulders_box_is_kept_apart_by_the_concave_valley_between_them():
     cloud, result = _segment(GRAVEL_AGAINST)
     assert score(cloud.points_m, result.labels, cloud.truth_ids, {0, 1}, 10).correct == 2
+
+
+@pytest.mark.parametrize("domes", [None, TOUCHING, GRAVEL_AGAINST])
+def test_frames_segment_alike_with_normals_fitted_on_the_voxel_grid(domes):
+    cloud, result = _segment(domes, voxel_normals=True)
+    assert cloud.normals is None  # fusion left them to the segmenter
+    rocks = {0, 1} if domes else {0, 1, 2}
+    assert score(cloud.points_m, result.labels, cloud.truth_ids, rocks, 10).correct == len(rocks)
+    assert np.isfinite(result.normals[result.labels >= 0]).all(axis=1).mean() > 0.5
     # The paper's box rules alone (no boundary test) absorb the stone into the boulder.
     cloud, seed_rule = _segment(GRAVEL_AGAINST, merge_max_concave=1.0)
     assert len(seed_rule.rocks) == 1

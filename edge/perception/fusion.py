@@ -39,7 +39,7 @@ class FrameCrop:
     cropped on its own, so the service crops each frame as it arrives (docs/operations.md)."""
 
     points_m: np.ndarray  # N x 3 float64, world frame
-    normals: np.ndarray  # N x 3 float32, oriented towards the sensor
+    normals: np.ndarray | None  # N x 3 float32, oriented towards the sensor (`image_normals`)
     pixels: np.ndarray  # N int64, flat index into the frame's image
     truth_ids: np.ndarray | None  # N int32
     intensity: np.ndarray | None = None  # N float32, where the frame has an intensity image
@@ -60,6 +60,7 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
     cropper = crop_frame if crop is None else crop
     parts = [cropper(frame_set.frames[name], transforms[name], config) for name in names]
     with_truth = bool(parts) and all(part.truth_ids is not None for part in parts)
+    with_normals = any(part.normals is not None for part in parts) or not parts
     with_intensity = bool(parts) and all(part.intensity is not None for part in parts)
     cloud = FusedCloud(
         frame_set_id=frame_set.id,
@@ -69,7 +70,8 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
         source=_stack([np.column_stack([np.full(len(part.pixels), index, np.int64),
                                         part.pixels])
                        for index, part in enumerate(parts)], (0, 2), np.int64),
-        normals=_stack([part.normals for part in parts], (0, 3), np.float32),
+        normals=_stack([_or_unknown(part) for part in parts], (0, 3), np.float32)
+        if with_normals else None,
         truth_ids=_stack([part.truth_ids for part in parts if part.truth_ids is not None],
                          (0,), np.int32) if with_truth else None,
         intensity=_stack([part.intensity for part in parts if part.intensity is not None],
@@ -79,6 +81,27 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
     if config.fusion.floor_removal == "ransac":
         cloud = _without_major_plane(cloud, config)
     return cloud
+
+
+def image_normals(frame: Frame, config: Config) -> bool:
+    """Whether `crop_frame` computes the frame's normals from its image: for a ToF frame
+    not when the geometric pipeline estimates them on its voxel grid instead
+    (`pipeline.geometric.voxel_normals`), as it does for a file cloud; always for a
+    stereo frame, and for every frame of a station with a stereo pair (one fused cloud
+    has normals for all its points or for none)."""
+    pipeline = config.pipeline
+    return (frame.normal_window_px is not None or pipeline.name != "geometric"
+            or not pipeline.geometric.voxel_normals
+            or any(getattr(sensor, "driver", "") == "stereo"
+                   or getattr(sensor, "camera", "tof") == "stereo"
+                   for sensor in config.sensors.values()))
+
+
+def _or_unknown(part: FrameCrop) -> np.ndarray:
+    """A crop's normals, NaN where it has none (beside a frame that has them)."""
+    if part.normals is not None:
+        return part.normals
+    return np.full((len(part.pixels), 3), np.nan, dtype=np.float32)
 
 
 def _views(frame_set: FrameSet, names: tuple[str, ...]) -> dict[str, View]:
@@ -116,10 +139,12 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
         max_step_m *= window_px / config.fusion.normal_window_px
     # Normals of the world image (differences do not see the translation), worked out on
     # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
-    normals = orient_towards(organized_normals(world, pixels, window_px, max_step_m,
-                                               config.fusion.normal_speckle_m,
-                                               pixel_bounds=bounds),
-                             points, np.asarray(transform, dtype=np.float64)[:3, 3])
+    normals = None
+    if image_normals(frame, config):
+        normals = orient_towards(organized_normals(world, pixels, window_px, max_step_m,
+                                                   config.fusion.normal_speckle_m,
+                                                   pixel_bounds=bounds),
+                                 points, np.asarray(transform, dtype=np.float64)[:3, 3])
     truth = (None if frame.truth_ids is None
              else np.asarray(frame.truth_ids).reshape(-1)[pixels].astype(np.int32))
     intensity = (None if frame.intensity is None

@@ -8,8 +8,10 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    more than that many points keeps all of them without a look-up: its points
    are closer to each other than the radius.
 2. Voxels (`voxel_m`): one node per occupied voxel, at the centroid and with the
-   mean normal of its inlier points (PCL VoxelGrid). A dense index over the grid
-   turns the neighbour search into array offsets instead of a KD-tree.
+   mean normal of its inlier points (PCL VoxelGrid); a cloud without normals (a file,
+   ToF frames by default) gets them fitted on the voxel grid (`_Voxels.surface_normals`).
+   A dense index over the grid turns the neighbour search into array offsets instead
+   of a KD-tree.
 3. Seeds: voxels whose normal z >= `seed_normal_z_min` (inclined surfaces
    dropped), local maxima within `seed_radius_m` in the plane (PCL
    LocalMaximum), ordered from the lowest to the highest; then all other voxels
@@ -99,11 +101,12 @@ class GeometricSegmenter:
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals)
         clock.lap("voxels")
-        fusion = self._fusion
         image_normals = normals is not None
-        if normals is None:  # a cloud from a file: normals on the voxel grid
-            normals = voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation,
-                                             fusion.normal_noise_m)
+        if normals is None:  # a file, or ToF frames (`voxel_normals`): on the voxel grid
+            fusion = self._fusion
+            voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation,
+                                   fusion.normal_noise_m)
+            normals = voxels.point_normals()
             clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
                                 p.seed_plane_margin_m)
@@ -214,22 +217,24 @@ class _Voxels:
     def __len__(self) -> int:
         return len(self.linear)
 
-    def surface_normals(self, radius_m: float, max_variation: float,
-                        noise_m: float) -> np.ndarray:
+    def surface_normals(self, radius_m: float, max_variation: float, noise_m: float) -> None:
         """Voxel normals from the voxel grid itself, for a cloud that came without any
-        (a file): the least principal axis of the voxel centroids within `radius_m`,
+        (a file, or ToF frames: `pipeline.geometric.voxel_normals`): the least principal
+        axis of the voxel centroids within `radius_m`,
         weighted by their inlier counts (`kernels.voxel_normals`). Where the voxels
         around a voxel leave their plane by more than `max_variation` (surface
         variation: a bend over a rock's rim, a step down between two rocks) the voxel
         gets no normal, as image normals get none across a depth edge, so the fill does
-        not run from one rock onto the next. Returned per point (NaN for outliers):
-        the planner's flat patches read them.
+        not run from one rock onto the next (`point_normals` has them per point).
 
         Per voxel, not per point: one 3 x 3 covariance per voxel, where Open3D's
         estimate_normals searches a KD-tree per cropped point (0.1-0.45 s on a
-        600 000-point fused cloud). Not image normals: masked the same way, they lost
-        boulders on the frame path (196 of 208 against 202 at 0.045, tuning seed 2 of
-        the varied simulator)."""
+        600 000-point fused cloud). On ToF frames too, in place of their 5 x 5 image
+        normals: fitted over 50 mm they bend smoothly through the hollows and waists of
+        one boulder, where the image normals' seams there read as valleys and left a
+        piece of it in another cluster (tuning seeds 2, 3, 5, 7 of the varied simulator,
+        frame path: one-to-one 711 -> 712 / 711 -> 715 of 724, clean / dust 0.03, mean
+        XY error 14.1 -> 9.4 mm)."""
         weight = self.grid.counts[self.linear].astype(np.float64)
         estimated, variation = kernels.voxel_normals(
             self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
@@ -240,9 +245,13 @@ class _Voxels:
             normal[variation > max_variation] = np.nan
         self.normal = normal
         self.normal32 = np.ascontiguousarray(normal.T, dtype=np.float32)
+
+    def point_normals(self) -> np.ndarray:
+        """Each point's voxel normal (NaN for outliers and masked voxels): what the
+        planner's flat patches read for a cloud that came without normals."""
         per_point = np.full((len(self.node_of_point), 3), np.nan, dtype=np.float32)
         kept = self.node_of_point >= 0
-        per_point[kept] = normal[self.node_of_point[kept]]
+        per_point[kept] = self.normal[self.node_of_point[kept]]
         return per_point
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float,

@@ -158,33 +158,42 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
     nodes = occupied.shape[0]
     normals = np.empty((nodes, 3), dtype=np.float32)
     variation = np.ones(nodes, dtype=np.float32)
+    # Each voxel's weighted terms once (weight, its 3 coordinates, 6 products), so a
+    # neighbour adds one contiguous row: a voxel is a neighbour of about 80 others.
+    terms = np.empty((nodes, 10))
+    for node in range(nodes):
+        w = weight[node]
+        terms[node, 0] = w
+        at = 4
+        for a in range(3):
+            terms[node, 1 + a] = w * position[node, a]
+            for b in range(a, 3):
+                terms[node, at] = w * position[node, a] * position[node, b]
+                at += 1
     moments = np.empty((3, 3))
+    summed = np.empty(10)
     for node in range(nodes):
         cell = occupied[node]
-        total = 0.0
         found = 0
-        mean = np.zeros(3)
-        moments[:, :] = 0.0
+        summed[:] = 0.0
         for step in steps:
             other = compact[cell + step]
             if other < 0:
                 continue
-            w = weight[other]
             found += 1
-            total += w
-            for a in range(3):
-                mean[a] += w * position[other, a]
-                for b in range(a, 3):
-                    moments[a, b] += w * position[other, a] * position[other, b]
+            for term in range(10):
+                summed[term] += terms[other, term]
         if found < min_voxels:
             normals[node, :] = np.nan
             continue
-        for a in range(3):
-            mean[a] /= total
+        total = summed[0]
+        at = 4
         for a in range(3):
             for b in range(a, 3):
-                moments[a, b] = moments[a, b] / total - mean[a] * mean[b]
+                moments[a, b] = (summed[at] / total
+                                 - (summed[1 + a] / total) * (summed[1 + b] / total))
                 moments[b, a] = moments[a, b]
+                at += 1
         trace = moments[0, 0] + moments[1, 1] + moments[2, 2]
         x, y, z, least = _least_axis(moments)
         least = max(least - noise_var_m2 * found / total, 0.0)

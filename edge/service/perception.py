@@ -4,8 +4,8 @@
     frame sets ─mailbox─> perception stage (join the crops → segment)
                ─mailbox─> planning stage (plan → gate → boom link)
 
-Each frame is moved to the world frame, cropped and given its normals by its own
-sensor's acquisition thread as it arrives (numpy, OpenCV and numba release the
+Each frame is moved to the world frame, cropped and, where the pipeline reads image
+normals (`fusion.image_normals`), given its normals by its own sensor's acquisition thread as it arrives (numpy, OpenCV and numba release the
 GIL): the two sensors' crops run side by side, the first while the second frame
 is still on its way. Joining the crops of a frame set then costs about a
 millisecond, so the perception stage fuses the frame set it takes: it always
