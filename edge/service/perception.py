@@ -5,17 +5,17 @@
                ─mailbox─> planning stage (plan → gate → boom link)
 
 Each frame is moved to the world frame, cropped and, where the pipeline reads image
-normals (`fusion.image_normals`), given its normals by its own sensor's acquisition thread as it arrives (numpy, OpenCV and numba release the
-GIL): the two sensors' crops run side by side, the first while the second frame
-is still on its way. Joining the crops of a frame set then costs about a
-millisecond, so the perception stage fuses the frame set it takes: it always
-starts on the newest one. (A fusion thread of its own, ahead of segmentation,
-fused a set the moment segmentation took the previous one, and on heavy scenes
-that set then aged a whole segmentation time in a mailbox; docs/operations.md
-has the figures.) Planning is the other way round: it follows segmentation, so
-a segmented set never waits for it, and while it plans one frame set the
-perception stage already segments the next, on the other core. On a full pile
-the two in one thread took longer than a frame period, and frame sets waited.
+normals (`fusion.image_normals`), given its normals by its own sensor's acquisition
+thread as it arrives (numpy, OpenCV and numba release the GIL): the two sensors' crops
+run side by side, the first while the second frame is still on its way. Joining the
+crops of a frame set then costs about a millisecond, so the perception stage fuses the
+frame set it takes: it always starts on the newest one. (A fusion thread of its own,
+ahead of segmentation, fused a set the moment segmentation took the previous one, and on
+heavy scenes that set then aged a whole segmentation time in a mailbox;
+docs/operations.md has the figures.) Planning is the other way round: it follows
+segmentation, so a segmented set never waits for it, and while it plans one frame set
+the perception stage already segments the next, on the other core. On a full pile the
+two in one thread took longer than a frame period, and frame sets waited.
 
 A stage takes the newest item waiting: one overtaken while the stage was busy
 is dropped as `stale` (once per sensor in its frame set) by the mailbox. Age
