@@ -18,9 +18,20 @@ from drivers.recording import RecordingWriter
 from drivers.sim.world import SimWorld, sim_pose, stereo_rig
 from drivers.sim_config import SimSensorConfig
 from edge.config import Config, SimConfig
-from edge.learning.image_data import box_targets, turned_boxes
+from edge.learning.image_data import (
+    ImageSpec,
+    block_instances,
+    box_targets,
+    scene_station,
+    turned_boxes,
+)
 from edge.learning.image_eval import DetectionCounts, box_iou
-from edge.perception.image_detector import decode_detections
+from edge.perception.image_detector import (
+    FOLDED_CHANNELS,
+    decode_detections,
+    network_input,
+    turned_input,
+)
 from edge.perception.image_segmenter import dominant_depth_run
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,6 +85,46 @@ def test_box_targets_turn_and_flip_with_their_picture():
     # pixel (row 1, col 2): centre (2.5, 1.5); its box's left edge 1.0 away, top 1.25
     np.testing.assert_allclose(planes[:, 1, 2], [1.0, 1.25, 6.5, 2.5])
     assert (planes[:, 0, 0] == 0).all()
+
+
+def test_a_folded_input_holds_every_picture_pixel_and_turns_as_its_picture_does():
+    picture = np.arange(8 * 12, dtype=np.uint8).reshape(8, 12)
+    folded = network_input(picture, FOLDED_CHANNELS, (2, 3))
+    assert folded.shape == (16, 2, 3)
+    # channel grey_RC of model pixel (y, x) is picture pixel (4y + R, 4x + C)
+    assert folded[FOLDED_CHANNELS.index("grey_13"), 1, 2] * 255 == picture[5, 11]
+    for turns in range(4):
+        for flipped in (False, True):
+            seen = np.rot90(picture, turns)
+            seen = np.ascontiguousarray(seen[:, ::-1] if flipped else seen)
+            np.testing.assert_array_equal(
+                turned_input(folded, turns, flipped),
+                network_input(seen, FOLDED_CHANNELS, (seen.shape[0] // 4, seen.shape[1] // 4)))
+    grey = network_input(picture, ("grey",), (2, 3))
+    np.testing.assert_array_equal(turned_input(grey, 1, True),
+                                  np.rot90(grey, 1, (1, 2))[:, :, ::-1])
+
+
+def test_a_model_pixel_is_the_boulder_holding_most_of_its_block():
+    ids = np.full((4, 8), -1)
+    ids[:, 0:3] = 5    # 12 of the first block's 16 pixels: boulder 5's
+    ids[:2, 4:8] = 7   # half of the second block: 7's (at least half)
+    ids[2:, 4:8] = 9   # the other half, but 9 is gravel
+    instances, rocks = block_instances(ids, np.array([5, 7]), 4)
+    np.testing.assert_array_equal(instances, [[0, 1]])
+    np.testing.assert_array_equal(rocks, [5, 7])
+    ids[:, 2] = -1     # 8 of 16 left to 5, 7 loses its half to 9
+    ids[1, 4:8] = 9
+    instances, rocks = block_instances(ids, np.array([5, 7]), 4)
+    np.testing.assert_array_equal(instances, [[0, -1]])
+    np.testing.assert_array_equal(rocks, [5])
+
+
+def test_training_stations_carry_every_rock_family_dark_to_bright():
+    local, dust = scene_station(Config(), ImageSpec(), 0, 3)
+    assert set(local.sim.rock_shapes) == {"faceted", "slab", "elongated", "cobble", "tipped",
+                                          "irregular"}
+    assert local.sim.rock_reflectivity == (0.08, 0.7) and 0.0 <= dust <= 0.1
 
 
 def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
@@ -256,8 +307,8 @@ def test_a_tiny_image_training_run_writes_a_detector_the_pipeline_loads(tmp_path
     from edge.perception.image_segmenter import ImageSegmenter
 
     assert card.task == "image-detect"
-    assert card.input.channels == ("grey",) and (card.input.height, card.input.width) == (
-        120, 160)
+    assert card.input.channels == FOLDED_CHANNELS
+    assert (card.input.height, card.input.width) == (120, 160)
     assert {"precision", "recall", "iou_min", "scenes"} <= set(card.metrics)
     assert "val" in stderr  # the validation loss every epoch
     site = tmp_path / "site.toml"

@@ -2,16 +2,22 @@
 
 A scene (seed, index) is a station drawn from `[sim.layouts]` ranges (grate kind, bars,
 surround; the pair 2.5-5 m above the bars, off the grate centre, any roll), a load as
-`edge.learning.scenes` draws it, a baseline of 0.1-0.5 m, an exposure of 3-5 ms and dust
-up to `dust_max`. The pair is rendered by the simulator and its left picture rectified
-with the rig's exact calibration and cleared of dust motes, as the service's depth path
-does (`edge.stereo.depth`), so the detector sees in training what it sees at run time.
+`edge.learning.scenes` draws it, of rocks of every shape family, dark to bright, in
+tight heaps to scattered loads (the varied simulator's rocks, whatever the config's
+`[sim]` says: the detector must see every kind of rock a site may have), a baseline of
+0.1-0.5 m, an exposure of 3-5 ms and dust up to `dust_max`. The pair is rendered by
+the simulator and its left picture rectified with the rig's exact calibration and
+cleared of dust motes, as the service's depth path does (`edge.stereo.depth`), so the
+detector sees in training what it sees at run time.
 
 Truth is per rectified pixel: the rock id (-1 none) and which ids are boulders (gravel is
 background: the detector looks for boulders). A boulder's box is the bounding box of its
 visible pixels, edges exclusive (x0, y0, x1, y1), as the detector reports boxes; one
 with fewer than `MIN_BOX_PIXELS` visible pixels is not counted either way in scoring.
-The network sees the picture `INPUT_DOWNSAMPLE` times smaller (area average, 0..1).
+The network sees the picture folded (`image_detector.FOLDED_CHANNELS`: each block of
+`INPUT_DOWNSAMPLE` x `INPUT_DOWNSAMPLE` pixels one model pixel's channels, 0..1); a model
+pixel is a boulder's where most of its block is (so a mask's edge is where the rock's
+is, not a block's first pixel's: up to 3 picture pixels off).
 """
 
 from __future__ import annotations
@@ -21,20 +27,20 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from edge.config import Config
 from edge.learning import sample_sets
+from edge.perception.image_detector import FOLD, FOLDED_CHANNELS, network_input
 
 #: the stereo sensor of a training scene
 SENSOR = "pair"
-#: the network's input is the rectified left picture this many times smaller
-INPUT_DOWNSAMPLE = 4
+#: the network's pixels are this many of the rectified left picture's a side
+INPUT_DOWNSAMPLE = FOLD
 #: a boulder seen on fewer rectified pixels is neither found nor missed in scoring
 MIN_BOX_PIXELS = 400
-#: the detector's only input channel
-CHANNELS = ("grey",)
+#: the detector's input channels
+CHANNELS = FOLDED_CHANNELS
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,14 @@ class ImageSpec:
     dust_max: float = 0.1
     baseline_m: tuple[float, float] = (0.1, 0.5)
     exposure_s: tuple[float, float] = (0.003, 0.005)
+    #: shape families' weights, reflectivity per rock, spread per load and the slump
+    #: height: those of the varied simulator (benchmarks/varied-sim.toml)
+    rock_shapes: tuple[tuple[str, float], ...] = (
+        ("faceted", 2.0), ("slab", 1.0), ("elongated", 1.0), ("cobble", 1.0),
+        ("tipped", 1.0), ("irregular", 2.0))
+    rock_reflectivity: tuple[float, float] = (0.08, 0.7)
+    pile_spread: tuple[float, float] = (0.08, 0.3)
+    slump_above_m: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -59,18 +73,14 @@ class ImageSample:
 
     @property
     def image(self) -> np.ndarray:
-        """1 x h x w float32: the network's input."""
-        return network_input(self.left)
+        """C x h x w float32: the network's input (CHANNELS)."""
+        rows, cols = (side // INPUT_DOWNSAMPLE for side in self.left.shape[:2])
+        return network_input(self.left, CHANNELS, (rows, cols))
 
     @property
     def instances(self) -> np.ndarray:
         """h x w int32 at the network's resolution: boulder index 0.., -1 elsewhere."""
-        small = self.truth_ids[::INPUT_DOWNSAMPLE, ::INPUT_DOWNSAMPLE]
-        keep = np.isin(small, self.boulders)
-        out = np.full(small.shape, -1, dtype=np.int32)
-        if keep.any():
-            out[keep] = np.unique(small[keep], return_inverse=True)[1].astype(np.int32)
-        return out
+        return self._block_truth[0]
 
     @property
     def instance_boxes(self) -> np.ndarray:
@@ -78,13 +88,18 @@ class ImageSample:
         each of `instances`' boulders, in network pixels (over INPUT_DOWNSAMPLE): the
         box the detector's box planes learn, not the coarser box of its network
         pixels."""
-        small = self.truth_ids[::INPUT_DOWNSAMPLE, ::INPUT_DOWNSAMPLE]
-        present = np.unique(small[np.isin(small, self.boulders)])
+        present = self._block_truth[1]
         boxes = np.empty((len(present), 4))
         for k, rock in enumerate(present.tolist()):
             rows, cols = np.nonzero(self.truth_ids == rock)
             boxes[k] = (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
         return boxes / INPUT_DOWNSAMPLE
+
+    @functools.cached_property
+    def _block_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(`instances`, the truth id of each instance), made once (not a field: not
+        stored)."""
+        return block_instances(self.truth_ids, self.boulders, INPUT_DOWNSAMPLE)
 
     def boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(counted boulders' boxes K x 4, the others' boxes M x 4), x0 y0 x1 y1."""
@@ -127,12 +142,25 @@ def box_targets(instances: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-def network_input(left: np.ndarray) -> np.ndarray:
-    """1 x h x w float32 in 0..1: the picture averaged down by INPUT_DOWNSAMPLE."""
-    height, width = left.shape[:2]
-    small = cv2.resize(left, (width // INPUT_DOWNSAMPLE, height // INPUT_DOWNSAMPLE),
-                       interpolation=cv2.INTER_AREA)
-    return (small.astype(np.float32) / 255.0)[None]
+def block_instances(truth_ids: np.ndarray, boulders: np.ndarray, block: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(h x w int32 instance map, K truth ids): each `block` x `block` square of
+    `truth_ids` is the boulder holding most of its pixels if that is at least half of
+    them (the first of equals), else -1; instances numbered 0.. in truth-id order."""
+    rows, cols = (side // block for side in truth_ids.shape[:2])
+    squares = truth_ids[:rows * block, :cols * block].reshape(rows, block, cols, block)
+    best = np.zeros((rows, cols), dtype=np.int32)
+    owner = np.full((rows, cols), -1, dtype=np.int64)
+    for rock in np.intersect1d(np.unique(truth_ids), boulders).tolist():
+        count = (squares == rock).sum(axis=(1, 3), dtype=np.int32)
+        better = count > best
+        best[better], owner[better] = count[better], rock
+    owner[2 * best < block * block] = -1
+    present = np.unique(owner[owner >= 0])
+    out = np.full((rows, cols), -1, dtype=np.int32)
+    held = owner >= 0
+    out[held] = np.searchsorted(present, owner[held]).astype(np.int32)
+    return out, present.astype(np.int32)
 
 
 def truth_boxes(truth_ids: np.ndarray, boulders: np.ndarray
@@ -166,6 +194,9 @@ def scene_station(config: Config, spec: ImageSpec, seed: int, index: int
     load = SceneSpec(rocks_max=spec.rocks_max, rock_size_m=spec.rock_size_m,
                      gravel=spec.gravel, strides=(1,))
     local = scene_config(local, load, rng)
+    local = local.model_copy(update={"sim": local.sim.model_copy(update={
+        "rock_shapes": dict(spec.rock_shapes), "rock_reflectivity": spec.rock_reflectivity,
+        "pile_spread": spec.pile_spread, "slump_above_m": spec.slump_above_m})})
     local = sample_layout(local, np.random.default_rng([seed, index, 12]))
     return local, float(rng.uniform(0.0, spec.dust_max))
 

@@ -47,7 +47,7 @@ from edge.learning.training_run import (
     TrainingTask,
     TrainSettings,
 )
-from edge.perception.image_detector import BOX_OUTPUTS
+from edge.perception.image_detector import BOX_OUTPUTS, turned_input
 
 #: the centre heatmap's Gaussian at the model's resolution (pixels)
 CENTRE_SIGMA_PX = 2.0
@@ -79,7 +79,11 @@ class TrainImageSettings(TrainSettings):
 
 class BoxCropBatches(CropBatches):
     """The BEV task's crops with the box planes' targets after the `edge` planes': each
-    rock's full-resolution box, turned and flipped with its picture."""
+    rock's full-resolution box, turned and flipped with its picture; a folded picture's
+    blocks turn with it (`image_detector.turned_input`)."""
+
+    def turned_image(self, image: np.ndarray, turns: int, flipped: bool) -> np.ndarray:
+        return turned_input(image, turns, flipped)
 
     def goal(self, sample: Sample, instances: np.ndarray, turns: int, flipped: bool
              ) -> np.ndarray:

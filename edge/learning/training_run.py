@@ -107,11 +107,11 @@ class CropBatches:
             turns, flipped = 0, False
             if self.augment:
                 turns = int(rng.integers(4))
-                image = np.rot90(image, turns, axes=(1, 2))
+                flipped = bool(rng.random() < 0.5)
+                image = self.turned_image(image, turns, flipped)
                 instances = np.rot90(instances, turns)
-                if rng.random() < 0.5:
-                    flipped = True
-                    image, instances = image[:, :, ::-1], instances[:, ::-1]
+                if flipped:
+                    instances = instances[:, ::-1]
                 if self.blank_plane is not None and rng.random() < self.blank_probability:
                     image = image.copy()
                     image[self.blank_plane] = 0.0
@@ -124,6 +124,12 @@ class CropBatches:
             images.append(image)
             goals.append(goal)
         return torch.from_numpy(np.stack(images)), torch.from_numpy(np.stack(goals))
+
+    def turned_image(self, image: np.ndarray, turns: int, flipped: bool) -> np.ndarray:
+        """`image` (C x H x W) turned `turns` quarter turns (np.rot90) and then, if
+        `flipped`, mirrored left to right."""
+        image = np.rot90(image, turns, axes=(1, 2))
+        return image[:, :, ::-1] if flipped else image
 
     def goal(self, sample: Sample, instances: np.ndarray, turns: int, flipped: bool
              ) -> np.ndarray:

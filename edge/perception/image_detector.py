@@ -1,19 +1,22 @@
 """The 2D rock detector of the `image` pipeline: rectified left picture -> boxes.
 
 The model is an ONNX file with a card (`edge.learning.card`, task `image-detect`, format
-`edge`): one grey channel of the card's height x width (the picture is averaged down to
-it, 0..1), and the `edge` instance planes of the BEV pipeline (foreground, centre
-heatmap, offsets to the centre; `instance_decode.decode_edge`), with four box planes
-after them in a model whose card's outputs are `BOX_OUTPUTS`. Each instance is one
-detection (pieces under a fifth of its largest are strays and left out), its score the
-highest centre-heatmap value among its pixels. Its box, edges exclusive, scaled back to
-the picture: with box planes, each of its pixels votes for a box (the logarithms of the
-distances from the pixel's centre to the box's left, top, right and bottom edges, in
-model pixels) and each edge is the median of the votes, so a box is as fine as the
-picture, not the model's pixels, and a pixel the mask misses does not shrink it;
-without them (or with `boxes = "masks"`), the bounding box of its pixels. The shipped
-model is
-`edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
+`edge`): its input is the picture at the card's height x width, 0..1, either one `grey`
+channel (the picture averaged down to it) or `FOLDED_CHANNELS` (the picture at `FOLD`
+times the card's size, every `FOLD` x `FOLD` block of pixels laid into as many channels
+of one model pixel: the network sees the rocks' edges at the picture's own resolution
+for the cost of a wider first layer); its outputs are the `edge` instance planes of the
+BEV pipeline (foreground, centre heatmap, offsets to the centre;
+`instance_decode.decode_edge`), with four box planes after them in a model whose card's
+outputs are `BOX_OUTPUTS`. Each instance is one detection (pieces under a fifth of its
+largest are strays and left out), its score the highest centre-heatmap value among its
+pixels. Its box, edges exclusive, scaled back to the picture: with box planes, each of
+its pixels votes for a box (the logarithms of the distances from the pixel's centre to
+the box's left, top, right and bottom edges, in model pixels) and each edge is the
+median of the votes, so a box is as fine as the picture, not the model's pixels, and a
+pixel the mask misses does not shrink it; without them (or with `boxes = "masks"`), the
+bounding box of its pixels. The shipped model is `edge/models/image.onnx`, trained by
+`edge train image`. Needs onnxruntime, not PyTorch.
 """
 
 from __future__ import annotations
@@ -29,7 +32,14 @@ from edge.learning.card import CardError, ModelCard, check_input, cpu_session, r
 from edge.perception.instance_decode import EDGE_OUTPUTS, decode_edge
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "image.onnx"
-CHANNELS = ("grey",)
+#: a folded input's block side (picture pixels per model pixel)
+FOLD = 4
+#: a folded input's channels: `grey_RC` of model pixel (y, x) is the picture's pixel
+#: (FOLD y + R, FOLD x + C)
+FOLDED_CHANNELS = tuple(f"grey_{r}{c}" for r in range(FOLD) for c in range(FOLD))
+#: the inputs a detector may take
+INPUT_LAYOUTS = (("grey",), FOLDED_CHANNELS)
+CHANNELS = tuple(dict.fromkeys(channel for layout in INPUT_LAYOUTS for channel in layout))
 CLASSES = ("rock",)
 #: an `edge` detector's planes with the box planes (log distances to the box's edges)
 BOX_OUTPUTS = (*EDGE_OUTPUTS, "box_left", "box_top", "box_right", "box_bottom")
@@ -60,6 +70,10 @@ class ImageDetector:
         spec = card.input
         check_input(card, path, task="image-detect", channels=CHANNELS,
                     size=(spec.height, spec.width), metres_per_pixel=None, classes=CLASSES)
+        if spec.channels not in INPUT_LAYOUTS:
+            raise CardError(f"{path}: an image detector takes channels ['grey'] or the "
+                            f"folded {list(FOLDED_CHANNELS[:2])}..., not "
+                            f"{list(spec.channels)}")
         if card.format != "edge":
             raise CardError(f"{path}: format {card.format!r}: the image pipeline runs "
                             f"edge-format detectors")
@@ -79,14 +93,9 @@ class ImageDetector:
         self._input = self._session.get_inputs()[0].name
 
     def network_input(self, picture: np.ndarray) -> np.ndarray:
-        """1 x 1 x h x w float32 (0..1) of an 8-bit grey picture at the card's size."""
+        """1 x C x h x w float32 (0..1) of an 8-bit picture for the card's input."""
         spec = self.card.input
-        if picture.ndim == 3:
-            picture = cv2.cvtColor(picture, cv2.COLOR_BGR2GRAY)
-        if picture.shape[:2] != (spec.height, spec.width):
-            picture = cv2.resize(picture, (spec.width, spec.height),
-                                 interpolation=cv2.INTER_AREA)
-        return (np.asarray(picture, dtype=np.float32) / 255.0)[None, None]
+        return network_input(picture, spec.channels, (spec.height, spec.width))[None]
 
     def detect(self, picture: np.ndarray) -> Detections:
         """The boxes of one rectified left picture (8-bit grey, any size)."""
@@ -100,6 +109,40 @@ class ImageDetector:
                                  centre_min=self._centre_min,
                                  offset_scale_px=float(self.card.offset_scale_px or 1.0),
                                  min_pixels=self._min_pixels)
+
+
+def network_input(picture: np.ndarray, channels: tuple[str, ...], size: tuple[int, int]
+                  ) -> np.ndarray:
+    """C x h x w float32 (0..1) of an 8-bit picture (grey, or BGR made grey): for
+    `("grey",)` the picture averaged down to `size` (rows, cols); for FOLDED_CHANNELS the
+    picture at FOLD times `size` (resized only when it is not), folded."""
+    if picture.ndim == 3:
+        picture = cv2.cvtColor(picture, cv2.COLOR_BGR2GRAY)
+    rows, cols = size
+    if channels == FOLDED_CHANNELS:
+        if picture.shape[:2] != (FOLD * rows, FOLD * cols):
+            picture = cv2.resize(picture, (FOLD * cols, FOLD * rows),
+                                 interpolation=cv2.INTER_AREA)
+        blocks = picture.reshape(rows, FOLD, cols, FOLD).transpose(1, 3, 0, 2)
+        return blocks.reshape(FOLD * FOLD, rows, cols).astype(np.float32) / np.float32(255)
+    if picture.shape[:2] != (rows, cols):
+        picture = cv2.resize(picture, (cols, rows), interpolation=cv2.INTER_AREA)
+    return (np.asarray(picture, dtype=np.float32) / 255.0)[None]
+
+
+def turned_input(image: np.ndarray, turns: int, flipped: bool) -> np.ndarray:
+    """A network input (C x h x w) of the picture turned `turns` quarter turns
+    (np.rot90) and then, if `flipped`, mirrored left to right: for a folded input each
+    block's pixels turn with the blocks (the channels trade places), so the result is
+    the folded input of the turned picture."""
+    if image.shape[0] != len(FOLDED_CHANNELS):
+        image = np.rot90(image, turns, axes=(1, 2))
+        return image[:, :, ::-1] if flipped else image
+    blocks = image.reshape(FOLD, FOLD, *image.shape[1:])
+    blocks = np.rot90(np.rot90(blocks, turns, axes=(2, 3)), turns, axes=(0, 1))
+    if flipped:
+        blocks = blocks[:, ::-1, :, ::-1]
+    return blocks.reshape(len(FOLDED_CHANNELS), *blocks.shape[2:])
 
 
 #: an instance's pieces smaller than this share of its largest are strays, not its box's
