@@ -5,8 +5,9 @@ boulders one-to-one.
 Each scene is a simulated stereo pair, its depth (`[stereo]`, the plane sweep by
 default) and its rectified left picture with the simulator's truth per pixel:
 
-- `varied`: stations, loads, baselines, exposures and dust drawn as for training
-  (`edge.learning.image_data`), from a seed the model never saw (training: seed 0);
+- `varied`: stations, loads of every rock family, baselines, exposures and dust drawn as
+  for training (`edge.learning.image_data`), from a seed the model never saw (training:
+  seed 0);
 - `default`: the pair of bench_stereo (3.4 m up, looking at the grate centre, baseline
   0.3 m) over the config's own loads, at each --dust level.
 
