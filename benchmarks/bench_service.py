@@ -576,6 +576,8 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
         "targets_sent": registry.get_sample_value("rockbreaker_targets_sent_total"),
+        # rocks measured passing that stayed on the bars and became targets
+        "rocks_stayed": registry.get_sample_value("rockbreaker_rocks_stayed_total"),
         "plan_record_grew": record.grown,
         "faults": faults(registry, app, config, frames, args.duration),
     }

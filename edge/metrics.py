@@ -114,6 +114,9 @@ class Metrics:
         self.perception_errors = Counter("rockbreaker_perception_errors",
                                          "Frame sets lost to an error inside the pipeline",
                                          registry=r)
+        self.rocks_stayed = Counter("rockbreaker_rocks_stayed",
+                                    "Rocks measured passing that stayed on the bars "
+                                    "[planning] stay_s and became targets", registry=r)
         self.watchdog_pings = Counter("rockbreaker_watchdog_pings",
                                       "WATCHDOG=1 messages sent to systemd", registry=r)
         self.stage_stalls = Counter("rockbreaker_stage_stalls",

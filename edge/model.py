@@ -155,7 +155,10 @@ class Plan:
 
     `aimed` False: planned without break points, because no target could leave from
     this frame set (the boom was not ready for one): no targets, only which rocks are
-    oversize, which is what the target gate tracks."""
+    oversize, which is what the target gate tracks.
+
+    `stayed`: one flag per rock, True where the rock is oversize because it stayed on
+    the bars (`edge/planning/staying.py`), not by its measured size; empty: none did."""
 
     frame_set_id: int
     timestamp_s: float
@@ -165,3 +168,10 @@ class Plan:
     timing_ms: dict[str, float] = field(default_factory=dict)
     plan_id: int = 0
     aimed: bool = True
+    stayed: list[bool] = field(default_factory=list)
+
+    def oversize_reason(self, index: int) -> str | None:
+        """Why rock `index` is oversize: "size" (the sieve rule), "stayed", or None."""
+        if self.stayed and self.stayed[index]:
+            return "stayed"
+        return "size" if self.oversize[index] else None

@@ -15,7 +15,8 @@ from edge.planning.break_point import find_break_point
 from edge.planning.difficulty import break_difficulty
 from edge.planning.geometry import measure_rock
 from edge.planning.order import breaking_order
-from edge.planning.oversize import is_oversize, may_be_oversize
+from edge.planning.oversize import is_oversize, may_be_oversize, sieve_dimensions_m
+from edge.planning.staying import StayWatch
 
 #: compiled loops (release the GIL, cached on disk)
 _jit = numba.njit(cache=True, nogil=True)
@@ -133,12 +134,16 @@ def _rock_point_sets(
 
 
 def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
-              aim: bool = True) -> Plan:
+              aim: bool = True, stays: StayWatch | None = None) -> Plan:
     """The plan for `cloud`: `segmentation.rocks` in order, one oversize flag each, and a
     target per oversize rock, sorted by striking order. `aim` False: no targets, so no
     break points (the most of a plan's time), for a frame set no target may leave from.
     A rock the segmentation aimed (`Segmentation.aims`) is struck there; with
-    `Segmentation.order_keys` targets go in ascending key order."""
+    `Segmentation.order_keys` targets go in ascending key order.
+
+    With `stays` (the service's loop; one frame set after another, aimed or not) the
+    rocks measured passing but near the mesh are handed to it at the cloud's time, and
+    those that stayed in place are oversize too (`Plan.stayed`)."""
     started = time.perf_counter()
     planning = config.planning
     grate = config.site.grate
@@ -146,14 +151,28 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
     if normals is not None:
         normals = np.ascontiguousarray(normals)
     point_sets, low, high = _rock_point_sets(cloud, segmentation.rocks, planning.max_rock_points)
-    # Only rocks that may be oversize are measured: the others' shapes would go unused.
-    candidate = may_be_oversize(low, high, grate.top_z, planning.hidden_base_m, grate.mesh_m)
+    watching = stays is not None and stays.enabled
+    # the smallest intermediate dimension a rock that stays must have to count
+    near_m = grate.mesh_m - (planning.stay_margin_m if watching else 0.0)
+    # Only rocks that may be oversize (or near it, watched) are measured: the others'
+    # shapes would go unused.
+    candidate = may_be_oversize(low, high, grate.top_z, planning.hidden_base_m, near_m)
     gathered = time.perf_counter()
     shapes = [
         measure_rock(points, grate.top_z, planning.hidden_base_m) if maybe else None
         for (points, _), maybe in zip(point_sets, candidate.tolist(), strict=True)
     ]
     oversize = [shape is not None and is_oversize(shape, grate.mesh_m) for shape in shapes]
+    stayed = [False] * len(shapes)
+    if stays is not None and watching:
+        near = [index for index, (shape, big) in enumerate(zip(shapes, oversize, strict=True))
+                if shape is not None and not big and sieve_dimensions_m(shape)[1] >= near_m]
+        centroids = np.array([segmentation.rocks[index].centroid_m for index in near],
+                             dtype=float).reshape(-1, 3)
+        for index, stays_here in zip(near, stays.update(centroids, cloud.timestamp_s),
+                                     strict=True):
+            stayed[index] = stays_here
+        oversize = [big or stays_here for big, stays_here in zip(oversize, stayed, strict=True)]
     measured = time.perf_counter()
     candidates: list[tuple[float, Target]] = []
     for rock, (points, indices), shape, big in zip(
@@ -213,4 +232,5 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
         targets=targets,
         timing_ms=timing,
         aimed=aim,
+        stayed=stayed,
     )

@@ -195,11 +195,14 @@ class PerceptionWorker:
                  on_processed: Callable[[FrameSet, Plan], None]) -> None:
         from edge.perception.fusion import fuse
         from edge.planning import make_plan
+        from edge.planning.staying import StayWatch
 
         #: where the acquisition threads hand their frames to be cropped on arrival
         self.crops = FrameCrops(transforms, config, metrics)
         self._fuse = functools.partial(fuse, crop=self.crops.crop)
-        self._make_plan = make_plan
+        #: near-mesh rocks that stay on the bars become targets (docs/planning.md)
+        self._stays = StayWatch(config.planning)
+        self._make_plan = functools.partial(make_plan, stays=self._stays)
         self._config = config
         self._transforms = transforms
         self.segmenter = segmenter
@@ -294,6 +297,8 @@ class PerceptionWorker:
         # after the boom parked), the state can change either way.
         aim = self._sendable(cloud.timestamp_s)
         plan = self._make_plan(cloud, segmented.segmentation, self._config, aim=aim)
+        if self._stays.newly_stayed:
+            self._metrics.rocks_stayed.inc(self._stays.newly_stayed)
         planned_s = time.monotonic()
         allowed = aim and self._sendable(plan.timestamp_s)
         gated = self._gate.update(plan, planned_s, allowed=allowed)

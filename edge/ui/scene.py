@@ -28,6 +28,7 @@ class RockView:
     n_points: int
     oversize: bool
     outline_xy_m: list[tuple[float, float]]
+    oversize_reason: str | None = None  # "size" (the sieve rule), "stayed" (Plan.stayed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,8 +97,9 @@ def build_scene(points_m: np.ndarray, plan: Plan, grate: GrateConfig,
             n_points=int(rock.n_points),
             oversize=bool(oversize),
             outline_xy_m=outline_xy(points_m[rock.point_indices]),
+            oversize_reason=plan.oversize_reason(index),
         )
-        for rock, oversize in zip(plan.rocks, plan.oversize, strict=True)
+        for index, (rock, oversize) in enumerate(zip(plan.rocks, plan.oversize, strict=True))
     ]
     targets = [
         TargetView(rock_id=int(t.rock_id), order=int(t.order),
@@ -122,6 +124,7 @@ def scene_json(scene: SceneView) -> dict[str, object]:
         "rocks": [
             {"id": r.id, "centroid": list(r.centroid_m), "extent": list(r.extent_m),
              "n_points": r.n_points, "oversize": r.oversize,
+             "oversize_reason": r.oversize_reason,
              "outline_xy": [list(p) for p in r.outline_xy_m]}
             for r in scene.rocks
         ],
