@@ -147,6 +147,7 @@ class Target:
     order: int
     track_id: int = -1
     hard: bool = False  # no flat patch: aimed at the highest region instead
+    stayed: bool = False  # oversize because it stayed on the bars (Plan.stayed), not by size
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,9 +47,9 @@ def test_status_round_trips_at_its_limits(state, plan_id, count, flags):
 
 @pytest.mark.parametrize("limit", [
     dict(point_m=(-32.768, -32.768, -32.768), normal=(-1.0, -1.0, -1.0), difficulty=0.0,
-         plan_id=1, index=0, count=1, boom_frame=False),
+         plan_id=1, index=0, count=1, boom_frame=False, stayed=False),
     dict(point_m=(32.767, 32.767, 32.767), normal=(1.0, 1.0, 1.0), difficulty=655.35,
-         plan_id=4095, index=15, count=16, boom_frame=True),
+         plan_id=4095, index=15, count=16, boom_frame=True, stayed=True),
 ])
 def test_target_pages_round_trip_at_their_limits(limit):
     record = codec.TargetRecord(**limit)
@@ -62,6 +62,7 @@ def test_target_pages_round_trip_at_their_limits(limit):
         merged.update(values)
     assert merged["Count"] == record.count
     assert merged["TargetFrame"] == int(record.boom_frame)
+    assert merged["Stayed"] == int(record.stayed)
     assert merged["Difficulty"] == pytest.approx(record.difficulty)
     assert (merged["X"], merged["Y"], merged["Z"]) == pytest.approx(record.point_m)
     assert (merged["Nx"], merged["Ny"], merged["Nz"]) == pytest.approx(record.normal)

@@ -3,6 +3,8 @@ one page burst per status period, and the drift-free status schedule."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from boomlink_support import make_config, make_plan
 
 from edge.boomlink.codec import MAX_PLAN_ID
@@ -88,3 +90,13 @@ def test_ticks_a_starved_thread_missed_are_skipped_and_counted_not_bunched():
     assert round(schedule.deadline_s() - 50.0, 6) == 0.3
     assert schedule.ticked(50.31) == 0
     assert round(schedule.deadline_s() - 50.0, 6) == 0.4
+
+
+def test_a_target_that_stayed_says_so_on_the_wire_and_is_a_new_plan():
+    plan = make_plan([(0.3, 0.3, 0.3), (0.8, 0.3, 0.3)])
+    stayed = dataclasses.replace(plan, targets=[plan.targets[0], dataclasses.replace(
+        plan.targets[1], stayed=True)])
+    assert [record.stayed for record in ENCODER.records(stayed, 1)] == [False, True]
+    slot = PlanSlot()
+    assert slot.offer(ENCODER.records(plan, slot.next_id()), 1, 0.0) == 1
+    assert slot.offer(ENCODER.records(stayed, slot.next_id()), 2, 0.1) == 2

@@ -95,6 +95,7 @@ def test_make_plan_targets_a_near_mesh_rock_that_stayed_and_says_why():
     assert [sorted(t.rock_id for t in plan.targets) for plan in plans] == [[2], [2], [0, 2]]
     last = plans[-1]
     assert [last.oversize_reason(index) for index in range(3)] == ["stayed", None, "size"]
+    assert {t.rock_id: t.stayed for t in last.targets} == {0: True, 2: False}
     alone = make_plan(FusedCloud(frame_set_id=9, timestamp_s=9.0, points_m=points),
                       segmentation, config)
     assert alone.oversize == [False, False, True] and alone.stayed == [False] * 3

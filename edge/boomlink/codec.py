@@ -112,6 +112,7 @@ class TargetRecord:
     difficulty: float
     point_m: tuple[float, float, float]
     normal: tuple[float, float, float]
+    stayed: bool = False  # oversize because it stayed on the bars (Target.stayed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,7 +168,7 @@ def encode_target_page(record: TargetRecord, page: int, counter: int) -> bytes:
     nx, ny, nz = record.normal
     body: dict[int, dict[str, object]] = {
         0: {"Count": record.count, "TargetFrame": int(record.boom_frame),
-            "Difficulty": record.difficulty},
+            "Stayed": int(record.stayed), "Difficulty": record.difficulty},
         1: {"X": x, "Y": y},
         2: {"Z": z, "Nx": nx},
         3: {"Ny": ny, "Nz": nz},

@@ -41,7 +41,7 @@ class PlanEncoder:
         else:
             records = tuple(
                 self._record(target.break_point_m, target.normal, target.difficulty,
-                             plan_id, index, len(targets))
+                             plan_id, index, len(targets), stayed=target.stayed)
                 for index, target in enumerate(targets)
             )
         for record in records:
@@ -49,7 +49,8 @@ class PlanEncoder:
         return records
 
     def _record(self, point_m: np.ndarray, normal: np.ndarray, difficulty: float,
-                plan_id: int, index: int, count: int) -> TargetRecord:
+                plan_id: int, index: int, count: int, *, stayed: bool = False
+                ) -> TargetRecord:
         point = np.asarray(point_m, dtype=float).reshape(3)
         direction = np.asarray(normal, dtype=float).reshape(3)
         if self._boom_frame:
@@ -69,6 +70,7 @@ class PlanEncoder:
             difficulty=round(min(max(float(difficulty), 0.0), self._max_difficulty), 2),
             point_m=tuple(round(float(v), 3) for v in point),  # type: ignore[arg-type]
             normal=tuple(round(float(v), 4) for v in direction),  # type: ignore[arg-type]
+            stayed=stayed,
         )
 
 

@@ -175,8 +175,8 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
         oversize = [big or stays_here for big, stays_here in zip(oversize, stayed, strict=True)]
     measured = time.perf_counter()
     candidates: list[tuple[float, Target]] = []
-    for rock, (points, indices), shape, big in zip(
-        segmentation.rocks, point_sets, shapes, oversize, strict=True
+    for rock, (points, indices), shape, big, stays_here in zip(
+        segmentation.rocks, point_sets, shapes, oversize, stayed, strict=True
     ):
         if not aim or not big or shape is None:  # break points only where the boom has work
             continue
@@ -187,7 +187,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
             target = Target(rock_id=rock.id, break_point_m=point, normal=normal,
                             difficulty=break_difficulty(shape, shape.footprint_area_m2, point,
                                                         planning),
-                            order=-1)
+                            order=-1, stayed=stays_here)
         else:
             rock_normals = None if normals is None else _rows_as_float64(normals, indices)
             spot = find_break_point(points, rock_normals, planning)
@@ -198,6 +198,7 @@ def make_plan(cloud: FusedCloud, segmentation: Segmentation, config: Config, *,
                 difficulty=break_difficulty(shape, spot.patch_area_m2, spot.point_m, planning),
                 order=-1,
                 hard=spot.hard,
+                stayed=stays_here,
             )
         candidates.append((shape.top_z_m, target))
     aimed = time.perf_counter()
