@@ -396,7 +396,7 @@ class PlanningConfig(Section):
     max_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.5
     # rocks that stay (edge/planning/staying.py): 0 s turns the rule off
     stay_s: NonNegativeFloat = 15.0
-    stay_margin_m: NonNegativeFloat = 0.1
+    stay_margin_m: NonNegativeFloat = 0.15
     stay_radius_m: PositiveFloat = 0.1
     stay_forget_s: NonNegativeFloat = 2.0
 
