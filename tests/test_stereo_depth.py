@@ -11,6 +11,7 @@ from drivers.sim_config import SimSensorConfig
 from edge.config import Config, SimConfig, StereoConfig
 from edge.model import Frame
 from edge.stereo.depth import StereoDepth
+from edge.stereo.plane_sweep import plane_sweep_disparity
 from edge.stereo.rectify import Rectifier
 
 
@@ -97,6 +98,43 @@ def test_depth_matches_the_rendered_truth_on_rock_surfaces(rendered, method):
     np.testing.assert_array_equal(with_depth.xyz_m[..., 2], result.depth_m)
     assert with_depth.normal_window_px == StereoConfig().normal_window_px
     assert np.isnan(with_depth.xyz_m[~valid]).all()
+
+
+def _pair_of_a_dark_square_before_a_bright_background(
+        near_px: int, far_px: int, box: tuple[int, int, int, int]) -> tuple[np.ndarray, ...]:
+    """A rectified pair: a dark, faintly textured square (disparity `near_px`, rows and
+    columns `box` in the left picture) before a bright, strongly textured background
+    (`far_px`), both smooth noise fixed in the scene."""
+    rng = np.random.default_rng(3)
+
+    def texture(mean: float, std: float) -> np.ndarray:
+        noise = cv2.GaussianBlur(rng.normal(0, 1, (480, 800)).astype(np.float32), (0, 0), 1.5)
+        return mean + std * noise / noise.std()
+
+    background, square = texture(150, 40), texture(45, 5)
+    top, bottom, first, last = box
+    rows, cols = np.mgrid[0:480, 0:640]
+    in_rows = (rows >= top) & (rows < bottom)
+    left = np.where(in_rows & (cols >= first) & (cols < last), square[rows, cols],
+                    background[rows, cols + 100])
+    seen = cols + near_px  # the square's column a right pixel sees
+    right = np.where(in_rows & (seen >= first) & (seen < last),
+                     square[rows, np.minimum(seen, 799)], background[rows, cols + far_px + 100])
+    return tuple(np.clip(image, 0, 255).astype(np.uint8) for image in (left, right))
+
+
+def test_a_faint_surface_before_a_contrasted_one_keeps_its_depth_to_its_outline():
+    # a rock's dark shaded flank against the bright grate: the sweep's cost weighs every
+    # pixel of a window alike, so the grate's plane does not win the flank's windows
+    config = _config()
+    geometry = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo).geometry
+    near_px, far_px, box = 48, 37, (180, 300, 260, 380)
+    left, right = _pair_of_a_dark_square_before_a_bright_background(near_px, far_px, box)
+    disparity = plane_sweep_disparity(left, right, geometry, config.stereo)
+    square = disparity[box[0] + 4:box[1] - 4, box[2]:box[3]]
+    own = np.abs(square - near_px) < 1
+    assert own[:, :4].mean() > 0.8 and own[:, -4:].mean() > 0.8  # (0.66 and 0.71 before)
+    assert own.mean() > 0.93
 
 
 def test_depth_of_a_pair_with_nothing_to_match_is_invalid_not_invented():

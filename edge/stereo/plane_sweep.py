@@ -8,10 +8,15 @@ disparity f b / z_j. The planes are therefore spaced one pixel of disparity
 apart (uniform in 1/z, about 1 cm apart at 4 m for a 0.3 m baseline), the
 spacing at which no depth hypothesis falls between two pixels.
 
-Cost (equation 4): the absolute difference of the two images after a local
-mean is subtracted from each (a window of `window_px`: a hazed or differently
-exposed image keeps its texture, not its brightness), aggregated over a
-`window_px` box (the aggregation of equation 5). The arg-min over the planes
+Cost (equation 4): the absolute difference of the two images after each is
+normalized over a `window_px` box around every pixel (its mean subtracted, then
+divided by its standard deviation plus `CONTRAST_FLOOR`: a hazed or differently
+exposed image keeps its texture, not its brightness or contrast), aggregated over
+a `window_px` box (the aggregation of equation 5). Normalized, every pixel of a
+window weighs alike whatever its contrast: with the mean subtracted only, the
+bright, contrasted grate or neighbour in a window outweighed a rock's dark shaded
+flank, whose pixels then took the background's plane (a band of the window's
+half-width, a third of a small boulder). The arg-min over the planes
 is refined to sub-pixel disparity by the equiangular fit through the best
 cost and its two neighbours (suited to absolute-difference costs, where a
 parabola pulls towards whole pixels).
@@ -36,6 +41,11 @@ import numpy as np
 
 from edge.config import StereoConfig
 from edge.stereo.rectify import RectifiedGeometry
+
+#: grey levels (0-255) added to a window's standard deviation before it divides the
+#: window (`_normalized`): about five times the noise of the half-resolution pictures,
+#: so a window of noise alone is not stretched into texture (`min_texture` rejects it)
+CONTRAST_FLOOR = 4.0
 
 
 def disparity_range(geometry: RectifiedGeometry, settings: StereoConfig) -> tuple[int, int]:
@@ -135,17 +145,14 @@ def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: i
     return out
 
 
-def _zero_mean(image: np.ndarray, window: int) -> np.ndarray:
-    image = image.astype(np.float32)
-    return image - cv2.blur(image, (window, window), borderType=cv2.BORDER_REFLECT)
-
-
-def texture_std(image: np.ndarray, window: int) -> np.ndarray:
-    """Intensity standard deviation over each pixel's `window` box (0-255 units)."""
+def _normalized(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the image normalized over each pixel's `window` box, the box's standard
+    deviation): (I - mean) / (std + CONTRAST_FLOOR), in units of the floor."""
     image = image.astype(np.float32)
     mean = cv2.blur(image, (window, window), borderType=cv2.BORDER_REFLECT)
     mean_sq = cv2.blur(image * image, (window, window), borderType=cv2.BORDER_REFLECT)
-    return np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+    std = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+    return (image - mean) * (CONTRAST_FLOOR / (std + CONTRAST_FLOOR)), std
 
 
 def plane_sweep_disparity(left: np.ndarray, right: np.ndarray, geometry: RectifiedGeometry,
@@ -167,8 +174,9 @@ def plane_sweep_disparity(left: np.ndarray, right: np.ndarray, geometry: Rectifi
     high = min(high, width - window)
     if high - low < 2:
         return np.full((geometry.height, geometry.width), np.nan, np.float32)
-    disparity = _sweep(_zero_mean(left, window), _zero_mean(right, window), low,
-                       high - low + 1, window // 2, texture_std(left, window),
+    left, texture = _normalized(left, window)
+    disparity = _sweep(left, _normalized(right, window)[0], low,
+                       high - low + 1, window // 2, texture,
                        float(settings.min_texture), float(settings.uniqueness),
                        float(math.ceil(settings.lr_max_diff_px / scale)))
     if scale == 1:
