@@ -221,6 +221,7 @@ class StereoConfig(Section):
     z_min_m: PositiveFloat = 2.0         # nearest plane / largest disparity searched
     z_max_m: PositiveFloat = 6.0         # farthest plane / smallest disparity searched
     window_px: Annotated[int, Field(ge=3, le=31)] = 5  # cost aggregation window (odd)
+    window_shift_px: Annotated[int, Field(ge=0, le=8)] = 1  # plane sweep: shiftable windows
     downsample: Literal[1, 2, 4] = 2     # plane sweep on the pair this many times smaller
     lr_max_diff_px: NonNegativeFloat = 1.0  # left-right consistency: larger disagreement is NaN
     min_texture: NonNegativeFloat = 2.0  # window intensity std (0-255) below this is NaN

@@ -125,7 +125,8 @@ def _pair_of_a_dark_square_before_a_bright_background(
 
 def test_a_faint_surface_before_a_contrasted_one_keeps_its_depth_to_its_outline():
     # a rock's dark shaded flank against the bright grate: the sweep's cost weighs every
-    # pixel of a window alike, so the grate's plane does not win the flank's windows
+    # pixel of a window alike, so the grate's plane does not win the flank's windows, and
+    # a pixel by the outline takes the window on its own side
     config = _config()
     geometry = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo).geometry
     near_px, far_px, box = 48, 37, (180, 300, 260, 380)
@@ -133,7 +134,9 @@ def test_a_faint_surface_before_a_contrasted_one_keeps_its_depth_to_its_outline(
     disparity = plane_sweep_disparity(left, right, geometry, config.stereo)
     square = disparity[box[0] + 4:box[1] - 4, box[2]:box[3]]
     own = np.abs(square - near_px) < 1
-    assert own[:, :4].mean() > 0.8 and own[:, -4:].mean() > 0.8  # (0.66 and 0.71 before)
+    # 0.66 and 0.71 by the mean-subtracted cost, 0.87 and 0.96 normalized, both without
+    # shifting the windows
+    assert own[:, :4].mean() > 0.9 and own[:, -4:].mean() > 0.9
     assert own.mean() > 0.93
 
 

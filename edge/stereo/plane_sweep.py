@@ -11,15 +11,19 @@ spacing at which no depth hypothesis falls between two pixels.
 Cost (equation 4): the absolute difference of the two images after each is
 normalized over a `window_px` box around every pixel (its mean subtracted, then
 divided by its standard deviation plus `CONTRAST_FLOOR`: a hazed or differently
-exposed image keeps its texture, not its brightness or contrast), aggregated over
-a `window_px` box (the aggregation of equation 5). Normalized, every pixel of a
-window weighs alike whatever its contrast: with the mean subtracted only, the
-bright, contrasted grate or neighbour in a window outweighed a rock's dark shaded
-flank, whose pixels then took the background's plane (a band of the window's
-half-width, a third of a small boulder). The arg-min over the planes
-is refined to sub-pixel disparity by the equiangular fit through the best
-cost and its two neighbours (suited to absolute-difference costs, where a
-parabola pulls towards whole pixels).
+exposed image keeps its texture, not its brightness or contrast), aggregated over a
+`window_px` box (the aggregation of equation 5). Normalized, every pixel of a window
+weighs alike whatever its contrast: with the mean subtracted only, the bright,
+contrasted grate or neighbour in a window outweighed a rock's dark shaded flank,
+whose pixels then took the background's plane (a band of the window's half-width, a
+third of a small boulder). The windows are shiftable (`window_shift_px`: the
+shiftable windows of Bobick & Intille 1999): a pixel's cost for a plane is the least
+box cost among the windows within that many pixels of it, so a pixel near a depth
+edge can take a window lying on its own side of the edge instead of one straddling
+it (0: each pixel's own window, the plain box of equation 5). The arg-min over the
+planes is refined to sub-pixel disparity by the equiangular fit through the best
+cost and its two neighbours (suited to absolute-difference costs, where a parabola
+pulls towards whole pixels).
 
 The sweep is streamed: each plane's aggregated cost updates the running best,
 its neighbours, the best non-adjacent cost (uniqueness) and the right view's
@@ -57,18 +61,23 @@ def disparity_range(geometry: RectifiedGeometry, settings: StereoConfig) -> tupl
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: int,
-           texture: np.ndarray, min_texture: float, uniqueness: float, lr_max: float
-           ) -> np.ndarray:
+           shift: int, texture: np.ndarray, min_texture: float, uniqueness: float,
+           lr_max: float) -> np.ndarray:
     """The whole sweep, row by row: per plane, the column sums of the absolute
     differences over the window's rows (kept from row to row: two differences per
-    plane and column), their running sum along the row (the aggregated cost of
-    every left pixel), folded into the row's running minima; then the row's
-    disparities. Only W-long state per row and one planes x W table of column sums
-    are touched, which stay in the processor's cache: streaming full-image minima
-    plane by plane cost three times as much in memory traffic."""
+    plane and column) and their running sum along the row, the box cost of every
+    left pixel, kept for the last 2 `shift` + 1 rows; a row's cost is the least box
+    cost within `shift` pixels (rows `shift` behind the boxes), folded into the row's
+    running minima; then the row's disparities. Only W-long state per row and
+    planes x W tables of column sums and box costs are touched, which stay in the
+    processor's cache: streaming full-image minima plane by plane cost three times
+    as much in memory traffic."""
     height, width = left.shape
     out = np.full((height, width), np.nan, dtype=np.float32)
     columns = np.zeros((planes, width), dtype=np.float32)
+    span = 2 * shift + 1
+    boxes = np.full((planes, span, width), np.inf, dtype=np.float32)
+    nearest = np.empty(width, np.float32)  # a row's least costs within `shift`
     best = np.empty(width, np.float32)
     second = np.empty(width, np.float32)
     before = np.empty(width, np.float32)
@@ -78,19 +87,36 @@ def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: i
     best_plane = np.empty(width, np.int32)
     right_plane = np.empty(width, np.int32)
     for plane in range(planes):  # the first row's window, rows clamped at the border
-        shift = low + plane
+        offset = low + plane
         for dv in range(-radius, radius + 1):
             row = min(max(dv, 0), height - 1)
-            for u in range(shift, width):
-                columns[plane, u] += abs(left[row, u] - right[row, u - shift])
-    for v in range(height):
-        if v > 0:
-            enter, leave = min(v + radius, height - 1), max(v - radius - 1, 0)
+            for u in range(offset, width):
+                columns[plane, u] += abs(left[row, u] - right[row, u - offset])
+    for step in range(height + shift):
+        if step < height:  # the box costs of row `step`
+            v, slot = step, step % span
+            if v > 0:
+                enter, leave = min(v + radius, height - 1), max(v - radius - 1, 0)
+                for plane in range(planes):
+                    offset = low + plane
+                    for u in range(offset, width):
+                        columns[plane, u] += (
+                            abs(left[enter, u] - right[enter, u - offset])
+                            - abs(left[leave, u] - right[leave, u - offset]))
             for plane in range(planes):
-                shift = low + plane
-                for u in range(shift, width):
-                    columns[plane, u] += (abs(left[enter, u] - right[enter, u - shift])
-                                          - abs(left[leave, u] - right[leave, u - shift]))
+                offset = low + plane
+                # running box sum along the row over the valid columns [offset, width)
+                total = np.float32(radius) * columns[plane, offset]
+                for k in range(radius + 1):
+                    total += columns[plane, min(offset + k, width - 1)]
+                for u in range(offset, width):
+                    boxes[plane, slot, u] = total
+                    total += (columns[plane, min(u + radius + 1, width - 1)]
+                              - columns[plane, max(u - radius, offset)])
+        v = step - shift  # the row whose costs are complete
+        if v < 0:
+            continue
+        first_row, last_row = max(v - shift, 0), min(v + shift, height - 1)
         best[:] = np.inf
         second[:] = np.inf
         before[:] = np.inf
@@ -100,17 +126,26 @@ def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: i
         best_plane[:] = -1
         right_plane[:] = -1000
         for plane in range(planes):
-            shift = low + plane
-            # running box sum along the row over the valid columns [shift, width)
-            total = np.float32(radius) * columns[plane, shift]
-            for k in range(radius + 1):
-                total += columns[plane, min(shift + k, width - 1)]
-            for u in range(shift):
+            offset = low + plane
+            if shift == 0:
+                costs = boxes[plane, 0]
+            else:
+                costs = nearest
+                costs[offset:] = boxes[plane, first_row % span, offset:]
+                for row in range(first_row + 1, last_row + 1):
+                    costs[offset:] = np.minimum(costs[offset:],
+                                                boxes[plane, row % span, offset:])
+                for _ in range(shift):  # the least within one pixel, `shift` times
+                    lead = costs[offset]
+                    for u in range(offset, width - 1):
+                        here = costs[u]
+                        costs[u] = min(lead, here, costs[u + 1])
+                        lead = here
+                    costs[width - 1] = min(lead, costs[width - 1])
+            for u in range(offset):
                 previous[u] = np.inf
-            for u in range(shift, width):
-                cost = total
-                total += (columns[plane, min(u + radius + 1, width - 1)]
-                          - columns[plane, max(u - radius, shift)])
+            for u in range(offset, width):
+                cost = costs[u]
                 adjacent = best_plane[u] == plane - 1
                 if cost < best[u]:
                     if not adjacent and best[u] < second[u]:
@@ -124,9 +159,9 @@ def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: i
                 elif cost < second[u]:
                     second[u] = cost
                 previous[u] = cost
-                if cost < right_best[u - shift]:
-                    right_best[u - shift] = cost
-                    right_plane[u - shift] = plane
+                if cost < right_best[u - offset]:
+                    right_best[u - offset] = cost
+                    right_plane[u - offset] = plane
         for u in range(width):
             plane = best_plane[u]
             if plane <= 0 or plane >= planes - 1 or texture[v, u] < min_texture:
@@ -140,8 +175,8 @@ def _sweep(left: np.ndarray, right: np.ndarray, low: int, planes: int, radius: i
             if match < 0 or abs(right_plane[match] - plane) > lr_max:
                 continue
             spread = max(cost_before, cost_after) - cost
-            offset = 0.0 if spread <= 0 else 0.5 * (cost_before - cost_after) / spread
-            out[v, u] = low + plane + offset
+            fraction = 0.0 if spread <= 0 else 0.5 * (cost_before - cost_after) / spread
+            out[v, u] = low + plane + fraction
     return out
 
 
@@ -176,7 +211,7 @@ def plane_sweep_disparity(left: np.ndarray, right: np.ndarray, geometry: Rectifi
         return np.full((geometry.height, geometry.width), np.nan, np.float32)
     left, texture = _normalized(left, window)
     disparity = _sweep(left, _normalized(right, window)[0], low,
-                       high - low + 1, window // 2, texture,
+                       high - low + 1, window // 2, settings.window_shift_px, texture,
                        float(settings.min_texture), float(settings.uniqueness),
                        float(math.ceil(settings.lr_max_diff_px / scale)))
     if scale == 1:
