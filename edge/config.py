@@ -285,6 +285,7 @@ class FusionConfig(Section):
     normal_radius_m: PositiveFloat = 0.05
     normal_max_variation: Fraction = 0.045
     normal_noise_m: NonNegativeFloat = 0.012
+    frame_normal_noise_m: NonNegativeFloat = 0.010
 
 
 class GeometricConfig(Section):

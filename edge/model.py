@@ -79,6 +79,10 @@ class View:
     depth_m: np.ndarray  # H x W float32, along the rectified left camera's axis, NaN invalid
 
 
+#: `FusedCloud.sensors` of a cloud read from a file (one "sensor": the file)
+FILE_SENSORS = ("file",)
+
+
 @dataclass(frozen=True, slots=True)
 class FusedCloud:
     """World-frame points of one frame set after cropping and grate removal.

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from perception_support import cloud_points, overhead_frame
 
 from edge.config import load_config
-from edge.model import FrameSet, FusedCloud
+from edge.model import FILE_SENSORS, FrameSet, FusedCloud
 from edge.perception import SEGMENTERS, create_segmenter
 from edge.perception import geometric_kernels as kernels
 from edge.perception.baseline import Open3DBaseline
@@ -351,10 +351,12 @@ def test_a_far_sparse_plane_keeps_its_voxel_normals_once_its_noise_is_taken_off(
     for noise_m in (0.0, 0.01):
         config = load_config()
         config = config.model_copy(update={"fusion": config.fusion.model_copy(
-            update={"normal_noise_m": noise_m})})
-        normals = GeometricSegmenter(config).segment(FusedCloud(0, 0.0, points)).normals
-        known.append(np.isfinite(normals[:, 2]).mean())
-    assert known[0] < 0.5 < 0.9 < known[1]
+            update={"normal_noise_m": noise_m, "frame_normal_noise_m": 0.01 - noise_m})})
+        for sensors in (FILE_SENSORS, ("left", "right")):  # a file's noise, then frames'
+            cloud = FusedCloud(0, 0.0, points, sensors=sensors)
+            normals = GeometricSegmenter(config).segment(cloud).normals
+            known.append(np.isfinite(normals[:, 2]).mean())
+    assert known[0] < 0.5 < 0.9 < known[2] and known[3] < 0.5 < 0.9 < known[1]
 
 
 def test_the_least_principal_axis_is_numpys_smallest_eigenvector():

@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from edge.config import Config
-from edge.model import RECTIFIED_LEFT, Frame, FrameSet, FusedCloud, View
+from edge.model import FILE_SENSORS, RECTIFIED_LEFT, Frame, FrameSet, FusedCloud, View
 from edge.perception.normals import organized_normals, orient_towards
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
@@ -251,7 +251,7 @@ def prepare_points(points_m: np.ndarray, config: Config, *, frame_id: int = 0,
         frame_set_id=frame_id,
         timestamp_s=timestamp_s,
         points_m=points[index],
-        sensors=("file",),
+        sensors=FILE_SENSORS,
         source=np.column_stack([np.zeros(len(index), np.int64), index]),
     )
     if config.fusion.floor_removal == "ransac":

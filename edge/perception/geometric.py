@@ -59,7 +59,7 @@ import cv2
 import numpy as np
 
 from edge.config import Config, GeometricConfig
-from edge.model import FusedCloud, Rock, Segmentation
+from edge.model import FILE_SENSORS, FusedCloud, Rock, Segmentation
 from edge.perception import geometric_kernels as kernels
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
@@ -104,8 +104,10 @@ class GeometricSegmenter:
         image_normals = normals is not None
         if normals is None:  # a file, or ToF frames (`voxel_normals`): on the voxel grid
             fusion = self._fusion
+            noise_m = (fusion.normal_noise_m if cloud.sensors == FILE_SENSORS
+                       else fusion.frame_normal_noise_m)
             voxels.surface_normals(fusion.normal_radius_m, fusion.normal_max_variation,
-                                   fusion.normal_noise_m)
+                                   noise_m)
             normals = voxels.point_normals()
             clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
