@@ -214,6 +214,10 @@ def test_a_stereo_frames_normals_take_its_window_and_a_tof_frames_fusions_unchan
     from edge.perception.normals import organized_normals, orient_towards
 
     config = load_config()
+    # a ToF frame's image normals (the geometric pipeline fits its own by default)
+    geometric = config.pipeline.geometric.model_copy(update={"voxel_normals": False})
+    config = config.model_copy(update={"pipeline": config.pipeline.model_copy(
+        update={"geometric": geometric})})
     fusion = config.fusion
     frame, transform = overhead_frame()
     tof = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
