@@ -53,12 +53,21 @@ def sor_inliers(points: np.ndarray, neighbors: int, std_ratio: float, cell_m: fl
     by `std_ratio` standard deviations. Neighbours are searched in the 3 x 3 x 3 cells
     of `cell_m` around a point (a denser neighbourhood than that is what SOR keeps; a
     point with fewer candidates there averages what it has, and one with none is an
-    outlier). Open3D's version took 0.1-1 s per frame set on these machines."""
+    outlier). Open3D's version took 0.1-1 s per frame set on these machines. Each
+    cell's points are found through a table over the points' bounding box in cells (one
+    rock's: some 10^4-10^5 entries)."""
     n = points.shape[0]
     cells, dims = cell_index(points, cell_m)
     keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
     order = np.argsort(keys)
-    sorted_keys = keys[order]
+    # where each cell's points start in `order` (a cell's are those up to the next
+    # cell's start): a lookup per neighbouring cell, not a binary search (27 a point
+    # were most of SOR's time)
+    first = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    for i in range(n):
+        first[keys[i] + 1] += 1
+    for k in range(1, first.shape[0]):
+        first[k] += first[k - 1]
     mean_distance = np.empty(n)
     best = np.empty(neighbors)
     for i in range(n):
@@ -72,10 +81,8 @@ def sor_inliers(points: np.ndarray, neighbors: int, std_ratio: float, cell_m: fl
                             or cz >= dims[2]:
                         continue
                     key = (cx * dims[1] + cy) * dims[2] + cz
-                    at = np.searchsorted(sorted_keys, key)
-                    while at < n and sorted_keys[at] == key:
+                    for at in range(first[key], first[key + 1]):
                         j = order[at]
-                        at += 1
                         if j == i:
                             continue
                         d = np.sqrt((points[i, 0] - points[j, 0]) ** 2
