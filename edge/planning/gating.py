@@ -29,6 +29,7 @@ import numpy as np
 
 from edge.config import PlanningConfig
 from edge.model import Plan
+from edge.planning.matching import match_nearest
 
 
 @dataclass(slots=True)
@@ -87,20 +88,11 @@ class TargetGate:
         else:
             positions = [centroids[rock.id]
                          for rock, big in zip(plan.rocks, plan.oversize, strict=True) if big]
-        pairs = sorted(
-            (float(np.linalg.norm(position - track.position_m)), target_index, track_index)
-            for target_index, position in enumerate(positions)
-            for track_index, track in enumerate(self._tracks)
-        )
-        assigned: dict[int, _Track] = {}
-        used: set[int] = set()
-        for distance, target_index, track_index in pairs:
-            if distance > self._config.track_radius_m:
-                break
-            if target_index in assigned or track_index in used:
-                continue
-            assigned[target_index] = self._tracks[track_index]
-            used.add(track_index)
+        matched = match_nearest(positions, [track.position_m for track in self._tracks],
+                                self._config.track_radius_m)
+        assigned = {target_index: self._tracks[track_index]
+                    for target_index, track_index in matched.items()}
+        used = set(matched.values())
         survivors: list[_Track] = []
         for track_index, track in enumerate(self._tracks):
             if track_index in used:

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.config import PlanningConfig
+from edge.planning.matching import match_nearest
 
 
 @dataclass(slots=True)
@@ -71,20 +72,10 @@ class StayWatch:
             return [False] * len(centroids)
         self._last_s = now_s
         config = self._config
-        pairs = sorted(
-            (float(np.linalg.norm(centroid - stay.anchor_m)), rock, index)
-            for rock, centroid in enumerate(centroids)
-            for index, stay in enumerate(self._stays)
-        )
-        matched: dict[int, _Stay] = {}
-        used: set[int] = set()
-        for distance, rock, index in pairs:
-            if distance > config.stay_radius_m:
-                break
-            if rock in matched or index in used:
-                continue
-            matched[rock] = self._stays[index]
-            used.add(index)
+        found = match_nearest(centroids, [stay.anchor_m for stay in self._stays],
+                              config.stay_radius_m)
+        matched = {rock: self._stays[index] for rock, index in found.items()}
+        used = set(found.values())
         kept = [stay for index, stay in enumerate(self._stays)
                 if index not in used and now_s - stay.seen_s <= config.stay_forget_s]
         answer = []
