@@ -63,6 +63,15 @@ def test_tof_frames_get_no_image_normals_where_the_pipeline_fits_them_on_its_vox
     assert cloud.normals is not None and np.isfinite(cloud.normals).any()
 
 
+def test_a_tof_frame_beside_a_stereo_frame_gets_image_normals_too():
+    frame, transform = overhead_frame()
+    stereo = replace(frame, sensor="pair", normal_window_px=9)
+    cloud = fuse(FrameSet(0, {"top": frame, "pair": stereo}),
+                 {"top": transform, "pair": transform}, _config(voxel_normals=True))
+    tof = cloud.source[:, 0] == cloud.sensors.index("top")
+    assert tof.any() and np.isfinite(cloud.normals[tof]).any()
+
+
 def test_bars_floor_and_everything_outside_the_grate_are_cropped():
     config = _config()
     grate = config.site.grate

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from service_support import PassGate, RecordingLink
 
+from drivers.recording import RecordingWriter
+from drivers.replay_config import ReplaySensorConfig
 from edge.config import load_config
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Target
@@ -129,9 +131,9 @@ def test_taking_a_crop_discards_the_older_crops_of_its_sensor(monkeypatch) -> No
     crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
     cropped: list[int] = []
 
-    def counting(frame, transform, config):
+    def counting(frame, transform, config, **decided):
         cropped.append(frame.seq)
-        return crop_frame(frame, transform, config)
+        return crop_frame(frame, transform, config, **decided)
 
     monkeypatch.setattr(perception, "crop_frame", counting)
     frames = [grate_frame("left", seq) for seq in range(3)]
@@ -142,6 +144,21 @@ def test_taking_a_crop_discards_the_older_crops_of_its_sensor(monkeypatch) -> No
     crops.crop(frames[0], np.eye(4), config)
     crops.crop(frames[1], np.eye(4), config)
     assert cropped == [0, 1, 2, 0, 1]  # discarded with the take of frame 2: cropped again
+
+
+def test_a_replayed_tof_frame_beside_a_recorded_pair_gets_image_normals(tmp_path) -> None:
+    RecordingWriter(tmp_path, {"left": "TOF", "right": "PAIR"}, {"right": None})
+    config = load_config()
+    geometric = config.pipeline.geometric.model_copy(update={"voxel_normals": True})
+    config = config.model_copy(update={
+        "sensors": {name: ReplaySensorConfig(path=str(tmp_path)) for name in SENSORS},
+        "pipeline": config.pipeline.model_copy(update={"geometric": geometric})})
+    crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
+    x, y = np.meshgrid(np.arange(40) * 0.01, np.arange(30) * 0.01)  # a blaze's pixels
+    tof = grate_frame("left", 0, np.stack([x, y, np.full_like(x, 0.2)], axis=-1))
+    crops.add(tof)
+    assert np.isfinite(crops.crop(tof, np.eye(4), config).normals).any()
+    assert crop_frame(tof, np.eye(4), config).normals is None  # alone: the voxels' normals
 
 
 def test_a_frame_that_cannot_be_cropped_on_arrival_fails_in_the_stage_instead() -> None:

@@ -14,6 +14,7 @@ Normals are estimated here while the image structure still exists (see
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -57,7 +58,12 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
     for name in names:
         if name not in transforms:
             raise ValueError(f"fusion: no sensor -> world transform for sensor {name!r}")
-    cropper = crop_frame if crop is None else crop
+    # one fused cloud has normals for all its points or for none: a stereo frame among
+    # them (its own normal window) gives every frame image normals
+    stereo_station = any(frame_set.frames[name].normal_window_px is not None
+                         for name in names)
+    cropper = (functools.partial(crop_frame, stereo_station=stereo_station) if crop is None
+               else crop)
     parts = [cropper(frame_set.frames[name], transforms[name], config) for name in names]
     with_truth = bool(parts) and all(part.truth_ids is not None for part in parts)
     with_normals = any(part.normals is not None for part in parts) or not parts
@@ -83,18 +89,17 @@ def fuse(frame_set: FrameSet, transforms: dict[str, np.ndarray], config: Config,
     return cloud
 
 
-def image_normals(frame: Frame, config: Config) -> bool:
+def image_normals(frame: Frame, config: Config, stereo_station: bool) -> bool:
     """Whether `crop_frame` computes the frame's normals from its image: for a ToF frame
     not when the geometric pipeline estimates them on its voxel grid instead
     (`pipeline.geometric.voxel_normals`), as it does for a file cloud; always for a
-    stereo frame, and for every frame of a station with a stereo pair (one fused cloud
-    has normals for all its points or for none)."""
+    stereo frame, and for every frame of a station with a stereo pair
+    (`stereo_station`, decided once by the caller: `fuse` per frame set, the service
+    for its sensors, `edge.stereo.sensor.has_stereo`), since one fused cloud has normals
+    for all its points or for none."""
     pipeline = config.pipeline
-    return (frame.normal_window_px is not None or pipeline.name != "geometric"
-            or not pipeline.geometric.voxel_normals
-            or any(getattr(sensor, "driver", "") == "stereo"
-                   or getattr(sensor, "camera", "tof") == "stereo"
-                   for sensor in config.sensors.values()))
+    return (frame.normal_window_px is not None or stereo_station
+            or pipeline.name != "geometric" or not pipeline.geometric.voxel_normals)
 
 
 def _or_unknown(part: FrameCrop) -> np.ndarray:
@@ -115,8 +120,10 @@ def _views(frame_set: FrameSet, names: tuple[str, ...]) -> dict[str, View]:
     return views
 
 
-def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
-    """One sensor frame moved to the world frame and cropped, with its normals.
+def crop_frame(frame: Frame, transform: np.ndarray, config: Config, *,
+               stereo_station: bool = False) -> FrameCrop:
+    """One sensor frame moved to the world frame and cropped, with its normals
+    (`image_normals`; `stereo_station`: a stereo pair is among the frame's station).
 
     Only the pixels whose row + column is a multiple of `fusion.pixel_stride` become
     points (a checkerboard at 2): at 3-4 m a blaze pixel is about 7 mm, and the 20 mm
@@ -140,7 +147,7 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop
     # Normals of the world image (differences do not see the translation), worked out on
     # the rectangle around the pixels on the grate: about 2/3 of a blaze image.
     normals = None
-    if image_normals(frame, config):
+    if image_normals(frame, config, stereo_station):
         normals = orient_towards(organized_normals(world, pixels, window_px, max_step_m,
                                                    config.fusion.normal_speckle_m,
                                                    pixel_bounds=bounds),

@@ -47,6 +47,7 @@ from edge.perception.fusion import FrameCrop, crop_frame
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
 from edge.service.realtime import enter_realtime
+from edge.stereo.sensor import has_stereo
 
 log = logging.getLogger(__name__)
 
@@ -153,6 +154,8 @@ class FrameCrops:
         self._transforms = transforms
         self._config = config
         self._metrics = metrics
+        # decided once: a replayed recording's pair is a stereo sensor by its meta.json
+        self._stereo_station = has_stereo(config)
         self._crops: dict[str, list[tuple[tuple[int, float], FrameCrop]]] = {}
         self._lock = threading.Lock()
 
@@ -164,7 +167,8 @@ class FrameCrops:
             return
         start_s = time.monotonic()
         try:
-            crop = crop_frame(frame, transform, self._config)
+            crop = crop_frame(frame, transform, self._config,
+                              stereo_station=self._stereo_station)
         except Exception as exc:
             log.debug("%s: frame %d not cropped on arrival: %s", frame.sensor, frame.seq, exc)
             return
@@ -183,7 +187,7 @@ class FrameCrops:
                 if made_for == key:
                     del kept[:at + 1]
                     return crop
-        return crop_frame(frame, transform, config)
+        return crop_frame(frame, transform, config, stereo_station=self._stereo_station)
 
 
 class PerceptionWorker:

@@ -44,6 +44,11 @@ def is_stereo(config: Config, name: str) -> bool:
     return False
 
 
+def has_stereo(config: Config) -> bool:
+    """Whether any configured sensor is a stereo pair (`is_stereo`)."""
+    return any(is_stereo(config, name) for name in config.sensors)
+
+
 def stereo_calibration(config: Config, name: str,
                        recorded: dict[str, StereoCalibration | None] | None = None
                        ) -> StereoCalibration:
@@ -118,8 +123,7 @@ def create_sensor(name: str, config: Config, context: SensorContext) -> Sensor:
 def refuse_without_pictures(config: Config, segmenter: Any) -> None:
     """ConfigError when `segmenter` looks at pictures (`needs_views`: the image pipeline)
     and none of the configured sensors is a stereo pair: it would never find a rock."""
-    if getattr(segmenter, "needs_views", False) and not any(
-            is_stereo(config, name) for name in config.sensors):
+    if getattr(segmenter, "needs_views", False) and not has_stereo(config):
         raise ConfigError(f"config key pipeline.name: the {segmenter.name} pipeline needs a "
                           f"stereo sensor's pictures; none of sensors "
                           f"{', '.join(sorted(config.sensors))} is a stereo pair")
