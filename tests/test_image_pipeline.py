@@ -29,8 +29,10 @@ from edge.learning.image_eval import DetectionCounts, box_iou
 from edge.perception.image_detector import (
     FOLDED_CHANNELS,
     decode_detections,
+    folded,
     network_input,
     turned_input,
+    unfolded,
 )
 from edge.perception.image_segmenter import dominant_depth_run
 
@@ -145,6 +147,30 @@ def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
     masked = decode_detections(planes[:4], scale=(2.0, 4.0), foreground_min=0.5,
                                centre_min=0.3, offset_scale_px=32.0, min_pixels=4)
     np.testing.assert_allclose(masked.boxes, [[6, 8, 18, 24]])
+
+
+def test_fine_planes_box_each_instance_at_the_pictures_pixels_not_its_neighbours():
+    coarse = np.full((12, 16), -1)
+    coarse[2:6, 3:9] = 0   # rock A's model pixels
+    coarse[6, 3:9] = 1     # rock B, touching A from below
+    picture = np.zeros((48, 64), dtype=bool)  # A's picture pixels: x 13..36, y 9..22
+    picture[9:23, 13:37] = True
+    picture[24:28, 13:37] = True   # B's, x 13..36, y 24..27
+    planes = np.zeros((24, 12, 16), dtype=np.float32)
+    planes[0] = np.where(coarse >= 0, 10.0, -10.0)
+    planes[1] = -10.0
+    for k, (r, c) in enumerate([(3, 6), (6, 6)]):
+        planes[1, r, c] = 10.0
+        rr, cc = np.nonzero(coarse == k)
+        planes[2, rr, cc], planes[3, rr, cc] = (r - rr) / 32, (c - cc) / 32
+    planes[8:] = folded(np.where(picture, 10.0, -10.0))
+    found = decode_detections(planes, scale=(4.0, 4.0), foreground_min=0.5, centre_min=0.3,
+                              offset_scale_px=32.0, min_pixels=4, votes=False)
+    # A reaches into the free model pixel column 9 (picture column 36) beside it, not
+    # into B's row nor into the free pixel (6, 9) diagonal to it, which is B's neighbour
+    boxes = {tuple(box) for box in found.boxes.tolist()}
+    assert boxes == {(13.0, 9.0, 37.0, 23.0), (13.0, 24.0, 37.0, 28.0)}
+    assert unfolded(folded(picture)).tolist() == picture.tolist()
 
 
 def test_a_box_head_detector_votes_its_boxes_unless_told_to_box_its_masks(tmp_path):

@@ -31,7 +31,7 @@ import numpy as np
 
 from edge.config import Config
 from edge.learning import sample_sets
-from edge.perception.image_detector import FOLD, FOLDED_CHANNELS, network_input
+from edge.perception.image_detector import FOLD, FOLDED_CHANNELS, folded, network_input
 
 #: the stereo sensor of a training scene
 SENSOR = "pair"
@@ -94,6 +94,14 @@ class ImageSample:
             rows, cols = np.nonzero(self.truth_ids == rock)
             boxes[k] = (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
         return boxes / INPUT_DOWNSAMPLE
+
+    @property
+    def fine_foreground(self) -> np.ndarray:
+        """FOLD^2 x h x w float32: 1 where the picture's pixel is a boulder's, folded as
+        the network's input is (`image_detector.FINE_PLANES`)."""
+        rows, cols = (side // INPUT_DOWNSAMPLE for side in self.left.shape[:2])
+        boulder = np.isin(self.truth_ids[:rows * FOLD, :cols * FOLD], self.boulders)
+        return folded(boulder).astype(np.float32)
 
     @functools.cached_property
     def _block_truth(self) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """`edge train image`: the image pipeline's rock detector from scratch on simulated pairs.
 
 The learning machinery is the BEV pipeline's (`training_run.train`): the same U-Net
-(`bev_net.BevUNet`, here with one grey input channel), the same `edge` output planes,
+(`bev_net.BevUNet`, here with the folded picture's 16 channels), the same `edge` planes,
 the same random crops with flips and quarter turns. The detector is an instance
 segmenter whose instances' bounding boxes are its detections
 (`edge.perception.image_detector`): the paper's YOLOv3 (Niu et al. 2019) is a
@@ -9,7 +9,9 @@ segmenter whose instances' bounding boxes are its detections
 and learns from simulated pictures only.
 
 What is the image task's own: the samples (`edge.learning.image_data`: rectified left
-pictures of simulated stereo pairs, at the network's resolution), the heatmap's
+pictures of simulated stereo pairs, folded to the network's resolution), the box
+planes and the fine foreground (the boulders' picture pixels, folded: a mask's edge
+to the picture's pixel, not the model's four), the heatmap's
 Gaussian in model pixels (`CENTRE_SIGMA_PX`), the loss's weights, a card for a fixed
 input size, and the held-back pictures' precision and recall at IoU 0.75, measured
 through the runtime detector (onnxruntime).
@@ -24,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from edge.config import Config
 from edge.learning.bev_data import CENTRE_SIGMA_M
@@ -47,7 +50,7 @@ from edge.learning.training_run import (
     TrainingTask,
     TrainSettings,
 )
-from edge.perception.image_detector import BOX_OUTPUTS, turned_input
+from edge.perception.image_detector import FINE_OUTPUTS, turned_input
 
 #: the centre heatmap's Gaussian at the model's resolution (pixels)
 CENTRE_SIGMA_PX = 2.0
@@ -58,6 +61,8 @@ FG_WEIGHT = 5.0
 OFFSET_WEIGHT = 2.0
 #: the box planes' loss (-log IoU of each foreground pixel's box against its rock's)
 BOX_WEIGHT = 1.0
+#: the fine foreground's BCE (the picture's own pixels), weighted as the coarse one's
+FINE_WEIGHT = FG_WEIGHT
 #: the export's input size when there are no training samples to take it from
 DEFAULT_SIZE = (120, 160)
 
@@ -78,9 +83,10 @@ class TrainImageSettings(TrainSettings):
 
 
 class BoxCropBatches(CropBatches):
-    """The BEV task's crops with the box planes' targets after the `edge` planes': each
-    rock's full-resolution box, turned and flipped with its picture; a folded picture's
-    blocks turn with it (`image_detector.turned_input`)."""
+    """The BEV task's crops with the box planes' targets after the `edge` planes' (each
+    rock's full-resolution box) and the fine foreground's after them (the boulders'
+    pixels of the picture, folded), turned and flipped with the picture; a folded
+    plane's blocks turn with it (`image_detector.turned_input`)."""
 
     def turned_image(self, image: np.ndarray, turns: int, flipped: bool) -> np.ndarray:
         return turned_input(image, turns, flipped)
@@ -90,7 +96,8 @@ class BoxCropBatches(CropBatches):
         assert isinstance(sample, ImageSample)
         boxes = turned_boxes(sample.instance_boxes, sample.instances.shape, turns, flipped)
         return np.concatenate([super().goal(sample, instances, turns, flipped),
-                               box_targets(instances, boxes)])
+                               box_targets(instances, boxes),
+                               turned_input(sample.fine_foreground, turns, flipped)])
 
 
 def box_loss(raw: torch.Tensor, target: torch.Tensor, foreground: torch.Tensor
@@ -113,7 +120,7 @@ class ImageTraining(TrainingTask):
     card_task = "image-detect"
     channels = CHANNELS
     headline = ("precision", "recall")
-    outputs = BOX_OUTPUTS
+    outputs = FINE_OUTPUTS
 
     def __init__(self, config: Config, settings: TrainImageSettings) -> None:
         super().__init__(config, settings)
@@ -135,7 +142,9 @@ class ImageTraining(TrainingTask):
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         edge = bev_loss(output[:, :4], target[:, :4], fg_weight=FG_WEIGHT,
                         offset_weight=OFFSET_WEIGHT)
-        return edge + BOX_WEIGHT * box_loss(output[:, 4:8], target[:, 4:8], target[:, 0])
+        fine = nn.functional.binary_cross_entropy_with_logits(output[:, 8:], target[:, 8:])
+        return (edge + BOX_WEIGHT * box_loss(output[:, 4:8], target[:, 4:8], target[:, 0])
+                + FINE_WEIGHT * fine)
 
     def export_size(self, train: Sequence[Sample], multiple: int) -> tuple[int, int]:
         if not train:

@@ -8,15 +8,18 @@ of one model pixel: the network sees the rocks' edges at the picture's own resol
 for the cost of a wider first layer); its outputs are the `edge` instance planes of the
 BEV pipeline (foreground, centre heatmap, offsets to the centre;
 `instance_decode.decode_edge`), with four box planes after them in a model whose card's
-outputs are `BOX_OUTPUTS`. Each instance is one detection (pieces under a fifth of its
-largest are strays and left out), its score the highest centre-heatmap value among its
-pixels. Its box, edges exclusive, scaled back to the picture: with box planes, each of
-its pixels votes for a box (the logarithms of the distances from the pixel's centre to
-the box's left, top, right and bottom edges, in model pixels) and each edge is the
-median of the votes, so a box is as fine as the picture, not the model's pixels, and a
+outputs are `BOX_OUTPUTS`, and the foreground at the picture's own resolution after
+those in one whose outputs are `FINE_OUTPUTS` (`FINE_PLANES`, folded as the input is).
+Each instance is one detection (pieces under a fifth of its largest are strays and left
+out), its score the highest centre-heatmap value among its pixels. Its box, edges
+exclusive, scaled back to the picture: with box planes, each of its pixels votes for a
+box (the logarithms of the distances from the pixel's centre to the box's left, top,
+right and bottom edges, in model pixels) and each edge is the median of the votes, so a
 pixel the mask misses does not shrink it; without them (or with `boxes = "masks"`), the
-bounding box of its pixels. The shipped model is `edge/models/image.onnx`, trained by
-`edge train image`. Needs onnxruntime, not PyTorch.
+bounding box of its pixels: with fine planes the picture pixels of its model pixels
+and of the free ones beside them that the fine foreground holds, so a box is as fine
+as the picture, not the model's pixels; else its model pixels'. The shipped model is
+`edge/models/image.onnx`, trained by `edge train image`. Needs onnxruntime, not PyTorch.
 """
 
 from __future__ import annotations
@@ -43,6 +46,11 @@ CHANNELS = tuple(dict.fromkeys(channel for layout in INPUT_LAYOUTS for channel i
 CLASSES = ("rock",)
 #: an `edge` detector's planes with the box planes (log distances to the box's edges)
 BOX_OUTPUTS = (*EDGE_OUTPUTS, "box_left", "box_top", "box_right", "box_bottom")
+#: the foreground at the picture's resolution, folded as the input is: `fine_RC` of
+#: model pixel (y, x) is the logit of the picture's pixel (FOLD y + R, FOLD x + C)
+FINE_PLANES = tuple(f"fine_{r}{c}" for r in range(FOLD) for c in range(FOLD))
+#: a detector's planes with the box planes and the fine foreground after them
+FINE_OUTPUTS = (*BOX_OUTPUTS, *FINE_PLANES)
 
 
 @dataclass(frozen=True)
@@ -79,9 +87,10 @@ class ImageDetector:
                             f"edge-format detectors")
         if card.offset_scale_px is None:
             raise CardError(f"{path}: an edge-format card needs offset_scale_px")
-        if card.outputs not in ((), EDGE_OUTPUTS, BOX_OUTPUTS):
+        if card.outputs not in ((), EDGE_OUTPUTS, BOX_OUTPUTS, FINE_OUTPUTS):
             raise CardError(f"{path}: an image detector's outputs are {list(EDGE_OUTPUTS)}, "
-                            f"optionally with {list(BOX_OUTPUTS[4:])} after them, not "
+                            f"optionally with {list(BOX_OUTPUTS[4:])} and then "
+                            f"{list(FINE_PLANES[:2])}... after them, not "
                             f"{list(card.outputs)}")
         self.card: ModelCard = card
         self.path = path
@@ -102,13 +111,11 @@ class ImageDetector:
         spec = self.card.input
         height, width = picture.shape[:2]
         planes = self._session.run(None, {self._input: self.network_input(picture)})[0][0]
-        if not self._votes:
-            planes = planes[:len(EDGE_OUTPUTS)]
         return decode_detections(planes, scale=(width / spec.width, height / spec.height),
                                  foreground_min=self._foreground_min,
                                  centre_min=self._centre_min,
                                  offset_scale_px=float(self.card.offset_scale_px or 1.0),
-                                 min_pixels=self._min_pixels)
+                                 min_pixels=self._min_pixels, votes=self._votes)
 
 
 def network_input(picture: np.ndarray, channels: tuple[str, ...], size: tuple[int, int]
@@ -123,11 +130,25 @@ def network_input(picture: np.ndarray, channels: tuple[str, ...], size: tuple[in
         if picture.shape[:2] != (FOLD * rows, FOLD * cols):
             picture = cv2.resize(picture, (FOLD * cols, FOLD * rows),
                                  interpolation=cv2.INTER_AREA)
-        blocks = picture.reshape(rows, FOLD, cols, FOLD).transpose(1, 3, 0, 2)
-        return blocks.reshape(FOLD * FOLD, rows, cols).astype(np.float32) / np.float32(255)
+        return folded(picture).astype(np.float32) / np.float32(255)
     if picture.shape[:2] != (rows, cols):
         picture = cv2.resize(picture, (cols, rows), interpolation=cv2.INTER_AREA)
     return (np.asarray(picture, dtype=np.float32) / 255.0)[None]
+
+
+def folded(plane: np.ndarray) -> np.ndarray:
+    """FOLD^2 x h x w: each FOLD x FOLD block of `plane` (FOLD h x FOLD w) laid into the
+    channels of one pixel, channel FOLD R + C its pixel (R, C) (FOLDED_CHANNELS)."""
+    rows, cols = plane.shape[0] // FOLD, plane.shape[1] // FOLD
+    blocks = plane.reshape(rows, FOLD, cols, FOLD).transpose(1, 3, 0, 2)
+    return blocks.reshape(FOLD * FOLD, rows, cols)
+
+
+def unfolded(planes: np.ndarray) -> np.ndarray:
+    """FOLD h x FOLD w: the plane `planes` (FOLD^2 x h x w) is the folding of."""
+    rows, cols = planes.shape[1:]
+    blocks = planes.reshape(FOLD, FOLD, rows, cols).transpose(2, 0, 3, 1)
+    return blocks.reshape(FOLD * rows, FOLD * cols)
 
 
 def turned_input(image: np.ndarray, turns: int, flipped: bool) -> np.ndarray:
@@ -177,10 +198,39 @@ def _voted_box(log_distances: np.ndarray, rr: np.ndarray, cc: np.ndarray) -> np.
     return np.median(votes, axis=1)
 
 
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+def _fine_box(fine_logits: np.ndarray, instances: np.ndarray, k: int, rr: np.ndarray,
+              cc: np.ndarray, logit_min: float) -> np.ndarray:
+    """(x0, y0, x1, y1) in model pixels of instance `k` (pixels `rr`, `cc`) at the
+    picture's resolution: the bounds of the picture pixels whose fine foreground logit
+    (`fine_logits`, FINE_PLANES) is over `logit_min` in the instance's model pixels and
+    the free ones beside them, not diagonal (a rock's edge may lie in a model pixel
+    mostly background); the model pixels' box if there are none."""
+    rows, cols = instances.shape
+    top, left = max(int(rr.min()) - 1, 0), max(int(cc.min()) - 1, 0)
+    bottom, right = min(int(rr.max()) + 2, rows), min(int(cc.max()) + 2, cols)
+    window = instances[top:bottom, left:right]
+    mine = (window == k).astype(np.uint8)
+    region = cv2.dilate(mine, _CROSS).astype(bool) & ((window == k) | (window < 0))
+    inside = unfolded(fine_logits[:, top:bottom, left:right]) > logit_min
+    inside &= np.repeat(np.repeat(region, FOLD, axis=0), FOLD, axis=1)
+    hit_rows, hit_cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    if len(hit_rows) == 0:
+        return np.array([cc.min(), rr.min(), cc.max() + 1, rr.max() + 1], dtype=np.float64)
+    return np.array([left + hit_cols[0] / FOLD, top + hit_rows[0] / FOLD,
+                     left + (hit_cols[-1] + 1) / FOLD, top + (hit_rows[-1] + 1) / FOLD])
+
+
 def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
                       foreground_min: float, centre_min: float, offset_scale_px: float,
-                      min_pixels: int) -> Detections:
-    """Detections from an `edge` model's 4 x h x w planes, or 8 with the box planes."""
+                      min_pixels: int, votes: bool = True) -> Detections:
+    """Detections from an `edge` model's 4 x h x w planes, 8 with the box planes or 24
+    with the fine foreground too (FINE_OUTPUTS): boxes voted by the box planes when
+    there are any and `votes`, else the bounds of each instance's pixels, the
+    picture's (the fine foreground over `foreground_min`) where there are fine planes,
+    else the model's."""
     rows, cols = planes.shape[1:]
     instances = decode_edge(planes[:4], np.ones((rows, cols), dtype=bool),
                             foreground_min=foreground_min, centre_min=centre_min,
@@ -189,11 +239,16 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
     boxes = np.empty((count, 4))
     scores = np.empty(count)
     heat = _sigmoid(planes[1].astype(np.float64))
-    voted = planes.shape[0] >= len(BOX_OUTPUTS)
+    voted = votes and planes.shape[0] >= len(BOX_OUTPUTS)
+    fine = planes.shape[0] >= len(FINE_OUTPUTS)
+    logit_min = float(np.log(foreground_min / (1.0 - foreground_min)))
     for k in range(count):
         rr, cc = _main_pieces(instances, k)
         if voted:
             boxes[k] = _voted_box(planes[4:8, rr, cc], rr, cc)
+        elif fine:
+            boxes[k] = _fine_box(planes[len(BOX_OUTPUTS):len(FINE_OUTPUTS)], instances, k,
+                                 rr, cc, logit_min)
         else:
             boxes[k] = (cc.min(), rr.min(), cc.max() + 1, rr.max() + 1)
         boxes[k] *= (scale[0], scale[1], scale[0], scale[1])
