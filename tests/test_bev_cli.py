@@ -60,9 +60,10 @@ def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -
     pytest.importorskip("torch")
     out = tmp_path / "tiny.onnx"
     card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300,
-                         options=("--offset-weights", "instance", "--widths", "4,4,8,8,8"))
+                         options=("--offset-weights", "sqrt", "--widths", "4,4,8,8,8"))
     assert card.task == "bev-instance"
-    assert card.trained["offset_loss"].startswith("L1, each instance alike")
+    assert card.trained["offset_loss"].startswith(
+        "L1, a pixel by its instance's size to the power -0.5")
     # five levels: the image is padded to multiples of 16
     assert card.trained["widths"] == [4, 4, 8, 8, 8] and card.input.multiple == 16
     assert card.input.channels == ("height", "intensity", "density")

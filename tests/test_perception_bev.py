@@ -163,6 +163,19 @@ def test_offset_weights_count_each_instance_alike_and_more_where_they_touch() ->
     assert weights[instances >= 0].mean() == pytest.approx(1.0)
 
 
+def test_sqrt_offset_weights_give_an_instance_the_root_of_its_size() -> None:
+    from edge.learning.bev_data import offset_weights
+
+    instances = np.full((20, 40), -1, dtype=np.int32)
+    instances[1:17, 1:17] = 0  # 256 px
+    instances[1:9, 25:33] = 1  # 64 px, far from 0: no focus weight
+    weights = offset_weights(instances, size_power=0.5)
+    large, small = weights[instances == 0], weights[instances == 1]
+    assert np.allclose(large, large[0]) and np.allclose(small, small[0])
+    assert large.sum() / small.sum() == pytest.approx(2.0)  # sqrt(256 / 64)
+    assert weights[instances >= 0].mean() == pytest.approx(1.0)
+
+
 def test_ultralytics_seg_export_is_decoded_without_ultralytics(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from bev_support import ultralytics_seg_model

@@ -34,9 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # a pixel over half a metre is as big as the rocks the model must tell apart
     parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
                         help="bev: metres per pixel")
-    parser.add_argument("--offset-weights", choices=["area", "instance"], default="area",
-                        help="bev: the offsets' loss per pixel alike (area) or per "
-                             "instance alike, more where instances touch (instance)")
+    parser.add_argument("--offset-weights", choices=["area", "instance", "sqrt"],
+                        default="area",
+                        help="bev: the offsets' loss per pixel alike (area), per "
+                             "instance alike (instance) or a pixel by 1/sqrt(its "
+                             "instance's size) (sqrt); the last two more where "
+                             "instances touch")
     parser.add_argument("--widths", type=_widths, default=None,
                         help="the network's channels per level, e.g. 8,16,32,64,128 (each "
                              "level halves the image; default: bev 8,16,32,64, image "

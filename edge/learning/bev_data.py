@@ -12,12 +12,14 @@ touches another: a pixel whose 3 x 3 neighbourhood holds a pixel of another inst
 are told apart by the valley between them, which a few convolutions see, where an
 offset must reach the centre of a rock up to 25 pixels away.
 
-The offsets' loss weighs each pixel by `offset_weights`: every instance alike in total
-(its pixels share one weight, however many they are, so the offsets of a small rock
-touching a large one count as much as the large one's: trained by area, they point at
-the large one's centre), and a pixel near another instance (within
-`FOCUS_REACH_PX`) `FOCUS_WEIGHT` times its share, where grouping goes wrong. The
-heatmap needs no such weights: each instance has one Gaussian of the same size.
+The offsets' loss weighs each pixel by `offset_weights`: by its instance's size to the
+power `size_power` (1: every instance alike in total, its pixels share one weight
+however many they are, so the offsets of a small rock touching a large one count as
+much as the large one's: trained by area, they point at the large one's centre; 0.5:
+an instance's total grows with the square root of its size, between that and by area),
+and a pixel near another instance (within `FOCUS_REACH_PX`) `FOCUS_WEIGHT` times its
+share, where grouping goes wrong. The heatmap needs no such weights: each instance has
+one Gaussian of the same size.
 """
 
 from __future__ import annotations
@@ -84,17 +86,18 @@ def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, 
 
 
 def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
-            weights: bool = False) -> np.ndarray:
+            weights: bool = False, size_power: float = 1.0) -> np.ndarray:
     """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS);
     with `boundary` the instance-boundary plane next (BOUNDARY_OUTPUTS); with `weights`
-    the offsets' weights (`offset_weights`) last, a plane no model predicts."""
+    the offsets' weights (`offset_weights` with `size_power`) last, a plane no model
+    predicts."""
     rows, cols = instances.shape
     out = np.zeros((4 + boundary + weights, rows, cols), dtype=np.float32)
     out[0] = instances >= 0
     if boundary:
         out[4] = instance_boundaries(instances)
     if weights:
-        out[-1] = offset_weights(instances)
+        out[-1] = offset_weights(instances, size_power)
     sigma = max(CENTRE_SIGMA_M / resolution_m, 1.0)
     reach = int(np.ceil(3 * sigma))
     count = int(instances.max()) + 1 if instances.size else 0
@@ -121,17 +124,18 @@ def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
     return out
 
 
-def offset_weights(instances: np.ndarray) -> np.ndarray:
+def offset_weights(instances: np.ndarray, size_power: float = 1.0) -> np.ndarray:
     """H x W float32, 0 on background: 1 / the pixel's instance's size (at least
-    `MIN_WEIGHED_PX`), times `FOCUS_WEIGHT` within `FOCUS_REACH_PX` of another
-    instance; scaled so the foreground's mean is 1 (a loss may sum them as pixels)."""
+    `MIN_WEIGHED_PX`) to the power `size_power`, times `FOCUS_WEIGHT` within
+    `FOCUS_REACH_PX` of another instance; scaled so the foreground's mean is 1 (a loss
+    may sum them as pixels)."""
     out = np.zeros(instances.shape, dtype=np.float32)
     inside = instances >= 0
     if not inside.any():
         return out
     labels = instances[inside]
     sizes = np.bincount(labels)
-    out[inside] = 1.0 / np.maximum(sizes[labels], MIN_WEIGHED_PX)
+    out[inside] = np.maximum(sizes[labels], MIN_WEIGHED_PX) ** -float(size_power)
     near = instance_boundaries(instances, FOCUS_REACH_PX)
     out[near] *= FOCUS_WEIGHT
     out[inside] /= out[inside].mean()

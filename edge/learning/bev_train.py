@@ -5,8 +5,9 @@ What is the BEV task's own in a `training_run.train` run: scenes
 (`bev_data`), training samples as random crops with flips and quarter turns, the
 intensity channel blanked in `INTENSITY_DROPOUT` of them, so the model also serves
 clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`,
-the offsets weighed per pixel alike or (`offset_weights` "instance") per instance
-and near other instances (`bev_data.offset_weights`); the held-back scenes drawn like
+the offsets weighed per pixel alike ("area"), per instance alike ("instance") or by
+one over the square root of the instance's size ("sqrt"), the last two more near other
+instances (`bev_data.offset_weights`); the held-back scenes drawn like
 the service's own default scenes, measured through the runtime path (onnxruntime, the
 `bev` segmenter, V2 centroids) by the paper's metrics.
 """
@@ -42,6 +43,9 @@ from edge.perception.bev import CHANNELS, grid_from_config
 from edge.perception.instance_decode import BOUNDARY_OUTPUTS
 
 INTENSITY_DROPOUT = 0.2
+#: `--offset-weights` other than "area": the power of the instance's size a pixel's
+#: offset weight is one over (`bev_data.offset_weights`)
+SIZE_POWERS = {"instance": 1.0, "sqrt": 0.5}
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,8 @@ class TrainBevSettings(TrainSettings):
     patience: int = 10
     resolution_m: float = 0.02
     #: the offsets' L1 per foreground pixel alike ("area") or weighed by
-    #: `bev_data.offset_weights` ("instance")
+    #: `bev_data.offset_weights`, each instance alike ("instance") or a pixel by one
+    #: over the square root of its instance's size ("sqrt")
     offset_weights: str = "area"
 
 
@@ -68,7 +73,8 @@ class BevTraining(TrainingTask):
     def __init__(self, config: Config, settings: TrainBevSettings) -> None:
         super().__init__(config, settings)
         self.grid = grid_from_config(config, settings.resolution_m)
-        self.weighted = settings.offset_weights == "instance"
+        self.weighted = settings.offset_weights in SIZE_POWERS
+        self.size_power = SIZE_POWERS.get(settings.offset_weights, 1.0)
         self.spec = SceneSpec()
 
     def samples(self, indices: range) -> Sequence[Sample]:
@@ -79,11 +85,12 @@ class BevTraining(TrainingTask):
     def batches(self, train: Sequence[Sample], val: Sequence[Sample], multiple: int
                 ) -> tuple[Batcher, Batcher]:
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
-        resolution_m, weights = self.grid.resolution_m, self.weighted
+        resolution_m, weights, power = self.grid.resolution_m, self.weighted, self.size_power
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
-                            intensity, INTENSITY_DROPOUT, boundary=True, weights=weights),
+                            intensity, INTENSITY_DROPOUT, boundary=True, weights=weights,
+                            size_power=power),
                 CropBatches(val, resolution_m, None, False, multiple, boundary=True,
-                            weights=weights))
+                            weights=weights, size_power=power))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return bev_loss(output, target, weighted=self.weighted)
@@ -91,7 +98,9 @@ class BevTraining(TrainingTask):
     def card_trained(self) -> dict[str, Any]:
         if not self.weighted:
             return {"offset_loss": "L1, every foreground pixel alike"}
-        return {"offset_loss": (f"L1, each instance alike (under {MIN_WEIGHED_PX} px as "
+        share = ("each instance alike" if self.size_power == 1.0 else
+                 f"a pixel by its instance's size to the power -{self.size_power:g}")
+        return {"offset_loss": (f"L1, {share} (under {MIN_WEIGHED_PX} px as "
                                 f"{MIN_WEIGHED_PX}), x{FOCUS_WEIGHT:g} within "
                                 f"{FOCUS_REACH_PX} px of another instance")}
 

@@ -81,13 +81,14 @@ class CropBatches:
     `augment`: a random quarter turn, a flip half the time, and plane `blank_plane`
     zeroed with probability `blank_probability`. Samples are cut to `crop_px` squares
     at random, or (None) padded whole to a multiple of `multiple`. `boundary` and
-    `weights` add those target planes (`bev_data.targets`), made on the whole image
-    before the crop, so a rock the crop cuts keeps its whole size's weight."""
+    `weights` add those target planes (`bev_data.targets`, the weights with
+    `size_power`), made on the whole image before the crop, so a rock the crop cuts
+    keeps its whole size's weight."""
 
     def __init__(self, samples: Sequence[Sample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, blank_plane: int | None = None,
                  blank_probability: float = 0.0, boundary: bool = False,
-                 weights: bool = False) -> None:
+                 weights: bool = False, size_power: float = 1.0) -> None:
         self.samples = samples
         self.resolution_m = resolution_m
         self.crop_px = crop_px
@@ -97,6 +98,7 @@ class CropBatches:
         self.blank_probability = blank_probability
         self.boundary = boundary
         self.weights = weights
+        self.size_power = size_power
 
     def __call__(self, chosen: Sequence[int], rng: np.random.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -135,7 +137,8 @@ class CropBatches:
              ) -> np.ndarray:
         """The target planes of `sample`, whose instance map turned `turns` quarter turns
         (np.rot90) and then, if `flipped`, mirrored left to right is `instances`."""
-        return targets(instances, self.resolution_m, self.boundary, self.weights)
+        return targets(instances, self.resolution_m, self.boundary, self.weights,
+                       self.size_power)
 
     def _crop(self, image: np.ndarray, goal: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray]:
