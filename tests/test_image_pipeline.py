@@ -170,6 +170,9 @@ def test_fine_planes_box_each_instance_at_the_pictures_pixels_not_its_neighbours
     # into B's row nor into the free pixel (6, 9) diagonal to it, which is B's neighbour
     boxes = {tuple(box) for box in found.boxes.tolist()}
     assert boxes == {(13.0, 9.0, 37.0, 23.0), (13.0, 24.0, 37.0, 28.0)}
+    a = int(np.argmin(found.boxes[:, 1]))  # A's picture pixels are its mask's
+    np.testing.assert_array_equal(found.fine_instances == a,
+                                  picture & (np.arange(48) < 23)[:, None])
     assert unfolded(folded(picture)).tolist() == picture.tolist()
 
 
@@ -188,6 +191,21 @@ def test_a_box_head_detector_votes_its_boxes_unless_told_to_box_its_masks(tmp_pa
     masks = ImageDetector(model, centre_min=0.3, boxes="masks").detect(picture)
     np.testing.assert_allclose(votes.boxes, [box * 4], atol=1e-4)
     np.testing.assert_allclose(masks.boxes, [[12, 8, 36, 24]])
+
+
+def test_a_mask_lift_takes_a_fine_detections_picture_pixels_not_its_model_pixels():
+    from edge.perception.image_detector import Detections
+    from edge.perception.image_segmenter import ImageSegmenter
+
+    fine = np.full((8, 8), -1, dtype=np.int32)
+    fine[:, :6] = 0  # the rock's picture pixels; its model pixels (4 x 4) hold cols 0..3
+    found = Detections(np.array([[0.0, 0.0, 6.0, 8.0]]), np.array([0.9]),
+                       np.array([[0, -1], [0, -1]], dtype=np.int32), (4.0, 4.0), fine)
+    segmenter = ImageSegmenter.__new__(ImageSegmenter)  # the lift alone, no model
+    segmenter._params = Config().pipeline.image.model_copy(update={"lift": "mask"})
+    pixels = np.arange(64)
+    (rock,) = segmenter._lift(found, pixels + 100, pixels, 8, np.full(64, 3.0))
+    np.testing.assert_array_equal(rock.indices, np.flatnonzero(fine.reshape(-1) == 0) + 100)
 
 
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():

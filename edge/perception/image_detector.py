@@ -61,6 +61,9 @@ class Detections:
     scores: np.ndarray  # K float64, 0..1
     instances: np.ndarray  # h x w int32 at the model's resolution: detection index, -1 none
     scale: tuple[float, float]  # picture pixels per model pixel (x, y)
+    #: with fine planes, the detections' picture pixels (the boxes' pixels): FOLD h x
+    #: FOLD w int32 (the picture's resolution for a folded input), -1 none
+    fine_instances: np.ndarray | None = None
 
 
 def _sigmoid(values: np.ndarray) -> np.ndarray:
@@ -202,12 +205,13 @@ _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _fine_box(fine_logits: np.ndarray, instances: np.ndarray, k: int, rr: np.ndarray,
-              cc: np.ndarray, logit_min: float) -> np.ndarray:
+              cc: np.ndarray, logit_min: float, fine_instances: np.ndarray) -> np.ndarray:
     """(x0, y0, x1, y1) in model pixels of instance `k` (pixels `rr`, `cc`) at the
     picture's resolution: the bounds of the picture pixels whose fine foreground logit
     (`fine_logits`, FINE_PLANES) is over `logit_min` in the instance's model pixels and
     the free ones beside them, not diagonal (a rock's edge may lie in a model pixel
-    mostly background); the model pixels' box if there are none."""
+    mostly background), which become `k` in `fine_instances`; the model pixels' box if
+    there are none."""
     rows, cols = instances.shape
     top, left = max(int(rr.min()) - 1, 0), max(int(cc.min()) - 1, 0)
     bottom, right = min(int(rr.max()) + 2, rows), min(int(cc.max()) + 2, cols)
@@ -216,6 +220,7 @@ def _fine_box(fine_logits: np.ndarray, instances: np.ndarray, k: int, rr: np.nda
     region = cv2.dilate(mine, _CROSS).astype(bool) & ((window == k) | (window < 0))
     inside = unfolded(fine_logits[:, top:bottom, left:right]) > logit_min
     inside &= np.repeat(np.repeat(region, FOLD, axis=0), FOLD, axis=1)
+    fine_instances[FOLD * top:FOLD * bottom, FOLD * left:FOLD * right][inside] = k
     hit_rows, hit_cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
     if len(hit_rows) == 0:
         return np.array([cc.min(), rr.min(), cc.max() + 1, rr.max() + 1], dtype=np.float64)
@@ -241,6 +246,7 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
     heat = _sigmoid(planes[1].astype(np.float64))
     voted = votes and planes.shape[0] >= len(BOX_OUTPUTS)
     fine = planes.shape[0] >= len(FINE_OUTPUTS)
+    fine_instances = np.full((FOLD * rows, FOLD * cols), -1, dtype=np.int32) if fine else None
     logit_min = float(np.log(foreground_min / (1.0 - foreground_min)))
     for k in range(count):
         rr, cc = _main_pieces(instances, k)
@@ -248,7 +254,7 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
             boxes[k] = _voted_box(planes[4:8, rr, cc], rr, cc)
         elif fine:
             boxes[k] = _fine_box(planes[len(BOX_OUTPUTS):len(FINE_OUTPUTS)], instances, k,
-                                 rr, cc, logit_min)
+                                 rr, cc, logit_min, fine_instances)
         else:
             boxes[k] = (cc.min(), rr.min(), cc.max() + 1, rr.max() + 1)
         boxes[k] *= (scale[0], scale[1], scale[0], scale[1])
@@ -256,4 +262,5 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
     order = np.argsort(-scores, kind="stable")
     renumber = np.full(count + 1, -1, dtype=np.int32)
     renumber[order] = np.arange(count, dtype=np.int32)
-    return Detections(boxes[order], scores[order], renumber[instances], scale)
+    return Detections(boxes[order], scores[order], renumber[instances], scale,
+                      None if fine_instances is None else renumber[fine_instances])

@@ -8,8 +8,9 @@
         -> centroid, break point and normal, rocks ordered by depth
 
 With `[pipeline.image] lift = "mask"` a detection's points are those of its instance
-mask (the detector's pixels, scaled to the picture) instead of its whole box: a
-neighbour's corner inside the box then stays the neighbour's.
+mask (the detector's pixels scaled to the picture, or its picture pixels from a model
+with fine planes) instead of its whole box: a neighbour's corner inside the box then
+stays the neighbour's.
 
 Boxes are lifted nearest first (by the median depth of their points), each taking the
 largest run of its not yet taken points' depths without a jump over
@@ -37,7 +38,7 @@ import numpy as np
 from edge.config import Config, ConfigError
 from edge.learning.card import CardError
 from edge.model import FusedCloud, Rock, Segmentation
-from edge.perception.image_detector import SHIPPED_MODEL, Detections, ImageDetector
+from edge.perception.image_detector import FOLD, SHIPPED_MODEL, Detections, ImageDetector
 from edge.planning.ransac import ransac_plane
 
 #: a box whose rock has fewer points is no rock
@@ -144,10 +145,13 @@ class ImageSegmenter:
         finite = np.isfinite(depth)
         if self._params.lift == "mask":
             scale_x, scale_y = found.scale
-            height, width_model = found.instances.shape
-            instance = found.instances[np.minimum((rows / scale_y).astype(np.int64), height - 1),
-                                       np.minimum((cols / scale_x).astype(np.int64),
-                                                  width_model - 1)]
+            instances = found.instances
+            if found.fine_instances is not None:
+                instances = found.fine_instances
+                scale_x, scale_y = scale_x / FOLD, scale_y / FOLD
+            height, width_model = instances.shape
+            instance = instances[np.minimum((rows / scale_y).astype(np.int64), height - 1),
+                                 np.minimum((cols / scale_x).astype(np.int64), width_model - 1)]
             inside = [np.flatnonzero(finite & (instance == k)) for k in range(len(found.boxes))]
         else:
             inside = [np.flatnonzero(finite & (cols >= x0) & (cols < x1) & (rows >= y0)
