@@ -20,7 +20,10 @@ boxes of the boulders seen on at least MIN_BOX_PIXELS pixels; a box on a smaller
 boulder or on gravel counts neither way. One-to-one: `edge.perception.scoring` on the
 pair's cloud (boulders of at least 300 fused points), the image pipeline's rocks (its
 boxes lifted, the default, and its masks, `lift = "mask"`) and the geometric
-pipeline's. CPU ms: the detector's processor time per picture (this
+pipeline's. The `lift = "mask"` row's precision and recall are of its rocks' boxes,
+each the bounding box of the rock's points' pixels (a box refined by the depth: a
+shadow or the grate in a detection's mask is not the rock's), scored as the
+detector's, their points as the score. CPU ms: the detector's processor time per picture (this
 process, all threads), median over the scenes. `--compare MODEL ...`: other detectors
 scored on the same pictures and clouds (their boxes lifted), e.g. the model a new one
 would replace.
@@ -48,7 +51,7 @@ from drivers.sim_config import SimSensorConfig  # noqa: E402
 from edge.config import Config, load_config  # noqa: E402
 from edge.learning.image_data import SENSOR, ImageSpec, scene_station, truth_boxes  # noqa: E402
 from edge.learning.image_eval import IOU_MIN, DetectionCounts  # noqa: E402
-from edge.model import RECTIFIED_LEFT, FrameSet  # noqa: E402
+from edge.model import RECTIFIED_LEFT, FrameSet, Segmentation  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
 from edge.perception.scoring import Score, score  # noqa: E402
@@ -72,6 +75,19 @@ def cluster_boxes(labels: np.ndarray, pixels: np.ndarray, width: int
         rows, cols = mine // width, mine % width
         boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
         sizes.append(len(mine))
+    return np.array(boxes, dtype=float).reshape(-1, 4), np.array(sizes, dtype=float)
+
+
+def rock_boxes(segmentation: Segmentation, pixels: np.ndarray, width: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes, sizes) of a segmentation's rocks: the bounding boxes of their points'
+    pixels (`pixels`: each cloud point's pixel index)."""
+    boxes, sizes = [], []
+    for rock in segmentation.rocks:
+        mine = pixels[rock.point_indices]
+        rows, cols = mine // width, mine % width
+        boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
+        sizes.append(rock.n_points)
     return np.array(boxes, dtype=float).reshape(-1, 4), np.array(sizes, dtype=float)
 
 
@@ -103,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
           "| detector CPU ms |")
     print("|" + "---|" * 10)
     for name, dust in conditions:
-        detector, baseline = DetectionCounts(), DetectionCounts()
+        detector, baseline, rocks = DetectionCounts(), DetectionCounts(), DetectionCounts()
         ones = {name: Score(0, 0, (), ()) for name in ("image", "mask", "geometric")}
         cpu_ms = []
         other_counts = [DetectionCounts() for _ in others]
@@ -130,8 +146,11 @@ def main(argv: list[str] | None = None) -> int:
                                        truth, MIN_VISIBLE_POINTS)
             ones["image"] += score(cloud.points_m, image_segmenter.segment(cloud).labels,
                                    cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
-            ones["mask"] += score(cloud.points_m, mask_segmenter.segment(cloud).labels,
-                                  cloud.truth_ids, truth, MIN_VISIBLE_POINTS)
+            lifted = mask_segmenter.segment(cloud)
+            ones["mask"] += score(cloud.points_m, lifted.labels, cloud.truth_ids, truth,
+                                  MIN_VISIBLE_POINTS)
+            boxes, sizes = rock_boxes(lifted, cloud.source[:, 1], picture.shape[1])
+            rocks.add(boxes, sizes, counted, ignored)
             for k, other in enumerate(others):
                 started = time.process_time()
                 found = other.detector.detect(picture)
@@ -155,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"| {one.rate * 100:.1f} % ({one.correct}/{one.boulders}) | {ms} |",
                   flush=True)
         one = ones["mask"]
-        print(f"| {name} | {level_text} | the same detections, `lift = \"mask\"` | | | | | "
+        print(f"| {name} | {level_text} | the same detections, `lift = \"mask\"`: its rocks' "
+              f"pixels' boxes | {rocks.true_positives} | {rocks.false_positives} "
+              f"| {rocks.false_negatives} | {rocks.precision * 100:.2f} % "
+              f"| {rocks.recall * 100:.2f} % "
               f"| {one.rate * 100:.1f} % ({one.correct}/{one.boulders}) | |", flush=True)
     return 0
 
