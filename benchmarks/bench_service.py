@@ -517,6 +517,10 @@ def window_breakdown(readings: list[Reading], pile: list[tuple[float, int, int, 
                                             if n.startswith("acquire-"))),
             "perception": per_set_ms(first.threads_cpu_s, last.threads_cpu_s,
                                      ("perception",)),
+            # the perception stage's helpers (edge.perception.node_ranges)
+            "perception_helpers": per_set_ms(first.threads_cpu_s, last.threads_cpu_s,
+                                             tuple(n for n in last.threads_cpu_s
+                                                   if n.startswith("node-ranges-"))),
             "planning": per_set_ms(first.threads_cpu_s, last.threads_cpu_s, ("planning",)),
             "station": per_set_ms(first.helpers_cpu_s, last.helpers_cpu_s,
                                   ("sim-station",))},

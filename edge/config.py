@@ -314,6 +314,7 @@ class GeometricConfig(Section):
     seed_plane_margin_m: NonNegativeOrInf = 0.01
     fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
     voxel_normals: bool = True
+    threads: Annotated[int, Field(ge=1, le=64)] = 2  # the per-voxel loops' threads
 
 
 class BevConfig(Section):

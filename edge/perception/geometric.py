@@ -61,6 +61,7 @@ import numpy as np
 from edge.config import Config, GeometricConfig
 from edge.model import FILE_SENSORS, FusedCloud, Rock, Segmentation
 from edge.perception import geometric_kernels as kernels
+from edge.perception import node_ranges
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
 SMALL_BOX_VOXELS = 4
@@ -79,6 +80,8 @@ class GeometricSegmenter:
     def __init__(self, config: Config) -> None:
         self._params: GeometricConfig = config.pipeline.geometric
         self._fusion = config.fusion
+        #: the per-voxel loops on `threads` threads (`node_ranges`)
+        self._ranges = node_ranges.shared(self._params.threads)
 
     def segment(self, cloud: FusedCloud) -> Segmentation:
         """Labels per cloud point, rocks (largest first), normals, stage timings."""
@@ -99,7 +102,7 @@ class GeometricSegmenter:
         grid = _VoxelGrid(points, (low, high), p.voxel_m, margin)
         grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
-        voxels = _Voxels(grid, points, normals)
+        voxels = _Voxels(grid, points, normals, self._ranges)
         clock.lap("voxels")
         image_normals = normals is not None
         if normals is None:  # a file, or ToF frames (`voxel_normals`): on the voxel grid
@@ -198,8 +201,10 @@ class _Voxels:
     """The voxel-grid cloud the clustering works on: one node per occupied voxel (centroid
     and mean normal of its inlier points), with a dense index for neighbour offsets."""
 
-    def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray) -> None:
+    def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray,
+                 ranges: node_ranges.NodeRanges | None = None) -> None:
         self.grid = grid
+        self.ranges = node_ranges.shared(1) if ranges is None else ranges
         self.voxel_m = grid.voxel_m
         self.grid_shape = grid.shape
         self.compact = np.full(len(grid.counts), -1, dtype=np.int32)
@@ -237,10 +242,14 @@ class _Voxels:
         piece of it in another cluster (tuning seeds 2, 3, 5, 7 of the varied simulator,
         frame path: one-to-one 711 -> 712 / 711 -> 715 of 724, clean / dust 0.03, mean
         XY error 14.1 -> 9.4 mm)."""
-        weight = self.grid.counts[self.linear].astype(np.float64)
-        estimated, variation = kernels.voxel_normals(
-            self.linear, self.compact, self.grid.offsets(radius_m), self.position_m, weight,
-            NORMAL_MIN_VOXELS, noise_m ** 2)
+        terms = kernels.voxel_terms(self.position_m,
+                                    self.grid.counts[self.linear].astype(np.float64))
+        estimated = np.empty((len(self), 3), dtype=np.float32)
+        variation = np.empty(len(self), dtype=np.float32)
+        steps = self.grid.offsets(radius_m)
+        self.ranges.run(lambda first, last: kernels.voxel_normals(
+            self.linear, self.compact, steps, terms, NORMAL_MIN_VOXELS, noise_m ** 2, first,
+            last, estimated, variation), len(self))
         normal = estimated.astype(np.float64)
         self.unmasked_normal = normal.copy()
         if max_variation < 1.0:
@@ -251,10 +260,9 @@ class _Voxels:
     def point_normals(self) -> np.ndarray:
         """Each point's voxel normal (NaN for outliers and masked voxels): what the
         planner's flat patches read for a cloud that came without normals."""
-        per_point = np.full((len(self.node_of_point), 3), np.nan, dtype=np.float32)
-        kept = self.node_of_point >= 0
-        per_point[kept] = self.normal[self.node_of_point[kept]]
-        return per_point
+        # node -1 (an outlier) takes the NaN row appended last
+        table = np.vstack([self.normal.astype(np.float32), np.full((1, 3), np.nan, np.float32)])
+        return table[self.node_of_point]
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float,
                  plane_margin_m: float = math.inf) -> np.ndarray:
@@ -284,9 +292,20 @@ class _Voxels:
     def neighbours(self, radius_m: float) -> None:
         """Pairs of voxels whose centroids are within the radius: `contacts` (each pair
         once) and the adjacency lists (`start`, `adjacent`) the flood fill walks."""
-        first, second, self.start, self.adjacent = kernels.neighbours(
-            self.linear, self.compact, self.grid.offsets(radius_m, half=True),
-            self.position32, np.float32(radius_m ** 2))
+        parts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        steps = self.grid.offsets(radius_m, half=True)
+
+        def pairs(first_node: int, last_node: int) -> None:
+            parts[first_node] = kernels.neighbour_pairs(
+                self.linear, self.compact, steps, self.position32, np.float32(radius_m ** 2),
+                first_node, last_node)
+
+        self.ranges.run(pairs, len(self))
+        ordered = [parts[first_node] for first_node in sorted(parts)]
+        first = np.concatenate([part[0] for part in ordered]) if ordered else np.empty(0, np.int32)
+        second = (np.concatenate([part[1] for part in ordered]) if ordered
+                  else np.empty(0, np.int32))
+        self.start, self.adjacent = kernels.adjacency(first, second, len(self))
         self.contacts = (first, second)
 
     def flood_fill(self, order: np.ndarray, p: GeometricConfig) -> np.ndarray:

@@ -140,28 +140,12 @@ def voxel_means(points: np.ndarray, normals: np.ndarray, index: np.ndarray,
 
 
 @_jit
-def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
-                  position: np.ndarray, weight: np.ndarray, min_voxels: int,
-                  noise_var_m2: float) -> tuple[np.ndarray, np.ndarray]:
-    """(unit normal per node, oriented up (z >= 0); its surface variation): the least
-    principal axis of the `weight`-weighted centroids of the occupied voxels at `steps`
-    around it (own voxel included), NaN with fewer than `min_voxels` of them, and the
-    least eigenvalue over their sum (0 on a plane, 1/3 at most; 1 where unknown): high
-    where the voxels around bend over an edge or step down a depth edge. The part of the
-    least eigenvalue that a point's noise (`noise_var_m2`, its variance, `weight` its
-    voxel's point count) puts into the weighted centroids, noise_var_m2 * voxels / total
-    weight, is taken off first: sparse voxels (two points each on a rock 5 m away) leave a
-    plane by their noise alone. Principal
-    component analysis of a point's neighbours, as Open3D's estimate_normals does, but
-    on the voxel grid: one small covariance per voxel instead of a KD-tree search per
-    point."""
-    nodes = occupied.shape[0]
-    normals = np.empty((nodes, 3), dtype=np.float32)
-    variation = np.ones(nodes, dtype=np.float32)
-    # Each voxel's weighted terms once (weight, its 3 coordinates, 6 products), so a
-    # neighbour adds one contiguous row: a voxel is a neighbour of about 80 others.
-    terms = np.empty((nodes, 10))
-    for node in range(nodes):
+def voxel_terms(position: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Each voxel's weighted terms for `voxel_normals` (N x 10: its weight, its 3 weighted
+    coordinates, their 6 weighted products), so that a neighbour adds one contiguous row:
+    a voxel is a neighbour of about 30 others."""
+    terms = np.empty((position.shape[0], 10))
+    for node in range(position.shape[0]):
         w = weight[node]
         terms[node, 0] = w
         at = 4
@@ -170,22 +154,48 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
             for b in range(a, 3):
                 terms[node, at] = w * position[node, a] * position[node, b]
                 at += 1
+    return terms
+
+
+@_jit
+def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
+                  terms: np.ndarray, min_voxels: int, noise_var_m2: float, first: int,
+                  last: int, normals: np.ndarray, variation: np.ndarray) -> None:
+    """Nodes `first` to `last` (exclusive) of `normals` (N x 3 float32: the unit normal per
+    node, oriented up, z >= 0) and `variation` (N float32: its surface variation): the
+    least principal axis of the weighted centroids (`voxel_terms`) of the occupied
+    voxels at `steps` around it (own voxel included), NaN with fewer than `min_voxels`
+    of them, and the least eigenvalue over their sum (0 on a plane, 1/3 at most; 1 where
+    unknown): high where the voxels around bend over an edge or step down a depth edge.
+    The part of the least eigenvalue that a point's noise (`noise_var_m2`, its variance,
+    the weight its voxel's point count) puts into the weighted centroids, noise_var_m2 *
+    voxels / total weight, is taken off first: sparse voxels (two points each on a rock 5
+    m away) leave a plane by their noise alone. Principal component analysis of a
+    point's neighbours, as Open3D's estimate_normals does, but on the voxel grid: one
+    small covariance per voxel instead of a KD-tree search per point. Each node's result
+    depends on the inputs only, so disjoint node ranges run in parallel
+    (`edge.perception.node_ranges`) with the same result, bit for bit."""
     moments = np.empty((3, 3))
     summed = np.empty(10)
-    for node in range(nodes):
+    # The occupied voxels around, gathered without a branch (about 30 of the ~80 cells
+    # are occupied, at random: a branch per cell is mostly mispredicted), then summed.
+    around = np.empty(steps.shape[0], dtype=np.int64)
+    for node in range(first, last):
         cell = occupied[node]
         found = 0
-        summed[:] = 0.0
         for step in steps:
             other = compact[cell + step]
-            if other < 0:
-                continue
-            found += 1
-            for term in range(10):
-                summed[term] += terms[other, term]
+            around[found] = other  # found <= this step's index
+            found += other >= 0
         if found < min_voxels:
             normals[node, :] = np.nan
+            variation[node] = 1.0
             continue
+        summed[:] = 0.0
+        for at in range(found):
+            other = around[at]
+            for term in range(10):
+                summed[term] += terms[other, term]
         total = summed[0]
         at = 4
         for a in range(3):
@@ -200,7 +210,6 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
         variation[node] = least / trace if trace > 0 else 1.0
         sign = 1.0 if z >= 0 else -1.0
         normals[node, 0], normals[node, 1], normals[node, 2] = sign * x, sign * y, sign * z
-    return normals, variation
 
 
 @_jit
@@ -238,22 +247,22 @@ def _least_axis(m: np.ndarray) -> tuple[float, float, float, float]:
 
 
 @_jit
-def neighbours(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray,
-               position: np.ndarray, radius2: np.float32
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def neighbour_pairs(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray,
+                    position: np.ndarray, radius2: np.float32, first_node: int,
+                    last_node: int) -> tuple[np.ndarray, np.ndarray]:
     """The voxels whose centroids (float32, 3 x N) lie within the search radius of each
-    other: (first, second) every such pair once (the second at one of `half_steps`
-    from the first, in the order of the nodes and then the steps), and the same as
-    adjacency lists in both directions (`start` N + 1 offsets into `adjacent`).
+    other, from nodes `first_node` to `last_node` (exclusive): (first, second) every such
+    pair once, the second at one of `half_steps` from the first, in the order of the
+    nodes and then the steps. Disjoint node ranges run in parallel; their pairs, joined
+    in node order, are those of the whole range (`adjacency` makes the lists).
 
-    Walking the grid in linear order keeps the dense index in cache; the flood fill
-    then only reads these lists."""
-    first = np.empty(occupied.shape[0] * half_steps.shape[0], dtype=np.int32)
+    Walking the grid in linear order keeps the dense index in cache."""
+    nodes = max(last_node - first_node, 0)
+    first = np.empty(nodes * half_steps.shape[0], dtype=np.int32)
     second = np.empty_like(first)
-    degree = np.zeros(occupied.shape[0] + 1, dtype=np.int64)
     pairs = 0
     px, py, pz = position[0], position[1], position[2]
-    for node in range(occupied.shape[0]):
+    for node in range(first_node, last_node):
         for step in half_steps:
             other = compact[occupied[node] + step]
             if other < 0:
@@ -262,19 +271,30 @@ def neighbours(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray
             if dx * dx + dy * dy + dz * dz <= radius2:
                 first[pairs] = node
                 second[pairs] = other
-                degree[node + 1] += 1
-                degree[other + 1] += 1
                 pairs += 1
+    return first[:pairs].copy(), second[:pairs].copy()
+
+
+@_jit
+def adjacency(first: np.ndarray, second: np.ndarray, nodes: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs (`neighbour_pairs`) as adjacency lists in both directions: (`start`, N + 1
+    offsets into `adjacent`), each node's neighbours in the pairs' order. The flood fill
+    reads only these lists."""
+    degree = np.zeros(nodes + 1, dtype=np.int64)
+    for pair in range(first.shape[0]):
+        degree[first[pair] + 1] += 1
+        degree[second[pair] + 1] += 1
     start = np.cumsum(degree)
     fill = start[:-1].copy()
-    adjacent = np.empty(2 * pairs, dtype=np.int32)
-    for pair in range(pairs):
+    adjacent = np.empty(2 * first.shape[0], dtype=np.int32)
+    for pair in range(first.shape[0]):
         a, b = first[pair], second[pair]
         adjacent[fill[a]] = b
         fill[a] += 1
         adjacent[fill[b]] = a
         fill[b] += 1
-    return first[:pairs], second[:pairs], start, adjacent
+    return start, adjacent
 
 
 @_jit
