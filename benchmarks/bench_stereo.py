@@ -8,7 +8,9 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
   3-4.5 m: median absolute error (mm and % of the depth), bad pixels (error
   above 2 % of the depth, among the valid ones) and the valid fraction;
 - boulders clustered one-to-one by the geometric pipeline on the pair's cloud
-  alone (edge.perception.scoring, as bench_perception), and on the blaze's;
+  alone (edge.perception.scoring, as bench_perception), and on the blaze's: the
+  boulders the blaze sees on at least MIN_VISIBLE_POINTS fused points, for both
+  (a boulder the pair's cloud has no point of is a miss, not a boulder fewer);
 - milliseconds per pair for rectification and for depth (median over the
   scenes of the median of --repeat runs: the machine is shared), and the
   processor time of both (this process's CPU seconds, all its threads: what
@@ -80,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             boulders = {rock.id for rock in world.truth_rocks() if not rock.gravel}
             pair = world.render("pair", pose, seq=index, timestamp_s=0.0, dust=dust)
             tof = world.render("tof", pose, seq=index, timestamp_s=0.0, dust=dust)
+            tof_score, seen = _one_to_one(tof, config, segmenter, boulders, MIN_VISIBLE_POINTS)
             for name in METHODS:
                 entry = stats[name]
                 engine = depth[name]
@@ -102,19 +105,28 @@ def main(argv: list[str] | None = None) -> int:
                 entry["bad"] += int((error > BAD_RELATIVE * truth[valid]).sum())
                 entry["valid"] += int(valid.sum())
                 entry["rock"] += int(rock.sum())
-                entry["score"] += _one_to_one(frame, config, segmenter, boulders)
-            stats["tof"]["score"] += _one_to_one(tof, config, segmenter, boulders)
+                result, scored = _one_to_one(frame, config, segmenter, seen, 1)
+                unseen = tuple((boulder, "none") for boulder in sorted(seen - scored))
+                entry["score"] += result + Score(len(unseen), 0, (), (), unseen)
+            stats["tof"]["score"] += tof_score
         rows.append((dust, stats))
     _print(rows, args)
     return 0
 
 
-def _one_to_one(frame, config: Config, segmenter, boulders: set[int]) -> Score:
+def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points: int
+                ) -> tuple[Score, set[int]]:
+    """The score of `frame`'s cloud alone over the `boulders` with `min_points` in it,
+    and those boulders."""
     transforms = {frame.sensor: sim_pose(config, frame.sensor)}
     cloud = fuse(FrameSet(0, {frame.sensor: frame}), transforms, config)
     segmentation = segmenter.segment(cloud)
-    return score(cloud.points_m, segmentation.labels, cloud.truth_ids, boulders,
-                 MIN_VISIBLE_POINTS)
+    result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, boulders,
+                   min_points)
+    ids, counts = np.unique(cloud.truth_ids, return_counts=True)
+    scored = {int(i) for i, n in zip(ids, counts, strict=True)
+              if int(i) in boulders and n >= min_points}
+    return result, scored
 
 
 def _median_ms(run, repeat: int, clock=time.perf_counter) -> float:

@@ -228,6 +228,9 @@ class StereoConfig(Section):
     uniqueness: Fraction = 0.03          # best cost must beat the second best by this fraction
     # the depth cloud's normal window (pixels; [fusion] normal_window_px is a ToF frame's)
     normal_window_px: Annotated[int, Field(ge=3, le=31)] = 13
+    # the cloud leaves out the pixels within this many of a depth edge (0: off) ...
+    edge_band_px: Annotated[int, Field(ge=0, le=15)] = 3
+    edge_step_m: PositiveFloat = 0.05  # ... where depths 1 pixel apart differ by more
 
     @model_validator(mode="after")
     def _check(self) -> StereoConfig:

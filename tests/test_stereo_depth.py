@@ -229,7 +229,9 @@ def test_a_stereo_frames_normals_take_its_window_and_a_tof_frames_fusions_unchan
         world.astype(np.float32), pixels, fusion.normal_window_px, fusion.normal_max_step_m,
         fusion.normal_speckle_m), tof.points_m, viewpoint)
     np.testing.assert_allclose(tof.normals, expected, atol=1e-6)
-    # a stereo frame: its own window, the step grown with it
+    # a stereo frame: its own window, the step grown with it (its edge band kept here)
+    config = config.model_copy(update={"stereo": config.stereo.model_copy(
+        update={"edge_band_px": 0})})
     stereo = fuse(FrameSet(0, {"top": replace(frame, normal_window_px=13)}),
                   {"top": transform}, config)
     wide = orient_towards(organized_normals(
@@ -239,3 +241,37 @@ def test_a_stereo_frames_normals_take_its_window_and_a_tof_frames_fusions_unchan
     np.testing.assert_allclose(stereo.normals, wide, atol=1e-6)
     assert np.nanmax(np.abs(stereo.normals - tof.normals)) > 0.01
     assert StereoConfig().normal_window_px == 13 and fusion.normal_window_px == 5
+
+
+def test_the_edge_band_is_the_pixels_near_a_depth_step_not_a_slope_or_a_hole():
+    from edge.stereo.depth import edge_band
+
+    depth = np.full((20, 30), 4.0, dtype=np.float32)
+    depth[:, 15:] = 3.5  # a boulder's edge: 50 cm between columns 14 and 15
+    band = edge_band(depth, 0.05, 3)
+    assert band[:, 11:19].all() and not band[:, :11].any() and not band[:, 19:].any()
+    ramp = 4.0 - 0.01 * np.arange(30, dtype=np.float32)[None, :].repeat(20, axis=0)
+    ramp[5:9, 5:25] = np.nan  # a hole in the depth is no edge
+    assert not edge_band(ramp, 0.05, 3).any()
+    assert not edge_band(depth, 0.05, 0).any()  # 0: off
+
+
+def test_fusion_leaves_a_stereo_frames_edge_band_out_and_a_tof_frames_in():
+    from dataclasses import replace
+
+    from perception_support import overhead_frame
+
+    from edge.config import load_config
+    from edge.model import FrameSet
+    from edge.perception.fusion import fuse
+    from edge.stereo.depth import edge_band
+
+    config = load_config()
+    frame, transform = overhead_frame()
+    tof = fuse(FrameSet(0, {"top": frame}), {"top": transform}, config)
+    stereo = fuse(FrameSet(0, {"top": replace(frame, normal_window_px=13)}),
+                  {"top": transform}, config)
+    band = edge_band(frame.xyz_m[..., 2], config.stereo.edge_step_m,
+                     config.stereo.edge_band_px).reshape(-1)
+    assert band[tof.source[:, 1]].any()  # the domes' rims are in the ToF frame's cloud
+    np.testing.assert_array_equal(stereo.source, tof.source[~band[tof.source[:, 1]]])

@@ -26,6 +26,7 @@ import open3d as o3d
 from edge.config import Config
 from edge.model import FILE_SENSORS, RECTIFIED_LEFT, Frame, FrameSet, FusedCloud, View
 from edge.perception.normals import organized_normals, orient_towards
+from edge.stereo.depth import edge_band
 
 #: voxel of the thinned copy the RANSAC floor plane is fitted on
 RANSAC_VOXEL_M = 0.05
@@ -138,6 +139,10 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config, *,
     if xyz.ndim != 3 or xyz.shape[2] != 3:
         raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
                          f"{xyz.shape}, expected H x W x 3")
+    if frame.normal_window_px is not None:  # a stereo frame's: without its depth edges' band
+        band = edge_band(xyz[..., 2], config.stereo.edge_step_m, config.stereo.edge_band_px)
+        xyz = xyz.copy()
+        np.copyto(xyz[..., 2], np.float32(np.nan), where=band)  # NaN z: no world point
     world = cv2.transform(xyz, matrix)
     pixels, points, bounds = _pixels_in_box(world, low, high, config.fusion.pixel_stride)
     window_px, max_step_m = config.fusion.normal_window_px, config.fusion.normal_max_step_m

@@ -3,10 +3,11 @@
 Depth is metres along the rectified left camera's optical axis (NaN invalid),
 z = f b / d for disparity d; the cloud is that camera's frame (x right, y
 down, z forward), H x W x 3 float32, so fusion, health and every segmenter
-take a stereo frame like a ToF frame. `with_depth` makes that Frame: `xyz_m`
-filled, the raw pictures kept in `images` with the rectified left one beside them
-(`RECTIFIED_LEFT`, for the image pipeline), and simulator truth (per raw left pixel)
-moved to the rectified pixel grid.
+take a stereo frame like a ToF frame (fusion leaves out the band along its depth
+edges that a matching window cannot place: `edge_band`).
+`with_depth` makes that Frame: `xyz_m` filled, the raw pictures kept in `images`
+with the rectified left one beside them (`RECTIFIED_LEFT`, for the image pipeline),
+and simulator truth (per raw left pixel) moved to the rectified pixel grid.
 """
 
 from __future__ import annotations
@@ -43,6 +44,31 @@ def despeckle(image: np.ndarray) -> np.ndarray:
     median = cv2.medianBlur(image, 3)
     motes = image.astype(np.int16) > median.astype(np.int16) + MOTE_CONTRAST
     return np.where(motes, median, image)
+
+
+def edge_band(depth_m: np.ndarray, step_m: float, band_px: int) -> np.ndarray:
+    """The pixels within `band_px` of a depth edge (H x W bool): a 3 x 3 neighbourhood
+    whose valid depths spread by more than `step_m` (NaN takes no part).
+
+    A matching window straddling a depth edge takes one side's depth for both, so
+    either the nearer surface spreads over the farther one's pixels for up to the
+    window's half-width (edge fattening) or the band between them is a smooth ramp:
+    in the cloud, a skirt that joins a boulder to the gravel or the neighbour against
+    it and rounds the valley between them, which the geometric pipeline's fill and
+    seam tests then read as one surface. Without the band the two surfaces are apart
+    by more than the fill's search radius (docs/stereo.md has the figures). Fusion
+    leaves the band out of a stereo frame's points (`fusion.crop_frame`); the depth,
+    health's valid pixels and registration keep it."""
+    if band_px <= 0:
+        return np.zeros(depth_m.shape, dtype=bool)
+    valid = np.isfinite(depth_m)
+    box = np.ones((3, 3), np.uint8)
+    highest = cv2.dilate(np.where(valid, depth_m, 0.0).astype(np.float32), box)
+    lowest = cv2.erode(np.where(valid, depth_m, np.inf).astype(np.float32), box)
+    with np.errstate(invalid="ignore"):
+        edge = (highest - lowest > step_m) & (highest > 0) & np.isfinite(lowest)
+    size = 2 * band_px + 1
+    return cv2.dilate(edge.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
 
 
 class StereoDepth:
