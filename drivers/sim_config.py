@@ -10,7 +10,13 @@ from typing import Annotated, Literal
 from pydantic import Field
 
 from drivers.sensor_config import SyncedSettings
-from edge.config_types import NonNegativeFloat, PositiveFloat, Section, Vector3
+from edge.config_types import (
+    NonNegativeFloat,
+    PositiveFloat,
+    Section,
+    StereoBaseline,
+    Vector3,
+)
 
 
 class FaultConfig(Section):
@@ -36,7 +42,7 @@ class SimSensorConfig(SyncedSettings):
     roll_deg: float = 0.0
     faults: list[FaultConfig] = []
     camera: Literal["tof", "stereo"] = "tof"
-    baseline_m: Annotated[float, Field(ge=0.1, le=0.5)] = 0.3  # stereo: left to right
+    baseline_m: StereoBaseline = 0.3  # stereo: left to right
     # the blaze settings the simulator models
     exposure_time_s: PositiveFloat | None = None
     multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None

@@ -31,6 +31,7 @@ from edge.config_types import (
     NonNegativeOrInf,
     PositiveFloat,
     Section,
+    StereoBaseline,
 )
 from edge.errors import CommandError
 
@@ -150,6 +151,8 @@ class SimLayoutsConfig(Section):
     deck_offset_m: tuple[PositiveFloat, PositiveFloat] = (0.2, 0.8)  # either sign
     sensor_height_m: tuple[PositiveFloat, PositiveFloat] = (2.5, 5.0)
     baseline_m: tuple[PositiveFloat, PositiveFloat] = (0.5, 3.0)
+    # each sim stereo pair's own left-to-right baseline (the pair's baseline_m range)
+    stereo_baseline_m: tuple[StereoBaseline, StereoBaseline] = (0.1, 0.5)
     yaw_deg: tuple[float, float] = (0.0, 360.0)
     roll_deg: tuple[float, float] = (-180.0, 180.0)
     centre_offset_m: tuple[NonNegativeFloat, NonNegativeFloat] = (0.0, 1.2)
@@ -160,7 +163,7 @@ class SimLayoutsConfig(Section):
         if not self.kinds or not self.surrounds:
             raise ValueError("kinds and surrounds must not be empty")
         for key in ("bar_width_m", "mesh_m", "floor_drop_m", "deck_offset_m",
-                    "sensor_height_m", "baseline_m", "yaw_deg", "roll_deg",
+                    "sensor_height_m", "baseline_m", "stereo_baseline_m", "yaw_deg", "roll_deg",
                     "centre_offset_m"):
             low, high = getattr(self, key)
             if low > high:

@@ -16,6 +16,8 @@ NonNegativeFloat = Annotated[float, Field(ge=0)]
 #: the one kind of float that may be infinite: a margin whose `inf` means "no margin rule"
 NonNegativeOrInf = Annotated[float, Field(ge=0, allow_inf_nan=True)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
+#: a stereo pair's left-to-right baseline in metres (the sim pairs' and the layouts' range)
+StereoBaseline = Annotated[float, Field(ge=0.1, le=0.5)]
 Vector3 = tuple[float, float, float]
 Matrix4 = tuple[
     tuple[float, float, float, float],

@@ -110,6 +110,32 @@ def test_layouts_are_drawn_within_their_ranges_and_repeat_for_a_seed(config):
     assert min(rolls) < -90 and max(rolls) > 90
 
 
+def test_a_stereo_pairs_baseline_is_drawn_last_within_its_range(config):
+    """The pair's own baseline comes from `stereo_baseline_m` after every other draw,
+    so the station of a config without a stereo pair is drawn as before."""
+    ranges = config.sim.layouts
+    stereo = config.model_copy(update={"sensors": {
+        **config.sensors, "left": config.sensors["left"].model_copy(update={"camera": "stereo"})}})
+    baselines = []
+    for i in range(20):
+        tof = sample_layout(config, np.random.default_rng([6, i]))
+        pair = sample_layout(stereo, np.random.default_rng([6, i]))
+        assert pair.sensors["left"].position_m == tof.sensors["left"].position_m
+        assert pair.sensors["right"] == tof.sensors["right"]
+        assert tof.sensors["left"].baseline_m == config.sensors["left"].baseline_m
+        baselines.append(pair.sensors["left"].baseline_m)
+    assert min(baselines) >= ranges.stereo_baseline_m[0]
+    assert max(baselines) <= ranges.stereo_baseline_m[1]
+    assert np.ptp(baselines) > 0.2
+
+
+def test_a_stereo_baseline_range_outside_a_pairs_is_rejected_with_its_key(tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text("[sim.layouts]\nstereo_baseline_m = [0.05, 0.4]\n")
+    with pytest.raises(ConfigError, match=r"sim\.layouts"):
+        load_config(site)
+
+
 def test_a_drawn_layout_sees_the_grate_from_both_sensors(config):
     layout = sample_layout(config, np.random.default_rng([8, 1]))
     layout = _site(layout)

@@ -3,11 +3,12 @@
 Real stations differ in their grate (grizzly or grid, bar width, opening),
 in what surrounds it (a flush floor, an open floor or bin below, a deck
 beside at another height) and in where the cameras hang (height, baseline,
-which side, how each is turned). `sample_layout` draws one such station: a
-copy of the config with [site.grate], [sim.site] and every sim sensor's
-`position_m`, `look_at_m` and `roll_deg` replaced. `edge simulate` draws one
-per scene when `[sim.layouts] vary = true`; benchmarks draw them to measure
-calibration and perception on stations they were not tuned on.
+which side, how each is turned, a stereo pair's own baseline). `sample_layout`
+draws one such station: a copy of the config with [site.grate], [sim.site] and
+every sim sensor's `position_m`, `look_at_m`, `roll_deg` (and a stereo pair's
+`baseline_m`) replaced. `edge simulate` draws one per scene when
+`[sim.layouts] vary = true`; benchmarks draw them to measure calibration and
+perception on stations they were not tuned on.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ def sample_layout(config: Config, rng: np.random.Generator) -> Config:
     to the last) at `yaw_deg` about world z, its middle `centre_offset_m` from
     the grate centre in a random direction; each hangs `sensor_height_m` above
     the bar tops, looks at a point within `aim_scatter_m` of the grate centre
-    and is turned by `roll_deg` about its optical axis. The grate area
-    ([site.grate] x_range, y_range) is kept.
+    and is turned by `roll_deg` about its optical axis; a stereo pair's own
+    baseline (left to right camera) is drawn from `stereo_baseline_m`. The grate
+    area ([site.grate] x_range, y_range) is kept.
     """
     ranges = config.sim.layouts
     grate = config.site.grate
@@ -70,6 +72,10 @@ def sample_layout(config: Config, rng: np.random.Generator) -> Config:
             "look_at_m": (float(aim[0]), float(aim[1]), float(grate.top_z)),
             "roll_deg": _uniform(rng, ranges.roll_deg),
         })
+    for name in names:  # drawn last: a station without stereo pairs draws as before
+        if sensors[name].camera == "stereo":
+            sensors[name] = sensors[name].model_copy(update={
+                "baseline_m": _uniform(rng, ranges.stereo_baseline_m)})
     sim = config.sim.model_copy(update={"site": site})
     return config.model_copy(update={
         "site": config.site.model_copy(update={"grate": grate}),

@@ -5,8 +5,10 @@ The scene is swept by fronto-parallel planes z_j between `z_min_m` and
 the right camera (equations 2-3) lands, for a rectified pair, at
 (u - f b / z_j, v): each plane's homography is a shift along the row by its
 disparity f b / z_j. The planes are therefore spaced one pixel of disparity
-apart (uniform in 1/z, about 1 cm apart at 4 m for a 0.3 m baseline), the
-spacing at which no depth hypothesis falls between two pixels.
+apart (uniform in 1/z: z^2 / (f b) apart, about 10 cm at 4 m for the simulated
+rig's f = 554 px and 0.3 m baseline, 19 cm on the half-resolution sweep, the
+sub-pixel fit resolving between them), the spacing at which no depth hypothesis
+falls between two pixels.
 
 Cost (equation 4): the absolute difference of the two images after each is
 normalized over a `window_px` box around every pixel (its mean subtracted, then
