@@ -14,9 +14,20 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
 - milliseconds per pair for rectification and for depth (median over the
   scenes of the median of --repeat runs: the machine is shared), and the
   processor time of both (this process's CPU seconds, all its threads: what
-  a pair costs regardless of how many other jobs share the cores).
+  a pair costs regardless of how many other jobs share the cores);
+- one-to-one per bin: the camera's height above the bars, the pair's baseline,
+  each boulder's range (the median true depth of its pixels in the left picture)
+  and its reflectivity (dark rocks match worst).
+
+`--stations varied` draws each scene's station instead (drivers.sim.layout, the
+`[sim.layouts]` ranges `edge simulate` and bench_perception draw from: grate,
+surround, camera height, yaw, roll, aim and the pair's own baseline, 0.1-0.5 m by
+default), the blaze at the pair's left camera pose; the default, one pose, keeps the
+one-pose table reproducible.
 
     .venv/bin/python benchmarks/bench_stereo.py --scenes 10 --seed 1
+    .venv/bin/python benchmarks/bench_stereo.py --stations varied \
+        --config benchmarks/varied-sim.toml --scenes 20 --seed 1
 """
 
 from __future__ import annotations
@@ -31,9 +42,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_perception import HEIGHT_BANDS  # noqa: E402
 from machine import describe_machine  # noqa: E402
 
 from drivers.sim import SimWorld  # noqa: E402
+from drivers.sim.layout import scene_layout  # noqa: E402
 from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
 from drivers.sim_config import SimSensorConfig  # noqa: E402
 from edge.config import Config, load_config  # noqa: E402
@@ -48,13 +61,51 @@ DEPTH_BAND_M = (3.0, 4.5)
 BAD_RELATIVE = 0.02
 METHODS = ("plane_sweep", "sgbm")
 POSE = {"position_m": (0.2, -1.6, 3.4), "look_at_m": (0.0, 0.0, 0.0)}
+#: (upper bound, label) of the pair's baseline bins and of a boulder's range bins
+BASELINE_BANDS = ((0.2, "0.1-0.2 m"), (0.3, "0.2-0.3 m"), (0.4, "0.3-0.4 m"),
+                  (np.inf, "0.4-0.5 m"))
+RANGE_BANDS = ((3.0, "< 3 m"), (3.75, "3-3.75 m"), (4.5, "3.75-4.5 m"),
+               (5.25, "4.5-5.25 m"), (np.inf, "> 5.25 m"))
+REFLECTIVITY_BANDS = ((0.2, "< 0.2"), (0.4, "0.2-0.4"), (np.inf, ">= 0.4"))
+BINS = ("camera height", "baseline", "range", "reflectivity")
 
 
-def stations(config: Config) -> Config:
-    """`config` with two sensors at one pose: the stereo pair and a blaze."""
-    sensors = {"pair": SimSensorConfig(camera="stereo", rate_hz=15.0, **POSE),
-               "tof": SimSensorConfig(rate_hz=15.0, **POSE)}
-    return config.model_copy(update={"sensors": sensors})
+def stations(config: Config, seed: int | None = None, index: int = 0,
+             exposure_s: float | None = None) -> Config:
+    """`config` with two sensors at one pose: the stereo pair (its `exposure_s`, None:
+    the simulator's) and a blaze; at `POSE`, or with a `seed`, at the station drawn for
+    scene `index` of it (the site too)."""
+    pair = SimSensorConfig(camera="stereo", rate_hz=15.0, exposure_time_s=exposure_s,
+                           **POSE)
+    if seed is not None:
+        drawn = scene_layout(config.model_copy(update={"sensors": {"pair": pair}}),
+                             seed, index)
+        config, pair = drawn, drawn.sensors["pair"]
+    tof = SimSensorConfig(rate_hz=15.0, position_m=pair.position_m,
+                          look_at_m=pair.look_at_m, roll_deg=pair.roll_deg)
+    return config.model_copy(update={"sensors": {"pair": pair, "tof": tof}})
+
+
+def _band(value: float, bands: tuple[tuple[float, str], ...]) -> str:
+    return next(label for top, label in bands if value < top)
+
+
+def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float]
+          ) -> dict[tuple[str, str], set[int]]:
+    """The bins `boulders` fall in: the scene's camera height above the bars and
+    baseline, each boulder's range in the left picture and its reflectivity."""
+    height = scene.sensors["pair"].position_m[2] - scene.site.grate.top_z
+    groups = {("camera height", _band(height, HEIGHT_BANDS)): set(boulders),
+              ("baseline", _band(scene.sensors["pair"].baseline_m, BASELINE_BANDS)):
+              set(boulders)}
+    for boulder in boulders:
+        depth = pair.truth_depth_m[pair.truth_ids == boulder]
+        depth = depth[np.isfinite(depth)]
+        label = _band(float(np.median(depth)), RANGE_BANDS) if len(depth) else "not in view"
+        groups.setdefault(("range", label), set()).add(boulder)
+        groups.setdefault(("reflectivity", _band(reflectivity[boulder], REFLECTIVITY_BANDS)),
+                          set()).add(boulder)
+    return groups
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,28 +115,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dust", type=float, nargs="+", default=[0.0, 0.03])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--config", help="site config merged over service.toml")
+    parser.add_argument("--stations", choices=("one", "varied"), default="one",
+                        help="one pose for every scene, or a station drawn per scene "
+                             "from [sim.layouts] (default: %(default)s)")
+    parser.add_argument("--exposure-s", type=float, default=None,
+                        help="the pair's exposure time (default: the simulator's, 4 ms)")
     args = parser.parse_args(argv)
-    config = stations(load_config(args.config))
-    pose = sim_pose(config, "pair")
-    calibration = stereo_rig(config, "pair").calibration("pair")
-    depth = {method: StereoDepth(calibration, config.stereo.model_copy(
-        update={"method": method})) for method in METHODS}
-    segmenter = create_segmenter(config)
+    config = load_config(args.config)
+    segmenter = create_segmenter(stations(config))
+    engines: dict[tuple[float, str], StereoDepth] = {}
     rows = []
     for dust in args.dust:
         stats = {name: {"error_m": [], "relative": [], "bad": 0, "valid": 0, "rock": 0,
                         "rectify_ms": [], "depth_ms": [], "cpu_ms": [],
-                        "score": Score(0, 0, (), ())}
+                        "score": Score(0, 0, (), ()), "bins": {}}
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
-            world = SimWorld(config, seed=(args.seed, index))
-            boulders = {rock.id for rock in world.truth_rocks() if not rock.gravel}
+            scene = stations(config, args.seed if args.stations == "varied" else None, index,
+                             args.exposure_s)
+            pose = sim_pose(scene, "pair")
+            world = SimWorld(scene, seed=(args.seed, index))
+            reflectivity = {rock.id: rock.reflectivity for rock in world.truth_rocks()
+                            if not rock.gravel}
+            boulders = set(reflectivity)
             pair = world.render("pair", pose, seq=index, timestamp_s=0.0, dust=dust)
             tof = world.render("tof", pose, seq=index, timestamp_s=0.0, dust=dust)
-            tof_score, seen = _one_to_one(tof, config, segmenter, boulders, MIN_VISIBLE_POINTS)
+            groups = _bins(scene, pair, boulders, reflectivity)
+            seen = _one_to_one(tof, scene, segmenter, boulders, MIN_VISIBLE_POINTS,
+                               groups, stats["tof"], absent_missed=False)
             for name in METHODS:
                 entry = stats[name]
-                engine = depth[name]
+                baseline = scene.sensors["pair"].baseline_m
+                if (baseline, name) not in engines:
+                    engines[(baseline, name)] = StereoDepth(
+                        stereo_rig(scene, "pair").calibration("pair"),
+                        scene.stereo.model_copy(update={"method": name}))
+                engine = engines[(baseline, name)]
                 frame, result = engine.with_depth(pair)
                 images = (pair.images["left"], pair.images["right"])
                 entry["rectify_ms"].append(_median_ms(
@@ -105,28 +170,38 @@ def main(argv: list[str] | None = None) -> int:
                 entry["bad"] += int((error > BAD_RELATIVE * truth[valid]).sum())
                 entry["valid"] += int(valid.sum())
                 entry["rock"] += int(rock.sum())
-                result, scored = _one_to_one(frame, config, segmenter, seen, 1)
-                unseen = tuple((boulder, "none") for boulder in sorted(seen - scored))
-                entry["score"] += result + Score(len(unseen), 0, (), (), unseen)
-            stats["tof"]["score"] += tof_score
+                _one_to_one(frame, scene, segmenter, seen, 1, groups, entry,
+                            absent_missed=True)
         rows.append((dust, stats))
     _print(rows, args)
     return 0
 
 
-def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points: int
-                ) -> tuple[Score, set[int]]:
-    """The score of `frame`'s cloud alone over the `boulders` with `min_points` in it,
-    and those boulders."""
+def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points: int,
+                groups: dict[tuple[str, str], set[int]], entry: dict,
+                absent_missed: bool) -> set[int]:
+    """Score `frame`'s cloud alone over the `boulders` with `min_points` in it, into
+    `entry`'s overall score and its per-bin scores (`groups`: bin -> boulder ids);
+    returns those boulders. With `absent_missed`, a boulder of `boulders` with fewer
+    points is a miss ("none") instead of a boulder fewer."""
     transforms = {frame.sensor: sim_pose(config, frame.sensor)}
     cloud = fuse(FrameSet(0, {frame.sensor: frame}), transforms, config)
     segmentation = segmenter.segment(cloud)
-    result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, boulders,
-                   min_points)
     ids, counts = np.unique(cloud.truth_ids, return_counts=True)
     scored = {int(i) for i, n in zip(ids, counts, strict=True)
               if int(i) in boulders and n >= min_points}
-    return result, scored
+
+    def of(subset: set[int]) -> Score:
+        result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, subset,
+                       min_points)
+        absent = tuple((b, "none") for b in sorted(subset - scored)) if absent_missed else ()
+        return result + Score(len(absent), 0, (), (), absent)
+
+    entry["score"] += of(boulders)
+    for group, ids_in in groups.items():
+        entry["bins"][group] = entry["bins"].get(group, Score(0, 0, (), ())) + of(
+            ids_in & boulders)
+    return scored
 
 
 def _median_ms(run, repeat: int, clock=time.perf_counter) -> float:
@@ -141,7 +216,9 @@ def _median_ms(run, repeat: int, clock=time.perf_counter) -> float:
 def _print(rows: list, args: argparse.Namespace) -> None:
     print(f"machine: {describe_machine()}; scenes per condition: {args.scenes}, seed "
           f"{args.seed}; rock pixels with true depth {DEPTH_BAND_M[0]}-{DEPTH_BAND_M[1]} m; "
-          f"times: median over scenes of the median of {args.repeat} runs, 640 x 480")
+          f"times: median over scenes of the median of {args.repeat} runs, 640 x 480; "
+          f"config {args.config or 'service.toml'}, stations {args.stations}, exposure "
+          f"{args.exposure_s or 'the simulator default'}")
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
           "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms "
           "| CPU ms |")
@@ -162,6 +239,31 @@ def _print(rows: list, args: argparse.Namespace) -> None:
         s = stats["tof"]["score"]
         print(f"| {dust:.2f} | blaze-101 (reference) | | | | "
               f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) | | | | |")
+    print()
+    print("one-to-one per bin (camera height above the bars, the pair's baseline, the "
+          "boulder's range in the left picture, its reflectivity):")
+    names = (*METHODS, "tof")
+    print("| bin | " + " | ".join(f"{'blaze-101' if n == 'tof' else n} dust {dust:.2f}"
+                                  for dust, _ in rows for n in names) + " |")
+    print("|" + "---|" * (1 + len(names) * len(rows)))
+    keys = sorted({key for _, stats in rows for key in stats["tof"]["bins"]},
+                  key=lambda k: (BINS.index(k[0]), _order(k)))
+    for key in keys:
+        cells = []
+        for _, stats in rows:
+            for name in names:
+                s = stats[name]["bins"].get(key)
+                cells.append(f"{s.rate * 100:.1f} % ({s.correct}/{s.boulders})"
+                             if s and s.boulders else "-")
+        if any(cell != "-" for cell in cells):
+            print(f"| {key[0]}: {key[1]} | " + " | ".join(cells) + " |")
+
+
+def _order(key: tuple[str, str]) -> int:
+    bands = {"camera height": HEIGHT_BANDS, "baseline": BASELINE_BANDS,
+             "range": RANGE_BANDS, "reflectivity": REFLECTIVITY_BANDS}[key[0]]
+    labels = [label for _, label in bands]
+    return labels.index(key[1]) if key[1] in labels else len(labels)
 
 
 if __name__ == "__main__":

@@ -78,6 +78,7 @@ class TruthRock:
     bounds_m: np.ndarray  # axis-aligned box: [[x, y, z] min, [x, y, z] max]
     dims_m: np.ndarray  # principal long, intermediate, short
     shape: str = "faceted"  # shape family (drivers/sim/shapes.py)
+    reflectivity: float = 0.5  # its albedo's scale (940 nm and the stereo pictures)
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,7 @@ class SimWorld:
                 bounds_m=np.array([rock.mesh.vertices.min(axis=0), rock.mesh.vertices.max(axis=0)]),
                 dims_m=rock.mesh.dims_m.copy(),
                 shape=rock.shape,
+                reflectivity=rock.reflectivity,
             )
             for rock in rocks
         ]
