@@ -21,9 +21,9 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
 
 `--stations varied` draws each scene's station instead (drivers.sim.layout, the
 `[sim.layouts]` ranges `edge simulate` and bench_perception draw from: grate,
-surround, camera height, yaw, roll, aim and the pair's own baseline, 0.1-0.5 m by
-default), the blaze at the pair's left camera pose; the default, one pose, keeps the
-one-pose table reproducible.
+surround, camera height, yaw, roll, aim and the pair's own baseline from
+`stereo_baseline_m`, 0.1-0.5 m where the config leaves it unset), the blaze at the
+pair's left camera pose; the default, one pose, keeps the one-pose table reproducible.
 
     .venv/bin/python benchmarks/bench_stereo.py --scenes 10 --seed 1
     .venv/bin/python benchmarks/bench_stereo.py --stations varied \
@@ -61,6 +61,8 @@ DEPTH_BAND_M = (3.0, 4.5)
 BAD_RELATIVE = 0.02
 METHODS = ("plane_sweep", "sgbm")
 POSE = {"position_m": (0.2, -1.6, 3.4), "look_at_m": (0.0, 0.0, 0.0)}
+#: the pair's baselines a drawn station's come from where [sim.layouts] leaves them unset
+STEREO_BASELINES_M = (0.1, 0.5)
 #: (upper bound, label) of the pair's baseline bins and of a boulder's range bins
 BASELINE_BANDS = ((0.2, "0.1-0.2 m"), (0.3, "0.2-0.3 m"), (0.4, "0.3-0.4 m"),
                   (np.inf, "0.4-0.5 m"))
@@ -78,8 +80,12 @@ def stations(config: Config, seed: int | None = None, index: int = 0,
     pair = SimSensorConfig(camera="stereo", rate_hz=15.0, exposure_time_s=exposure_s,
                            **POSE)
     if seed is not None:
-        drawn = scene_layout(config.model_copy(update={"sensors": {"pair": pair}}),
-                             seed, index)
+        layouts = config.sim.layouts
+        if layouts.stereo_baseline_m is None:
+            layouts = layouts.model_copy(update={"stereo_baseline_m": STEREO_BASELINES_M})
+        drawn = scene_layout(config.model_copy(update={
+            "sensors": {"pair": pair},
+            "sim": config.sim.model_copy(update={"layouts": layouts})}), seed, index)
         config, pair = drawn, drawn.sensors["pair"]
     tof = SimSensorConfig(rate_hz=15.0, position_m=pair.position_m,
                           look_at_m=pair.look_at_m, roll_deg=pair.roll_deg)

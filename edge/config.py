@@ -151,8 +151,8 @@ class SimLayoutsConfig(Section):
     deck_offset_m: tuple[PositiveFloat, PositiveFloat] = (0.2, 0.8)  # either sign
     sensor_height_m: tuple[PositiveFloat, PositiveFloat] = (2.5, 5.0)
     baseline_m: tuple[PositiveFloat, PositiveFloat] = (0.5, 3.0)
-    # each sim stereo pair's own left-to-right baseline (the pair's baseline_m range)
-    stereo_baseline_m: tuple[StereoBaseline, StereoBaseline] = (0.1, 0.5)
+    # each sim stereo pair's own left-to-right baseline (None: its configured one)
+    stereo_baseline_m: tuple[StereoBaseline, StereoBaseline] | None = None
     yaw_deg: tuple[float, float] = (0.0, 360.0)
     roll_deg: tuple[float, float] = (-180.0, 180.0)
     centre_offset_m: tuple[NonNegativeFloat, NonNegativeFloat] = (0.0, 1.2)
@@ -165,7 +165,7 @@ class SimLayoutsConfig(Section):
         for key in ("bar_width_m", "mesh_m", "floor_drop_m", "deck_offset_m",
                     "sensor_height_m", "baseline_m", "stereo_baseline_m", "yaw_deg", "roll_deg",
                     "centre_offset_m"):
-            low, high = getattr(self, key)
+            low, high = getattr(self, key) or (0, 0)
             if low > high:
                 raise ValueError(f"{key} must be [min, max] with min <= max")
         return self

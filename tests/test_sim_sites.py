@@ -112,17 +112,21 @@ def test_layouts_are_drawn_within_their_ranges_and_repeat_for_a_seed(config):
 
 def test_a_stereo_pairs_baseline_is_drawn_last_within_its_range(config):
     """The pair's own baseline comes from `stereo_baseline_m` after every other draw,
-    so the station of a config without a stereo pair is drawn as before."""
-    ranges = config.sim.layouts
-    stereo = config.model_copy(update={"sensors": {
-        **config.sensors, "left": config.sensors["left"].model_copy(update={"camera": "stereo"})}})
+    so the rest of the station is drawn as before; unset, the pair keeps its own."""
+    ranges = config.sim.layouts.model_copy(update={"stereo_baseline_m": (0.1, 0.5)})
+    stereo = config.model_copy(update={
+        "sim": config.sim.model_copy(update={"layouts": ranges}),
+        "sensors": {**config.sensors,
+                    "left": config.sensors["left"].model_copy(update={"camera": "stereo"})}})
+    kept = stereo.model_copy(update={"sim": config.sim})  # stereo_baseline_m unset
     baselines = []
     for i in range(20):
         tof = sample_layout(config, np.random.default_rng([6, i]))
         pair = sample_layout(stereo, np.random.default_rng([6, i]))
         assert pair.sensors["left"].position_m == tof.sensors["left"].position_m
         assert pair.sensors["right"] == tof.sensors["right"]
-        assert tof.sensors["left"].baseline_m == config.sensors["left"].baseline_m
+        unset = sample_layout(kept, np.random.default_rng([6, i]))
+        assert unset.sensors["left"].baseline_m == config.sensors["left"].baseline_m
         baselines.append(pair.sensors["left"].baseline_m)
     assert min(baselines) >= ranges.stereo_baseline_m[0]
     assert max(baselines) <= ranges.stereo_baseline_m[1]

@@ -35,8 +35,10 @@ def sample_layout(config: Config, rng: np.random.Generator) -> Config:
     the grate centre in a random direction; each hangs `sensor_height_m` above
     the bar tops, looks at a point within `aim_scatter_m` of the grate centre
     and is turned by `roll_deg` about its optical axis; a stereo pair's own
-    baseline (left to right camera) is drawn from `stereo_baseline_m`. The grate
-    area ([site.grate] x_range, y_range) is kept.
+    baseline (left to right camera) is drawn from `stereo_baseline_m` where that is
+    set (else the pair keeps its configured one, as the image detector's training
+    scenes, which draw their own). The grate area ([site.grate] x_range, y_range) is
+    kept.
     """
     ranges = config.sim.layouts
     grate = config.site.grate
@@ -73,7 +75,7 @@ def sample_layout(config: Config, rng: np.random.Generator) -> Config:
             "roll_deg": _uniform(rng, ranges.roll_deg),
         })
     for name in names:  # drawn last: a station without stereo pairs draws as before
-        if sensors[name].camera == "stereo":
+        if sensors[name].camera == "stereo" and ranges.stereo_baseline_m is not None:
             sensors[name] = sensors[name].model_copy(update={
                 "baseline_m": _uniform(rng, ranges.stereo_baseline_m)})
     sim = config.sim.model_copy(update={"site": site})
