@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import pickle
 import statistics
 import sys
@@ -123,7 +124,8 @@ def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
     from the simulator or from `cache` (pickles this benchmark wrote: trusted input),
     named after everything they depend on: the scene's config, the sensors' poses and
     the `Frame` fields, so another config or a changed `Frame` simulates anew instead
-    of reading a stale or unreadable pickle."""
+    of reading a stale or unreadable pickle. Two runs rendering the same scene at once
+    each write their own file and rename it into place."""
     path = None
     if cache is not None:
         depends = (scene.model_dump(mode="json"), [f.name for f in fields(Frame)],
@@ -139,7 +141,9 @@ def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
               for name, transform in transforms.items()}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(pickle.dumps((frames, truth)))
+        partial = path.with_suffix(f".{os.getpid()}.part")
+        partial.write_bytes(pickle.dumps((frames, truth)))
+        partial.replace(path)  # atomic: a run beside this one never reads half a pickle
     return frames, truth
 
 
