@@ -73,12 +73,12 @@ BINS = ("camera height", "baseline", "range", "reflectivity")
 
 
 def stations(config: Config, seed: int | None = None, index: int = 0,
-             exposure_s: float | None = None) -> Config:
+             exposure_s: float | None = None, exposure_auto: bool = False) -> Config:
     """`config` with two sensors at one pose: the stereo pair (its `exposure_s`, None:
-    the simulator's) and a blaze; at `POSE`, or with a `seed`, at the station drawn for
-    scene `index` of it (the site too)."""
+    the simulator's, or its auto exposure) and a blaze; at `POSE`, or with a `seed`,
+    at the station drawn for scene `index` of it (the site too)."""
     pair = SimSensorConfig(camera="stereo", rate_hz=15.0, exposure_time_s=exposure_s,
-                           **POSE)
+                           exposure_auto=exposure_auto, **POSE)
     if seed is not None:
         layouts = config.sim.layouts
         if layouts.stereo_baseline_m is None:
@@ -126,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                              "from [sim.layouts] (default: %(default)s)")
     parser.add_argument("--exposure-s", type=float, default=None,
                         help="the pair's exposure time (default: the simulator's, 4 ms)")
+    parser.add_argument("--exposure-auto", action="store_true",
+                        help="the pair's exposure set from each scene ([sensors.NAME] "
+                             "exposure_auto)")
     args = parser.parse_args(argv)
     config = load_config(args.config)
     segmenter = create_segmenter(stations(config))
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
             scene = stations(config, args.seed if args.stations == "varied" else None, index,
-                             args.exposure_s)
+                             args.exposure_s, args.exposure_auto)
             pose = sim_pose(scene, "pair")
             world = SimWorld(scene, seed=(args.seed, index))
             reflectivity = {rock.id: rock.reflectivity for rock in world.truth_rocks()
@@ -224,7 +227,7 @@ def _print(rows: list, args: argparse.Namespace) -> None:
           f"{args.seed}; rock pixels with true depth {DEPTH_BAND_M[0]}-{DEPTH_BAND_M[1]} m; "
           f"times: median over scenes of the median of {args.repeat} runs, 640 x 480; "
           f"config {args.config or 'service.toml'}, stations {args.stations}, exposure "
-          f"{args.exposure_s or 'the simulator default'}")
+          f"{'auto' if args.exposure_auto else args.exposure_s or 'the simulator default'}")
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
           "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms "
           "| CPU ms |")

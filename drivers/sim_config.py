@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from drivers.sensor_config import SyncedSettings
 from edge.config_types import (
@@ -45,8 +45,17 @@ class SimSensorConfig(SyncedSettings):
     baseline_m: StereoBaseline = 0.3  # stereo: left to right
     # the blaze settings the simulator models
     exposure_time_s: PositiveFloat | None = None
+    #: stereo: the exposure set from the scene each frame, as a camera's auto exposure
+    #: (drivers/sim/stereo_camera.py, `auto_exposure`), instead of exposure_time_s
+    exposure_auto: bool = False
     multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
     confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> SimSensorConfig:
+        if self.exposure_auto and self.camera != "stereo":
+            raise ValueError('exposure_auto is a stereo pair\'s setting (camera = "stereo")')
+        return self
 
     @property
     def named_serial(self) -> str:

@@ -275,3 +275,50 @@ def test_fusion_leaves_a_stereo_frames_edge_band_out_and_a_tof_frames_in():
                      config.stereo.edge_band_px).reshape(-1)
     assert band[tof.source[:, 1]].any()  # the domes' rims are in the ToF frame's cloud
     np.testing.assert_array_equal(stereo.source, tof.source[~band[tof.source[:, 1]]])
+
+
+def test_auto_exposure_puts_the_brightest_pixels_near_full_scale_within_its_range():
+    from drivers.sim.stereo_camera import (
+        AUTO_PERCENTILE,
+        AUTO_RANGE_S,
+        AUTO_TARGET,
+        CleanImage,
+        ImageModel,
+        auto_exposure,
+    )
+
+    model = ImageModel()
+
+    def image(radiance: np.ndarray) -> CleanImage:
+        flat = np.full(radiance.shape, np.nan, dtype=np.float32)
+        return CleanImage(radiance.astype(np.float32), flat, flat,
+                          np.full(radiance.shape, -1, dtype=np.int32))
+
+    dark = np.linspace(0.0, 0.3, 10_000)
+    exposures = [auto_exposure(image(dark * gain), model) for gain in (1.0, 2.0)]
+    assert exposures[0] == pytest.approx(2 * exposures[1], rel=1e-3)  # half as bright
+    top = np.percentile(dark, AUTO_PERCENTILE) * exposures[0] / model.full_scale_exposure_s
+    assert top == pytest.approx(AUTO_TARGET, rel=1e-3)
+    assert exposures[0] > model.exposure_s  # a dark scene gets more than the fixed 4 ms
+    assert auto_exposure(image(np.zeros(100)), model) == AUTO_RANGE_S[1]
+    assert auto_exposure(image(np.full(100, 50.0)), model) == AUTO_RANGE_S[0]
+
+
+def test_a_pair_with_exposure_auto_is_exposed_from_its_scene(rendered):
+    config, fixed = rendered
+    sensor = config.sensors["cam"].model_copy(update={"exposure_auto": True})
+    auto = config.model_copy(update={"sensors": {"cam": sensor}})
+    frame = SimWorld(auto).render("cam", sim_pose(auto, "cam"), seq=0, timestamp_s=0.0)
+    for picture in (fixed.images["left"], frame.images["left"]):
+        assert (picture == 255).mean() < 0.05  # the brightest few, not the scene, clip
+    assert np.percentile(frame.images["left"], 98) > np.percentile(fixed.images["left"], 98)
+
+
+def test_exposure_auto_on_a_simulated_blaze_is_rejected_with_its_key(tmp_path):
+    from edge.config import ConfigError, load_config
+
+    site = tmp_path / "site.toml"
+    site.write_text('[sensors.tof]\ndriver = "sim"\nposition_m = [0, 0, 3]\n'
+                    'look_at_m = [0, 0, 0]\nexposure_auto = true\n')
+    with pytest.raises(ConfigError, match=r"sensors\.tof"):
+        load_config(site)

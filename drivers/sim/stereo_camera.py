@@ -15,8 +15,9 @@ further along the left camera's x axis, parallel to it. They image the same
   in world coordinates, 2 to 12 cm cells, seeded per rock or grate part, so
   texture moves with the rock and both cameras see the same texture) under
   Lambertian shading from a floodlight above the station plus ambient light;
-- exposure (`exposure_time_s`, default 4 ms) scales the image; read and shot
-  noise, 8-bit quantisation and saturation follow;
+- exposure (`exposure_time_s`, default 4 ms, or with `exposure_auto` set from
+  the scene: `auto_exposure`) scales the image; read and shot noise, 8-bit
+  quantisation and saturation follow;
 - dust of level L (0..1): haze, the surface seen through a transmission
   exp(-0.5 L r) over the range r blended with a bright airlight (contrast
   loss growing with distance), and speckle, bright motes of dust close to the
@@ -219,6 +220,27 @@ def cast_image(scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
                       depth_m=(range_m * directions[:, 2]).astype(np.float32), truth_ids=ids)
 
 
+#: auto exposure: this percentile of the left picture's radiance ...
+AUTO_PERCENTILE = 98.0
+#: ... lands at this fraction of full scale, within these exposure times (seconds)
+AUTO_TARGET = 0.9
+AUTO_RANGE_S = (0.001, 0.02)
+
+
+def auto_exposure(image: CleanImage, model: ImageModel) -> float:
+    """The exposure a camera's auto exposure settles on for `image`: its brightest
+    (100 - AUTO_PERCENTILE) % of pixels at AUTO_TARGET of full scale ("expose to the
+    right": the most signal, so the least relative noise on dark rocks, that clips
+    only those few pixels), within AUTO_RANGE_S. Why: at a fixed exposure a dark load
+    lies at 15-25 grey levels, its texture barely above the noise, and the matching
+    fails on it while the grate leaves headroom."""
+    level = float(np.percentile(image.radiance, AUTO_PERCENTILE))
+    if level <= 0:
+        return AUTO_RANGE_S[1]
+    exposure = AUTO_TARGET * model.full_scale_exposure_s / level
+    return float(np.clip(exposure, *AUTO_RANGE_S))
+
+
 def expose(image: CleanImage, model: ImageModel, exposure_s: float, dust: float,
            pool: NoisePool, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     """One 8-bit picture of a clean image: exposure, haze, speckle, noise, quantisation."""
@@ -309,10 +331,12 @@ class StereoCamera:
 
     def render(self, version: int, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
                pose: np.ndarray, *, serial: str, seq: int, timestamp_s: float, dust: float,
-               exposure_s: float | None) -> Frame:
+               exposure_s: float | None, exposure_auto: bool = False) -> Frame:
         shape = (self.rig.height, self.rig.width)
-        exposure = self.model.exposure_s if exposure_s is None else exposure_s
         images, clean = {}, self.clean(version, scene, rock_ids, reflectivity, pose)
+        exposure = self.model.exposure_s if exposure_s is None else exposure_s
+        if exposure_auto:  # both cameras at the left one's setting, as a synced pair
+            exposure = auto_exposure(clean["left"], self.model)
         for side in SIDES:
             images[side] = expose(clean[side], self.model, exposure, dust, self._pools[side],
                                   self._pools[side].frame_rng(seq), shape)
