@@ -17,7 +17,8 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
   a pair costs regardless of how many other jobs share the cores);
 - one-to-one per bin: the camera's height above the bars, the pair's baseline,
   each boulder's range (the median true depth of its pixels in the left picture)
-  and its reflectivity (dark rocks match worst).
+  and its reflectivity (dark rocks match worst), and the pair's misses by kind
+  (edge.perception.scoring: merge, split, partial, none) per bin.
 
 `--stations varied` draws each scene's station instead (drivers.sim.layout, the
 `[sim.layouts]` ranges `edge simulate` and bench_perception draw from: grate,
@@ -53,7 +54,7 @@ from edge.config import Config, load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
-from edge.perception.scoring import Score, score  # noqa: E402
+from edge.perception.scoring import MISS_KINDS, Score, score  # noqa: E402
 from edge.stereo.depth import StereoDepth  # noqa: E402
 
 MIN_VISIBLE_POINTS = 300  # a boulder with fewer fused points is not counted
@@ -265,6 +266,21 @@ def _print(rows: list, args: argparse.Namespace) -> None:
                 cells.append(f"{s.rate * 100:.1f} % ({s.correct}/{s.boulders})"
                              if s and s.boulders else "-")
         if any(cell != "-" for cell in cells):
+            print(f"| {key[0]}: {key[1]} | " + " | ".join(cells) + " |")
+    print()
+    print("the pair's misses by kind per bin (" + ", ".join(MISS_KINDS) + "):")
+    print("| bin | " + " | ".join(f"{n} dust {dust:.2f}" for dust, _ in rows
+                                  for n in METHODS) + " |")
+    print("|" + "---|" * (1 + len(METHODS) * len(rows)))
+    for key in keys:
+        cells = []
+        for _, stats in rows:
+            for name in METHODS:
+                s = stats[name]["bins"].get(key)
+                kinds = [kind for _, kind in s.misses] if s else []
+                cells.append(" / ".join(str(kinds.count(kind)) for kind in MISS_KINDS))
+        if any(stats["tof"]["bins"][key].boulders for _, stats in rows
+               if key in stats["tof"]["bins"]):
             print(f"| {key[0]}: {key[1]} | " + " | ".join(cells) + " |")
 
 
