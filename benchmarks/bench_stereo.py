@@ -193,24 +193,26 @@ def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points
     """Score `frame`'s cloud alone over the `boulders` with `min_points` in it, into
     `entry`'s overall score and its per-bin scores (`groups`: bin -> boulder ids);
     returns those boulders. With `absent_missed`, a boulder of `boulders` with fewer
-    points is a miss ("none") instead of a boulder fewer."""
+    points is a miss ("none") instead of a boulder fewer. A bin takes its boulders'
+    outcomes in the whole cloud's score (a merge with a boulder of another bin is a
+    miss in both), not a score of its boulders alone."""
     transforms = {frame.sensor: sim_pose(config, frame.sensor)}
     cloud = fuse(FrameSet(0, {frame.sensor: frame}), transforms, config)
     segmentation = segmenter.segment(cloud)
     ids, counts = np.unique(cloud.truth_ids, return_counts=True)
     scored = {int(i) for i, n in zip(ids, counts, strict=True)
               if int(i) in boulders and n >= min_points}
-
-    def of(subset: set[int]) -> Score:
-        result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, subset,
-                       min_points)
-        absent = tuple((b, "none") for b in sorted(subset - scored)) if absent_missed else ()
-        return result + Score(len(absent), 0, (), (), absent)
-
-    entry["score"] += of(boulders)
+    result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, boulders,
+                   min_points)
+    absent = tuple((b, "none") for b in sorted(boulders - scored)) if absent_missed else ()
+    result += Score(len(absent), 0, (), (), absent)
+    entry["score"] += result
+    counted = boulders if absent_missed else scored
     for group, ids_in in groups.items():
-        entry["bins"][group] = entry["bins"].get(group, Score(0, 0, (), ())) + of(
-            ids_in & boulders)
+        members = ids_in & counted
+        missed = tuple(miss for miss in result.misses if miss[0] in members)
+        entry["bins"][group] = entry["bins"].get(group, Score(0, 0, (), ())) + Score(
+            len(members), len(members) - len(missed), (), (), missed)
     return scored
 
 
