@@ -51,7 +51,7 @@ from edge.model import Frame, FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
 from edge.perception.fusion import fuse, prepare_points  # noqa: E402
-from edge.perception.scoring import MISS_KINDS, Score, score  # noqa: E402
+from edge.perception.scoring import MISS_KINDS, Score, score, visible_boulders  # noqa: E402
 
 MIN_VISIBLE_POINTS = 300  # a boulder with fewer points in the scored cloud is not counted
 DEFAULT_CONFIG = Path(__file__).with_name("varied-sim.toml")
@@ -173,10 +173,11 @@ def _variant(scene, family_of: dict[int, str]) -> dict[tuple[str, str], set[int]
 def _add(scores: dict, groups: dict, key: tuple[str, str], points: np.ndarray,
          labels: np.ndarray, truth_ids: np.ndarray, boulders: set[int],
          variant: dict[tuple[str, str], set[int]]) -> None:
-    scores[key] = scores[key] + score(points, labels, truth_ids, boulders, MIN_VISIBLE_POINTS)
-    for group, ids in variant.items():
-        groups[(*key, *group)] = groups[(*key, *group)] + score(
-            points, labels, truth_ids, ids, MIN_VISIBLE_POINTS)
+    result = score(points, labels, truth_ids, boulders, MIN_VISIBLE_POINTS)
+    scores[key] = scores[key] + result
+    counted = visible_boulders(truth_ids, boulders, MIN_VISIBLE_POINTS)
+    for group, ids in variant.items():  # a merge across two groups fails in both
+        groups[(*key, *group)] = groups[(*key, *group)] + result.among(ids & counted)
 
 
 def _fastest(run, repeat: int, cpu: list[float] | None = None):

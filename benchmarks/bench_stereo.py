@@ -54,7 +54,7 @@ from edge.config import Config, load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
-from edge.perception.scoring import MISS_KINDS, Score, score  # noqa: E402
+from edge.perception.scoring import MISS_KINDS, Score, score, visible_boulders  # noqa: E402
 from edge.stereo.depth import StereoDepth  # noqa: E402
 
 MIN_VISIBLE_POINTS = 300  # a boulder with fewer fused points is not counted
@@ -199,9 +199,7 @@ def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points
     transforms = {frame.sensor: sim_pose(config, frame.sensor)}
     cloud = fuse(FrameSet(0, {frame.sensor: frame}), transforms, config)
     segmentation = segmenter.segment(cloud)
-    ids, counts = np.unique(cloud.truth_ids, return_counts=True)
-    scored = {int(i) for i, n in zip(ids, counts, strict=True)
-              if int(i) in boulders and n >= min_points}
+    scored = visible_boulders(cloud.truth_ids, boulders, min_points)
     result = score(cloud.points_m, segmentation.labels, cloud.truth_ids, boulders,
                    min_points)
     absent = tuple((b, "none") for b in sorted(boulders - scored)) if absent_missed else ()
@@ -209,10 +207,8 @@ def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points
     entry["score"] += result
     counted = boulders if absent_missed else scored
     for group, ids_in in groups.items():
-        members = ids_in & counted
-        missed = tuple(miss for miss in result.misses if miss[0] in members)
-        entry["bins"][group] = entry["bins"].get(group, Score(0, 0, (), ())) + Score(
-            len(members), len(members) - len(missed), (), (), missed)
+        entry["bins"][group] = (entry["bins"].get(group, Score(0, 0, (), ()))
+                                + result.among(ids_in & counted))
     return scored
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.perception.scoring import score
+from edge.perception.scoring import score, visible_boulders
 
 POINTS = np.column_stack([np.arange(40, dtype=float), np.zeros(40), np.zeros(40)])
 TRUTH = np.repeat([0, 1], 20)
@@ -27,6 +27,17 @@ def test_a_large_boulder_merged_with_most_of_a_small_one_fails_both():
     labels = np.zeros(110, int)
     labels[-2:] = -1  # 8 of the small boulder's 10 points are in the big cluster
     assert score(points, labels, truth, {0, 1}, 1).correct == 0
+
+
+def test_a_group_of_boulders_keeps_a_merge_with_a_boulder_outside_it_as_a_miss():
+    points = np.column_stack([np.arange(130, dtype=float), np.zeros(130), np.zeros(130)])
+    truth = np.repeat([0, 1, 2], [100, 10, 20])
+    labels = np.repeat([0, 0, 1], [100, 10, 20])  # the small boulder 1 merged into 0
+    whole = score(points, labels, truth, {0, 1, 2}, 1)
+    assert score(points, labels, truth, {0, 2}, 1).correct == 2  # alone, 0 would pass
+    group = whole.among({0, 2} & visible_boulders(truth, {0, 1, 2}, 1))
+    assert (group.boulders, group.correct, dict(group.misses)) == (2, 1, {0: "merge"})
+    assert visible_boulders(truth, {0, 1, 2}, 15) == {0, 2}
 
 
 def test_a_split_boulder_fails():

@@ -48,6 +48,23 @@ class Score:
                      self.xy_errors_m + other.xy_errors_m,
                      self.axis_errors_m + other.axis_errors_m, self.misses + other.misses)
 
+    def among(self, members: set[int]) -> Score:
+        """The one-to-one count of `members`, boulders this score counted, by their own
+        outcomes in it: a boulder merged with one outside `members` stays a miss, where
+        scoring `members` alone would pass it. Centroid errors are per score, not per
+        boulder, so the result has none."""
+        missed = tuple(miss for miss in self.misses if miss[0] in members)
+        return Score(len(members), len(members) - len(missed), (), (), missed)
+
+
+def visible_boulders(truth_ids: np.ndarray, boulder_ids: set[int],
+                     min_points: int) -> set[int]:
+    """The `boulder_ids` with at least `min_points` points in a cloud: those `score`
+    counts."""
+    ids, sizes = np.unique(np.asarray(truth_ids), return_counts=True)
+    return {int(i) for i, n in zip(ids, sizes, strict=True)
+            if int(i) in boulder_ids and n >= min_points}
+
 
 def score(points_m: np.ndarray, labels: np.ndarray, truth_ids: np.ndarray,
           boulder_ids: set[int], min_points: int) -> Score:
