@@ -8,6 +8,12 @@ fusion, the dust score, the configured segmenter and the planner once on a small
 synthetic frame at start-up moves that cost before the sensors start, so the first
 real frame set meets its deadline; install.sh runs it once so that not even the
 first start after an install compiles.
+
+The contract: after `warm_up(config)` a frame set on the service's path (crop on
+arrival, fusion, the dust score, the configured segmenter on the config's threads,
+the planner) compiles no numba loop. The dome alone does not get there: its smooth
+normals never give the planner a rim voxel, so `_rimmed_face` is planned as well
+(tests/test_warm_up.py pins the contract on simulated frame sets).
 """
 
 from __future__ import annotations
@@ -30,6 +36,10 @@ WARM_UP_DOME_RADIUS_M = 0.45
 WARM_UP_DOME_HEIGHT_M = 0.4
 #: the synthetic sensor's height above the grate top (fusion turns normals towards it)
 WARM_UP_SENSOR_HEIGHT_M = 3.0
+#: the rimmed face: side, point spacing, width of the band that mixes normals
+RIMMED_FACE_SIDE_M = 0.2
+RIMMED_FACE_SPACING_M = 0.005
+RIMMED_FACE_BAND_M = 0.04
 
 
 log = logging.getLogger(__name__)
@@ -42,14 +52,16 @@ PROGRESS_EVERY_S = 10.0
 
 def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
             segmenter: Any = None) -> float:
-    """Run the whole pipeline once on a dome in the middle of the grate; seconds taken.
-    `on_stage(name)` is called as each stage (fusion, segmentation, planning) begins;
-    `segmenter`: the one the service will use (default: made from the config), so a
-    model's session is made once."""
+    """Run the whole pipeline once on a dome in the middle of the grate, and the planner
+    on a face with a rim; seconds taken. Afterwards a frame set compiles nothing (the
+    module's contract). `on_stage(name)` is called as each stage (fusion, segmentation,
+    planning) begins; `segmenter`: the one the service will use (default: made from the
+    config), so a model's session is made once."""
     from edge.health.dust import DustMonitor
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
     from edge.planning import make_plan
+    from edge.planning.break_point import find_break_point
 
     announce = on_stage or (lambda _name: None)
     start_s = time.monotonic()
@@ -63,6 +75,7 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     segmentation = segmenter.segment(cloud)
     announce("planning")
     make_plan(cloud, segmentation, config)
+    find_break_point(*_rimmed_face(config), config.planning)
     return time.monotonic() - start_s
 
 
@@ -153,6 +166,26 @@ def _dome_frame(config: Config) -> Frame:
     xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
     return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
                  xyz_m=xyz.astype(np.float32))
+
+
+def _rimmed_face(config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(points, normals) of a flat square face on the grate top whose outer band mixes
+    upward and sideways normals point by point, so that every planning voxel there holds
+    upward points but no upward sum: rim voxels, as a real rock's edge gives them. Only
+    such a face runs the planner's rim step (`patch_kernels.touching`), which a dome's
+    smooth normals never reach."""
+    grate = config.site.grate
+    steps = int(round(RIMMED_FACE_SIDE_M / RIMMED_FACE_SPACING_M))
+    offsets = np.arange(steps) * RIMMED_FACE_SPACING_M
+    ii, jj = np.meshgrid(np.arange(steps), np.arange(steps), indexing="ij")
+    xx, yy = np.meshgrid(grate.x_range[0] + offsets, grate.y_range[0] + offsets, indexing="ij")
+    points = np.stack([xx, yy, np.full_like(xx, grate.top_z)], axis=2).reshape(-1, 3)
+    band = int(round(RIMMED_FACE_BAND_M / RIMMED_FACE_SPACING_M))
+    in_band = np.minimum(np.minimum(ii, jj), np.minimum(steps - 1 - ii, steps - 1 - jj)) < band
+    sideways = (in_band & ((ii + jj) % 2 == 1)).reshape(-1)
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    normals[sideways] = (1.0, 0.0, 0.0)
+    return points, normals
 
 
 if __name__ == "__main__":  # install.sh: fill the service's cache once, as its user

@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
+from numba.core.registry import CPUDispatcher
+from service_support import PassGate, RecordingLink
 
 from edge.config import load_config
+from edge.metrics import Metrics
 from edge.model import FrameSet
 from edge.perception import create_segmenter
 from edge.perception.fusion import fuse
 from edge.planning import make_plan
-from edge.warm_up import _dome_frame, _sensor_pose
+from edge.poses import sensor_transforms
+from edge.service.heartbeat import Heartbeats
+from edge.service.perception import PerceptionWorker
+from edge.warm_up import _dome_frame, _sensor_pose, warm_up
 
 OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
 
@@ -27,6 +35,46 @@ def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None
     segmentation = create_segmenter(config).segment(cloud)
     assert len(segmentation.rocks) == 1
     assert len(make_plan(cloud, segmentation, config).targets) == 1
+
+
+def _compiled_signatures() -> dict[str, set[str]]:
+    """Every numba dispatcher of the service's modules -> the signatures it holds."""
+    return {f"{module_name}.{name}": {str(signature) for signature in value.signatures}
+            for module_name, module in list(sys.modules.items())
+            if module_name.startswith("edge.")
+            for name, value in list(vars(module).items()) if isinstance(value, CPUDispatcher)}
+
+
+def test_a_simulated_frame_set_after_the_warm_up_compiles_no_loop() -> None:
+    # The service's path: crops on arrival, the dust score, fusion, the configured
+    # segmenter on its threads, the planner. A compile there held a first plan 1-2 s.
+    from drivers.sim import SimWorld
+    from edge.health.dust import DustMonitor
+
+    config = load_config()
+    transforms = sensor_transforms(config)
+    worker = PerceptionWorker(
+        config=config, transforms=transforms, segmenter=create_segmenter(config),
+        gate=PassGate(), link=RecordingLink(), metrics=Metrics(list(transforms)),
+        heartbeats=Heartbeats(8.0), targets_allowed=lambda: True,
+        on_processed=lambda frame_set, plan: None)
+    dust = {name: DustMonitor(config, transform) for name, transform in transforms.items()}
+    world = SimWorld(config, seed=5)  # a pile whose rocks' rims the planner looks at
+    warm_up(config, segmenter=worker.segmenter)
+    before = _compiled_signatures()
+    try:
+        frames = {name: world.render(name, transform, seq=0, timestamp_s=0.0)
+                  for name, transform in transforms.items()}
+    finally:
+        world.close()
+    for frame in frames.values():
+        worker.crops.add(frame)
+        dust[frame.sensor].update(frame)
+    plan = worker.process(FrameSet(0, frames))
+    assert plan.targets  # the planner ran on oversize rocks
+    compiled = {name: sorted(signatures - before.get(name, set()))
+                for name, signatures in _compiled_signatures().items()}
+    assert {name: new for name, new in compiled.items() if new} == {}
 
 
 class _FakeClock:
