@@ -3,17 +3,18 @@
 numba compiles a kernel on its first call: seconds, once per installation,
 since the machine code is cached on disk (next to the sources, or in
 NUMBA_CACHE_DIR: the systemd unit's cache directory). Every new process still
-loads it from that cache on the first call, a few tenths of a second. Running
-fusion, the dust score, the configured segmenter and the planner once on a small
-synthetic frame at start-up moves that cost before the sensors start, so the first
-real frame set meets its deadline; install.sh runs it once so that not even the
-first start after an install compiles.
+loads it from that cache on the first call, a few tenths of a second. Running a
+stereo pair's depth, fusion, the dust score, the configured segmenter and the
+planner once on a small synthetic frame at start-up moves that cost before the
+sensors start, so the first real frame set meets its deadline; install.sh runs it
+once so that not even the first start after an install compiles.
 
-The contract: after `warm_up(config)` a frame set on the service's path (crop on
-arrival, fusion, the dust score, the configured segmenter on the config's threads,
-the planner) compiles no numba loop. The dome alone does not get there: its smooth
-normals never give the planner a rim voxel, so `_rimmed_face` is planned as well
-(tests/test_warm_up.py pins the contract on simulated frame sets).
+The contract: after `warm_up(config)` a frame set on the service's path (a stereo
+pair's depth, crop on arrival, fusion, the dust score, the configured segmenter on
+the config's threads, the planner) compiles no numba loop. The dome alone does not
+get there: its smooth normals never give the planner a rim voxel, so `_rimmed_face`
+is planned as well (tests/test_warm_up.py pins the contract on a simulated frame
+set).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 
 from edge.config import Config
 from edge.model import Frame, FrameSet
+from edge.stereo.sensor import has_stereo, is_stereo, stereo_calibration
 
 #: the synthetic frame: pixels per side and spacing on the grate, dome size
 WARM_UP_PIXELS = (120, 100)
@@ -36,6 +38,8 @@ WARM_UP_DOME_RADIUS_M = 0.45
 WARM_UP_DOME_HEIGHT_M = 0.4
 #: the synthetic sensor's height above the grate top (fusion turns normals towards it)
 WARM_UP_SENSOR_HEIGHT_M = 3.0
+#: the warm-up stereo pair: the right picture is the left one shifted this far
+WARM_UP_STEREO_SHIFT_PX = 8
 #: the rimmed face: side, point spacing, width of the band that mixes normals
 RIMMED_FACE_SIDE_M = 0.2
 RIMMED_FACE_SPACING_M = 0.005
@@ -52,14 +56,17 @@ PROGRESS_EVERY_S = 10.0
 
 def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
             segmenter: Any = None) -> float:
-    """Run the whole pipeline once on a dome in the middle of the grate, and the planner
-    on a face with a rim; seconds taken. Afterwards a frame set compiles nothing (the
+    """Run the whole pipeline once on a dome in the middle of the grate (planned from the
+    geometric segmenter's rocks where the configured one sees none: the image pipeline
+    without a picture), the planner on a face with a rim, and at a station with a
+    stereo pair its depth; seconds taken. Afterwards a frame set compiles nothing (the
     module's contract). `on_stage(name)` is called as each stage (fusion, segmentation,
     planning) begins; `segmenter`: the one the service will use (default: made from the
     config), so a model's session is made once."""
     from edge.health.dust import DustMonitor
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
+    from edge.perception.geometric import GeometricSegmenter
     from edge.planning import make_plan
     from edge.planning.break_point import find_break_point
 
@@ -68,11 +75,14 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     frame_set = FrameSet(0, {"warm-up": _dome_frame(config)})
     pose = _sensor_pose(config)
     announce("fusion")
+    _stereo_depth(config)  # the stereo frames' way to fusion
     cloud = fuse(frame_set, {"warm-up": pose}, config)
     DustMonitor(config, pose).update(frame_set.frames["warm-up"])  # each frame's too
     announce(f"segmentation ({config.pipeline.name})")
     segmenter = create_segmenter(config) if segmenter is None else segmenter
     segmentation = segmenter.segment(cloud)
+    if not segmentation.rocks:  # the image pipeline's: the dome has no picture to see
+        segmentation = GeometricSegmenter(config).segment(cloud)
     announce("planning")
     make_plan(cloud, segmentation, config)
     find_break_point(*_rimmed_face(config), config.planning)
@@ -153,7 +163,8 @@ def _sensor_pose(config: Config) -> np.ndarray:
 def _dome_frame(config: Config) -> Frame:
     """An organized image of an oversize dome on the grate top, with the grate around
     it, as a ToF sensor straight above would see it, in that sensor's frame
-    (`_sensor_pose`)."""
+    (`_sensor_pose`); at a station with a stereo pair, as a stereo frame (its normal
+    window), which fusion crops as the service's frames there."""
     grate = config.site.grate
     centre_x = (grate.x_range[0] + grate.x_range[1]) / 2
     centre_y = (grate.y_range[0] + grate.y_range[1]) / 2
@@ -164,8 +175,25 @@ def _dome_frame(config: Config) -> Frame:
     inside = 1.0 - ((xx - centre_x) ** 2 + (yy - centre_y) ** 2) / WARM_UP_DOME_RADIUS_M ** 2
     zz = grate.top_z + WARM_UP_DOME_HEIGHT_M * np.sqrt(np.clip(inside, 0.0, None))
     xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
+    # a station with a stereo pair fuses every frame as a stereo frame's (image normals)
+    window_px = config.stereo.normal_window_px if has_stereo(config) else None
     return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
-                 xyz_m=xyz.astype(np.float32))
+                 xyz_m=xyz.astype(np.float32), normal_window_px=window_px)
+
+
+def _stereo_depth(config: Config) -> None:
+    """Depth of a textured pair at the first stereo sensor's calibration, as its
+    acquisition thread computes it for every pair (`edge.stereo.depth`); nothing at a
+    station without one."""
+    from edge.stereo.depth import StereoDepth
+
+    name = next((name for name in config.sensors if is_stereo(config, name)), None)
+    if name is None:
+        return
+    depth = StereoDepth(stereo_calibration(config, name), config.stereo)
+    shape = (depth.geometry.height, depth.geometry.width)
+    left = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    depth.compute(left, np.roll(left, -WARM_UP_STEREO_SHIFT_PX, axis=1))
 
 
 def _rimmed_face(config: Config) -> tuple[np.ndarray, np.ndarray]:
