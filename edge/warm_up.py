@@ -217,8 +217,13 @@ def _rimmed_face(config: Config) -> tuple[np.ndarray, np.ndarray]:
 
 
 if __name__ == "__main__":  # install.sh: fill the service's cache once, as its user
-    from edge.config import load_config
+    import sys
+
+    from edge.config import ConfigError, load_config
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    seconds = WarmUpProgress().run_with(lambda on_stage: warm_up(load_config(), on_stage))
+    try:
+        seconds = WarmUpProgress().run_with(lambda on_stage: warm_up(load_config(), on_stage))
+    except ConfigError as exc:
+        sys.exit(f"edge.warm_up: {exc}")
     print(f"compiled pipeline loops ready in {seconds:.1f} s")

@@ -304,14 +304,18 @@ class App:
         log.info("operator page on http://%s:%d/", ui.bind, self.ui.port)
 
     def _warm_up(self, segmenter: Any) -> None:
-        """Load the compiled pipeline loops before the sensors start (edge.warm_up); a
-        failure here is logged and left to the frame sets, where it is counted."""
+        """Load the compiled pipeline loops before the sensors start (edge.warm_up). A
+        config the warm-up finds wrong (a stereo sensor without its calibration) stops
+        the start on its one line, as the sensors would; any other failure is logged and
+        left to the frame sets, where it is counted."""
         from edge.warm_up import WarmUpProgress, warm_up
 
         try:
             seconds = WarmUpProgress().run_with(
                 lambda on_stage: warm_up(self.config, on_stage, segmenter))
             log.info("compiled pipeline loops loaded in %.1f s", seconds)
+        except ConfigError:
+            raise
         except Exception:
             log.exception("pipeline warm-up failed")
 
