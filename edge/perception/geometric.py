@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 
 import cv2
@@ -82,9 +83,17 @@ class GeometricSegmenter:
         self._fusion = config.fusion
         #: the per-voxel loops on `threads` threads (`node_ranges`)
         self._ranges = node_ranges.shared(self._params.threads)
+        #: the buffers every call reuses, one call at a time (`_Workspace`)
+        self.workspace = _Workspace()
+        self._one_call = threading.Lock()
 
     def segment(self, cloud: FusedCloud) -> Segmentation:
-        """Labels per cloud point, rocks (largest first), normals, stage timings."""
+        """Labels per cloud point, rocks (largest first), normals, stage timings. Calls
+        from several threads take turns (they share the segmenter's `workspace`)."""
+        with self._one_call:
+            return self._segment(cloud)
+
+    def _segment(self, cloud: FusedCloud) -> Segmentation:
         clock = _Clock()
         points = np.asarray(cloud.points_m, dtype=np.float64).reshape(-1, 3)
         normals = cloud.normals
@@ -99,7 +108,7 @@ class GeometricSegmenter:
         p = self._params
         margin = int(math.ceil(max(p.outlier_radius_m, p.search_radius_m,
                                    self._fusion.normal_radius_m) / p.voxel_m))
-        grid = _VoxelGrid(points, (low, high), p.voxel_m, margin)
+        grid = _VoxelGrid(points, (low, high), p.voxel_m, margin, self.workspace)
         grid.inliers(p.outlier_radius_m, p.outlier_min_neighbors)
         clock.lap("outliers")
         voxels = _Voxels(grid, points, normals, self._ranges)
@@ -146,13 +155,50 @@ class _Clock:
         return self.timing_ms
 
 
+class _Workspace:
+    """The buffers a segmenter's calls reuse: the dense per-voxel arrays of the grid
+    (`_VoxelGrid`) and what the per-voxel loops that `node_ranges` spreads over threads
+    write (`_Voxels.surface_normals`, `_Voxels.neighbours`), their scratch included.
+
+    Allocated by the calling thread, grown only when a cloud needs more room than any
+    before (to exactly that), never shrunk: a helper thread allocates nothing, and once
+    the largest cloud has been seen (the service's warm-up segments a worst-case frame
+    set: `edge.warm_up`) nothing here grows again. Each getter hands out a prefix view,
+    reset where its contract says so; one call at a time (`GeometricSegmenter.segment`)."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def capacity(self) -> dict[str, int]:
+        """Elements each buffer holds (what a test or the warm-up reads)."""
+        return {name: buffer.size for name, buffer in self._buffers.items()}
+
+    def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """The `shape` prefix of buffer `name` (contents left from the last call)."""
+        size = math.prod(shape)
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.size < size or buffer.dtype != dtype:
+            buffer = np.empty(size, dtype=dtype)
+            self._buffers[name] = buffer
+        return buffer[:size].reshape(shape)
+
+    def filled(self, name: str, shape: tuple[int, ...], dtype: type,
+               value: float) -> np.ndarray:
+        """`array`, every element set to `value`."""
+        view = self.array(name, shape, dtype)
+        view.fill(value)
+        return view
+
+
 class _VoxelGrid:
     """Integer voxel coordinates of the finite points, with a `margin` of empty voxels
     on every side so that neighbour offsets never leave the grid. `bounds`: the finite
-    points' per-axis (minimum, maximum), `geometric_kernels.finite_bounds`."""
+    points' per-axis (minimum, maximum), `geometric_kernels.finite_bounds`; the dense
+    arrays live in `workspace` (default: one of its own)."""
 
     def __init__(self, points: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
-                 voxel_m: float, margin: int) -> None:
+                 voxel_m: float, margin: int, workspace: _Workspace | None = None) -> None:
+        self.workspace = _Workspace() if workspace is None else workspace
         self.voxel_m = voxel_m
         self.margin = margin
         low, high = bounds
@@ -166,7 +212,8 @@ class _VoxelGrid:
                 f"geometric: the cloud spans {span[0]:.1f} x {span[1]:.1f} x {span[2]:.1f} m, "
                 f"too large for {voxel_m} m voxels; crop it ([site.grate], "
                 f"fusion.max_height_m) or raise pipeline.geometric.voxel_m")
-        self.counts = np.zeros(nx * ny * nz, dtype=np.int32)  # points per voxel
+        cells = nx * ny * nz
+        self.counts = self.workspace.filled("counts", (cells,), np.int32, 0)  # points per voxel
         self.index, self.linear = kernels.bin_points(points, self.origin, voxel_m, ny, nz,
                                                      self.counts)
 
@@ -180,8 +227,9 @@ class _VoxelGrid:
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
         """Mask over `index`: points with enough neighbours within the radius. The verdict
         is per voxel; `counts` of rejected voxels are set to zero."""
+        verdict = self.workspace.filled("verdict", (len(self.counts),), np.int8, 0)
         return kernels.radius_inliers(self.linear, self.counts, self.offsets(radius_m),
-                                      min_neighbors)
+                                      min_neighbors, verdict)
 
 
 @functools.lru_cache(maxsize=8)
@@ -204,10 +252,11 @@ class _Voxels:
     def __init__(self, grid: _VoxelGrid, points: np.ndarray, normals: np.ndarray,
                  ranges: node_ranges.NodeRanges | None = None) -> None:
         self.grid = grid
+        self.workspace = grid.workspace
         self.ranges = node_ranges.shared(1) if ranges is None else ranges
         self.voxel_m = grid.voxel_m
         self.grid_shape = grid.shape
-        self.compact = np.full(len(grid.counts), -1, dtype=np.int32)
+        self.compact = self.workspace.filled("compact", (len(grid.counts),), np.int32, -1)
         self.linear, node = kernels.voxel_nodes(grid.linear, grid.counts, self.compact)
         given = (np.zeros((len(points), 3), dtype=np.float32) if normals is None
                  else np.asarray(normals, dtype=np.float32))
@@ -244,12 +293,18 @@ class _Voxels:
         XY error 14.1 -> 9.4 mm)."""
         terms = kernels.voxel_terms(self.position_m,
                                     self.grid.counts[self.linear].astype(np.float64))
-        estimated = np.empty((len(self), 3), dtype=np.float32)
-        variation = np.empty(len(self), dtype=np.float32)
+        space = self.workspace
+        estimated = space.array("normals", (len(self), 3), np.float32)
+        variation = space.array("variation", (len(self),), np.float32)
         steps = self.grid.offsets(radius_m)
-        self.ranges.run(lambda first, last: kernels.voxel_normals(
+        parts = self.ranges.parts(len(self))
+        around = space.array("around", (parts, len(steps)), np.int64)
+        moments = space.array("moments", (parts, 3, 3), np.float64)
+        summed = space.array("summed", (parts, 10), np.float64)
+        self.ranges.run(lambda part, first, last: kernels.voxel_normals(
             self.linear, self.compact, steps, terms, NORMAL_MIN_VOXELS, noise_m ** 2, first,
-            last, estimated, variation), len(self))
+            last, estimated, variation, around, moments, summed, part),
+            len(self))
         normal = estimated.astype(np.float64)
         self.unmasked_normal = normal.copy()
         if max_variation < 1.0:
@@ -292,19 +347,26 @@ class _Voxels:
     def neighbours(self, radius_m: float) -> None:
         """Pairs of voxels whose centroids are within the radius: `contacts` (each pair
         once) and the adjacency lists (`start`, `adjacent`) the flood fill walks."""
-        parts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         steps = self.grid.offsets(radius_m, half=True)
+        room = len(self) * len(steps)  # every node's every step: the most there can be
+        found_first = self.workspace.array("pair_first", (room,), np.int32)
+        found_second = self.workspace.array("pair_second", (room,), np.int32)
+        # per range: (its first node, pairs found), written by whichever thread ran it
+        found = self.workspace.filled("pairs_found", (self.ranges.parts(len(self)), 2),
+                                      np.int64, 0)
+        radius2 = np.float32(radius_m ** 2)
 
-        def pairs(first_node: int, last_node: int) -> None:
-            parts[first_node] = kernels.neighbour_pairs(
-                self.linear, self.compact, steps, self.position32, np.float32(radius_m ** 2),
-                first_node, last_node)
+        def pairs(part: int, first_node: int, last_node: int) -> None:
+            found[part, 0] = first_node
+            found[part, 1] = kernels.neighbour_pairs(
+                self.linear, self.compact, steps, self.position32, radius2, first_node,
+                last_node, found_first, found_second)
 
         self.ranges.run(pairs, len(self))
-        ordered = [parts[first_node] for first_node in sorted(parts)]
-        first = np.concatenate([part[0] for part in ordered]) if ordered else np.empty(0, np.int32)
-        second = (np.concatenate([part[1] for part in ordered]) if ordered
-                  else np.empty(0, np.int32))
+        kept = [slice(int(start) * len(steps), int(start) * len(steps) + int(count))
+                for start, count in found]
+        first = np.concatenate([found_first[part] for part in kept])
+        second = np.concatenate([found_second[part] for part in kept])
         self.start, self.adjacent = kernels.adjacency(first, second, len(self))
         self.contacts = (first, second)
 

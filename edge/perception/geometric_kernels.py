@@ -65,14 +65,15 @@ def bin_points(points: np.ndarray, origin: np.ndarray, voxel_m: float, ny: int, 
 
 @_jit
 def radius_inliers(linear: np.ndarray, counts: np.ndarray, steps: np.ndarray,
-                   min_neighbors: int) -> np.ndarray:
+                   min_neighbors: int, verdict: np.ndarray) -> np.ndarray:
     """Points with at least `min_neighbors` other points in the voxels at `steps` around
     theirs (the offsets within the outlier radius, own voxel included). A voxel holding
     more than `min_neighbors` points needs no look-up; the others look up once per voxel
     (the verdict is the voxel's, and a sparse voxel holds a few points). The counts of
-    rejected voxels are set to zero afterwards, so every verdict sees the counts as binned."""
+    rejected voxels are set to zero afterwards, so every verdict sees the counts as binned.
+    `verdict` (int8, one cell per voxel, zero on entry: the caller's buffer) keeps each
+    voxel's: 0 not looked up, 1 keep, 2 reject."""
     keep = np.empty(linear.shape[0], dtype=np.bool_)
-    verdict = np.zeros(counts.shape[0], dtype=np.int8)  # 0: not looked up, 1: keep, 2: reject
     for point in range(linear.shape[0]):
         cell = linear[point]
         if counts[cell] > min_neighbors:
@@ -160,7 +161,9 @@ def voxel_terms(position: np.ndarray, weight: np.ndarray) -> np.ndarray:
 @_jit
 def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
                   terms: np.ndarray, min_voxels: int, noise_var_m2: float, first: int,
-                  last: int, normals: np.ndarray, variation: np.ndarray) -> None:
+                  last: int, normals: np.ndarray, variation: np.ndarray,
+                  scratch_around: np.ndarray, scratch_moments: np.ndarray,
+                  scratch_summed: np.ndarray, part: int) -> None:
     """Nodes `first` to `last` (exclusive) of `normals` (N x 3 float32: the unit normal per
     node, oriented up, z >= 0) and `variation` (N float32: its surface variation): the
     least principal axis of the weighted centroids (`voxel_terms`) of the occupied
@@ -174,12 +177,18 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
     point's neighbours, as Open3D's estimate_normals does, but on the voxel grid: one
     small covariance per voxel instead of a KD-tree search per point. Each node's result
     depends on the inputs only, so disjoint node ranges run in parallel
-    (`edge.perception.node_ranges`) with the same result, bit for bit."""
-    moments = np.empty((3, 3))
-    summed = np.empty(10)
+    (`edge.perception.node_ranges`) with the same result, bit for bit.
+
+    It allocates nothing: row `part` of `scratch_around` (int64, ranges x steps),
+    `scratch_moments` (float64, ranges x 3 x 3) and `scratch_summed` (float64, ranges x
+    10) is the range's scratch, the caller's, so a helper thread running a range takes
+    no memory from the C heap (two threads allocating there raised the resident set's
+    high-water mark step by step)."""
+    around = scratch_around[part]
+    moments = scratch_moments[part]
+    summed = scratch_summed[part]
     # The occupied voxels around, gathered without a branch (about 30 of the ~80 cells
     # are occupied, at random: a branch per cell is mostly mispredicted), then summed.
-    around = np.empty(steps.shape[0], dtype=np.int64)
     for node in range(first, last):
         cell = occupied[node]
         found = 0
@@ -249,17 +258,18 @@ def _least_axis(m: np.ndarray) -> tuple[float, float, float, float]:
 @_jit
 def neighbour_pairs(occupied: np.ndarray, compact: np.ndarray, half_steps: np.ndarray,
                     position: np.ndarray, radius2: np.float32, first_node: int,
-                    last_node: int) -> tuple[np.ndarray, np.ndarray]:
+                    last_node: int, first: np.ndarray, second: np.ndarray) -> int:
     """The voxels whose centroids (float32, 3 x N) lie within the search radius of each
-    other, from nodes `first_node` to `last_node` (exclusive): (first, second) every such
-    pair once, the second at one of `half_steps` from the first, in the order of the
-    nodes and then the steps. Disjoint node ranges run in parallel; their pairs, joined
-    in node order, are those of the whole range (`adjacency` makes the lists).
+    other, from nodes `first_node` to `last_node` (exclusive): every such pair once, the
+    second at one of `half_steps` from the first, in the order of the nodes and then the
+    steps, written to `first` and `second` (int32) from index `first_node * len(half_steps)`
+    on; the number of pairs. Disjoint node ranges run in parallel into the caller's two
+    buffers (N x half steps each: room for the worst case, so nothing is allocated here,
+    in a helper thread); their pairs, joined in node order, are those of the whole range
+    (`adjacency` makes the lists).
 
     Walking the grid in linear order keeps the dense index in cache."""
-    nodes = max(last_node - first_node, 0)
-    first = np.empty(nodes * half_steps.shape[0], dtype=np.int32)
-    second = np.empty_like(first)
+    base = first_node * half_steps.shape[0]
     pairs = 0
     px, py, pz = position[0], position[1], position[2]
     for node in range(first_node, last_node):
@@ -269,10 +279,10 @@ def neighbour_pairs(occupied: np.ndarray, compact: np.ndarray, half_steps: np.nd
                 continue
             dx, dy, dz = px[node] - px[other], py[node] - py[other], pz[node] - pz[other]
             if dx * dx + dy * dy + dz * dz <= radius2:
-                first[pairs] = node
-                second[pairs] = other
+                first[base + pairs] = node
+                second[base + pairs] = other
                 pairs += 1
-    return first[:pairs].copy(), second[:pairs].copy()
+    return pairs
 
 
 @_jit

@@ -14,6 +14,13 @@ core busy with a thread of higher priority) costs at most the one range it took;
 caller never waits for a range nobody started. A helper works at its caller's
 scheduling policy and priority (SCHED_FIFO on the service's frame path), adopted per
 call, so that it neither lags the caller nor outranks it.
+
+A range's work allocates nothing: it gets its index among the call's ranges (`parts`
+says how many there will be) and writes into the caller's buffers, its scratch
+included. When a helper thread's loops took their buffers from the C heap, sized by
+each cloud, its allocations interleaved with the caller's and the resident set's
+high-water mark rose in steps for thousands of calls (20 MiB over 22,000 segmentations
+where one thread stayed flat; benchmarks/results/ has the traces).
 """
 
 from __future__ import annotations
@@ -31,12 +38,14 @@ RANGES_PER_THREAD = 2
 #: more than it saves)
 MIN_PARALLEL_NODES = 2000
 
-Work = Callable[[int, int], None]
+#: `work(part, first, last)`: range `part` of the call, nodes [first, last)
+Work = Callable[[int, int, int], None]
 
 
 class NodeRanges:
-    """`run(work, count)`: `work(first, last)` over [0, count) in ranges, on the calling
-    thread and `threads - 1` helper threads (started on first use, daemons)."""
+    """`run(work, count)`: `work(part, first, last)` over [0, count) in `parts(count)`
+    ranges, on the calling thread and `threads - 1` helper threads (started on first
+    use, daemons)."""
 
     def __init__(self, threads: int) -> None:
         self.threads = max(int(threads), 1)
@@ -44,14 +53,20 @@ class NodeRanges:
         self._helpers: list[threading.Thread] = []
         self._start_lock = threading.Lock()
 
+    def parts(self, count: int) -> int:
+        """How many ranges `run` cuts [0, count) into (range indices 0 .. parts - 1)."""
+        if self.threads == 1 or count < MIN_PARALLEL_NODES:
+            return 1
+        return self.threads * RANGES_PER_THREAD
+
     def run(self, work: Work, count: int) -> None:
         """Call `work` on ranges covering [0, count) once each; returns when all are done.
         An exception in any range is raised here (the first one)."""
-        if self.threads == 1 or count < MIN_PARALLEL_NODES:
-            work(0, count)
+        parts = self.parts(count)
+        if parts == 1:
+            work(0, 0, count)
             return
         self._start_helpers()
-        parts = self.threads * RANGES_PER_THREAD
         bounds = [count * part // parts for part in range(parts + 1)]
         job = _Job(work, bounds, _scheduling())
         for _ in self._helpers:
@@ -103,7 +118,7 @@ class _Job:
         parts = len(self.bounds) - 1
         while (part := next(self._next)) < parts:
             try:
-                self.work(self.bounds[part], self.bounds[part + 1])
+                self.work(part, self.bounds[part], self.bounds[part + 1])
             except BaseException as exc:  # noqa: BLE001 - handed to the caller in `wait`
                 with self._finished:
                     self._error = self._error or exc
