@@ -15,6 +15,15 @@ the config's threads, the planner) compiles no numba loop. The dome alone does n
 get there: its smooth normals never give the planner a rim voxel, so `_rimmed_face`
 is planned as well (tests/test_warm_up.py pins the contract on a simulated frame
 set).
+
+Then the worst case: one frame set of every configured sensor's largest frame
+(`WORST_CASE_PIXELS`) in which every pixel lands inside the crop, on a bumpy pile
+that spans the grate and the crop's whole height (`_worst_case_frame_set`), fused and
+segmented once. What the segmenter keeps between calls (`geometric._Workspace`: the
+dense grid arrays, the neighbour-pair buffers) is then at its largest before the
+first real frame set, so the heaviest pile of the day grows nothing there; with
+only the dome, the resident set rose with each pile larger than any before (+40 MiB
+over a simulator-driven run's first 15 minutes).
 """
 
 from __future__ import annotations
@@ -44,6 +53,12 @@ WARM_UP_STEREO_SHIFT_PX = 8
 RIMMED_FACE_SIDE_M = 0.2
 RIMMED_FACE_SPACING_M = 0.005
 RIMMED_FACE_BAND_M = 0.04
+#: the worst-case frame: the largest a sensor gives (the blaze-101's, the stereo rig's)
+WORST_CASE_PIXELS = (640, 480)
+#: the worst-case pile: its top this far below the crop's, bumps of this height and period
+WORST_CASE_TOP_MARGIN_M = 0.05
+WORST_CASE_BUMP_M = 0.15
+WORST_CASE_BUMP_PERIOD_M = 0.6
 
 
 log = logging.getLogger(__name__)
@@ -52,17 +67,22 @@ log = logging.getLogger(__name__)
 COMPILING_AFTER_S = 2.0
 #: how often a compiling stage says it is still at it
 PROGRESS_EVERY_S = 10.0
+#: the stages `warm_up` announces: fusion, segmentation, planning, the worst case (the
+#: service's warm-up leaves the last to its perception thread: one fewer)
+WARM_UP_STAGES = 4
 
 
 def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
-            segmenter: Any = None) -> float:
+            segmenter: Any = None, worst_case: bool = True) -> float:
     """Run the whole pipeline once on a dome in the middle of the grate (planned from the
     geometric segmenter's rocks where the configured one sees none: the image pipeline
     without a picture), the planner on a face with a rim, and at a station with a
     stereo pair its depth; seconds taken. Afterwards a frame set compiles nothing (the
-    module's contract). `on_stage(name)` is called as each stage (fusion, segmentation,
-    planning) begins; `segmenter`: the one the service will use (default: made from the
-    config), so a model's session is made once."""
+    module's contract), and then, with `worst_case`, the segmenter once on the worst
+    case (`segment_worst_case`; the service runs that in its perception thread
+    instead). `on_stage(name)` is called as each stage (fusion, segmentation, planning,
+    the worst case) begins; `segmenter`: the one the service will use (default: made
+    from the config), so a model's session is made once and its buffers grow here."""
     from edge.health.dust import DustMonitor
     from edge.perception import create_segmenter
     from edge.perception.fusion import fuse
@@ -86,7 +106,20 @@ def warm_up(config: Config, on_stage: Callable[[str], None] | None = None,
     announce("planning")
     make_plan(cloud, segmentation, config)
     find_break_point(*_rimmed_face(config), config.planning)
+    if worst_case:
+        announce(f"segmentation ({config.pipeline.name}) of the worst case")
+        segment_worst_case(config, segmenter)
     return time.monotonic() - start_s
+
+
+def segment_worst_case(config: Config, segmenter: Any) -> None:
+    """Fuse and segment `_worst_case_frame_set` once, in the calling thread: the
+    segmenter's buffers and that thread's share of the C heap (its malloc arena) grow to
+    what the largest cloud needs, before any real frame set."""
+    from edge.perception.fusion import fuse
+
+    worst = _worst_case_frame_set(config)
+    segmenter.segment(fuse(worst, dict.fromkeys(worst.frames, _sensor_pose(config)), config))
 
 
 class WarmUpProgress:
@@ -98,8 +131,9 @@ class WarmUpProgress:
     """
 
     def __init__(self, say: Callable[[str], None] = log.info,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self._say, self._clock = say, clock
+                 clock: Callable[[], float] = time.monotonic,
+                 stages: int = WARM_UP_STAGES) -> None:
+        self._say, self._clock, self._stages = say, clock, stages
         self._lock = threading.Lock()
         self._stage: str | None = None
         self._stage_s = 0.0
@@ -128,9 +162,10 @@ class WarmUpProgress:
             stage, done, total_s = self._stage, self._stages_done, now_s - self._start_s
         if first:
             self._say(f"compiling the pipeline's loops (first run after an install only, "
-                      f"cached afterwards): stage {done}/3, {stage}")
+                      f"cached afterwards): stage {done}/{self._stages}, {stage}")
         else:
-            self._say(f"still compiling: stage {done}/3, {stage}, {total_s:.0f} s so far")
+            self._say(f"still compiling: stage {done}/{self._stages}, {stage}, "
+                      f"{total_s:.0f} s so far")
 
     def run_with(self, work: Callable[[Callable[[str], None]], float]) -> float:
         """Run `work(on_stage)`, polling from a helper thread until it returns."""
@@ -179,6 +214,42 @@ def _dome_frame(config: Config) -> Frame:
     window_px = config.stereo.normal_window_px if has_stereo(config) else None
     return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
                  xyz_m=xyz.astype(np.float32), normal_window_px=window_px)
+
+
+def _worst_case_frame_set(config: Config) -> FrameSet:
+    """One frame per configured sensor, as the synthetic sensor (`_sensor_pose`) would see
+    the largest cloud the pipeline can get: `WORST_CASE_PIXELS`, every pixel a point
+    inside the crop (the grate's area, from `fusion.above_top_m` to `max_height_m`
+    above its top), on a pile of bumps that rises from the grate's edges to the crop's
+    top, so the voxel grid spans the whole crop and the voxels cover a surface steeper
+    and larger than a real load's. The frames of different sensors see the pile from
+    pixel grids offset by half a pixel, as two cameras' pixels never coincide."""
+    grate, fusion = config.site.grate, config.fusion
+    width, height = WORST_CASE_PIXELS
+    low_z = grate.top_z + fusion.above_top_m + WORST_CASE_TOP_MARGIN_M
+    top_z = grate.top_z + fusion.max_height_m - WORST_CASE_TOP_MARGIN_M
+    (x0, x1), (y0, y1) = grate.x_range, grate.y_range
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    reach = np.hypot(x1 - x0, y1 - y0) / 2
+    origin = _sensor_pose(config)[:3, 3]
+    frames = {}
+    names = sorted(config.sensors) or ["warm-up"]
+    for index, name in enumerate(names):
+        offset = 0.5 * (index % 2)
+        x = x0 + (np.arange(width) + 0.25 + offset / 2) * (x1 - x0) / width
+        y = y0 + (np.arange(height) + 0.25 + offset / 2) * (y1 - y0) / height
+        xx, yy = np.meshgrid(x, y)
+        rise = 1.0 - np.hypot(xx - centre[0], yy - centre[1]) / reach
+        bumps = (np.sin(2 * np.pi * xx / WORST_CASE_BUMP_PERIOD_M)
+                 * np.cos(2 * np.pi * yy / WORST_CASE_BUMP_PERIOD_M))
+        zz = low_z + (top_z - low_z - WORST_CASE_BUMP_M) * rise + WORST_CASE_BUMP_M * (
+            0.5 + 0.5 * bumps)
+        xyz = np.stack([xx, yy, np.clip(zz, low_z, top_z)], axis=2) - origin
+        window_px = config.stereo.normal_window_px if has_stereo(config) else None
+        frames[name] = Frame(sensor=name, serial="warm-up", seq=0,
+                             timestamp_s=time.monotonic(), xyz_m=xyz.astype(np.float32),
+                             normal_window_px=window_px)
+    return FrameSet(0, frames)
 
 
 def _stereo_depth(config: Config) -> None:

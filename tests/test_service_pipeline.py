@@ -339,3 +339,28 @@ def test_a_mailbox_has_room_again_once_its_item_is_taken() -> None:
     assert not mailbox.wait_empty(0.0)
     threading.Timer(0.05, mailbox.take, args=(0.0,)).start()
     assert mailbox.wait_empty(WAIT_S)
+
+
+def test_the_perception_thread_prepares_before_its_first_frame_set() -> None:
+    # the service's worst-case segmentation: in the thread whose heap it is to grow
+    metrics = Metrics(SENSORS)
+    ran_in: list[str] = []
+    processed: list[int] = []
+    script = Script()
+    worker = PerceptionWorker(
+        config=load_config(), transforms={}, segmenter=script, gate=PassGate(),
+        link=RecordingLink(), metrics=metrics, heartbeats=Heartbeats(8.0),
+        targets_allowed=lambda: True,
+        on_processed=lambda frame_set, plan: processed.append(frame_set.id),
+        prepare_perception=lambda: ran_in.append(threading.current_thread().name))
+    worker._fuse, worker._make_plan = script.fuse, script.make_plan
+    assert not worker.prepared.is_set()
+    worker.start()
+    try:
+        assert worker.prepared.wait(WAIT_S)
+        assert ran_in == [PERCEPTION_STAGE]
+        worker.inbox.put(frame_set(0))
+        wait_until(lambda: processed == [0], "set 0 through")
+    finally:
+        worker.stop()
+    assert ran_in == [PERCEPTION_STAGE]  # once

@@ -17,7 +17,13 @@ from edge.planning import make_plan
 from edge.poses import sensor_transforms
 from edge.service.heartbeat import Heartbeats
 from edge.service.perception import PerceptionWorker
-from edge.warm_up import _dome_frame, _sensor_pose, warm_up
+from edge.warm_up import (
+    WORST_CASE_PIXELS,
+    _dome_frame,
+    _sensor_pose,
+    _worst_case_frame_set,
+    warm_up,
+)
 
 OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
 
@@ -62,6 +68,7 @@ def test_a_simulated_frame_set_after_the_warm_up_compiles_no_loop() -> None:
     world = SimWorld(config, seed=5)  # a pile whose rocks' rims the planner looks at
     warm_up(config, segmenter=worker.segmenter)
     before = _compiled_signatures()
+    buffers = worker.segmenter.workspace.capacity()
     try:
         frames = {name: world.render(name, transform, seq=0, timestamp_s=0.0)
                   for name, transform in transforms.items()}
@@ -75,6 +82,24 @@ def test_a_simulated_frame_set_after_the_warm_up_compiles_no_loop() -> None:
     compiled = {name: sorted(signatures - before.get(name, set()))
                 for name, signatures in _compiled_signatures().items()}
     assert {name: new for name, new in compiled.items() if new} == {}
+    # the worst case reserved the segmenter's buffers: a real pile grows none of them
+    assert worker.segmenter.workspace.capacity() == buffers
+
+
+def test_the_worst_case_frame_set_is_every_pixel_inside_the_whole_crop() -> None:
+    config = load_config()
+    frame_set = _worst_case_frame_set(config)
+    cloud = fuse(frame_set, dict.fromkeys(frame_set.frames, _sensor_pose(config)), config)
+    width, height = WORST_CASE_PIXELS
+    assert sorted(frame_set.frames) == sorted(config.sensors)
+    assert len(cloud.points_m) == len(config.sensors) * width * height // 2  # stride 2
+    grate = config.site.grate
+    low, high = cloud.points_m.min(axis=0), cloud.points_m.max(axis=0)
+    # the crop's whole height, within a bump
+    assert low[2] < grate.top_z + 0.15
+    assert high[2] > grate.top_z + config.fusion.max_height_m - 0.15
+    assert high[0] - low[0] > 0.99 * (grate.x_range[1] - grate.x_range[0])
+    assert high[1] - low[1] > 0.99 * (grate.y_range[1] - grate.y_range[0])
 
 
 class _FakeClock:
@@ -111,5 +136,5 @@ def test_progress_names_the_compiling_stage_once_then_every_ten_seconds() -> Non
         clock.now_s += 1.0
         progress.poll()
     assert len(said) == 3
-    assert "first run after an install" in said[0] and "stage 2/3, segmentation" in said[0]
-    assert said[1].startswith("still compiling: stage 2/3")
+    assert "first run after an install" in said[0] and "stage 2/4, segmentation" in said[0]
+    assert said[1].startswith("still compiling: stage 2/4")

@@ -10,6 +10,7 @@ one simulated world (which the simulated boom controller then breaks rocks in).
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import signal
@@ -50,6 +51,7 @@ from edge.service.sync import FrameSynchronizer
 from edge.stereo.sensor import create_sensor, refuse_without_pictures
 from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer, SnapshotUnavailable
+from edge.warm_up import segment_worst_case
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +59,9 @@ SYNC_STAGE = "sync"
 #: sliding window and allowed shortfall of the per-sensor frame-rate check
 RATE_WINDOW_S = 5.0
 RATE_TOLERANCE = 0.2
+#: the longest the sensors wait for the perception thread's worst-case segmentation
+#: (edge.warm_up.segment_worst_case: under a second alone, seconds on a loaded machine)
+PREPARE_WAIT_S = 60.0
 #: how long stop() waits for each thread before giving up on it
 JOIN_TIMEOUT_S = 5.0
 #: all of stop()'s waits together: within deploy's TimeoutStopSec (20 s), with the
@@ -258,7 +263,8 @@ class App:
             config=config, transforms=self.transforms, segmenter=segmenter,
             gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
             heartbeats=self.heartbeats, targets_allowed=self.targets_allowed,
-            on_processed=self._processed)
+            on_processed=self._processed,
+            prepare_perception=functools.partial(segment_worst_case, config, segmenter))
         for name in self.names:
             health = SensorHealth(name, config, self.transforms[name], self.metrics)
             self._health[name] = health
@@ -282,9 +288,13 @@ class App:
         # out of the collector, a full collection scans only what frame sets leave behind
         # instead of holding the interpreter lock for 60 ms (measured) twice a minute.
         gc.freeze()
+        # the perception thread's heap at its high-water mark before the first frame
+        self.worker.start()
+        if not self.worker.prepared.wait(PREPARE_WAIT_S):
+            log.warning("the worst-case segmentation took over %.0f s: starting the "
+                        "sensors without waiting for it", PREPARE_WAIT_S)
         for thread in self._threads:
             thread.start()
-        self.worker.start()
         self.supervisor.start()
         log.info("started: sensors %s, boom link %s:%s, metrics port %s",
                  ", ".join(self.names), config.can.interface, config.can.channel,
@@ -308,11 +318,11 @@ class App:
         config the warm-up finds wrong (a stereo sensor without its calibration) stops
         the start on its one line, as the sensors would; any other failure is logged and
         left to the frame sets, where it is counted."""
-        from edge.warm_up import WarmUpProgress, warm_up
+        from edge.warm_up import WARM_UP_STAGES, WarmUpProgress, warm_up
 
-        try:
-            seconds = WarmUpProgress().run_with(
-                lambda on_stage: warm_up(self.config, on_stage, segmenter))
+        try:  # the worst case: in the perception thread (`segment_worst_case`)
+            seconds = WarmUpProgress(stages=WARM_UP_STAGES - 1).run_with(
+                lambda on_stage: warm_up(self.config, on_stage, segmenter, worst_case=False))
             log.info("compiled pipeline loops loaded in %.1f s", seconds)
         except ConfigError:
             raise

@@ -86,13 +86,16 @@ class Stage(threading.Thread, Generic[T]):
     way. An exception in `step` costs that item's frame set only (counted, logged by
     `on_error`). `frame_set_of`: the frame set an item is of (its age, its drops);
     `deadline_s` None: no item gives way to a newer one for age (it is the newest);
-    `realtime_priority`: the thread's SCHED_FIFO priority (edge.service.realtime)."""
+    `realtime_priority`: the thread's SCHED_FIFO priority (edge.service.realtime);
+    `prepare`: run once in the thread before its first item (a failure is logged and
+    left to the items), `prepared` set when it has (at once without one)."""
 
     def __init__(self, name: str, *, inbox: Mailbox[T], step: Callable[[T], object],
                  frame_set_of: Callable[[T], FrameSet], deadline_s: float | None,
                  on_stale: Callable[[FrameSet], None],
                  on_error: Callable[[FrameSet, Exception], None],
-                 heartbeats: Heartbeats, realtime_priority: int = 0) -> None:
+                 heartbeats: Heartbeats, realtime_priority: int = 0,
+                 prepare: Callable[[], object] | None = None) -> None:
         super().__init__(name=name, daemon=True)
         self.stage = name
         self._inbox = inbox
@@ -103,6 +106,8 @@ class Stage(threading.Thread, Generic[T]):
         self._on_error = on_error
         self._heartbeats = heartbeats
         self._realtime_priority = realtime_priority
+        self._prepare = prepare
+        self.prepared = threading.Event()
         self._halt = threading.Event()
         heartbeats.register(name)
 
@@ -110,6 +115,13 @@ class Stage(threading.Thread, Generic[T]):
         self._halt.set()
 
     def run(self) -> None:
+        self._heartbeats.beat(self.stage)
+        if self._prepare is not None:  # before SCHED_FIFO: nothing waits on it yet
+            try:
+                self._prepare()
+            except Exception:
+                log.exception("%s stage: preparing failed", self.stage)
+        self.prepared.set()
         enter_realtime(self._realtime_priority)
         while not self._halt.is_set():
             self._heartbeats.beat(self.stage)
@@ -191,12 +203,17 @@ class FrameCrops:
 
 
 class PerceptionWorker:
-    """The stages, wired: frame sets in through `inbox`, gated plans out to the link."""
+    """The stages, wired: frame sets in through `inbox`, gated plans out to the link.
+    `prepare_perception`: run once in the perception stage's thread before its first
+    frame set (the service's: the segmenter on the worst case, `edge.warm_up`, so that
+    thread's heap grows at start, not with the heaviest pile); `prepared` is set after
+    it."""
 
     def __init__(self, *, config: Config, transforms: dict[str, np.ndarray], segmenter: Any,
                  gate: Any, link: Link, metrics: Metrics, heartbeats: Heartbeats,
                  targets_allowed: Callable[[], bool],
-                 on_processed: Callable[[FrameSet, Plan], None]) -> None:
+                 on_processed: Callable[[FrameSet, Plan], None],
+                 prepare_perception: Callable[[], object] | None = None) -> None:
         from edge.perception.fusion import fuse
         from edge.planning import make_plan
         from edge.planning.staying import StayWatch
@@ -228,11 +245,16 @@ class PerceptionWorker:
                   frame_set_of=lambda frame_set: frame_set,
                   deadline_s=config.service.deadline_s, on_stale=self.drop_stale,
                   on_error=self._failed, heartbeats=heartbeats,
-                  realtime_priority=config.service.realtime_priority),
+                  realtime_priority=config.service.realtime_priority,
+                  prepare=prepare_perception),
             Stage(PLANNING_STAGE, inbox=self._segmented, step=self.plan,
                   frame_set_of=lambda item: item.frame_set, deadline_s=None,
                   on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats,
                   realtime_priority=config.service.realtime_priority))
+
+    @property
+    def prepared(self) -> threading.Event:
+        return self.threads[0].prepared
 
     def start(self) -> None:
         for thread in self.threads:
