@@ -240,8 +240,9 @@ class App:
         self.metrics.set_model(segmenter.name, model.get("name", ""), model.get("sha256", ""))
         self._warm_up(segmenter)
         # Start-up is timed from here, after the compiled loops are loaded (a first run
-        # compiles for a minute or more): the boot grace and the simulator's scripted
-        # faults count from the sensors' start, not from the process's.
+        # compiles for a minute or more): a replay's trigger grid counts from the
+        # sensors' creation, the boot grace from their threads' start (below), not from
+        # the process's.
         self.context.start_monotonic_s = time.monotonic()
         opened = self._create_sensors()
         self._opened_at_start = frozenset(opened)
@@ -289,10 +290,17 @@ class App:
         # instead of holding the interpreter lock for 60 ms (measured) twice a minute.
         gc.freeze()
         # the perception thread's heap at its high-water mark before the first frame
+        prepare_s = time.monotonic()
         self.worker.start()
-        if not self.worker.prepared.wait(PREPARE_WAIT_S):
+        if self.worker.prepared.wait(PREPARE_WAIT_S):
+            log.info("worst-case frame set segmented in %.2f s",
+                     time.monotonic() - prepare_s)
+        else:
             log.warning("the worst-case segmentation took over %.0f s: starting the "
                         "sensors without waiting for it", PREPARE_WAIT_S)
+        # the boot grace counts from here, where the sensors' threads start reading (on
+        # a loaded machine opening them and the wait above take seconds)
+        self.context.start_monotonic_s = time.monotonic()
         for thread in self._threads:
             thread.start()
         self.supervisor.start()
