@@ -339,8 +339,9 @@ class BevConfig(Section):
     sor_max_points: Annotated[int, Field(ge=16)] = 500
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.4
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
-    grouping: Literal["centres", "boundary"] = "centres"  # edge format: how pixels group
+    grouping: Literal["centres", "boundary", "distance"] = "centres"  # edge: how pixels group
     boundary_max: Annotated[float, Field(gt=0, lt=1)] = 0.5  # interior: boundary prob. below
+    distance_min: Annotated[float, Field(gt=0, lt=1)] = 0.5  # core: interior distance above
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6
     refine_depth_m: NonNegativeFloat = 0.05  # deeper below the pixel's top: 3-D relabel

@@ -3,7 +3,8 @@
 `edge_model`: an `edge`-format model whose outputs are fixed planes (plus 0 x the input,
 so the graph reads its input): foreground where `foreground` is set, a heatmap peak at
 each of `centres`, offsets pointing every pixel at the nearest centre, and with
-`boundary` the fifth, instance-boundary plane (its card then names five outputs).
+`boundary` the fifth, instance-boundary plane (its card then names five outputs), with
+`distance` as well the sixth, interior-distance plane.
 `ultralytics_seg_model`: the two outputs of an Ultralytics YOLO segmentation export
 (1 x (4 + classes + M) x N boxes with class scores and mask coefficients, 1 x M x h x w
 prototypes at a quarter of the input), with one candidate per given box whose mask is
@@ -36,14 +37,20 @@ class _Fixed(nn.Module):
 
 
 def edge_planes(instances: np.ndarray, centres: list[tuple[int, int]],
-                offset_scale_px: float, boundary: np.ndarray | None = None) -> np.ndarray:
+                offset_scale_px: float, boundary: np.ndarray | None = None,
+                distance: np.ndarray | None = None) -> np.ndarray:
     """1 x 4 x H x W planes: foreground where `instances` >= 0, a peak at each centre
     (row, col), offsets from each instance pixel to its instance's centre; with
-    `boundary` (H x W bool) 1 x 5 x H x W, the boundary logit high there."""
+    `boundary` (H x W bool) 1 x 5 x H x W, the boundary logit high there; with `distance`
+    (H x W, 0..1; needs `boundary`) 1 x 6 x H x W, its logit sixth."""
     rows, cols = instances.shape
-    planes = np.zeros((1, 4 if boundary is None else 5, rows, cols), dtype=np.float32)
+    count = 4 if boundary is None else 5 if distance is None else 6
+    planes = np.zeros((1, count, rows, cols), dtype=np.float32)
     if boundary is not None:
         planes[0, 4] = np.where(boundary, 10.0, -10.0)
+    if boundary is not None and distance is not None:
+        share = np.clip(distance, 1e-4, 1 - 1e-4)
+        planes[0, 5] = np.log(share / (1 - share))
     planes[0, 0] = np.where(instances >= 0, 10.0, -10.0)
     planes[0, 1] = -10.0
     rr, cc = np.nonzero(instances >= 0)
@@ -67,7 +74,7 @@ def edge_model(path: Path, planes: np.ndarray, *, metres_per_pixel: float,
                   "metres_per_pixel": metres_per_pixel, "dynamic_size": dynamic,
                   "multiple": 1},
         "outputs": ["foreground", "centre", "offset_row", "offset_col",
-                    "boundary"][:planes.shape[1]],
+                    "boundary", "distance"][:planes.shape[1]],
         "offset_scale_px": offset_scale_px, "classes": ["rock"],
         "trained": {"data": "none: fixed outputs for a test", "seed": 0, "epochs": 0,
                     "date": "2026-01-01"}})

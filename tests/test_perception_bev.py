@@ -130,6 +130,50 @@ def test_boundary_grouping_separates_blocks_whose_offsets_point_at_one_centre(
     assert len(BevSegmenter(by_boundary).segment(_cloud(points)).rocks) == 1
 
 
+def test_distance_grouping_parts_blocks_whose_offsets_point_at_one_centre(
+        tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes
+
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    points, truth = _blocks()
+    instances = np.full((32, 32), -1, dtype=np.int32)
+    instances[10:20, 5:26] = 0  # the offsets see one rock: both blocks vote for (15, 15)
+    cols = np.arange(32)
+    # the interior distance peaks inside each block and dips where they meet (14 | 15)
+    profile = np.where(cols < 15, 1 - np.abs(cols - 9.5) / 5.5, 1 - np.abs(cols - 20) / 5.5)
+    distance = np.where(instances >= 0, np.clip(profile, 0.0, 1.0)[None, :], 0.0)
+    planes = edge_planes(instances, [(15, 15)], 32.0, boundary=np.zeros((32, 32), bool),
+                         distance=distance)
+    model = edge_model(tmp_path / "distance.onnx", planes, metres_per_pixel=RES)
+    result = BevSegmenter(_config(tmp_path, model, 'grouping = "distance"\n')).segment(
+        _cloud(points))
+    assert len(result.rocks) == 2
+    assert _agreement(result.labels, truth) == 1.0
+    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
+    plain = edge_model(tmp_path / "plain.onnx", planes[:, :5], metres_per_pixel=RES)
+    assert "grouping = 'distance' needs a model with the interior-distance plane" in \
+        _refusal(tmp_path, plain, 'grouping = "distance"\n')
+
+
+def test_distance_targets_peak_in_each_instance_and_fall_to_where_it_ends() -> None:
+    from edge.learning.bev_data import interior_distance, targets
+
+    instances = np.full((7, 13), -1, dtype=np.int32)
+    instances[1:6, 1:6] = 0  # 5 x 5
+    instances[1:6, 6:11] = 1  # 5 x 5, touches 0 along columns 5 | 6
+    instances[0, 12] = 2  # one pixel
+    distance = interior_distance(instances)
+    assert distance[instances < 0].sum() == 0.0
+    assert distance[3, 3] == 1.0 and distance[3, 8] == 1.0 and distance[0, 12] == 1.0
+    # one pixel from the edge, the shared one as from the background: a third of the core
+    assert distance[3, 5] == pytest.approx(1 / 3) and distance[3, 6] == pytest.approx(1 / 3)
+    assert distance[1, 3] == pytest.approx(1 / 3) and distance[2, 3] == pytest.approx(2 / 3)
+    planes = targets(instances, RES, boundary=True, distance=True, weights=True)
+    assert planes.shape == (7, 7, 13) and np.array_equal(planes[5], distance)
+
+
 def test_boundary_targets_mark_where_instances_touch_not_where_background_begins() -> None:
     from edge.learning.bev_data import instance_boundaries, targets
 

@@ -40,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "instance alike (instance) or a pixel by 1/sqrt(its "
                              "instance's size) (sqrt); the last two more where "
                              "instances touch")
+    parser.add_argument("--distance", action="store_true",
+                        help="bev: also learn each pixel's distance inside its instance "
+                             "(the distance plane, for pipeline.bev.grouping = "
+                             "'distance')")
     parser.add_argument("--widths", type=_widths, default=None,
                         help="the network's channels per level, e.g. 8,16,32,64,128 (each "
                              "level halves the image; default: bev 8,16,32,64, image "
@@ -83,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
         task = BevTraining(config, TrainBevSettings(resolution_m=args.resolution,
                                                     offset_weights=args.offset_weights,
+                                                    distance=args.distance,
                                                     **shared))
     try:
         card = train(task)

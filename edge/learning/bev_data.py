@@ -10,7 +10,11 @@ A model that also has the `boundary` plane (`BOUNDARY_OUTPUTS`) learns where an 
 touches another: a pixel whose 3 x 3 neighbourhood holds a pixel of another instance
 (background does not count: the foreground plane draws that edge). Touching boulders
 are told apart by the valley between them, which a few convolutions see, where an
-offset must reach the centre of a rock up to 25 pixels away.
+offset must reach the centre of a rock up to 25 pixels away. A model that also has the
+`distance` plane (`DISTANCE_OUTPUTS`) learns each pixel's distance to the nearest pixel
+outside its instance (`interior_distance`), over the largest in the instance: 1 at every
+instance's innermost pixel, whatever its size, falling to the edge it shares with a
+neighbour, so the cores of touching rocks stand apart (a deep watershed's energy).
 
 The offsets' loss weighs each pixel by `offset_weights`: by its instance's size to the
 power `size_power` (1: every instance alike in total, its pixels share one weight
@@ -86,16 +90,21 @@ def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, 
 
 
 def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
-            weights: bool = False, size_power: float = 1.0) -> np.ndarray:
+            weights: bool = False, size_power: float = 1.0, distance: bool = False
+            ) -> np.ndarray:
     """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS);
-    with `boundary` the instance-boundary plane next (BOUNDARY_OUTPUTS); with `weights`
-    the offsets' weights (`offset_weights` with `size_power`) last, a plane no model
+    with `boundary` the instance-boundary plane next (BOUNDARY_OUTPUTS), with `distance`
+    as well the interior distance after it (DISTANCE_OUTPUTS); with `weights` the
+    offsets' weights (`offset_weights` with `size_power`) last, a plane no model
     predicts."""
     rows, cols = instances.shape
-    out = np.zeros((4 + boundary + weights, rows, cols), dtype=np.float32)
+    distance = distance and boundary
+    out = np.zeros((4 + boundary + distance + weights, rows, cols), dtype=np.float32)
     out[0] = instances >= 0
     if boundary:
         out[4] = instance_boundaries(instances)
+    if distance:
+        out[5] = interior_distance(instances)
     if weights:
         out[-1] = offset_weights(instances, size_power)
     sigma = max(CENTRE_SIGMA_M / resolution_m, 1.0)
@@ -140,6 +149,48 @@ def offset_weights(instances: np.ndarray, size_power: float = 1.0) -> np.ndarray
     out[near] *= FOCUS_WEIGHT
     out[inside] /= out[inside].mean()
     return out
+
+
+def interior_distance(instances: np.ndarray) -> np.ndarray:
+    """H x W float32 in 0..1, 0 on background: each instance pixel's Euclidean distance
+    to the nearest pixel not of its instance (background, another instance, or beyond
+    the image), over the largest such distance in its instance."""
+    out = np.zeros(instances.shape, dtype=np.float32)
+    labels = np.pad(instances.astype(np.int32), 1, constant_values=-1)
+    for k, (rows, cols) in enumerate(_instance_boxes(labels)):
+        if rows is None:
+            continue
+        window = (slice(rows.start - 1, rows.stop + 1), slice(cols.start - 1, cols.stop + 1))
+        mine = (labels[window] == k).astype(np.uint8)
+        dist = cv2.distanceTransform(mine, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        top = float(dist.max())
+        if top > 0:
+            inner = out[rows.start - 1:rows.stop - 1, cols.start - 1:cols.stop - 1]
+            here = mine[1:-1, 1:-1] > 0
+            inner[here] = dist[1:-1, 1:-1][here] / top
+    return out
+
+
+def _instance_boxes(labels: np.ndarray) -> list[tuple[slice | None, slice | None]]:
+    """Per label 0..max of `labels` (-1 none), the bounding rows and columns (None for a
+    label without pixels)."""
+    count = int(labels.max()) + 1 if labels.size else 0
+    rr, cc = np.nonzero(labels >= 0)
+    found = labels[rr, cc]
+    boxes: list[tuple[slice | None, slice | None]] = [(None, None)] * count
+    if count == 0:
+        return boxes
+    low_r, low_c = np.full(count, labels.shape[0]), np.full(count, labels.shape[1])
+    high_r, high_c = np.full(count, -1), np.full(count, -1)
+    np.minimum.at(low_r, found, rr)
+    np.maximum.at(high_r, found, rr)
+    np.minimum.at(low_c, found, cc)
+    np.maximum.at(high_c, found, cc)
+    for k in range(count):
+        if high_r[k] >= 0:
+            boxes[k] = (slice(int(low_r[k]), int(high_r[k]) + 1),
+                        slice(int(low_c[k]), int(high_c[k]) + 1))
+    return boxes
 
 
 def instance_boundaries(instances: np.ndarray, reach_px: int = 1) -> np.ndarray:

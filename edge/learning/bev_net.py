@@ -20,6 +20,8 @@ OFFSET_WEIGHT = 10.0
 #: the boundary plane's BCE, its rare positives (a few % of the pixels) weighted up
 BOUNDARY_WEIGHT = 2.0
 BOUNDARY_POSITIVE_WEIGHT = 4.0
+#: L1 of the sigmoid interior-distance plane on the foreground
+DISTANCE_WEIGHT = 10.0
 
 
 def _block(inputs: int, outputs: int) -> nn.Sequential:
@@ -78,7 +80,8 @@ def bev_loss(output: torch.Tensor, target: torch.Tensor, *, fg_weight: float = 1
     foreground offsets (`weighted`: weighed by the target's last plane,
     `bev_data.offset_weights`; else each foreground pixel alike); with a boundary plane
     in both, + `BOUNDARY_WEIGHT` x its BCE with the positives weighted
-    `BOUNDARY_POSITIVE_WEIGHT`."""
+    `BOUNDARY_POSITIVE_WEIGHT`; with the interior-distance plane in both, +
+    `DISTANCE_WEIGHT` x the L1 of its sigmoid on the foreground."""
     fg_logit, centre_logit, offsets = output[:, 0], output[:, 1], output[:, 2:4]
     fg, heat, offset_target = target[:, 0], target[:, 1], target[:, 2:4]
     fg_loss = nn.functional.binary_cross_entropy_with_logits(fg_logit, fg)
@@ -90,4 +93,7 @@ def bev_loss(output: torch.Tensor, target: torch.Tensor, *, fg_weight: float = 1
         positive = torch.tensor(BOUNDARY_POSITIVE_WEIGHT, dtype=output.dtype)
         loss = loss + BOUNDARY_WEIGHT * nn.functional.binary_cross_entropy_with_logits(
             output[:, 4], target[:, 4], pos_weight=positive)
+    if output.shape[1] > 5 and target.shape[1] > 5 + weighted:
+        distance = (torch.sigmoid(output[:, 5]) - target[:, 5]).abs() * fg
+        loss = loss + DISTANCE_WEIGHT * distance.sum() / fg.sum().clamp(min=1.0)
     return loss

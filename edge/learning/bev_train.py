@@ -29,7 +29,7 @@ from edge.learning.bev_data import (
     simulated_samples,
 )
 from edge.learning.bev_eval import PaperMetrics
-from edge.learning.bev_net import bev_loss
+from edge.learning.bev_net import DISTANCE_WEIGHT, bev_loss
 from edge.learning.scenes import EVALUATION, SceneSpec, make_scene
 from edge.learning.trainer import Batcher
 from edge.learning.training_run import (
@@ -40,7 +40,7 @@ from edge.learning.training_run import (
     TrainSettings,
 )
 from edge.perception.bev import CHANNELS, grid_from_config
-from edge.perception.instance_decode import BOUNDARY_OUTPUTS
+from edge.perception.instance_decode import BOUNDARY_OUTPUTS, DISTANCE_OUTPUTS
 
 INTENSITY_DROPOUT = 0.2
 #: `--offset-weights` other than "area": the power of the instance's size a pixel's
@@ -62,6 +62,8 @@ class TrainBevSettings(TrainSettings):
     #: `bev_data.offset_weights`, each instance alike ("instance") or a pixel by one
     #: over the square root of its instance's size ("sqrt")
     offset_weights: str = "area"
+    #: also the interior-distance plane (`DISTANCE_OUTPUTS`, grouping "distance")
+    distance: bool = False
 
 
 class BevTraining(TrainingTask):
@@ -76,6 +78,7 @@ class BevTraining(TrainingTask):
         self.weighted = settings.offset_weights in SIZE_POWERS
         self.size_power = SIZE_POWERS.get(settings.offset_weights, 1.0)
         self.spec = SceneSpec()
+        self.outputs = DISTANCE_OUTPUTS if settings.distance else BOUNDARY_OUTPUTS
 
     def samples(self, indices: range) -> Sequence[Sample]:
         s = self.settings
@@ -86,23 +89,26 @@ class BevTraining(TrainingTask):
                 ) -> tuple[Batcher, Batcher]:
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
         resolution_m, weights, power = self.grid.resolution_m, self.weighted, self.size_power
+        distance = self.settings.distance
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
                             intensity, INTENSITY_DROPOUT, boundary=True, weights=weights,
-                            size_power=power),
+                            size_power=power, distance=distance),
                 CropBatches(val, resolution_m, None, False, multiple, boundary=True,
-                            weights=weights, size_power=power))
+                            weights=weights, size_power=power, distance=distance))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return bev_loss(output, target, weighted=self.weighted)
 
     def card_trained(self) -> dict[str, Any]:
+        extra = ({"distance_loss": f"{DISTANCE_WEIGHT:g} x L1 of the sigmoid on the "
+                                   f"foreground"} if self.settings.distance else {})
         if not self.weighted:
-            return {"offset_loss": "L1, every foreground pixel alike"}
+            return {"offset_loss": "L1, every foreground pixel alike", **extra}
         share = ("each instance alike" if self.size_power == 1.0 else
                  f"a pixel by its instance's size to the power -{self.size_power:g}")
         return {"offset_loss": (f"L1, {share} (under {MIN_WEIGHED_PX} px as "
                                 f"{MIN_WEIGHED_PX}), x{FOCUS_WEIGHT:g} within "
-                                f"{FOCUS_REACH_PX} px of another instance")}
+                                f"{FOCUS_REACH_PX} px of another instance"), **extra}
 
     def export_size(self, train: Sequence[Sample], multiple: int) -> tuple[int, int]:
         rows, cols = self.grid.shape

@@ -80,15 +80,16 @@ class CropBatches:
     the heatmap's Gaussian sized for `resolution_m` per pixel), made on demand. With
     `augment`: a random quarter turn, a flip half the time, and plane `blank_plane`
     zeroed with probability `blank_probability`. Samples are cut to `crop_px` squares
-    at random, or (None) padded whole to a multiple of `multiple`. `boundary` and
-    `weights` add those target planes (`bev_data.targets`, the weights with
+    at random, or (None) padded whole to a multiple of `multiple`. `boundary`,
+    `distance` and `weights` add those target planes (`bev_data.targets`, the weights with
     `size_power`), made on the whole image before the crop, so a rock the crop cuts
     keeps its whole size's weight."""
 
     def __init__(self, samples: Sequence[Sample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, blank_plane: int | None = None,
                  blank_probability: float = 0.0, boundary: bool = False,
-                 weights: bool = False, size_power: float = 1.0) -> None:
+                 weights: bool = False, size_power: float = 1.0,
+                 distance: bool = False) -> None:
         self.samples = samples
         self.resolution_m = resolution_m
         self.crop_px = crop_px
@@ -99,6 +100,7 @@ class CropBatches:
         self.boundary = boundary
         self.weights = weights
         self.size_power = size_power
+        self.distance = distance
 
     def __call__(self, chosen: Sequence[int], rng: np.random.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,7 +140,7 @@ class CropBatches:
         """The target planes of `sample`, whose instance map turned `turns` quarter turns
         (np.rot90) and then, if `flipped`, mirrored left to right is `instances`."""
         return targets(instances, self.resolution_m, self.boundary, self.weights,
-                       self.size_power)
+                       self.size_power, self.distance)
 
     def _crop(self, image: np.ndarray, goal: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -168,7 +170,7 @@ class TrainingTask(ABC):
     #: the card's metrics on the command's last line
     headline: ClassVar[tuple[str, ...]]
     #: the model's output planes, in order (the card's `outputs`)
-    outputs: ClassVar[tuple[str, ...]] = EDGE_OUTPUTS
+    outputs: tuple[str, ...] = EDGE_OUTPUTS
 
     def __init__(self, config: Config, settings: TrainSettings) -> None:
         self.config = config

@@ -3,8 +3,8 @@
     fused cloud -> `bev.project` (height, intensity, density; the inverse point map)
                 -> ONNX model (onnxruntime, one session for the process's life)
                 -> instance map (`instance_decode`, by the card's `format`; an `edge`
-                   model's by centres and offsets, or by its boundary plane when
-                   `[pipeline.bev] grouping = "boundary"`)
+                   model's by centres and offsets, or by its boundary plane or its
+                   interior-distance plane when `[pipeline.bev] grouping` says so)
                 -> each point takes its pixel's instance, or below the pixel's top
                    layer the nearest top-layer point's (`mask_refine`)
                 -> rocks (`centroids` V2 or V1)
@@ -31,15 +31,19 @@ from edge.perception.bev import CHANNELS, grid_from_config, project
 from edge.perception.centroids import rocks_v1, rocks_v2
 from edge.perception.instance_decode import (
     BOUNDARY_OUTPUTS,
+    DISTANCE_OUTPUTS,
     EDGE_OUTPUTS,
     decode_edge,
     decode_edge_boundaries,
+    decode_edge_distance,
     decode_ultralytics_seg,
 )
 from edge.perception.mask_refine import refine_labels
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "bev.onnx"
 CLASSES = ("rock",)
+#: the output planes an `edge`-format card may name
+EDGE_FORMATS = (EDGE_OUTPUTS, BOUNDARY_OUTPUTS, DISTANCE_OUTPUTS)
 
 
 def model_path(config: Config) -> Path:
@@ -73,14 +77,19 @@ class BevSegmenter:
                                 f"segmentation (edge, ultralytics-seg)")
             if card.format == "edge" and card.offset_scale_px is None:
                 raise CardError(f"{path}: an edge-format card needs offset_scale_px")
-            if card.format == "edge" and card.outputs not in ((), EDGE_OUTPUTS, BOUNDARY_OUTPUTS):
+            if card.format == "edge" and card.outputs not in ((), *EDGE_FORMATS):
                 raise CardError(f"{path}: an edge-format card's outputs are "
-                                f"{list(EDGE_OUTPUTS)} or {list(BOUNDARY_OUTPUTS)}, not "
+                                f"{' or '.join(str(list(o)) for o in EDGE_FORMATS)}, not "
                                 f"{list(card.outputs)}")
             if (card.format == "edge" and params.grouping == "boundary"
-                    and card.outputs != BOUNDARY_OUTPUTS):
+                    and "boundary" not in card.outputs):
                 raise CardError(f"{path}: pipeline.bev.grouping = 'boundary' needs a model "
                                 f"with the boundary plane (outputs {list(BOUNDARY_OUTPUTS)})")
+            if (card.format == "edge" and params.grouping == "distance"
+                    and card.outputs != DISTANCE_OUTPUTS):
+                raise CardError(f"{path}: pipeline.bev.grouping = 'distance' needs a model "
+                                f"with the interior-distance plane (outputs "
+                                f"{list(DISTANCE_OUTPUTS)})")
         except CardError as exc:
             raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self.card: ModelCard = card
@@ -119,6 +128,11 @@ class BevSegmenter:
                                                foreground_min=params.foreground_min,
                                                boundary_max=params.boundary_max,
                                                min_pixels=params.min_mask_pixels)
+        elif self.card.format == "edge" and params.grouping == "distance":
+            instances = decode_edge_distance(outputs[0][0], occupied,
+                                             foreground_min=params.foreground_min,
+                                             distance_min=params.distance_min,
+                                             min_pixels=params.min_mask_pixels)
         elif self.card.format == "edge":
             instances = decode_edge(outputs[0][0], occupied,
                                     foreground_min=params.foreground_min,

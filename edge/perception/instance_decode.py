@@ -10,7 +10,13 @@ grouped by it instead (`decode_edge_boundaries`): the foreground away from bound
 (probability under `boundary_max`) falls into 4-connected pieces, one instance each,
 and the rest of the foreground joins them by a watershed on the boundary probability
 (the least boundary-like pixel next to a piece first), so an instance is one connected
-piece and two rocks meet where the model sees the edge between them.
+piece and two rocks meet where the model sees the edge between them. A model with the
+sixth, interior-distance plane (`DISTANCE_OUTPUTS`: each pixel's distance to its
+instance's edge over the instance's largest, 1 at its innermost pixel) may be grouped by
+that (`decode_edge_distance`): the foreground over `distance_min` falls into 4-connected
+cores, one instance each, and the rest joins them by the watershed on the distance (the
+innermost pixel next to a core first), so touching rocks part where the distance between
+their cores is lowest, whatever their sizes.
 
 `ultralytics-seg` (an Ultralytics YOLOv8/YOLO11 segmentation export, decoded here
 without Ultralytics): output 0 is 1 x (4 + classes + M) x N (box centre x, y, width,
@@ -36,6 +42,8 @@ import numpy as np
 EDGE_OUTPUTS = ("foreground", "centre", "offset_row", "offset_col")
 #: ... and of one with the instance-boundary plane after them
 BOUNDARY_OUTPUTS = (*EDGE_OUTPUTS, "boundary")
+#: ... and of one with the interior-distance plane after those
+DISTANCE_OUTPUTS = (*BOUNDARY_OUTPUTS, "distance")
 PEAK_WINDOW_PX = 5
 NMS_IOU = 0.7
 MASK_THRESHOLD = 0.5
@@ -80,10 +88,32 @@ def decode_edge_boundaries(planes: np.ndarray, occupied: np.ndarray, *,
     planes = planes[:, :rows, :cols]
     foreground = (_sigmoid(planes[0]) > foreground_min) & occupied
     boundary = _sigmoid(planes[4].astype(np.float64))
-    interior = (foreground & (boundary < boundary_max)).astype(np.uint8)
-    _, pieces = cv2.connectedComponents(interior, connectivity=4)
+    return _grow_cores(foreground & (boundary < boundary_max), foreground, boundary,
+                       min_pixels)
+
+
+def decode_edge_distance(planes: np.ndarray, occupied: np.ndarray, *,
+                         foreground_min: float, distance_min: float, min_pixels: int
+                         ) -> np.ndarray:
+    """Instance map of an `edge` model's 6 x H x W output (`DISTANCE_OUTPUTS`), grouped by
+    its interior-distance plane; only `occupied` pixels can be foreground. A piece of
+    foreground without any pixel over `distance_min` is an instance of its own."""
+    rows, cols = occupied.shape
+    planes = planes[:, :rows, :cols]
+    foreground = (_sigmoid(planes[0]) > foreground_min) & occupied
+    distance = _sigmoid(planes[5].astype(np.float64))
+    return _grow_cores(foreground & (distance > distance_min), foreground, -distance,
+                       min_pixels)
+
+
+def _grow_cores(cores: np.ndarray, foreground: np.ndarray, cost: np.ndarray,
+                min_pixels: int) -> np.ndarray:
+    """The 4-connected pieces of `cores` (within `foreground`) as instances, the rest of
+    the foreground joined to them by the watershed on `cost` (the lowest first); a piece
+    of foreground no core reaches becomes an instance of its own."""
+    _, pieces = cv2.connectedComponents(cores.astype(np.uint8), connectivity=4)
     seeds = pieces.astype(np.int32) - 1
-    instances = _watershed(seeds, foreground, boundary)
+    instances = _watershed(seeds, foreground, cost)
     left = (foreground & (instances < 0)).astype(np.uint8)
     if left.any():
         _, rest = cv2.connectedComponents(left, connectivity=4)
