@@ -67,7 +67,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from loop_trace import LoopTrace, install, summarize  # noqa: E402
-from machine import describe_machine  # noqa: E402
+from machine import describe_machine, machine_identity  # noqa: E402
 
 from edge.config import Config, load_config  # noqa: E402
 from edge.metrics import DROP_REASONS, STAGES  # noqa: E402
@@ -557,6 +557,7 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         lat, aimed = np.array([np.nan]), np.array([True])
     return {
         "machine": describe_machine(),
+        "machine_identity": machine_identity(),
         "priority": priority(),
         "duration_s": args.duration,
         "sensors": {name: s.rate_hz for name, s in config.sensors.items()},
@@ -740,7 +741,8 @@ def main(argv: list[str] | None = None) -> None:
     document = {"command": " ".join(["benchmarks/bench_service.py",
                                      *(argv if argv is not None else sys.argv[1:])]),
                 "commit": checked_out, "started": begun,
-                "machine": describe_machine(), "priority": priority(), "modes": modes,
+                "machine": describe_machine(), "machine_identity": machine_identity(),
+                "priority": priority(), "modes": modes,
                 "summary": {mode: summary(result) for mode, result in modes.items()}}
     text = json.dumps(document if args.mode == "both" else modes[args.mode], indent=2)
     print(json.dumps(document["summary"], indent=2))

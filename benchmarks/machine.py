@@ -1,4 +1,5 @@
-"""One line naming the machine a benchmark ran on, for the figures the docs quote.
+"""The machine a benchmark ran on, for the figures the docs quote: one line (CPU, cores,
+load) and, where runs on different machines must be told apart, its identity.
 
 The benchmarks run as scripts (`python benchmarks/bench_X.py`), so this module
 is imported from the script's own directory.
@@ -7,6 +8,8 @@ is imported from the script's own directory.
 from __future__ import annotations
 
 import os
+import platform
+import time
 from pathlib import Path
 
 
@@ -24,3 +27,34 @@ def describe_machine() -> str:
     """CPU model, core count and load average: the noisy 2-core machines need all three."""
     load = " ".join(f"{value:.1f}" for value in os.getloadavg())
     return f"{cpu_model()}, {os.cpu_count()} CPUs, load average {load}"
+
+
+def _first_line(path: str) -> str | None:
+    try:
+        return Path(path).read_text().strip() or None
+    except OSError:
+        return None
+
+
+def boot_time_utc() -> str | None:
+    """When the kernel booted (/proc/stat's btime), as UTC ISO 8601; None if unknown."""
+    try:
+        for line in Path("/proc/stat").read_text().splitlines():
+            if line.startswith("btime "):
+                return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(line.split()[1])))
+    except OSError:
+        pass
+    return None
+
+
+def machine_identity() -> dict[str, str | int | None]:
+    """What tells one machine (or one boot of it) from another: the CPU model string and
+    core count, the kernel release, /etc/machine-id (fixed per installed system: two runs
+    with different ids ran on different systems, equal ids on the same one or a cloned
+    image) and the kernel's boot id with the boot time (new at every boot). The model
+    string alone cannot: the development VMs all report the same one. None where a
+    file is missing (a container may lack /etc/machine-id)."""
+    return {"cpu_model": cpu_model(), "cpus": os.cpu_count(), "kernel": platform.release(),
+            "machine_id": _first_line("/etc/machine-id"),
+            "boot_id": _first_line("/proc/sys/kernel/random/boot_id"),
+            "booted": boot_time_utc()}
