@@ -364,6 +364,8 @@ class ImageConfig(Section):
     threads: Annotated[int, Field(ge=1, le=64)] = 1  # onnxruntime intra-op threads
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.5
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
+    #: a centre is the heatmap's maximum over this many model pixels a side (odd)
+    peak_window: Annotated[int, Field(ge=1, le=31)] = 9
     min_mask_pixels: Annotated[int, Field(ge=1)] = 20  # at the model's resolution
     boxes: Literal["masks", "votes"] = "masks"  # masks' bounding boxes | the box planes' votes
     lift: Literal["box", "mask"] = "box"  # a detection's points: its box (paper) | mask
@@ -372,6 +374,12 @@ class ImageConfig(Section):
     break_point: Literal["centroid", "planner"] = "centroid"  # paper | flat-patch search
     normal_points: Annotated[int, Field(ge=3)] = 1000  # nearest points of the normal's RANSAC
     order: Literal["depth", "planner"] = "depth"  # nearest the camera first | planner's
+
+    @model_validator(mode="after")
+    def _check(self) -> ImageConfig:
+        if self.peak_window % 2 == 0:
+            raise ValueError("peak_window must be odd")
+        return self
 
 
 class PipelineConfig(Section):

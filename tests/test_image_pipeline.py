@@ -69,6 +69,24 @@ def test_decoded_boxes_cover_each_instance_but_its_strays_scaled_back_best_first
     assert (found.instances == 1).sum() == 24 and found.instances[0, 15] == -1
 
 
+def test_a_wider_peak_window_keeps_one_centre_for_a_long_rock_and_must_be_odd(tmp_path):
+    from edge.config import ConfigError, load_config
+
+    planes = np.full((4, 8, 20), -10.0, dtype=np.float32)
+    planes[0, 2:6, 2:16] = 10.0  # one long rock
+    planes[1, 3, 5], planes[1, 4, 11] = 2.0, 1.0  # two bumps of its heatmap, 6 pixels apart
+    planes[2:] = 0.0
+    counts = [len(decode_detections(planes, scale=(4.0, 4.0), foreground_min=0.5,
+                                    centre_min=0.2, offset_scale_px=32.0, min_pixels=4,
+                                    peak_window_px=window).boxes) for window in (5, 9, 13)]
+    assert counts == [2, 2, 1]
+    site = tmp_path / "site.toml"
+    site.write_text("[pipeline.image]\npeak_window = 8\n")
+    with pytest.raises(ConfigError, match="peak_window must be odd"):
+        load_config(site)
+    assert load_config(None).pipeline.image.peak_window == 9
+
+
 def test_box_targets_turn_and_flip_with_their_picture():
     instances = np.full((7, 11), -1)
     instances[1:4, 2:9] = 0

@@ -179,7 +179,8 @@ class ImageTraining(TrainingTask):
         detector = ImageDetector(model, threads=params.threads,
                                  foreground_min=params.foreground_min,
                                  centre_min=params.centre_min,
-                                 min_pixels=params.min_mask_pixels, boxes=params.boxes)
+                                 min_pixels=params.min_mask_pixels, boxes=params.boxes,
+                                 peak_window_px=params.peak_window)
         counts = DetectionCounts()
         for i in range(scenes):
             sample = simulated_sample(self.config, ImageSpec(), seed, TEST_INDEX_BASE + i)

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from edge.learning.card import CardError, ModelCard, check_input, cpu_session, read_card
-from edge.perception.instance_decode import EDGE_OUTPUTS, decode_edge
+from edge.perception.instance_decode import EDGE_OUTPUTS, PEAK_WINDOW_PX, decode_edge
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "image.onnx"
 #: a folded input's block side (picture pixels per model pixel)
@@ -76,7 +76,8 @@ class ImageDetector:
 
     def __init__(self, path: Path, *, threads: int = 1, foreground_min: float = 0.5,
                  centre_min: float = 0.2, min_pixels: int = 6,
-                 boxes: Literal["masks", "votes"] = "votes") -> None:
+                 boxes: Literal["masks", "votes"] = "votes",
+                 peak_window_px: int = PEAK_WINDOW_PX) -> None:
         card = read_card(path)
         spec = card.input
         check_input(card, path, task="image-detect", channels=CHANNELS,
@@ -100,6 +101,7 @@ class ImageDetector:
         self._foreground_min = foreground_min
         self._centre_min = centre_min
         self._min_pixels = min_pixels
+        self._peak_window_px = peak_window_px
         self._votes = boxes == "votes"
         self._session = cpu_session(path, threads)
         self._input = self._session.get_inputs()[0].name
@@ -118,7 +120,8 @@ class ImageDetector:
                                  foreground_min=self._foreground_min,
                                  centre_min=self._centre_min,
                                  offset_scale_px=float(self.card.offset_scale_px or 1.0),
-                                 min_pixels=self._min_pixels, votes=self._votes)
+                                 min_pixels=self._min_pixels, votes=self._votes,
+                                 peak_window_px=self._peak_window_px)
 
 
 def network_input(picture: np.ndarray, channels: tuple[str, ...], size: tuple[int, int]
@@ -230,7 +233,8 @@ def _fine_box(fine_logits: np.ndarray, instances: np.ndarray, k: int, rr: np.nda
 
 def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
                       foreground_min: float, centre_min: float, offset_scale_px: float,
-                      min_pixels: int, votes: bool = True) -> Detections:
+                      min_pixels: int, votes: bool = True,
+                      peak_window_px: int = PEAK_WINDOW_PX) -> Detections:
     """Detections from an `edge` model's 4 x h x w planes, 8 with the box planes or 24
     with the fine foreground too (FINE_OUTPUTS): boxes voted by the box planes when
     there are any and `votes`, else the bounds of each instance's pixels, the
@@ -239,7 +243,8 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
     rows, cols = planes.shape[1:]
     instances = decode_edge(planes[:4], np.ones((rows, cols), dtype=bool),
                             foreground_min=foreground_min, centre_min=centre_min,
-                            offset_scale_px=offset_scale_px, min_pixels=min_pixels)
+                            offset_scale_px=offset_scale_px, min_pixels=min_pixels,
+                            peak_window_px=peak_window_px)
     count = int(instances.max()) + 1 if instances.size else 0
     boxes = np.empty((count, 4))
     scores = np.empty(count)

@@ -87,7 +87,8 @@ class ImageSegmenter:
                                           foreground_min=params.foreground_min,
                                           centre_min=params.centre_min,
                                           min_pixels=params.min_mask_pixels,
-                                          boxes=params.boxes)
+                                          boxes=params.boxes,
+                                          peak_window_px=params.peak_window)
         except CardError as exc:
             raise ConfigError(f"config key pipeline.image.model: {exc}") from None
         self.model_path = path

@@ -3,7 +3,8 @@
 `edge` (the project's own network): one output, 4 x H x W planes (`EDGE_OUTPUTS`):
 foreground and centre-heatmap logits, offsets (row, col) from each pixel to its
 instance's centre in units of the card's `offset_scale_px`. Centres are heatmap peaks
-(the maximum of their 5 x 5 neighbourhood, at least `centre_min`); every foreground
+(the maximum of their 5 x 5 neighbourhood, or `peak_window_px`'s, at least
+`centre_min`); every foreground
 pixel joins the centre nearest to where its offset points (Panoptic-DeepLab's
 grouping). A model with the fifth, instance-boundary plane (`BOUNDARY_OUTPUTS`) may be
 grouped by it instead (`decode_edge_boundaries`): the foreground away from boundaries
@@ -54,14 +55,16 @@ def _sigmoid(values: np.ndarray) -> np.ndarray:
 
 
 def decode_edge(planes: np.ndarray, occupied: np.ndarray, *, foreground_min: float,
-                centre_min: float, offset_scale_px: float, min_pixels: int) -> np.ndarray:
+                centre_min: float, offset_scale_px: float, min_pixels: int,
+                peak_window_px: int = PEAK_WINDOW_PX) -> np.ndarray:
     """Instance map of an `edge` model's 4 x H x W output; only `occupied` pixels (those
-    with points) can be foreground."""
+    with points) can be foreground. A wider `peak_window_px` (odd) keeps one centre
+    where a long rock's heatmap has two bumps, and may merge two small rocks'."""
     rows, cols = occupied.shape
     planes = planes[:, :rows, :cols]
     foreground = (_sigmoid(planes[0]) > foreground_min) & occupied
     heat = _sigmoid(planes[1]).astype(np.float32)
-    kernel = np.ones((PEAK_WINDOW_PX, PEAK_WINDOW_PX), np.uint8)
+    kernel = np.ones((peak_window_px, peak_window_px), np.uint8)
     peaks = (heat >= cv2.dilate(heat, kernel)) & (heat >= centre_min)
     instances = np.full((rows, cols), -1, dtype=np.int32)
     peak_r, peak_c = np.nonzero(peaks)
