@@ -69,6 +69,20 @@ def test_decoded_boxes_cover_each_instance_but_its_strays_scaled_back_best_first
     assert (found.instances == 1).sum() == 24 and found.instances[0, 15] == -1
 
 
+def test_a_detection_without_its_centre_among_its_pixels_is_dropped():
+    planes = np.full((4, 12, 16), -10.0, dtype=np.float32)
+    planes[2:] = 0.0
+    planes[0, 2:6, 2:6] = 10.0   # a rock with its centre
+    planes[1, 4, 4] = 10.0
+    planes[0, 2:6, 10:14] = 10.0  # pixels voting for a centre on the background beside them
+    planes[1, 9, 12] = 10.0
+    planes[2, 2:6, 10:14] = 5 / 32
+    found = decode_detections(planes, scale=(4.0, 4.0), foreground_min=0.5, centre_min=0.2,
+                              offset_scale_px=32.0, min_pixels=4)
+    np.testing.assert_allclose(found.boxes, [[8, 8, 24, 24]])
+    assert set(np.unique(found.instances)) == {-1, 0}
+
+
 def test_a_wider_peak_window_keeps_one_centre_for_a_long_rock_and_must_be_odd(tmp_path):
     from edge.config import ConfigError, load_config
 

@@ -11,7 +11,8 @@ BEV pipeline (foreground, centre heatmap, offsets to the centre;
 outputs are `BOX_OUTPUTS`, and the foreground at the picture's own resolution after
 those in one whose outputs are `FINE_OUTPUTS` (`FINE_PLANES`, folded as the input is).
 Each instance is one detection (pieces under a fifth of its largest are strays and left
-out), its score the highest centre-heatmap value among its pixels. Its box, edges
+out), its score the highest centre-heatmap value among its pixels; one whose score is
+under the decoder's `centre_min` (the centre it joined lies outside it) is dropped. Its box, edges
 exclusive, scaled back to the picture: with box planes, each of its pixels votes for a
 box (the logarithms of the distances from the pixel's centre to the box's left, top,
 right and bottom edges, in model pixels) and each edge is the median of the votes, so a
@@ -265,7 +266,10 @@ def decode_detections(planes: np.ndarray, *, scale: tuple[float, float],
         boxes[k] *= (scale[0], scale[1], scale[0], scale[1])
         scores[k] = heat[rr, cc].max()
     order = np.argsort(-scores, kind="stable")
+    # a detection whose own pixels hold no centre (its centre pixel is background or a
+    # stray piece) is pixels that voted for a centre beside them, not a rock of its own
+    order = order[scores[order] >= centre_min]
     renumber = np.full(count + 1, -1, dtype=np.int32)
-    renumber[order] = np.arange(count, dtype=np.int32)
+    renumber[order] = np.arange(len(order), dtype=np.int32)
     return Detections(boxes[order], scores[order], renumber[instances], scale,
                       None if fine_instances is None else renumber[fine_instances])
