@@ -1,9 +1,14 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
-pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2) for 30 s after a 15-s
-warm-up from its first frame set; its resident memory and its helper processes', read
-from /proc/PID/status, must stay flat after warm-up. A leak of the loop's size (a frame,
-a cloud per frame set) shows within seconds; the slow drift a 30-minute run would show
-is benchmarks/bench_service.py's to measure.
+pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2); its resident memory and
+its helper processes', read from /proc/PID/status, must stay flat after a warm-up. Both
+the warm-up and the span checked after it are counted in frame sets processed as well as
+in seconds: a leak grows with the sets the loop processes, and so does the allocator's
+high-water mark while it settles, so on a loaded machine, where the loop processes a few
+sets a second instead of 30, a warm-up of seconds alone ended before the mark settled
+(the floor rose 30.2 MiB against the 30 allowed). A leak of the loop's size (a cloud of
+tens of thousands of points, about 0.5 MiB, per frame set) still shows: at least
+SPAN_SETS of them exceed the bound. The slow drift a 30-minute run would show is
+benchmarks/bench_service.py's to measure.
 
 The scene is held still (no simulated strikes, no new loads): every new load makes the
 simulator and Open3D build differently sized scenes and trees, which raises the
@@ -26,17 +31,22 @@ from pathlib import Path
 from process_support import rss_mib, spawned_children
 
 ROOT = Path(__file__).resolve().parent.parent
-#: the service's warm-up, from its first frame set processed (perception's allocations
-#: reach their high-water mark over the first sets; on a loaded machine the first set
-#: comes tens of seconds after start), and the span sampled after it
+#: the service's warm-up, from its first frame set processed, at least WARMUP_S and
+#: WARMUP_SETS more sets (perception's allocations reach their high-water mark over the
+#: first sets; on a loaded machine the first set comes tens of seconds after start), and
+#: the span sampled after it, at least SPAN_S and SPAN_SETS sets
 WARMUP_S = 15.0
+WARMUP_SETS = 100
 SPAN_S = 30.0
+SPAN_SETS = 150
 SAMPLE_S = 3.0
 #: the residual worker starts with the first residual and imports Open3D: its floor counts
 #: from the first residual reported, over at least this span (later residuals every 5 s)
 HELPERS_SPAN_S = 24.0
 #: for the first frame set and the first residual (idle priority) on a loaded machine
 FIRST_DEADLINE_S = 180.0
+#: for the whole soak: the warm-up's and the span's frame sets at one or two sets a second
+SOAK_DEADLINE_S = 600.0
 #: allowed rise of the RSS floor (not the peak: allocator noise) from the first to the last
 #: third after warm-up; measured on a still scene: about +11 MiB in 100 s
 GROWTH_LIMIT_MIB = 30.0
@@ -102,26 +112,33 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
         url = f"http://127.0.0.1:{ports[0]}/metrics"
         start = time.monotonic()
         first_set_s = first_residual_s = None
+        warm: tuple[float, float] | None = None  # (s, sets processed) at the warm-up's end
         while True:
             elapsed = time.monotonic() - start
             assert proc.poll() is None, "".join(stderr)
             samples.append((elapsed, rss_mib(proc.pid)))
             helpers.append((elapsed, children_rss_mib(proc.pid)))
             frames.append(sample(url, "rockbreaker_frames_total"))
-            if first_set_s is None and sample(url, "rockbreaker_frame_sets_processed_total"):
+            processed = sample(url, "rockbreaker_frame_sets_processed_total")
+            if first_set_s is None and processed:
                 first_set_s = elapsed
+            if warm is None and first_set_s is not None and (
+                    elapsed >= first_set_s + WARMUP_S and processed >= WARMUP_SETS):
+                warm = (elapsed, processed)
             if first_residual_s is None and math.isfinite(
                     sample(url, "rockbreaker_registration_rmse_meters")):
                 first_residual_s = elapsed
-            if (first_set_s is not None and elapsed >= first_set_s + WARMUP_S + SPAN_S
+            if (warm is not None and elapsed >= warm[0] + SPAN_S
+                    and processed >= warm[1] + SPAN_SETS
                     and first_residual_s is not None
                     and elapsed >= first_residual_s + HELPERS_SPAN_S):
                 break
             started = first_set_s is not None and first_residual_s is not None
             assert started or elapsed < FIRST_DEADLINE_S, \
                 "no frame set or no residual: " + "".join(stderr)
+            assert elapsed < SOAK_DEADLINE_S, \
+                f"{processed:.0f} frame sets processed in {elapsed:.0f} s: " + "".join(stderr)
             time.sleep(SAMPLE_S)
-        processed = sample(url, "rockbreaker_frame_sets_processed_total")
         stalls = sample(url, "rockbreaker_stage_stalls_total")
         residual_m = sample(url, "rockbreaker_registration_rmse_meters")
         proc.send_signal(signal.SIGTERM)
@@ -130,7 +147,7 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
         if proc.poll() is None:
             proc.kill()
     assert status == 0, "".join(stderr)
-    growth = floor_growth_mib(samples, first_set_s + WARMUP_S)
+    growth = floor_growth_mib(samples, warm[0])
     assert growth < GROWTH_LIMIT_MIB, f"RSS floor rose {growth:.0f} MiB: {samples}"
     assert all(mib > 0 for t, mib in helpers if t >= first_set_s), helpers  # the station
     growth = high_water_growth_mib(helpers, first_residual_s)
@@ -139,5 +156,4 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     assert 0.0 < residual_m < 0.02
     # the sensors kept streaming to the end (the rate itself depends on the machine's load)
     assert frames[-1] - frames[-2] > SAMPLE_S * 2
-    assert processed > 10
     assert stalls == 0
