@@ -34,6 +34,7 @@ pair's left camera pose; the default, one pose, keeps the one-pose table reprodu
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import time
@@ -74,12 +75,11 @@ BINS = ("camera height", "baseline", "range", "reflectivity")
 
 
 def stations(config: Config, seed: int | None = None, index: int = 0,
-             exposure_s: float | None = None, exposure_auto: bool = False) -> Config:
-    """`config` with two sensors at one pose: the stereo pair (its `exposure_s`, None:
-    the simulator's, or its auto exposure) and a blaze; at `POSE`, or with a `seed`,
+             exposure_s: float | None = None) -> Config:
+    """`config` with two sensors at one pose: the stereo pair (fixed at `exposure_s`,
+    None: the simulator's auto exposure) and a blaze; at `POSE`, or with a `seed`,
     at the station drawn for scene `index` of it (the site too)."""
-    pair = SimSensorConfig(camera="stereo", rate_hz=15.0, exposure_time_s=exposure_s,
-                           exposure_auto=exposure_auto, **POSE)
+    pair = SimSensorConfig(camera="stereo", rate_hz=15.0, exposure_time_s=exposure_s, **POSE)
     if seed is not None:
         layouts = config.sim.layouts
         if layouts.stereo_baseline_m is None:
@@ -126,11 +126,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="one pose for every scene, or a station drawn per scene "
                              "from [sim.layouts] (default: %(default)s)")
     parser.add_argument("--exposure-s", type=float, default=None,
-                        help="the pair's exposure time (default: the simulator's, 4 ms)")
-    parser.add_argument("--exposure-auto", action="store_true",
-                        help="the pair's exposure set from each scene ([sensors.NAME] "
-                             "exposure_auto)")
+                        help="the pair's exposure time, fixed (default: its auto exposure; "
+                             "0.004: the simulator's fixed exposure)")
+    parser.add_argument("--boulders", metavar="FILE",
+                        help="write one JSON line per boulder, dust level and cloud: its "
+                             "station, range, reflectivity, grey level, the depth's valid and "
+                             "bad fractions on it and its outcome (for breaking misses down)")
     args = parser.parse_args(argv)
+    boulder_lines: list[str] = []
     config = load_config(args.config)
     segmenter = create_segmenter(stations(config))
     engines: dict[tuple[float, str], StereoDepth] = {}
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
             scene = stations(config, args.seed if args.stations == "varied" else None, index,
-                             args.exposure_s, args.exposure_auto)
+                             args.exposure_s)
             pose = sim_pose(scene, "pair")
             world = SimWorld(scene, seed=(args.seed, index))
             reflectivity = {rock.id: rock.reflectivity for rock in world.truth_rocks()
@@ -151,8 +154,11 @@ def main(argv: list[str] | None = None) -> int:
             pair = world.render("pair", pose, seq=index, timestamp_s=0.0, dust=dust)
             tof = world.render("tof", pose, seq=index, timestamp_s=0.0, dust=dust)
             groups = _bins(scene, pair, boulders, reflectivity)
-            seen = _one_to_one(tof, scene, segmenter, boulders, MIN_VISIBLE_POINTS,
-                               groups, stats["tof"], absent_missed=False)
+            seen, tof_score = _one_to_one(tof, scene, segmenter, boulders,
+                                          MIN_VISIBLE_POINTS, groups, stats["tof"],
+                                          absent_missed=False)
+            outcomes = {"tof": _outcomes(tof_score, seen)}
+            measures: dict[str, dict[int, dict]] = {}
             for name in METHODS:
                 entry = stats[name]
                 baseline = scene.sensors["pair"].baseline_m
@@ -180,22 +186,69 @@ def main(argv: list[str] | None = None) -> int:
                 entry["bad"] += int((error > BAD_RELATIVE * truth[valid]).sum())
                 entry["valid"] += int(valid.sum())
                 entry["rock"] += int(rock.sum())
-                _one_to_one(frame, scene, segmenter, seen, 1, groups, entry,
-                            absent_missed=True)
+                _, pair_score = _one_to_one(frame, scene, segmenter, seen, 1, groups, entry,
+                                            absent_missed=True)
+                outcomes[name] = _outcomes(pair_score, seen)
+                measures[name] = _boulder_depth(frame, result, seen)
+            if args.boulders:
+                for boulder in sorted(seen):
+                    line = {"seed": args.seed, "scene": index, "dust": dust,
+                            "boulder": boulder, "reflectivity": reflectivity[boulder],
+                            "baseline_m": scene.sensors["pair"].baseline_m,
+                            "height_m": scene.sensors["pair"].position_m[2]
+                            - scene.site.grate.top_z,
+                            **measures[METHODS[0]][boulder]["common"],
+                            **{f"{name}_{key}": value for name in METHODS
+                               for key, value in measures[name][boulder]["own"].items()},
+                            **{f"{name}_outcome": outcomes[name].get(boulder, "ok")
+                               for name in (*METHODS, "tof")}}
+                    boulder_lines.append(json.dumps(line) + "\n")
         rows.append((dust, stats))
+    if args.boulders:
+        Path(args.boulders).write_text("".join(boulder_lines))
     _print(rows, args)
     return 0
 
 
+def _outcomes(result: Score, boulders: set[int]) -> dict[int, str]:
+    """Each missed boulder of `boulders` -> its miss kind (the others were one-to-one)."""
+    return {boulder: kind for boulder, kind in result.misses if boulder in boulders}
+
+
+def _boulder_depth(frame, result, boulders: set[int]) -> dict[int, dict]:
+    """Per boulder, on its pixels of the rectified left picture: "common" (its pixel
+    count, range, mean grey level and the grey levels' spread over it) and "own" (the
+    depth's valid fraction and bad fraction, error above BAD_RELATIVE of the depth)."""
+    out = {}
+    truth = frame.truth_depth_m
+    grey = result.left.astype(np.float32)
+    for boulder in boulders:
+        mask = frame.truth_ids == boulder
+        pixels = int(mask.sum())
+        depth = result.depth_m[mask]
+        true = truth[mask]
+        valid = np.isfinite(depth) & np.isfinite(true)
+        error = np.abs(depth[valid] - true[valid])
+        out[boulder] = {
+            "common": {"pixels": pixels,
+                       "range_m": float(np.nanmedian(true)) if pixels else float("nan"),
+                       "grey": float(grey[mask].mean()) if pixels else float("nan"),
+                       "grey_std": float(grey[mask].std()) if pixels else float("nan")},
+            "own": {"valid": float(valid.sum() / max(pixels, 1)),
+                    "bad": float((error > BAD_RELATIVE * true[valid]).sum()
+                                 / max(int(valid.sum()), 1))}}
+    return out
+
+
 def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points: int,
                 groups: dict[tuple[str, str], set[int]], entry: dict,
-                absent_missed: bool) -> set[int]:
+                absent_missed: bool) -> tuple[set[int], Score]:
     """Score `frame`'s cloud alone over the `boulders` with `min_points` in it, into
     `entry`'s overall score and its per-bin scores (`groups`: bin -> boulder ids);
     returns those boulders. With `absent_missed`, a boulder of `boulders` with fewer
     points is a miss ("none") instead of a boulder fewer. A bin takes its boulders'
     outcomes in the whole cloud's score (a merge with a boulder of another bin is a
-    miss in both), not a score of its boulders alone."""
+    miss in both), not a score of its boulders alone. Also returns the cloud's score."""
     transforms = {frame.sensor: sim_pose(config, frame.sensor)}
     cloud = fuse(FrameSet(0, {frame.sensor: frame}), transforms, config)
     segmentation = segmenter.segment(cloud)
@@ -209,7 +262,7 @@ def _one_to_one(frame, config: Config, segmenter, boulders: set[int], min_points
     for group, ids_in in groups.items():
         entry["bins"][group] = (entry["bins"].get(group, Score(0, 0, (), ()))
                                 + result.among(ids_in & counted))
-    return scored
+    return scored, result
 
 
 def _median_ms(run, repeat: int, clock=time.perf_counter) -> float:
@@ -226,7 +279,7 @@ def _print(rows: list, args: argparse.Namespace) -> None:
           f"{args.seed}; rock pixels with true depth {DEPTH_BAND_M[0]}-{DEPTH_BAND_M[1]} m; "
           f"times: median over scenes of the median of {args.repeat} runs, 640 x 480; "
           f"config {args.config or 'service.toml'}, stations {args.stations}, exposure "
-          f"{'auto' if args.exposure_auto else args.exposure_s or 'the simulator default'}")
+          f"{args.exposure_s or 'auto'}")
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
           "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms "
           "| CPU ms |")

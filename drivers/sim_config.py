@@ -46,8 +46,9 @@ class SimSensorConfig(SyncedSettings):
     # the blaze settings the simulator models
     exposure_time_s: PositiveFloat | None = None
     #: stereo: the exposure set from the scene each frame, as a camera's auto exposure
-    #: (drivers/sim/stereo_camera.py, `auto_exposure`), instead of exposure_time_s
-    exposure_auto: bool = False
+    #: (drivers/sim/stereo_camera.py, `auto_exposure`); unset: on unless
+    #: exposure_time_s fixes the exposure (a camera's ExposureAuto, off once set)
+    exposure_auto: bool | None = None
     multi_camera_channel: Annotated[int, Field(ge=0, le=3)] | None = None
     confidence_min: Annotated[int, Field(ge=0, le=65535)] = 0
 
@@ -56,6 +57,13 @@ class SimSensorConfig(SyncedSettings):
         if self.exposure_auto and self.camera != "stereo":
             raise ValueError('exposure_auto is a stereo pair\'s setting (camera = "stereo")')
         return self
+
+    @property
+    def auto_exposed(self) -> bool:
+        """Whether a stereo pair's exposure is set from the scene (`exposure_auto`)."""
+        if self.exposure_auto is not None:
+            return self.exposure_auto
+        return self.camera == "stereo" and self.exposure_time_s is None
 
     @property
     def named_serial(self) -> str:

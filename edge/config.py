@@ -505,8 +505,8 @@ class HealthConfig(Section):
     stereo_valid_ratio_clear: Annotated[float, Field(gt=0, le=1)] = 0.75  # a stereo pair's
     bar_noise_clear_m: PositiveFloat = 0.01
     bar_noise_full_m: PositiveFloat = 0.08
-    image_contrast_clear: Annotated[float, Field(gt=0, le=1)] = 0.35  # stereo: clear view's
-    image_texture_clear: Annotated[float, Field(gt=0, le=1)] = 0.0065  # ... grey-level figures
+    image_contrast_clear: Annotated[float, Field(gt=0, le=1)] = 0.57  # stereo: clear view's
+    image_texture_clear: Annotated[float, Field(gt=0, le=1)] = 0.0104  # ... grey-level figures
     sensor_lost_s: Annotated[float, Field(gt=0, le=60.0)] = 1.0
     stage_hang_s: Annotated[float, Field(gt=0, le=60.0)] = 8.0
 

@@ -282,36 +282,45 @@ def test_auto_exposure_puts_the_brightest_pixels_near_full_scale_within_its_rang
         AUTO_PERCENTILE,
         AUTO_RANGE_S,
         AUTO_TARGET,
-        CleanImage,
         ImageModel,
         auto_exposure,
     )
 
     model = ImageModel()
-
-    def image(radiance: np.ndarray) -> CleanImage:
-        flat = np.full(radiance.shape, np.nan, dtype=np.float32)
-        return CleanImage(radiance.astype(np.float32), flat, flat,
-                          np.full(radiance.shape, -1, dtype=np.int32))
-
-    dark = np.linspace(0.0, 0.3, 10_000)
-    exposures = [auto_exposure(image(dark * gain), model) for gain in (1.0, 2.0)]
+    dark = np.linspace(0.0, 0.3, 10_000, dtype=np.float32)
+    exposures = [auto_exposure(dark * gain, model) for gain in (1.0, 2.0)]
     assert exposures[0] == pytest.approx(2 * exposures[1], rel=1e-3)  # half as bright
     top = np.percentile(dark, AUTO_PERCENTILE) * exposures[0] / model.full_scale_exposure_s
     assert top == pytest.approx(AUTO_TARGET, rel=1e-3)
     assert exposures[0] > model.exposure_s  # a dark scene gets more than the fixed 4 ms
-    assert auto_exposure(image(np.zeros(100)), model) == AUTO_RANGE_S[1]
-    assert auto_exposure(image(np.full(100, 50.0)), model) == AUTO_RANGE_S[0]
+    assert auto_exposure(np.zeros(100, np.float32), model) == AUTO_RANGE_S[1]
+    assert auto_exposure(np.full(100, 50.0, np.float32), model) == AUTO_RANGE_S[0]
 
 
-def test_a_pair_with_exposure_auto_is_exposed_from_its_scene(rendered):
-    config, fixed = rendered
-    sensor = config.sensors["cam"].model_copy(update={"exposure_auto": True})
-    auto = config.model_copy(update={"sensors": {"cam": sensor}})
-    frame = SimWorld(auto).render("cam", sim_pose(auto, "cam"), seq=0, timestamp_s=0.0)
-    for picture in (fixed.images["left"], frame.images["left"]):
+def test_picture_noise_is_shot_noise_in_electrons_plus_read_noise():
+    from drivers.sim.stereo_camera import ImageModel
+
+    model = ImageModel(full_well_e=10_200.0, read_noise_e=8.0)  # 40 e- per grey level
+    dark = model.noise_dn(np.float32(0.0))
+    assert dark == pytest.approx(8.0 / 40.0)
+    for signal in (10.0, 100.0, 250.0):  # Poisson: the variance is the electrons
+        assert model.noise_dn(np.float32(signal)) ** 2 - dark ** 2 == pytest.approx(
+            signal / 40.0, rel=1e-5)
+    amplified = ImageModel(full_well_e=10_200.0, read_noise_e=8.0, gain=4.0)  # 10 e-/DN
+    # at one grey level, four times fewer electrons: twice the shot noise
+    assert amplified.noise_dn(np.float32(100.0)) == pytest.approx(
+        np.sqrt(100.0 / 10.0 + (8.0 / 10.0) ** 2))
+
+
+def test_a_pair_is_auto_exposed_unless_its_exposure_is_fixed(rendered):
+    config, auto = rendered  # no exposure_time_s: auto exposure
+    fixed_sensor = config.sensors["cam"].model_copy(update={"exposure_time_s": 0.004})
+    assert config.sensors["cam"].auto_exposed and not fixed_sensor.auto_exposed
+    fixed = config.model_copy(update={"sensors": {"cam": fixed_sensor}})
+    frame = SimWorld(fixed).render("cam", sim_pose(fixed, "cam"), seq=0, timestamp_s=0.0)
+    for picture in (frame.images["left"], auto.images["left"]):
         assert (picture == 255).mean() < 0.05  # the brightest few, not the scene, clip
-    assert np.percentile(frame.images["left"], 98) > np.percentile(fixed.images["left"], 98)
+    assert np.percentile(auto.images["left"], 98) > np.percentile(frame.images["left"], 98)
 
 
 def test_exposure_auto_on_a_simulated_blaze_is_rejected_with_its_key(tmp_path):

@@ -15,9 +15,10 @@ further along the left camera's x axis, parallel to it. They image the same
   in world coordinates, 2 to 12 cm cells, seeded per rock or grate part, so
   texture moves with the rock and both cameras see the same texture) under
   Lambertian shading from a floodlight above the station plus ambient light;
-- exposure (`exposure_time_s`, default 4 ms, or with `exposure_auto` set from
-  the scene: `auto_exposure`) scales the image; read and shot noise, 8-bit
-  quantisation and saturation follow;
+- exposure (set from the scene, `auto_exposure`, as a camera's auto exposure,
+  unless `exposure_time_s` fixes it; 4 ms with `exposure_auto = false` alone)
+  scales the image; the sensor's photon shot noise and read noise, counted in
+  electrons (`ImageModel`), 8-bit quantisation and saturation follow;
 - dust of level L (0..1): haze, the surface seen through a transmission
   exp(-0.5 L r) over the range r blended with a bright airlight (contrast
   loss growing with distance), and speckle, bright motes of dust close to the
@@ -128,11 +129,27 @@ class ImageModel:
     texture_contrast_other: float = 0.35
     texture_cells_m: tuple[float, ...] = (0.02, 0.045, 0.12)
     texture_weights: tuple[float, ...] = (0.45, 0.35, 0.2)
-    read_noise_dn: float = 1.5
-    shot_noise_dn: float = 0.08  # variance per DN of signal
+    #: the sensor in electrons (EMVA 1288's model): full scale (255 DN) holds
+    #: `full_well_e` at unit gain; shot noise is Poisson in the electrons, read noise
+    #: `read_noise_e` electrons; `gain` amplifies both into grey levels
+    full_well_e: float = 10000.0
+    read_noise_e: float = 10.0
+    gain: float = 1.0
     haze_per_m: float = 0.5  # at dust level 1
-    airlight: float = 0.8  # fraction of full scale
+    #: the haze's scattered floodlight, a radiance as the surfaces' (0.8 of full scale
+    #: at the fixed 4 ms): it is light, so it scales with the exposure as they do
+    airlight: float = 1.1
     speckle_fraction: float = 0.015  # at dust level 1
+
+    @property
+    def electrons_per_dn(self) -> float:
+        return self.full_well_e / 255.0 / self.gain
+
+    def noise_dn(self, signal_dn: np.ndarray) -> np.ndarray:
+        """Temporal noise (standard deviation, grey levels) of a pixel at `signal_dn`:
+        photon shot noise (variance = the electrons) and read noise, in grey levels."""
+        per_dn = self.electrons_per_dn
+        return np.sqrt(signal_dn / per_dn + (self.read_noise_e / per_dn) ** 2)
 
 
 @dataclass(frozen=True)
@@ -227,14 +244,27 @@ AUTO_TARGET = 0.9
 AUTO_RANGE_S = (0.001, 0.02)
 
 
-def auto_exposure(image: CleanImage, model: ImageModel) -> float:
-    """The exposure a camera's auto exposure settles on for `image`: its brightest
-    (100 - AUTO_PERCENTILE) % of pixels at AUTO_TARGET of full scale ("expose to the
-    right": the most signal, so the least relative noise on dark rocks, that clips
-    only those few pixels), within AUTO_RANGE_S. Why: at a fixed exposure a dark load
-    lies at 15-25 grey levels, its texture barely above the noise, and the matching
-    fails on it while the grate leaves headroom."""
-    level = float(np.percentile(image.radiance, AUTO_PERCENTILE))
+def hazed_radiance(image: CleanImage, model: ImageModel, dust: float) -> np.ndarray:
+    """The radiance reaching the camera through dust of level `dust`: the surface's
+    through the transmission exp(-haze_per_m dust r) over its range r, the airlight
+    over the rest (the farthest range where nothing is in range)."""
+    if dust <= 0:
+        return image.radiance
+    path = np.nan_to_num(image.range_m, nan=image.range_m[np.isfinite(image.range_m)]
+                         .max(initial=10.0))
+    transmission = np.exp(-model.haze_per_m * dust * path).astype(np.float32)
+    return image.radiance * transmission + np.float32(model.airlight) * (1 - transmission)
+
+
+def auto_exposure(radiance: np.ndarray, model: ImageModel) -> float:
+    """The exposure a camera's auto exposure settles on for a picture of `radiance`
+    (what reaches the camera, haze included: the camera meters its own picture): its
+    brightest (100 - AUTO_PERCENTILE) % of pixels at AUTO_TARGET of full scale
+    ("expose to the right": the most signal, so the least relative noise on dark
+    rocks, that clips only those few pixels), within AUTO_RANGE_S. Why: at a fixed
+    exposure a dark load lies at 15-25 grey levels, its texture barely above the
+    noise, and the matching fails on it while the grate leaves headroom."""
+    level = float(np.percentile(radiance, AUTO_PERCENTILE))
     if level <= 0:
         return AUTO_RANGE_S[1]
     exposure = AUTO_TARGET * model.full_scale_exposure_s / level
@@ -246,13 +276,9 @@ def expose(image: CleanImage, model: ImageModel, exposure_s: float, dust: float,
     """One 8-bit picture of a clean image: exposure, haze, speckle, noise, quantisation."""
     key = (round(dust, 6), exposure_s)
     if key not in image.prepared:
-        signal = image.radiance * np.float32(255.0 * exposure_s / model.full_scale_exposure_s)
-        if dust > 0:
-            path = np.nan_to_num(image.range_m, nan=image.range_m[np.isfinite(image.range_m)]
-                                 .max(initial=10.0))
-            transmission = np.exp(-model.haze_per_m * dust * path).astype(np.float32)
-            signal = signal * transmission + np.float32(255 * model.airlight) * (1 - transmission)
-        sigma = np.sqrt(model.read_noise_dn ** 2 + model.shot_noise_dn * signal)
+        signal = hazed_radiance(image, model, dust) * np.float32(
+            255.0 * exposure_s / model.full_scale_exposure_s)
+        sigma = model.noise_dn(signal)
         image.prepared.clear()  # one (dust, exposure) at a time: the latest
         image.prepared[key] = (signal.astype(np.float32), sigma.astype(np.float32))
     signal, sigma = image.prepared[key]
@@ -336,7 +362,8 @@ class StereoCamera:
         images, clean = {}, self.clean(version, scene, rock_ids, reflectivity, pose)
         exposure = self.model.exposure_s if exposure_s is None else exposure_s
         if exposure_auto:  # both cameras at the left one's setting, as a synced pair
-            exposure = auto_exposure(clean["left"], self.model)
+            exposure = auto_exposure(hazed_radiance(clean["left"], self.model, dust),
+                                     self.model)
         for side in SIDES:
             images[side] = expose(clean[side], self.model, exposure, dust, self._pools[side],
                                   self._pools[side].frame_rng(seq), shape)

@@ -201,7 +201,7 @@ class SimWorld:
                              serial=sim_serial(self._config, sensor_name), seq=seq,
                              timestamp_s=timestamp_s, dust=float(np.clip(level, 0.0, 1.0)),
                              exposure_s=sensor.exposure_time_s,
-                             exposure_auto=sensor.exposure_auto)
+                             exposure_auto=sensor.auto_exposed)
 
     def view(self, sensor_name: str, sensor_to_world: np.ndarray) -> CleanView:
         """`sensor_name`'s noise-free view of the current geometry from a pose: cast once
