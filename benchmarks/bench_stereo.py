@@ -71,7 +71,10 @@ BASELINE_BANDS = ((0.2, "0.1-0.2 m"), (0.3, "0.2-0.3 m"), (0.4, "0.3-0.4 m"),
 RANGE_BANDS = ((3.0, "< 3 m"), (3.75, "3-3.75 m"), (4.5, "3.75-4.5 m"),
                (5.25, "4.5-5.25 m"), (np.inf, "> 5.25 m"))
 REFLECTIVITY_BANDS = ((0.2, "< 0.2"), (0.4, "0.2-0.4"), (np.inf, ">= 0.4"))
-BINS = ("camera height", "baseline", "range", "reflectivity")
+#: a boulder's disparity f b / z (full-resolution pixels): what sets the depth's noise
+DISPARITY_BANDS = ((20.0, "< 20 px"), (30.0, "20-30 px"), (45.0, "30-45 px"),
+                   (np.inf, ">= 45 px"))
+BINS = ("camera height", "baseline", "range", "disparity", "reflectivity")
 
 
 def stations(config: Config, seed: int | None = None, index: int = 0,
@@ -100,7 +103,8 @@ def _band(value: float, bands: tuple[tuple[float, str], ...]) -> str:
 def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float]
           ) -> dict[tuple[str, str], set[int]]:
     """The bins `boulders` fall in: the scene's camera height above the bars and
-    baseline, each boulder's range in the left picture and its reflectivity."""
+    baseline, each boulder's range in the left picture, its disparity there and its
+    reflectivity."""
     height = scene.sensors["pair"].position_m[2] - scene.site.grate.top_z
     groups = {("camera height", _band(height, HEIGHT_BANDS)): set(boulders),
               ("baseline", _band(scene.sensors["pair"].baseline_m, BASELINE_BANDS)):
@@ -110,6 +114,10 @@ def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float
         depth = depth[np.isfinite(depth)]
         label = _band(float(np.median(depth)), RANGE_BANDS) if len(depth) else "not in view"
         groups.setdefault(("range", label), set()).add(boulder)
+        disparity = (stereo_rig(scene, "pair").focal_px * scene.sensors["pair"].baseline_m
+                     / float(np.median(depth))) if len(depth) else 0.0
+        groups.setdefault(("disparity", _band(disparity, DISPARITY_BANDS)
+                           if len(depth) else "not in view"), set()).add(boulder)
         groups.setdefault(("reflectivity", _band(reflectivity[boulder], REFLECTIVITY_BANDS)),
                           set()).add(boulder)
     return groups
@@ -141,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     for dust in args.dust:
         stats = {name: {"error_m": [], "relative": [], "bad": 0, "valid": 0, "rock": 0,
                         "rectify_ms": [], "depth_ms": [], "cpu_ms": [],
-                        "score": Score(0, 0, (), ()), "bins": {}}
+                        "score": Score(0, 0, (), ()), "bins": {}, "boulders": []}
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
             scene = stations(config, args.seed if args.stations == "varied" else None, index,
@@ -190,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
                                             absent_missed=True)
                 outcomes[name] = _outcomes(pair_score, seen)
                 measures[name] = _boulder_depth(frame, result, seen)
+                for boulder in seen:
+                    entry["boulders"].append((outcomes[name].get(boulder, "ok"),
+                                              measures[name][boulder]))
             if args.boulders:
                 for boulder in sorted(seen):
                     line = {"seed": args.seed, "scene": index, "dust": dust,
@@ -302,7 +313,7 @@ def _print(rows: list, args: argparse.Namespace) -> None:
               f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) | | | | |")
     print()
     print("one-to-one per bin (camera height above the bars, the pair's baseline, the "
-          "boulder's range in the left picture, its reflectivity):")
+          "boulder's range and disparity in the left picture, its reflectivity):")
     names = (*METHODS, "tof")
     print("| bin | " + " | ".join(f"{'blaze-101' if n == 'tof' else n} dust {dust:.2f}"
                                   for dust, _ in rows for n in names) + " |")
@@ -333,11 +344,36 @@ def _print(rows: list, args: argparse.Namespace) -> None:
         if any(stats["tof"]["bins"][key].boulders for _, stats in rows
                if key in stats["tof"]["bins"]):
             print(f"| {key[0]}: {key[1]} | " + " | ".join(cells) + " |")
+    _print_depth_by_outcome(rows)
+
+
+def _print_depth_by_outcome(rows: list) -> None:
+    """The depth on the pair's found boulders against each kind of missed one: whether
+    a miss is the matching's (few valid pixels, many bad ones) or the segmenter's."""
+    print()
+    print("the depth on the pair's boulders by outcome (count; medians over the boulders "
+          "of the valid fraction, the bad fraction, the mean grey level):")
+    print("| dust | depth | " + " | ".join(("found", *MISS_KINDS)) + " |")
+    print("|" + "---|" * (2 + 1 + len(MISS_KINDS)))
+    for dust, stats in rows:
+        for name in METHODS:
+            cells = []
+            for kind in ("ok", *MISS_KINDS):
+                got = [m for outcome, m in stats[name]["boulders"] if outcome == kind]
+                if not got:
+                    cells.append("0")
+                    continue
+                valid = np.median([m["own"]["valid"] for m in got]) * 100
+                bad = np.median([m["own"]["bad"] for m in got]) * 100
+                grey = np.median([m["common"]["grey"] for m in got])
+                cells.append(f"{len(got)}; {valid:.0f} % / {bad:.1f} % / {grey:.0f}")
+            print(f"| {dust:.2f} | {name} | " + " | ".join(cells) + " |")
 
 
 def _order(key: tuple[str, str]) -> int:
     bands = {"camera height": HEIGHT_BANDS, "baseline": BASELINE_BANDS,
-             "range": RANGE_BANDS, "reflectivity": REFLECTIVITY_BANDS}[key[0]]
+             "range": RANGE_BANDS, "disparity": DISPARITY_BANDS,
+             "reflectivity": REFLECTIVITY_BANDS}[key[0]]
     labels = [label for _, label in bands]
     return labels.index(key[1]) if key[1] in labels else len(labels)
 
