@@ -14,7 +14,10 @@ points and on the BEV pixels, Kern et al.'s mean IoU (rock and background pixels
 ED_XY, MAE, e_norm and R^2 per axis (edge.learning.bev_eval), the median CPU time
 (process time, all threads) and wall milliseconds per frame set (bev: projection,
 inference and mapping); on clean scenes also the bev pipeline with V1 centroids and
-with every point its pixel's instance (no 3-D refinement below the top layer); then the
+with every point its pixel's instance (no 3-D refinement below the top layer);
+`--candidate MODEL.onnx[,KEY=VALUE...]` adds another model (its card beside it), with
+those `[pipeline.bev]` keys changed, as a bev row of every condition on the same clouds
+(to choose between models or decode settings side by side); then the
 resolution table: what the pixel size alone costs (the truth's own masks at that size
 mapped back to the points, with and without the refinement: the ceiling any model at
 that size can reach) and the projection and inference time of the shipped network at
@@ -30,15 +33,17 @@ import dataclasses
 import statistics
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from machine import describe_machine  # noqa: E402
 
-from edge.config import load_config  # noqa: E402
+from edge.config import BevConfig, ConfigError, load_config  # noqa: E402
 from edge.learning.bev_data import instance_map  # noqa: E402
 from edge.learning.bev_eval import PaperMetrics  # noqa: E402
 from edge.learning.scenes import EVALUATION, make_scene  # noqa: E402
@@ -62,10 +67,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="scenes of the resolution table (0: no table)")
     parser.add_argument("--condition", action="append", default=None,
                         help="run only this condition (repeatable; e.g. clean)")
+    parser.add_argument("--candidate", action="append", default=[],
+                        metavar="MODEL.onnx[,KEY=VALUE...]",
+                        help="also this model, with these [pipeline.bev] keys changed, "
+                             "beside the configured one (repeatable)")
     args = parser.parse_args(argv)
     config = load_config(args.config)
     segmenters = {"geometric": create_segmenter(config, "geometric"),
                   "bev": create_segmenter(config, "bev")}
+    try:
+        segmenters.update(_candidates(config, args.candidate))
+    except (ConfigError, ValueError) as exc:
+        parser.error(str(exc))
     variants = {"bev, V1 centroids": create_segmenter(_bev_config(config, centroids="v1"),
                                                       "bev"),
                 "bev, pixel labels only": create_segmenter(
@@ -122,6 +135,39 @@ def main(argv: list[str] | None = None) -> int:
     if args.resolution_scenes > 0:
         _resolution_table(config, bev, args)
     return 0
+
+
+def _candidates(config, specs: list[str]) -> dict:
+    """Row name -> bev segmenter per `--candidate MODEL.onnx[,KEY=VALUE...]`: the model
+    with those `[pipeline.bev]` keys changed (validated like the config file's)."""
+    out = {}
+    for spec in specs:
+        path, *pairs = spec.split(",")
+        update: dict[str, object] = {"model": path}
+        for pair in pairs:
+            key, sep, value = pair.partition("=")
+            if not sep:
+                raise ValueError(f"--candidate {spec!r}: want KEY=VALUE, got {pair!r}")
+            update[key.strip()] = _toml_value(value.strip())
+        try:
+            bev = BevConfig.model_validate({**config.pipeline.bev.model_dump(), **update})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(part) for part in first["loc"])
+            raise ValueError(f"--candidate {spec!r}: {where}: {first['msg']}") from None
+        segmenter = create_segmenter(config.model_copy(update={
+            "pipeline": config.pipeline.model_copy(update={"bev": bev})}), "bev")
+        changed = "".join(f", {pair.strip()}" for pair in pairs)
+        out[f"bev {segmenter.card.sha256[:12]}{changed}"] = segmenter
+    return out
+
+
+def _toml_value(text: str) -> object:
+    """A TOML value written on the command line; a bare word is a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
 
 
 def _bev_config(config, **update):

@@ -339,7 +339,8 @@ class BevConfig(Section):
     sor_max_points: Annotated[int, Field(ge=16)] = 500
     foreground_min: Annotated[float, Field(gt=0, lt=1)] = 0.4
     centre_min: Annotated[float, Field(gt=0, lt=1)] = 0.2
-    grouping: Literal["centres", "boundary", "distance"] = "centres"  # edge: how pixels group
+    # edge format: how pixels group; auto: "distance" for a model with that plane, else centres
+    grouping: Literal["auto", "centres", "boundary", "distance"] = "auto"
     boundary_max: Annotated[float, Field(gt=0, lt=1)] = 0.5  # interior: boundary prob. below
     distance_min: Annotated[float, Field(gt=0, lt=1)] = 0.5  # core: interior distance above
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score

@@ -147,11 +147,12 @@ def test_distance_grouping_parts_blocks_whose_offsets_point_at_one_centre(
     planes = edge_planes(instances, [(15, 15)], 32.0, boundary=np.zeros((32, 32), bool),
                          distance=distance)
     model = edge_model(tmp_path / "distance.onnx", planes, metres_per_pixel=RES)
-    result = BevSegmenter(_config(tmp_path, model, 'grouping = "distance"\n')).segment(
-        _cloud(points))
-    assert len(result.rocks) == 2
-    assert _agreement(result.labels, truth) == 1.0
-    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
+    for grouping in ('grouping = "distance"\n', ""):  # "auto", the default, picks it
+        result = BevSegmenter(_config(tmp_path, model, grouping)).segment(_cloud(points))
+        assert len(result.rocks) == 2
+        assert _agreement(result.labels, truth) == 1.0
+    by_centres = BevSegmenter(_config(tmp_path, model, 'grouping = "centres"\n'))
+    assert len(by_centres.segment(_cloud(points)).rocks) == 1
     plain = edge_model(tmp_path / "plain.onnx", planes[:, :5], metres_per_pixel=RES)
     assert "grouping = 'distance' needs a model with the interior-distance plane" in \
         _refusal(tmp_path, plain, 'grouping = "distance"\n')

@@ -4,7 +4,8 @@
                 -> ONNX model (onnxruntime, one session for the process's life)
                 -> instance map (`instance_decode`, by the card's `format`; an `edge`
                    model's by centres and offsets, or by its boundary plane or its
-                   interior-distance plane when `[pipeline.bev] grouping` says so)
+                   interior-distance plane when `[pipeline.bev] grouping` says so;
+                   "auto", the default: by the distance plane when the model has one)
                 -> each point takes its pixel's instance, or below the pixel's top
                    layer the nearest top-layer point's (`mask_refine`)
                 -> rocks (`centroids` V2 or V1)
@@ -93,6 +94,11 @@ class BevSegmenter:
         except CardError as exc:
             raise ConfigError(f"config key pipeline.bev.model: {exc}") from None
         self.card: ModelCard = card
+        #: how an `edge` model's pixels group: "auto" is "distance" for a model with
+        #: that plane, else "centres"
+        self.grouping = params.grouping
+        if params.grouping == "auto":
+            self.grouping = "distance" if card.outputs == DISTANCE_OUTPUTS else "centres"
         self.model_path = path
         try:
             self._session = cpu_session(path, params.threads)
@@ -123,12 +129,12 @@ class BevSegmenter:
         timing["inference"], last = (now - last) * 1e3, now
         occupied = bev.counts > 0
         params = self._params
-        if self.card.format == "edge" and params.grouping == "boundary":
+        if self.card.format == "edge" and self.grouping == "boundary":
             instances = decode_edge_boundaries(outputs[0][0], occupied,
                                                foreground_min=params.foreground_min,
                                                boundary_max=params.boundary_max,
                                                min_pixels=params.min_mask_pixels)
-        elif self.card.format == "edge" and params.grouping == "distance":
+        elif self.card.format == "edge" and self.grouping == "distance":
             instances = decode_edge_distance(outputs[0][0], occupied,
                                              foreground_min=params.foreground_min,
                                              distance_min=params.distance_min,
