@@ -320,6 +320,9 @@ class GeometricConfig(Section):
     seed_plane_margin_m: NonNegativeOrInf = 0.01
     fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
     voxel_normals: bool = True
+    lobe_max_creased: Fraction = 0.1
+    lobe_min_seam_ratio: NonNegativeOrInf = 0.5
+    lobe_max_seam_depth_m: NonNegativeFloat = 0.3
     threads: Annotated[int, Field(ge=1, le=64)] = 2  # the per-voxel loops' threads
 
 

@@ -66,7 +66,9 @@ def test_gravel_in_a_boulders_box_is_kept_apart_by_the_concave_valley_between_th
 
 @pytest.mark.parametrize("domes", [None, TOUCHING, GRAVEL_AGAINST])
 def test_frames_segment_alike_with_normals_fitted_on_the_voxel_grid(domes):
-    cloud, result = _segment(domes, voxel_normals=True)
+    # like with like: the image normals' path has no lobe merge (which joins the stone
+    # resting on the boulder's smooth flank: tests/test_perception_lobes.py pins its rules)
+    cloud, result = _segment(domes, voxel_normals=True, lobe_min_seam_ratio=math.inf)
     assert cloud.normals is None  # fusion left them to the segmenter
     rocks = {0, 1} if domes else {0, 1, 2}
     assert score(cloud.points_m, result.labels, cloud.truth_ids, rocks, 10).correct == len(rocks)
@@ -111,6 +113,32 @@ def test_flood_fill_stops_where_the_surface_bends_into_a_valley():
     for rock in result.rocks:
         side = np.sign(cloud.points_m[rock.point_indices, 0])
         assert abs(side.mean()) > 0.95  # each rock lies on one side of the crease
+
+
+def _waisted_rock(groove: float = 0.3, width_m: float = 0.08) -> np.ndarray:
+    """World-frame points of one rock, a dome with a smooth groove across its middle (a
+    waist between two lobes, `groove` of its height deep), on the grate."""
+    axis = np.arange(-0.8, 0.8, 0.008)
+    x, y = np.meshgrid(axis, axis)
+    cap = 0.4 * np.sqrt(np.clip(1.0 - (x / 0.4) ** 2 - (y / 0.35) ** 2, 0.0, None))
+    z = cap * (1.0 - groove * np.exp(-0.5 * (x / width_m) ** 2))
+    return np.stack([x, y, z], axis=-1).reshape(-1, 3)
+
+
+def test_a_rock_with_a_waist_is_one_rock_and_two_touching_domes_stay_two():
+    config = _config(voxel_normals=True)
+    waisted = prepare_points(_waisted_rock(), config)
+    # the fill stops in the waist's groove; its lobes meet along a long seam, no crease
+    no_lobes = _config(voxel_normals=True, lobe_min_seam_ratio=math.inf)
+    assert len(GeometricSegmenter(no_lobes).segment(waisted).rocks) == 2
+    assert len(GeometricSegmenter(config).segment(waisted).rocks) == 1
+    equal = ((-0.3, 0.0, 0.35, 0.3, 0.4), (0.3, 0.0, 0.35, 0.3, 0.4))
+    for domes in (TOUCHING, equal):
+        points, ids = cloud_points(domes)
+        cloud = prepare_points(points, config)
+        result = GeometricSegmenter(config).segment(cloud)
+        assert score(cloud.points_m, result.labels, ids[cloud.source[:, 1]], {0, 1},
+                     10).correct == 2
 
 
 #: a low broad boulder and a smaller, higher one resting against its top

@@ -62,7 +62,7 @@ import numpy as np
 from edge.config import Config, GeometricConfig
 from edge.model import FILE_SENSORS, FusedCloud, Rock, Segmentation
 from edge.perception import geometric_kernels as kernels
-from edge.perception import node_ranges
+from edge.perception import lobes, node_ranges
 
 #: boxes no side of which is longer than this many voxels are paired by grid buckets
 SMALL_BOX_VOXELS = 4
@@ -129,6 +129,11 @@ class GeometricSegmenter:
         roots = voxels.flood_fill(order, p)
         clock.lap("flood_fill")
         voxel_label = _post_process(voxels, roots, p, voxels.contacts, image_normals)
+        if not image_normals and math.isfinite(p.lobe_min_seam_ratio):
+            voxel_label = lobes.merge_lobes(
+                voxel_label, *voxels.contacts, np.isnan(voxels.normal[:, 0]),
+                voxels.position_m[:, 2], p.lobe_max_creased, p.lobe_min_seam_ratio,
+                p.lobe_max_seam_depth_m)
         clock.lap("post_process")
         node = voxels.node_of_point
         labelled = node >= 0
