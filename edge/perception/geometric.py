@@ -46,6 +46,8 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    voxel (`fragment_rounds`); only those that touch none are dropped. Clusters
    sharing a long (`merge_min_contacts`), nearly valley-free
    (`merge_seam_max_concave`) seam merge even where the box rules would not.
+   With voxel normals, last, a concave rock's lobes join along a long seam whose
+   voxels kept their normals (`edge.perception.lobes`, `lobe_min_seam_ratio`).
 6. Every input point takes its voxel's cluster (outliers: -1).
 """
 
