@@ -226,6 +226,9 @@ class StereoConfig(Section):
     window_px: Annotated[int, Field(ge=3, le=31)] = 5  # cost aggregation window (odd)
     window_shift_px: Annotated[int, Field(ge=0, le=8)] = 1  # plane sweep: shiftable windows
     downsample: Literal[1, 2, 4] = 2     # plane sweep on the pair this many times smaller
+    # ... but no smaller than leaves the farthest plane this much disparity (pixels at
+    # the swept scale; short baselines sweep finer, the window widened alike; 0: off)
+    min_swept_disparity_px: NonNegativeFloat = 9.0
     lr_max_diff_px: NonNegativeFloat = 1.0  # left-right consistency: larger disagreement is NaN
     min_texture: NonNegativeFloat = 2.0  # window intensity std (0-255) below this is NaN
     uniqueness: Fraction = 0.03          # best cost must beat the second best by this fraction

@@ -140,6 +140,42 @@ def test_a_faint_surface_before_a_contrasted_one_keeps_its_depth_to_its_outline(
     assert own.mean() > 0.93
 
 
+def test_a_short_baseline_is_swept_at_full_resolution_and_a_long_one_halved():
+    from dataclasses import replace
+
+    from edge.stereo.plane_sweep import sweep_scale
+
+    config = _config()
+    geometry = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo).geometry
+    long, short = replace(geometry, baseline_m=0.3), replace(geometry, baseline_m=0.12)
+    assert sweep_scale(long, config.stereo) == 2  # 27.7 px at 6 m: 13.9 px halved
+    assert sweep_scale(short, config.stereo) == 1  # 11 px at 6 m: 5.5 halved
+    assert sweep_scale(short, _config(min_swept_disparity_px=0.0).stereo) == 2  # off
+    assert sweep_scale(short, _config(downsample=4).stereo) == 1
+    assert sweep_scale(long, _config(downsample=4).stereo) == 2
+
+
+def test_a_short_baseline_pairs_full_resolution_sweep_has_fewer_bad_rock_pixels():
+    # the sub-pixel fit errs by a fraction of a swept pixel: on a 0.12 m baseline the
+    # halved pair leaves a rock at 4 m 8 px of disparity, and a fifth of its depth is off
+    # by over 2 %
+    sensor = SimSensorConfig(camera="stereo", position_m=(-0.2, -1.6, 3.4),
+                             look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0, baseline_m=0.12)
+    config = _config().model_copy(update={"sensors": {"cam": sensor}})
+    frame = SimWorld(config).render("cam", sim_pose(config, "cam"), seq=0, timestamp_s=0.0)
+    bad = {}
+    for name, floor in (("finer", config.stereo.min_swept_disparity_px), ("halved", 0.0)):
+        settings = config.stereo.model_copy(update={"min_swept_disparity_px": floor})
+        with_depth, result = StereoDepth(stereo_rig(config, "cam").calibration(),
+                                         settings).with_depth(frame)
+        truth = with_depth.truth_depth_m
+        rock = (with_depth.truth_ids >= 0) & np.isfinite(truth) & np.isfinite(result.depth_m)
+        assert rock.sum() > 0.8 * ((with_depth.truth_ids >= 0) & np.isfinite(truth)).sum()
+        error = np.abs(result.depth_m[rock] - truth[rock]) / truth[rock]
+        bad[name] = (error > 0.02).mean()
+    assert bad["finer"] < 0.75 * bad["halved"]
+
+
 def test_depth_of_a_pair_with_nothing_to_match_is_invalid_not_invented():
     config = _config()
     depth = StereoDepth(stereo_rig(config, "cam").calibration(), config.stereo)

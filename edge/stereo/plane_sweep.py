@@ -192,19 +192,37 @@ def _normalized(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]
     return (image - mean) * (CONTRAST_FLOOR / (std + CONTRAST_FLOOR)), std
 
 
+def sweep_scale(geometry: RectifiedGeometry, settings: StereoConfig) -> int:
+    """How many times smaller than the pair the sweep runs: `downsample`, halved back
+    while the farthest plane (`z_max_m`) would keep fewer than
+    `min_swept_disparity_px` pixels of disparity at that scale.
+
+    Why: the sub-pixel fit's error is about a fixed fraction of a swept pixel, so the
+    depth's relative error grows as the swept disparity shrinks. On a short baseline
+    (0.1-0.2 m at f = 554 px: 9-18 px at 6 m) the halved pair leaves 5-9 px, its depth
+    is 16-19 % bad on rocks (error over 2 %) where the full-resolution sweep's is 9 %,
+    and the geometric pipeline splits the boulders along that noise (docs/stereo.md)."""
+    scale = 1
+    while (scale < settings.downsample and geometry.disparity_px(settings.z_max_m)
+           / (2 * scale) >= settings.min_swept_disparity_px):
+        scale *= 2
+    return scale
+
+
 def plane_sweep_disparity(left: np.ndarray, right: np.ndarray, geometry: RectifiedGeometry,
                           settings: StereoConfig) -> np.ndarray:
     """Disparity (full-resolution pixels, float32, NaN invalid) of a rectified grey pair.
 
-    With `downsample` n > 1 the sweep runs on the pair halved (cv2.pyrDown) until it
-    is n times smaller, over n times fewer planes, and the disparity comes back to
-    full resolution (each coarse pixel's value, times n, on its n x n pixels): 8 times
-    less work at 2, for about 1.4 times the depth error (docs/perception.md)."""
-    scale = 1
-    while scale < settings.downsample:
+    The sweep runs on the pair halved (cv2.pyrDown) until it is `sweep_scale` n times
+    smaller, over n times fewer planes, and the disparity comes back to full
+    resolution (each coarse pixel's value, times n, on its n x n pixels): 8 times less
+    work at 2, for about 1.4 times the depth error (docs/perception.md). `window_px` is
+    the window at `downsample`'s scale: where the sweep runs finer (a short baseline),
+    its radius grows by as much, so it covers the same part of the picture."""
+    scale = sweep_scale(geometry, settings)
+    for _ in range(scale.bit_length() - 1):
         left, right = cv2.pyrDown(left), cv2.pyrDown(right)
-        scale *= 2
-    window = settings.window_px
+    window = settings.window_px // 2 * (settings.downsample // scale) * 2 + 1
     low, high = disparity_range(geometry, settings)
     low, high = low // scale, -(-high // scale)
     height, width = left.shape[:2]
