@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                 _, pair_score = _one_to_one(frame, scene, segmenter, seen, 1, groups, entry,
                                             absent_missed=True)
                 outcomes[name] = _outcomes(pair_score, seen)
-                measures[name] = _boulder_depth(frame, result, seen)
+                measures[name] = _boulder_depth(frame, result, seen, engine.geometry)
                 for boulder in seen:
                     entry["boulders"].append((outcomes[name].get(boulder, "ok"),
                                               measures[name][boulder]))
@@ -226,13 +226,18 @@ def _outcomes(result: Score, boulders: set[int]) -> dict[int, str]:
     return {boulder: kind for boulder, kind in result.misses if boulder in boulders}
 
 
-def _boulder_depth(frame, result, boulders: set[int]) -> dict[int, dict]:
+def _boulder_depth(frame, result, boulders: set[int], geometry) -> dict[int, dict]:
     """Per boulder, on its pixels of the rectified left picture: "common" (its pixel
-    count, range, mean grey level and the grey levels' spread over it) and "own" (the
-    depth's valid fraction and bad fraction, error above BAD_RELATIVE of the depth)."""
+    count, range, mean grey level, the grey levels' spread over it and the share of its
+    pixels the right camera sees, their true disparity inside the right picture) and
+    "own" (the depth's valid fraction and bad fraction, error above BAD_RELATIVE of the
+    depth)."""
     out = {}
     truth = frame.truth_depth_m
     grey = result.left.astype(np.float32)
+    columns = np.broadcast_to(np.arange(truth.shape[1], dtype=np.float32), truth.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        in_right = columns - geometry.focal_px * geometry.baseline_m / truth >= 0
     for boulder in boulders:
         mask = frame.truth_ids == boulder
         pixels = int(mask.sum())
@@ -244,7 +249,8 @@ def _boulder_depth(frame, result, boulders: set[int]) -> dict[int, dict]:
             "common": {"pixels": pixels,
                        "range_m": float(np.nanmedian(true)) if pixels else float("nan"),
                        "grey": float(grey[mask].mean()) if pixels else float("nan"),
-                       "grey_std": float(grey[mask].std()) if pixels else float("nan")},
+                       "grey_std": float(grey[mask].std()) if pixels else float("nan"),
+                       "right_view": float(in_right[mask].mean()) if pixels else 0.0},
             "own": {"valid": float(valid.sum() / max(pixels, 1)),
                     "bad": float((error > BAD_RELATIVE * true[valid]).sum()
                                  / max(int(valid.sum()), 1))}}
@@ -368,6 +374,18 @@ def _print_depth_by_outcome(rows: list) -> None:
                 grey = np.median([m["common"]["grey"] for m in got])
                 cells.append(f"{len(got)}; {valid:.0f} % / {bad:.1f} % / {grey:.0f}")
             print(f"| {dust:.2f} | {name} | " + " | ".join(cells) + " |")
+    print()
+    print("boulders mostly outside the right camera's view (under half of their pixels in "
+          "it: no stereo depth can be had there), and one-to-one among the others:")
+    for dust, stats in rows:
+        for name in METHODS:
+            got = stats[name]["boulders"]
+            outside = [outcome for outcome, m in got if m["common"]["right_view"] < 0.5]
+            inside = [outcome for outcome, m in got if m["common"]["right_view"] >= 0.5]
+            found = sum(outcome == "ok" for outcome in inside)
+            print(f"- dust {dust:.2f}, {name}: {len(outside)} outside ("
+                  f"{sum(outcome == 'ok' for outcome in outside)} one-to-one); in view "
+                  f"{found / max(len(inside), 1) * 100:.1f} % ({found}/{len(inside)})")
 
 
 def _order(key: tuple[str, str]) -> int:
