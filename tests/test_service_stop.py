@@ -39,7 +39,7 @@ def test_sigterm_mid_plan_sends_stopping_and_run_returns_zero(tmp_path: Path) ->
     sent_at: list[int] = []
 
     def terminate_mid_plan() -> None:
-        wait_for(lambda: any(e.name == "EDGE_TARGET" for e in bus.snapshot()), 40.0,
+        wait_for(lambda: any(e.name == "EDGE_TARGET" for e in bus.snapshot()), STARTUP_S,
                  "a plan on the bus")
         sent_at.append(len(bus.snapshot()))
         os.kill(os.getpid(), signal.SIGTERM)
@@ -48,7 +48,7 @@ def test_sigterm_mid_plan_sends_stopping_and_run_returns_zero(tmp_path: Path) ->
     killer = threading.Thread(target=terminate_mid_plan, daemon=True)
     killer.start()
     try:
-        status = App(config, environ={}).run(duration_s=60.0)
+        status = App(config, environ={}).run(duration_s=STARTUP_S + PATIENT_S)
         killer.join(1.0)
         time.sleep(0.2)
     finally:
@@ -110,7 +110,7 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
             text = urllib.request.urlopen(url, timeout=5).read().decode()
             return re.search(r"^rockbreaker_plans_sent_total [1-9]", text, re.M) is not None
 
-        wait_for(plans_sent, PATIENT_S, "a plan sent (mid-plan)")
+        wait_for(plans_sent, STARTUP_S, "a plan sent (mid-plan)")
         exposition = urllib.request.urlopen(url, timeout=5).read().decode()
         proc.send_signal(signal.SIGTERM)
         signalled_s = time.monotonic()
