@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -75,8 +76,11 @@ def test_edge_run_with_the_bev_pipeline_plans_and_exports_its_model(tmp_path: Pa
         while not re.search(r"^rockbreaker_frame_sets_processed_total [1-9]", text, re.M):
             assert time.monotonic() < deadline, "no frame set processed:\n" + "".join(lines)
             time.sleep(0.5)
-            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics",
-                                          timeout=5).read().decode()
+            try:
+                text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics",
+                                              timeout=5).read().decode()
+            except (TimeoutError, urllib.error.URLError):
+                continue  # a scrape the loaded machine served late; the deadline still holds
         assert (f'rockbreaker_model_info{{name="{card["name"]}",pipeline="bev",'
                 f'sha256="{card["sha256"]}"}} 1.0') in text
         assert re.search(r"^rockbreaker_perception_errors_total 0", text, re.M)
