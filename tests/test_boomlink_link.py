@@ -164,6 +164,26 @@ def test_a_service_that_cannot_see_sends_no_plan_and_withdraws_the_unacknowledge
     assert status[-1][1]["PlanId"] == 0
 
 
+def test_a_plan_stops_between_pages_once_it_is_no_longer_admissible(rig, monkeypatch):
+    """Admission is judged before every page: a service that stops seeing while a plan's
+    pages are going out (its transmit thread descheduled, say) sends none of the rest."""
+    _, link, controller, _ = rig
+    _heard(link, controller)
+    send = link._bus.send
+
+    def send_then_go_blind(msg: can.Message) -> bool:
+        sent = send(msg)
+        if msg.arbitration_id == link._target_id:
+            link.set_status(ServiceState.BLIND, {"left": True, "right": False}, True)
+        return sent
+
+    monkeypatch.setattr(link._bus, "send", send_then_go_blind)
+    assert link.offer_plan(make_plan([(0.5, -0.25, 0.3), (1.0, 1.0, 0.2), (1.5, 0.5, 0.4)]))
+    assert wait_for(lambda: link.stats()["frames_sent"][codec.TARGET] >= 1)
+    time.sleep(0.3)  # several ticks: the withdrawn plan is not sent again either
+    assert link.stats()["frames_sent"][codec.TARGET] == 1
+
+
 def test_controller_silence_times_out_and_blocks_plans(rig):
     config, link, controller, tap = rig
     _heard(link, controller)

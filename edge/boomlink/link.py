@@ -319,20 +319,33 @@ class BoomLink:
                                                                    plan.timestamp_s, now))
 
     def _transmit(self, plan: CurrentPlan | None) -> None:
-        """Send every page of `plan`, stopping early if a newer plan replaces it."""
+        """Send every page of `plan`, stopping early if a newer plan replaces it or it stops
+        being admissible. Admission is judged again before each page, not once per plan: a
+        transmit thread descheduled mid-plan on a loaded machine must not send the rest of
+        the pages to a controller the receive thread has meanwhile stopped hearing (the
+        next tick withdraws the plan)."""
         if plan is None:
             return
         for record in plan.records:
             with self._lock:
-                if self._plans.plan is not plan:
+                if not self._still_sendable(plan):
                     return
                 pages = encode_target_pages(record, self._target_counter)
-            for payload in pages:
+            for index, payload in enumerate(pages):
+                if index:
+                    with self._lock:
+                        if not self._still_sendable(plan):
+                            return
                 if not self._send(self._target_id, payload):
                     return
                 with self._lock:
                     self._target_counter += 1
                     self._frames_sent[TARGET] += 1
+
+    def _still_sendable(self, plan: CurrentPlan) -> bool:
+        """`plan` is still the current plan and admissible now (the caller holds the lock)."""
+        return self._plans.plan is plan and self._admission.admissible(
+            self._state, plan.timestamp_s, self._clock.monotonic())
 
     def _send(self, arbitration_id: int, payload: bytes) -> bool:
         msg = can.Message(arbitration_id=arbitration_id, data=payload, is_extended_id=True,
