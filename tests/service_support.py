@@ -60,8 +60,12 @@ class BusObserver:
             if message.name == "BOOM_STATUS":
                 continue
             signals = message.decode(msg.data, decode_choices=False)
+            # stamped when sent (the virtual bus's wall-clock stamp), on the monotonic
+            # clock the tests' windows use: an observer thread starved on a loaded machine
+            # must not count a frame sent before a window as sent inside it
+            sent_s = time.monotonic() - max(0.0, time.time() - msg.timestamp)
             with self._lock:
-                self.events.append(BusEvent(time.monotonic(), message.name, signals))
+                self.events.append(BusEvent(sent_s, message.name, signals))
 
     def close(self) -> None:
         self._done.set()
