@@ -126,7 +126,9 @@ def test_a_reader_that_falls_behind_gets_the_next_frame_now_not_a_backlog(tmp_pa
     late = replay.read(1.0)
     assert time.monotonic() - late.timestamp_s < 0.05
     after = replay.read(1.0)
-    assert after.timestamp_s - late.timestamp_s == pytest.approx(0.01, abs=0.005)
+    # the pace resumes from the late frame: the next comes a period after it, not sooner
+    # (later only by as much as this reader itself was held up on a loaded machine)
+    assert 0.01 - 1e-6 <= after.timestamp_s - late.timestamp_s < 0.05
 
 
 def test_preloaded_sets_preload_on_replay_sensors_only(tmp_path):
