@@ -24,11 +24,23 @@ dense grid arrays, the neighbour-pair buffers) is then at its largest before the
 first real frame set, so the heaviest pile of the day grows nothing there; with
 only the dome, the resident set rose with each pile larger than any before (+40 MiB
 over a simulator-driven run's first 15 minutes).
+
+And the worst plan: as many oversize rocks as one plan can carry to the boom (the
+protocol's target index range, `worst_case_targets`), each with more points than
+`planning.max_rock_points`, planned, gated to release every target and encoded for
+the wire once in the planning thread (`plan_worst_case`), so that thread's heap is at
+its high-water mark before the first real plan. The planner's temporaries grow with
+the number of targets and their points; its thread's heap stays at the largest plan
+seen, so without this the resident set rose with each plan of more oversize rocks
+than any before (+11.9 MiB in three steps over a simulator-driven run's 5-30 minutes,
+each with 8-12 oversize rocks on the grate).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -37,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from edge.config import Config
-from edge.model import Frame, FrameSet
+from edge.model import Frame, FrameSet, FusedCloud, Plan, Segmentation
 from edge.stereo.sensor import has_stereo, is_stereo, stereo_calibration
 
 #: the synthetic frame: pixels per side and spacing on the grate, dome size
@@ -59,6 +71,10 @@ WORST_CASE_PIXELS = (640, 480)
 WORST_CASE_TOP_MARGIN_M = 0.05
 WORST_CASE_BUMP_M = 0.15
 WORST_CASE_BUMP_PERIOD_M = 0.6
+#: the worst plan's rocks: domes in a square grid over the grate, this share of a grid
+#: cell wide, seen at this point spacing (a dome of the default grate: 11k points)
+WORST_PLAN_DOME_SHARE = 0.8
+WORST_PLAN_SPACING_M = 0.005
 
 
 log = logging.getLogger(__name__)
@@ -120,6 +136,49 @@ def segment_worst_case(config: Config, segmenter: Any) -> None:
 
     worst = _worst_case_frame_set(config)
     segmenter.segment(fuse(worst, dict.fromkeys(worst.frames, _sensor_pose(config)), config))
+
+
+def worst_case_targets() -> int:
+    """The most targets one plan can carry: the boom protocol's target index range."""
+    from edge.boomlink.codec import TARGET, message
+
+    return int(message(TARGET).get_signal_by_name("Index").maximum) + 1
+
+
+def worst_plan_input(config: Config, segmenter: Any) -> tuple[FusedCloud, Segmentation]:
+    """The cloud and segmentation of `worst_case_targets` oversize domes in a square grid
+    over the grate (`_worst_plan_frame`), segmented by `segmenter` in the calling thread
+    (the geometric segmenter where it finds fewer: the image pipeline without a
+    picture), for `plan_worst_case` to plan in the planning thread."""
+    from edge.perception.fusion import fuse
+    from edge.perception.geometric import GeometricSegmenter
+
+    frame_set = FrameSet(0, {"warm-up": _worst_plan_frame(config)})
+    cloud = fuse(frame_set, {"warm-up": _sensor_pose(config)}, config)
+    segmentation = segmenter.segment(cloud)
+    if len(segmentation.rocks) < worst_case_targets():
+        segmentation = GeometricSegmenter(config).segment(cloud)
+    return cloud, segmentation
+
+
+def plan_worst_case(config: Config, cloud: FusedCloud, segmentation: Segmentation) -> int:
+    """Plan `worst_plan_input`'s pile once per `planning.confirm_frames`, through a gate of
+    its own until it releases every target, and encode the released plan as EDGE_TARGET
+    records (nothing is sent), all in the calling thread: the planner's temporaries,
+    the gate's tracks and the encoder's records at their most before any real plan.
+    The targets released: `worst_case_targets` on a grate with room for them."""
+    from edge.boomlink.records import PlanEncoder
+    from edge.planning import TargetGate, make_plan
+
+    gate = TargetGate(config.planning)
+    released: Plan | None = None
+    for frame in range(config.planning.confirm_frames):
+        plan = make_plan(dataclasses.replace(cloud, timestamp_s=float(frame)), segmentation,
+                         config)
+        released = gate.update(plan, plan.timestamp_s, allowed=True)
+    assert released is not None  # confirm_frames >= 1
+    PlanEncoder(config.can).records(released, 1)
+    return len(released.targets)
 
 
 class WarmUpProgress:
@@ -250,6 +309,32 @@ def _worst_case_frame_set(config: Config) -> FrameSet:
                              timestamp_s=time.monotonic(), xyz_m=xyz.astype(np.float32),
                              normal_window_px=window_px)
     return FrameSet(0, frames)
+
+
+def _worst_plan_frame(config: Config) -> Frame:
+    """An organized image of `worst_case_targets` domes on the grate top, in the smallest
+    square grid that holds them, each `WORST_PLAN_DOME_SHARE` of a cell wide and as high
+    as wide (within the crop): oversize on any grate wider than about three meshes per
+    grid row. As the synthetic sensor (`_sensor_pose`) sees it at `WORST_PLAN_SPACING_M`."""
+    grate = config.site.grate
+    (x0, x1), (y0, y1) = grate.x_range, grate.y_range
+    per_row = math.ceil(math.sqrt(worst_case_targets()))
+    cell_x, cell_y = (x1 - x0) / per_row, (y1 - y0) / per_row
+    radius = WORST_PLAN_DOME_SHARE * min(cell_x, cell_y) / 2
+    height = min(2 * radius, config.fusion.max_height_m - WORST_CASE_TOP_MARGIN_M)
+    x = x0 + (np.arange(int(round((x1 - x0) / WORST_PLAN_SPACING_M))) + 0.5) * WORST_PLAN_SPACING_M
+    y = y0 + (np.arange(int(round((y1 - y0) / WORST_PLAN_SPACING_M))) + 0.5) * WORST_PLAN_SPACING_M
+    xx, yy = np.meshgrid(x, y)
+    zz = np.full_like(xx, grate.top_z)
+    for index in range(worst_case_targets()):
+        centre_x = x0 + (index % per_row + 0.5) * cell_x
+        centre_y = y0 + (index // per_row + 0.5) * cell_y
+        inside = 1.0 - ((xx - centre_x) ** 2 + (yy - centre_y) ** 2) / radius ** 2
+        zz = np.maximum(zz, grate.top_z + height * np.sqrt(np.clip(inside, 0.0, None)))
+    xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
+    window_px = config.stereo.normal_window_px if has_stereo(config) else None
+    return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
+                 xyz_m=xyz.astype(np.float32), normal_window_px=window_px)
 
 
 def _stereo_depth(config: Config) -> None:

@@ -354,10 +354,10 @@ def test_the_perception_thread_prepares_before_its_first_frame_set() -> None:
         on_processed=lambda frame_set, plan: processed.append(frame_set.id),
         prepare_perception=lambda: ran_in.append(threading.current_thread().name))
     worker._fuse, worker._make_plan = script.fuse, script.make_plan
-    assert not worker.prepared.is_set()
+    assert not worker.wait_prepared(0.0)
     worker.start()
     try:
-        assert worker.prepared.wait(WAIT_S)
+        assert worker.wait_prepared(WAIT_S)
         assert ran_in == [PERCEPTION_STAGE]
         worker.inbox.put(frame_set(0))
         wait_until(lambda: processed == [0], "set 0 through")

@@ -51,7 +51,7 @@ from edge.service.sync import FrameSynchronizer
 from edge.stereo.sensor import create_sensor, refuse_without_pictures
 from edge.ui.live import LiveView
 from edge.ui.server import OperatorServer, SnapshotUnavailable
-from edge.warm_up import segment_worst_case
+from edge.warm_up import plan_worst_case, segment_worst_case, worst_plan_input
 
 log = logging.getLogger(__name__)
 
@@ -239,6 +239,8 @@ class App:
         model = getattr(segmenter, "model_info", {})
         self.metrics.set_model(segmenter.name, model.get("name", ""), model.get("sha256", ""))
         self._warm_up(segmenter)
+        # segmented here, before the perception thread owns the segmenter
+        worst_plan = worst_plan_input(config, segmenter)
         # Start-up is timed from here, after the compiled loops are loaded (a first run
         # compiles for a minute or more): a replay's trigger grid counts from the
         # sensors' creation, the boot grace from their threads' start (below), not from
@@ -265,7 +267,8 @@ class App:
             gate=TargetGate(config.planning), link=self.link, metrics=self.metrics,
             heartbeats=self.heartbeats, targets_allowed=self.targets_allowed,
             on_processed=self._processed,
-            prepare_perception=functools.partial(segment_worst_case, config, segmenter))
+            prepare_perception=functools.partial(segment_worst_case, config, segmenter),
+            prepare_planning=functools.partial(plan_worst_case, config, *worst_plan))
         for name in self.names:
             health = SensorHealth(name, config, self.transforms[name], self.metrics)
             self._health[name] = health
@@ -289,15 +292,15 @@ class App:
         # out of the collector, a full collection scans only what frame sets leave behind
         # instead of holding the interpreter lock for 60 ms (measured) twice a minute.
         gc.freeze()
-        # the perception thread's heap at its high-water mark before the first frame
+        # the stage threads' heaps at their high-water marks before the first frame
         prepare_s = time.monotonic()
         self.worker.start()
-        if self.worker.prepared.wait(PREPARE_WAIT_S):
-            log.info("worst-case frame set segmented in %.2f s",
+        if self.worker.wait_prepared(PREPARE_WAIT_S):
+            log.info("worst-case frame set segmented and worst plan planned in %.2f s",
                      time.monotonic() - prepare_s)
         else:
-            log.warning("the worst-case segmentation took over %.0f s: starting the "
-                        "sensors without waiting for it", PREPARE_WAIT_S)
+            log.warning("the worst-case segmentation and plan took over %.0f s: starting "
+                        "the sensors without waiting for them", PREPARE_WAIT_S)
         # the boot grace counts from here, where the sensors' threads start reading (on
         # a loaded machine opening them and the wait above take seconds)
         self.context.start_monotonic_s = time.monotonic()

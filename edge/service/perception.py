@@ -206,14 +206,17 @@ class PerceptionWorker:
     """The stages, wired: frame sets in through `inbox`, gated plans out to the link.
     `prepare_perception`: run once in the perception stage's thread before its first
     frame set (the service's: the segmenter on the worst case, `edge.warm_up`, so that
-    thread's heap grows at start, not with the heaviest pile); `prepared` is set after
-    it."""
+    thread's heap grows at start, not with the heaviest pile), `prepare_planning` once
+    in the planning stage's thread before its first (the service's: the worst plan,
+    `edge.warm_up.plan_worst_case`, so that thread's heap grows at start, not with the
+    plan of the most targets); `prepared` is set after both."""
 
     def __init__(self, *, config: Config, transforms: dict[str, np.ndarray], segmenter: Any,
                  gate: Any, link: Link, metrics: Metrics, heartbeats: Heartbeats,
                  targets_allowed: Callable[[], bool],
                  on_processed: Callable[[FrameSet, Plan], None],
-                 prepare_perception: Callable[[], object] | None = None) -> None:
+                 prepare_perception: Callable[[], object] | None = None,
+                 prepare_planning: Callable[[], object] | None = None) -> None:
         from edge.perception.fusion import fuse
         from edge.planning import make_plan
         from edge.planning.staying import StayWatch
@@ -250,11 +253,14 @@ class PerceptionWorker:
             Stage(PLANNING_STAGE, inbox=self._segmented, step=self.plan,
                   frame_set_of=lambda item: item.frame_set, deadline_s=None,
                   on_stale=self.drop_stale, on_error=self._failed, heartbeats=heartbeats,
-                  realtime_priority=config.service.realtime_priority))
+                  realtime_priority=config.service.realtime_priority,
+                  prepare=prepare_planning))
 
-    @property
-    def prepared(self) -> threading.Event:
-        return self.threads[0].prepared
+    def wait_prepared(self, timeout_s: float) -> bool:
+        """Whether both stages' threads prepared within `timeout_s` (seconds, in all)."""
+        deadline_s = time.monotonic() + timeout_s
+        return all(thread.prepared.wait(max(0.0, deadline_s - time.monotonic()))
+                   for thread in self.threads)
 
     def start(self) -> None:
         for thread in self.threads:
