@@ -341,8 +341,9 @@ def test_a_mailbox_has_room_again_once_its_item_is_taken() -> None:
     assert mailbox.wait_empty(WAIT_S)
 
 
-def test_the_perception_thread_prepares_before_its_first_frame_set() -> None:
-    # the service's worst-case segmentation: in the thread whose heap it is to grow
+def test_each_stage_thread_prepares_once_before_its_first_frame_set() -> None:
+    # the service's worst-case segmentation and worst plan: in the threads whose heaps
+    # they are to grow
     metrics = Metrics(SENSORS)
     ran_in: list[str] = []
     processed: list[int] = []
@@ -352,15 +353,16 @@ def test_the_perception_thread_prepares_before_its_first_frame_set() -> None:
         link=RecordingLink(), metrics=metrics, heartbeats=Heartbeats(8.0),
         targets_allowed=lambda: True,
         on_processed=lambda frame_set, plan: processed.append(frame_set.id),
-        prepare_perception=lambda: ran_in.append(threading.current_thread().name))
+        prepare_perception=lambda: ran_in.append(threading.current_thread().name),
+        prepare_planning=lambda: ran_in.append(threading.current_thread().name))
     worker._fuse, worker._make_plan = script.fuse, script.make_plan
     assert not worker.wait_prepared(0.0)
     worker.start()
     try:
         assert worker.wait_prepared(WAIT_S)
-        assert ran_in == [PERCEPTION_STAGE]
+        assert sorted(ran_in) == sorted([PERCEPTION_STAGE, PLANNING_STAGE])
         worker.inbox.put(frame_set(0))
         wait_until(lambda: processed == [0], "set 0 through")
     finally:
         worker.stop()
-    assert ran_in == [PERCEPTION_STAGE]  # once
+    assert sorted(ran_in) == sorted([PERCEPTION_STAGE, PLANNING_STAGE])  # once each

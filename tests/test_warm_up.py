@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import threading
 
 import pytest
 from numba.core.registry import CPUDispatcher
@@ -22,7 +23,10 @@ from edge.warm_up import (
     _dome_frame,
     _sensor_pose,
     _worst_case_frame_set,
+    plan_worst_case,
     warm_up,
+    worst_case_targets,
+    worst_plan_input,
 )
 
 OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
@@ -41,6 +45,44 @@ def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None
     segmentation = create_segmenter(config).segment(cloud)
     assert len(segmentation.rocks) == 1
     assert len(make_plan(cloud, segmentation, config).targets) == 1
+
+
+@pytest.mark.parametrize("site", [None, OFF_CENTRE], ids=["default", "off-centre grate"])
+def test_the_worst_plan_releases_as_many_targets_as_one_plan_carries(site, tmp_path) -> None:
+    # the planning thread's heap grows to its most at start, not with the day's
+    # plan of the most oversize rocks
+    path = None
+    if site:
+        path = tmp_path / "site.toml"
+        path.write_text(site)
+    config = load_config(path)
+    assert worst_case_targets() == 16  # the DBC's target Index 0-15
+    cloud, segmentation = worst_plan_input(config, create_segmenter(config))
+    assert len(segmentation.rocks) == worst_case_targets()
+    assert plan_worst_case(config, cloud, segmentation) == worst_case_targets()
+
+
+def test_the_service_plans_the_worst_plan_in_its_planning_thread_before_the_sensors(
+        tmp_path, monkeypatch) -> None:
+    from service_support import running, service_config
+
+    from edge.service import app as service_app
+    from edge.service.perception import PLANNING_STAGE
+
+    planned: list[tuple[str, int, bool]] = []
+    real = service_app.plan_worst_case
+
+    def recorded(config, cloud, segmentation) -> int:
+        targets = real(config, cloud, segmentation)
+        planned.append((threading.current_thread().name, targets,
+                        any(thread.is_alive() for thread in threading.enumerate()
+                            if thread.name.startswith("acquire"))))
+        return targets
+
+    monkeypatch.setattr(service_app, "plan_worst_case", recorded)
+    with running(service_config(tmp_path)):
+        pass
+    assert planned == [(PLANNING_STAGE, worst_case_targets(), False)]
 
 
 def _compiled_signatures() -> dict[str, set[str]]:
