@@ -238,9 +238,7 @@ class App:
         refuse_without_pictures(config, segmenter)
         model = getattr(segmenter, "model_info", {})
         self.metrics.set_model(segmenter.name, model.get("name", ""), model.get("sha256", ""))
-        self._warm_up(segmenter)
-        # segmented here, before the perception thread owns the segmenter
-        worst_plan = worst_plan_input(config, segmenter)
+        prepare_planning = self._warm_up(segmenter)
         # Start-up is timed from here, after the compiled loops are loaded (a first run
         # compiles for a minute or more): a replay's trigger grid counts from the
         # sensors' creation, the boot grace from their threads' start (below), not from
@@ -268,7 +266,7 @@ class App:
             heartbeats=self.heartbeats, targets_allowed=self.targets_allowed,
             on_processed=self._processed,
             prepare_perception=functools.partial(segment_worst_case, config, segmenter),
-            prepare_planning=functools.partial(plan_worst_case, config, *worst_plan))
+            prepare_planning=prepare_planning)
         for name in self.names:
             health = SensorHealth(name, config, self.transforms[name], self.metrics)
             self._health[name] = health
@@ -324,21 +322,27 @@ class App:
         self.ui.start()
         log.info("operator page on http://%s:%d/", ui.bind, self.ui.port)
 
-    def _warm_up(self, segmenter: Any) -> None:
-        """Load the compiled pipeline loops before the sensors start (edge.warm_up). A
-        config the warm-up finds wrong (a stereo sensor without its calibration) stops
-        the start on its one line, as the sensors would; any other failure is logged and
-        left to the frame sets, where it is counted."""
+    def _warm_up(self, segmenter: Any) -> Callable[[], object] | None:
+        """Load the compiled pipeline loops before the sensors start (edge.warm_up) and
+        segment the worst plan's pile here, before the perception thread owns the
+        segmenter; the planning thread's preparation: planning that pile
+        (`plan_worst_case`). A config the warm-up finds wrong (a stereo sensor without
+        its calibration) stops the start on its one line, as the sensors would; any
+        other failure is logged and left to the frame sets, where it is counted (no
+        preparation then)."""
         from edge.warm_up import WARM_UP_STAGES, WarmUpProgress, warm_up
 
         try:  # the worst case: in the perception thread (`segment_worst_case`)
             seconds = WarmUpProgress(stages=WARM_UP_STAGES - 1).run_with(
                 lambda on_stage: warm_up(self.config, on_stage, segmenter, worst_case=False))
             log.info("compiled pipeline loops loaded in %.1f s", seconds)
+            return functools.partial(plan_worst_case, self.config,
+                                     *worst_plan_input(self.config, segmenter))
         except ConfigError:
             raise
         except Exception:
             log.exception("pipeline warm-up failed")
+            return None
 
     def stop(self) -> None:
         """STOPPING on the bus and to systemd, then acquisition, link and endpoint closed."""
