@@ -72,13 +72,16 @@ def floor_growth_mib(samples: list[tuple[float, float]], warmup_s: float) -> flo
 
 
 def high_water_growth_mib(samples: list[tuple[float, float]], since_s: float) -> float:
-    """Rise of the high-water mark of the last third after `since_s` over all before it.
-    For the helpers, whose residual worker frees its cloud between residuals: a floor
-    over a third catches a trough or not by where the 3-s samples fall against the 5-s
-    computations (a loaded machine stretches them), while a leak raises every peak."""
+    """Rise of the high-water mark of the last third after `since_s` over all before it,
+    the last third's single highest sample left out. For the helpers, whose residual
+    worker frees its cloud between residuals: a floor over a third catches a trough or
+    not by where the 3-s samples fall against the 5-s computations (a loaded machine
+    stretches them), while a leak raises every peak. One sample that caught a
+    computation at its transient top is not a leak (seen in a clean clone's suite: +38
+    MiB for one sample, back to the floor at the next), so the second highest counts."""
     after = [mib for t, mib in samples if t >= since_s]
-    third = max(1, len(after) // 3)
-    return max(after[-third:]) - max(after[:-third])
+    third = max(2, len(after) // 3)
+    return sorted(after[-third:])[-2] - max(after[:-third])
 
 
 def sample(url: str, name: str) -> float:
