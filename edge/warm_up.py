@@ -268,11 +268,7 @@ def _dome_frame(config: Config) -> Frame:
     xx, yy = np.meshgrid(x, y)
     inside = 1.0 - ((xx - centre_x) ** 2 + (yy - centre_y) ** 2) / WARM_UP_DOME_RADIUS_M ** 2
     zz = grate.top_z + WARM_UP_DOME_HEIGHT_M * np.sqrt(np.clip(inside, 0.0, None))
-    xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
-    # a station with a stereo pair fuses every frame as a stereo frame's (image normals)
-    window_px = config.stereo.normal_window_px if has_stereo(config) else None
-    return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
-                 xyz_m=xyz.astype(np.float32), normal_window_px=window_px)
+    return _seen_from_above(config, "warm-up", np.stack([xx, yy, zz], axis=2))
 
 
 def _worst_case_frame_set(config: Config) -> FrameSet:
@@ -290,7 +286,6 @@ def _worst_case_frame_set(config: Config) -> FrameSet:
     (x0, x1), (y0, y1) = grate.x_range, grate.y_range
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
     reach = np.hypot(x1 - x0, y1 - y0) / 2
-    origin = _sensor_pose(config)[:3, 3]
     frames = {}
     names = sorted(config.sensors) or ["warm-up"]
     for index, name in enumerate(names):
@@ -303,11 +298,8 @@ def _worst_case_frame_set(config: Config) -> FrameSet:
                  * np.cos(2 * np.pi * yy / WORST_CASE_BUMP_PERIOD_M))
         zz = low_z + (top_z - low_z - WORST_CASE_BUMP_M) * rise + WORST_CASE_BUMP_M * (
             0.5 + 0.5 * bumps)
-        xyz = np.stack([xx, yy, np.clip(zz, low_z, top_z)], axis=2) - origin
-        window_px = config.stereo.normal_window_px if has_stereo(config) else None
-        frames[name] = Frame(sensor=name, serial="warm-up", seq=0,
-                             timestamp_s=time.monotonic(), xyz_m=xyz.astype(np.float32),
-                             normal_window_px=window_px)
+        frames[name] = _seen_from_above(
+            config, name, np.stack([xx, yy, np.clip(zz, low_z, top_z)], axis=2))
     return FrameSet(0, frames)
 
 
@@ -331,9 +323,16 @@ def _worst_plan_frame(config: Config) -> Frame:
         centre_y = y0 + (index // per_row + 0.5) * cell_y
         inside = 1.0 - ((xx - centre_x) ** 2 + (yy - centre_y) ** 2) / radius ** 2
         zz = np.maximum(zz, grate.top_z + height * np.sqrt(np.clip(inside, 0.0, None)))
-    xyz = np.stack([xx, yy, zz], axis=2) - _sensor_pose(config)[:3, 3]
+    return _seen_from_above(config, "warm-up", np.stack([xx, yy, zz], axis=2))
+
+
+def _seen_from_above(config: Config, sensor: str, world_xyz_m: np.ndarray) -> Frame:
+    """`world_xyz_m` (H x W x 3, the world frame) as the synthetic sensor (`_sensor_pose`)
+    sees it: in that sensor's frame; at a station with a stereo pair with its normal
+    window, since such a station fuses every frame as a stereo frame's (image normals)."""
     window_px = config.stereo.normal_window_px if has_stereo(config) else None
-    return Frame(sensor="warm-up", serial="warm-up", seq=0, timestamp_s=time.monotonic(),
+    xyz = world_xyz_m - _sensor_pose(config)[:3, 3]
+    return Frame(sensor=sensor, serial="warm-up", seq=0, timestamp_s=time.monotonic(),
                  xyz_m=xyz.astype(np.float32), normal_window_px=window_px)
 
 
