@@ -32,14 +32,19 @@ from edge.warm_up import (
 OFF_CENTRE = "[site.grate]\nx_range = [2.0, 5.0]\ny_range = [-4.0, -1.0]\ntop_z = 0.3\n"
 
 
-@pytest.mark.parametrize("site", [None, OFF_CENTRE], ids=["default", "off-centre grate"])
-def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None:
+@pytest.fixture(params=[None, OFF_CENTRE], ids=["default", "off-centre grate"])
+def site_config(request, tmp_path):
+    """The default config, and one whose grate lies away from the world origin."""
+    if request.param is None:
+        return load_config(None)
+    path = tmp_path / "site.toml"
+    path.write_text(request.param)
+    return load_config(path)
+
+
+def test_the_warm_up_dome_goes_all_the_way_to_one_target(site_config) -> None:
     # Every compiled loop, the planner's included, only runs on an oversize rock.
-    path = None
-    if site:
-        path = tmp_path / "site.toml"
-        path.write_text(site)
-    config = load_config(path)
+    config = site_config
     cloud = fuse(FrameSet(0, {"warm-up": _dome_frame(config)}),
                  {"warm-up": _sensor_pose(config)}, config)
     segmentation = create_segmenter(config).segment(cloud)
@@ -47,15 +52,10 @@ def test_the_warm_up_dome_goes_all_the_way_to_one_target(site, tmp_path) -> None
     assert len(make_plan(cloud, segmentation, config).targets) == 1
 
 
-@pytest.mark.parametrize("site", [None, OFF_CENTRE], ids=["default", "off-centre grate"])
-def test_the_worst_plan_releases_as_many_targets_as_one_plan_carries(site, tmp_path) -> None:
+def test_the_worst_plan_releases_as_many_targets_as_one_plan_carries(site_config) -> None:
     # the planning thread's heap grows to its most at start, not with the day's
     # plan of the most oversize rocks
-    path = None
-    if site:
-        path = tmp_path / "site.toml"
-        path.write_text(site)
-    config = load_config(path)
+    config = site_config
     assert worst_case_targets() == 16  # the DBC's target Index 0-15
     cloud, segmentation = worst_plan_input(config, create_segmenter(config))
     assert len(segmentation.rocks) == worst_case_targets()
