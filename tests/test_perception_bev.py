@@ -57,6 +57,14 @@ def test_projection_without_intensity_leaves_that_channel_empty() -> None:
         project(np.zeros((1, 3)), _grid(), channels=("height", "colour"))
 
 
+def _blocks_as_one_instance() -> np.ndarray:
+    """The BEV instance plane of `_blocks` seen as one rock (32 x 32 pixels, -1 empty): the
+    offsets see one rock, so both blocks vote for one centre, (15, 15)."""
+    instances = np.full((32, 32), -1, dtype=np.int32)
+    instances[10:20, 5:26] = 0
+    return instances
+
+
 def _blocks(split_m: float = 0.30) -> tuple[np.ndarray, np.ndarray]:
     """Two touching blocks of points 1 cm apart: A from x 0.10 to `split_m`, B from there
     to 0.52, both y 0.20-0.40, tops at 0.3 and 0.25 m; truth per point 0 (A) or 1 (B)."""
@@ -113,8 +121,7 @@ def test_boundary_grouping_separates_blocks_whose_offsets_point_at_one_centre(
     from edge.perception.bev_segmenter import BevSegmenter
 
     points, truth = _blocks()
-    instances = np.full((32, 32), -1, dtype=np.int32)
-    instances[10:20, 5:26] = 0  # the offsets see one rock: both blocks vote for (15, 15)
+    instances = _blocks_as_one_instance()
     edge = np.zeros((32, 32), dtype=bool)
     edge[10:20, 14:16] = True  # the two pixel columns where A meets B
     planes = edge_planes(instances, [(15, 15)], 32.0, boundary=edge)
@@ -138,8 +145,7 @@ def test_distance_grouping_parts_blocks_whose_offsets_point_at_one_centre(
     from edge.perception.bev_segmenter import BevSegmenter
 
     points, truth = _blocks()
-    instances = np.full((32, 32), -1, dtype=np.int32)
-    instances[10:20, 5:26] = 0  # the offsets see one rock: both blocks vote for (15, 15)
+    instances = _blocks_as_one_instance()
     cols = np.arange(32)
     # the interior distance peaks inside each block and dips where they meet (14 | 15)
     profile = np.where(cols < 15, 1 - np.abs(cols - 9.5) / 5.5, 1 - np.abs(cols - 20) / 5.5)
