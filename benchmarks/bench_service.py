@@ -22,9 +22,12 @@ run, per --window, and over the plans made with break points: `Plan.aimed`), the
 plans over the 100 ms target and the seconds with most of them, resident memory over
 time (the service's and its helper processes': the simulated station's render and
 physics processes and the registration residual's worker) with its growth and slope
-after `--warmup`, and CPU: the service process's and each of its threads' (percent of
-one core), the helper processes' (the simulator's beside the service's), and the
-share of the machine's processors busy over the run (what other jobs took).
+after `--warmup`, beside the C heap's size and the part of it in use (glibc's mallinfo2:
+a step with the heap grown is more memory live at once than before, one without is free
+room inside the heap touched the first time), and CPU: the service process's and each
+of its threads' (percent of one core), the helper processes' (the simulator's beside
+the service's), and the share of the machine's processors busy over the run (what
+other jobs took).
 Where the time went: each plan's latency cut into the hand-overs of the loop
 (`loop_trace`: the median plan's segments, and the slowest 1 %'s with each segment's
 share of their excess over the median; for a replay, the recorded frames the slowest
@@ -48,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
 import json
 import multiprocessing
 import os
@@ -57,6 +61,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +85,7 @@ REPLAY_TARGETS_S = (0.03, 0.05)
 MODES = ("replay", "sim")
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+MIB = 1024 * 1024
 
 
 def rss_mib(pid: int | str = "self") -> float:
@@ -88,6 +94,41 @@ def rss_mib(pid: int | str = "self") -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
+
+
+class MallInfo2(ctypes.Structure):
+    """glibc's `struct mallinfo2` (malloc.h), sizes in bytes."""
+
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+
+
+def _mallinfo2() -> Callable[[], MallInfo2] | None:
+    try:
+        function = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):  # not glibc, or older than 2.33
+        return None
+    function.restype = MallInfo2
+    return function
+
+
+MALLINFO2 = _mallinfo2()
+
+
+def heap_mib() -> tuple[float, float, float] | None:
+    """(the C heap's size over all malloc arenas, the part of it in use, anonymous
+    resident memory) of this process in MiB; None without glibc's mallinfo2. Tells a
+    step of the resident set apart: the heap growing is more memory live at once than
+    ever before (a new high-water mark, or a leak if in use keeps rising); the resident
+    set rising with the heap unchanged is free room inside it touched the first time."""
+    if MALLINFO2 is None:
+        return None
+    info = MALLINFO2()
+    anon = next(int(line.split()[1]) / 1024
+                for line in Path("/proc/self/status").read_text().splitlines()
+                if line.startswith("RssAnon:"))
+    return (round(info.arena / MIB, 1), round(info.uordblks / MIB, 1), round(anon, 1))
 
 
 def cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
@@ -362,6 +403,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     sched0, faults0 = thread_schedstat_s(), page_faults()
     busy0, total0, stolen0 = machine_jiffies()
     rss: list[tuple[float, float]] = []
+    heap: list[tuple[float, float, float, float]] = []
     helpers_rss: dict[str, list[tuple[float, float]]] = {name: [] for name in HELPERS}
     profile_at_s = max(0.0, args.duration / 2 - args.profile / 2) if args.profile else None
     profiler: subprocess.Popen | None = None
@@ -375,6 +417,8 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         if rocks is not None:
             pile.append((round(elapsed_s, 1), *rocks))
         rss.append((round(elapsed_s, 1), round(rss_mib(), 1)))
+        if (sizes := heap_mib()) is not None:
+            heap.append((round(elapsed_s, 1), *sizes))
         for name, mib in helper_rss_mib().items():
             helpers_rss[name].append((round(elapsed_s, 1), round(mib, 1)))
         readings.append(Reading(elapsed_s, cpu_s(), thread_cpu_s(), helper_cpu_s(),
@@ -435,11 +479,16 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "gil_profile": profile,
         "station_rocks": pile,
         "rss_mib": rss,
+        # (s, C heap MiB, in use MiB, anonymous resident MiB): `heap_mib`
+        "heap_mib": heap,
         "station_rss_mib": helpers_rss["sim-station"],
         "physics_rss_mib": helpers_rss["sim-physics"],
         "residual_worker_rss_mib": helpers_rss["registration-residual"],
     })
     result.update(rss_after_warmup(rss, args.warmup))
+    warm_heap = [size for at_s, size, _, _ in heap if at_s >= args.warmup]
+    result["heap_growth_after_warmup_mib"] = (round(max(warm_heap) - min(warm_heap), 1)
+                                              if len(warm_heap) >= 2 else None)
     return result
 
 
@@ -553,6 +602,7 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
                                           {"stage": stage}) or 0
         stage_ms[stage] = round(1000 * total / count, 1) if count else None
     planned_at_s, lat, aimed, _ = record.filled(with_rocks=True)
+    planned_lat = lat  # one per plan made: none on a machine too busy to make any
     if not lat.size:
         lat, aimed = np.array([np.nan]), np.array([True])
     return {
@@ -572,11 +622,11 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         "latency_ms": _percentiles(lat),
         "latency_ms_aimed": _percentiles(lat[aimed]),
         "plans_aimed": int(aimed.sum()),
-        "latency_ms_by_window": _by_window(planned_at_s, lat, args.window),
+        "latency_ms_by_window": _by_window(planned_at_s, planned_lat, args.window),
         "plans_over_target": int((lat > TARGET_LATENCY_S).sum()),
         "max_latency_at_s": round(float(planned_at_s[np.argmax(lat)]), 1) if planned_at_s.size
         else None,
-        "seconds_with_most_plans_over_target": _slowest_seconds(planned_at_s, lat),
+        "seconds_with_most_plans_over_target": _slowest_seconds(planned_at_s, planned_lat),
         "stage_mean_ms": stage_ms,
         "drops": drops,
         "plans_sent": registry.get_sample_value("rockbreaker_plans_sent_total"),
@@ -765,6 +815,7 @@ def summary(result: dict) -> dict:
             "stage_mean_ms": result["stage_mean_ms"],
             "rss_growth_after_warmup_mib": result["rss_growth_after_warmup_mib"],
             "rss_slope_after_warmup_mib_per_min": result["rss_slope_after_warmup_mib_per_min"],
+            "heap_growth_after_warmup_mib": result.get("heap_growth_after_warmup_mib"),
             "cpu_service_percent": cpu["service"], "cpu_helpers_percent": cpu["helpers"],
             "machine_busy_percent": result["machine_busy_percent"],
             "machine_stolen_percent": result["machine_stolen_percent"],
