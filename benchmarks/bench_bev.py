@@ -13,13 +13,14 @@ Printed per condition and pipeline: one-to-one rate, mean IoU of matched boulder
 points and on the BEV pixels, Kern et al.'s mean IoU (rock and background pixels),
 ED_XY, MAE, e_norm and R^2 per axis (edge.learning.bev_eval), the median CPU time
 (process time, all threads) and wall milliseconds per frame set (bev: projection,
-inference and mapping); on clean scenes also the bev pipeline with V1 centroids and
-with every point its pixel's instance (no 3-D refinement below the top layer);
+inference and mapping); on clean scenes also the bev pipeline with Kern et al.'s V1
+and V2 centroids (where not configured) and with every point its pixel's instance (no
+3-D refinement below the top layer or along the masks' edges);
 `--candidate MODEL.onnx[,KEY=VALUE...]` adds another model (its card beside it), with
 those `[pipeline.bev]` keys changed, as a bev row of every condition on the same clouds
 (to choose between models or decode settings side by side); then the
 resolution table: what the pixel size alone costs (the truth's own masks at that size
-mapped back to the points, with and without the refinement: the ceiling any model at
+mapped back to the points, with and without the 3-D refinement: the ceiling any model at
 that size can reach) and the projection and inference time of the shipped network at
 that size.
 
@@ -50,8 +51,6 @@ from edge.learning.scenes import EVALUATION, make_scene  # noqa: E402
 from edge.model import Segmentation  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.bev import grid_from_config, project  # noqa: E402
-from edge.perception.centroids import rocks_v2  # noqa: E402
-from edge.perception.mask_refine import refine_labels  # noqa: E402
 
 RESOLUTIONS_M = (0.01, 0.015, 0.02, 0.03)
 
@@ -79,10 +78,11 @@ def main(argv: list[str] | None = None) -> int:
         segmenters.update(_candidates(config, args.candidate))
     except (ConfigError, ValueError) as exc:
         parser.error(str(exc))
-    variants = {"bev, V1 centroids": create_segmenter(_bev_config(config, centroids="v1"),
-                                                      "bev"),
-                "bev, pixel labels only": create_segmenter(
-                    _bev_config(config, refine_depth_m=0.0), "bev")}
+    variants = {f"bev, {way.upper()} centroids": create_segmenter(
+        _bev_config(config, centroids=way), "bev")
+        for way in ("v1", "v2") if way != config.pipeline.bev.centroids}
+    variants["bev, pixel labels only"] = create_segmenter(
+        _bev_config(config, refine_depth_m=0.0, refine_edges=False), "bev")
     stations = dataclasses.replace(EVALUATION, layout_share=1.0)
     conditions = [("clean", {}), ("dust 3 %", {"dust": 0.03}),
                   ("left +5 deg", {"rotate_sensor": ("left", 5.0)}),
@@ -202,14 +202,13 @@ def _row(label: str, name: str, s: dict[str, float], times: list[dict[str, float
 def _resolution_table(config, bev, args: argparse.Namespace) -> None:
     print(f"Resolution (ceiling: the truth's own masks at that pixel size, each pixel the "
           f"id most of its points carry, mapped back to the points with the 3-D refinement "
-          f"below the top layer (in brackets: without), V2 centroids as configured; "
+          f"as configured (in brackets: without), centroids as configured; "
           f"{args.resolution_scenes} clean scenes; "
           f"timing: projection and the shipped network's inference at that image size)")
     print()
     print("| m per pixel | image px | ceiling one-to-one | ceiling mean IoU points "
           "(pixel labels only) | ceiling ED_XY mm | projection ms | inference ms |")
     print("|" + "---|" * 7)
-    params = config.pipeline.bev
     scenes = [make_scene(config, EVALUATION, args.seed, i) for i in range(args.resolution_scenes)]
     session, name = bev._session, bev._session.get_inputs()[0].name
     multiple = bev.card.input.multiple
@@ -227,13 +226,11 @@ def _resolution_table(config, bev, args: argparse.Namespace) -> None:
             labels = np.full(len(cloud.points_m), -1, dtype=np.int32)
             inside = image.pixel_of_point >= 0
             labels[inside] = instances.reshape(-1)[image.pixel_of_point[inside]]
-            for scores, refine_m in ((plain, 0.0), (metrics, params.refine_depth_m)):
-                refined = refine_labels(cloud.points_m, labels, image.pixel_of_point,
-                                        image.top_point, depth_m=refine_m,
-                                        cell_m=params.refine_cell_m).copy()
-                rocks = rocks_v2(cloud.points_m, refined, neighbors=params.sor_neighbors,
-                                 std_ratio=params.sor_std_ratio,
-                                 max_points=params.sor_max_points)
+            for scores, refined in (
+                    (plain, labels.copy()),
+                    (metrics, bev.points_labels(cloud.points_m, instances, image.pixel_of_point,
+                                                image.top_point).copy())):
+                rocks = bev.rocks(cloud.points_m, refined)
                 scores.add(cloud.points_m, Segmentation(refined, rocks), cloud.truth_ids,
                            scene.boulder_ids)
             padded = np.zeros((1, 3, rows + (-rows % multiple), cols + (-cols % multiple)),

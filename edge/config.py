@@ -339,7 +339,8 @@ class BevConfig(Section):
     height_range_m: tuple[float, float] = (0.0, 1.5)  # world z clip of the height channel
     model: str = ""  # ONNX file (its NAME.card.json beside it); "": the shipped model
     threads: Annotated[int, Field(ge=1, le=64)] = 2  # onnxruntime intra-op threads
-    centroids: Literal["v1", "v2"] = "v2"  # v1: K-means, K = masks; v2: per mask + SOR
+    # mean: per mask, its points' mean; v2: per mask after SOR; v1: K-means, K = masks
+    centroids: Literal["mean", "v1", "v2"] = "mean"
     sor_neighbors: Annotated[int, Field(ge=1)] = 16
     sor_std_ratio: PositiveFloat = 1.0
     sor_max_points: Annotated[int, Field(ge=16)] = 500
@@ -353,6 +354,7 @@ class BevConfig(Section):
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6
     refine_depth_m: NonNegativeFloat = 0.05  # deeper below the pixel's top: 3-D relabel
     refine_cell_m: PositiveFloat = 0.03  # ... grown from placed points this near
+    refine_edges: bool = True  # the points of the masks' edge pixels relabelled so too
 
     @model_validator(mode="after")
     def _check(self) -> BevConfig:

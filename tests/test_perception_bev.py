@@ -13,7 +13,7 @@ from edge.config import Config, ConfigError, load_config
 from edge.model import FusedCloud
 from edge.perception.bev import BevGrid, project
 from edge.perception.centroids import rocks_v1, rocks_v2
-from edge.perception.mask_refine import refine_labels
+from edge.perception.mask_refine import edge_pixels, refine_labels
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 0.02
@@ -328,3 +328,32 @@ def test_points_under_an_overhang_take_the_nearest_top_layer_instance() -> None:
     unchanged = refine_labels(points, pixel_instance.copy(), image.pixel_of_point,
                               image.top_point, depth_m=0.0, cell_m=0.05)
     assert (unchanged == pixel_instance).all()
+
+
+def test_points_of_a_mask_edge_pixel_take_the_nearest_interior_instance() -> None:
+    # two slabs meeting at x = 0.2 m, A (z 0.2) left and B (z 0.3) right, 5 mm apart;
+    # the mask gives A one 20 mm column too many (x 0.20-0.22, B's points)
+    grid = BevGrid(fwd_range_m=(0.0, 0.4), side_range_m=(0.0, 0.2), resolution_m=0.02,
+                   height_range_m=(0.0, 0.4))
+    xs, ys = np.meshgrid(np.arange(0.0025, 0.4, 0.005), np.arange(0.0025, 0.2, 0.005))
+    points = np.column_stack([xs.ravel(), ys.ravel(), np.where(xs.ravel() < 0.2, 0.2, 0.3)])
+    image = project(points, grid)
+    instances = np.where(np.arange(20)[None, :] <= 10, 0, 1).repeat(10, axis=0)
+    labels = instances.reshape(-1)[image.pixel_of_point].astype(np.int32)
+    truth = (points[:, 0] >= 0.2).astype(np.int32)
+    kept = refine_labels(points, labels.copy(), image.pixel_of_point, image.top_point,
+                         depth_m=0.05, cell_m=0.05)
+    refined = refine_labels(points, labels.copy(), image.pixel_of_point, image.top_point,
+                            depth_m=0.05, cell_m=0.05, instances=instances)
+    assert (kept[(points[:, 0] > 0.2) & (points[:, 0] < 0.22)] == 0).all()
+    assert (refined == truth).all()
+
+
+def test_an_instance_without_interior_pixels_keeps_its_edge() -> None:
+    instances = np.full((6, 8), -1, dtype=np.int32)
+    instances[1:5, 1:4] = 0  # 4 x 3: one column of interior
+    instances[1:5, 5:7] = 1  # 4 x 2: all edge
+    edge = edge_pixels(instances)
+    assert not edge[2:4, 2].any() and edge[1:5, 1].all() and edge[1:5, 3].all()
+    assert not edge[instances == 1].any()
+    assert edge[0, 1:4].all()  # background beside instance 0

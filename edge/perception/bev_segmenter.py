@@ -7,8 +7,9 @@
                    interior-distance plane when `[pipeline.bev] grouping` says so;
                    "auto", the default: by the distance plane when the model has one)
                 -> each point takes its pixel's instance, or below the pixel's top
-                   layer the nearest top-layer point's (`mask_refine`)
-                -> rocks (`centroids` V2 or V1)
+                   layer and on a mask's edge pixels the nearest placed point's
+                   (`mask_refine`)
+                -> rocks (`centroids`: the mean, V2 or V1)
 
 The model is the shipped one (`edge/models/bev.onnx`) unless `[pipeline.bev] model`
 names another; its card (`NAME.card.json`) must match the file's SHA-256 and fit what
@@ -27,9 +28,9 @@ import numpy as np
 
 from edge.config import Config, ConfigError
 from edge.learning.card import CardError, ModelCard, check_input, cpu_session, read_card
-from edge.model import FusedCloud, Segmentation
+from edge.model import FusedCloud, Rock, Segmentation
 from edge.perception.bev import CHANNELS, grid_from_config, project
-from edge.perception.centroids import rocks_v1, rocks_v2
+from edge.perception.centroids import rocks_mean, rocks_v1, rocks_v2
 from edge.perception.instance_decode import (
     BOUNDARY_OUTPUTS,
     DISTANCE_OUTPUTS,
@@ -112,6 +113,30 @@ class BevSegmenter:
         return {"name": self.card.name, "sha256": self.card.sha256,
                 "format": self.card.format, "path": str(self.model_path)}
 
+    def points_labels(self, points_m: np.ndarray, instances: np.ndarray,
+                      pixel_of_point: np.ndarray, top_point: np.ndarray) -> np.ndarray:
+        """Per point the instance of its pixel in `instances` (H x W, -1 none), refined in
+        3-D as `[pipeline.bev] refine_*` say (`mask_refine`)."""
+        params = self._params
+        labels = np.full(len(points_m), -1, dtype=np.int32)
+        inside = pixel_of_point >= 0
+        labels[inside] = instances.reshape(-1)[pixel_of_point[inside]]
+        return refine_labels(points_m, labels, pixel_of_point, top_point,
+                             depth_m=params.refine_depth_m, cell_m=params.refine_cell_m,
+                             instances=instances if params.refine_edges else None)
+
+    def rocks(self, points_m: np.ndarray, labels: np.ndarray) -> list[Rock]:
+        """Rocks of per-point `labels` (renumbered in place) by `[pipeline.bev] centroids`."""
+        params = self._params
+        if params.centroids == "v1":
+            labelled = labels >= 0
+            labels[labelled] = np.unique(labels[labelled], return_inverse=True)[1]
+            return rocks_v1(points_m, labels)
+        if params.centroids == "v2":
+            return rocks_v2(points_m, labels, neighbors=params.sor_neighbors,
+                            std_ratio=params.sor_std_ratio, max_points=params.sor_max_points)
+        return rocks_mean(points_m, labels)
+
     def segment(self, cloud: FusedCloud) -> Segmentation:
         """Labels per cloud point, rocks (largest first), the cloud's normals, timings."""
         timing: dict[str, float] = {}
@@ -151,19 +176,8 @@ class BevSegmenter:
                 classes=len(self.card.classes), min_pixels=params.min_mask_pixels)
             instances = instances[:rows, :cols].copy()
             instances[~occupied] = -1
-        labels = np.full(len(points), -1, dtype=np.int32)
-        inside = bev.pixel_of_point >= 0
-        labels[inside] = instances.reshape(-1)[bev.pixel_of_point[inside]]
-        labels = refine_labels(points, labels, bev.pixel_of_point, bev.top_point,
-                               depth_m=params.refine_depth_m, cell_m=params.refine_cell_m)
-        if params.centroids == "v1":
-            labelled = labels >= 0
-            labels[labelled] = np.unique(labels[labelled], return_inverse=True)[1]
-            rocks = rocks_v1(points, labels)
-        else:
-            rocks = rocks_v2(points, labels, neighbors=params.sor_neighbors,
-                             std_ratio=params.sor_std_ratio,
-                             max_points=params.sor_max_points)
+        labels = self.points_labels(points, instances, bev.pixel_of_point, bev.top_point)
+        rocks = self.rocks(points, labels)
         now = time.perf_counter()
         timing["mapping"] = (now - last) * 1e3
         timing["total"] = (now - started) * 1e3

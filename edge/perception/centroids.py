@@ -1,4 +1,5 @@
-"""Rock centroids from instance masks mapped back to points, both ways of Kern et al. 2024.
+"""Rock centroids from instance masks mapped back to points: both ways of Kern et al. 2024,
+and the plain mean.
 
 V1: the points of all masks together are clustered by K-means (OpenCV) with K the number
 of masks, started from the masks' own labels; the clusters become the rocks. V2 (the
@@ -7,6 +8,13 @@ statistical outlier removal (a point goes when its mean distance to its `neighbo
 nearest neighbours exceeds the mask's mean of those distances by `std_ratio` standard
 deviations; Kern et al. chose 16 and 1; `sor_inliers`, compiled). SOR runs on an even
 subset of at most `max_points` points per mask, which bounds its cost per rock.
+
+Mean (`rocks_mean`, the default of `[pipeline.bev] centroids`): V2 without the outlier
+removal. SOR drops the points of sparse neighbourhoods, and on a ToF pile those are
+mostly real points, a flank seen at a grazing angle or by one sensor only, so it moves
+the centroid towards the densely seen top; the masks' edges are refined in 3-D
+(`mask_refine`) before, which is what SOR was there to clean. The figures (tuning
+seeds) are in docs/learned.md.
 """
 
 from __future__ import annotations
@@ -24,6 +32,11 @@ from edge.perception.geometric import rocks_from_labels
 SOR_CELL_M = 0.02
 KMEANS_ITERATIONS = 20
 KMEANS_EPSILON_M = 1e-4
+
+
+def rocks_mean(points_m: np.ndarray, labels: np.ndarray) -> list[Rock]:
+    """One rock per label (renumbered largest first in place), the mean of its points."""
+    return rocks_from_labels(points_m, labels)
 
 
 def rocks_v2(points_m: np.ndarray, labels: np.ndarray, *, neighbors: int, std_ratio: float,

@@ -1,4 +1,4 @@
-"""BEV masks back on the points, refined in 3-D below the top layer.
+"""BEV masks back on the points, refined in 3-D below the top layer and along mask edges.
 
 A top view sees the top of each pixel: the points within `depth_m` of their pixel's
 highest point (the top layer) take the pixel's instance. A point deeper in its pixel
@@ -8,8 +8,17 @@ shallowest first, the instance of the nearest point already placed within the
 3 x 3 x 3 cells of `cell_m` around them (the top layer, then the deep points placed
 before them, so an instance grows down a flank from its top edge; unlabelled points
 count: a flank beside background goes to background); a deep point with none near
-keeps its pixel's instance. The ceiling this lifts (the truth's own
-masks at 20 mm pixels, mapped back to the points) is in docs/learned.md.
+keeps its pixel's instance.
+
+Given the instance map, the points of its edge pixels are placed the same way: a pixel
+whose 8 neighbours are not all of its own instance (or all background) holds the
+boundary between two rocks, or a rock and the ground, at the image's resolution, and a
+mask's edge is where a model is least sure. Its points instead take the instance of
+the nearest point of the interior pixels' top layer (or of an edge point placed before
+them), so the boundary falls between the points, not on a pixel line. An instance
+without interior pixels (a mask thinner than 3 pixels) keeps its edge: there is
+nothing to grow it from. What both lift (the truth's own masks at 20 mm pixels, and
+the shipped model's, mapped back to the points) is in docs/learned.md.
 """
 
 from __future__ import annotations
@@ -21,32 +30,55 @@ from edge.perception.cells import cell_index
 
 
 def refine_labels(points_m: np.ndarray, labels: np.ndarray, pixel_of_point: np.ndarray,
-                  top_point: np.ndarray, *, depth_m: float, cell_m: float) -> np.ndarray:
+                  top_point: np.ndarray, *, depth_m: float, cell_m: float,
+                  instances: np.ndarray | None = None) -> np.ndarray:
     """Per-point instances (`labels`, -1 none, from each point's pixel) with the points
-    deeper than `depth_m` below their pixel's top relabelled from the nearest top-layer
-    point; `depth_m` <= 0 returns `labels` unchanged. `top_point` is the flat per-pixel
-    index of the highest point (`BevImage.top_point`)."""
-    if depth_m <= 0 or len(labels) == 0:
+    deeper than `depth_m` below their pixel's top (none when `depth_m` <= 0) and, given
+    `instances` (the H x W instance map `labels` came from, -1 none), the points of its
+    edge pixels (`edge_pixels`) relabelled from the nearest placed point; with neither,
+    `labels` unchanged. `top_point` is the flat per-pixel index of the highest point
+    (`BevImage.top_point`)."""
+    if (depth_m <= 0 and instances is None) or len(labels) == 0:
         return labels
     points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
     inside = pixel_of_point >= 0
     depth = np.zeros(len(points))
     tops = np.asarray(top_point).reshape(-1)[pixel_of_point[inside]]
     depth[inside] = points[tops, 2] - points[inside, 2]
-    top_layer = ~inside | (depth <= depth_m)
+    top_layer = ~inside | (depth <= depth_m) if depth_m > 0 else np.ones(len(points), bool)
+    if instances is not None:
+        on_edge = np.zeros(len(points), dtype=bool)
+        on_edge[inside] = edge_pixels(instances).reshape(-1)[pixel_of_point[inside]]
+        top_layer &= ~on_edge
     # the kernel runs even with nothing to relabel, so the service's warm-up compiles it
     return _grow_down(points, np.ascontiguousarray(labels, dtype=np.int32), depth,
                       top_layer, float(cell_m))
 
 
+def edge_pixels(instances: np.ndarray) -> np.ndarray:
+    """H x W: the pixels whose 8 neighbours (inside the image) are not all of their own
+    instance (background: -1), less those of an instance without any interior pixel."""
+    rows, cols = instances.shape
+    padded = np.pad(instances, 1, mode="edge")
+    edge = np.zeros((rows, cols), dtype=bool)
+    for dr in range(3):
+        for dc in range(3):
+            edge |= padded[dr:dr + rows, dc:dc + cols] != instances
+    interior = instances[~edge & (instances >= 0)]
+    grows = np.zeros(int(instances.max(initial=-1)) + 2, dtype=bool)
+    grows[interior + 1] = True
+    grows[0] = True  # background's edge pixels (beside a rock) are placed too
+    return edge & grows[instances + 1]
+
+
 @numba.njit(cache=True, nogil=True)
 def _grow_down(points: np.ndarray, labels: np.ndarray, depth: np.ndarray,
                top_layer: np.ndarray, cell_m: float) -> np.ndarray:  # pragma: no cover
-    """Deep points, shallowest first, take the label of the nearest point already
-    placed (the top layer, then the deep points resolved before them) within the 27
-    cells around them, and are placed themselves; one with none keeps its label and is
-    not placed. The cells (`cell_index`) live in a hash table with chaining (`head`,
-    `chain`): points join it as they are placed."""
+    """The points outside `top_layer` (deep, or on a mask edge), shallowest first, take
+    the label of the nearest point already placed (the top layer, then those resolved
+    before them) within the 27 cells around them, and are placed themselves; one with
+    none keeps its label and is not placed. The cells (`cell_index`) live in a hash
+    table with chaining (`head`, `chain`): points join it as they are placed."""
     n = points.shape[0]
     cells, _ = cell_index(points, cell_m)
     size = 1
