@@ -18,7 +18,11 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
 - one-to-one per bin: the camera's height above the bars, the pair's baseline,
   each boulder's range (the median true depth of its pixels in the left picture)
   and its reflectivity (dark rocks match worst), and the pair's misses by kind
-  (edge.perception.scoring: merge, split, partial, none) per bin.
+  (edge.perception.scoring: merge, split, partial, none) per bin;
+- one-to-one also over the boulders in the pair's view (the part of the left picture
+  the right camera sees: a boulder mostly outside it can have no stereo depth), and
+  the pair's misses against the blaze by cause: outside the right view, no depth on the
+  rock, lost to dust (one-to-one in clear air), else the scorer's kind.
 
 `--stations varied` draws each scene's station instead (drivers.sim.layout, the
 `[sim.layouts]` ranges `edge simulate` and bench_perception draw from: grate,
@@ -75,6 +79,17 @@ REFLECTIVITY_BANDS = ((0.2, "< 0.2"), (0.4, "0.2-0.4"), (np.inf, ">= 0.4"))
 DISPARITY_BANDS = ((20.0, "< 20 px"), (30.0, "20-30 px"), (45.0, "30-45 px"),
                    (np.inf, ">= 45 px"))
 BINS = ("camera height", "baseline", "range", "disparity", "reflectivity")
+#: a boulder with a smaller share of its left-picture pixels inside the right picture (by
+#: their true disparity) is outside the pair's view: no stereo depth can exist for most of it
+RIGHT_VIEW_MIN = 0.5
+#: a boulder with a smaller valid fraction of depth on its pixels has no depth to cluster
+NO_DEPTH_VALID = 0.5
+#: the causes of a miss the benchmark tells apart before the scorer's kinds (`_miss_cause`)
+MISS_CAUSES = {
+    "outside the right view": f"under {RIGHT_VIEW_MIN:.0%} of its pixels in the right picture",
+    "no depth on the rock": f"depth valid on under {NO_DEPTH_VALID:.0%} of its pixels",
+    "dust": "one-to-one in clear air, missed in dust",
+}
 
 
 def stations(config: Config, seed: int | None = None, index: int = 0,
@@ -149,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     for dust in args.dust:
         stats = {name: {"error_m": [], "relative": [], "bad": 0, "valid": 0, "rock": 0,
                         "rectify_ms": [], "depth_ms": [], "cpu_ms": [],
-                        "score": Score(0, 0, (), ()), "bins": {}, "boulders": []}
+                        "score": Score(0, 0, (), ()), "bins": {}, "boulders": [],
+                        "by_boulder": {}}
                  for name in (*METHODS, "tof")}
         for index in range(args.scenes):
             scene = stations(config, args.seed if args.stations == "varied" else None, index,
@@ -201,6 +217,12 @@ def main(argv: list[str] | None = None) -> int:
                 for boulder in seen:
                     entry["boulders"].append((outcomes[name].get(boulder, "ok"),
                                               measures[name][boulder]))
+                    entry["by_boulder"][(index, boulder)] = (
+                        outcomes[name].get(boulder, "ok"), outcomes["tof"].get(boulder, "ok"),
+                        measures[name][boulder])
+            for boulder in seen:
+                stats["tof"]["boulders"].append((outcomes["tof"].get(boulder, "ok"),
+                                                 measures[METHODS[0]][boulder]))
             if args.boulders:
                 for boulder in sorted(seen):
                     line = {"seed": args.seed, "scene": index, "dust": dust,
@@ -298,9 +320,9 @@ def _print(rows: list, args: argparse.Namespace) -> None:
           f"config {args.config or 'service.toml'}, stations {args.stations}, exposure "
           f"{args.exposure_s or 'auto'}")
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
-          "(> 2 %) | rock pixels valid | one-to-one | rectify ms | depth ms | total ms "
-          "| CPU ms |")
-    print("|" + "---|" * 11)
+          "(> 2 %) | rock pixels valid | one-to-one | one-to-one in the pair's view "
+          "| rectify ms | depth ms | total ms | CPU ms |")
+    print("|" + "---|" * 12)
     for dust, stats in rows:
         for name in METHODS:
             entry = stats[name]
@@ -313,10 +335,12 @@ def _print(rows: list, args: argparse.Namespace) -> None:
                   f"| {entry['bad'] / max(entry['valid'], 1) * 100:.1f} % "
                   f"| {entry['valid'] / max(entry['rock'], 1) * 100:.1f} % "
                   f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) "
+                  f"| {_in_view(entry['boulders'])} "
                   f"| {rectify:.1f} | {depth:.1f} | {rectify + depth:.1f} | {cpu:.1f} |")
         s = stats["tof"]["score"]
         print(f"| {dust:.2f} | blaze-101 (reference) | | | | "
-              f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) | | | | |")
+              f"| {s.rate * 100:.1f} % ({s.correct}/{s.boulders}) "
+              f"| {_in_view(stats['tof']['boulders'])} | | | | |")
     print()
     print("one-to-one per bin (camera height above the bars, the pair's baseline, the "
           "boulder's range and disparity in the left picture, its reflectivity):")
@@ -375,17 +399,49 @@ def _print_depth_by_outcome(rows: list) -> None:
                 cells.append(f"{len(got)}; {valid:.0f} % / {bad:.1f} % / {grey:.0f}")
             print(f"| {dust:.2f} | {name} | " + " | ".join(cells) + " |")
     print()
-    print("boulders mostly outside the right camera's view (under half of their pixels in "
-          "it: no stereo depth can be had there), and one-to-one among the others:")
+    print("the pair's misses against the blaze by kind, on the boulders the blaze clusters "
+          "one-to-one (all the pair's misses in brackets): " + "; ".join(
+              f"{kind}: {meaning}" for kind, meaning in MISS_CAUSES.items()) + "; then "
+          "the scorer's kinds")
+    kinds = (*MISS_CAUSES, *MISS_KINDS)
+    print("| dust | depth | boulders | blaze one-to-one | one-to-one | "
+          + " | ".join(kinds) + " |")
+    print("|" + "---|" * (5 + len(kinds)))
+    clear = rows[0][1] if rows[0][0] == 0.0 else None
     for dust, stats in rows:
         for name in METHODS:
-            got = stats[name]["boulders"]
-            outside = [outcome for outcome, m in got if m["common"]["right_view"] < 0.5]
-            inside = [outcome for outcome, m in got if m["common"]["right_view"] >= 0.5]
-            found = sum(outcome == "ok" for outcome in inside)
-            print(f"- dust {dust:.2f}, {name}: {len(outside)} outside ("
-                  f"{sum(outcome == 'ok' for outcome in outside)} one-to-one); in view "
-                  f"{found / max(len(inside), 1) * 100:.1f} % ({found}/{len(inside)})")
+            got = stats[name]["by_boulder"]
+            before = clear[name]["by_boulder"] if clear is not None and dust > 0 else {}
+            causes = {key: _miss_cause(outcome, measure, before.get(key, (None,))[0])
+                      for key, (outcome, _, measure) in got.items() if outcome != "ok"}
+            blaze_found = {key for key, (_, tof, _) in got.items() if tof == "ok"}
+            cells = [f"{sum(key in blaze_found for key, c in causes.items() if c == kind)} "
+                     f"({sum(c == kind for c in causes.values())})" for kind in kinds]
+            found = sum(outcome == "ok" for outcome, _, _ in got.values())
+            print(f"| {dust:.2f} | {name} | {len(got)} | {len(blaze_found)} | {found} | "
+                  + " | ".join(cells) + " |")
+
+
+def _miss_cause(outcome: str, measure: dict, clear_outcome: str | None) -> str:
+    """Why the pair missed a boulder (`MISS_CAUSES`, the first that holds), else the
+    scorer's kind of miss: `clear_outcome` is the same boulder's outcome in clear air
+    (None: this is clear air, or it was not run)."""
+    if measure["common"]["right_view"] < RIGHT_VIEW_MIN:
+        return "outside the right view"
+    if measure["own"]["valid"] < NO_DEPTH_VALID:
+        return "no depth on the rock"
+    if clear_outcome == "ok":
+        return "dust"
+    return outcome
+
+
+def _in_view(boulders: list[tuple[str, dict]]) -> str:
+    """One-to-one over the `boulders` (outcome, measures) that lie mostly in the right
+    camera's view (`RIGHT_VIEW_MIN` of their pixels, by their true disparity): those a
+    stereo pair can have depth for, its field of view as a blaze's is its own."""
+    inside = [outcome for outcome, m in boulders if m["common"]["right_view"] >= RIGHT_VIEW_MIN]
+    found = sum(outcome == "ok" for outcome in inside)
+    return f"{found / max(len(inside), 1) * 100:.1f} % ({found}/{len(inside)})"
 
 
 def _order(key: tuple[str, str]) -> int:
