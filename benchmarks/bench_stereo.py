@@ -21,14 +21,16 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
   (edge.perception.scoring: merge, split, partial, none) per bin;
 - one-to-one also over the boulders in the pair's view (the part of the left picture
   the right camera sees: a boulder mostly outside it can have no stereo depth), and
-  the pair's misses against the blaze by cause: outside the right view, no depth on the
+  the pair's misses against the blaze by cause: outside the pair's view, no depth on the
   rock, lost to dust (one-to-one in clear air), else the scorer's kind.
 
 `--stations varied` draws each scene's station instead (drivers.sim.layout, the
 `[sim.layouts]` ranges `edge simulate` and bench_perception draw from: grate,
 surround, camera height, yaw, roll, aim and the pair's own baseline from
 `stereo_baseline_m`, 0.1-0.5 m where the config leaves it unset), the blaze at the
-pair's left camera pose; the default, one pose, keeps the one-pose table reproducible.
+pair's left camera pose, and the `[stereo]` nearest plane brought within reach of the
+station's rock tops (`station_depth_range`, as a site sets `z_min_m`); the default, one
+pose, keeps the one-pose table reproducible (its range is the config's).
 
     .venv/bin/python benchmarks/bench_stereo.py --scenes 10 --seed 1
     .venv/bin/python benchmarks/bench_stereo.py --stations varied \
@@ -55,7 +57,7 @@ from drivers.sim import SimWorld  # noqa: E402
 from drivers.sim.layout import scene_layout  # noqa: E402
 from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
 from drivers.sim_config import SimSensorConfig  # noqa: E402
-from edge.config import Config, load_config  # noqa: E402
+from edge.config import Config, StereoConfig, load_config  # noqa: E402
 from edge.model import FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
@@ -80,13 +82,16 @@ DISPARITY_BANDS = ((20.0, "< 20 px"), (30.0, "20-30 px"), (45.0, "30-45 px"),
                    (np.inf, ">= 45 px"))
 BINS = ("camera height", "baseline", "range", "disparity", "reflectivity")
 #: a boulder with a smaller share of its left-picture pixels inside the right picture (by
-#: their true disparity) is outside the pair's view: no stereo depth can exist for most of it
+#: their true disparity), or none in the left picture (the blaze's field of view, 67 x 51
+#: degrees, is wider than a camera's 60), is outside the pair's view: no stereo depth can
+#: exist for most of it
 RIGHT_VIEW_MIN = 0.5
 #: a boulder with a smaller valid fraction of depth on its pixels has no depth to cluster
 NO_DEPTH_VALID = 0.5
 #: the causes of a miss the benchmark tells apart before the scorer's kinds (`_miss_cause`)
 MISS_CAUSES = {
-    "outside the right view": f"under {RIGHT_VIEW_MIN:.0%} of its pixels in the right picture",
+    "outside the pair's view": f"not in the left picture, or under {RIGHT_VIEW_MIN:.0%} of "
+                               "its pixels in the right one",
     "no depth on the rock": f"depth valid on under {NO_DEPTH_VALID:.0%} of its pixels",
     "dust": "one-to-one in clear air, missed in dust",
 }
@@ -108,7 +113,27 @@ def stations(config: Config, seed: int | None = None, index: int = 0,
         config, pair = drawn, drawn.sensors["pair"]
     tof = SimSensorConfig(rate_hz=15.0, position_m=pair.position_m,
                           look_at_m=pair.look_at_m, roll_deg=pair.roll_deg)
-    return config.model_copy(update={"sensors": {"pair": pair, "tof": tof}})
+    return config.model_copy(update={"sensors": {"pair": pair, "tof": tof},
+                                     "stereo": station_depth_range(config, pair)})
+
+
+def station_depth_range(config: Config, pair: SimSensorConfig) -> StereoConfig:
+    """`config`'s `[stereo]` with its nearest plane brought within reach of the station's
+    rock tops, as a site sets `z_min_m` for its pair: no nearer than the camera's height
+    above the bars less the tallest rock top the simulator can pile there (its largest
+    boulder, `[sim] rock_size_m`, resting up to `slump_above_m` higher on the pile).
+
+    Why: the default 2-6 m suits the default station (3.4 m up, boulders up to 1 m); on a
+    drawn station 2.5 m up a pile's tops lie at 1.1-2 m, nearer than any plane, and those
+    boulders had no depth or a wrong one (tuning seed 2, scene 14: seven boulders at
+    1.7-2.0 m, 25-37 % valid, every valid pixel bad). A nearer plane costs planes:
+    the sweep's work grows with the disparity range (docs/stereo.md)."""
+    height = pair.position_m[2] - config.site.grate.top_z
+    reach = config.sim.rock_size_m[1] + config.sim.slump_above_m
+    nearest = min(config.stereo.z_min_m, height - reach)
+    if nearest >= config.stereo.z_min_m or nearest <= 0:
+        return config.stereo
+    return config.stereo.model_copy(update={"z_min_m": nearest})
 
 
 def _band(value: float, bands: tuple[tuple[float, str], ...]) -> str:
@@ -185,12 +210,12 @@ def main(argv: list[str] | None = None) -> int:
             measures: dict[str, dict[int, dict]] = {}
             for name in METHODS:
                 entry = stats[name]
-                baseline = scene.sensors["pair"].baseline_m
-                if (baseline, name) not in engines:
-                    engines[(baseline, name)] = StereoDepth(
+                key = (scene.sensors["pair"].baseline_m, scene.stereo.z_min_m, name)
+                if key not in engines:
+                    engines[key] = StereoDepth(
                         stereo_rig(scene, "pair").calibration("pair"),
                         scene.stereo.model_copy(update={"method": name}))
-                engine = engines[(baseline, name)]
+                engine = engines[key]
                 frame, result = engine.with_depth(pair)
                 images = (pair.images["left"], pair.images["right"])
                 entry["rectify_ms"].append(_median_ms(
@@ -427,7 +452,7 @@ def _miss_cause(outcome: str, measure: dict, clear_outcome: str | None) -> str:
     scorer's kind of miss: `clear_outcome` is the same boulder's outcome in clear air
     (None: this is clear air, or it was not run)."""
     if measure["common"]["right_view"] < RIGHT_VIEW_MIN:
-        return "outside the right view"
+        return "outside the pair's view"
     if measure["own"]["valid"] < NO_DEPTH_VALID:
         return "no depth on the rock"
     if clear_outcome == "ok":
