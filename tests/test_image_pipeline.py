@@ -161,6 +161,17 @@ def test_training_stations_carry_every_rock_family_dark_to_bright():
     assert local.sim.rock_reflectivity == (0.08, 0.7) and 0.0 <= dust <= 0.1
 
 
+def test_training_stations_are_mostly_auto_exposed_the_rest_fixed_at_3_to_5_ms():
+    spec = ImageSpec()
+    exposures = [scene_station(Config(), spec, 0, i)[0].sensors["pair"].exposure_time_s
+                 for i in range(20)]
+    fixed = [e for e in exposures if e is not None]
+    assert 2 <= len(fixed) <= 9  # a quarter of 20, give or take the draw
+    assert all(spec.exposure_s[0] <= e <= spec.exposure_s[1] for e in fixed)
+    fixed_only = scene_station(Config(), ImageSpec(auto_exposure_share=0.0), 0, 3)[0]
+    assert fixed_only.sensors["pair"].exposure_time_s is not None
+
+
 def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
     planes = np.full((8, 12, 16), -10.0, dtype=np.float32)
     planes[0, 2:6, 3:9] = 10.0   # one instance: rows 2-5, cols 3-8

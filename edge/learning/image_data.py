@@ -5,7 +5,9 @@ surround; the pair 2.5-5 m above the bars, off the grate centre, any roll), a lo
 `edge.learning.scenes` draws it, of rocks of every shape family, dark to bright, in
 tight heaps to scattered loads (the varied simulator's rocks, whatever the config's
 `[sim]` says: the detector must see every kind of rock a site may have), a baseline of
-0.1-0.5 m, an exposure of 3-5 ms and dust up to `dust_max`. The pair is rendered by
+0.1-0.5 m, an exposure set by the simulated camera's auto exposure (as the service's
+pairs are by default) or, in a quarter of the scenes, fixed at 3-5 ms (as at a site
+that sets ExposureTime), and dust up to `dust_max`. The pair is rendered by
 the simulator and its left picture rectified with the rig's exact calibration and
 cleared of dust motes, as the service's depth path does (`edge.stereo.depth`), so the
 detector sees in training what it sees at run time.
@@ -53,6 +55,11 @@ class ImageSpec:
     dust_max: float = 0.1
     baseline_m: tuple[float, float] = (0.1, 0.5)
     exposure_s: tuple[float, float] = (0.003, 0.005)
+    #: the share of scenes whose exposure is the camera's auto exposure (the simulated
+    #: pair's default, `SimSensorConfig.exposure_time_s` unset); the rest are fixed at
+    #: a draw from `exposure_s`. A detector trained on fixed exposures alone lost 8
+    #: points of precision on auto-exposed pictures, 1.6 times brighter.
+    auto_exposure_share: float = 0.75
     #: shape families' weights, reflectivity per rock, spread per load and the slump
     #: height: those of the varied simulator (benchmarks/varied-sim.toml)
     rock_shapes: tuple[tuple[str, float], ...] = (
@@ -194,10 +201,12 @@ def scene_station(config: Config, spec: ImageSpec, seed: int, index: int
     from edge.learning.scenes import SceneSpec, scene_config
 
     rng = np.random.default_rng([seed, index, 11])
+    baseline_m = float(rng.uniform(*spec.baseline_m))
+    fixed_s = float(rng.uniform(*spec.exposure_s))
+    auto = bool(rng.uniform() < spec.auto_exposure_share)
     pair = SimSensorConfig(camera="stereo", position_m=(0.0, 0.0, 3.4),
-                           look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0,
-                           baseline_m=float(rng.uniform(*spec.baseline_m)),
-                           exposure_time_s=float(rng.uniform(*spec.exposure_s)))
+                           look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0, baseline_m=baseline_m,
+                           exposure_time_s=None if auto else fixed_s)
     local = config.model_copy(update={"sensors": {SENSOR: pair}})
     load = SceneSpec(rocks_max=spec.rocks_max, rock_size_m=spec.rock_size_m,
                      gravel=spec.gravel, strides=(1,))
