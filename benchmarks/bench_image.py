@@ -21,8 +21,9 @@ boulder or on gravel counts neither way. One-to-one: `edge.perception.scoring` o
 pair's cloud (boulders of at least 300 fused points), the image pipeline's rocks (its
 boxes lifted, the default, and its masks, `lift = "mask"`) and the geometric
 pipeline's. The `lift = "mask"` row's precision and recall are of its rocks' boxes,
-each the bounding box of the rock's points' pixels (a box refined by the depth: a
-shadow or the grate in a detection's mask is not the rock's), scored as the
+each the bounding box of its mask's pixels in its depth run on the depth map (a box
+refined by the depth: a shadow or the grate in a detection's mask is not the rock's;
+not its points' pixels, which the cloud's depth-edge band leaves short), scored as the
 detector's, their points as the score. CPU ms: the detector's processor time per picture (this
 process, all threads), median over the scenes. `--compare MODEL ...`: other detectors
 scored on the same pictures and clouds (their boxes lifted), e.g. the model a new one
@@ -54,6 +55,8 @@ from edge.learning.image_eval import IOU_MIN, DetectionCounts  # noqa: E402
 from edge.model import RECTIFIED_LEFT, FrameSet, Segmentation  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
+from edge.perception.image_detector import Detections  # noqa: E402
+from edge.perception.image_segmenter import detection_at, mask_rock_box  # noqa: E402
 from edge.perception.scoring import Score, score  # noqa: E402
 from edge.stereo.depth import StereoDepth  # noqa: E402
 
@@ -78,16 +81,22 @@ def cluster_boxes(labels: np.ndarray, pixels: np.ndarray, width: int
     return np.array(boxes, dtype=float).reshape(-1, 4), np.array(sizes, dtype=float)
 
 
-def rock_boxes(segmentation: Segmentation, pixels: np.ndarray, width: int
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(boxes, sizes) of a segmentation's rocks: the bounding boxes of their points'
-    pixels (`pixels`: each cloud point's pixel index)."""
+def rock_boxes(segmentation: Segmentation, found: Detections, pixels: np.ndarray,
+               depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes, sizes) of a `lift = "mask"` segmentation's rocks (of `found`'s masks):
+    each its mask's pixels in its points' depth run on the depth map
+    (`image_segmenter.mask_rock_box`; `pixels`: each cloud point's pixel index)."""
     boxes, sizes = [], []
+    width = depth_m.shape[1]
     for rock in segmentation.rocks:
         mine = pixels[rock.point_indices]
-        rows, cols = mine // width, mine % width
-        boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
-        sizes.append(rock.n_points)
+        held = detection_at(found, mine // width, mine % width)
+        detection = int(np.bincount(held[held >= 0]).argmax())  # all of one, by the lift
+        depths = depth_m.reshape(-1)[mine]
+        box = mask_rock_box(found, detection, depth_m, (depths.min(), depths.max()))
+        if box is not None:
+            boxes.append(box)
+            sizes.append(rock.n_points)
     return np.array(boxes, dtype=float).reshape(-1, 4), np.array(sizes, dtype=float)
 
 
@@ -149,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
             lifted = mask_segmenter.segment(cloud)
             ones["mask"] += score(cloud.points_m, lifted.labels, cloud.truth_ids, truth,
                                   MIN_VISIBLE_POINTS)
-            boxes, sizes = rock_boxes(lifted, cloud.source[:, 1], picture.shape[1])
+            boxes, sizes = rock_boxes(lifted, found, cloud.source[:, 1],
+                                      cloud.views[SENSOR].depth_m)
             rocks.add(boxes, sizes, counted, ignored)
             for k, other in enumerate(others):
                 started = time.process_time()

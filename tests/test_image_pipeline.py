@@ -251,6 +251,25 @@ def test_a_mask_lift_takes_a_fine_detections_picture_pixels_not_its_model_pixels
     np.testing.assert_array_equal(rock.indices, np.flatnonzero(fine.reshape(-1) == 0) + 100)
 
 
+def test_a_mask_rocks_box_is_its_masks_pixels_at_its_depth_with_the_clouds_band_too():
+    from edge.perception.image_detector import Detections
+    from edge.perception.image_segmenter import mask_rock_box
+    from edge.stereo.depth import edge_band
+
+    depth = np.full((24, 32), 3.4, dtype=np.float32)  # the grate
+    depth[6:18, 8:24] = 3.0  # the rock: x 8..23, y 6..17
+    depth[0, 0] = np.nan
+    instances = np.full((6, 8), -1, dtype=np.int32)
+    instances[1:5, 2:6] = 0  # its mask, 4 x 4 picture pixels a model pixel: y 4..19
+    found = Detections(np.array([[8.0, 4.0, 24.0, 20.0]]), np.array([0.9]), instances,
+                       (4.0, 4.0))
+    band = edge_band(depth, Config().stereo.edge_step_m, Config().stereo.edge_band_px)
+    rows, cols = np.nonzero((depth == 3.0) & ~band)  # the rock's points in the cloud
+    assert cols.min() > 8 and rows.max() + 1 < 18  # their box falls short
+    np.testing.assert_array_equal(mask_rock_box(found, 0, depth, (3.0, 3.0)), [8, 6, 24, 18])
+    assert mask_rock_box(found, 0, depth, (2.0, 2.5)) is None
+
+
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():
     depths = np.array([3.50, 3.02, 3.55, 3.00, 3.52, 3.05, 3.53, 3.51])
     np.testing.assert_array_equal(dominant_depth_run(depths, 0.08), [0, 2, 4, 6, 7])

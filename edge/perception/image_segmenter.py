@@ -64,6 +64,41 @@ def dominant_depth_run(depths_m: np.ndarray, gap_m: float) -> np.ndarray:
     return np.sort(order[starts[best]:ends[best]])
 
 
+def detection_at(found: Detections, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The detection (index into `found.boxes`, -1 none) whose mask holds each picture
+    pixel (`rows`, `cols`): its picture pixels where the model has fine planes, else
+    its model pixels scaled to the picture."""
+    scale_x, scale_y = found.scale
+    instances = found.instances
+    if found.fine_instances is not None:
+        instances = found.fine_instances
+        scale_x, scale_y = scale_x / FOLD, scale_y / FOLD
+    height, width = instances.shape
+    return instances[np.minimum((rows / scale_y).astype(np.int64), height - 1),
+                     np.minimum((cols / scale_x).astype(np.int64), width - 1)]
+
+
+def mask_rock_box(found: Detections, detection: int, depth_m: np.ndarray,
+                  depth_range_m: tuple[float, float]) -> np.ndarray | None:
+    """The picture box (x0, y0, x1, y1, edges exclusive) of a `lift = "mask"` rock: the
+    pixels of its detection's mask whose depth (`depth_m`, the H x W map, NaN invalid)
+    lies in `depth_range_m` (its points' run), None where there are none.
+
+    The rock's own points cannot give it: the cloud leaves out the pixels within
+    `[stereo] edge_band_px` of a depth edge (`fusion.crop_frame`), and a rock's outline
+    is one, so the box of its points falls that band (3-4 pixels) short on every side,
+    enough to fail IoU 0.75 on a rock 50 pixels across. The depth map keeps them."""
+    rows, cols = np.indices(depth_m.shape)
+    low, high = depth_range_m
+    with np.errstate(invalid="ignore"):
+        mine = ((detection_at(found, rows, cols) == detection) & (depth_m >= low)
+                & (depth_m <= high))
+    if not mine.any():
+        return None
+    ys, xs = np.nonzero(mine)
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class _Lifted:
     indices: np.ndarray  # cloud point indices
@@ -145,14 +180,7 @@ class ImageSegmenter:
         depth = depth_m[pixels]
         finite = np.isfinite(depth)
         if self._params.lift == "mask":
-            scale_x, scale_y = found.scale
-            instances = found.instances
-            if found.fine_instances is not None:
-                instances = found.fine_instances
-                scale_x, scale_y = scale_x / FOLD, scale_y / FOLD
-            height, width_model = instances.shape
-            instance = instances[np.minimum((rows / scale_y).astype(np.int64), height - 1),
-                                 np.minimum((cols / scale_x).astype(np.int64), width_model - 1)]
+            instance = detection_at(found, rows, cols)
             inside = [np.flatnonzero(finite & (instance == k)) for k in range(len(found.boxes))]
         else:
             inside = [np.flatnonzero(finite & (cols >= x0) & (cols < x1) & (rows >= y0)
