@@ -12,7 +12,7 @@ import pytest
 from edge.config import Config, ConfigError, load_config
 from edge.model import FusedCloud
 from edge.perception.bev import BevGrid, project
-from edge.perception.centroids import rocks_v1, rocks_v2
+from edge.perception.centroids import rocks_mean, rocks_v1, rocks_v2
 from edge.perception.mask_refine import edge_pixels, refine_labels
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -309,6 +309,22 @@ def test_centroid_v2_drops_outliers_and_v1_clusters_the_masks() -> None:
     v1 = rocks_v1(cloud, v1_labels)
     assert len(v1) == 2
     assert _agreement(v1_labels[:-1], truth) > 0.95
+
+
+def test_mean_centroid_keeps_a_sparsely_seen_flank_that_v2_drops() -> None:
+    # a rock's densely seen top (5 mm apart, z 0.3) and its flank seen at a grazing angle
+    # (2 cm apart, x = 0.2, z 0.02-0.28): real points, sparse
+    xs, ys = np.meshgrid(np.arange(0.0, 0.2, 0.005), np.arange(0.0, 0.2, 0.005))
+    top = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.3)])
+    ys, zs = np.meshgrid(np.arange(0.0, 0.2, 0.02), np.arange(0.02, 0.29, 0.02))
+    flank = np.column_stack([np.full(ys.size, 0.2), ys.ravel(), zs.ravel()])
+    points = np.vstack([top, flank])
+    labels = np.zeros(len(points), dtype=np.int32)
+    visible = points.mean(axis=0)
+    (mean,) = rocks_mean(points, labels.copy())
+    (v2,) = rocks_v2(points, labels.copy(), neighbors=16, std_ratio=1.0, max_points=5000)
+    assert np.allclose(mean.centroid_m, visible)
+    assert v2.centroid_m[2] - visible[2] > 0.005  # SOR pulled it up to the top
 
 
 def test_points_under_an_overhang_take_the_nearest_top_layer_instance() -> None:

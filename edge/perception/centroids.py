@@ -2,8 +2,8 @@
 and the plain mean.
 
 V1: the points of all masks together are clustered by K-means (OpenCV) with K the number
-of masks, started from the masks' own labels; the clusters become the rocks. V2 (the
-default): each mask's points are a rock, its centroid the mean of the points that pass
+of masks, started from the masks' own labels; the clusters become the rocks. V2: each
+mask's points are a rock, its centroid the mean of the points that pass
 statistical outlier removal (a point goes when its mean distance to its `neighbors`
 nearest neighbours exceeds the mask's mean of those distances by `std_ratio` standard
 deviations; Kern et al. chose 16 and 1; `sor_inliers`, compiled). SOR runs on an even
