@@ -325,6 +325,7 @@ class GeometricConfig(Section):
     voxel_normals: bool = True
     lobe_max_creased: Fraction = 0.1
     lobe_min_seam_ratio: NonNegativeOrInf = 0.5
+    lobe_min_seam_depth_m: NonNegativeFloat = 0.01
     lobe_max_seam_depth_m: NonNegativeFloat = 0.3
     threads: Annotated[int, Field(ge=1, le=64)] = 2  # the per-voxel loops' threads
 

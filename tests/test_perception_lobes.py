@@ -23,10 +23,10 @@ def _two_pieces(size: int, seam_pairs: int, creased_voxels: int):
 
 
 def _merge(label, first, second, creased, max_creased=0.1, min_seam_ratio=0.5,
-           height_m=None, max_seam_depth_m=0.3):
+           height_m=None, min_seam_depth_m=0.0, max_seam_depth_m=0.3):
     height = np.zeros(len(label)) if height_m is None else height_m
     return merge_lobes(label, first, second, creased, height, max_creased, min_seam_ratio,
-                       max_seam_depth_m)
+                       min_seam_depth_m, max_seam_depth_m)
 
 
 def test_pieces_with_a_long_seam_without_a_crease_become_one():
@@ -58,6 +58,19 @@ def test_a_seam_far_below_the_larger_pieces_top_is_a_rock_against_its_flank():
     height[first[:20]] = height[second[:20]] = 0.15  # the seam
     assert (_merge(label, first, second, creased, height_m=height) == label).all()
     height[35:40] = 0.4  # 0.25 m above the seam's median
+    assert _merge(label, first, second, creased, height_m=height).max() == 0
+
+
+def test_a_seam_at_the_height_of_the_larger_pieces_top_is_two_rocks_side_by_side():
+    label, first, second, creased = _two_pieces(40, 20, 0)  # cluster 0 the larger
+    height = np.full(len(label), 0.1)
+    height[:40] = 0.2
+    height[first[:20]] = height[second[:20]] = 0.15  # the seam, 5 cm below its top
+    assert _merge(label, first, second, creased, height_m=height,
+                  min_seam_depth_m=0.01).max() == 0
+    height[:40] = 0.155  # the larger piece's top 5 mm above the seam: no groove
+    assert (_merge(label, first, second, creased, height_m=height, min_seam_depth_m=0.01)
+            == label).all()
     assert _merge(label, first, second, creased, height_m=height).max() == 0
 
 

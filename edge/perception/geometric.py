@@ -47,7 +47,8 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    sharing a long (`merge_min_contacts`), nearly valley-free
    (`merge_seam_max_concave`) seam merge even where the box rules would not.
    With voxel normals, last, a concave rock's lobes join along a long seam whose
-   voxels kept their normals (`edge.perception.lobes`, `lobe_min_seam_ratio`).
+   voxels kept their normals and that runs below the larger lobe's top
+   (`edge.perception.lobes`, `lobe_min_seam_ratio`).
 6. Every input point takes its voxel's cluster (outliers: -1).
 """
 
@@ -135,7 +136,7 @@ class GeometricSegmenter:
             voxel_label = lobes.merge_lobes(
                 voxel_label, *voxels.contacts, np.isnan(voxels.normal[:, 0]),
                 voxels.position_m[:, 2], p.lobe_max_creased, p.lobe_min_seam_ratio,
-                p.lobe_max_seam_depth_m)
+                p.lobe_min_seam_depth_m, p.lobe_max_seam_depth_m)
         clock.lap("post_process")
         node = voxels.node_of_point
         labelled = node >= 0

@@ -13,7 +13,11 @@ three ways the voxel normals and heights show:
 * length: the groove runs across the rock's whole width, so the two pieces share a seam
   long for the smaller piece's size, where two rocks that merely touch share a short one;
 * height: the groove runs over the rock's top, so the larger piece rises little above it,
-  where a small rock lying against a tall one's flank meets it far below its top.
+  where a small rock lying against a tall one's flank meets it far below its top; but it
+  is a groove, below the larger piece's top, where two rocks side by side can meet along a
+  smooth seam at the height of the larger one's top (bench_stereo's varied stations,
+  tuning seed 9 scene 18 at dust 0.03, a ToF frame alone: a cobble's piece and an
+  irregular rock, the seam 0.00 m below the larger one's top, none of its voxels creased).
 
 On tuning seeds 61, 41 and 47 (16 scenes each, both paths, clean and dust 0.03; the
 seams with at least 10 voxel pairs between the clusters this stage receives, each cluster
@@ -42,14 +46,16 @@ MIN_SEAM_PAIRS = 10
 
 def merge_lobes(label: np.ndarray, first: np.ndarray, second: np.ndarray,
                 creased: np.ndarray, height_m: np.ndarray, max_creased: float,
-                min_seam_ratio: float, max_seam_depth_m: float) -> np.ndarray:
+                min_seam_ratio: float, min_seam_depth_m: float, max_seam_depth_m: float
+                ) -> np.ndarray:
     """Cluster per voxel (-1: none, others 0..K-1) after joining every two clusters whose
     seam (`first`/`second`: the voxel pairs within the search radius) has at least
     `MIN_SEAM_PAIRS` pairs and `min_seam_ratio` pairs per voxel of the smaller cluster, at
     most `max_creased` of whose voxels are `creased` (no normal), and whose voxels' median
-    height (`height_m`, per voxel) lies at most `max_seam_depth_m` below the larger
-    cluster's top (the 95th percentile of its voxels' heights). Joins are transitive; the
-    result is numbered 0, 1, ... in the order of each group's lowest cluster."""
+    height (`height_m`, per voxel) lies at least `min_seam_depth_m` and at most
+    `max_seam_depth_m` below the larger cluster's top (the 95th percentile of its voxels'
+    heights). Joins are transitive; the result is numbered 0, 1, ... in the order of each
+    group's lowest cluster."""
     count = int(label.max()) + 1 if label.size else 0
     if count < 2:
         return label
@@ -76,7 +82,8 @@ def merge_lobes(label: np.ndarray, first: np.ndarray, second: np.ndarray,
     for seam in np.flatnonzero(join):  # the few seams left: their depths one by one
         on_seam = seam_voxel[seam_of == seam] % len(label)
         top = np.percentile(height_m[label == larger[seam]], 95)
-        join[seam] = top - np.median(height_m[on_seam]) <= max_seam_depth_m
+        depth = top - np.median(height_m[on_seam])
+        join[seam] = min_seam_depth_m <= depth <= max_seam_depth_m
     if not join.any():
         return label
     group = _groups(count, left[join], right[join])
