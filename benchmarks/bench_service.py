@@ -88,12 +88,17 @@ CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 MIB = 1024 * 1024
 
 
-def rss_mib(pid: int | str = "self") -> float:
-    """Resident set size of a process (this one by default) from /proc/PID/status."""
+def status_mib(field: str, pid: int | str = "self") -> float:
+    """A memory `field` of /proc/PID/status (e.g. "VmRSS", "RssAnon"; kB there) in MiB."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
+    raise RuntimeError(f"no {field} in /proc/{pid}/status")
+
+
+def rss_mib(pid: int | str = "self") -> float:
+    """Resident set size of a process (this one by default)."""
+    return status_mib("VmRSS", pid)
 
 
 class MallInfo2(ctypes.Structure):
@@ -125,10 +130,8 @@ def heap_mib() -> tuple[float, float, float] | None:
     if MALLINFO2 is None:
         return None
     info = MALLINFO2()
-    anon = next(int(line.split()[1]) / 1024
-                for line in Path("/proc/self/status").read_text().splitlines()
-                if line.startswith("RssAnon:"))
-    return (round(info.arena / MIB, 1), round(info.uordblks / MIB, 1), round(anon, 1))
+    return (round(info.arena / MIB, 1), round(info.uordblks / MIB, 1),
+            round(status_mib("RssAnon"), 1))
 
 
 def cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
