@@ -130,8 +130,8 @@ def station_depth_range(config: Config, pair: SimSensorConfig) -> StereoConfig:
     the sweep's work grows with the disparity range (docs/stereo.md)."""
     height = pair.position_m[2] - config.site.grate.top_z
     reach = config.sim.rock_size_m[1] + config.sim.slump_above_m
-    nearest = min(config.stereo.z_min_m, height - reach)
-    if nearest >= config.stereo.z_min_m or nearest <= 0:
+    nearest = height - reach
+    if not 0 < nearest < config.stereo.z_min_m:
         return config.stereo
     return config.stereo.model_copy(update={"z_min_m": nearest})
 
