@@ -227,6 +227,22 @@ def test_sqrt_offset_weights_give_an_instance_the_root_of_its_size() -> None:
     assert weights[instances >= 0].mean() == pytest.approx(1.0)
 
 
+def test_focus_offset_weights_weigh_pixels_alike_but_more_where_instances_touch() -> None:
+    from edge.learning.bev_data import FOCUS_REACH_PX, FOCUS_WEIGHT, offset_weights
+
+    instances = np.full((20, 30), -1, dtype=np.int32)
+    instances[2:18, 1:17] = 0  # 256 px
+    instances[8:16, 17:25] = 1  # 64 px, touches 0 along columns 16 | 17
+    weights = offset_weights(instances, size_power=0.0)
+    far = instances.copy()
+    far[:, 17 - FOCUS_REACH_PX - 1:17 + FOCUS_REACH_PX + 1] = -1
+    plain = weights[far >= 0]
+    assert np.allclose(plain, plain[0])  # by area: the small rock's pixels as the large's
+    assert weights[8, 16] == pytest.approx(FOCUS_WEIGHT * plain[0])
+    assert weights[8, 17] == pytest.approx(FOCUS_WEIGHT * plain[0])
+    assert weights[instances >= 0].mean() == pytest.approx(1.0)
+
+
 def test_ultralytics_seg_export_is_decoded_without_ultralytics(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from bev_support import ultralytics_seg_model

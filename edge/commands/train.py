@@ -34,12 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # a pixel over half a metre is as big as the rocks the model must tell apart
     parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
                         help="bev: metres per pixel")
-    parser.add_argument("--offset-weights", choices=["area", "instance", "sqrt"],
+    parser.add_argument("--offset-weights", choices=["area", "instance", "sqrt", "focus"],
                         default="area",
                         help="bev: the offsets' loss per pixel alike (area), per "
-                             "instance alike (instance) or a pixel by 1/sqrt(its "
-                             "instance's size) (sqrt); the last two more where "
-                             "instances touch")
+                             "instance alike (instance), a pixel by 1/sqrt(its "
+                             "instance's size) (sqrt) or per pixel alike (focus); the "
+                             "last three more where instances touch")
     parser.add_argument("--distance", action="store_true",
                         help="bev: also learn each pixel's distance inside its instance "
                              "(the distance plane, for pipeline.bev.grouping = "

@@ -5,9 +5,10 @@ What is the BEV task's own in a `training_run.train` run: scenes
 (`bev_data`), training samples as random crops with flips and quarter turns, the
 intensity channel blanked in `INTENSITY_DROPOUT` of them, so the model also serves
 clouds without intensity (PLY/PCD files); validation on whole images; `bev_loss`,
-the offsets weighed per pixel alike ("area"), per instance alike ("instance") or by
-one over the square root of the instance's size ("sqrt"), the last two more near other
-instances (`bev_data.offset_weights`); the held-back scenes drawn like
+the offsets weighed per pixel alike ("area"), per instance alike ("instance"), by
+one over the square root of the instance's size ("sqrt") or per pixel alike but where
+instances touch ("focus"), the last three more near other instances
+(`bev_data.offset_weights`); the held-back scenes drawn like
 the service's own default scenes, measured through the runtime path (onnxruntime, the
 `bev` segmenter, V2 centroids) by the paper's metrics.
 """
@@ -44,8 +45,9 @@ from edge.perception.instance_decode import BOUNDARY_OUTPUTS, DISTANCE_OUTPUTS
 
 INTENSITY_DROPOUT = 0.2
 #: `--offset-weights` other than "area": the power of the instance's size a pixel's
-#: offset weight is one over (`bev_data.offset_weights`)
-SIZE_POWERS = {"instance": 1.0, "sqrt": 0.5}
+#: offset weight is one over (`bev_data.offset_weights`); "focus" (0) weighs every pixel
+#: by area like "area", only those near another instance more
+SIZE_POWERS = {"instance": 1.0, "sqrt": 0.5, "focus": 0.0}
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,9 @@ class TrainBevSettings(TrainSettings):
     patience: int = 10
     resolution_m: float = 0.02
     #: the offsets' L1 per foreground pixel alike ("area") or weighed by
-    #: `bev_data.offset_weights`, each instance alike ("instance") or a pixel by one
-    #: over the square root of its instance's size ("sqrt")
+    #: `bev_data.offset_weights`, each instance alike ("instance"), a pixel by one
+    #: over the square root of its instance's size ("sqrt") or every pixel alike
+    #: ("focus"), each more near another instance
     offset_weights: str = "area"
     #: also the interior-distance plane (`DISTANCE_OUTPUTS`, grouping "distance")
     distance: bool = False
@@ -104,11 +107,13 @@ class BevTraining(TrainingTask):
                                    f"foreground"} if self.settings.distance else {})
         if not self.weighted:
             return {"offset_loss": "L1, every foreground pixel alike", **extra}
+        focus = f"x{FOCUS_WEIGHT:g} within {FOCUS_REACH_PX} px of another instance"
+        if self.size_power == 0.0:
+            return {"offset_loss": f"L1, every foreground pixel alike, {focus}", **extra}
         share = ("each instance alike" if self.size_power == 1.0 else
                  f"a pixel by its instance's size to the power -{self.size_power:g}")
         return {"offset_loss": (f"L1, {share} (under {MIN_WEIGHED_PX} px as "
-                                f"{MIN_WEIGHED_PX}), x{FOCUS_WEIGHT:g} within "
-                                f"{FOCUS_REACH_PX} px of another instance"), **extra}
+                                f"{MIN_WEIGHED_PX}), {focus}"), **extra}
 
     def export_size(self, train: Sequence[Sample], multiple: int) -> tuple[int, int]:
         rows, cols = self.grid.shape
