@@ -225,18 +225,24 @@ class _VoxelGrid:
         self.index, self.linear = kernels.bin_points(points, self.origin, voxel_m, ny, nz,
                                                      self.counts)
 
-    def offsets(self, radius_m: float, half: bool = False) -> np.ndarray:
+    def offsets(self, radius_m: float, half: bool = False,
+                nearest_first: bool = False) -> np.ndarray:
         """Linear offsets of the voxels whose grid distance is within the radius (at most
-        the margin); `half`: only those after (0, 0, 0), each neighbour pair once."""
+        the margin), in (i, j, k) order; `half`: only those after (0, 0, 0), each
+        neighbour pair once; `nearest_first`: ordered by grid distance instead (a search
+        that may stop early looks at the likeliest cells first)."""
         _, ny, nz = self.shape
         ball = _ball(min(radius_m / self.voxel_m, float(self.margin)), half)
+        if nearest_first:
+            ball = ball[np.argsort((ball ** 2).sum(axis=1), kind="stable")]
         return (ball[:, 0] * ny + ball[:, 1]) * nz + ball[:, 2]
 
     def inliers(self, radius_m: float, min_neighbors: int) -> np.ndarray:
         """Mask over `index`: points with enough neighbours within the radius. The verdict
         is per voxel; `counts` of rejected voxels are set to zero."""
         verdict = self.workspace.filled("verdict", (len(self.counts),), np.int8, 0)
-        return kernels.radius_inliers(self.linear, self.counts, self.offsets(radius_m),
+        return kernels.radius_inliers(self.linear, self.counts,
+                                      self.offsets(radius_m, nearest_first=True),
                                       min_neighbors, verdict)
 
 

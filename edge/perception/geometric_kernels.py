@@ -69,7 +69,9 @@ def radius_inliers(linear: np.ndarray, counts: np.ndarray, steps: np.ndarray,
     """Points with at least `min_neighbors` other points in the voxels at `steps` around
     theirs (the offsets within the outlier radius, own voxel included). A voxel holding
     more than `min_neighbors` points needs no look-up; the others look up once per voxel
-    (the verdict is the voxel's, and a sparse voxel holds a few points). The counts of
+    (the verdict is the voxel's, and a sparse voxel holds a few points), and stop as soon
+    as they have found enough: with `steps` nearest first (`geometric._VoxelGrid.inliers`)
+    a voxel on a surface has them within the first few cells. The counts of
     rejected voxels are set to zero afterwards, so every verdict sees the counts as binned.
     `verdict` (int8, one cell per voxel, zero on entry: the caller's buffer) keeps each
     voxel's: 0 not looked up, 1 keep, 2 reject."""
@@ -83,6 +85,8 @@ def radius_inliers(linear: np.ndarray, counts: np.ndarray, steps: np.ndarray,
             around = -1
             for step in steps:
                 around += counts[cell + step]
+                if around >= min_neighbors:
+                    break
             verdict[cell] = 1 if around >= min_neighbors else 2
         keep[point] = verdict[cell] == 1
     for point in range(linear.shape[0]):
@@ -200,11 +204,23 @@ def voxel_normals(occupied: np.ndarray, compact: np.ndarray, steps: np.ndarray,
             normals[node, :] = np.nan
             variation[node] = 1.0
             continue
-        summed[:] = 0.0
+        # Ten scalar sums (registers, not the scratch row): the same additions in the
+        # same order, so the same result bit for bit.
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = 0.0
         for at in range(found):
-            other = around[at]
-            for term in range(10):
-                summed[term] += terms[other, term]
+            row = terms[around[at]]
+            s0 += row[0]
+            s1 += row[1]
+            s2 += row[2]
+            s3 += row[3]
+            s4 += row[4]
+            s5 += row[5]
+            s6 += row[6]
+            s7 += row[7]
+            s8 += row[8]
+            s9 += row[9]
+        summed[0], summed[1], summed[2], summed[3], summed[4] = s0, s1, s2, s3, s4
+        summed[5], summed[6], summed[7], summed[8], summed[9] = s5, s6, s7, s8, s9
         total = summed[0]
         at = 4
         for a in range(3):
