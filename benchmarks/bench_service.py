@@ -637,6 +637,10 @@ def figures(app: App, config: Config, record: PlanRecord, args: argparse.Namespa
         # rocks measured passing that stayed on the bars and became targets
         "rocks_stayed": registry.get_sample_value("rockbreaker_rocks_stayed_total"),
         "plan_record_grew": record.grown,
+        # frames the perception stage cropped itself: their crop not made on arrival or
+        # forgotten within [service] crop_budget_mb (FrameCrops)
+        "crops_made_again": None if app.worker is None else app.worker.crops.cropped_again,
+        "blackbox_check": None if app.blackbox is None else app.blackbox.check().message,
         "faults": faults(registry, app, config, frames, args.duration),
     }
 

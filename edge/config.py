@@ -540,6 +540,8 @@ class ServiceConfig(Section):
     status_interval_s: PositiveFloat = 0.1
     #: SCHED_FIFO priority of the threads on a frame's path (0: normal scheduling)
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 0
+    #: bytes of the crops kept per sensor (edge.service.perception.FrameCrops), in MB
+    crop_budget_mb: PositiveFloat = 4.0
 
     @model_validator(mode="after")
     def _check(self) -> ServiceConfig:
@@ -580,6 +582,8 @@ class BlackBoxConfig(Section):
     seconds: Annotated[float, Field(gt=0, le=120)] = 10.0
     rate_hz: Annotated[float, Field(gt=0, le=30)] = 1.0
     disk_budget_mb: PositiveFloat = 1000.0
+    #: bytes of the frame sets held in memory, in MB: caps `seconds x rate_hz`
+    memory_budget_mb: PositiveFloat = 150.0
 
 
 class Config(Section):

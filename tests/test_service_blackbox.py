@@ -13,6 +13,7 @@ import pytest
 from drivers.recording import frame_files, read_frame
 from edge.cli import main
 from edge.config import BlackBoxConfig
+from edge.health.checks import Level
 from edge.model import Frame, FrameSet
 from edge.service.blackbox import BlackBox, SnapshotRefused
 
@@ -52,6 +53,54 @@ def test_frame_sets_are_kept_at_the_configured_rate_for_the_configured_seconds(t
         box.offer(_frame_set(seq, 4))
         clock.now_s += 1 / 30
     assert box.held() in (6, 7)  # 3 s at 2 Hz
+
+
+def _set_mb(size: int) -> float:
+    """MB of one `_frame_set(seq, size)`: two frames of xyz float32 and intensity uint16."""
+    return 2 * size * size * (3 * 4 + 2) / 1e6
+
+
+def test_the_memory_budget_keeps_as_many_of_the_newest_frame_sets_as_fit(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock, memory_budget_mb=2.5 * _set_mb(48))
+    for seq in range(6):  # 6 sets due at 2 Hz: 3 s would keep them all
+        box.offer(_frame_set(seq))
+        clock.now_s += 0.5
+    assert box.held() == 2
+    target = box.snapshot("request")
+    assert box.wait(30.0)
+    assert sorted(p.name for p in target.glob("*_left.npz")) == [
+        "000004_left.npz", "000005_left.npz"]
+
+
+def test_a_heavier_frame_set_evicts_more_old_ones_and_the_newest_always_stays(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock, memory_budget_mb=3.5 * _set_mb(16))
+    for seq in range(3):
+        box.offer(_frame_set(seq, 16))
+        clock.now_s += 0.5
+    assert box.held() == 3
+    box.offer(_frame_set(3, 32))  # four light sets' bytes: alone over the budget
+    assert box.held() == 1
+
+
+def test_the_check_warns_while_the_memory_budget_shortens_the_seconds_asked(tmp_path):
+    clock = _Clock()
+    box, _ = _box(tmp_path, clock, memory_budget_mb=4.5 * _set_mb(32))
+    for seq in range(4):
+        box.offer(_frame_set(seq, 16))
+        clock.now_s += 0.5
+    assert box.check().level == Level.OK
+    for seq in range(4, 12):  # 3 s at 2 Hz asks for 6-7 sets, the budget holds 4
+        box.offer(_frame_set(seq, 32))
+        clock.now_s += 0.5
+    check = box.check()
+    assert box.held() == 4 and check.level == Level.WARN
+    assert "of the 3 s asked" in check.message
+    for seq in range(12, 24):  # light sets again: the history grows back to 3 s
+        box.offer(_frame_set(seq, 16))
+        clock.now_s += 0.5
+    assert box.held() in (6, 7) and box.check().level == Level.OK
 
 
 def test_a_snapshot_is_a_recording_that_edge_detect_reads(tmp_path):

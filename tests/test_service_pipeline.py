@@ -20,6 +20,7 @@ from edge.model import Frame, FrameSet, FusedCloud, Plan, Rock, Segmentation, Ta
 from edge.perception.fusion import crop_frame, fuse
 from edge.planning import TargetGate
 from edge.service import perception
+from edge.service.byte_budget import array_bytes
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
 from edge.service.perception import (
@@ -144,6 +145,45 @@ def test_taking_a_crop_discards_the_older_crops_of_its_sensor(monkeypatch) -> No
     crops.crop(frames[0], np.eye(4), config)
     crops.crop(frames[1], np.eye(4), config)
     assert cropped == [0, 1, 2, 0, 1]  # discarded with the take of frame 2: cropped again
+
+
+def test_a_heavier_crop_evicts_more_old_crops_to_stay_within_the_crop_budget(
+        monkeypatch) -> None:
+    light = [grate_frame("left", seq) for seq in range(3)]
+    x, y = np.meshgrid(np.linspace(-1.4, 1.4, 80), np.linspace(-1.4, 1.4, 60))
+    heavy = grate_frame("left", 3, np.stack([x, y, np.full_like(x, 0.2)], axis=-1))
+    config = load_config()
+    light_mb = array_bytes(crop_frame(light[0], np.eye(4), config)) / 1e6
+    assert array_bytes(crop_frame(heavy, np.eye(4), config)) / 1e6 > 3 * light_mb
+    config = config.model_copy(update={"service": config.service.model_copy(
+        update={"crop_budget_mb": 3.5 * light_mb})})
+    crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
+    cropped: list[int] = []
+
+    def counting(frame, transform, config, **decided):
+        cropped.append(frame.seq)
+        return crop_frame(frame, transform, config, **decided)
+
+    monkeypatch.setattr(perception, "crop_frame", counting)
+    for frame in light:
+        crops.add(frame)
+    crops.add(heavy)
+    assert cropped == [0, 1, 2, 3]  # on arrival
+    crops.crop(light[2], np.eye(4), config)  # its crop forgotten for the heavy one's room
+    crops.crop(heavy, np.eye(4), config)  # kept
+    assert cropped == [0, 1, 2, 3, 2] and crops.cropped_again == 1
+
+
+def test_light_crops_are_kept_up_to_the_count_bound_within_the_crop_budget() -> None:
+    config = load_config()
+    crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
+    frames = [grate_frame("left", seq) for seq in range(FrameCrops.KEEP + 1)]
+    for frame in frames:
+        crops.add(frame)
+    assert crops.cropped_again == 0
+    crops.crop(frames[1], np.eye(4), config)  # the oldest within the count bound
+    crops.crop(frames[0], np.eye(4), config)  # beyond it: made again
+    assert crops.cropped_again == 1
 
 
 def test_a_replayed_tof_frame_beside_a_recorded_pair_gets_image_normals(tmp_path) -> None:

@@ -71,7 +71,8 @@ def test_the_running_service_serves_the_page_and_api_bodies_of_the_documented_sc
     check_schema("health", health)
     assert plan["rocks"]
     assert {check["name"] for check in health["checks"]} >= {
-        "sensor left", "sensor right rate", "stage perception", "boom controller"}
+        "sensor left", "sensor right rate", "stage perception", "boom controller",
+        "black box"}
 
 
 def test_the_page_shows_the_plan_updates_with_it_and_logs_no_console_error(

@@ -441,6 +441,8 @@ class App:
         checks.append(CheckResult("boom controller", Level.OK if alive else Level.ERROR,
                                   "heard" if alive else "silent" if trust == "NO_DATA"
                                   else f"not trusted ({str(trust).lower()})"))
+        if self.blackbox is not None:
+            checks.append(self.blackbox.check())
         supervisor = self.supervisor
         up = self.sensors_up()
         sensors = {}

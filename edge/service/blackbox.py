@@ -2,10 +2,16 @@
 recording when something goes wrong or someone asks.
 
 Frame sets are kept at `[blackbox] rate_hz` (not every one: two 640 x 480 ToF
-frames are 7.4 MB) for `seconds`, so memory is bounded by `seconds x rate_hz`
-frame sets. A snapshot (on a transition to FAULT or BLIND, `POST /api/snapshot`,
-SIGUSR1) copies that list and writes it on a thread of its own into
-`directory/STAMP_REASON/` as a recording `edge detect` reads (the sensors of
+frames are 9.8 MB, 12.3 MB simulated with their truth) for `seconds`, so memory is
+bounded by `seconds x rate_hz` frame sets, and by `memory_budget_mb`: of those, as many
+of the newest as fit it (`edge.service.byte_budget`; the newest always). The budget
+caps the memory whatever the sensors deliver (a stereo pair's pictures, a larger
+resolution); where it, not `seconds`, sets how far back the box reaches, its health
+check (`check`) says so as WARN, until sets age out of `seconds` again.
+
+A snapshot (on a transition to FAULT or BLIND, `POST /api/snapshot`, SIGUSR1) copies
+that list and writes it on a thread of its own into `directory/STAMP_REASON/` as a
+recording `edge detect` reads (the sensors of
 the newest frame set, from every held set that has them all; each set's frames
 numbered by the frame set, as `edge detect` pairs them, not by their sensors'
 sequence numbers, which part when one sensor drops a frame); it is written
@@ -18,7 +24,6 @@ time; a request meanwhile, or before any frame set is held, is refused
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import logging
 import shutil
@@ -31,8 +36,10 @@ from pathlib import Path
 from drivers.recording import RecordingWriter
 from edge.config import BlackBoxConfig
 from edge.errors import OutputError
+from edge.health.checks import CheckResult, Level
 from edge.metrics import BLACKBOX_REASONS as REASONS
 from edge.model import FrameSet
+from edge.service.byte_budget import NewestWithin, array_bytes
 
 log = logging.getLogger(__name__)
 
@@ -50,25 +57,60 @@ class BlackBox:
         self._serials = serials
         self._on_written = on_written
         self._clock = clock
-        self._sets: collections.deque[tuple[float, FrameSet]] = collections.deque()
+        #: (kept at, frame set), oldest first
+        self._sets: NewestWithin[tuple[float, FrameSet]] = NewestWithin(
+            config.memory_budget_mb * 1e6, size_of=lambda kept: array_bytes(kept[1]))
+        #: the budget forgot a set younger than `seconds`, and none has aged out since
+        self._short_by_budget = False
         self._lock = threading.Lock()
         self._last_kept_s = -float("inf")
         self._writer: threading.Thread | None = None
 
     def offer(self, frame_set: FrameSet) -> None:
-        """Keep `frame_set` if one is due (`rate_hz`); forget those older than `seconds`."""
+        """Keep `frame_set` if one is due (`rate_hz`); forget those older than `seconds`,
+        then the oldest beyond `memory_budget_mb`."""
         now_s = self._clock()
         if now_s - self._last_kept_s < 1.0 / self._config.rate_hz:
             return
         with self._lock:
             self._last_kept_s = now_s
-            self._sets.append((now_s, frame_set))
-            while self._sets and now_s - self._sets[0][0] > self._config.seconds:
-                self._sets.popleft()
+            aged_out = False
+            while (oldest := self._sets.oldest()) is not None and (
+                    now_s - oldest[0] > self._config.seconds):
+                self._sets.drop_oldest()
+                aged_out = True
+            crowded_out = self._sets.add((now_s, frame_set)) > 0
+            was_short = self._short_by_budget
+            self._short_by_budget = crowded_out or (was_short and not aged_out)
+            if self._short_by_budget != was_short:
+                log.log(logging.WARNING if self._short_by_budget else logging.INFO,
+                        "black box: %s", self._check_locked(now_s).message)
 
     def held(self) -> int:
         with self._lock:
             return len(self._sets)
+
+    def check(self) -> CheckResult:
+        """The named check "black box": WARN while `memory_budget_mb`, not `seconds`,
+        sets how far back the held frame sets reach (a snapshot then holds less than
+        asked), else OK."""
+        with self._lock:
+            return self._check_locked(self._clock())
+
+    def _check_locked(self, now_s: float) -> CheckResult:
+        held, held_mb = len(self._sets), self._sets.held_bytes / 1e6
+        budget_mb = self._config.memory_budget_mb
+        oldest = self._sets.oldest()
+        reach_s = 0.0 if oldest is None else now_s - oldest[0]
+        values = {"frame_sets": float(held), "held_mb": round(held_mb, 1),
+                  "reach_s": round(reach_s, 1)}
+        if self._short_by_budget:
+            return CheckResult(
+                "black box", Level.WARN,
+                f"memory budget {budget_mb:g} MB holds {held} frame sets ({held_mb:.0f} MB),"
+                f" {reach_s:.1f} s of the {self._config.seconds:g} s asked", values)
+        return CheckResult("black box", Level.OK,
+                           f"{held} frame sets held, {held_mb:.0f} of {budget_mb:g} MB", values)
 
     def snapshot(self, reason: str) -> Path:
         """Start writing what is held; the directory it will have once whole."""

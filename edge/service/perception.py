@@ -44,6 +44,7 @@ from edge.config import Config
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, FusedCloud, Plan, Segmentation
 from edge.perception.fusion import FrameCrop, crop_frame
+from edge.service.byte_budget import NewestWithin, array_bytes
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
 from edge.service.realtime import enter_realtime
@@ -156,9 +157,16 @@ class FrameCrops:
     """The newest frames' crops per sensor, made by the sensors' acquisition threads
     (`add`), taken by the fusion stage (`crop`, fusion's `Cropper`). A frame is found by
     (sensor, sequence number, timestamp); taking it discards its sensor's older crops,
-    which no frame set will ask for any more (frame sets are fused in order)."""
+    which no frame set will ask for any more (frame sets are fused in order).
 
-    #: crops kept per sensor: the frames queued, waiting for a partner and in a mailbox
+    Each sensor keeps at most `KEEP` crops and, of those, as many of the newest as fit
+    `[service] crop_budget_mb` (the newest always): a crop grows with the pile (0.1-0.2
+    MB light, 1.1-1.5 MB heavy), so a heavy pile keeps fewer instead of holding more
+    memory than the lighter piles before it (`edge.service.byte_budget`). A frame whose
+    crop was forgotten is cropped again by the perception stage (`cropped_again`)."""
+
+    #: crops kept per sensor at most: the frames queued, waiting for a partner and in a
+    #: mailbox
     KEEP = 4
 
     def __init__(self, transforms: dict[str, np.ndarray], config: Config,
@@ -168,8 +176,11 @@ class FrameCrops:
         self._metrics = metrics
         # decided once: a replayed recording's pair is a stereo sensor by its meta.json
         self._stereo_station = has_stereo(config)
-        self._crops: dict[str, list[tuple[tuple[int, float], FrameCrop]]] = {}
+        self._crops: dict[str, NewestWithin[tuple[tuple[int, float], FrameCrop]]] = {}
         self._lock = threading.Lock()
+        #: frames the perception stage cropped itself: not cropped on arrival, or their
+        #: crop forgotten before their frame set was fused (benchmarks read it)
+        self.cropped_again = 0
 
     def add(self, frame: Frame) -> None:
         """Crop `frame` now (the acquisition thread). A frame that cannot be cropped is
@@ -186,19 +197,23 @@ class FrameCrops:
             return
         self._metrics.latency.labels("crop").observe(time.monotonic() - start_s)
         with self._lock:
-            kept = self._crops.setdefault(frame.sensor, [])
-            kept.append(((frame.seq, frame.timestamp_s), crop))
-            del kept[:-self.KEEP]
+            kept = self._crops.get(frame.sensor)
+            if kept is None:
+                kept = self._crops[frame.sensor] = NewestWithin(
+                    self._config.service.crop_budget_mb * 1e6, self.KEEP,
+                    size_of=lambda made: array_bytes(made[1]))
+            kept.add(((frame.seq, frame.timestamp_s), crop))
 
     def crop(self, frame: Frame, transform: np.ndarray, config: Config) -> FrameCrop:
         """The crop `add` made of `frame`, or one made now."""
         key = (frame.seq, frame.timestamp_s)
         with self._lock:
-            kept = self._crops.get(frame.sensor, [])
-            for at, (made_for, crop) in enumerate(kept):
+            kept = self._crops.get(frame.sensor)
+            for at, (made_for, crop) in enumerate(kept or ()):
                 if made_for == key:
-                    del kept[:at + 1]
+                    kept.drop_oldest(at + 1)
                     return crop
+            self.cropped_again += 1
         return crop_frame(frame, transform, config, stereo_station=self._stereo_station)
 
 
