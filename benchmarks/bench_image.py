@@ -21,9 +21,10 @@ boulder or on gravel counts neither way. One-to-one: `edge.perception.scoring` o
 pair's cloud (boulders of at least 300 fused points), the image pipeline's rocks (its
 boxes lifted, the default, and its masks, `lift = "mask"`) and the geometric
 pipeline's. The `lift = "mask"` row's precision and recall are of its rocks' boxes,
-each the bounding box of its mask's pixels in its depth run on the depth map (a box
-refined by the depth: a shadow or the grate in a detection's mask is not the rock's;
-not its points' pixels, which the cloud's depth-edge band leaves short), scored as the
+each the bounding box of its mask's pixels in its depth run on the depth map, grown
+across no depth edge by up to the cloud's edge band (a box refined by the depth: a
+shadow or the grate in a detection's mask is not the rock's, the rest of its surface
+beside the mask is; not its points' pixels, which the band leaves short), scored as the
 detector's, their points as the score. CPU ms: the detector's processor time per picture (this
 process, all threads), median over the scenes. `--compare MODEL ...`: other detectors
 scored on the same pictures and clouds (their boxes lifted), e.g. the model a new one
@@ -49,7 +50,7 @@ from machine import describe_machine  # noqa: E402
 from drivers.sim import SimWorld  # noqa: E402
 from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
 from drivers.sim_config import SimSensorConfig  # noqa: E402
-from edge.config import Config, load_config  # noqa: E402
+from edge.config import Config, StereoConfig, load_config  # noqa: E402
 from edge.learning.image_data import SENSOR, ImageSpec, scene_station, truth_boxes  # noqa: E402
 from edge.learning.image_eval import IOU_MIN, DetectionCounts  # noqa: E402
 from edge.model import RECTIFIED_LEFT, FrameSet, Segmentation  # noqa: E402
@@ -82,9 +83,10 @@ def cluster_boxes(labels: np.ndarray, pixels: np.ndarray, width: int
 
 
 def rock_boxes(segmentation: Segmentation, found: Detections, pixels: np.ndarray,
-               depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               depth_m: np.ndarray, stereo: StereoConfig) -> tuple[np.ndarray, np.ndarray]:
     """(boxes, sizes) of a `lift = "mask"` segmentation's rocks (of `found`'s masks):
-    each its mask's pixels in its points' depth run on the depth map
+    each its mask's pixels in its points' depth run on the depth map, grown by the
+    cloud's edge band (`stereo.edge_band_px`) across no depth edge (`stereo.edge_step_m`)
     (`image_segmenter.mask_rock_box`; `pixels`: each cloud point's pixel index)."""
     boxes, sizes = [], []
     width = depth_m.shape[1]
@@ -93,7 +95,8 @@ def rock_boxes(segmentation: Segmentation, found: Detections, pixels: np.ndarray
         held = detection_at(found, mine // width, mine % width)
         detection = int(np.bincount(held[held >= 0]).argmax())  # all of one, by the lift
         depths = depth_m.reshape(-1)[mine]
-        box = mask_rock_box(found, detection, depth_m, (depths.min(), depths.max()))
+        box = mask_rock_box(found, detection, depth_m, (depths.min(), depths.max()),
+                            grow_px=stereo.edge_band_px, step_m=stereo.edge_step_m)
         if box is not None:
             boxes.append(box)
             sizes.append(rock.n_points)
@@ -159,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             ones["mask"] += score(cloud.points_m, lifted.labels, cloud.truth_ids, truth,
                                   MIN_VISIBLE_POINTS)
             boxes, sizes = rock_boxes(lifted, found, cloud.source[:, 1],
-                                      cloud.views[SENSOR].depth_m)
+                                      cloud.views[SENSOR].depth_m, base.stereo)
             rocks.add(boxes, sizes, counted, ignored)
             for k, other in enumerate(others):
                 started = time.process_time()

@@ -270,6 +270,27 @@ def test_a_mask_rocks_box_is_its_masks_pixels_at_its_depth_with_the_clouds_band_
     assert mask_rock_box(found, 0, depth, (2.0, 2.5)) is None
 
 
+def test_a_mask_rocks_box_grows_onto_its_surface_up_to_the_band_but_over_no_depth_edge():
+    from edge.perception.image_detector import Detections
+    from edge.perception.image_segmenter import mask_rock_box
+
+    depth = np.full((24, 40), 3.4, dtype=np.float32)  # the grate
+    depth[4:20, 4:30] = 3.0 + np.linspace(0.0, 0.06, 26, dtype=np.float32)  # the rock, tilted
+    depth[4:20, 30:36] = 3.03  # a rock touching it, 0.03 m in front of its edge there
+    depth[12, 4:8] = np.nan
+    fine = np.full((24, 40), -1, dtype=np.int32)
+    fine[8:16, 8:24] = 0  # the mask: 4 pixels short of the rock's left, top and bottom,
+    #                       6 short of its right
+    found = Detections(np.array([[8.0, 8.0, 24.0, 16.0]]), np.array([0.9]),
+                       np.full((6, 10), -1, dtype=np.int32), (4.0, 4.0), fine)
+    run = (3.0, 3.06)  # the depths of the rock's points
+    np.testing.assert_array_equal(mask_rock_box(found, 0, depth, run), [8, 8, 24, 16])
+    np.testing.assert_array_equal(  # 3 pixels on its own surface, none onto the others
+        mask_rock_box(found, 0, depth, run, grow_px=3, step_m=0.01), [5, 5, 27, 19])
+    np.testing.assert_array_equal(
+        mask_rock_box(found, 0, depth, run, grow_px=9, step_m=0.01), [4, 4, 30, 20])
+
+
 def test_a_box_takes_the_largest_run_of_depths_without_a_jump():
     depths = np.array([3.50, 3.02, 3.55, 3.00, 3.52, 3.05, 3.53, 3.51])
     np.testing.assert_array_equal(dominant_depth_run(depths, 0.08), [0, 2, 4, 6, 7])

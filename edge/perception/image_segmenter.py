@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from edge.config import Config, ConfigError
@@ -79,15 +80,19 @@ def detection_at(found: Detections, rows: np.ndarray, cols: np.ndarray) -> np.nd
 
 
 def mask_rock_box(found: Detections, detection: int, depth_m: np.ndarray,
-                  depth_range_m: tuple[float, float]) -> np.ndarray | None:
+                  depth_range_m: tuple[float, float], *, grow_px: int = 0,
+                  step_m: float = 0.0) -> np.ndarray | None:
     """The picture box (x0, y0, x1, y1, edges exclusive) of a `lift = "mask"` rock: the
     pixels of its detection's mask whose depth (`depth_m`, the H x W map, NaN invalid)
-    lies in `depth_range_m` (its points' run), None where there are none.
+    lies in `depth_range_m` (its points' run), grown by `depth_grown` (`grow_px`,
+    `step_m`), None where there are none.
 
     The rock's own points cannot give it: the cloud leaves out the pixels within
     `[stereo] edge_band_px` of a depth edge (`fusion.crop_frame`), and a rock's outline
     is one, so the box of its points falls that band (3-4 pixels) short on every side,
-    enough to fail IoU 0.75 on a rock 50 pixels across. The depth map keeps them."""
+    enough to fail IoU 0.75 on a rock 50 pixels across. The depth map keeps them. The
+    mask itself stops short of the rock's outline as often as it runs over it; the
+    depth takes back what runs over, the growth what stops short."""
     rows, cols = np.indices(depth_m.shape)
     low, high = depth_range_m
     with np.errstate(invalid="ignore"):
@@ -95,8 +100,34 @@ def mask_rock_box(found: Detections, detection: int, depth_m: np.ndarray,
                 & (depth_m <= high))
     if not mine.any():
         return None
+    mine = depth_grown(mine, depth_m, (low - step_m, high + step_m), grow_px, step_m)
     ys, xs = np.nonzero(mine)
     return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
+
+
+_SQUARE = np.ones((3, 3), dtype=np.uint8)
+
+
+def depth_grown(mask: np.ndarray, depth_m: np.ndarray, depth_range_m: tuple[float, float],
+                steps: int, step_m: float) -> np.ndarray:
+    """`mask` (H x W bool) grown `steps` times by each pixel beside it (8-neighbours)
+    whose depth (`depth_m`, NaN invalid) lies in `depth_range_m` and within `step_m` of
+    the depths of the mask's pixels around it: the surface the mask lies on, carried on
+    across no depth edge (`[stereo] edge_step_m` defines one), so onto the rest of its
+    rock but not onto the grate below it or a rock in front of or behind it."""
+    low, high = depth_range_m
+    finite = np.isfinite(depth_m)
+    with np.errstate(invalid="ignore"):
+        allowed = finite & (depth_m >= low) & (depth_m <= high)
+    depth = np.where(finite, depth_m, 0.0).astype(np.float32)
+    for _ in range(steps):
+        beside = cv2.dilate(mask.astype(np.uint8), _SQUARE).astype(bool) & ~mask & allowed
+        if not beside.any():
+            break
+        deepest = cv2.dilate(np.where(mask, depth, -np.inf).astype(np.float32), _SQUARE)
+        nearest = -cv2.dilate(np.where(mask, -depth, -np.inf).astype(np.float32), _SQUARE)
+        mask = mask | (beside & (depth >= nearest - step_m) & (depth <= deepest + step_m))
+    return mask
 
 
 @dataclass(frozen=True)
