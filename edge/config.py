@@ -25,6 +25,7 @@ from pydantic import (
 
 from drivers import BACKENDS, sensor_config_models
 from edge.config_types import (
+    AtLeastOneOrInf,
     Fraction,
     Matrix4,
     NonNegativeFloat,
@@ -353,6 +354,9 @@ class BevConfig(Section):
     distance_min: Annotated[float, Field(gt=0, lt=1)] = 0.5  # core: interior distance above
     score_min: Annotated[float, Field(gt=0, lt=1)] = 0.25  # ultralytics-seg box score
     min_mask_pixels: Annotated[int, Field(ge=1)] = 6
+    # centres: a mask parts along its boundary plane's cores where one quadric fits the
+    # parts' heights this many times worse (RMS) than one each (inf: never)
+    split_min_fit_ratio: AtLeastOneOrInf = 1.3
     refine_depth_m: NonNegativeFloat = 0.05  # deeper below the pixel's top: 3-D relabel
     refine_cell_m: PositiveFloat = 0.03  # ... grown from placed points this near
     refine_edges: bool = True  # the points of the masks' edge pixels relabelled so too

@@ -13,8 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
-#: the one kind of float that may be infinite: a margin whose `inf` means "no margin rule"
+#: the floats that may be infinite: a margin or a ratio whose `inf` means "no such rule"
 NonNegativeOrInf = Annotated[float, Field(ge=0, allow_inf_nan=True)]
+AtLeastOneOrInf = Annotated[float, Field(ge=1, allow_inf_nan=True)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 #: a stereo pair's left-to-right baseline in metres (the sim pairs' and the layouts' range)
 StereoBaseline = Annotated[float, Field(ge=0.1, le=0.5)]
@@ -31,6 +32,6 @@ class Section(BaseModel):
     """A config table: unknown keys are errors, and every float (alone, in a range, vector
     or matrix) must be finite, because an infinite timeout or a NaN bound silently turns
     off the check that uses it; a field whose `inf` means something says so by its type
-    (NonNegativeOrInf)."""
+    (NonNegativeOrInf, AtLeastOneOrInf)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)

@@ -180,7 +180,8 @@ def _replaced(data: Any, path: tuple, value: float) -> Any:
 #: the floats whose inf has a meaning (the published seed rule: no tangent-plane margin;
 #: no lobe merge)
 INF_MEANS_SOMETHING = {("pipeline", "geometric", "seed_plane_margin_m"),
-                       ("pipeline", "geometric", "lobe_min_seam_ratio")}
+                       ("pipeline", "geometric", "lobe_min_seam_ratio"),
+                       ("pipeline", "bev", "split_min_fit_ratio")}
 
 
 def test_every_float_of_every_table_must_be_finite() -> None:

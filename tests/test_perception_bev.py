@@ -130,11 +130,33 @@ def test_boundary_grouping_separates_blocks_whose_offsets_point_at_one_centre(
     result = BevSegmenter(by_boundary).segment(_cloud(points))
     assert len(result.rocks) == 2
     assert _agreement(result.labels, truth) == 1.0
-    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(points)).rocks) == 1
+    unsplit = _config(tmp_path, model, "split_min_fit_ratio = inf\n")
+    assert len(BevSegmenter(unsplit).segment(_cloud(points)).rocks) == 1
     planes = edge_planes(instances, [(15, 15)], 32.0, boundary=np.zeros_like(edge))
     model = edge_model(tmp_path / "no-edge.onnx", planes, metres_per_pixel=RES)
     by_boundary = _config(tmp_path, model, 'grouping = "boundary"\n')
     assert len(BevSegmenter(by_boundary).segment(_cloud(points)).rocks) == 1
+
+
+def test_centres_grouping_parts_a_mask_along_its_boundary_where_the_tops_step(
+        tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from bev_support import edge_model, edge_planes
+
+    from edge.perception.bev_segmenter import BevSegmenter
+
+    points, truth = _blocks()  # tops 0.30 and 0.25 m: not one surface
+    instances = _blocks_as_one_instance()
+    edge = np.zeros((32, 32), dtype=bool)
+    edge[10:20, 14:16] = True
+    planes = edge_planes(instances, [(15, 15)], 32.0, boundary=edge)
+    model = edge_model(tmp_path / "boundary.onnx", planes, metres_per_pixel=RES)
+    result = BevSegmenter(_config(tmp_path, model)).segment(_cloud(points))
+    assert len(result.rocks) == 2
+    assert _agreement(result.labels, truth) > 0.95
+    flat = points.copy()
+    flat[:, 2] = 0.3  # one flat top: the boundary plane alone does not part it
+    assert len(BevSegmenter(_config(tmp_path, model)).segment(_cloud(flat)).rocks) == 1
 
 
 def test_distance_grouping_parts_blocks_whose_offsets_point_at_one_centre(

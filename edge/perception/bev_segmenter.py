@@ -21,6 +21,7 @@ size; a fully convolutional model gets it zero-padded to its size multiple.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -41,6 +42,7 @@ from edge.perception.instance_decode import (
     decode_ultralytics_seg,
 )
 from edge.perception.mask_refine import refine_labels
+from edge.perception.mask_split import split_masks
 
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "models" / "bev.onnx"
 CLASSES = ("rock",)
@@ -170,6 +172,11 @@ class BevSegmenter:
                                     centre_min=params.centre_min,
                                     offset_scale_px=float(self.card.offset_scale_px or 1.0),
                                     min_pixels=params.min_mask_pixels)
+            if "boundary" in self.card.outputs and math.isfinite(params.split_min_fit_ratio):
+                boundary = outputs[0][0][self.card.outputs.index("boundary"), :rows, :cols]
+                instances = split_masks(instances, boundary, bev.xyz_maps(points)[2],
+                                        boundary_max=params.boundary_max,
+                                        min_fit_ratio=params.split_min_fit_ratio)
         else:
             instances = decode_ultralytics_seg(
                 outputs[0], outputs[1], self._padded, score_min=params.score_min,

@@ -116,7 +116,7 @@ def _grow_cores(cores: np.ndarray, foreground: np.ndarray, cost: np.ndarray,
     of foreground no core reaches becomes an instance of its own."""
     _, pieces = cv2.connectedComponents(cores.astype(np.uint8), connectivity=4)
     seeds = pieces.astype(np.int32) - 1
-    instances = _watershed(seeds, foreground, cost)
+    instances = watershed(seeds, foreground, cost)
     left = (foreground & (instances < 0)).astype(np.uint8)
     if left.any():
         _, rest = cv2.connectedComponents(left, connectivity=4)
@@ -126,7 +126,7 @@ def _grow_cores(cores: np.ndarray, foreground: np.ndarray, cost: np.ndarray,
 
 
 @numba.njit(cache=True, nogil=True)
-def _watershed(seeds: np.ndarray, mask: np.ndarray, cost: np.ndarray
+def watershed(seeds: np.ndarray, mask: np.ndarray, cost: np.ndarray
                ) -> np.ndarray:  # pragma: no cover - compiled
     """Seeded watershed (Meyer's flooding) on a 4-connected grid: the `mask` pixels
     join the labelled neighbour's instance in order of their `cost`, the lowest
