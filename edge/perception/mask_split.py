@@ -127,9 +127,15 @@ def _fit_ratio(heights_m: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _quadric_rms(heights_m: np.ndarray, where: np.ndarray) -> float:
+    """RMS residual of the least-squares quadric z(row, col) over the pixels `where`, by
+    the normal equations on centred coordinates (a 6 x 6 solve: `lstsq`'s SVD costs
+    more and spreads over BLAS threads)."""
     rows, cols = np.nonzero(where)
-    r, c = rows.astype(np.float64), cols.astype(np.float64)
+    r, c = rows - rows.mean(), cols - cols.mean()
     design = np.column_stack([np.ones_like(r), r, c, r * r, r * c, c * c])
     z = heights_m[rows, cols]
-    coefficients, *_ = np.linalg.lstsq(design, z, rcond=None)
+    try:
+        coefficients = np.linalg.solve(design.T @ design, design.T @ z)
+    except np.linalg.LinAlgError:  # pixels on one line: no quadric of its own
+        coefficients = np.linalg.lstsq(design, z, rcond=None)[0]
     return float(np.sqrt(np.mean((design @ coefficients - z) ** 2)))
