@@ -103,6 +103,19 @@ def grate_frame(sensor: str, seq: int, xyz_m: np.ndarray | None = None) -> Frame
     return Frame(sensor, "SIM", seq, 100.0 + seq / 30, xyz_m.astype(np.float32))
 
 
+def count_crops(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The sequence numbers of the frames the perception stage's crops are made of, in
+    the order made: `crop_frame` spied on."""
+    cropped: list[int] = []
+
+    def counting(frame, transform, config, **decided):
+        cropped.append(frame.seq)
+        return crop_frame(frame, transform, config, **decided)
+
+    monkeypatch.setattr(perception, "crop_frame", counting)
+    return cropped
+
+
 def test_a_frame_cropped_on_arrival_is_joined_without_being_cropped_again() -> None:
     config = load_config()
     transforms = {name: np.eye(4) for name in SENSORS}
@@ -130,13 +143,7 @@ def test_a_frame_cropped_on_arrival_is_joined_without_being_cropped_again() -> N
 def test_taking_a_crop_discards_the_older_crops_of_its_sensor(monkeypatch) -> None:
     config = load_config()
     crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
-    cropped: list[int] = []
-
-    def counting(frame, transform, config, **decided):
-        cropped.append(frame.seq)
-        return crop_frame(frame, transform, config, **decided)
-
-    monkeypatch.setattr(perception, "crop_frame", counting)
+    cropped = count_crops(monkeypatch)
     frames = [grate_frame("left", seq) for seq in range(3)]
     for frame in frames:
         crops.add(frame)
@@ -158,13 +165,7 @@ def test_a_heavier_crop_evicts_more_old_crops_to_stay_within_the_crop_budget(
     config = config.model_copy(update={"service": config.service.model_copy(
         update={"crop_budget_mb": 3.5 * light_mb})})
     crops = FrameCrops({"left": np.eye(4)}, config, Metrics(SENSORS))
-    cropped: list[int] = []
-
-    def counting(frame, transform, config, **decided):
-        cropped.append(frame.seq)
-        return crop_frame(frame, transform, config, **decided)
-
-    monkeypatch.setattr(perception, "crop_frame", counting)
+    cropped = count_crops(monkeypatch)
     for frame in light:
         crops.add(frame)
     crops.add(heavy)
