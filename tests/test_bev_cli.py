@@ -60,8 +60,10 @@ def test_a_tiny_training_run_writes_a_model_the_pipeline_loads(tmp_path: Path) -
     pytest.importorskip("torch")
     out = tmp_path / "tiny.onnx"
     card, _ = train_tiny("bev", out, scenes=2, seed=4, timeout_s=300,
-                         options=("--offset-weights", "sqrt", "--widths", "4,4,8,8,8"))
+                         options=("--offset-weights", "sqrt", "--widths", "4,4,8,8,8",
+                                  "--centre-sigma", "0.03", "--patience", "3"))
     assert card.task == "bev-instance"
+    assert card.trained["centre_sigma_m"] == 0.03 and card.trained["patience"] == 3
     assert card.trained["offset_loss"].startswith(
         "L1, a pixel by its instance's size to the power -0.5")
     # five levels: the image is padded to multiples of 16

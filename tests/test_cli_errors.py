@@ -238,6 +238,8 @@ def test_a_bad_input_through_the_real_command_is_one_line_without_traceback(tmp_
     (["train", "bev", "--out", "m.onnx", "--epochs", "two"], ["edge train", "--epochs", "'two'"]),
     (["train", "bev", "--out", "m.onnx", "--resolution", "inf"],
      ["edge train", "--resolution", "finite"]),
+    (["train", "bev", "--out", "m.onnx", "--centre-sigma", "0"],
+     ["edge train", "--centre-sigma", "above 0"]),
     (["train", "bev", "--out", "m.onnx", "--widths", "8,16,x"],
      ["edge train", "--widths", "'8,16,x'"]),
 ])

@@ -219,6 +219,25 @@ def test_boundary_targets_mark_where_instances_touch_not_where_background_begins
     assert targets(instances, RES).shape == (4, 8, 10)
 
 
+def test_a_narrower_centre_sigma_keeps_apart_the_peaks_of_close_centres() -> None:
+    from edge.learning.bev_data import CENTRE_SIGMA_M, targets
+
+    instances = np.full((9, 14), -1, dtype=np.int32)
+    instances[2:7, 1:6] = 0  # centre (4, 3)
+    instances[2:7, 6:11] = 1  # centre (4, 8): five pixels on
+    wide = targets(instances, RES)[1]
+    narrow = targets(instances, RES, centre_sigma_m=0.03)[1]
+    assert wide[4, 3] == narrow[4, 3] == 1.0 and wide[4, 8] == narrow[4, 8] == 1.0
+    # two pixels from the nearer centre, midway: exp(-4 / (2 sigma^2)) in pixels
+    sigma_px = CENTRE_SIGMA_M / RES
+    assert wide[4, 5] == pytest.approx(np.exp(-4 / (2 * sigma_px ** 2)), rel=1e-5)
+    assert narrow[4, 5] == pytest.approx(np.exp(-4 / (2 * 1.5 ** 2)), rel=1e-5)
+    assert narrow[4, 5] < wide[4, 5] - 0.25  # the valley between the two peaks deeper
+    # under a pixel the Gaussian stays one pixel wide
+    assert np.array_equal(targets(instances, RES, centre_sigma_m=0.001)[1],
+                          targets(instances, RES, centre_sigma_m=RES)[1])
+
+
 def test_offset_weights_count_each_instance_alike_and_more_where_they_touch() -> None:
     from edge.learning.bev_data import FOCUS_REACH_PX, FOCUS_WEIGHT, targets
 

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "image 40)")
     parser.add_argument("--epochs", type=COUNT, default=None,
                         help="most epochs (default: bev 40, image 30)")
+    parser.add_argument("--patience", type=COUNT, default=None,
+                        help="stop after this many epochs without a better validation "
+                             "loss (default: bev 10, image 12)")
     parser.add_argument("--seed", type=SEED, default=0)
     # a pixel over half a metre is as big as the rocks the model must tell apart
     parser.add_argument("--resolution", type=Number(above=0.0, at_most=0.5), default=0.02,
@@ -44,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bev: also learn each pixel's distance inside its instance "
                              "(the distance plane, for pipeline.bev.grouping = "
                              "'distance')")
+    # under a pixel the Gaussian is one pixel; over 0.2 m it covers a small rock whole
+    parser.add_argument("--centre-sigma", type=Number(above=0.0, at_most=0.2), default=None,
+                        help="bev: metres, the heatmap's Gaussian around each rock's "
+                             "centre (default 0.045; narrower keeps the peaks of touching "
+                             "rocks apart)")
     parser.add_argument("--widths", type=_widths, default=None,
                         help="the network's channels per level, e.g. 8,16,32,64,128 (each "
                              "level halves the image; default: bev 8,16,32,64, image "
@@ -85,10 +93,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         from edge.learning.bev_train import BevTraining, TrainBevSettings
 
+        sigma = {} if args.centre_sigma is None else {"centre_sigma_m": args.centre_sigma}
         task = BevTraining(config, TrainBevSettings(resolution_m=args.resolution,
                                                     offset_weights=args.offset_weights,
                                                     distance=args.distance,
-                                                    **shared))
+                                                    **sigma, **shared))
     try:
         card = train(task)
     except OSError as exc:
@@ -113,5 +122,5 @@ def _widths(text: str) -> tuple[int, ...]:
 
 def _given(args: argparse.Namespace) -> dict[str, int | tuple[int, ...]]:
     """The sizes given on the command line (the others keep the task's defaults)."""
-    keys = ("scenes", "val_scenes", "test_scenes", "epochs", "widths")
+    keys = ("scenes", "val_scenes", "test_scenes", "epochs", "patience", "widths")
     return {key: getattr(args, key) for key in keys if getattr(args, key) is not None}

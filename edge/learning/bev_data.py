@@ -4,7 +4,9 @@
 The instance of a pixel is the simulator's truth id most of its points carry
 (`instance_map`); pixels of mostly dust, flying pixels or nothing are background.
 An instance's centre is the mean of its pixels' centres. The heatmap is a Gaussian of
-`CENTRE_SIGMA_M` around each centre (the peak 1 exactly at the centre pixel); offsets
+`CENTRE_SIGMA_M` (or a training's own sigma) around each centre (the peak 1 exactly at
+the centre pixel; a narrower one keeps apart the peaks of touching rocks whose centres
+lie a few pixels apart, which the wide one's fuse); offsets
 are (row, col) from a pixel to its instance's centre, in pixels over `OFFSET_SCALE_PX`.
 A model that also has the `boundary` plane (`BOUNDARY_OUTPUTS`) learns where an instance
 touches another: a pixel whose 3 x 3 neighbourhood holds a pixel of another instance
@@ -90,9 +92,10 @@ def instance_map(pixel_of_point: np.ndarray, ids: np.ndarray, shape: tuple[int, 
 
 
 def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
-            weights: bool = False, size_power: float = 1.0, distance: bool = False
-            ) -> np.ndarray:
-    """4 x H x W float32: foreground, heatmap, offset row, offset col (EDGE_OUTPUTS);
+            weights: bool = False, size_power: float = 1.0, distance: bool = False,
+            centre_sigma_m: float = CENTRE_SIGMA_M) -> np.ndarray:
+    """4 x H x W float32: foreground, heatmap (Gaussians of `centre_sigma_m`, at least
+    one pixel), offset row, offset col (EDGE_OUTPUTS);
     with `boundary` the instance-boundary plane next (BOUNDARY_OUTPUTS), with `distance`
     as well the interior distance after it (DISTANCE_OUTPUTS); with `weights` the
     offsets' weights (`offset_weights` with `size_power`) last, a plane no model
@@ -107,7 +110,7 @@ def targets(instances: np.ndarray, resolution_m: float, boundary: bool = False,
         out[5] = interior_distance(instances)
     if weights:
         out[-1] = offset_weights(instances, size_power)
-    sigma = max(CENTRE_SIGMA_M / resolution_m, 1.0)
+    sigma = max(centre_sigma_m / resolution_m, 1.0)
     reach = int(np.ceil(3 * sigma))
     count = int(instances.max()) + 1 if instances.size else 0
     rr, cc = np.nonzero(instances >= 0)

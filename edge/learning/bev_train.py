@@ -24,6 +24,7 @@ import torch
 
 from edge.config import Config
 from edge.learning.bev_data import (
+    CENTRE_SIGMA_M,
     FOCUS_REACH_PX,
     FOCUS_WEIGHT,
     MIN_WEIGHED_PX,
@@ -67,6 +68,8 @@ class TrainBevSettings(TrainSettings):
     offset_weights: str = "area"
     #: also the interior-distance plane (`DISTANCE_OUTPUTS`, grouping "distance")
     distance: bool = False
+    #: the heatmap's Gaussian around each centre (`bev_data.targets`)
+    centre_sigma_m: float = CENTRE_SIGMA_M
 
 
 class BevTraining(TrainingTask):
@@ -92,19 +95,22 @@ class BevTraining(TrainingTask):
                 ) -> tuple[Batcher, Batcher]:
         intensity = self.channels.index("intensity") if "intensity" in self.channels else None
         resolution_m, weights, power = self.grid.resolution_m, self.weighted, self.size_power
-        distance = self.settings.distance
+        distance, sigma_m = self.settings.distance, self.settings.centre_sigma_m
         return (CropBatches(train, resolution_m, self.settings.crop_px, True, multiple,
                             intensity, INTENSITY_DROPOUT, boundary=True, weights=weights,
-                            size_power=power, distance=distance),
+                            size_power=power, distance=distance, centre_sigma_m=sigma_m),
                 CropBatches(val, resolution_m, None, False, multiple, boundary=True,
-                            weights=weights, size_power=power, distance=distance))
+                            weights=weights, size_power=power, distance=distance,
+                            centre_sigma_m=sigma_m))
 
     def loss(self, output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return bev_loss(output, target, weighted=self.weighted)
 
     def card_trained(self) -> dict[str, Any]:
-        extra = ({"distance_loss": f"{DISTANCE_WEIGHT:g} x L1 of the sigmoid on the "
-                                   f"foreground"} if self.settings.distance else {})
+        extra: dict[str, Any] = {"centre_sigma_m": self.settings.centre_sigma_m}
+        if self.settings.distance:
+            extra["distance_loss"] = (f"{DISTANCE_WEIGHT:g} x L1 of the sigmoid on the "
+                                      f"foreground")
         if not self.weighted:
             return {"offset_loss": "L1, every foreground pixel alike", **extra}
         focus = f"x{FOCUS_WEIGHT:g} within {FOCUS_REACH_PX} px of another instance"

@@ -29,7 +29,7 @@ import torch
 
 from edge import __version__
 from edge.config import Config
-from edge.learning.bev_data import OFFSET_SCALE_PX, targets
+from edge.learning.bev_data import CENTRE_SIGMA_M, OFFSET_SCALE_PX, targets
 from edge.learning.bev_net import BevUNet
 from edge.learning.card import write_card
 from edge.learning.trainer import Batcher, FitSettings, export_onnx, fit
@@ -83,13 +83,13 @@ class CropBatches:
     at random, or (None) padded whole to a multiple of `multiple`. `boundary`,
     `distance` and `weights` add those target planes (`bev_data.targets`, the weights with
     `size_power`), made on the whole image before the crop, so a rock the crop cuts
-    keeps its whole size's weight."""
+    keeps its whole size's weight; the heatmap's Gaussians have `centre_sigma_m`."""
 
     def __init__(self, samples: Sequence[Sample], resolution_m: float, crop_px: int | None,
                  augment: bool, multiple: int, blank_plane: int | None = None,
                  blank_probability: float = 0.0, boundary: bool = False,
                  weights: bool = False, size_power: float = 1.0,
-                 distance: bool = False) -> None:
+                 distance: bool = False, centre_sigma_m: float = CENTRE_SIGMA_M) -> None:
         self.samples = samples
         self.resolution_m = resolution_m
         self.crop_px = crop_px
@@ -101,6 +101,7 @@ class CropBatches:
         self.weights = weights
         self.size_power = size_power
         self.distance = distance
+        self.centre_sigma_m = centre_sigma_m
 
     def __call__(self, chosen: Sequence[int], rng: np.random.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -140,7 +141,7 @@ class CropBatches:
         """The target planes of `sample`, whose instance map turned `turns` quarter turns
         (np.rot90) and then, if `flipped`, mirrored left to right is `instances`."""
         return targets(instances, self.resolution_m, self.boundary, self.weights,
-                       self.size_power, self.distance)
+                       self.size_power, self.distance, self.centre_sigma_m)
 
     def _crop(self, image: np.ndarray, goal: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -251,7 +252,7 @@ def train(task: TrainingTask) -> dict[str, Any]:
             "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "scenes": settings.scenes, "val_scenes": settings.val_scenes,
             "crop_px": settings.crop_px, "batch_size": settings.batch_size,
-            "widths": list(settings.widths), **task.card_trained(),
+            "patience": settings.patience, "widths": list(settings.widths), **task.card_trained(),
             "parameters": int(sum(p.numel() for p in model.parameters())),
             "threads": settings.threads, "software_version": __version__,
             "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
