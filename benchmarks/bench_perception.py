@@ -122,13 +122,17 @@ def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
            cache: Path | None) -> tuple[dict, dict[int, tuple[str, bool]]]:
     """Scene `index`'s frames per sensor and its rocks' (shape family, gravel) by id,
     from the simulator or from `cache` (pickles this benchmark wrote: trusted input),
-    named after everything they depend on: the scene's config, the sensors' poses and
-    the `Frame` fields, so another config or a changed `Frame` simulates anew instead
-    of reading a stale or unreadable pickle. Two runs rendering the same scene at once
-    each write their own file and rename it into place."""
+    named after everything they depend on: the sections of the scene's config the
+    simulator reads (`[sim]`, `[sensors]`, `[site]`), the sensors' poses and the `Frame`
+    fields, so another station or a changed `Frame` simulates anew instead of reading a
+    stale or unreadable pickle, while a segmenter or fusion setting changed between two
+    runs reuses the frames. Two runs rendering the same scene at once each write their
+    own file and rename it into place."""
     path = None
     if cache is not None:
-        depends = (scene.model_dump(mode="json"), [f.name for f in fields(Frame)],
+        rendered_from = {section: scene.model_dump(mode="json")[section]
+                         for section in ("sim", "sensors", "site")}
+        depends = (rendered_from, [f.name for f in fields(Frame)],
                    {name: np.asarray(t).round(9).tolist() for name, t in transforms.items()},
                    seed, index, dust)
         key = hashlib.sha256(repr(depends).encode()).hexdigest()[:16]
