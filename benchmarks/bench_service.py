@@ -1,7 +1,7 @@
 """Service benchmark: the whole loop, driven by a preloaded replay and by the simulator.
 
 Two modes, in one command (`--mode both`, the default: each in a process of its own,
-one after the other, with MALLOC_ARENA_MAX=2 as the unit sets it unless set already,
+one after the other, with MALLOC_ARENA_MAX=1 as the unit sets it unless set already,
 their figures side by side in one results file):
 
 - `replay`, the production-like case: a recording is made from the simulator first
@@ -785,8 +785,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.mode == "both":
         modes = {}
         forwarded = [arg for arg in (argv if argv is not None else sys.argv[1:])]
-        # as the unit runs the service (deploy/rockbreaker-edge.service): two malloc arenas
-        environment = {"MALLOC_ARENA_MAX": "2", **os.environ}
+        # as the unit runs the service (deploy/rockbreaker-edge.service): one malloc arena
+        environment = {"MALLOC_ARENA_MAX": "1", **os.environ}
         for mode in MODES:
             with tempfile.NamedTemporaryFile(suffix=".json") as out:
                 subprocess.run([sys.executable, __file__, *forwarded, "--mode", mode,

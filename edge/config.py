@@ -546,6 +546,9 @@ class ServiceConfig(Section):
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 0
     #: bytes of the crops kept per sensor (edge.service.perception.FrameCrops), in MB
     crop_budget_mb: PositiveFloat = 4.0
+    #: free heap room faulted in once the live set has built up (edge.service.allocator)
+    heap_reserve_mb: Annotated[float, Field(ge=0, le=1024)] = 64.0
+    heap_reserve_after_s: PositiveFloat = 60.0
 
     @model_validator(mode="after")
     def _check(self) -> ServiceConfig:

@@ -1,5 +1,5 @@
 """Bounded soak: `edge run` on the default config (two 30 fps sim sensors, geometric
-pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=2); its resident memory and
+pipeline, virtual CAN) as the unit runs it (MALLOC_ARENA_MAX=1); its resident memory and
 its helper processes', read from /proc/PID/status, must stay flat after a warm-up. Both
 the warm-up and the span checked after it are counted in frame sets processed as well as
 in seconds: a leak grows with the sets the loop processes, and so does the allocator's
@@ -96,8 +96,10 @@ def test_soak_keeps_resident_memory_flat_and_the_loop_alive(tmp_path: Path) -> N
     # the helpers' high-water mark, the later ones must not grow it
     site.write_text('[metrics]\nport = 0\nregistration_interval_s = 5.0\n[ui]\nport = 0\n'
                     '[can]\nchannel = "soak"\n'
-                    '[boom_sim]\nenabled = false\n[sim]\nload_interval_s = 1000000.0\n')
-    env = {**os.environ, "MALLOC_ARENA_MAX": "2"}
+                    '[boom_sim]\nenabled = false\n[sim]\nload_interval_s = 1000000.0\n'
+                    # the heap reserve's one step before the warm-up ends, not in the span
+                    '[service]\nheap_reserve_after_s = 1.0\n')
+    env = {**os.environ, "MALLOC_ARENA_MAX": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site)],
                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     stderr: list[str] = []

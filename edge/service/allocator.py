@@ -16,6 +16,19 @@ memory one frame set frees serves the next: about 40 faults a second. The reside
 stays at its high-water mark, flat, about 10 MiB above the earlier mean. A value the
 environment sets (`MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_`: an operator's
 choice) is left as it is; an allocator other than glibc's is left alone.
+
+The high-water mark itself follows the memory live at once, and that grows with the
+pile: a heavy pile's fused clouds in the stages' hand-overs, its crops, the planner's
+and the segmenter's temporaries (tracemalloc: +27 to +47 MiB live at piles of 17-18
+oversize rocks against one of 2), with a fifth more the heap cannot hand out in the
+pieces asked for. So the first pile heavier than any before takes fresh pages and the resident
+set steps up, long after the start (benchmarks/results/service-20261221-heap-steps.md).
+`reserve_heap` pays that at a time the service chooses: free room faulted in at the top
+of the heap once the live set has built up, which the next heavier pile's blocks are
+cut from without a page the process does not already hold. Its cost is its size in
+resident memory from then on; a growth past it steps as before. It reaches every thread
+only with one malloc arena (`MALLOC_ARENA_MAX=1`, as the unit runs the service): with
+more, it lands in the arena of the thread that makes it.
 """
 
 from __future__ import annotations
@@ -24,6 +37,7 @@ import ctypes
 import logging
 import os
 from collections.abc import Callable, Mapping
+from typing import Protocol
 
 log = logging.getLogger(__name__)
 
@@ -32,10 +46,15 @@ MIB = 1024 * 1024
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
 #: the settings, each with the environment variable that overrides it
+MMAP_THRESHOLD = 32 * MIB  # glibc's ceiling (64-bit)
+TRIM_THRESHOLD = 256 * MIB
 SETTINGS = (
-    (M_MMAP_THRESHOLD, 32 * MIB, "MALLOC_MMAP_THRESHOLD_"),  # glibc's ceiling (64-bit)
-    (M_TRIM_THRESHOLD, 256 * MIB, "MALLOC_TRIM_THRESHOLD_"),
+    (M_MMAP_THRESHOLD, MMAP_THRESHOLD, "MALLOC_MMAP_THRESHOLD_"),
+    (M_TRIM_THRESHOLD, TRIM_THRESHOLD, "MALLOC_TRIM_THRESHOLD_"),
 )
+#: the reserve is made of blocks this large: under the mmap threshold, so each comes from
+#: the heap, and few enough calls to fault in hundreds of MiB in milliseconds
+RESERVE_BLOCK = 8 * MIB
 
 
 def glibc_mallopt() -> Callable[[int, int], int] | None:
@@ -70,3 +89,68 @@ def keep_freed_memory(mallopt: Callable[[int, int], int] | None = None,
             log.warning("malloc refused %s = %d: frame sets' memory may be handed back "
                         "to the kernel and faulted in again", variable, value)
     return done
+
+
+class HeapCalls(Protocol):
+    """The C calls `reserve_heap` makes (glibc's, or a test's record of them)."""
+
+    def malloc(self, size: int) -> int | None: ...
+    def touch(self, address: int, size: int) -> None: ...
+    def free(self, address: int) -> None: ...
+
+
+class _Glibc:
+    def __init__(self, libc: ctypes.CDLL) -> None:
+        self._malloc, self._memset, self._free = libc.malloc, libc.memset, libc.free
+        self._malloc.argtypes, self._malloc.restype = (ctypes.c_size_t,), ctypes.c_void_p
+        self._memset.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t)
+        self._memset.restype = ctypes.c_void_p
+        self._free.argtypes, self._free.restype = (ctypes.c_void_p,), None
+
+    def malloc(self, size: int) -> int | None:
+        return self._malloc(size)
+
+    def touch(self, address: int, size: int) -> None:
+        self._memset(address, 0, size)
+
+    def free(self, address: int) -> None:
+        self._free(address)
+
+
+def glibc_heap_calls() -> HeapCalls | None:
+    """glibc's malloc, memset and free; None under another C library."""
+    if glibc_mallopt() is None:
+        return None
+    return _Glibc(ctypes.CDLL(None))
+
+
+def reserve_heap(mib: float, calls: HeapCalls | None = None,
+                 environ: Mapping[str, str] | None = None) -> int:
+    """Fault in `mib` MiB of free room in the calling thread's malloc heap; the bytes
+    reserved. Blocks of `RESERVE_BLOCK` are taken (from free chunks that large, else
+    from the heap's top), each written over (the kernel maps a page on its first write),
+    then freed newest first, so those cut from the top join its free chunk again, which
+    stays resident below `TRIM_THRESHOLD`. Nothing is
+    reserved under another allocator, or where the environment's mmap threshold would
+    map the blocks outside the heap (freed, they would go back to the kernel)."""
+    environ = os.environ if environ is None else environ
+    calls = glibc_heap_calls() if calls is None else calls
+    if calls is None or mib <= 0:
+        return 0
+    threshold = environ.get("MALLOC_MMAP_THRESHOLD_")
+    if threshold is not None and (not threshold.isdigit() or int(threshold) <= RESERVE_BLOCK):
+        log.warning("MALLOC_MMAP_THRESHOLD_=%s maps %d MiB blocks outside the heap: no heap "
+                    "reserve", threshold, RESERVE_BLOCK // MIB)
+        return 0
+    blocks = []
+    try:
+        for _ in range(max(1, round(mib * MIB / RESERVE_BLOCK))):
+            address = calls.malloc(RESERVE_BLOCK)
+            if not address:
+                break
+            blocks.append(address)
+            calls.touch(address, RESERVE_BLOCK)
+    finally:
+        for address in reversed(blocks):
+            calls.free(address)
+    return len(blocks) * RESERVE_BLOCK

@@ -35,7 +35,7 @@ from edge.health.dust import DustHysteresis, DustLevel, DustMonitor
 from edge.metrics import Metrics
 from edge.model import Frame, FrameSet, Plan, ServiceState
 from edge.service.acquisition import Acquisition, LatestFrames
-from edge.service.allocator import keep_freed_memory
+from edge.service.allocator import MIB, keep_freed_memory, reserve_heap
 from edge.service.blackbox import BlackBox, SnapshotRefused
 from edge.service.heartbeat import Heartbeats
 from edge.service.mailbox import Mailbox
@@ -281,6 +281,9 @@ class App:
         if len(self.names) > 1:
             self._threads.append(threading.Thread(target=self._registration_loop,
                                                   name="registration", daemon=True))
+        if config.service.heap_reserve_mb > 0:
+            self._threads.append(threading.Thread(target=self._reserve_heap,
+                                                  name="heap-reserve", daemon=True))
         self.heartbeats.register(SYNC_STAGE)
         self.supervisor = Supervisor(
             interval_s=config.service.status_interval_s, heartbeats=self.heartbeats,
@@ -619,6 +622,21 @@ class App:
         if not self.first_set_done.is_set():
             self.first_set_done.set()
             log.info("first frame set processed (%d rocks)", len(plan.rocks))
+
+    def _reserve_heap(self) -> None:
+        """`service.heap_reserve_mb` of free heap room faulted in `heap_reserve_after_s`
+        after the sensors start (`edge.service.allocator.reserve_heap`): by then the black
+        box, the queues and the stages' hand-overs hold what an ordinary pile needs, so
+        the room is left for what a heavier one needs beyond it, and the resident set
+        takes its one step at a time the log names instead of at the heaviest pile."""
+        service = self.config.service
+        if self._stop.wait(service.heap_reserve_after_s):
+            return
+        start_s = time.monotonic()
+        reserved = reserve_heap(service.heap_reserve_mb)
+        if reserved:
+            log.info("heap reserve: %.0f MiB of free room faulted in (%.0f ms)",
+                     reserved / MIB, 1000 * (time.monotonic() - start_s))
 
     def _registration_loop(self) -> None:
         """The registration residual every interval, off the supervisor's thread and out
