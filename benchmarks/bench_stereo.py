@@ -44,8 +44,10 @@ import json
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -58,7 +60,7 @@ from drivers.sim.layout import scene_layout  # noqa: E402
 from drivers.sim.world import sim_pose, stereo_rig  # noqa: E402
 from drivers.sim_config import SimSensorConfig  # noqa: E402
 from edge.config import Config, StereoConfig, load_config  # noqa: E402
-from edge.model import FrameSet  # noqa: E402
+from edge.model import Frame, FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.fusion import fuse  # noqa: E402
 from edge.perception.scoring import MISS_KINDS, Score, score, visible_boulders  # noqa: E402
@@ -180,7 +182,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="write one JSON line per boulder, dust level and cloud: its "
                              "station, range, reflectivity, grey level, the depth's valid and "
                              "bad fractions on it and its outcome (for breaking misses down)")
+    parser.add_argument("--oracle-cut", choices=("contacts", "outlines"),
+                        help="diagnosis: cluster the pair's cloud without its pixels near the "
+                             "simulator's true outlines (contacts: where two rocks meet, "
+                             "gravel included; outlines: every rock's, the background's too)")
+    parser.add_argument("--oracle-cut-px", type=int, default=2,
+                        help="--oracle-cut's reach from an outline, pixels (default: "
+                             "%(default)s)")
     args = parser.parse_args(argv)
+    if args.oracle_cut_px < 0:
+        parser.error(f"--oracle-cut-px must be >= 0, got {args.oracle_cut_px}")
     boulder_lines: list[str] = []
     config = load_config(args.config)
     segmenter = create_segmenter(stations(config))
@@ -235,8 +246,10 @@ def main(argv: list[str] | None = None) -> int:
                 entry["bad"] += int((error > BAD_RELATIVE * truth[valid]).sum())
                 entry["valid"] += int(valid.sum())
                 entry["rock"] += int(rock.sum())
-                _, pair_score = _one_to_one(frame, scene, segmenter, seen, 1, groups, entry,
-                                            absent_missed=True)
+                clustered = (frame if args.oracle_cut is None else cut_true_outlines(
+                    frame, args.oracle_cut, args.oracle_cut_px))
+                _, pair_score = _one_to_one(clustered, scene, segmenter, seen, 1, groups,
+                                            entry, absent_missed=True)
                 outcomes[name] = _outcomes(pair_score, seen)
                 measures[name] = _boulder_depth(frame, result, seen, engine.geometry)
                 for boulder in seen:
@@ -266,6 +279,29 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.boulders).write_text("".join(boulder_lines))
     _print(rows, args)
     return 0
+
+
+def cut_true_outlines(frame: Frame, kind: str, reach_px: int) -> Frame:
+    """`frame` without points (NaN) within `reach_px` of the simulator's true outlines in
+    its picture (`truth_ids`, on the rectified grid): `contacts` where two rocks meet
+    (gravel included), `outlines` every rock's edge, against the background too.
+
+    Why: a diagnosis of where the pair's one-to-one is lost. If the pair's misses are its
+    depth at the outlines (the matching window smooths the valley between touching rocks
+    and spreads a nearer rock's depth over a farther one's edge), the cloud without those
+    pixels clusters as the blaze's does; if they are the depth inside the rocks, it does
+    not. No product can do this: the outlines are the truth's."""
+    ids = np.asarray(frame.truth_ids, dtype=np.float32)
+    box = np.ones((3, 3), np.uint8)
+    highest, lowest = cv2.dilate(ids, box), cv2.erode(ids, box)
+    outline = highest != lowest
+    if kind == "contacts":
+        outline &= lowest >= 0
+    size = 2 * reach_px + 1
+    near = cv2.dilate(outline.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+    xyz = np.array(frame.xyz_m, dtype=np.float32, copy=True)
+    xyz[near] = np.nan
+    return replace(frame, xyz_m=xyz)
 
 
 def _outcomes(result: Score, boulders: set[int]) -> dict[int, str]:
@@ -343,7 +379,9 @@ def _print(rows: list, args: argparse.Namespace) -> None:
           f"{args.seed}; rock pixels with true depth {DEPTH_BAND_M[0]}-{DEPTH_BAND_M[1]} m; "
           f"times: median over scenes of the median of {args.repeat} runs, 640 x 480; "
           f"config {args.config or 'service.toml'}, stations {args.stations}, exposure "
-          f"{args.exposure_s or 'auto'}")
+          f"{args.exposure_s or 'auto'}"
+          + (f"; DIAGNOSIS: the pair's cloud cut within {args.oracle_cut_px} px of the true "
+             f"{args.oracle_cut} (--oracle-cut)" if args.oracle_cut else ""))
     print("| dust | depth | median abs error (mm) | median error / depth | bad pixels "
           "(> 2 %) | rock pixels valid | one-to-one | one-to-one in the pair's view "
           "| rectify ms | depth ms | total ms | CPU ms |")
