@@ -192,8 +192,9 @@ def test_controller_silence_times_out_and_blocks_plans(rig):
     assert not link.stats()["controller_alive"]
     assert not link.ready_for_plan(time.monotonic())
     tap.take(codec.STATUS)
-    time.sleep(0.15)
-    assert tap.take(codec.STATUS)[-1][1]["ControllerSilent"] == 1
+    heard: list[tuple[int, dict[str, float]]] = []
+    assert wait_for(lambda: bool(heard.extend(tap.take(codec.STATUS)) or heard))
+    assert heard[-1][1]["ControllerSilent"] == 1
 
 
 def test_target_coordinates_leave_in_the_boom_frame_when_configured():
