@@ -45,9 +45,11 @@ MIB = 1024 * 1024
 #: glibc's mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
-#: the settings, each with the environment variable that overrides it
-MMAP_THRESHOLD = 32 * MIB  # glibc's ceiling (64-bit)
+#: the service's thresholds: blocks up to glibc's mmap ceiling (64-bit) come from the
+#: heap, and its free top is kept up to the trim threshold
+MMAP_THRESHOLD = 32 * MIB
 TRIM_THRESHOLD = 256 * MIB
+#: the settings, each with the environment variable that overrides it
 SETTINGS = (
     (M_MMAP_THRESHOLD, MMAP_THRESHOLD, "MALLOC_MMAP_THRESHOLD_"),
     (M_TRIM_THRESHOLD, TRIM_THRESHOLD, "MALLOC_TRIM_THRESHOLD_"),
