@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import ctypes
 import json
 import multiprocessing
 import os
@@ -61,7 +60,6 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,6 +74,7 @@ from machine import describe_machine, machine_identity  # noqa: E402
 
 from edge.config import Config, load_config  # noqa: E402
 from edge.metrics import DROP_REASONS, STAGES  # noqa: E402
+from edge.service.allocator import glibc_mallinfo2  # noqa: E402
 from edge.service.app import App  # noqa: E402
 
 #: the frame-to-plan p99 target of the simulator-driven mode (docs/operations.md)
@@ -101,24 +100,7 @@ def rss_mib(pid: int | str = "self") -> float:
     return status_mib("VmRSS", pid)
 
 
-class MallInfo2(ctypes.Structure):
-    """glibc's `struct mallinfo2` (malloc.h), sizes in bytes."""
-
-    _fields_ = [(name, ctypes.c_size_t) for name in (
-        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
-        "fordblks", "keepcost")]
-
-
-def _mallinfo2() -> Callable[[], MallInfo2] | None:
-    try:
-        function = ctypes.CDLL(None).mallinfo2
-    except (OSError, AttributeError):  # not glibc, or older than 2.33
-        return None
-    function.restype = MallInfo2
-    return function
-
-
-MALLINFO2 = _mallinfo2()
+MALLINFO2 = glibc_mallinfo2()
 
 
 def heap_mib() -> tuple[float, float, float] | None:

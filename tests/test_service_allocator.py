@@ -110,17 +110,12 @@ def test_glibc_serves_a_later_block_from_the_reserve_without_growing_the_heap() 
     # a fresh interpreter with one arena, the service's thresholds: the heap grows by the
     # reserve, then a 24 MiB array (under the mmap threshold) is cut from it
     script = """
-import ctypes, sys
+import sys
 import numpy as np
-from edge.service.allocator import MIB, keep_freed_memory, reserve_heap
-class Info(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks",
-                "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
-try:
-    mallinfo2 = ctypes.CDLL(None).mallinfo2
-except AttributeError:
+from edge.service.allocator import MIB, glibc_mallinfo2, keep_freed_memory, reserve_heap
+mallinfo2 = glibc_mallinfo2()
+if mallinfo2 is None:
     sys.exit(3)
-mallinfo2.restype = Info
 keep_freed_memory(environ={})
 before = mallinfo2().arena
 reserved = reserve_heap(64, environ={})

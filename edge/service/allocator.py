@@ -93,6 +93,26 @@ def keep_freed_memory(mallopt: Callable[[int, int], int] | None = None,
     return done
 
 
+class MallInfo2(ctypes.Structure):
+    """glibc's `struct mallinfo2` (malloc.h), sizes in bytes."""
+
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+
+
+def glibc_mallinfo2() -> Callable[[], MallInfo2] | None:
+    """glibc's `mallinfo2` (the heap's size over all arenas, the part in use); None under
+    another C library or a glibc older than 2.33. For measuring the heap, not for the
+    service's own decisions."""
+    try:
+        function = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return None
+    function.restype = MallInfo2
+    return function
+
+
 class HeapCalls(Protocol):
     """The C calls `reserve_heap` makes (glibc's, or a test's record of them)."""
 
