@@ -70,7 +70,13 @@ for_s = 4.0
 
 def test_dust_ramp_goes_blind_without_targets_and_recovers_through_degraded(
         tmp_path: Path) -> None:
-    ramp = ""
+    # what this pins is the dust's path through the states: a sensor whose frames come
+    # late on a loaded machine (the world renders in the test's process) must not be
+    # declared down between them, so the loss deadline is far past any frame gap
+    ramp = """
+[health]
+sensor_lost_s = 10.0
+"""
     # sim dust 0.25 scores ~0.35 (DEGRADED band), 0.5 ~0.9 and 0.8 ~1.0 (BLIND)
     steps = ((3.0, 1.5, 0.25), (4.5, 1.0, 0.5), (5.5, 3.0, 0.8), (8.5, 1.0, 0.5),
              (9.5, 2.0, 0.25))
