@@ -222,8 +222,28 @@ def _two_box_pieces_merge(valleys: float, lead: float) -> bool:
     label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([100.0]),
                          np.array([valleys]), True, 0.08, p.merge_overlap,
                          p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-                         p.merge_seam_max_concave, np.array([lead]), p.merge_min_convex_lead)
+                         p.merge_seam_max_concave, np.array([lead]), p.merge_min_convex_lead,
+                         p.merge_distance_min_contacts)
     return bool(label[0] == label[1])
+
+
+@pytest.mark.parametrize(("contacts", "merged"), [(3, False), (4, True)])
+def test_close_centroids_merge_only_across_a_seam_of_four_pairs(contacts, merged):
+    # Boxes sharing a sixth of the smaller one (under merge_overlap), centroids 0.25 m
+    # apart (under merge_distance_m): two rocks side by side touching at a point share
+    # a pair or two, pieces of one boulder a seam (tuning seeds 223 and 41).
+    from edge.perception.geometric_kernels import merge_rounds
+    lo = np.array([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]])
+    hi = lo + 0.3
+    size = np.array([100.0, 100.0])
+    total = (lo + hi) / 2 * size[:, None]
+    p = _config().pipeline.geometric
+    label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([float(contacts)]),
+                         np.array([0.0]), True, 0.08, p.merge_overlap,
+                         p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
+                         p.merge_seam_max_concave, np.array([0.0]), p.merge_min_convex_lead,
+                         p.merge_distance_min_contacts)
+    assert bool(label[0] == label[1]) is merged
 
 
 @pytest.mark.parametrize(("valleys", "merged"), [(12, True), (20, False)])
@@ -562,7 +582,8 @@ def _merge_rounds_in_numpy(lo, hi, size, total, keys, contacts, valleys, leads, 
                         len(keys) - 1)
         found = keys[at] == np.minimum(a, b) * count + np.maximum(a, b)
         merge = ((shared > p.merge_overlap * smaller)
-                 | ((gap < p.merge_distance_m ** 2) & (shared > 0)))
+                 | ((gap < p.merge_distance_m ** 2) & (shared > 0)
+                    & (contacts[at] >= p.merge_distance_min_contacts)))
         merge &= found & ((valleys[at] <= p.merge_max_concave * contacts[at])
                           | (leads[at] >= p.merge_min_convex_lead))
         merge |= (found & (valleys[at] <= p.merge_seam_max_concave * contacts[at])
@@ -621,6 +642,6 @@ def test_compiled_merge_rounds_equal_the_numpy_rounds(seed):
     merged = merge_rounds(lo, hi, size, total, keys, contacts, valleys, True, 0.08,
                           p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave,
                           p.merge_min_contacts, p.merge_seam_max_concave, leads,
-                          p.merge_min_convex_lead)
+                          p.merge_min_convex_lead, p.merge_distance_min_contacts)
     assert len(np.unique(expected)) < count  # the case merges something
     np.testing.assert_array_equal(merged, expected)

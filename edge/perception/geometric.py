@@ -45,7 +45,8 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    fragments that skip the merges and join the nearest kept cluster voxel by
    voxel (`fragment_rounds`); only those that touch none are dropped. Clusters
    sharing a long (`merge_min_contacts`), nearly valley-free
-   (`merge_seam_max_concave`) seam merge even where the box rules would not.
+   (`merge_seam_max_concave`) seam merge even where the box rules would not; the
+   centroid-distance rule needs a seam of `merge_distance_min_contacts` pairs.
    With voxel normals, last, a concave rock's lobes join along a long seam whose
    voxels kept their normals and that runs below the larger lobe's top
    (`edge.perception.lobes`, `lobe_min_seam_ratio`).
@@ -543,7 +544,12 @@ def _merge_rounds(cells: np.ndarray, member: np.ndarray, count: int,
     valley. With `merge_min_contacts`, clusters sharing at least that many boundary
     pairs also merge when the box rules would not
     (a large boulder split on its flanks, the pieces' centroids too far apart for
-    `merge_distance_m`), under the same boundary test.
+    `merge_distance_m`), under the same boundary test. The centroid-distance rule
+    needs at least `merge_distance_min_contacts` boundary pairs: two rocks of 0.4-0.5 m
+    side by side have centroids closer than `merge_distance_m` and boxes that
+    intersect, and where they touch at a point (a voxel pair or two) the boundary test
+    has nothing to read (tuning seeds 223 and 41: two pairs of boulders merged so on
+    the frame path, over one and two seam pairs).
 
     A boundary pair (a, b) is concave when the normals turn towards each other by
     more than `convexity_tolerance_deg` (LCCP's convexity test; for unit normals
@@ -560,7 +566,7 @@ def _merge_rounds(cells: np.ndarray, member: np.ndarray, count: int,
     return kernels.merge_rounds(
         lo, hi, size, total, keys, contacts, valleys, boundary, SMALL_BOX_VOXELS * voxel,
         p.merge_overlap, p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
-        p.merge_seam_max_concave, leads, p.merge_min_convex_lead)
+        p.merge_seam_max_concave, leads, p.merge_min_convex_lead, p.merge_distance_min_contacts)
 
 
 def rocks_from_labels(points: np.ndarray, labels: np.ndarray) -> list[Rock]:

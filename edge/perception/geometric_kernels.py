@@ -552,7 +552,8 @@ def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nda
                  keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
                  small_box_m: float, overlap: float, distance_sq_m2: float,
                  max_concave: float, min_contacts: int, seam_max_concave: float,
-                 leads: np.ndarray, min_convex_lead: int) -> np.ndarray:
+                 leads: np.ndarray, min_convex_lead: int, distance_min_contacts: int
+                 ) -> np.ndarray:
     """`geometric._merge`'s rounds: the merged cluster (0, 1, ... in the order of each
     group's lowest cluster) of every cluster, from their boxes (`lo`, `hi`), voxel counts,
     coordinate sums and, with `boundary`, seams (`cluster_seams`: `keys`, `contacts`,
@@ -566,7 +567,7 @@ def merge_rounds(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nda
         a, b, fraction = _round_merges(lo, hi, size, total, keys, contacts, valleys,
                                        boundary, small_box_m, overlap, distance_sq_m2,
                                        max_concave, min_contacts, seam_max_concave,
-                                       leads, min_convex_lead)
+                                       leads, min_convex_lead, distance_min_contacts)
         if a.shape[0] == 0:
             return merged
         group = _best_partner_groups(size, a, b, fraction)
@@ -584,12 +585,13 @@ def _round_merges(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nd
                   keys: np.ndarray, contacts: np.ndarray, valleys: np.ndarray, boundary: bool,
                   small_box_m: float, overlap: float, distance_sq_m2: float,
                   max_concave: float, min_contacts: int, seam_max_concave: float,
-                  leads: np.ndarray, min_convex_lead: int
+                  leads: np.ndarray, min_convex_lead: int, distance_min_contacts: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cluster, cluster, shared volume / smaller volume) of the pairs that merge this
     round, in candidate order: boxes touching on every axis (`touching_boxes`) and, with
     `min_contacts`, the seam pairs whose boxes do not touch (sharing no volume), where
-    the overlap rule, the centroid distance rule or a long smooth seam holds and, with
+    the overlap rule, the centroid distance rule (with `boundary`, over a seam of at
+    least `distance_min_contacts` pairs) or a long smooth seam holds and, with
     `boundary`, the seam is not mostly concave or, with `min_convex_lead`, its clusters'
     own voxel pairs turn away from each other more often than towards each other by at
     least that many (`geometric._merge_rounds` has the rules)."""
@@ -637,14 +639,15 @@ def _round_merges(lo: np.ndarray, hi: np.ndarray, size: np.ndarray, total: np.nd
         gap = 0.0
         for axis in range(3):
             gap += (centroid[i, axis] - centroid[j, axis]) ** 2
+        at = -1
+        if boundary and keys.shape[0]:
+            wanted = min(i, j) * count + max(i, j)
+            at = min(np.searchsorted(keys, wanted), keys.shape[0] - 1)
+            at = at if keys[at] == wanted else -1
         merge = (shared[pair] > overlap * smaller
-                 or (gap < distance_sq_m2 and shared[pair] > 0))
+                 or (gap < distance_sq_m2 and shared[pair] > 0
+                     and (not boundary or (at >= 0 and contacts[at] >= distance_min_contacts))))
         if boundary:
-            at = -1
-            if keys.shape[0]:
-                wanted = min(i, j) * count + max(i, j)
-                at = min(np.searchsorted(keys, wanted), keys.shape[0] - 1)
-                at = at if keys[at] == wanted else -1
             merge = merge and at >= 0 and (
                 valleys[at] <= max_concave * contacts[at]
                 or (min_convex_lead > 0 and leads[at] >= min_convex_lead))
