@@ -15,7 +15,8 @@ ED_XY, MAE, e_norm and R^2 per axis (edge.learning.bev_eval), the median CPU tim
 (process time, all threads) and wall milliseconds per frame set (bev: projection,
 inference and mapping); on clean scenes also the bev pipeline with Kern et al.'s V1
 and V2 centroids (where not configured) and with every point its pixel's instance (no
-3-D refinement below the top layer or along the masks' edges);
+3-D refinement below the top layer or along the masks' edges, no isolated points left
+out);
 `--candidate MODEL.onnx[,KEY=VALUE...]` adds another model (its card beside it), with
 those `[pipeline.bev]` keys changed, as a bev row of every condition on the same clouds
 (to choose between models or decode settings side by side); then the
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         _bev_config(config, centroids=way), "bev")
         for way in ("v1", "v2") if way != config.pipeline.bev.centroids}
     variants["bev, pixel labels only"] = create_segmenter(
-        _bev_config(config, refine_depth_m=0.0, refine_edges=False), "bev")
+        _bev_config(config, refine_depth_m=0.0, refine_edges=False, min_neighbours=0), "bev")
     stations = dataclasses.replace(EVALUATION, layout_share=1.0)
     conditions = [("clean", {}), ("dust 3 %", {"dust": 0.03}),
                   ("left +5 deg", {"rotate_sensor": ("left", 5.0)}),

@@ -361,6 +361,8 @@ class BevConfig(Section):
     refine_depth_m: NonNegativeFloat = 0.05  # deeper below the pixel's top: 3-D relabel
     refine_cell_m: PositiveFloat = 0.03  # ... grown from placed points this near
     refine_edges: bool = True  # the points of the masks' edge pixels relabelled so too
+    # a point with fewer other points within refine_cell_m keeps no instance (flying pixels)
+    min_neighbours: Annotated[int, Field(ge=0)] = 2
 
     @model_validator(mode="after")
     def _check(self) -> BevConfig:

@@ -430,3 +430,27 @@ def test_an_instance_without_interior_pixels_keeps_its_edge() -> None:
     assert not edge[2:4, 2].any() and edge[1:5, 1].all() and edge[1:5, 3].all()
     assert not edge[instances == 1].any()
     assert edge[0, 1:4].all()  # background beside instance 0
+
+
+def test_a_point_alone_in_3d_keeps_no_instance_whatever_its_pixel() -> None:
+    # a 5 mm grid slab (instance 0) and a flying pixel hanging 0.15 m above its middle,
+    # in one of the slab's pixels; two points 10 mm apart alone above its corner
+    xs, ys = np.meshgrid(np.arange(0.0025, 0.4, 0.005), np.arange(0.0025, 0.2, 0.005))
+    slab = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.2)])
+    flying = np.array([[0.2, 0.1, 0.35]])
+    pair = np.array([[0.05, 0.05, 0.36], [0.06, 0.05, 0.36]])
+    points = np.vstack([slab, flying, pair])
+    grid = BevGrid(fwd_range_m=(0.0, 0.4), side_range_m=(0.0, 0.2), resolution_m=0.02,
+                   height_range_m=(0.0, 0.4))
+    image = project(points, grid)
+    labels = np.zeros(len(points), dtype=np.int32)
+    refined = refine_labels(points, labels.copy(), image.pixel_of_point, image.top_point,
+                            depth_m=0.0, cell_m=0.03, min_neighbours=2)
+    assert (refined[:len(slab)] == 0).all()
+    assert (refined[len(slab):] == -1).all()
+    one = refine_labels(points, labels.copy(), image.pixel_of_point, image.top_point,
+                        depth_m=0.0, cell_m=0.03, min_neighbours=1)
+    assert one[len(slab)] == -1 and (one[len(slab) + 1:] == 0).all()
+    kept = refine_labels(points, labels.copy(), image.pixel_of_point, image.top_point,
+                         depth_m=0.0, cell_m=0.03, min_neighbours=0)
+    assert (kept == 0).all()

@@ -7,8 +7,8 @@
                    interior-distance plane when `[pipeline.bev] grouping` says so;
                    "auto", the default: by the distance plane when the model has one)
                 -> each point takes its pixel's instance, or below the pixel's top
-                   layer and on a mask's edge pixels the nearest placed point's
-                   (`mask_refine`)
+                   layer and on a mask's edge pixels the nearest placed point's, or
+                   none when it lies alone in 3-D (`mask_refine`)
                 -> rocks (`centroids`: the mean, V2 or V1)
 
 The model is the shipped one (`edge/models/bev.onnx`) unless `[pipeline.bev] model`
@@ -125,7 +125,8 @@ class BevSegmenter:
         labels[inside] = instances.reshape(-1)[pixel_of_point[inside]]
         return refine_labels(points_m, labels, pixel_of_point, top_point,
                              depth_m=params.refine_depth_m, cell_m=params.refine_cell_m,
-                             instances=instances if params.refine_edges else None)
+                             instances=instances if params.refine_edges else None,
+                             min_neighbours=params.min_neighbours)
 
     def rocks(self, points_m: np.ndarray, labels: np.ndarray) -> list[Rock]:
         """Rocks of per-point `labels` (renumbered in place) by `[pipeline.bev] centroids`."""

@@ -17,8 +17,16 @@ mask's edge is where a model is least sure. Its points instead take the instance
 the nearest point of the interior pixels' top layer (or of an edge point placed before
 them), so the boundary falls between the points, not on a pixel line. An instance
 without interior pixels (a mask thinner than 3 pixels) keeps its edge: there is
-nothing to grow it from. What both lift (the truth's own masks at 20 mm pixels, and
-the shipped model's, mapped back to the points) is in docs/learned.md.
+nothing to grow it from.
+
+A point with fewer than `min_neighbours` other points within `cell_m` is left without
+an instance whatever its pixel says: a ToF flying pixel (a return mixed across a depth
+edge, hanging in the air between the rock's rim and what lies behind) or a dust
+speck lies alone in 3-D, and a mask takes it with its pixel. On the simulator's piles
+those made 1.4 % of what the matched boulders' clusters held; two neighbours within
+30 mm keep 99.8 % of the boulders' own points. What all three lift (the truth's own
+masks at 20 mm pixels, and the shipped model's, mapped back to the points) is in
+docs/learned.md.
 """
 
 from __future__ import annotations
@@ -31,14 +39,16 @@ from edge.perception.cells import cell_index
 
 def refine_labels(points_m: np.ndarray, labels: np.ndarray, pixel_of_point: np.ndarray,
                   top_point: np.ndarray, *, depth_m: float, cell_m: float,
-                  instances: np.ndarray | None = None) -> np.ndarray:
+                  instances: np.ndarray | None = None, min_neighbours: int = 0
+                  ) -> np.ndarray:
     """Per-point instances (`labels`, -1 none, from each point's pixel) with the points
     deeper than `depth_m` below their pixel's top (none when `depth_m` <= 0) and, given
     `instances` (the H x W instance map `labels` came from, -1 none), the points of its
-    edge pixels (`edge_pixels`) relabelled from the nearest placed point; with neither,
-    `labels` unchanged. `top_point` is the flat per-pixel index of the highest point
-    (`BevImage.top_point`)."""
-    if (depth_m <= 0 and instances is None) or len(labels) == 0:
+    edge pixels (`edge_pixels`) relabelled from the nearest placed point, then the
+    points with fewer than `min_neighbours` others within `cell_m` set to -1; with none
+    of the three, `labels` unchanged. `top_point` is the flat per-pixel index of the
+    highest point (`BevImage.top_point`)."""
+    if (depth_m <= 0 and instances is None and min_neighbours <= 0) or len(labels) == 0:
         return labels
     points = np.ascontiguousarray(points_m, dtype=np.float64).reshape(-1, 3)
     inside = pixel_of_point >= 0
@@ -50,9 +60,12 @@ def refine_labels(points_m: np.ndarray, labels: np.ndarray, pixel_of_point: np.n
         on_edge = np.zeros(len(points), dtype=bool)
         on_edge[inside] = edge_pixels(instances).reshape(-1)[pixel_of_point[inside]]
         top_layer &= ~on_edge
-    # the kernel runs even with nothing to relabel, so the service's warm-up compiles it
-    return _grow_down(points, np.ascontiguousarray(labels, dtype=np.int32), depth,
-                      top_layer, float(cell_m))
+    # the kernels run even with nothing to relabel, so the service's warm-up compiles them
+    out = _grow_down(points, np.ascontiguousarray(labels, dtype=np.int32), depth,
+                     top_layer, float(cell_m))
+    if min_neighbours > 0:
+        out[~_has_neighbours(points, out >= 0, float(cell_m), int(min_neighbours))] = -1
+    return out
 
 
 def edge_pixels(instances: np.ndarray) -> np.ndarray:
@@ -117,6 +130,55 @@ def _grow_down(points: np.ndarray, labels: np.ndarray, depth: np.ndarray,
             chain[i] = head[h]
             head[h] = i
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _has_neighbours(points: np.ndarray, asked: np.ndarray, cell_m: float,
+                    wanted: int) -> np.ndarray:  # pragma: no cover - compiled
+    """Per point: True unless it is `asked` and has fewer than `wanted` other points
+    within `cell_m` (all points count, in the 27 cells around its own)."""
+    n = points.shape[0]
+    cells, _ = cell_index(points, cell_m)
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    head = np.full(size, -1, dtype=np.int64)
+    chain = np.full(n, -1, dtype=np.int64)
+    for i in range(n):
+        h = _slot(cells[i, 0], cells[i, 1], cells[i, 2], size)
+        chain[i] = head[h]
+        head[h] = i
+    limit = cell_m * cell_m
+    out = np.ones(n, dtype=np.bool_)
+    for i in range(n):
+        if asked[i]:
+            out[i] = _count_near(points, cells, head, chain, size, i, limit, wanted) >= wanted
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_near(points: np.ndarray, cells: np.ndarray, head: np.ndarray, chain: np.ndarray,
+                size: int, i: int, limit: float, wanted: int) -> int:  # pragma: no cover
+    """Other points within sqrt(`limit`) of point `i`, counted up to `wanted`: its own
+    cell first (where a point of a surface finds them), then the 26 around it."""
+    found = 0
+    for step in range(27):
+        # step 0 is the own cell (offset 0, 0, 0); the others in any order
+        code = 13 if step == 0 else (step - 1 if step <= 13 else step)
+        cx = cells[i, 0] + code // 9 - 1
+        cy = cells[i, 1] + (code // 3) % 3 - 1
+        cz = cells[i, 2] + code % 3 - 1
+        j = head[_slot(cx, cy, cz, size)]
+        while j >= 0:
+            if (j != i and cells[j, 0] == cx and cells[j, 1] == cy and cells[j, 2] == cz
+                    and (points[i, 0] - points[j, 0]) ** 2
+                    + (points[i, 1] - points[j, 1]) ** 2
+                    + (points[i, 2] - points[j, 2]) ** 2 <= limit):
+                found += 1
+                if found >= wanted:
+                    return found
+            j = chain[j]
+    return found
 
 
 @numba.njit(cache=True, inline="always")
