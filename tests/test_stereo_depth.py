@@ -367,3 +367,57 @@ def test_exposure_auto_on_a_simulated_blaze_is_rejected_with_its_key(tmp_path):
                     'look_at_m = [0, 0, 0]\nexposure_auto = true\n')
     with pytest.raises(ConfigError, match=r"sensors\.tof"):
         load_config(site)
+
+
+def _floor_and_block_scene():
+    """An Open3D scene of a floor (z = 0, geometry 0) and a 1 m block on it (x, y in
+    -0.5..0.5, geometry 1), for the renderer's shading."""
+    import open3d as o3d
+
+    floor = o3d.geometry.TriangleMesh.create_box(20.0, 20.0, 0.1).translate((-10, -10, -0.1))
+    block = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0).translate((-0.5, -0.5, 0.0))
+    scene = o3d.t.geometry.RaycastingScene()
+    for mesh in (floor, block):
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return scene
+
+
+def _floor_radiance(model, floor_x_m: list[float]) -> np.ndarray:
+    """`cast_image`'s radiance of the floor points (x, 0, 0) seen from (-2, 0, 5) m, past
+    the block."""
+    from drivers.sim.stereo_camera import StereoRig, cast_image
+
+    camera = np.eye(4)
+    camera[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down
+    camera[:3, 3] = (-2.0, 0.0, 5.0)
+    rays = np.array([[x + 2.0, 0.0, 5.0] for x in floor_x_m])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    image = cast_image(_floor_and_block_scene(), np.array([-1, -1], np.int32),
+                       np.array([0.5, 0.5]), camera, rays.astype(np.float32), StereoRig(),
+                       model)
+    return image.radiance
+
+
+def test_the_floor_in_a_blocks_shadow_gets_only_the_ambient_light():
+    from drivers.sim.stereo_camera import ImageModel
+
+    # a floodlight low in +x: the block's shadow falls on the floor at x < -0.5
+    model = ImageModel(light_m=(10.0, 0.0, 10.0), texture_contrast_other=0.0)
+    shadowed, lit = _floor_radiance(model, [-1.2, 2.0])
+    albedo = model.albedo_per_reflectivity * 0.5
+    assert shadowed <= albedo * model.ambient * 1.001
+    assert lit > albedo * (model.ambient + (1 - model.ambient) * 0.6)
+
+
+def test_a_crevice_sees_less_ambient_light_than_an_open_surface():
+    from drivers.sim.stereo_camera import ImageModel
+
+    # the light straight above the block: no shadow on the floor beside it
+    model = ImageModel(light_m=(0.0, 0.0, 50.0), texture_contrast_other=0.0)
+    foot, near, open_ = _floor_radiance(model, [-0.52, -0.8, -3.0])
+    albedo = model.albedo_per_reflectivity * 0.5
+    direct = albedo * (1 - model.ambient)  # the light is nearly overhead everywhere
+    assert open_ == pytest.approx(direct + albedo * model.ambient, rel=0.01)
+    # the block hides most of the sky's lower half at its foot, less further off
+    assert foot - direct < 0.8 * albedo * model.ambient
+    assert foot < near < open_

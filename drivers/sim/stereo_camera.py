@@ -14,7 +14,11 @@ further along the left camera's x axis, parallel to it. They image the same
 - surfaces: a procedural albedo per surface (three octaves of 3D value noise
   in world coordinates, 2 to 12 cm cells, seeded per rock or grate part, so
   texture moves with the rock and both cameras see the same texture) under
-  Lambertian shading from a floodlight above the station plus ambient light;
+  Lambertian shading from a floodlight above the station, whose shadows are
+  cast (a shadow ray to the light from every point), plus ambient light less
+  what the surroundings within `sky_reach_m` hide (`_sky_fraction`): the
+  crevices between touching rocks and the ground under an overhang are dark,
+  as on a real pile;
 - exposure (set from the scene, `auto_exposure`, as a camera's auto exposure,
   unless `exposure_time_s` fixes it; 4 ms with `exposure_auto = false` alone)
   scales the image; the sensor's photon shot noise and read noise, counted in
@@ -29,10 +33,11 @@ further along the left camera's x axis, parallel to it. They image the same
 The rig is parallel (no rotation between the cameras), so the rectified left
 camera's frame is the left camera's own: only the intrinsics change.
 
-Ray casting costs about 30-60 ms per camera, so it is done once per geometry
+Ray casting (the view, its shadow rays and the sky's directions) costs about
+1.5 s of processor time per camera, so it is done once per geometry
 version and pose (`CleanImage`), after a change in the background while the
 last scene's images are still delivered; a frame only draws noise, haze and
-speckle. Shadows are not cast.
+speckle.
 """
 
 from __future__ import annotations
@@ -45,9 +50,10 @@ from typing import Any
 import cv2
 import numba
 import numpy as np
+import open3d as o3d
 
 from calibration.model import StereoCalibration
-from drivers.sim.optics import NoisePool, _cast_in_chunks
+from drivers.sim.optics import CAST_CHUNK_RAYS, NoisePool, _cast_in_chunks
 from edge.model import Frame
 
 _jit = numba.njit(cache=True, nogil=True)
@@ -123,7 +129,12 @@ class ImageModel:
     exposure_s: float = 0.004
     full_scale_exposure_s: float = 0.0055  # radiance 1 saturates at this exposure
     light_m: tuple[float, float, float] = (2.0, -3.0, 9.0)  # floodlight, world frame
-    ambient: float = 0.25
+    ambient: float = 0.25  # of an open surface's light; less where the sky is hidden
+    #: rays a surface point's share of the ambient light is counted with (about half of
+    #: them in its hemisphere), and how far an occluder still hides that light: the
+    #: neighbouring rocks' reach
+    sky_rays: int = 24
+    sky_reach_m: float = 1.0
     albedo_per_reflectivity: float = 1.3
     texture_contrast_rock: float = 0.55
     texture_contrast_other: float = 0.35
@@ -203,6 +214,61 @@ def _value_noise(points: np.ndarray, seeds: np.ndarray, cells_m: np.ndarray,
     return out
 
 
+#: metres a shadow or sky ray starts off its surface (along the normal), so that it does
+#: not hit the triangle it leaves
+SURFACE_OFFSET_M = 1e-3
+
+
+def _occluded(scene: Any, origins: np.ndarray, directions: np.ndarray, reach: float,
+              cast: np.ndarray) -> np.ndarray:
+    """Whether each ray of `cast` (a mask: the others are not occluded) meets the scene
+    within `reach` times its direction's length (Open3D's any-hit test, cheaper than a
+    cast; CAST_CHUNK_RAYS at a time, so the service's other threads run between)."""
+    out = np.zeros(len(origins), dtype=bool)
+    which = np.flatnonzero(cast)
+    rays = np.empty((len(which), 6), dtype=np.float32)
+    rays[:, :3] = origins[which]
+    rays[:, 3:] = directions[which] if directions.ndim == 2 else directions
+    for start in range(0, len(which), CAST_CHUNK_RAYS):
+        chunk = slice(start, start + CAST_CHUNK_RAYS)
+        out[which[chunk]] = scene.test_occlusions(o3d.core.Tensor(rays[chunk]),
+                                                  tfar=reach).numpy()
+    return out
+
+
+def sky_directions(count: int) -> np.ndarray:
+    """`count` directions spread evenly over the sphere (a Fibonacci lattice), count x 3."""
+    index = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * index / count
+    azimuth = np.pi * (1.0 + 5.0 ** 0.5) * index
+    ring = np.sqrt(1.0 - z * z)
+    return np.column_stack([ring * np.cos(azimuth), ring * np.sin(azimuth), z])
+
+
+def _sky_fraction(scene: Any, origins: np.ndarray, normals: np.ndarray, hit: np.ndarray,
+                  model: ImageModel) -> np.ndarray:
+    """The share of each surface point's ambient irradiance that reaches it: over the
+    `sky_directions` in its normal's hemisphere, weighted by their cosine to the normal,
+    those whose ray meets no surface within `sky_reach_m` (1 where nothing is hit).
+
+    Why: the ambient light comes from all around (sky, the station's lamps and walls),
+    and a point in the crevice between two touching rocks or under an overhang sees
+    little of it: a real pile's contacts are dark. The directions are the same for every
+    point, so the shading is a function of the surface alone and both cameras see it
+    alike, as they see the albedo."""
+    total = np.zeros(len(origins), dtype=np.float64)
+    open_ = np.zeros(len(origins), dtype=np.float64)
+    for direction in sky_directions(model.sky_rays):
+        cos = normals @ direction
+        toward = hit & (cos > 0)
+        weight = np.where(toward, cos, 0.0)
+        total += weight
+        blocked = _occluded(scene, origins, direction.astype(np.float32),
+                            model.sky_reach_m, toward)
+        open_ += np.where(blocked, 0.0, weight)
+    return np.where(total > 0, open_ / np.maximum(total, 1e-12), 1.0)
+
+
 def cast_image(scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
                camera_to_world: np.ndarray, directions: np.ndarray, rig: StereoRig,
                model: ImageModel) -> CleanImage:
@@ -229,9 +295,15 @@ def cast_image(scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
     facing = np.where((np.einsum("ij,ij->i", normals, directions_world) > 0)[:, None],
                       -normals, normals).astype(np.float64)
     to_light = np.asarray(model.light_m, dtype=np.float64) - points
-    to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
+    light_distance_m = np.linalg.norm(to_light, axis=1)
+    to_light /= light_distance_m[:, None]
     lambert = np.clip(np.einsum("ij,ij->i", facing, to_light), 0.0, 1.0)
-    radiance = np.where(hit, albedo * (model.ambient + (1 - model.ambient) * lambert), 0.0)
+    origins = points + SURFACE_OFFSET_M * facing
+    to_light_m = to_light * (light_distance_m - SURFACE_OFFSET_M)[:, None]
+    lit = ~_occluded(scene, origins, to_light_m, 1.0, hit & (lambert > 0))
+    sky = _sky_fraction(scene, origins, facing, hit, model)
+    radiance = np.where(hit, albedo * (model.ambient * sky
+                                       + (1 - model.ambient) * lambert * lit), 0.0)
     range_m = np.where(hit, t_hit, np.nan).astype(np.float32)
     return CleanImage(radiance=radiance.astype(np.float32), range_m=range_m,
                       depth_m=(range_m * directions[:, 2]).astype(np.float32), truth_ids=ids)
