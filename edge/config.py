@@ -323,6 +323,7 @@ class GeometricConfig(Section):
     merge_seam_max_concave: Fraction = 0.02
     merge_min_convex_lead: Annotated[int, Field(ge=0)] = 5
     seed_plane_margin_m: NonNegativeOrInf = 0.01
+    seed_plane_mutual: bool = True
     fill_seed_concavity_deg: Annotated[float, Field(gt=0, le=180)] = 15.0
     voxel_normals: bool = True
     lobe_max_creased: Fraction = 0.1

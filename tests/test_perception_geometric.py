@@ -141,6 +141,21 @@ def test_a_rock_with_a_waist_is_one_rock_and_two_touching_domes_stay_two():
                      10).correct == 2
 
 
+@pytest.mark.parametrize(("mutual", "kept"), [(False, False), (True, True)])
+def test_a_flat_top_keeps_its_seed_beside_a_flank_at_its_height_sloping_to_it(mutual, kept):
+    # A flat top at 466 mm; 80 mm away (outer columns) a flank voxel 1 mm higher whose
+    # surface slopes down towards it (30 deg): the flank lies on the top's tangent plane,
+    # the top 46 mm above the flank's (tuning seed 223 scene 7: a slab beside a rock).
+    from edge.perception.geometric_kernels import unshadowed_seeds
+    position = np.array([[0.04, 0.04, 0.466], [0.12, 0.04, 0.467]])
+    normal = np.array([[0.0, 0.0, 1.0], [-0.5, 0.0, math.sqrt(0.75)]])
+    column = np.array([2 * 10 + 2, 6 * 10 + 2])
+    none = np.empty(0, dtype=np.int64)
+    keep = unshadowed_seeds(np.array([0]), np.array([0, 1]), column, position, normal, 10, 10,
+                            none, none, np.array([4]), np.array([0]), 0.01, mutual)
+    assert bool(keep[0]) is kept
+
+
 #: a low broad boulder and a smaller, higher one resting against its top
 STACKED = ((0.0, 0.0, 0.45, 0.45, 0.3), (0.1, 0.1, 0.15, 0.15, 0.4))
 

@@ -18,7 +18,8 @@ Stages (all parameters from `[pipeline.geometric]`, the paper's values by defaul
    from the highest to the lowest (Lampinen & Mattila 2021, Algorithm 1's index list). Beyond
    the paper (`seed_plane_margin_m`, inf = the paper's rule): outside the 3 x 3 columns around a
    voxel, a higher voxel suppresses it only when it lies at most that margin above
-   the voxel's tangent plane, so a rock stacked on or against a boulder does not take
+   the voxel's tangent plane (and, `seed_plane_mutual`, the voxel at most that margin
+   above the higher one's), so a rock stacked on or against a boulder does not take
    the boulder's seed away.
 4. Seeded flood fill (Algorithm 1) with the merge condition of Algorithm 2,
    read as intended (the printed dot-product test is inverted): the current
@@ -127,7 +128,8 @@ class GeometricSegmenter:
             normals = voxels.point_normals()
             clock.lap("normals")
         order = voxels.priority(p.seed_radius_m, p.seed_normal_z_min,
-                                p.seed_plane_margin_m)
+                                p.seed_plane_margin_m,
+                                p.seed_plane_mutual)
         clock.lap("seeds")
         voxels.neighbours(p.search_radius_m)
         roots = voxels.flood_fill(order, p)
@@ -335,12 +337,13 @@ class _Voxels:
         return table[self.node_of_point]
 
     def priority(self, seed_radius_m: float, seed_normal_z_min: float,
-                 plane_margin_m: float = math.inf) -> np.ndarray:
+                 plane_margin_m: float = math.inf, mutual: bool = False) -> np.ndarray:
         """Algorithm 1's index list: the voxels in the order the fill takes them.
 
         With a finite `plane_margin_m`, a higher upright voxel within the radius
         keeps a voxel from being a seed only when it lies at most that far above the
-        voxel's tangent plane (`_unshadowed_seeds`)."""
+        voxel's tangent plane (`mutual`: and the voxel at most that far above its own;
+        `_unshadowed_seeds`)."""
         nx, ny, _ = self.grid_shape
         height = self.position_m[:, 2]
         upright = self.normal[:, 2] >= seed_normal_z_min  # NaN normals are not seeds
@@ -353,7 +356,8 @@ class _Voxels:
                              borderValue=-1e9).reshape(-1)[self.column]
         seed = upright & (height.astype(np.float32) >= highest)
         if math.isfinite(plane_margin_m):
-            seed[_unshadowed_seeds(self, upright & ~seed, upright, disc, plane_margin_m)] = True
+            seed[_unshadowed_seeds(self, upright & ~seed, upright, disc, plane_margin_m,
+                                   mutual)] = True
         seeds = np.flatnonzero(seed)
         rest = np.flatnonzero(~seed)
         return np.concatenate([seeds[np.argsort(height[seeds], kind="stable")],
@@ -403,11 +407,12 @@ class _Voxels:
 
 
 def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarray,
-                      disc: np.ndarray, margin_m: float) -> np.ndarray:
+                      disc: np.ndarray, margin_m: float, mutual: bool = False) -> np.ndarray:
     """Voxels among `candidate` that are the highest upright voxel of the 3 x 3 grid
     columns around them and that no higher upright voxel in the rest of the `disc` of
     columns suppresses, where only one at most `margin_m` above the candidate's
-    tangent plane suppresses.
+    tangent plane suppresses and, with `mutual`, only one whose own tangent plane the
+    candidate lies at most `margin_m` above.
 
     A convex boulder lies below the tangent plane at every point of its surface, so a
     higher voxel well above that plane belongs to something else: a rock stacked on or
@@ -417,6 +422,13 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
     plain test stays: a voxel in the valley between two rocks, whose normal is mixed,
     is no seed. Compared, as the local-maximum test does, with the highest upright
     voxel of each column.
+
+    Two voxels of one convex surface each lie below the other's tangent plane; one
+    plane alone passes a neighbour's flank that slopes down towards a flat top at about
+    its height (it lies on the top's plane, while the top lies far above the flank's).
+    `mutual` asks both (tuning seed 223 scene 7: a slab's flank 0-7 mm higher, on the
+    faceted rock's flat top's plane, the top 53-72 mm above the flank voxels' planes,
+    took the rock's seed, and the slab's fill ran down over the whole rock).
     """
     nx, ny, _ = voxels.grid_shape
     reach = disc.shape[0] // 2
@@ -425,7 +437,8 @@ def _unshadowed_seeds(voxels: _Voxels, candidate: np.ndarray, upright: np.ndarra
     inner = (np.abs(di) <= 1) & (np.abs(dj) <= 1)
     keep = kernels.unshadowed_seeds(
         np.flatnonzero(candidate), np.flatnonzero(upright), voxels.column, voxels.position_m,
-        voxels.normal, nx, ny, di[inner], dj[inner], di[~inner], dj[~inner], margin_m)
+        voxels.normal, nx, ny, di[inner], dj[inner], di[~inner], dj[~inner], margin_m,
+        mutual)
     return np.flatnonzero(keep)
 
 

@@ -327,11 +327,12 @@ def adjacency(first: np.ndarray, second: np.ndarray, nodes: int
 def unshadowed_seeds(candidates: np.ndarray, upright: np.ndarray, column: np.ndarray,
                      position: np.ndarray, normal: np.ndarray, nx: int, ny: int,
                      inner_i: np.ndarray, inner_j: np.ndarray, outer_i: np.ndarray,
-                     outer_j: np.ndarray, margin_m: float) -> np.ndarray:
+                     outer_j: np.ndarray, margin_m: float, mutual: bool) -> np.ndarray:
     """Mask over the voxels: the `candidates` that `geometric._unshadowed_seeds` keeps.
     Each grid column is represented by its highest `upright` voxel (of equal heights the
     last); a candidate is dropped by a higher one in an `inner` column, or in an `outer`
-    column by one higher and at most `margin_m` above the candidate's tangent plane. A
+    column by one higher and at most `margin_m` above the candidate's tangent plane
+    (`mutual`: and with the candidate at most `margin_m` above its own tangent plane). A
     candidate stops at the first voxel that drops it."""
     top = np.full(nx * ny, -1, dtype=np.int64)
     for voxel in upright:
@@ -360,6 +361,12 @@ def unshadowed_seeds(candidates: np.ndarray, upright: np.ndarray, column: np.nda
             z = position[other, 2]
             plane = pz - (n0 * (position[other, 0] - px) + n1 * (position[other, 1] - py)) / n2
             if z > pz and z - plane <= margin_m:
+                if mutual:  # ... and the candidate at most the margin above the other's
+                    m0, m1, m2 = normal[other, 0], normal[other, 1], normal[other, 2]
+                    back = z - (m0 * (px - position[other, 0])
+                                + m1 * (py - position[other, 1])) / m2
+                    if pz - back > margin_m:
+                        continue
                 kept = False
                 break
         keep[voxel] = kept
