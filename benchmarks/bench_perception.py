@@ -47,6 +47,7 @@ from machine import describe_machine  # noqa: E402
 from drivers.sim import SimWorld  # noqa: E402
 from edge.commands.simulate import fuse_truth, scene_config, sim_poses  # noqa: E402
 from edge.config import load_config  # noqa: E402
+from edge.learning.sample_sets import SIMULATOR_PACKAGE, source_digest  # noqa: E402
 from edge.model import Frame, FrameSet  # noqa: E402
 from edge.perception import create_segmenter  # noqa: E402
 from edge.perception.baseline import Open3DBaseline  # noqa: E402
@@ -123,8 +124,9 @@ def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
     """Scene `index`'s frames per sensor and its rocks' (shape family, gravel) by id,
     from the simulator or from `cache` (pickles this benchmark wrote: trusted input),
     named after everything they depend on: the sections of the scene's config the
-    simulator reads (`[sim]`, `[sensors]`, `[site]`), the sensors' poses and the `Frame`
-    fields, so another station or a changed `Frame` simulates anew instead of reading a
+    simulator reads (`[sim]`, `[sensors]`, `[site]`), the simulator's source, the
+    sensors' poses and the `Frame` fields, so another station, a changed simulator or a
+    changed `Frame` simulates anew instead of reading a
     stale or unreadable pickle, while a segmenter or fusion setting changed between two
     runs reuses the frames. Two runs rendering the same scene at once each write their
     own file and rename it into place."""
@@ -132,7 +134,8 @@ def _scene(scene, seed: int, index: int, dust: float, transforms: dict,
     if cache is not None:
         rendered_from = {section: scene.model_dump(mode="json")[section]
                          for section in ("sim", "sensors", "site")}
-        depends = (rendered_from, [f.name for f in fields(Frame)],
+        depends = (rendered_from, source_digest(SIMULATOR_PACKAGE),
+                   [f.name for f in fields(Frame)],
                    {name: np.asarray(t).round(9).tolist() for name, t in transforms.items()},
                    seed, index, dust)
         key = hashlib.sha256(repr(depends).encode()).hexdigest()[:16]

@@ -54,3 +54,49 @@ def test_a_write_that_fails_leaves_no_sample_and_no_temporary_file(tmp_path: Pat
 def test_samples_come_in_index_order() -> None:
     samples = simulated_samples(_sample, range(3, 6), progress=False, workers=1, chunksize=2)
     assert [s.image[0, 0, 0] for s in samples] == [_sample(i).image[0, 0, 0] for i in (3, 4, 5)]
+
+
+def test_the_source_digest_changes_with_any_file_of_the_package(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    package = tmp_path / "fake_renderer"
+    (package / "parts").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "parts" / "shading.py").write_text("AMBIENT = 1.0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sample_sets.source_digest.cache_clear()
+    before = sample_sets.source_digest("fake_renderer")
+    (package / "parts" / "shading.py").write_text("AMBIENT = 0.5\n")
+    sample_sets.source_digest.cache_clear()
+    assert sample_sets.source_digest("fake_renderer") != before
+    sample_sets.source_digest.cache_clear()
+
+
+def test_the_source_digest_refuses_a_module_that_does_not_exist() -> None:
+    with pytest.raises(ValueError, match="no_such_renderer"):
+        sample_sets.source_digest("no_such_renderer")
+
+
+def test_an_image_cache_filled_by_another_simulator_is_not_read(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A renderer change (shadows, say) must not serve the pictures made before it: the
+    cache's names hold the simulator's source digest."""
+    from edge.config import load_config
+    from edge.learning import image_data
+
+    made: list[str] = []
+    renderer = {"source": "unshaded"}
+
+    def render(config: object, spec: object, seed: int, index: int) -> image_data.ImageSample:
+        made.append(renderer["source"])
+        return image_data.ImageSample(np.zeros((4, 4), np.uint8),
+                                      np.full((4, 4), -1, np.int32), np.zeros(0, np.int32))
+
+    monkeypatch.setattr(image_data, "simulated_sample", render)
+    monkeypatch.setattr(sample_sets, "source_digest", lambda *names: renderer["source"])
+    config, spec = load_config(), image_data.ImageSpec()
+    image_data.cached_sample(tmp_path, config, spec, 0, 1)
+    image_data.cached_sample(tmp_path, config, spec, 0, 1)
+    assert made == ["unshaded"]  # the same simulator reads its own cache
+    renderer["source"] = "shaded"
+    image_data.cached_sample(tmp_path, config, spec, 0, 1)
+    assert made == ["unshaded", "shaded"]

@@ -224,14 +224,18 @@ def cached_sample(cache: Path | None, config: Config, grid: BevGrid,
                   ) -> BevSample:
     """`simulated_sample`, kept in `cache` (a directory; `sample_sets.stored_sample`)
     under a name made of everything the sample depends on (the config but its
-    `[pipeline]`, whose share is the grid), so a second training run on the same scenes
-    skips the simulator."""
+    `[pipeline]`, whose share is the grid; the source of the simulator and of the
+    sample's making, `sample_sets.source_digest`), so a second training run on the same
+    scenes skips the simulator and a changed simulator never reads the old scenes."""
     make = functools.partial(simulated_sample, config, grid, channels, spec, seed, index)
     if cache is None:
         return make()
     scene_keys = config.model_dump(mode="json", exclude={"pipeline"})  # the grid has its part
-    key = hashlib.sha256(repr((scene_keys, grid, channels, spec, seed, index)).encode()
-                         ).hexdigest()[:20]
+    code = sample_sets.source_digest(sample_sets.SIMULATOR_PACKAGE, __name__,
+                                     "edge.learning.scenes", "edge.perception.bev",
+                                     "edge.perception.fusion")
+    key = hashlib.sha256(repr((scene_keys, grid, channels, spec, seed, index, code)
+                              ).encode()).hexdigest()[:20]
     return sample_sets.stored_sample(cache / f"bev_{seed}_{index}_{key}.npz", BevSample, make)
 
 

@@ -255,11 +255,14 @@ def simulated_sample(config: Config, spec: ImageSpec, seed: int, index: int) -> 
 def cached_sample(cache: Path | None, config: Config, spec: ImageSpec, seed: int,
                   index: int) -> ImageSample:
     """`simulated_sample`, kept in `cache` (a directory; `sample_sets.stored_sample`)
-    under a name made of what it depends on."""
+    under a name made of what it depends on: the config, the scene, and the source of
+    the simulator and of the picture's making (`sample_sets.source_digest`)."""
     make = functools.partial(simulated_sample, config, spec, seed, index)
     if cache is None:
         return make()
-    key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index)
+    code = sample_sets.source_digest(sample_sets.SIMULATOR_PACKAGE, __name__,
+                                     "edge.perception.image_detector", "edge.stereo")
+    key = hashlib.sha256(repr((config.model_dump(mode="json"), spec, seed, index, code)
                               ).encode()).hexdigest()[:20]
     return sample_sets.stored_sample(cache / f"image_{seed}_{index}_{key}.npz", ImageSample, make)
 

@@ -6,14 +6,18 @@ run may reuse them. A sample is a dataclass of numpy arrays; `stored_sample` kee
 in a cache file (`.npz`, one array per field) under a name its task makes of
 everything the sample depends on, written whole under a name of the writing process's
 own (fsynced, then renamed), so concurrent runs sharing a cache never read a torn file
-nor clobber each other's. The simulator's own version is not in the names: clear a
-cache after changing it. `simulated_samples` makes one sample per index, in index
-order. Needs no PyTorch.
+nor clobber each other's. The names include `source_digest` of the code that makes the
+samples (the simulator package and the task's own modules), so a cache is never read by
+a simulator that renders differently from the one that filled it. `simulated_samples`
+makes one sample per index, in index order. Needs no PyTorch.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
+import importlib.util
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -22,6 +26,32 @@ from typing import Any, TypeVar
 import numpy as np
 
 Sample = TypeVar("Sample")
+
+
+#: the simulator: every rendered scene, picture and cloud depends on it
+SIMULATOR_PACKAGE = "drivers.sim"
+
+
+@functools.cache
+def source_digest(*module_names: str) -> str:
+    """SHA-256 (first 16 hex digits) of the source files of the named modules, a package
+    standing for every `.py` file under it, in a fixed order; found without importing
+    them. A name that is not an importable module is a programming error (ValueError):
+    a key that silently left out the code it names would serve stale samples."""
+    digest = hashlib.sha256()
+    for name in module_names:
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            raise ValueError(f"source_digest: no module named {name!r}")
+        if spec.submodule_search_locations:
+            files = sorted(path for location in spec.submodule_search_locations
+                           for path in Path(location).rglob("*.py"))
+        else:
+            files = [Path(spec.origin)]
+        for path in files:
+            digest.update(f"{name}:{path.name}:".encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def stored_sample(path: Path, kind: type[Sample], make: Callable[[], Sample]) -> Sample:
