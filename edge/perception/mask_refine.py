@@ -94,17 +94,11 @@ def _grow_down(points: np.ndarray, labels: np.ndarray, depth: np.ndarray,
     table with chaining (`head`, `chain`): points join it as they are placed."""
     n = points.shape[0]
     cells, _ = cell_index(points, cell_m)
-    size = 1
-    while size < 2 * n:
-        size *= 2
-    head = np.full(size, -1, dtype=np.int64)
-    chain = np.full(n, -1, dtype=np.int64)
+    size, head, chain = _empty_table(n)
     out = labels.copy()
     for i in range(n):
         if top_layer[i]:
-            h = _slot(cells[i, 0], cells[i, 1], cells[i, 2], size)
-            chain[i] = head[h]
-            head[h] = i
+            _join(i, cells, head, chain, size)
     deep = np.flatnonzero(~top_layer)
     deep = deep[np.argsort(depth[deep], kind="mergesort")]
     for i in deep:
@@ -126,9 +120,7 @@ def _grow_down(points: np.ndarray, labels: np.ndarray, depth: np.ndarray,
                         j = chain[j]
         if found >= 0:
             out[i] = out[found]
-            h = _slot(cells[i, 0], cells[i, 1], cells[i, 2], size)
-            chain[i] = head[h]
-            head[h] = i
+            _join(i, cells, head, chain, size)
     return out
 
 
@@ -139,15 +131,9 @@ def _has_neighbours(points: np.ndarray, asked: np.ndarray, cell_m: float,
     within `cell_m` (all points count, in the 27 cells around its own)."""
     n = points.shape[0]
     cells, _ = cell_index(points, cell_m)
-    size = 1
-    while size < 2 * n:
-        size *= 2
-    head = np.full(size, -1, dtype=np.int64)
-    chain = np.full(n, -1, dtype=np.int64)
+    size, head, chain = _empty_table(n)
     for i in range(n):
-        h = _slot(cells[i, 0], cells[i, 1], cells[i, 2], size)
-        chain[i] = head[h]
-        head[h] = i
+        _join(i, cells, head, chain, size)
     limit = cell_m * cell_m
     out = np.ones(n, dtype=np.bool_)
     for i in range(n):
@@ -179,6 +165,26 @@ def _count_near(points: np.ndarray, cells: np.ndarray, head: np.ndarray, chain: 
                     return found
             j = chain[j]
     return found
+
+
+@numba.njit(cache=True, nogil=True)
+def _empty_table(n: int) -> tuple[int, np.ndarray, np.ndarray]:  # pragma: no cover
+    """A hash table of cells for up to `n` points, empty: its `size` (a power of two, at
+    least 2 n slots, so chains stay short), `head` (each slot's last point joined, -1)
+    and `chain` (each point's next in its slot, -1)."""
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    return size, np.full(size, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+
+
+@numba.njit(cache=True, inline="always")
+def _join(i: int, cells: np.ndarray, head: np.ndarray, chain: np.ndarray,
+          size: int) -> None:  # pragma: no cover - compiled
+    """Point `i` joins the table under its cell."""
+    h = _slot(cells[i, 0], cells[i, 1], cells[i, 2], size)
+    chain[i] = head[h]
+    head[h] = i
 
 
 @numba.njit(cache=True, inline="always")
