@@ -8,7 +8,7 @@ import threading
 import time
 from pathlib import Path
 
-from service_support import counter, running, service_config, wait_for
+from service_support import PATIENT_S, counter, running, service_config, wait_for
 
 from edge.model import ServiceState
 
@@ -129,14 +129,14 @@ for_s = {ABSENT_FOR_S}
     config = service_config(tmp_path, unplugged)
     try:
         with running(config, environ) as (app, bus):
-            wait_for(lambda: systemd.times("READY=1"), 15.0, "READY=1 without cameras")
+            wait_for(lambda: systemd.times("READY=1"), PATIENT_S, "READY=1 without cameras")
             ready_s = systemd.times("READY=1")[0]
             ready_text = next(text for _, text in systemd.messages if "READY=1" in text)
             wait_for(lambda: len([t for t in systemd.times("WATCHDOG=1") if t > ready_s]) >= 2,
                      5.0, "watchdog pings while FAULT")
-            wait_for(lambda: bus.last_state() == ServiceState.OK, 40.0,
+            wait_for(lambda: bus.last_state() == ServiceState.OK, PATIENT_S,
                      "OK once the cameras come")
-            wait_for(lambda: app.link.stats()["targets_sent"] > 0, 30.0, "targets after it")
+            wait_for(lambda: app.link.stats()["targets_sent"] > 0, PATIENT_S, "targets after it")
             # the scripted absence, on the sensors' fault clock: `running` returns only
             # after the first frame set, which comes once the cameras are back (BOOT then,
             # until that set, is not the absence's)
