@@ -23,15 +23,25 @@ those `[pipeline.bev]` keys changed, as a bev row of every condition on the same
 resolution table: what the pixel size alone costs (the truth's own masks at that size
 mapped back to the points, with and without the 3-D refinement: the ceiling any model at
 that size can reach) and the projection and inference time of the shipped network at
-that size.
+that size. `--timing-scenes N` adds the time table: N clean scenes segmented
+`--timing-passes` times after a warm pass, the geometric pipeline and the bev one (with
+`--threads` onnxruntime threads, default the config's) interleaved scene by scene on
+the same clouds; the medians over all those frame sets of the wall time per stage
+(bev: projection, inference, mapping: the target's frame set) and of the process time.
+`--scenes 0 --resolution-scenes 0` leaves the accuracy tables out, so that nothing else
+has run in the process when it is timed (one process per thread count: an onnxruntime
+pool left spinning after a run counts in the next session's time).
 
     .venv/bin/python benchmarks/bench_bev.py --scenes 20 --seed 77
+    .venv/bin/python benchmarks/bench_bev.py --scenes 0 --resolution-scenes 0 \
+        --timing-scenes 6 --timing-passes 8 --seed 78 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import sys
 import time
@@ -71,7 +81,18 @@ def main(argv: list[str] | None = None) -> int:
                         metavar="MODEL.onnx[,KEY=VALUE...]",
                         help="also this model, with these [pipeline.bev] keys changed, "
                              "beside the configured one (repeatable)")
+    parser.add_argument("--timing-scenes", type=int, default=0,
+                        help="clean scenes of the time table (0: no table)")
+    parser.add_argument("--timing-passes", type=int, default=8,
+                        help="timed passes over them after a warm one")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="onnxruntime threads of the timed bev pipeline "
+                             "(default: [pipeline.bev] threads)")
     args = parser.parse_args(argv)
+    if min(args.scenes, args.resolution_scenes, args.timing_scenes) < 0:
+        parser.error("--scenes, --resolution-scenes and --timing-scenes must be >= 0")
+    if args.timing_passes < 1 or not 1 <= (args.threads or 1) <= 64:
+        parser.error("--timing-passes must be >= 1 and --threads 1..64")
     config = load_config(args.config)
     segmenters = {"geometric": create_segmenter(config, "geometric"),
                   "bev": create_segmenter(config, "bev")}
@@ -107,11 +128,12 @@ def main(argv: list[str] | None = None) -> int:
           f"({bev.card.sha256[:12]}, {model_mb:.2f} MB, "
           f"{bev.card.input.metres_per_pixel} m/px); times: medians over the scenes")
     print()
-    print("| condition | pipeline | one-to-one | mean IoU points | mean IoU BEV px "
-          "| Kern et al. mIoU | ED_XY mm | MAE x / y / z mm | e_norm x / y / z % "
-          "| R^2 x / y / z | CPU ms | wall ms per frame set |")
-    print("|" + "---|" * 12)
-    for label, options in conditions:
+    if args.scenes > 0:
+        print("| condition | pipeline | one-to-one | mean IoU points | mean IoU BEV px "
+              "| Kern et al. mIoU | ED_XY mm | MAE x / y / z mm | e_norm x / y / z % "
+              "| R^2 x / y / z | CPU ms | wall ms per frame set |")
+        print("|" + "---|" * 12)
+    for label, options in conditions if args.scenes > 0 else []:
         chosen = {**segmenters, **variants} if label == "clean" else segmenters
         metrics = {name: PaperMetrics() for name in chosen}
         times: dict[str, list[dict[str, float]]] = {name: [] for name in chosen}
@@ -135,6 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     print()
     if args.resolution_scenes > 0:
         _resolution_table(config, bev, args)
+    if args.timing_scenes > 0:
+        threads = args.threads or config.pipeline.bev.threads
+        timed = bev if threads == config.pipeline.bev.threads else create_segmenter(
+            _bev_config(config, threads=threads), "bev")
+        _time_table(config, segmenters["geometric"], timed, threads, args)
     return 0
 
 
@@ -198,6 +225,47 @@ def _row(label: str, name: str, s: dict[str, float], times: list[dict[str, float
             f"| {get('e_norm_x_pct')} / {get('e_norm_y_pct')} / {get('e_norm_z_pct')} "
             f"| {get('r2_x', 1, 4)} / {get('r2_y', 1, 4)} / {get('r2_z', 1, 3)} "
             f"| {cpu:.1f} | {timing} |")
+
+
+def _time_table(config, geometric, bev, threads: int, args: argparse.Namespace) -> None:
+    """Wall and process time per frame set of both pipelines on the same clean clouds,
+    interleaved scene by scene (a change in the machine's speed meets both), medians
+    over `--timing-passes` passes after a warm one (which compiles and fills caches)."""
+    clouds = [make_scene(config, EVALUATION, args.seed, i).cloud
+              for i in range(args.timing_scenes)]
+    sizes = sorted(len(cloud.points_m) for cloud in clouds)
+    pipelines = {"geometric": geometric, "bev": bev}
+    times: dict[str, list[dict[str, float]]] = {name: [] for name in pipelines}
+    load_before = os.getloadavg()
+    for timed in [False] + [True] * args.timing_passes:
+        for cloud in clouds:
+            for name, segmenter in pipelines.items():
+                cpu, started = time.process_time(), time.perf_counter()
+                segmentation = segmenter.segment(cloud)
+                wall_ms = (time.perf_counter() - started) * 1e3
+                if timed:
+                    times[name].append({**segmentation.timing_ms, "wall": wall_ms,
+                                        "cpu": (time.process_time() - cpu) * 1e3})
+    load = " before, ".join(" ".join(f"{v:.1f}" for v in loads)
+                            for loads in (load_before, os.getloadavg()))
+    print(f"Time per frame set: {len(clouds)} clean scenes of seed {args.seed} "
+          f"({sizes[0]}-{sizes[-1]} points), {args.timing_passes} passes after a warm one "
+          f"({len(times['bev'])} frame sets per pipeline), the two interleaved scene by "
+          f"scene; bev with {threads} onnxruntime thread(s), geometric with "
+          f"{config.pipeline.geometric.threads}; load average {load} after; medians, ms")
+    print()
+    print("| pipeline | wall per frame set | projection | inference | mapping "
+          "| wall p90 | CPU (process time) |")
+    print("|" + "---|" * 7)
+    for name, rows in times.items():
+        def median(key: str, rows: list[dict[str, float]] = rows) -> str:
+            return f"{statistics.median(t[key] for t in rows):.1f}" if key in rows[0] else "-"
+
+        wall = sorted(t["wall"] for t in rows)
+        print(f"| {name} | {median('wall')} | {median('bev_projection')} "
+              f"| {median('inference')} | {median('mapping')} "
+              f"| {wall[min(len(wall) - 1, int(0.9 * len(wall)))]:.1f} | {median('cpu')} |")
+    print()
 
 
 def _resolution_table(config, bev, args: argparse.Namespace) -> None:
