@@ -16,8 +16,9 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
   processor time of both (this process's CPU seconds, all its threads: what
   a pair costs regardless of how many other jobs share the cores);
 - one-to-one per bin: the camera's height above the bars, the pair's baseline,
-  each boulder's range (the median true depth of its pixels in the left picture)
-  and its reflectivity (dark rocks match worst), and the pair's misses by kind
+  the share of the grate's top both cameras see (`grate_in_view`), each boulder's
+  range (the median true depth of its pixels in the left picture) and its
+  reflectivity (dark rocks match worst), and the pair's misses by kind
   (edge.perception.scoring: merge, split, partial, none) per bin;
 - one-to-one also over the boulders in the pair's view (the part of the left picture
   the right camera sees: a boulder mostly outside it can have no stereo depth), and
@@ -82,7 +83,13 @@ REFLECTIVITY_BANDS = ((0.2, "< 0.2"), (0.4, "0.2-0.4"), (np.inf, ">= 0.4"))
 #: a boulder's disparity f b / z (full-resolution pixels): what sets the depth's noise
 DISPARITY_BANDS = ((20.0, "< 20 px"), (30.0, "20-30 px"), (45.0, "30-45 px"),
                    (np.inf, ">= 45 px"))
-BINS = ("camera height", "baseline", "range", "disparity", "reflectivity")
+#: the share of the grate's top both cameras see (`grate_in_view`): a low or tilted station
+#: leaves part of the grate outside the pair's common view
+GRATE_VIEW_BANDS = ((0.8, "< 80 %"), (0.9, "80-90 %"), (0.97, "90-97 %"),
+                    (np.inf, ">= 97 %"))
+#: the grate's top sampled this many points a side for `grate_in_view`
+GRATE_VIEW_SAMPLES = 61
+BINS = ("camera height", "baseline", "grate in view", "range", "disparity", "reflectivity")
 #: a boulder with a smaller share of its left-picture pixels inside the right picture (by
 #: their true disparity), or none in the left picture (the blaze's field of view, 67 x 51
 #: degrees, is wider than a camera's 60), is outside the pair's view: no stereo depth can
@@ -138,19 +145,53 @@ def station_depth_range(config: Config, pair: SimSensorConfig) -> StereoConfig:
     return config.stereo.model_copy(update={"z_min_m": nearest})
 
 
+def grate_in_view(scene: Config) -> float:
+    """The share of the grate's top (`[site.grate]` x and y ranges at `top_z`) that both
+    cameras of the scene's pair see: a grid of points projected through each camera's
+    lens (its distortion included) and kept where it lands in the picture.
+
+    Why: a station breaks its misses down by what a site chooses when it mounts the pair
+    (height, baseline, aim), and the common view over the grate is one of them: a boulder
+    outside it has no stereo depth at all (the misses' "outside the pair's view")."""
+    grate = scene.site.grate
+    xs, ys = np.meshgrid(np.linspace(*grate.x_range, GRATE_VIEW_SAMPLES),
+                         np.linspace(*grate.y_range, GRATE_VIEW_SAMPLES))
+    points = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, grate.top_z)], axis=1)
+    rig = stereo_rig(scene, "pair")
+    left = sim_pose(scene, "pair")
+    seen = np.ones(len(points), dtype=bool)
+    for side, to_world in (("left", left), ("right", left @ rig.right_to_left)):
+        to_camera = np.linalg.inv(to_world)
+        camera = points @ to_camera[:3, :3].T + to_camera[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # only rays within the lens's reach: the distortion polynomial folds back
+            # far outside the picture
+            near = ((camera[:, 2] > 0)
+                    & (np.abs(camera[:, 0] / camera[:, 2]) < 1.5 * rig.width / (2 * rig.focal_px))
+                    & (np.abs(camera[:, 1] / camera[:, 2]) < 1.5 * rig.height / (2 * rig.focal_px)))
+        pixels = np.full((len(points), 2), -1.0)
+        if near.any():
+            pixels[near] = cv2.projectPoints(camera[near], np.zeros(3), np.zeros(3), rig.matrix,
+                                             rig.distortion(side))[0].reshape(-1, 2)
+        seen &= (near & (pixels[:, 0] >= 0) & (pixels[:, 0] <= rig.width - 1)
+                 & (pixels[:, 1] >= 0) & (pixels[:, 1] <= rig.height - 1))
+    return float(seen.mean())
+
+
 def _band(value: float, bands: tuple[tuple[float, str], ...]) -> str:
     return next(label for top, label in bands if value < top)
 
 
 def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float]
           ) -> dict[tuple[str, str], set[int]]:
-    """The bins `boulders` fall in: the scene's camera height above the bars and
-    baseline, each boulder's range in the left picture, its disparity there and its
-    reflectivity."""
+    """The bins `boulders` fall in: the scene's camera height above the bars, baseline
+    and share of the grate in the pair's view, each boulder's range in the left
+    picture, its disparity there and its reflectivity."""
     height = scene.sensors["pair"].position_m[2] - scene.site.grate.top_z
     groups = {("camera height", _band(height, HEIGHT_BANDS)): set(boulders),
               ("baseline", _band(scene.sensors["pair"].baseline_m, BASELINE_BANDS)):
-              set(boulders)}
+              set(boulders),
+              ("grate in view", _band(grate_in_view(scene), GRATE_VIEW_BANDS)): set(boulders)}
     for boulder in boulders:
         depth = pair.truth_depth_m[pair.truth_ids == boulder]
         depth = depth[np.isfinite(depth)]
@@ -268,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                             "baseline_m": scene.sensors["pair"].baseline_m,
                             "height_m": scene.sensors["pair"].position_m[2]
                             - scene.site.grate.top_z,
+                            "grate_in_view": grate_in_view(scene),
                             **measures[METHODS[0]][boulder]["common"],
                             **{f"{name}_{key}": value for name in METHODS
                                for key, value in measures[name][boulder]["own"].items()},
@@ -406,7 +448,8 @@ def _print(rows: list, args: argparse.Namespace) -> None:
               f"| {_in_view(stats['tof']['boulders'])} | | | | |")
     print()
     print("one-to-one per bin (camera height above the bars, the pair's baseline, the "
-          "boulder's range and disparity in the left picture, its reflectivity):")
+          "share of the grate's top both cameras see, the boulder's range and disparity in "
+          "the left picture, its reflectivity):")
     names = (*METHODS, "tof")
     print("| bin | " + " | ".join(f"{'blaze-101' if n == 'tof' else n} dust {dust:.2f}"
                                   for dust, _ in rows for n in names) + " |")
@@ -509,7 +552,7 @@ def _in_view(boulders: list[tuple[str, dict]]) -> str:
 
 def _order(key: tuple[str, str]) -> int:
     bands = {"camera height": HEIGHT_BANDS, "baseline": BASELINE_BANDS,
-             "range": RANGE_BANDS, "disparity": DISPARITY_BANDS,
+             "grate in view": GRATE_VIEW_BANDS, "range": RANGE_BANDS, "disparity": DISPARITY_BANDS,
              "reflectivity": REFLECTIVITY_BANDS}[key[0]]
     labels = [label for _, label in bands]
     return labels.index(key[1]) if key[1] in labels else len(labels)
