@@ -172,6 +172,26 @@ def test_training_stations_are_mostly_auto_exposed_the_rest_fixed_at_3_to_5_ms()
     assert fixed_only.sensors["pair"].exposure_time_s is not None
 
 
+def test_a_left_only_pair_renders_the_pairs_left_picture_pixel_for_pixel():
+    # the training's pictures leave the right camera uncast: the left must not change
+    sensor = SimSensorConfig(camera="stereo", position_m=(0.3, -1.2, 3.6),
+                             look_at_m=(0.0, 0.0, 0.0), rate_hz=15.0)
+    config = Config(sensors={"cam": sensor}, sim=SimConfig(seed=3, process=False))
+    frames = []
+    for left_only in (False, True):
+        world = SimWorld(config, stereo_left_only=left_only)
+        try:
+            frames.append(world.render("cam", sim_pose(config, "cam"), seq=2,
+                                       timestamp_s=0.0, dust=0.05))
+        finally:
+            world.close()
+    pair, left = frames
+    assert set(pair.images) == {"left", "right"} and set(left.images) == {"left"}
+    np.testing.assert_array_equal(left.images["left"], pair.images["left"])
+    np.testing.assert_array_equal(left.truth_ids, pair.truth_ids)
+    np.testing.assert_array_equal(left.truth_depth_m, pair.truth_depth_m)
+
+
 def test_voted_boxes_are_each_edges_median_of_the_pixels_votes():
     planes = np.full((8, 12, 16), -10.0, dtype=np.float32)
     planes[0, 2:6, 3:9] = 10.0   # one instance: rows 2-5, cols 3-8

@@ -370,15 +370,23 @@ def expose(image: CleanImage, model: ImageModel, exposure_s: float, dust: float,
 
 
 class StereoCamera:
-    """One simulated stereo sensor: its rig, cached clean images and noise pools."""
+    """One simulated stereo sensor: its rig, cached clean images and noise pools.
 
-    def __init__(self, name: str, rig: StereoRig, model: ImageModel, seed: list[int]) -> None:
+    With `left_only` it casts and delivers the left camera alone (`Frame.images` has no
+    "right"): for a user of the left picture only (the image detector's training), as
+    the right camera's cast is half a pair's cost. The left picture is the same either
+    way, pixel for pixel: its cast, exposure (a synced pair's is metered on the left
+    picture), noise pool and truth are the left camera's own."""
+
+    def __init__(self, name: str, rig: StereoRig, model: ImageModel, seed: list[int],
+                 left_only: bool = False) -> None:
         self.name = name
         self.rig = rig
         self.model = model
+        self.sides = SIDES[:1] if left_only else SIDES
         size = rig.width * rig.height
-        self._pools = {side: NoisePool(seed, f"{name}.{side}", size) for side in SIDES}
-        #: (geometry version, pose bytes) and both cameras' clean images of it
+        self._pools = {side: NoisePool(seed, f"{name}.{side}", size) for side in self.sides}
+        #: (geometry version, pose bytes) and its cameras' clean images of it
         self._current: tuple[tuple[int, bytes], dict[str, CleanImage]] | None = None
         self._casting: tuple[int, bytes] | None = None
         self._lock = threading.Lock()
@@ -389,7 +397,7 @@ class StereoCamera:
         poses = {"left": left_to_world, "right": left_to_world @ self.rig.right_to_left}
         return {side: cast_image(scene, rock_ids, reflectivity, poses[side],
                                  self.rig.directions(side), self.rig, self.model)
-                for side in SIDES}
+                for side in self.sides}
 
     def _cast_in_background(self, key: tuple[int, bytes], scene: Any, rock_ids: np.ndarray,
                             reflectivity: np.ndarray, pose: np.ndarray) -> None:
@@ -403,7 +411,7 @@ class StereoCamera:
 
     def clean(self, version: int, scene: Any, rock_ids: np.ndarray, reflectivity: np.ndarray,
               pose: np.ndarray) -> dict[str, CleanImage]:
-        """Both cameras' clean images of geometry `version` from the left camera's `pose`.
+        """The cameras' clean images of geometry `version` from the left camera's `pose`.
 
         The first are cast at once. After a change the last ones are delivered while the
         new ones are cast in a background thread (two casts: 0.1-2 s on a loaded
@@ -436,7 +444,7 @@ class StereoCamera:
         if exposure_auto:  # both cameras at the left one's setting, as a synced pair
             exposure = auto_exposure(hazed_radiance(clean["left"], self.model, dust),
                                      self.model)
-        for side in SIDES:
+        for side in self.sides:
             images[side] = expose(clean[side], self.model, exposure, dust, self._pools[side],
                                   self._pools[side].frame_rng(seq), shape)
         return Frame(sensor=self.name, serial=serial, seq=seq, timestamp_s=timestamp_s,

@@ -94,8 +94,12 @@ class SimWorld:
     """Rocks on a grizzly, rendered through simulated blaze-101 optics."""
 
     def __init__(self, config: Config, *, seed: int | Sequence[int] | None = None,
-                 optics: Optics | None = None, model: ToFModel | None = None) -> None:
+                 optics: Optics | None = None, model: ToFModel | None = None,
+                 stereo_left_only: bool = False) -> None:
+        """`stereo_left_only`: the stereo sensors cast and deliver their left pictures
+        alone (`StereoCamera`'s `left_only`), for a user of those only."""
         self._config = config
+        self._stereo_left_only = stereo_left_only
         self._grate = config.site.grate
         seed = config.sim.seed if seed is None else seed
         self._seed = [int(seed)] if isinstance(seed, int | np.integer) else [int(s) for s in seed]
@@ -192,7 +196,7 @@ class SimWorld:
             camera = self._stereo.get(sensor_name)
         if camera is None:
             camera = StereoCamera(sensor_name, stereo_rig(self._config, sensor_name),
-                                  ImageModel(), self._seed)
+                                  ImageModel(), self._seed, left_only=self._stereo_left_only)
             with self._lock:
                 camera = self._stereo.setdefault(sensor_name, camera)
         level = self._config.sim.dust if dust is None else float(dust)

@@ -7,10 +7,11 @@ tight heaps to scattered loads (the varied simulator's rocks, whatever the confi
 `[sim]` says: the detector must see every kind of rock a site may have), a baseline of
 0.1-0.5 m, an exposure set by the simulated camera's auto exposure (as the service's
 pairs are by default) or, in a quarter of the scenes, fixed at 3-5 ms (as at a site
-that sets ExposureTime), and dust up to `dust_max`. The pair is rendered by
-the simulator and its left picture rectified with the rig's exact calibration and
-cleared of dust motes, as the service's depth path does (`edge.stereo.depth`), so the
-detector sees in training what it sees at run time.
+that sets ExposureTime), and dust up to `dust_max`. The pair's left camera is
+rendered by the simulator (the right one is not cast: nothing here uses it) and its
+picture rectified with the rig's exact calibration and cleared of dust motes, as
+the service's depth path does (`edge.stereo.depth`), so the detector sees in
+training what it sees at run time.
 
 Truth is per rectified pixel: the rock id (-1 none) and which ids are boulders (gravel is
 background: the detector looks for boulders). A boulder's box is the bounding box of its
@@ -224,13 +225,16 @@ def configured_station(config: Config, sensor: str) -> Config:
 
 
 def render_sample(local: Config, seed: int, index: int, dust: float) -> ImageSample:
-    """The rectified left picture of `local`'s stereo sensor over load (seed, index)."""
+    """The rectified left picture of `local`'s stereo sensor over load (seed, index).
+
+    The right camera is not cast (`SimWorld`'s `stereo_left_only`): the left picture is
+    the pair's own without it, at half the simulating."""
     from drivers.sim import SimWorld
     from drivers.sim.world import sim_pose, stereo_rig
     from edge.stereo.depth import despeckle
     from edge.stereo.rectify import Rectifier
 
-    world = SimWorld(local, seed=[seed, index])
+    world = SimWorld(local, seed=[seed, index], stereo_left_only=True)
     try:
         frame = world.render(SENSOR, sim_pose(local, SENSOR), seq=index, timestamp_s=0.0,
                              dust=dust)
