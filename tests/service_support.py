@@ -26,6 +26,14 @@ from edge.service.app import App
 #: generous deadlines: the suite must pass on a loaded 2-core machine (waits end early)
 STARTUP_S = 120.0
 PATIENT_S = 60.0
+#: an `edge run` process's start to its first frame set: a fresh interpreter's imports,
+#: the loops' cache loaded and the simulated station's two children started, all at the
+#: test's niceness; at a load average of 18-21 that outlasted 120 s
+PROCESS_STARTUP_S = 300.0
+#: for the tests whose subject is not sensor loss: at a load average of 10-20 the
+#: in-process world delivered 1.4-7.8 of its 10 Hz with gaps over the default 1 s, and a
+#: sensor declared down between two frames turned the state FAULT (no targets) and back
+LOSS_TOLERANT = "[health]\nsensor_lost_s = 10.0\n"
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 from bev_dataset_support import check_dataset
-from service_support import STARTUP_S
+from service_support import PROCESS_STARTUP_S
 
 from edge.cli import main
 
@@ -58,11 +58,12 @@ def test_edge_run_with_the_bev_pipeline_plans_and_exports_its_model(tmp_path: Pa
     site = tmp_path / "site.toml"
     site.write_text('[metrics]\nport = 0\n[ui]\nenabled = false\n[pipeline]\nname = "bev"\n')
     proc = subprocess.Popen([sys.executable, "-m", "edge", "run", "--config", str(site),
-                             "--duration", "300"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                             "--duration", str(2 * PROCESS_STARTUP_S)], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "NOTIFY_SOCKET": ""})
     lines: list[str] = []
     try:
-        deadline = time.monotonic() + STARTUP_S  # ends early; SIGTERM ends the run
+        deadline = time.monotonic() + PROCESS_STARTUP_S  # ends early; SIGTERM ends the run
         port = None
         while port is None:
             assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)

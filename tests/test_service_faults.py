@@ -107,6 +107,9 @@ level = {level}
 
 
 def test_dropped_and_stalled_frames_are_counted_by_reason(tmp_path: Path) -> None:
+    # a stall longer than service.stall_reconnect_s (3 s) gets the sensor reopened; the
+    # silence is timed from the last frame's arrival, which a starved in-process world
+    # delivers a second or more after it was taken, so the stall outlasts it by 5 s
     config = service_config(tmp_path, """
 [[sensors.left.faults]]
 kind = "drop"
@@ -116,16 +119,20 @@ level = 0.5
 [[sensors.right.faults]]
 kind = "stall"
 at_s = 2.0
-for_s = 4.0
+for_s = 8.0
 """)
     with running(config) as (app, bus):
-        # a stall longer than service.stall_reconnect_s (3 s) gets the sensor reopened
         wait_for(lambda: counter(app, "rockbreaker_sensor_reconnects_total", sensor="right")
                  == 1, PATIENT_S, "the stalled sensor to deliver again")
+        left = next(thread.sensor for thread in app._threads  # noqa: SLF001
+                    if getattr(thread, "stage", None) == "acquire:left")
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="right",
                    reason="timeout") >= 3
+    # every frame the simulated camera never sent is one sequence gap, however few
+    # triggers a loaded machine leaves in the window
+    dropped = left.stats()["dropped"]
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",
-                   reason="sequence_gap") >= 3
+                   reason="sequence_gap") == dropped >= 1
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",
                    reason="sync_miss") >= 1
     assert counter(app, "rockbreaker_frames_dropped_total", sensor="left",

@@ -17,7 +17,9 @@ from pathlib import Path
 import can
 import cantools
 from service_support import (
+    LOSS_TOLERANT,
     PATIENT_S,
+    PROCESS_STARTUP_S,
     STARTUP_S,
     BusObserver,
     refused_run,
@@ -34,7 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_sigterm_mid_plan_sends_stopping_and_run_returns_zero(tmp_path: Path) -> None:
-    config = service_config(tmp_path)
+    config = service_config(tmp_path, LOSS_TOLERANT)
     bus = BusObserver(config.can.channel)
     sent_at: list[int] = []
 
@@ -86,7 +88,8 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
     many times its idle time, so the deadlines here are only generous."""
     can_log = tmp_path / "can.log"
     site = tmp_path / "site.toml"
-    site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[can]\nlog = "{can_log}"\n')
+    site.write_text(f'[metrics]\nport = 0\n[ui]\nport = 0\n[can]\nlog = "{can_log}"\n'
+                    + LOSS_TOLERANT)
     sock = _notify_socket(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
            "WATCHDOG_USEC": "4000000"}
@@ -97,7 +100,7 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
     reader = threading.Thread(target=lambda: stderr_lines.extend(proc.stderr), daemon=True)
     reader.start()
     try:
-        deadline = time.monotonic() + STARTUP_S
+        deadline = time.monotonic() + PROCESS_STARTUP_S
         while not any("READY=1" in text for _, text in messages):
             assert time.monotonic() < deadline, "no READY=1:\n" + "".join(stderr_lines)
             assert proc.poll() is None, "edge run died:\n" + "".join(stderr_lines)
@@ -110,7 +113,7 @@ def test_edge_run_process_becomes_ok_serves_clean_metrics_and_stops_on_sigterm(
             text = urllib.request.urlopen(url, timeout=5).read().decode()
             return re.search(r"^rockbreaker_plans_sent_total [1-9]", text, re.M) is not None
 
-        wait_for(plans_sent, STARTUP_S, "a plan sent (mid-plan)")
+        wait_for(plans_sent, PROCESS_STARTUP_S, "a plan sent (mid-plan)")
         exposition = urllib.request.urlopen(url, timeout=5).read().decode()
         proc.send_signal(signal.SIGTERM)
         signalled_s = time.monotonic()

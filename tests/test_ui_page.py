@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from browser_support import have_chromium, open_chromium
-from service_support import service_config, wait_for
+from service_support import LOSS_TOLERANT, PATIENT_S, STARTUP_S, service_config, wait_for
 from ui_support import check_schema, get
 
 from edge.service.app import App
@@ -26,12 +26,19 @@ pytestmark = pytest.mark.skipif(not have_chromium(),
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory) -> Iterator[App]:
-    app = App(service_config(tmp_path_factory.mktemp("ui")), environ={})
+    """One service for the module's tests. Its registration residual, whose worker process
+    starts with the first one, waits past the module's end: started inside a test (on a
+    loaded machine the module outlasts the default 60-s interval) the worker was a child
+    born in that test and alive after it, which the conftest fails."""
+    config = service_config(tmp_path_factory.mktemp("ui"), LOSS_TOLERANT)
+    config = config.model_copy(update={"metrics": config.metrics.model_copy(
+        update={"registration_interval_s": 86400.0})})
+    app = App(config, environ={})
     app.start()
     try:
-        assert app.first_set_done.wait(120.0), "no frame set within 120 s"
-        wait_for(lambda: app.last_plan is not None and len(app.last_plan.rocks) > 0, 60.0,
-                 "a plan with rocks")
+        assert app.first_set_done.wait(STARTUP_S), f"no frame set within {STARTUP_S:.0f} s"
+        wait_for(lambda: app.last_plan is not None and len(app.last_plan.rocks) > 0,
+                 PATIENT_S, "a plan with rocks")
         yield app
     finally:
         app.stop()
@@ -112,7 +119,7 @@ def test_the_page_shows_the_plan_updates_with_it_and_logs_no_console_error(
 
 
 def test_the_exit_summary_states_the_metrics_own_counts(service: App) -> None:
-    wait_for(lambda: service.record.latency_quantiles_s() is not None, 30.0, "a plan")
+    wait_for(lambda: service.record.latency_quantiles_s() is not None, PATIENT_S, "a plan")
     registry = service.metrics.registry
 
     def counts() -> tuple[int, int]:
