@@ -17,8 +17,9 @@ seen from 3.4 m up (rock surfaces at about 3-4.5 m). Per method and dust level:
   a pair costs regardless of how many other jobs share the cores);
 - one-to-one per bin: the camera's height above the bars, the pair's baseline,
   the share of the grate's top both cameras see (`grate_in_view`), each boulder's
-  range (the median true depth of its pixels in the left picture) and its
-  reflectivity (dark rocks match worst), and the pair's misses by kind
+  range (the median true depth of its pixels in the left picture), its size there
+  (small boulders are missed most) and its reflectivity (dark rocks match worst),
+  and the pair's misses by kind
   (edge.perception.scoring: merge, split, partial, none) per bin;
 - one-to-one also over the boulders in the pair's view (the part of the left picture
   the right camera sees: a boulder mostly outside it can have no stereo depth), and
@@ -89,7 +90,10 @@ GRATE_VIEW_BANDS = ((0.8, "< 80 %"), (0.9, "80-90 %"), (0.97, "90-97 %"),
                     (np.inf, ">= 97 %"))
 #: the grate's top sampled this many points a side for `grate_in_view`
 GRATE_VIEW_SAMPLES = 61
-BINS = ("camera height", "baseline", "grate in view", "range", "disparity", "reflectivity")
+#: a boulder's pixels in the left picture: its size against the matching window's
+SIZE_BANDS = ((1500, "< 1500 px"), (4000, "1500-4000 px"), (np.inf, ">= 4000 px"))
+BINS = ("camera height", "baseline", "grate in view", "range", "disparity", "size",
+        "reflectivity")
 #: a boulder with a smaller share of its left-picture pixels inside the right picture (by
 #: their true disparity), or none in the left picture (the blaze's field of view, 67 x 51
 #: degrees, is wider than a camera's 60), is outside the pair's view: no stereo depth can
@@ -186,7 +190,7 @@ def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float
           ) -> dict[tuple[str, str], set[int]]:
     """The bins `boulders` fall in: the scene's camera height above the bars, baseline
     and share of the grate in the pair's view, each boulder's range in the left
-    picture, its disparity there and its reflectivity."""
+    picture, its disparity and its size (pixels) there and its reflectivity."""
     height = scene.sensors["pair"].position_m[2] - scene.site.grate.top_z
     groups = {("camera height", _band(height, HEIGHT_BANDS)): set(boulders),
               ("baseline", _band(scene.sensors["pair"].baseline_m, BASELINE_BANDS)):
@@ -201,6 +205,8 @@ def _bins(scene: Config, pair, boulders: set[int], reflectivity: dict[int, float
                      / float(np.median(depth))) if len(depth) else 0.0
         groups.setdefault(("disparity", _band(disparity, DISPARITY_BANDS)
                            if len(depth) else "not in view"), set()).add(boulder)
+        groups.setdefault(("size", _band(len(depth), SIZE_BANDS) if len(depth)
+                           else "not in view"), set()).add(boulder)
         groups.setdefault(("reflectivity", _band(reflectivity[boulder], REFLECTIVITY_BANDS)),
                           set()).add(boulder)
     return groups
@@ -448,8 +454,8 @@ def _print(rows: list, args: argparse.Namespace) -> None:
               f"| {_in_view(stats['tof']['boulders'])} | | | | |")
     print()
     print("one-to-one per bin (camera height above the bars, the pair's baseline, the "
-          "share of the grate's top both cameras see, the boulder's range and disparity in "
-          "the left picture, its reflectivity):")
+          "share of the grate's top both cameras see, the boulder's range, disparity and "
+          "size in the left picture, its reflectivity):")
     names = (*METHODS, "tof")
     print("| bin | " + " | ".join(f"{'blaze-101' if n == 'tof' else n} dust {dust:.2f}"
                                   for dust, _ in rows for n in names) + " |")
@@ -553,6 +559,7 @@ def _in_view(boulders: list[tuple[str, dict]]) -> str:
 def _order(key: tuple[str, str]) -> int:
     bands = {"camera height": HEIGHT_BANDS, "baseline": BASELINE_BANDS,
              "grate in view": GRATE_VIEW_BANDS, "range": RANGE_BANDS, "disparity": DISPARITY_BANDS,
+             "size": SIZE_BANDS,
              "reflectivity": REFLECTIVITY_BANDS}[key[0]]
     labels = [label for _, label in bands]
     return labels.index(key[1]) if key[1] in labels else len(labels)

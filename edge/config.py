@@ -238,6 +238,9 @@ class StereoConfig(Section):
     # the cloud leaves out the pixels within this many of a depth edge (0: off) ...
     edge_band_px: Annotated[int, Field(ge=0, le=15)] = 3
     edge_step_m: PositiveFloat = 0.05  # ... where depths 1 pixel apart differ by more
+    # ... or across a row's invalid run of up to this many pixels (its farther side's depth;
+    # the unmatched strip beside a nearer rock; 0: only valid neighbours)
+    edge_gap_px: Annotated[int, Field(ge=0, le=64)] = 8
 
     @model_validator(mode="after")
     def _check(self) -> StereoConfig:

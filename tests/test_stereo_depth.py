@@ -292,6 +292,30 @@ def test_the_edge_band_is_the_pixels_near_a_depth_step_not_a_slope_or_a_hole():
     assert not edge_band(depth, 0.05, 0).any()  # 0: off
 
 
+def test_a_depth_step_with_an_unmatched_gap_is_an_edge_when_the_gap_is_short():
+    from edge.stereo.depth import edge_band
+
+    depth = np.full((20, 30), 4.0, dtype=np.float32)
+    depth[:, 15:] = 3.5  # a nearer rock from column 15 ...
+    depth[:, 12:15] = np.nan  # ... the farther surface's 3 pixels beside it unmatched
+    assert not edge_band(depth, 0.05, 3).any()  # only valid neighbours: no edge
+    band = edge_band(depth, 0.05, 3, gap_px=3)  # the gap takes the farther depth
+    assert band[:, 11:19].all() and not band[:, :11].any() and not band[:, 19:].any()
+    assert not edge_band(depth, 0.05, 3, gap_px=2).any()  # a longer gap is not bridged
+
+
+def test_bridging_a_rows_gaps_takes_the_farther_side_and_leaves_the_ends_and_long_runs():
+    from edge.stereo.depth import bridge_row_gaps
+
+    nan = np.nan
+    depth = np.array([[nan, 3.0, nan, nan, 4.0, nan, nan, nan, 3.5, nan]], np.float32)
+    bridged = bridge_row_gaps(depth, 2)
+    np.testing.assert_array_equal(
+        bridged, np.array([[nan, 3.0, 4.0, 4.0, 4.0, nan, nan, nan, 3.5, nan]], np.float32))
+    np.testing.assert_array_equal(bridge_row_gaps(depth, 3)[0, 5:8], [4.0, 4.0, 4.0])
+    assert np.isnan(bridge_row_gaps(depth, 0)[0, 2])
+
+
 def test_fusion_leaves_a_stereo_frames_edge_band_out_and_a_tof_frames_in():
     from dataclasses import replace
 

@@ -140,7 +140,8 @@ def crop_frame(frame: Frame, transform: np.ndarray, config: Config, *,
         raise ValueError(f"fusion: sensor {frame.sensor!r} frame {frame.seq}: xyz has shape "
                          f"{xyz.shape}, expected H x W x 3")
     if frame.normal_window_px is not None:  # a stereo frame's: without its depth edges' band
-        band = edge_band(xyz[..., 2], config.stereo.edge_step_m, config.stereo.edge_band_px)
+        band = edge_band(xyz[..., 2], config.stereo.edge_step_m, config.stereo.edge_band_px,
+                         config.stereo.edge_gap_px)
         xyz = xyz.copy()
         np.copyto(xyz[..., 2], np.float32(np.nan), where=band)  # NaN z: no world point
     world = cv2.transform(xyz, matrix)

@@ -46,9 +46,12 @@ def despeckle(image: np.ndarray) -> np.ndarray:
     return np.where(motes, median, image)
 
 
-def edge_band(depth_m: np.ndarray, step_m: float, band_px: int) -> np.ndarray:
+def edge_band(depth_m: np.ndarray, step_m: float, band_px: int, gap_px: int = 0
+              ) -> np.ndarray:
     """The pixels within `band_px` of a depth edge (H x W bool): a 3 x 3 neighbourhood
-    whose valid depths spread by more than `step_m` (NaN takes no part).
+    whose valid depths spread by more than `step_m` (NaN takes no part), after each
+    row's invalid runs of up to `gap_px` pixels between two valid depths take the
+    farther of the two (`bridge_row_gaps`), so a step with a gap in it is an edge too.
 
     A matching window straddling a depth edge takes one side's depth for both, so
     either the nearer surface spreads over the farther one's pixels for up to the
@@ -56,11 +59,17 @@ def edge_band(depth_m: np.ndarray, step_m: float, band_px: int) -> np.ndarray:
     in the cloud, a skirt that joins a boulder to the gravel or the neighbour against
     it and rounds the valley between them, which the geometric pipeline's fill and
     seam tests then read as one surface. Without the band the two surfaces are apart
-    by more than the fill's search radius (docs/stereo.md has the figures). Fusion
-    leaves the band out of a stereo frame's points (`fusion.crop_frame`); the depth,
-    health's valid pixels and registration keep it."""
+    by more than the fill's search radius (docs/stereo.md has the figures). Where the
+    left-right check or the uniqueness test left the pixels between the two surfaces
+    without depth (the farther surface's strip the right camera cannot see beside a
+    nearer rock, a contact's valley), no 3 x 3 neighbourhood held both depths and the
+    step was no edge: the band missed exactly the edges the matching found hardest.
+    Fusion leaves the band out of a stereo frame's points (`fusion.crop_frame`); the
+    depth, health's valid pixels and registration keep it."""
     if band_px <= 0:
         return np.zeros(depth_m.shape, dtype=bool)
+    if gap_px > 0:
+        depth_m = bridge_row_gaps(depth_m, gap_px)
     valid = np.isfinite(depth_m)
     box = np.ones((3, 3), np.uint8)
     highest = cv2.dilate(np.where(valid, depth_m, 0.0).astype(np.float32), box)
@@ -69,6 +78,29 @@ def edge_band(depth_m: np.ndarray, step_m: float, band_px: int) -> np.ndarray:
         edge = (highest - lowest > step_m) & (highest > 0) & np.isfinite(lowest)
     size = 2 * band_px + 1
     return cv2.dilate(edge.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+
+
+def bridge_row_gaps(depth_m: np.ndarray, gap_px: int) -> np.ndarray:
+    """`depth_m` with each row's invalid runs of at most `gap_px` pixels that have a
+    valid depth on both sides set to the farther (larger) of those two; longer runs
+    and runs at a row's ends stay NaN.
+
+    Along the rows because a rectified pair's occlusions lie along them: the pixels
+    of the farther surface beside a nearer one that the other camera cannot see. The
+    farther depth because the unmatched pixels are the farther surface's (the
+    background filling of occlusions, as in Hirschmueller 2008's semi-global matching)."""
+    depth_m = np.asarray(depth_m, dtype=np.float32)
+    width = depth_m.shape[1]
+    valid = np.isfinite(depth_m)
+    columns = np.arange(width)
+    before = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)
+    after = np.minimum.accumulate(np.where(valid, columns, width)[:, ::-1], axis=1)[:, ::-1]
+    gap = ~valid & (before >= 0) & (after < width) & (after - before - 1 <= gap_px)
+    rows, cols = np.nonzero(gap)
+    bridged = depth_m.copy()
+    bridged[rows, cols] = np.maximum(depth_m[rows, before[rows, cols]],
+                                     depth_m[rows, after[rows, cols]])
+    return bridged
 
 
 class StereoDepth:
