@@ -315,7 +315,7 @@ class GeometricConfig(Section):
     depth_threshold_m: NonNegativeFloat = 0.02
     height_tolerance_m: NonNegativeFloat = 0.005
     merge_overlap: Fraction = 0.5
-    merge_distance_m: NonNegativeFloat = 0.325
+    merge_distance_m: NonNegativeFloat = 0.31
     merge_distance_min_contacts: Annotated[int, Field(ge=0)] = 4
     min_cluster_points: Annotated[int, Field(ge=1)] = 10
     merge_max_concave: Fraction = 0.15

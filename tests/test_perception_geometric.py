@@ -261,6 +261,25 @@ def test_close_centroids_merge_only_across_a_seam_of_four_pairs(contacts, merged
     assert bool(label[0] == label[1]) is merged
 
 
+@pytest.mark.parametrize(("gap_m", "merged"), [(0.30, True), (0.32, False)])
+def test_centroids_merge_by_distance_only_closer_than_310_mm(gap_m, merged):
+    # Boxes sharing a fifth of the smaller one (under merge_overlap), a long convex seam:
+    # a slab leaning on a faceted rock has its centroid 308-323 mm from the rock's
+    # (tuning seed 233 scene 6), pieces of one boulder come closer.
+    from edge.perception.geometric_kernels import merge_rounds
+    lo = np.array([[0.0, 0.0, 0.0], [gap_m, 0.0, 0.0]])
+    hi = lo + np.array([0.375, 0.3, 0.3])
+    size = np.array([100.0, 100.0])
+    total = (lo + hi) / 2 * size[:, None]
+    p = _config().pipeline.geometric
+    label = merge_rounds(lo, hi, size, total, np.array([1]), np.array([20.0]),
+                         np.array([0.0]), True, 0.08, p.merge_overlap,
+                         p.merge_distance_m ** 2, p.merge_max_concave, p.merge_min_contacts,
+                         p.merge_seam_max_concave, np.array([0.0]), p.merge_min_convex_lead,
+                         p.merge_distance_min_contacts)
+    assert bool(label[0] == label[1]) is merged
+
+
 @pytest.mark.parametrize(("valleys", "merged"), [(12, True), (20, False)])
 def test_overlapping_pieces_merge_across_a_seam_up_to_15_percent_concave(valleys, merged):
     # Two pieces of one box-overlapping cluster pair, 100 boundary pairs between them:
