@@ -283,7 +283,8 @@ def test_a_mask_rocks_box_is_its_masks_pixels_at_its_depth_with_the_clouds_band_
     instances[1:5, 2:6] = 0  # its mask, 4 x 4 picture pixels a model pixel: y 4..19
     found = Detections(np.array([[8.0, 4.0, 24.0, 20.0]]), np.array([0.9]), instances,
                        (4.0, 4.0))
-    band = edge_band(depth, Config().stereo.edge_step_m, Config().stereo.edge_band_px)
+    stereo = Config().stereo
+    band = edge_band(depth, stereo.edge_step_m, stereo.edge_band_px, stereo.edge_gap_px)
     rows, cols = np.nonzero((depth == 3.0) & ~band)  # the rock's points in the cloud
     assert cols.min() > 8 and rows.max() + 1 < 18  # their box falls short
     np.testing.assert_array_equal(mask_rock_box(found, 0, depth, (3.0, 3.0)), [8, 6, 24, 18])
